@@ -1,0 +1,534 @@
+//! The controller side of the protocol as a state machine: bytes in, bytes out, `tick(now)`.
+//!
+//! A firmware main loop (real or simulated) drives it like this:
+//!
+//! ```
+//! use firmware_protocol::{Controller, ControllerConfig, NoHook};
+//! let mut controller = Controller::new(ControllerConfig::default());
+//! let mut out = [0u8; 256];
+//! # let received: &[u8] = &[];
+//! # let now_us = 0;
+//! // every loop iteration:
+//! controller.receive(received, now_us, &mut NoHook); // bytes from the UART
+//! controller.tick(now_us);                           // advance motor, strobes, safety timeout
+//! let n = controller.pop_output(&mut out);           // bytes for the UART
+//! # assert_eq!(n, 0);
+//! ```
+//!
+//! It owns the stepper model and the LED levels, answers every request exactly once per
+//! sequence number (a repeat is answered from a small reply cache), reports `MotionDone` only
+//! when the motor has stopped, and switches every LED off when the host falls silent.
+//! Time is passed in (`now_us`, microseconds from any fixed origin), so tests need no clock.
+
+use crate::frame::{FrameDecoder, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame};
+use crate::message::{
+    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage,
+    PROTOCOL_VERSION, Request, Response, Seq, Status,
+};
+use crate::stepper::Stepper;
+
+/// Most LEDs one controller drives (the rig uses 72–96).
+pub const MAX_LEDS: usize = 128;
+
+/// Replies remembered for answering repeats. The host has one request in flight and retries
+/// only that one, so a handful covers any retry, with room for a host that pipelines a little.
+const REPLY_CACHE_LEN: usize = 8;
+
+/// Transmit buffer. One request yields at most one reply plus a few events, so this holds the
+/// output of many requests even if the loop drains it rarely.
+const OUTPUT_CAPACITY: usize = 1024;
+
+/// Fixed properties of one controller (its hardware and firmware settings).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControllerConfig {
+    /// LEDs wired, at most [`MAX_LEDS`].
+    pub led_count: u16,
+    /// Highest LED level (PWM resolution).
+    pub max_led_level: u16,
+    /// Motor steps per turntable revolution.
+    pub steps_per_rev: u32,
+    /// Cruise speed, steps per second.
+    pub max_speed_steps_per_s: u32,
+    /// Acceleration and deceleration, steps per second squared.
+    pub accel_steps_per_s2: u32,
+    /// Whether a camera trigger line is wired (enables `Strobe`).
+    pub has_trigger: bool,
+    /// Longest strobe accepted, microseconds.
+    pub max_strobe_us: u32,
+    /// LEDs go off after this long without a valid frame from the host, milliseconds.
+    pub safety_timeout_ms: u32,
+    /// Largest |target| a move may have, steps (cable wind-up limit of the turntable).
+    pub position_limit_steps: i32,
+    /// Where the index mark sits relative to the power-on position, steps. Real firmware reads
+    /// an index sensor instead; the model needs to know where that sensor would fire.
+    pub index_offset_steps: i32,
+}
+
+impl Default for ControllerConfig {
+    /// A typical rig: 96 LEDs with 12-bit PWM, a 1.8° motor at 16 microsteps behind a 10:1
+    /// worm gear, one revolution in about 8 s.
+    fn default() -> Self {
+        Self {
+            led_count: 96,
+            max_led_level: 4095,
+            steps_per_rev: 32_000,
+            max_speed_steps_per_s: 4_000,
+            accel_steps_per_s2: 8_000,
+            has_trigger: true,
+            max_strobe_us: 2_000_000,
+            safety_timeout_ms: 30_000,
+            position_limit_steps: 32_000 * 4,
+            index_offset_steps: 0,
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// What the controller reports in answer to `Hello`.
+    pub fn capabilities(&self) -> Capabilities {
+        Capabilities {
+            protocol_version: PROTOCOL_VERSION,
+            led_count: self.led_count,
+            steps_per_rev: self.steps_per_rev,
+            max_led_level: self.max_led_level,
+            has_trigger: self.has_trigger,
+            max_frame: MAX_FRAME_LEN as u16,
+            max_speed_steps_per_s: self.max_speed_steps_per_s,
+            accel_steps_per_s2: self.accel_steps_per_s2,
+            safety_timeout_ms: self.safety_timeout_ms,
+        }
+    }
+}
+
+/// Observes every request the controller executes (repeats answered from the cache are not
+/// executed and not reported). The simulator uses it for its execution log; real firmware
+/// passes [`NoHook`].
+pub trait ExecutionHook {
+    /// `request` with sequence number `seq` was executed and answered with `response`.
+    fn executed(&mut self, seq: Seq, request: &Request, response: &Response);
+}
+
+/// An [`ExecutionHook`] that ignores everything.
+pub struct NoHook;
+
+impl ExecutionHook for NoHook {
+    fn executed(&mut self, _: Seq, _: &Request, _: &Response) {}
+}
+
+#[derive(Clone, Copy)]
+struct CachedReply {
+    seq: Seq,
+    len: usize,
+    bytes: [u8; MAX_FRAME_LEN],
+}
+
+/// Bytes waiting to be sent; whole frames only, so an overflow drops a frame, never half of one.
+struct ByteQueue {
+    buf: [u8; OUTPUT_CAPACITY],
+    start: usize,
+    len: usize,
+}
+
+impl ByteQueue {
+    const fn new() -> Self {
+        Self { buf: [0; OUTPUT_CAPACITY], start: 0, len: 0 }
+    }
+
+    fn push_frame(&mut self, frame: &[u8]) -> bool {
+        if OUTPUT_CAPACITY - self.len < frame.len() {
+            return false;
+        }
+        for &byte in frame {
+            self.buf[(self.start + self.len) % OUTPUT_CAPACITY] = byte;
+            self.len += 1;
+        }
+        true
+    }
+
+    fn pop(&mut self, out: &mut [u8]) -> usize {
+        let n = out.len().min(self.len);
+        for slot in out.iter_mut().take(n) {
+            *slot = self.buf[self.start];
+            self.start = (self.start + 1) % OUTPUT_CAPACITY;
+        }
+        self.len -= n;
+        n
+    }
+}
+
+/// The controller state machine. See the [module documentation](self).
+pub struct Controller {
+    config: ControllerConfig,
+    decoder: FrameDecoder,
+    output: ByteQueue,
+    dropped_frames: u32,
+    leds: [u16; MAX_LEDS],
+    strobe_off_at_us: Option<u64>,
+    stepper: Stepper,
+    homing: bool,
+    homed: bool,
+    /// Counter position of the next index mark (meaningful until homed).
+    index_at_steps: i32,
+    faults: Faults,
+    /// A zero-length move finished at once; announce it after its reply.
+    motion_done_pending: bool,
+    now_us: u64,
+    last_host_frame_us: u64,
+    session: Option<u32>,
+    replies: [Option<CachedReply>; REPLY_CACHE_LEN],
+    next_reply_slot: usize,
+}
+
+impl Controller {
+    /// A controller at power-on: not homed, all LEDs off. `config.led_count` is clamped to
+    /// [`MAX_LEDS`].
+    pub fn new(mut config: ControllerConfig) -> Self {
+        config.led_count = config.led_count.min(MAX_LEDS as u16);
+        Self {
+            config,
+            decoder: FrameDecoder::new(),
+            output: ByteQueue::new(),
+            dropped_frames: 0,
+            leds: [0; MAX_LEDS],
+            strobe_off_at_us: None,
+            stepper: Stepper::new(),
+            homing: false,
+            homed: false,
+            index_at_steps: config.index_offset_steps,
+            faults: Faults::default(),
+            motion_done_pending: false,
+            now_us: 0,
+            last_host_frame_us: 0,
+            session: None,
+            replies: [None; REPLY_CACHE_LEN],
+            next_reply_slot: 0,
+        }
+    }
+
+    /// Feeds bytes received from the host at time `now_us`.
+    pub fn receive(&mut self, bytes: &[u8], now_us: u64, hook: &mut impl ExecutionHook) {
+        self.tick(now_us);
+        for &byte in bytes {
+            let mut payload = [0u8; MAX_PAYLOAD_LEN];
+            let outcome = match self.decoder.push(byte) {
+                None => continue,
+                Some(Err(error)) => Err(error),
+                // A payload longer than any message cannot be one: treat as unknown.
+                Some(Ok(bytes)) if bytes.len() > MAX_PAYLOAD_LEN => {
+                    Err(crate::frame::FrameError::Malformed)
+                }
+                Some(Ok(bytes)) => {
+                    payload[..bytes.len()].copy_from_slice(bytes);
+                    Ok(bytes.len())
+                }
+            };
+            match outcome {
+                Ok(len) => self.handle_payload(&payload[..len], hook),
+                Err(error) => self.send(&ControllerMessage::FrameError(error.code())),
+            }
+        }
+    }
+
+    /// Advances time: motor motion, strobe ends, the LED safety timeout.
+    pub fn tick(&mut self, now_us: u64) {
+        let dt_s = now_us.saturating_sub(self.now_us) as f64 / 1e6;
+        self.now_us = self.now_us.max(now_us);
+        let (speed, accel) = self.motion_limits();
+        if self.stepper.advance(dt_s, speed, accel) {
+            self.finish_motion();
+        }
+        if let Some(off_at) = self.strobe_off_at_us {
+            if self.now_us >= off_at {
+                self.leds = [0; MAX_LEDS];
+                self.strobe_off_at_us = None;
+            }
+        }
+        let silent_us = self.now_us.saturating_sub(self.last_host_frame_us);
+        if self.lit_count() > 0 && silent_us >= self.config.safety_timeout_ms as u64 * 1000 {
+            self.leds = [0; MAX_LEDS];
+            self.strobe_off_at_us = None;
+            self.send(&ControllerMessage::Event(Event::Fault { code: FaultCode::HostSilent }));
+        }
+    }
+
+    /// Moves pending output into `out`, returning how many bytes were written.
+    pub fn pop_output(&mut self, out: &mut [u8]) -> usize {
+        self.output.pop(out)
+    }
+
+    /// Whether output is waiting.
+    pub fn has_output(&self) -> bool {
+        self.output.len > 0
+    }
+
+    /// Reports a hardware fault (stall detection, end-stop switch, driver over-current). The
+    /// motor halts, the fault latches, and an [`Event::Fault`] is sent.
+    pub fn inject_fault(&mut self, code: FaultCode) {
+        match code {
+            FaultCode::HostSilent => return,
+            FaultCode::OverCurrent => self.leds = [0; MAX_LEDS],
+            _ => {}
+        }
+        self.stepper.halt();
+        self.homing = false;
+        // Lost steps: the position is no longer referenced to the index mark.
+        self.homed = false;
+        self.motion_done_pending = false;
+        if let Some(flag) = code.flag() {
+            self.faults.0 |= flag;
+        }
+        self.send(&ControllerMessage::Event(Event::Fault { code }));
+    }
+
+    /// The configuration this controller runs with.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+
+    /// Current motor position, steps.
+    pub fn position_steps(&self) -> i32 {
+        self.stepper.position()
+    }
+
+    /// Whether the motor is turning.
+    pub fn is_moving(&self) -> bool {
+        self.stepper.is_moving()
+    }
+
+    /// Whether the position is referenced to the index mark.
+    pub fn is_homed(&self) -> bool {
+        self.homed
+    }
+
+    /// Latched faults.
+    pub fn faults(&self) -> Faults {
+        self.faults
+    }
+
+    /// Level of every LED, indexed by LED number.
+    pub fn led_levels(&self) -> &[u16] {
+        &self.leds[..self.config.led_count as usize]
+    }
+
+    /// Whether a strobe (and so the camera trigger line) is active.
+    pub fn trigger_active(&self) -> bool {
+        self.strobe_off_at_us.is_some()
+    }
+
+    /// Frames dropped because the transmit buffer was full (the loop did not drain it).
+    pub fn dropped_frames(&self) -> u32 {
+        self.dropped_frames
+    }
+
+    /// The status as `QueryStatus` reports it.
+    pub fn status(&self) -> Status {
+        Status {
+            position: self.stepper.position(),
+            target: self.stepper.target(),
+            moving: self.stepper.is_moving(),
+            homed: self.homed,
+            lit: self.led_levels().iter().position(|&l| l > 0).map(|i| i as u16),
+            lit_count: self.lit_count(),
+            faults: self.faults,
+        }
+    }
+
+    fn lit_count(&self) -> u16 {
+        self.led_levels().iter().filter(|&&l| l > 0).count() as u16
+    }
+
+    fn motion_limits(&self) -> (f64, f64) {
+        (self.config.max_speed_steps_per_s as f64, self.config.accel_steps_per_s2 as f64)
+    }
+
+    fn handle_payload(&mut self, payload: &[u8], hook: &mut impl ExecutionHook) {
+        let message: HostMessage = match decode_payload(payload) {
+            Ok(message) => message,
+            Err(_) => {
+                // The CRC held, so the sender meant this; answer by sequence number if one can
+                // be read, so the host fails that request instead of retrying it.
+                match postcard::take_from_bytes::<Seq>(payload) {
+                    Ok((seq, _)) => self.send(&ControllerMessage::Reply {
+                        seq,
+                        response: Response::Error(ErrorCode::UnknownMessage),
+                    }),
+                    Err(_) => self.send(&ControllerMessage::FrameError(ErrorCode::UnknownMessage)),
+                }
+                return;
+            }
+        };
+        self.last_host_frame_us = self.now_us;
+        if let Request::Hello { session, .. } = message.request {
+            if self.session != Some(session) {
+                // A new host process: its sequence numbers say nothing about the old replies.
+                self.replies = [None; REPLY_CACHE_LEN];
+                self.session = Some(session);
+            }
+        }
+        if let Some(cached) = self.replies.iter().flatten().find(|r| r.seq == message.seq) {
+            let (bytes, len) = (cached.bytes, cached.len);
+            if !self.output.push_frame(&bytes[..len]) {
+                self.dropped_frames += 1;
+            }
+            return;
+        }
+        let response = self.execute(&message.request);
+        hook.executed(message.seq, &message.request, &response);
+        let reply = ControllerMessage::Reply { seq: message.seq, response };
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        if let Ok(len) = encode_frame(&reply, &mut bytes) {
+            self.replies[self.next_reply_slot] = Some(CachedReply { seq: message.seq, len, bytes });
+            self.next_reply_slot = (self.next_reply_slot + 1) % REPLY_CACHE_LEN;
+            if !self.output.push_frame(&bytes[..len]) {
+                self.dropped_frames += 1;
+            }
+        }
+        if core::mem::take(&mut self.motion_done_pending) {
+            self.send(&ControllerMessage::Event(Event::MotionDone {
+                position: self.stepper.position(),
+            }));
+        }
+    }
+
+    fn execute(&mut self, request: &Request) -> Response {
+        match *request {
+            Request::Hello { protocol_version, .. } => {
+                if protocol_version != PROTOCOL_VERSION {
+                    return Response::Error(ErrorCode::VersionMismatch);
+                }
+                Response::Capabilities(self.config.capabilities())
+            }
+            Request::Home => self.start_homing(),
+            Request::MoveTo { position_steps } => self.start_move(position_steps),
+            Request::Stop => {
+                // A homing run cut short has not found the index: the axis stays unhomed.
+                self.homing = false;
+                let (_, accel) = self.motion_limits();
+                self.stepper.stop(accel);
+                Response::Ack
+            }
+            Request::EmergencyStop => {
+                self.stepper.halt();
+                self.leds = [0; MAX_LEDS];
+                self.strobe_off_at_us = None;
+                self.homing = false;
+                self.homed = false;
+                self.faults.0 |= Faults::EMERGENCY_STOP;
+                self.send(&ControllerMessage::Event(Event::Fault {
+                    code: FaultCode::EmergencyStop,
+                }));
+                Response::Ack
+            }
+            Request::QueryStatus => Response::Status(self.status()),
+            Request::SetLight { led, level } => {
+                if led >= self.config.led_count || level > self.config.max_led_level {
+                    return Response::Error(ErrorCode::OutOfRange);
+                }
+                // Switching off is always allowed; switching on is not while a fault latches.
+                if level > 0 && !self.faults.is_clear() {
+                    return Response::Error(ErrorCode::Fault);
+                }
+                self.leds[led as usize] = level;
+                Response::Ack
+            }
+            Request::AllLightsOff => {
+                self.leds = [0; MAX_LEDS];
+                self.strobe_off_at_us = None;
+                Response::Ack
+            }
+            Request::Strobe { led, level, duration_us } => {
+                if !self.config.has_trigger {
+                    return Response::Error(ErrorCode::Unsupported);
+                }
+                if led >= self.config.led_count
+                    || level > self.config.max_led_level
+                    || duration_us == 0
+                    || duration_us > self.config.max_strobe_us
+                {
+                    return Response::Error(ErrorCode::OutOfRange);
+                }
+                if !self.faults.is_clear() {
+                    return Response::Error(ErrorCode::Fault);
+                }
+                self.leds = [0; MAX_LEDS];
+                self.leds[led as usize] = level;
+                self.strobe_off_at_us = Some(self.now_us + duration_us as u64);
+                Response::Ack
+            }
+            Request::Ping => Response::Pong,
+            Request::ClearFaults => {
+                self.faults = Faults::default();
+                Response::Ack
+            }
+        }
+    }
+
+    fn start_homing(&mut self) -> Response {
+        if !self.faults.is_clear() {
+            return Response::Error(ErrorCode::Fault);
+        }
+        if self.stepper.is_moving() {
+            return Response::Error(ErrorCode::Busy);
+        }
+        let position = self.stepper.position();
+        let steps_per_rev = self.config.steps_per_rev.max(1) as i64;
+        // Turn forward (never backward, as an index sensor needs) to the next index mark.
+        let ahead = (self.index_at_steps as i64 - position as i64).rem_euclid(steps_per_rev);
+        self.homing = true;
+        self.stepper.move_to(position + ahead as i32);
+        if !self.stepper.is_moving() {
+            self.finish_homing();
+            self.motion_done_pending = true;
+        }
+        Response::Ack
+    }
+
+    fn start_move(&mut self, target: i32) -> Response {
+        if !self.faults.is_clear() {
+            return Response::Error(ErrorCode::Fault);
+        }
+        if !self.homed {
+            return Response::Error(ErrorCode::NotHomed);
+        }
+        if target.unsigned_abs() > self.config.position_limit_steps.unsigned_abs() {
+            return Response::Error(ErrorCode::OutOfRange);
+        }
+        if self.stepper.is_moving() {
+            // The same target again is a harmless repeat; a different one must wait.
+            return if self.stepper.target() == target {
+                Response::Ack
+            } else {
+                Response::Error(ErrorCode::Busy)
+            };
+        }
+        self.stepper.move_to(target);
+        if !self.stepper.is_moving() {
+            self.motion_done_pending = true;
+        }
+        Response::Ack
+    }
+
+    fn finish_homing(&mut self) {
+        self.stepper.set_position(0);
+        self.index_at_steps = 0;
+        self.homing = false;
+        self.homed = true;
+    }
+
+    fn finish_motion(&mut self) {
+        if self.homing {
+            self.finish_homing();
+        }
+        self.send(&ControllerMessage::Event(Event::MotionDone {
+            position: self.stepper.position(),
+        }));
+    }
+
+    fn send(&mut self, message: &ControllerMessage) {
+        let mut bytes = [0u8; MAX_FRAME_LEN];
+        match encode_frame(message, &mut bytes) {
+            Ok(len) if self.output.push_frame(&bytes[..len]) => {}
+            _ => self.dropped_frames += 1,
+        }
+    }
+}
