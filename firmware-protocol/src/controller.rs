@@ -20,7 +20,7 @@
 //! when the motor has stopped, and switches every LED off when the host falls silent.
 //! Time is passed in (`now_us`, microseconds from any fixed origin), so tests need no clock.
 
-use crate::frame::{FrameDecoder, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame};
+use crate::frame::{FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame};
 use crate::message::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage,
     PROTOCOL_VERSION, Request, Response, Seq, Status,
@@ -37,6 +37,11 @@ const REPLY_CACHE_LEN: usize = 8;
 /// Transmit buffer. One request yields at most one reply plus a few events, so this holds the
 /// output of many requests even if the loop drains it rarely.
 const OUTPUT_CAPACITY: usize = 1024;
+
+/// A frame still open after this long without a byte is ended as if its delimiter had come: a
+/// frame is written in one burst (64 bytes take 5.6 ms even at 115 200 baud), so a gap this
+/// long means the closing delimiter was lost. Ending early at worst costs the host one retry.
+const IDLE_FRAME_END_US: u64 = 8_000;
 
 /// Fixed properties of one controller (its hardware and firmware settings).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -173,6 +178,7 @@ pub struct Controller {
     /// A zero-length move finished at once; announce it after its reply.
     motion_done_pending: bool,
     now_us: u64,
+    last_byte_us: u64,
     last_host_frame_us: u64,
     session: Option<u32>,
     replies: [Option<CachedReply>; REPLY_CACHE_LEN],
@@ -198,6 +204,7 @@ impl Controller {
             faults: Faults::default(),
             motion_done_pending: false,
             now_us: 0,
+            last_byte_us: 0,
             last_host_frame_us: 0,
             session: None,
             replies: [None; REPLY_CACHE_LEN],
@@ -205,27 +212,42 @@ impl Controller {
         }
     }
 
-    /// Feeds bytes received from the host at time `now_us`.
+    /// Feeds bytes received from the host at time `now_us`. Call it on every loop iteration,
+    /// with an empty slice when nothing arrived, so an idle line can end a frame whose
+    /// delimiter was lost.
     pub fn receive(&mut self, bytes: &[u8], now_us: u64, hook: &mut impl ExecutionHook) {
         self.tick(now_us);
+        if self.decoder.in_frame() && self.now_us.saturating_sub(self.last_byte_us) >= IDLE_FRAME_END_US {
+            self.take_frame(None, hook);
+        }
         for &byte in bytes {
-            let mut payload = [0u8; MAX_PAYLOAD_LEN];
-            let outcome = match self.decoder.push(byte) {
-                None => continue,
-                Some(Err(error)) => Err(error),
-                // A payload longer than any message cannot be one: treat as unknown.
-                Some(Ok(bytes)) if bytes.len() > MAX_PAYLOAD_LEN => {
-                    Err(crate::frame::FrameError::Malformed)
-                }
-                Some(Ok(bytes)) => {
-                    payload[..bytes.len()].copy_from_slice(bytes);
-                    Ok(bytes.len())
-                }
-            };
-            match outcome {
-                Ok(len) => self.handle_payload(&payload[..len], hook),
-                Err(error) => self.send(&ControllerMessage::FrameError(error.code())),
+            self.take_frame(Some(byte), hook);
+        }
+        if !bytes.is_empty() {
+            self.last_byte_us = self.now_us;
+        }
+    }
+
+    /// Feeds one byte (or, with `None`, ends the open frame) and handles a completed frame.
+    fn take_frame(&mut self, byte: Option<u8>, hook: &mut impl ExecutionHook) {
+        let mut payload = [0u8; MAX_PAYLOAD_LEN];
+        let completed = match byte {
+            Some(byte) => self.decoder.push(byte),
+            None => self.decoder.end_frame(),
+        };
+        let outcome = match completed {
+            None => return,
+            Some(Err(error)) => Err(error),
+            // A payload longer than any message cannot be one: treat as unknown.
+            Some(Ok(bytes)) if bytes.len() > MAX_PAYLOAD_LEN => Err(FrameError::Malformed),
+            Some(Ok(bytes)) => {
+                payload[..bytes.len()].copy_from_slice(bytes);
+                Ok(bytes.len())
             }
+        };
+        match outcome {
+            Ok(len) => self.handle_payload(&payload[..len], hook),
+            Err(error) => self.send(&ControllerMessage::FrameError(error.code())),
         }
     }
 

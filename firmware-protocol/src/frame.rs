@@ -131,6 +131,19 @@ impl FrameDecoder {
         self.overflowed = false;
     }
 
+    /// Whether a frame has started but not ended.
+    pub fn in_frame(&self) -> bool {
+        self.len > 0 || self.overflowed
+    }
+
+    /// Ends the current frame as if a delimiter had arrived. Call it when the line has been
+    /// idle for a while mid-frame: a frame whose closing delimiter was lost on the line is then
+    /// still delivered (its CRC decides whether it is intact) instead of waiting for the next
+    /// frame to close it.
+    pub fn end_frame(&mut self) -> Option<Result<&[u8], FrameError>> {
+        self.push(0)
+    }
+
     /// Feeds one byte. Returns `None` mid-frame, or at a delimiter the frame's outcome: its
     /// payload, or why it was rejected.
     pub fn push(&mut self, byte: u8) -> Option<Result<&[u8], FrameError>> {

@@ -280,3 +280,16 @@ fn stop_decelerates_and_reports_where_the_motor_stopped() {
     assert!(done > 0 && done < 60000);
     assert_eq!(done, bench.controller.position_steps());
 }
+
+#[test]
+fn a_frame_whose_closing_delimiter_was_lost_is_ended_by_an_idle_line() {
+    let mut bench = Bench::new(ControllerConfig::default());
+    let mut frame = [0u8; MAX_FRAME_LEN];
+    let n = encode_frame(&HostMessage { seq: 3, request: Request::Ping }, &mut frame).unwrap();
+    // Everything but the closing 0x00.
+    assert!(bench.raw(&frame[..n - 1]).is_empty());
+    bench.now_us += 2_000;
+    assert!(bench.raw(&[]).is_empty(), "2 ms is within a frame's burst");
+    bench.now_us += 10_000;
+    assert_eq!(bench.raw(&[]), vec![ControllerMessage::Reply { seq: 3, response: Response::Pong }]);
+}

@@ -1,0 +1,667 @@
+//! Async client for the rig controller protocol (`firmware-protocol`) over a serial port.
+//!
+//! Design:
+//! - One request in flight at a time. Each gets a fresh sequence number; retries (after a
+//!   time-out, a corrupt frame from the controller, or a `FrameError`) reuse it, so the
+//!   controller executes every request once however often it is sent.
+//! - A reader thread per open port decodes frames (serialport is blocking) and hands replies to
+//!   the waiting request and events to a broadcast channel.
+//! - When the port fails (unplugged, USB reset) the next request re-opens it — by path or by USB
+//!   serial number — repeats `Hello` with the same session nonce (so the controller's reply
+//!   cache still recognises the interrupted request), checks the controller is the same one,
+//!   and carries on.
+//! - `move_to` resolves on `MotionDone`; it also polls the status, since an event can be lost on
+//!   a noisy line or during a reconnect, and gives up after the trapezoidal move time plus a
+//!   margin.
+//!
+//! Writes are small (≤ 64 bytes) and done inline: a serial driver's buffer never fills with
+//! one request in flight, so they do not block the runtime in practice.
+
+use crate::error::{ControllerError, HardwareError};
+use crate::port::PortSelector;
+use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
+use async_trait::async_trait;
+use firmware_protocol::{
+    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError, HostMessage,
+    MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload, encode_frame,
+};
+use serialport::SerialPort;
+use std::io::{self, Read, Write};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex as StdMutex, OnceLock};
+use std::time::{Duration, Instant};
+use tokio::sync::{Mutex, broadcast, oneshot};
+
+/// How long the reader thread blocks in one read. It bounds how quickly the thread notices a
+/// closed link, and a frame still open after a read this long without bytes is ended as if its
+/// delimiter had come (the delimiter was lost on the line; the CRC decides if the rest is whole).
+const READ_POLL: Duration = Duration::from_millis(5);
+/// Write time-out: a healthy port takes a 64-byte frame at once.
+const WRITE_TIMEOUT: Duration = Duration::from_millis(500);
+/// Pause between attempts to re-open a vanished port (USB re-enumeration takes ~100 ms–1 s).
+const REOPEN_INTERVAL: Duration = Duration::from_millis(50);
+
+/// Tunables of the driver. The defaults suit a USB controller; a slow UART wants a longer
+/// `reply_timeout`.
+#[derive(Debug, Clone)]
+pub struct ControllerOptions {
+    /// Baud rate (ignored by USB CDC devices).
+    pub baud_rate: u32,
+    /// How long one attempt waits for its reply.
+    pub reply_timeout: Duration,
+    /// Attempts per request before giving up (the first send included).
+    pub attempts: u32,
+    /// How long to keep trying to re-open a port that disappeared.
+    pub reconnect_timeout: Duration,
+    /// Status poll interval while waiting for a move.
+    pub status_poll_interval: Duration,
+    /// Slack added to the computed move time before a move counts as stuck.
+    pub move_margin: Duration,
+}
+
+impl Default for ControllerOptions {
+    fn default() -> Self {
+        Self {
+            baud_rate: 115_200,
+            reply_timeout: Duration::from_millis(100),
+            attempts: 10,
+            reconnect_timeout: Duration::from_secs(10),
+            status_poll_interval: Duration::from_millis(250),
+            move_margin: Duration::from_secs(2),
+        }
+    }
+}
+
+/// Something that happened on the link, for observers (logs, progress displays).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkEvent {
+    /// An event the controller sent.
+    Controller(Event),
+    /// The port failed; the next request will try to re-open it.
+    Disconnected,
+    /// The port was re-opened and the controller answered `Hello`.
+    Reconnected,
+}
+
+/// Counters of the link's health since connecting.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    /// Requests completed.
+    pub requests: u64,
+    /// Extra sends of a request (after a time-out or a corrupt frame).
+    pub retransmits: u64,
+    /// Times the port was re-opened.
+    pub reconnects: u64,
+}
+
+enum Incoming {
+    Reply(Response),
+    Retransmit,
+    Disconnected,
+}
+
+/// Shared between the async side and the reader thread.
+struct Dispatch {
+    pending: StdMutex<Option<(Seq, oneshot::Sender<Incoming>)>>,
+    events: broadcast::Sender<LinkEvent>,
+}
+
+impl Dispatch {
+    fn await_reply(&self, seq: Seq) -> oneshot::Receiver<Incoming> {
+        let (tx, rx) = oneshot::channel();
+        *lock(&self.pending) = Some((seq, tx));
+        rx
+    }
+
+    fn resolve(&self, incoming: Incoming, seq: Option<Seq>) {
+        let mut pending = lock(&self.pending);
+        let matches = match (&*pending, seq) {
+            (Some((waiting, _)), Some(seq)) => *waiting == seq,
+            (Some(_), None) => true,
+            (None, _) => false,
+        };
+        if matches {
+            if let Some((_, tx)) = pending.take() {
+                let _ = tx.send(incoming);
+            }
+        }
+    }
+
+    fn deliver(&self, message: ControllerMessage) {
+        match message {
+            ControllerMessage::Reply { seq, response } => {
+                self.resolve(Incoming::Reply(response), Some(seq))
+            }
+            ControllerMessage::Event(event) => {
+                let _ = self.events.send(LinkEvent::Controller(event));
+            }
+            ControllerMessage::FrameError(_) => self.resolve(Incoming::Retransmit, None),
+        }
+    }
+}
+
+fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic in the reader thread must not take the driver down with it.
+    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// An open port with its reader thread.
+struct Link {
+    writer: Box<dyn SerialPort>,
+    alive: Arc<AtomicBool>,
+    path: PathBuf,
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        // The reader thread sees this within one READ_POLL and exits without reporting.
+        self.alive.store(false, Ordering::SeqCst);
+    }
+}
+
+fn reader_loop(mut port: Box<dyn SerialPort>, dispatch: Arc<Dispatch>, alive: Arc<AtomicBool>) {
+    let mut decoder = FrameDecoder::new();
+    let mut buf = [0u8; 512];
+    let failure = loop {
+        if !alive.load(Ordering::SeqCst) {
+            return;
+        }
+        match port.read(&mut buf) {
+            Ok(0) => break io::Error::new(io::ErrorKind::UnexpectedEof, "port closed"),
+            Ok(n) => {
+                for &byte in &buf[..n] {
+                    handle_frame(decoder.push(byte), &dispatch);
+                }
+            }
+            Err(e) if e.kind() == io::ErrorKind::TimedOut => {
+                if decoder.in_frame() {
+                    handle_frame(decoder.end_frame(), &dispatch);
+                }
+            }
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => break e,
+        }
+    };
+    if alive.swap(false, Ordering::SeqCst) {
+        tracing::warn!(error = %failure, "controller port failed");
+        dispatch.resolve(Incoming::Disconnected, None);
+        let _ = dispatch.events.send(LinkEvent::Disconnected);
+    }
+}
+
+fn handle_frame(frame: Option<Result<&[u8], FrameError>>, dispatch: &Dispatch) {
+    match frame {
+        None => {}
+        Some(Ok(payload)) => match decode_payload::<ControllerMessage>(payload) {
+            Ok(message) => dispatch.deliver(message),
+            Err(_) => dispatch.resolve(Incoming::Retransmit, None),
+        },
+        // A reply was probably in there: ask again now instead of waiting for the time-out.
+        Some(Err(_)) => dispatch.resolve(Incoming::Retransmit, None),
+    }
+}
+
+enum ExchangeError {
+    LinkDown,
+    NoAnswer(u32),
+}
+
+/// The native rig controller on a serial port. Cheap to clone; clones share the link.
+#[derive(Clone)]
+pub struct SerialController {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    selector: PortSelector,
+    options: ControllerOptions,
+    session: u32,
+    capabilities: OnceLock<Capabilities>,
+    next_seq: AtomicU16,
+    /// Holding this lock is holding the right to have a request in flight.
+    link: Mutex<Option<Link>>,
+    last_path: StdMutex<PathBuf>,
+    dispatch: Arc<Dispatch>,
+    requests: AtomicU64,
+    retransmits: AtomicU64,
+    reconnects: AtomicU64,
+}
+
+impl SerialController {
+    /// Opens the port, performs the handshake and checks the protocol version.
+    pub async fn connect(
+        selector: PortSelector,
+        options: ControllerOptions,
+    ) -> Result<Self, ControllerError> {
+        let (events, _) = broadcast::channel(256);
+        let inner = Arc::new(Inner {
+            last_path: StdMutex::new(PathBuf::from(selector.to_string())),
+            selector,
+            options,
+            session: rand::random(),
+            capabilities: OnceLock::new(),
+            next_seq: AtomicU16::new(1),
+            link: Mutex::new(None),
+            dispatch: Arc::new(Dispatch { pending: StdMutex::new(None), events }),
+            requests: AtomicU64::new(0),
+            retransmits: AtomicU64::new(0),
+            reconnects: AtomicU64::new(0),
+        });
+        let link = inner.open_and_greet().await?;
+        *inner.link.lock().await = Some(link);
+        Ok(Self { inner })
+    }
+
+    /// What the controller reported at the handshake.
+    pub fn capabilities(&self) -> Capabilities {
+        *self.inner.capabilities.get().expect("set by connect before Self exists")
+    }
+
+    /// The device path in use (resolved from the selector).
+    pub fn port_name(&self) -> String {
+        self.inner.port_name()
+    }
+
+    /// Link health counters.
+    pub fn stats(&self) -> LinkStats {
+        LinkStats {
+            requests: self.inner.requests.load(Ordering::Relaxed),
+            retransmits: self.inner.retransmits.load(Ordering::Relaxed),
+            reconnects: self.inner.reconnects.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Events from the controller and the link, from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<LinkEvent> {
+        self.inner.dispatch.events.subscribe()
+    }
+
+    /// Sends one request and returns the controller's answer (which may be
+    /// `Response::Error`); reconnects and retries as needed.
+    pub async fn request(&self, request: Request) -> Result<Response, ControllerError> {
+        self.inner.transact(request).await
+    }
+
+    /// The controller's state.
+    pub async fn status(&self) -> Result<Status, ControllerError> {
+        match self.request(Request::QueryStatus).await? {
+            Response::Status(status) => Ok(status),
+            other => Err(self.inner.unexpected(Request::QueryStatus, other)),
+        }
+    }
+
+    /// Round-trip time of one `Ping`.
+    pub async fn ping(&self) -> Result<Duration, ControllerError> {
+        let started = Instant::now();
+        match self.request(Request::Ping).await? {
+            Response::Pong => Ok(started.elapsed()),
+            other => Err(self.inner.unexpected(Request::Ping, other)),
+        }
+    }
+
+    /// Homes the axis and waits until the motor has stopped on the index mark.
+    pub async fn home(&self) -> Result<(), ControllerError> {
+        let events = self.subscribe();
+        self.acknowledged(Request::Home).await?;
+        // The index mark is at most one revolution ahead.
+        let homing_distance = self.capabilities().steps_per_rev as f64;
+        self.wait_for_motion(0, homing_distance, events).await?;
+        Ok(())
+    }
+
+    /// Moves to an absolute position and waits until the motor has stopped there.
+    pub async fn move_to_steps(&self, target: i32) -> Result<i32, ControllerError> {
+        let start = self.status().await?.position;
+        let events = self.subscribe();
+        self.acknowledged(Request::MoveTo { position_steps: target }).await?;
+        self.wait_for_motion(target, (target as f64 - start as f64).abs(), events).await
+    }
+
+    /// Decelerates to a stop (does not wait for it).
+    pub async fn stop_motion(&self) -> Result<(), ControllerError> {
+        self.acknowledged(Request::Stop).await
+    }
+
+    /// Halts the motor at once and switches every LED off; the axis must be homed again and
+    /// the fault cleared.
+    pub async fn emergency_stop_now(&self) -> Result<(), ControllerError> {
+        self.acknowledged(Request::EmergencyStop).await
+    }
+
+    /// Clears latched faults.
+    pub async fn clear_faults(&self) -> Result<(), ControllerError> {
+        self.acknowledged(Request::ClearFaults).await
+    }
+
+    /// Sets one LED's level.
+    pub async fn set_led(&self, led: u16, level: u16) -> Result<(), ControllerError> {
+        self.acknowledged(Request::SetLight { led, level }).await
+    }
+
+    /// Switches every LED off.
+    pub async fn all_leds_off(&self) -> Result<(), ControllerError> {
+        self.acknowledged(Request::AllLightsOff).await
+    }
+
+    /// Lights one LED alone for `duration_us` with the trigger line.
+    pub async fn strobe_led(&self, led: u16, level: u16, duration_us: u32) -> Result<(), ControllerError> {
+        self.acknowledged(Request::Strobe { led, level, duration_us }).await
+    }
+
+    async fn acknowledged(&self, request: Request) -> Result<(), ControllerError> {
+        match self.request(request).await? {
+            Response::Ack => Ok(()),
+            Response::Error(code) => Err(self.inner.refused(request, code)),
+            other => Err(self.inner.unexpected(request, other)),
+        }
+    }
+
+    async fn wait_for_motion(
+        &self,
+        target: i32,
+        distance: f64,
+        mut events: broadcast::Receiver<LinkEvent>,
+    ) -> Result<i32, ControllerError> {
+        let caps = self.capabilities();
+        let expected = trapezoid_duration(
+            distance,
+            caps.max_speed_steps_per_s.max(1) as f64,
+            caps.accel_steps_per_s2.max(1) as f64,
+        );
+        let allowed = expected.mul_f64(1.5) + self.inner.options.move_margin;
+        let deadline = tokio::time::Instant::now() + allowed;
+        let mut last_position = i32::MIN;
+        loop {
+            let poll = tokio::time::sleep(self.inner.options.status_poll_interval);
+            tokio::select! {
+                event = events.recv() => match event {
+                    Ok(LinkEvent::Controller(Event::MotionDone { position })) => {
+                        return self.arrived(target, position);
+                    }
+                    Ok(LinkEvent::Controller(Event::Fault { code })) if code != FaultCode::HostSilent => {
+                        return Err(ControllerError::Fault { port: self.port_name(), code });
+                    }
+                    // Link changes and lagging are covered by the next status poll.
+                    _ => {}
+                },
+                _ = poll => {
+                    let status = self.status().await?;
+                    last_position = status.position;
+                    if !status.moving {
+                        if !status.faults.is_clear() {
+                            return Err(ControllerError::MoveInterrupted {
+                                port: self.port_name(),
+                                target,
+                                position: status.position,
+                                reason: format!("fault flags {:#04x} latched", status.faults.0),
+                            });
+                        }
+                        return self.arrived(target, status.position);
+                    }
+                }
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Err(ControllerError::MoveTimeout {
+                    port: self.port_name(),
+                    target,
+                    position: last_position,
+                    waited: allowed,
+                });
+            }
+        }
+    }
+
+    fn arrived(&self, target: i32, position: i32) -> Result<i32, ControllerError> {
+        if position == target {
+            return Ok(position);
+        }
+        Err(ControllerError::MoveInterrupted {
+            port: self.port_name(),
+            target,
+            position,
+            reason: "stopped before the target (stop request, or the controller restarted)".into(),
+        })
+    }
+}
+
+impl Inner {
+    fn port_name(&self) -> String {
+        lock(&self.last_path).display().to_string()
+    }
+
+    fn next_seq(&self) -> Seq {
+        self.next_seq.fetch_add(1, Ordering::Relaxed)
+    }
+
+    fn refused(&self, request: Request, code: ErrorCode) -> ControllerError {
+        ControllerError::Refused { port: self.port_name(), request: format!("{request:?}"), code }
+    }
+
+    fn unexpected(&self, request: Request, response: Response) -> ControllerError {
+        ControllerError::Unexpected {
+            port: self.port_name(),
+            request: format!("{request:?}"),
+            response: format!("{response:?}"),
+        }
+    }
+
+    fn open(&self) -> Result<Link, ControllerError> {
+        let path = self.selector.resolve()?;
+        *lock(&self.last_path) = path.clone();
+        let path_text = path.display().to_string();
+        let open_error = |source| ControllerError::Open { port: path_text.clone(), source };
+        let mut writer = serialport::new(path_text.clone(), self.options.baud_rate)
+            .timeout(READ_POLL)
+            .open()
+            .map_err(open_error)?;
+        let reader = writer.try_clone().map_err(open_error)?;
+        writer.set_timeout(WRITE_TIMEOUT).map_err(open_error)?;
+        // Discard whatever an earlier session left in the buffers.
+        let _ = writer.clear(serialport::ClearBuffer::All);
+        let alive = Arc::new(AtomicBool::new(true));
+        let dispatch = Arc::clone(&self.dispatch);
+        let thread_alive = Arc::clone(&alive);
+        std::thread::Builder::new()
+            .name(format!("rig-serial-{}", path.display()))
+            .spawn(move || reader_loop(reader, dispatch, thread_alive))
+            .map_err(|e| open_error(serialport::Error::from(e)))?;
+        Ok(Link { writer, alive, path })
+    }
+
+    /// Opens the port and performs the handshake; on a reconnect also checks that the same
+    /// kind of controller answered.
+    async fn open_and_greet(&self) -> Result<Link, ControllerError> {
+        let mut link = self.open()?;
+        let hello = Request::Hello { protocol_version: PROTOCOL_VERSION, session: self.session };
+        let port = link.path.display().to_string();
+        let caps = match self.exchange(&mut link, self.next_seq(), hello).await {
+            Ok(Response::Capabilities(caps)) => caps,
+            Ok(Response::Error(code)) => return Err(self.refused(hello, code)),
+            Ok(other) => return Err(self.unexpected(hello, other)),
+            Err(ExchangeError::NoAnswer(attempts)) => {
+                return Err(ControllerError::NoAnswer { port, request: "Hello".into(), attempts });
+            }
+            Err(ExchangeError::LinkDown) => {
+                return Err(ControllerError::Disconnected { port, waited: Duration::ZERO });
+            }
+        };
+        if caps.protocol_version != PROTOCOL_VERSION {
+            return Err(self.refused(hello, ErrorCode::VersionMismatch));
+        }
+        let known = *self.capabilities.get_or_init(|| caps);
+        if known.led_count != caps.led_count || known.steps_per_rev != caps.steps_per_rev {
+            return Err(ControllerError::Changed {
+                port,
+                what: format!(
+                    "{} LEDs and {} steps/rev before, {} and {} now",
+                    known.led_count, known.steps_per_rev, caps.led_count, caps.steps_per_rev
+                ),
+            });
+        }
+        Ok(link)
+    }
+
+    async fn reconnect(&self) -> Result<Link, ControllerError> {
+        let started = Instant::now();
+        loop {
+            match self.open_and_greet().await {
+                Ok(link) => {
+                    self.reconnects.fetch_add(1, Ordering::Relaxed);
+                    let _ = self.dispatch.events.send(LinkEvent::Reconnected);
+                    tracing::info!(port = %link.path.display(), "controller reconnected");
+                    return Ok(link);
+                }
+                // A different controller is not going to turn into the right one.
+                Err(e @ ControllerError::Changed { .. }) => return Err(e),
+                Err(e) => tracing::debug!(error = %e, "controller not back yet"),
+            }
+            if started.elapsed() >= self.options.reconnect_timeout {
+                return Err(ControllerError::Disconnected {
+                    port: self.selector.to_string(),
+                    waited: started.elapsed(),
+                });
+            }
+            tokio::time::sleep(REOPEN_INTERVAL).await;
+        }
+    }
+
+    async fn transact(&self, request: Request) -> Result<Response, ControllerError> {
+        let mut link = self.link.lock().await;
+        let seq = self.next_seq();
+        loop {
+            let usable = link.as_ref().is_some_and(|l| l.alive.load(Ordering::SeqCst));
+            if !usable {
+                *link = None;
+                *link = Some(self.reconnect().await?);
+            }
+            let Some(open) = link.as_mut() else { continue };
+            match self.exchange(open, seq, request).await {
+                Ok(response) => {
+                    self.requests.fetch_add(1, Ordering::Relaxed);
+                    return Ok(response);
+                }
+                // Same sequence number after the reconnect: executed at most once.
+                Err(ExchangeError::LinkDown) => *link = None,
+                Err(ExchangeError::NoAnswer(attempts)) => {
+                    return Err(ControllerError::NoAnswer {
+                        port: self.port_name(),
+                        request: format!("{request:?}"),
+                        attempts,
+                    });
+                }
+            }
+        }
+    }
+
+    async fn exchange(
+        &self,
+        link: &mut Link,
+        seq: Seq,
+        request: Request,
+    ) -> Result<Response, ExchangeError> {
+        let mut frame = [0u8; MAX_FRAME_LEN];
+        let len = encode_frame(&HostMessage { seq, request }, &mut frame)
+            .expect("every request fits a frame (checked by the protocol's tests)");
+        let attempts = self.options.attempts.max(1);
+        for attempt in 1..=attempts {
+            if attempt > 1 {
+                self.retransmits.fetch_add(1, Ordering::Relaxed);
+            }
+            let reply = self.dispatch.await_reply(seq);
+            if link.writer.write_all(&frame[..len]).and_then(|()| link.writer.flush()).is_err() {
+                link.alive.store(false, Ordering::SeqCst);
+                return Err(ExchangeError::LinkDown);
+            }
+            match tokio::time::timeout(self.options.reply_timeout, reply).await {
+                Ok(Ok(Incoming::Reply(response))) => return Ok(response),
+                Ok(Ok(Incoming::Retransmit)) | Err(_) => continue,
+                Ok(Ok(Incoming::Disconnected)) | Ok(Err(_)) => return Err(ExchangeError::LinkDown),
+            }
+        }
+        Err(ExchangeError::NoAnswer(attempts))
+    }
+}
+
+/// Duration of a trapezoidal (or, for short moves, triangular) velocity profile.
+fn trapezoid_duration(distance: f64, max_speed: f64, accel: f64) -> Duration {
+    let ramp_distance = max_speed * max_speed / accel;
+    let seconds = if distance >= ramp_distance {
+        distance / max_speed + max_speed / accel
+    } else {
+        2.0 * (distance / accel).sqrt()
+    };
+    Duration::from_secs_f64(seconds)
+}
+
+#[async_trait]
+impl Turntable for SerialController {
+    async fn home(&self) -> Result<(), HardwareError> {
+        Ok(SerialController::home(self).await?)
+    }
+
+    async fn move_to(&self, angle_rad: f64) -> Result<f64, HardwareError> {
+        let steps_per_rev = self.capabilities().steps_per_rev;
+        let reached = self.move_to_steps(angle_to_steps(angle_rad, steps_per_rev)).await?;
+        Ok(steps_to_angle(reached, steps_per_rev))
+    }
+
+    async fn angle(&self) -> Result<f64, HardwareError> {
+        let position = self.status().await?.position;
+        Ok(steps_to_angle(position, self.capabilities().steps_per_rev))
+    }
+
+    async fn stop(&self) -> Result<(), HardwareError> {
+        Ok(self.stop_motion().await?)
+    }
+
+    async fn emergency_stop(&self) -> Result<(), HardwareError> {
+        Ok(self.emergency_stop_now().await?)
+    }
+
+    fn steps_per_rev(&self) -> u32 {
+        self.capabilities().steps_per_rev
+    }
+}
+
+#[async_trait]
+impl LightArray for SerialController {
+    fn led_count(&self) -> u16 {
+        self.capabilities().led_count
+    }
+
+    fn max_level(&self) -> u16 {
+        self.capabilities().max_led_level
+    }
+
+    async fn set_light(&self, led: u16, level: u16) -> Result<(), HardwareError> {
+        Ok(self.set_led(led, level).await?)
+    }
+
+    async fn all_off(&self) -> Result<(), HardwareError> {
+        Ok(self.all_leds_off().await?)
+    }
+
+    fn supports_strobe(&self) -> bool {
+        self.capabilities().has_trigger
+    }
+
+    async fn strobe(&self, led: u16, level: u16, duration_us: u32) -> Result<(), HardwareError> {
+        Ok(self.strobe_led(led, level, duration_us).await?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn trapezoid_matches_hand_computed_profiles() {
+        // 8000 steps at 4000 steps/s, 8000 steps/s²: 1.5 s cruise-equivalent + 0.5 s ramps.
+        let t = trapezoid_duration(8000.0, 4000.0, 8000.0).as_secs_f64();
+        assert!((t - 2.5).abs() < 1e-9, "{t}");
+        // Too short to reach cruise speed: triangle, 2·sqrt(d/a).
+        let t = trapezoid_duration(200.0, 4000.0, 8000.0).as_secs_f64();
+        assert!((t - 2.0 * (200.0f64 / 8000.0).sqrt()).abs() < 1e-9, "{t}");
+    }
+}

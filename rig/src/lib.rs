@@ -1,0 +1,22 @@
+//! Rig hardware: the traits the capture sequencer drives, and the drivers behind them.
+//!
+//! - [`Turntable`] and [`LightArray`] (in [`traits`]) are the seam between the sequencer and
+//!   any hardware: the native serial controller ([`SerialController`]), a G-code turntable, or
+//!   the simulator in `sim/`. Optional capabilities (hardware-triggered strobes) are trait
+//!   methods with a default "unsupported" answer, so a driver implements only what it has.
+//! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
+//!   handshake, request/response by sequence number with bounded retries, motion that resolves
+//!   on `MotionDone`, reconnection when the port disappears.
+//! - [`port`]: naming serial ports by path or USB serial number, and listing them.
+//!
+//! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
+
+pub mod controller;
+pub mod error;
+pub mod port;
+pub mod traits;
+
+pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
+pub use error::{ControllerError, HardwareError};
+pub use port::{PortSelector, available_ports};
+pub use traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};

@@ -1,0 +1,79 @@
+//! The hardware seams the capture sequencer drives. Every rig backend implements these: the
+//! native serial controller, a G-code turntable, the simulator.
+//!
+//! Methods take `&self` so one controller that drives both the turntable and the LEDs can be
+//! shared (`Arc`) between the two roles; drivers serialise access internally.
+//!
+//! **Angle convention.** A turntable angle θ is in radians, measured from the index (home)
+//! mark, positive in the direction of increasing motor steps, which on the rig is
+//! counter-clockwise seen from above, i.e. a right-handed rotation about the world +Y axis
+//! (up). `steps = round(θ / 2π · steps_per_rev)`. Calibration turns θ into the view pose.
+
+use crate::error::HardwareError;
+use async_trait::async_trait;
+use std::f64::consts::TAU;
+
+/// A motorised turntable.
+#[async_trait]
+pub trait Turntable: Send + Sync {
+    /// Finds the index mark and defines angle 0 there; resolves when the motor has stopped.
+    async fn home(&self) -> Result<(), HardwareError>;
+    /// Turns to the absolute angle (radians, see the module's convention); resolves when the
+    /// motor has stopped, with the angle reached (quantised to whole steps).
+    async fn move_to(&self, angle_rad: f64) -> Result<f64, HardwareError>;
+    /// The current angle, radians.
+    async fn angle(&self) -> Result<f64, HardwareError>;
+    /// Decelerates to a stop.
+    async fn stop(&self) -> Result<(), HardwareError>;
+    /// Stops at once and switches off what the device controls; the device must be homed again.
+    async fn emergency_stop(&self) -> Result<(), HardwareError>;
+    /// Motor steps per revolution: the angular resolution.
+    fn steps_per_rev(&self) -> u32;
+}
+
+/// The photometric-stereo light array.
+#[async_trait]
+pub trait LightArray: Send + Sync {
+    /// How many LEDs, indices `0..led_count`.
+    fn led_count(&self) -> u16;
+    /// Highest level.
+    fn max_level(&self) -> u16;
+    /// Sets one LED's level (0 = off); others keep theirs.
+    async fn set_light(&self, led: u16, level: u16) -> Result<(), HardwareError>;
+    /// Switches every LED off.
+    async fn all_off(&self) -> Result<(), HardwareError>;
+    /// Whether [`LightArray::strobe`] drives a camera trigger.
+    fn supports_strobe(&self) -> bool {
+        false
+    }
+    /// Lights one LED alone for `duration_us` and fires the camera trigger with it.
+    async fn strobe(&self, led: u16, level: u16, duration_us: u32) -> Result<(), HardwareError> {
+        let _ = (led, level, duration_us);
+        Err(HardwareError::Unsupported {
+            device: "this light array".into(),
+            capability: "hardware-triggered strobes",
+        })
+    }
+}
+
+/// Radians to the nearest whole motor step.
+pub fn angle_to_steps(angle_rad: f64, steps_per_rev: u32) -> i32 {
+    (angle_rad / TAU * steps_per_rev as f64).round() as i32
+}
+
+/// Motor steps to radians.
+pub fn steps_to_angle(steps: i32, steps_per_rev: u32) -> f64 {
+    steps as f64 / steps_per_rev as f64 * TAU
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_quarter_turn_is_a_quarter_of_the_steps() {
+        assert_eq!(angle_to_steps(TAU / 4.0, 32_000), 8_000);
+        assert_eq!(angle_to_steps(-TAU / 4.0, 32_000), -8_000);
+        assert!((steps_to_angle(8_000, 32_000) - TAU / 4.0).abs() < 1e-12);
+    }
+}

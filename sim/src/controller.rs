@@ -1,0 +1,313 @@
+//! The simulated controller: `firmware_protocol::Controller` driven in real time on the master
+//! side of a pseudo-terminal, as a firmware main loop would drive it on a microcontroller.
+//!
+//! The host opens [`SimController::path`], a symbolic link to the pty's slave side that stays
+//! put when the simulated USB cable is unplugged and plugged back (the pty number changes, as a
+//! real device's `/dev/ttyACM*` can; the link plays the part of `/dev/serial/by-id/…`).
+//!
+//! Fault injection: corrupted and dropped bytes in both directions, slow replies, hardware faults
+//! (stall, end-stop, over-current), and unplugging for a while. Every executed request is logged
+//! with its answer, so tests can check that each command ran exactly once.
+
+use firmware_protocol::{Controller, ControllerConfig, ExecutionHook, FaultCode, Request, Response, Seq};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serialport::{SerialPort, TTYPort};
+use std::collections::VecDeque;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// One iteration of the firmware loop waits at most this long for input: the controller's time
+/// resolution (motion, strobes) and the added latency of every reply.
+const LOOP_PERIOD: Duration = Duration::from_millis(1);
+
+/// Line faults to inject. All rates are per byte, in both directions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FaultInjection {
+    /// Probability that a byte is replaced by a different random byte.
+    pub corrupt_rate: f64,
+    /// Probability that a byte is lost.
+    pub drop_rate: f64,
+    /// Extra delay before the controller's output is sent.
+    pub reply_delay: Duration,
+    /// Seed of the fault generator, so a failing run can be repeated.
+    pub seed: u64,
+}
+
+impl Default for FaultInjection {
+    fn default() -> Self {
+        Self { corrupt_rate: 0.0, drop_rate: 0.0, reply_delay: Duration::ZERO, seed: 1 }
+    }
+}
+
+/// Everything the simulated controller is configured with.
+#[derive(Debug, Clone, Default)]
+pub struct SimControllerConfig {
+    /// The firmware's settings (LED count, steps/rev, speed, acceleration, safety timeout).
+    pub controller: ControllerConfig,
+    /// Line faults.
+    pub faults: FaultInjection,
+    /// Where to put the stable port link; a fresh temporary folder when `None`.
+    pub link_dir: Option<PathBuf>,
+}
+
+/// One request the controller executed (repeats answered from its cache are not listed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExecutedRequest {
+    /// The host's sequence number.
+    pub seq: Seq,
+    /// What was asked.
+    pub request: Request,
+    /// What was answered.
+    pub response: Response,
+    /// When, since the controller started.
+    pub at: Duration,
+}
+
+/// Failure to set the simulated controller up.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The pseudo-terminal could not be created.
+    #[error("cannot create a pseudo-terminal for the simulated controller: {0}")]
+    Pty(#[from] serialport::Error),
+    /// The link folder or link could not be written.
+    #[error("cannot create the simulated controller's port link {path}: {source}")]
+    Link {
+        /// The path at fault.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+}
+
+struct SimState {
+    controller: Controller,
+    log: Vec<ExecutedRequest>,
+    faults: FaultInjection,
+    rng: StdRng,
+    unplug_until: Option<Instant>,
+    /// Output held back by `reply_delay`: (release time, bytes).
+    delayed: VecDeque<(Instant, Vec<u8>)>,
+}
+
+impl SimState {
+    /// Applies the configured drop and corruption rates to bytes crossing the line.
+    fn garble(&mut self, bytes: &[u8]) -> Vec<u8> {
+        let (corrupt, drop) = (self.faults.corrupt_rate, self.faults.drop_rate);
+        if corrupt <= 0.0 && drop <= 0.0 {
+            return bytes.to_vec();
+        }
+        let mut out = Vec::with_capacity(bytes.len());
+        for &byte in bytes {
+            if self.rng.random_bool(drop.clamp(0.0, 1.0)) {
+                continue;
+            }
+            if self.rng.random_bool(corrupt.clamp(0.0, 1.0)) {
+                out.push(byte ^ self.rng.random_range(1..=255u8));
+            } else {
+                out.push(byte);
+            }
+        }
+        out
+    }
+}
+
+struct Logger<'a> {
+    log: &'a mut Vec<ExecutedRequest>,
+    at: Duration,
+}
+
+impl ExecutionHook for Logger<'_> {
+    fn executed(&mut self, seq: Seq, request: &Request, response: &Response) {
+        self.log.push(ExecutedRequest { seq, request: *request, response: *response, at: self.at });
+    }
+}
+
+struct Shared {
+    state: Mutex<SimState>,
+    stop: AtomicBool,
+}
+
+impl Shared {
+    fn state(&self) -> MutexGuard<'_, SimState> {
+        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+}
+
+/// The pty pair while "plugged in". The slave handle is kept open so the master never reads
+/// EIO while no host has the port open.
+struct Plug {
+    master: TTYPort,
+    _slave: TTYPort,
+}
+
+/// A running simulated controller. Dropping it stops the firmware loop and removes the link.
+pub struct SimController {
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+    link: PathBuf,
+    owned_dir: Option<PathBuf>,
+}
+
+static INSTANCE: AtomicU32 = AtomicU32::new(0);
+
+impl SimController {
+    /// Starts the firmware loop on a fresh pseudo-terminal.
+    pub fn start(config: SimControllerConfig) -> Result<Self, SimError> {
+        let (dir, owned_dir) = match config.link_dir {
+            Some(dir) => (dir, None),
+            None => {
+                let n = INSTANCE.fetch_add(1, Ordering::Relaxed);
+                let dir = std::env::temp_dir().join(format!("rig-sim-{}-{n}", std::process::id()));
+                (dir.clone(), Some(dir))
+            }
+        };
+        std::fs::create_dir_all(&dir).map_err(|source| SimError::Link { path: dir.clone(), source })?;
+        let link = dir.join("ttyRIG");
+        let plug = plug_in(&link)?;
+        let shared = Arc::new(Shared {
+            state: Mutex::new(SimState {
+                controller: Controller::new(config.controller),
+                log: Vec::new(),
+                rng: StdRng::seed_from_u64(config.faults.seed),
+                faults: config.faults,
+                unplug_until: None,
+                delayed: VecDeque::new(),
+            }),
+            stop: AtomicBool::new(false),
+        });
+        let thread_shared = Arc::clone(&shared);
+        let thread_link = link.clone();
+        let thread = std::thread::Builder::new()
+            .name("sim-controller".into())
+            .spawn(move || firmware_loop(thread_shared, plug, thread_link))
+            .map_err(|source| SimError::Link { path: link.clone(), source })?;
+        Ok(Self { shared, thread: Some(thread), link, owned_dir })
+    }
+
+    /// The port to open: a link that survives unplugging.
+    pub fn path(&self) -> &Path {
+        &self.link
+    }
+
+    /// Requests executed so far, in order.
+    pub fn execution_log(&self) -> Vec<ExecutedRequest> {
+        self.shared.state().log.clone()
+    }
+
+    /// Reads the firmware state (position, LED levels, faults) — what the virtual camera and
+    /// tests look at, never a side channel from the host.
+    pub fn inspect<R>(&self, read: impl FnOnce(&Controller) -> R) -> R {
+        read(&self.shared.state().controller)
+    }
+
+    /// Changes the line faults from now on.
+    pub fn set_faults(&self, faults: FaultInjection) {
+        let mut state = self.shared.state();
+        state.rng = StdRng::seed_from_u64(faults.seed);
+        state.faults = faults;
+    }
+
+    /// Raises a hardware fault as the motor driver or a sensor would.
+    pub fn inject_fault(&self, code: FaultCode) {
+        self.shared.state().controller.inject_fault(code);
+    }
+
+    /// Pulls the cable for `duration`: the pty disappears (the host's reads fail), the firmware
+    /// keeps running (a move in progress finishes), then a new pty appears behind the same link.
+    pub fn unplug_for(&self, duration: Duration) {
+        self.shared.state().unplug_until = Some(Instant::now() + duration);
+    }
+}
+
+impl Drop for SimController {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+        let _ = std::fs::remove_file(&self.link);
+        if let Some(dir) = &self.owned_dir {
+            let _ = std::fs::remove_dir(dir);
+        }
+    }
+}
+
+/// Creates a pty pair and points the link at its slave side (atomically, by rename).
+fn plug_in(link: &Path) -> Result<Plug, SimError> {
+    let (mut master, slave) = TTYPort::pair()?;
+    master.set_timeout(LOOP_PERIOD)?;
+    let target = slave.name().ok_or_else(|| {
+        serialport::Error::new(serialport::ErrorKind::Unknown, "pty slave has no name")
+    })?;
+    let staging = link.with_extension("new");
+    let _ = std::fs::remove_file(&staging);
+    let link_error = |source| SimError::Link { path: link.to_path_buf(), source };
+    std::os::unix::fs::symlink(&target, &staging).map_err(link_error)?;
+    std::fs::rename(&staging, link).map_err(link_error)?;
+    Ok(Plug { master, _slave: slave })
+}
+
+fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
+    let started = Instant::now();
+    let mut plug = Some(plug);
+    let mut input = [0u8; 512];
+    let mut output = [0u8; 1024];
+    while !shared.stop.load(Ordering::SeqCst) {
+        let unplugged = shared.state().unplug_until.is_some_and(|until| Instant::now() < until);
+        if unplugged && plug.is_some() {
+            plug = None;
+            let _ = std::fs::remove_file(&link);
+        } else if !unplugged && plug.is_none() {
+            match plug_in(&link) {
+                Ok(fresh) => plug = Some(fresh),
+                Err(e) => tracing::warn!(error = %e, "simulated controller cannot re-plug"),
+            }
+            shared.state().unplug_until = None;
+        }
+
+        let received = match plug.as_mut() {
+            Some(p) => match p.master.read(&mut input) {
+                Ok(n) => n,
+                Err(_) => 0, // time-out (no input), or the host side is closed
+            },
+            None => {
+                std::thread::sleep(LOOP_PERIOD);
+                0
+            }
+        };
+
+        let now = Instant::now();
+        let elapsed = now.duration_since(started);
+        let now_us = elapsed.as_micros() as u64;
+        let to_send = {
+            let mut state = shared.state();
+            let incoming = state.garble(&input[..received]);
+            let SimState { controller, log, .. } = &mut *state;
+            controller.receive(&incoming, now_us, &mut Logger { log, at: elapsed });
+            controller.tick(now_us);
+            let n = controller.pop_output(&mut output);
+            if n > 0 {
+                let outgoing = state.garble(&output[..n]);
+                let release = now + state.faults.reply_delay;
+                state.delayed.push_back((release, outgoing));
+            }
+            let mut due = Vec::new();
+            while state.delayed.front().is_some_and(|(at, _)| *at <= now) {
+                if let Some((_, bytes)) = state.delayed.pop_front() {
+                    due.extend(bytes);
+                }
+            }
+            due
+        };
+        if let (Some(p), false) = (plug.as_mut(), to_send.is_empty()) {
+            // With no host reading, the pty buffer fills and the write times out: the bytes are
+            // lost, as on a real line with nobody listening.
+            let _ = p.master.write_all(&to_send);
+        }
+    }
+}
