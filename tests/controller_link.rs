@@ -3,6 +3,7 @@
 //! cable mid-move, a stalled motor, and a host that falls silent with an LED on.
 
 use firmware_protocol::{ControllerConfig, Event, FaultCode, Request};
+use mvps_rig::commands::sim::{executed_commands, exercise_sequence};
 use rig::{ControllerError, ControllerOptions, LightArray, LinkEvent, SerialController, Turntable};
 use sim::{FaultInjection, SimController, SimControllerConfig};
 use std::f64::consts::TAU;
@@ -24,42 +25,26 @@ fn fast_rig() -> ControllerConfig {
 }
 
 fn start(controller: ControllerConfig, faults: FaultInjection) -> SimController {
-    SimController::start(SimControllerConfig { controller, faults, link_dir: None })
-        .expect("a pseudo-terminal for the simulated controller")
+    SimController::start(SimControllerConfig {
+        controller,
+        faults,
+        link_dir: None,
+    })
+    .expect("a pseudo-terminal for the simulated controller")
 }
 
 async fn connect(sim: &SimController) -> SerialController {
     let port = sim.path().to_str().unwrap().parse().unwrap();
-    SerialController::connect(port, ControllerOptions::default()).await.expect("handshake")
+    SerialController::connect(port, ControllerOptions::default())
+        .await
+        .expect("handshake")
 }
 
-/// Home, then per view: move, light each LED alone (on, off), all off. Returns the non-query
-/// requests in the order the host issued them.
 async fn scan_sequence(rig: &SerialController) -> Vec<Request> {
-    let steps_per_rev = rig.capabilities().steps_per_rev as i32;
-    let mut issued = vec![Request::Home];
-    Turntable::home(rig).await.expect("home");
-    for view in 0..VIEWS {
-        let angle = TAU * view as f64 / VIEWS as f64;
-        let reached = Turntable::move_to(rig, angle).await.expect("move");
-        assert!((reached - angle).abs() < 1e-9, "view {view}: reached {reached}, wanted {angle}");
-        issued.push(Request::MoveTo { position_steps: view as i32 * steps_per_rev / VIEWS as i32 });
-        for led in 0..LEDS {
-            rig.set_light(led, LEVEL).await.expect("light on");
-            rig.set_light(led, 0).await.expect("light off");
-            issued.push(Request::SetLight { led, level: LEVEL });
-            issued.push(Request::SetLight { led, level: 0 });
-        }
-        rig.all_off().await.expect("all off");
-        issued.push(Request::AllLightsOff);
-    }
-    issued
-}
-
-/// The controller's own log of executed commands (queries left out: they change nothing and
-/// the driver polls status while waiting for motion).
-fn executed_commands(sim: &SimController) -> Vec<Request> {
-    sim.execution_log().into_iter().map(|e| e.request).filter(|r| !r.is_query()).collect()
+    exercise_sequence(rig, VIEWS as u32, LEDS, LEVEL, |_, _| {})
+        .await
+        .expect("scan sequence")
+        .issued
 }
 
 fn assert_each_sequence_number_executed_once(sim: &SimController) {
@@ -87,7 +72,12 @@ async fn a_scan_sequence_runs_over_a_clean_line() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_command_runs_exactly_once_on_a_noisy_line() {
-    let noise = FaultInjection { corrupt_rate: 0.01, drop_rate: 0.01, seed: 2024, ..Default::default() };
+    let noise = FaultInjection {
+        corrupt_rate: 0.01,
+        drop_rate: 0.01,
+        seed: 2024,
+        ..Default::default()
+    };
     let sim = start(fast_rig(), noise);
     let rig = connect(&sim).await;
     let issued = scan_sequence(&rig).await;
@@ -98,13 +88,20 @@ async fn every_command_runs_exactly_once_on_a_noisy_line() {
     let last = (VIEWS as i32 - 1) * 36_000 / VIEWS as i32;
     assert_eq!(sim.inspect(|c| c.position_steps()), last);
     assert_eq!(rig.status().await.unwrap().position, last);
-    assert!(rig.stats().retransmits > 0, "1 % noise must have cost some retries");
+    assert!(
+        rig.stats().retransmits > 0,
+        "1 % noise must have cost some retries"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unplugged_cable_mid_move_is_survived() {
     // A slow turntable: half a turn takes about 2 s, time enough to pull the cable.
-    let slow = ControllerConfig { max_speed_steps_per_s: 10_000, accel_steps_per_s2: 40_000, ..fast_rig() };
+    let slow = ControllerConfig {
+        max_speed_steps_per_s: 10_000,
+        accel_steps_per_s2: 40_000,
+        ..fast_rig()
+    };
     let sim = start(slow, FaultInjection::default());
     let rig = connect(&sim).await;
     Turntable::home(&rig).await.unwrap();
@@ -115,10 +112,16 @@ async fn an_unplugged_cable_mid_move_is_survived() {
     };
     tokio::time::sleep(Duration::from_millis(300)).await;
     sim.unplug_for(Duration::from_millis(700));
-    let reached = mover.await.unwrap().expect("the move completes after reconnecting");
+    let reached = mover
+        .await
+        .unwrap()
+        .expect("the move completes after reconnecting");
     assert!((reached - TAU / 2.0).abs() < 1e-9);
     assert_eq!(sim.inspect(|c| c.position_steps()), 18_000);
-    assert!(rig.stats().reconnects >= 1, "the driver must have re-opened the port");
+    assert!(
+        rig.stats().reconnects >= 1,
+        "the driver must have re-opened the port"
+    );
     let mut saw_disconnect = false;
     while let Ok(event) = events.try_recv() {
         saw_disconnect |= event == LinkEvent::Disconnected;
@@ -131,7 +134,10 @@ async fn an_unplugged_cable_mid_move_is_survived() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
-    let watchdog = ControllerConfig { safety_timeout_ms: 400, ..fast_rig() };
+    let watchdog = ControllerConfig {
+        safety_timeout_ms: 400,
+        ..fast_rig()
+    };
     let sim = start(watchdog, FaultInjection::default());
     let rig = connect(&sim).await;
     let mut events = rig.subscribe();
@@ -141,14 +147,20 @@ async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
     let event = tokio::time::timeout(Duration::from_secs(5), events.recv()).await;
     assert_eq!(
         event.expect("an event before the deadline").unwrap(),
-        LinkEvent::Controller(Event::Fault { code: FaultCode::HostSilent })
+        LinkEvent::Controller(Event::Fault {
+            code: FaultCode::HostSilent
+        })
     );
     assert!(sim.inspect(|c| c.led_levels().iter().all(|&l| l == 0)));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_motor_fails_the_move_with_the_fault() {
-    let slow = ControllerConfig { max_speed_steps_per_s: 10_000, accel_steps_per_s2: 40_000, ..fast_rig() };
+    let slow = ControllerConfig {
+        max_speed_steps_per_s: 10_000,
+        accel_steps_per_s2: 40_000,
+        ..fast_rig()
+    };
     let sim = start(slow, FaultInjection::default());
     let rig = connect(&sim).await;
     Turntable::home(&rig).await.unwrap();
@@ -159,8 +171,14 @@ async fn a_stalled_motor_fails_the_move_with_the_fault() {
     tokio::time::sleep(Duration::from_millis(200)).await;
     sim.inject_fault(FaultCode::Stall);
     match mover.await.unwrap() {
-        Err(ControllerError::Fault { code: FaultCode::Stall, port }) => {
-            assert!(port.contains("ttyRIG") || port.starts_with("/dev/pts"), "{port}");
+        Err(ControllerError::Fault {
+            code: FaultCode::Stall,
+            port,
+        }) => {
+            assert!(
+                port.contains("ttyRIG") || port.starts_with("/dev/pts"),
+                "{port}"
+            );
         }
         other => panic!("expected a stall fault, got {other:?}"),
     }
@@ -169,7 +187,10 @@ async fn a_stalled_motor_fails_the_move_with_the_fault() {
 #[tokio::test]
 async fn a_port_that_does_not_exist_is_named_with_the_ports_that_do() {
     let port = "/dev/rig-no-such-port".parse().unwrap();
-    let error = SerialController::connect(port, ControllerOptions::default()).await.err().unwrap();
+    let error = SerialController::connect(port, ControllerOptions::default())
+        .await
+        .err()
+        .unwrap();
     assert!(matches!(error, ControllerError::PortNotFound { .. }));
     let message = error.to_string();
     assert!(message.contains("/dev/rig-no-such-port"), "{message}");

@@ -20,7 +20,9 @@
 //! when the motor has stopped, and switches every LED off when the host falls silent.
 //! Time is passed in (`now_us`, microseconds from any fixed origin), so tests need no clock.
 
-use crate::frame::{FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame};
+use crate::frame::{
+    FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame,
+};
 use crate::message::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage,
     PROTOCOL_VERSION, Request, Response, Seq, Status,
@@ -136,7 +138,11 @@ struct ByteQueue {
 
 impl ByteQueue {
     const fn new() -> Self {
-        Self { buf: [0; OUTPUT_CAPACITY], start: 0, len: 0 }
+        Self {
+            buf: [0; OUTPUT_CAPACITY],
+            start: 0,
+            len: 0,
+        }
     }
 
     fn push_frame(&mut self, frame: &[u8]) -> bool {
@@ -217,7 +223,9 @@ impl Controller {
     /// delimiter was lost.
     pub fn receive(&mut self, bytes: &[u8], now_us: u64, hook: &mut impl ExecutionHook) {
         self.tick(now_us);
-        if self.decoder.in_frame() && self.now_us.saturating_sub(self.last_byte_us) >= IDLE_FRAME_END_US {
+        if self.decoder.in_frame()
+            && self.now_us.saturating_sub(self.last_byte_us) >= IDLE_FRAME_END_US
+        {
             self.take_frame(None, hook);
         }
         for &byte in bytes {
@@ -259,17 +267,19 @@ impl Controller {
         if self.stepper.advance(dt_s, speed, accel) {
             self.finish_motion();
         }
-        if let Some(off_at) = self.strobe_off_at_us {
-            if self.now_us >= off_at {
-                self.leds = [0; MAX_LEDS];
-                self.strobe_off_at_us = None;
-            }
+        if let Some(off_at) = self.strobe_off_at_us
+            && self.now_us >= off_at
+        {
+            self.leds = [0; MAX_LEDS];
+            self.strobe_off_at_us = None;
         }
         let silent_us = self.now_us.saturating_sub(self.last_host_frame_us);
         if self.lit_count() > 0 && silent_us >= self.config.safety_timeout_ms as u64 * 1000 {
             self.leds = [0; MAX_LEDS];
             self.strobe_off_at_us = None;
-            self.send(&ControllerMessage::Event(Event::Fault { code: FaultCode::HostSilent }));
+            self.send(&ControllerMessage::Event(Event::Fault {
+                code: FaultCode::HostSilent,
+            }));
         }
     }
 
@@ -349,7 +359,11 @@ impl Controller {
             target: self.stepper.target(),
             moving: self.stepper.is_moving(),
             homed: self.homed,
-            lit: self.led_levels().iter().position(|&l| l > 0).map(|i| i as u16),
+            lit: self
+                .led_levels()
+                .iter()
+                .position(|&l| l > 0)
+                .map(|i| i as u16),
             lit_count: self.lit_count(),
             faults: self.faults,
         }
@@ -360,7 +374,10 @@ impl Controller {
     }
 
     fn motion_limits(&self) -> (f64, f64) {
-        (self.config.max_speed_steps_per_s as f64, self.config.accel_steps_per_s2 as f64)
+        (
+            self.config.max_speed_steps_per_s as f64,
+            self.config.accel_steps_per_s2 as f64,
+        )
     }
 
     fn handle_payload(&mut self, payload: &[u8], hook: &mut impl ExecutionHook) {
@@ -380,12 +397,12 @@ impl Controller {
             }
         };
         self.last_host_frame_us = self.now_us;
-        if let Request::Hello { session, .. } = message.request {
-            if self.session != Some(session) {
-                // A new host process: its sequence numbers say nothing about the old replies.
-                self.replies = [None; REPLY_CACHE_LEN];
-                self.session = Some(session);
-            }
+        if let Request::Hello { session, .. } = message.request
+            && self.session != Some(session)
+        {
+            // A new host process: its sequence numbers say nothing about the old replies.
+            self.replies = [None; REPLY_CACHE_LEN];
+            self.session = Some(session);
         }
         if let Some(cached) = self.replies.iter().flatten().find(|r| r.seq == message.seq) {
             let (bytes, len) = (cached.bytes, cached.len);
@@ -396,10 +413,17 @@ impl Controller {
         }
         let response = self.execute(&message.request);
         hook.executed(message.seq, &message.request, &response);
-        let reply = ControllerMessage::Reply { seq: message.seq, response };
+        let reply = ControllerMessage::Reply {
+            seq: message.seq,
+            response,
+        };
         let mut bytes = [0u8; MAX_FRAME_LEN];
         if let Ok(len) = encode_frame(&reply, &mut bytes) {
-            self.replies[self.next_reply_slot] = Some(CachedReply { seq: message.seq, len, bytes });
+            self.replies[self.next_reply_slot] = Some(CachedReply {
+                seq: message.seq,
+                len,
+                bytes,
+            });
             self.next_reply_slot = (self.next_reply_slot + 1) % REPLY_CACHE_LEN;
             if !self.output.push_frame(&bytes[..len]) {
                 self.dropped_frames += 1;
@@ -414,7 +438,9 @@ impl Controller {
 
     fn execute(&mut self, request: &Request) -> Response {
         match *request {
-            Request::Hello { protocol_version, .. } => {
+            Request::Hello {
+                protocol_version, ..
+            } => {
                 if protocol_version != PROTOCOL_VERSION {
                     return Response::Error(ErrorCode::VersionMismatch);
                 }
@@ -458,7 +484,11 @@ impl Controller {
                 self.strobe_off_at_us = None;
                 Response::Ack
             }
-            Request::Strobe { led, level, duration_us } => {
+            Request::Strobe {
+                led,
+                level,
+                duration_us,
+            } => {
                 if !self.config.has_trigger {
                     return Response::Error(ErrorCode::Unsupported);
                 }

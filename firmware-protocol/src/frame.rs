@@ -29,7 +29,7 @@ const CRC_LEN: usize = 4;
 const CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
 
 // The largest payload plus its CRC must COBS-encode within one frame.
-const _: () = assert!(MAX_PAYLOAD_LEN + CRC_LEN + 1 <= MAX_ENCODED_LEN);
+const _: () = assert!(MAX_PAYLOAD_LEN + CRC_LEN < MAX_ENCODED_LEN);
 
 /// Why bytes could not be turned into a message, or a message into bytes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -85,8 +85,11 @@ pub fn encode_frame<T: Serialize>(message: &T, out: &mut [u8]) -> Result<usize, 
     body[payload_len..payload_len + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
 
     out[0] = 0;
-    let encoded = cobs_encode(&body[..payload_len + CRC_LEN], &mut out[1..MAX_FRAME_LEN - 1])
-        .ok_or(FrameError::BufferTooSmall)?;
+    let encoded = cobs_encode(
+        &body[..payload_len + CRC_LEN],
+        &mut out[1..MAX_FRAME_LEN - 1],
+    )
+    .ok_or(FrameError::BufferTooSmall)?;
     out[1 + encoded] = 0;
     Ok(encoded + 2)
 }
@@ -122,7 +125,11 @@ impl Default for FrameDecoder {
 impl FrameDecoder {
     /// An empty decoder.
     pub const fn new() -> Self {
-        Self { buf: [0; MAX_ENCODED_LEN], len: 0, overflowed: false }
+        Self {
+            buf: [0; MAX_ENCODED_LEN],
+            len: 0,
+            overflowed: false,
+        }
     }
 
     /// Forgets any partial frame (after a reconnect, say).
@@ -243,7 +250,10 @@ mod tests {
     fn cobs_round_trip(input: &[u8]) {
         let mut encoded = [0u8; 600];
         let n = cobs_encode(input, &mut encoded).unwrap();
-        assert!(!encoded[..n].contains(&0), "COBS output must hold no zero byte");
+        assert!(
+            !encoded[..n].contains(&0),
+            "COBS output must hold no zero byte"
+        );
         let decoded = cobs_decode_in_place(&mut encoded[..n]).unwrap();
         assert_eq!(&encoded[..decoded], input);
     }

@@ -25,7 +25,9 @@ pub mod message;
 mod stepper;
 
 pub use controller::{Controller, ControllerConfig, ExecutionHook, MAX_LEDS, NoHook};
-pub use frame::{FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame};
+pub use frame::{
+    FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame,
+};
 pub use message::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage,
     PROTOCOL_VERSION, Request, Response, Seq, Status,

@@ -84,7 +84,10 @@ pub enum Request {
 impl Request {
     /// True for requests that only read state; executing them twice is harmless.
     pub fn is_query(&self) -> bool {
-        matches!(self, Request::Hello { .. } | Request::QueryStatus | Request::Ping)
+        matches!(
+            self,
+            Request::Hello { .. } | Request::QueryStatus | Request::Ping
+        )
     }
 }
 

@@ -21,7 +21,12 @@ pub(crate) struct Stepper {
 
 impl Stepper {
     pub(crate) const fn new() -> Self {
-        Self { position: 0.0, velocity: 0.0, target: 0, moving: false }
+        Self {
+            position: 0.0,
+            velocity: 0.0,
+            target: 0,
+            moving: false,
+        }
     }
 
     /// Position rounded to whole steps (what an encoder or step counter reports).
@@ -71,7 +76,11 @@ impl Stepper {
     /// Advances the model by `dt_s` seconds. Returns true when a move finished in this call.
     pub(crate) fn advance(&mut self, mut dt_s: f64, max_speed: f64, accel: f64) -> bool {
         while self.moving && dt_s > 0.0 {
-            let h = if dt_s < MAX_SUBSTEP_S { dt_s } else { MAX_SUBSTEP_S };
+            let h = if dt_s < MAX_SUBSTEP_S {
+                dt_s
+            } else {
+                MAX_SUBSTEP_S
+            };
             dt_s -= h;
             if self.substep(h, max_speed, accel) {
                 return true;
@@ -123,7 +132,11 @@ fn abs(x: f64) -> f64 {
 }
 
 fn round(x: f64) -> i32 {
-    if x >= 0.0 { (x + 0.5) as i32 } else { (x - 0.5) as i32 }
+    if x >= 0.0 {
+        (x + 0.5) as i32
+    } else {
+        (x - 0.5) as i32
+    }
 }
 
 #[cfg(test)]
@@ -158,7 +171,10 @@ mod tests {
         let t = run_to_completion(&mut s, speed, accel);
         // Cruise distance / speed plus the time lost to the two ramps.
         let expected = 50_000.0 / speed + speed / accel;
-        assert!((t - expected).abs() < 0.02, "took {t} s, trapezoid says {expected} s");
+        assert!(
+            (t - expected).abs() < 0.02,
+            "took {t} s, trapezoid says {expected} s"
+        );
     }
 
     #[test]
@@ -172,6 +188,9 @@ mod tests {
         run_to_completion(&mut s, speed, accel);
         let braking = s.position() - at_stop;
         // v²/2a = 2500 steps
-        assert!((2400..=2600).contains(&braking), "braked over {braking} steps");
+        assert!(
+            (2400..=2600).contains(&braking),
+            "braked over {braking} steps"
+        );
     }
 }

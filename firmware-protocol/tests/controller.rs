@@ -20,11 +20,16 @@ impl ExecutionHook for Log<'_> {
 
 impl Bench {
     fn new(config: ControllerConfig) -> Self {
-        Self { controller: Controller::new(config), now_us: 0, executed: Vec::new() }
+        Self {
+            controller: Controller::new(config),
+            now_us: 0,
+            executed: Vec::new(),
+        }
     }
 
     fn raw(&mut self, bytes: &[u8]) -> Vec<ControllerMessage> {
-        self.controller.receive(bytes, self.now_us, &mut Log(&mut self.executed));
+        self.controller
+            .receive(bytes, self.now_us, &mut Log(&mut self.executed));
         self.drain()
     }
 
@@ -63,7 +68,13 @@ impl Bench {
     }
 
     fn hello(&mut self) -> Capabilities {
-        match self.reply(1, Request::Hello { protocol_version: PROTOCOL_VERSION, session: 7 }) {
+        match self.reply(
+            1,
+            Request::Hello {
+                protocol_version: PROTOCOL_VERSION,
+                session: 7,
+            },
+        ) {
             Response::Capabilities(caps) => caps,
             other => panic!("hello answered {other:?}"),
         }
@@ -79,7 +90,11 @@ fn motion_done(messages: &[ControllerMessage]) -> Option<i32> {
 
 #[test]
 fn hello_reports_the_configured_capabilities() {
-    let config = ControllerConfig { led_count: 72, steps_per_rev: 6400, ..Default::default() };
+    let config = ControllerConfig {
+        led_count: 72,
+        steps_per_rev: 6400,
+        ..Default::default()
+    };
     let mut bench = Bench::new(config);
     let caps = bench.hello();
     assert_eq!(caps, config.capabilities());
@@ -90,7 +105,13 @@ fn hello_reports_the_configured_capabilities() {
 #[test]
 fn another_protocol_version_is_refused() {
     let mut bench = Bench::new(ControllerConfig::default());
-    let answer = bench.reply(1, Request::Hello { protocol_version: 99, session: 1 });
+    let answer = bench.reply(
+        1,
+        Request::Hello {
+            protocol_version: 99,
+            session: 1,
+        },
+    );
     assert_eq!(answer, Response::Error(ErrorCode::VersionMismatch));
 }
 
@@ -110,32 +131,68 @@ fn a_new_session_is_not_answered_from_the_old_sessions_replies() {
     let mut bench = Bench::new(ControllerConfig::default());
     bench.hello();
     bench.reply(2, Request::SetLight { led: 0, level: 10 });
-    bench.reply(3, Request::Hello { protocol_version: PROTOCOL_VERSION, session: 8 });
+    bench.reply(
+        3,
+        Request::Hello {
+            protocol_version: PROTOCOL_VERSION,
+            session: 8,
+        },
+    );
     // seq 2 again, but from the new session: a different request that must run.
-    assert_eq!(bench.reply(2, Request::SetLight { led: 1, level: 20 }), Response::Ack);
+    assert_eq!(
+        bench.reply(2, Request::SetLight { led: 1, level: 20 }),
+        Response::Ack
+    );
     assert_eq!(bench.controller.led_levels()[1], 20);
 }
 
 #[test]
 fn motion_needs_homing_and_completes_only_when_the_motor_stops() {
     let config = ControllerConfig::default();
-    let mut bench = Bench::new(ControllerConfig { index_offset_steps: 1000, ..config });
+    let mut bench = Bench::new(ControllerConfig {
+        index_offset_steps: 1000,
+        ..config
+    });
     bench.hello();
     assert_eq!(
-        bench.reply(2, Request::MoveTo { position_steps: 100 }),
+        bench.reply(
+            2,
+            Request::MoveTo {
+                position_steps: 100
+            }
+        ),
         Response::Error(ErrorCode::NotHomed)
     );
     let homing = bench.send(3, Request::Home);
-    assert_eq!(homing[0], ControllerMessage::Reply { seq: 3, response: Response::Ack });
-    assert_eq!(motion_done(&homing), None, "homing must not complete instantly");
+    assert_eq!(
+        homing[0],
+        ControllerMessage::Reply {
+            seq: 3,
+            response: Response::Ack
+        }
+    );
+    assert_eq!(
+        motion_done(&homing),
+        None,
+        "homing must not complete instantly"
+    );
     assert_eq!(motion_done(&bench.run_for_ms(2000)), Some(0));
     assert!(bench.controller.is_homed());
 
-    let accepted = bench.send(4, Request::MoveTo { position_steps: 8000 });
+    let accepted = bench.send(
+        4,
+        Request::MoveTo {
+            position_steps: 8000,
+        },
+    );
     assert_eq!(motion_done(&accepted), None);
     // 8000 steps at 4000 steps/s with 8000 steps/s² ramps: 2.5 s.
     let early = bench.run_for_ms(2400);
-    assert_eq!(motion_done(&early), None, "MotionDone before the move finished");
+    assert_eq!(
+        motion_done(&early),
+        None,
+        "MotionDone before the move finished"
+    );
     match bench.reply(5, Request::QueryStatus) {
         Response::Status(status) => assert!(status.moving && status.position < 8000),
         other => panic!("{other:?}"),
@@ -150,11 +207,29 @@ fn a_different_target_while_moving_is_busy_but_the_same_one_is_acknowledged() {
     bench.hello();
     bench.send(2, Request::Home);
     bench.run_for_ms(10);
-    bench.send(3, Request::MoveTo { position_steps: 16000 });
+    bench.send(
+        3,
+        Request::MoveTo {
+            position_steps: 16000,
+        },
+    );
     bench.run_for_ms(100);
-    assert_eq!(bench.reply(4, Request::MoveTo { position_steps: 16000 }), Response::Ack);
     assert_eq!(
-        bench.reply(5, Request::MoveTo { position_steps: 100 }),
+        bench.reply(
+            4,
+            Request::MoveTo {
+                position_steps: 16000
+            }
+        ),
+        Response::Ack
+    );
+    assert_eq!(
+        bench.reply(
+            5,
+            Request::MoveTo {
+                position_steps: 100
+            }
+        ),
         Response::Error(ErrorCode::Busy)
     );
 }
@@ -168,30 +243,52 @@ fn out_of_range_values_are_refused() {
         Response::Error(ErrorCode::OutOfRange)
     );
     assert_eq!(
-        bench.reply(3, Request::SetLight { led: 0, level: 4096 }),
+        bench.reply(
+            3,
+            Request::SetLight {
+                led: 0,
+                level: 4096
+            }
+        ),
         Response::Error(ErrorCode::OutOfRange)
     );
     bench.send(4, Request::Home);
     bench.run_for_ms(10);
     assert_eq!(
-        bench.reply(5, Request::MoveTo { position_steps: 10_000_000 }),
+        bench.reply(
+            5,
+            Request::MoveTo {
+                position_steps: 10_000_000
+            }
+        ),
         Response::Error(ErrorCode::OutOfRange)
     );
 }
 
 #[test]
 fn leds_go_off_after_the_safety_timeout_without_host_traffic() {
-    let config = ControllerConfig { safety_timeout_ms: 500, ..Default::default() };
+    let config = ControllerConfig {
+        safety_timeout_ms: 500,
+        ..Default::default()
+    };
     let mut bench = Bench::new(config);
     bench.hello();
-    bench.reply(2, Request::SetLight { led: 10, level: 2000 });
+    bench.reply(
+        2,
+        Request::SetLight {
+            led: 10,
+            level: 2000,
+        },
+    );
     assert!(bench.run_for_ms(400).is_empty());
     bench.reply(3, Request::Ping); // traffic resets the watchdog
     assert!(bench.run_for_ms(400).is_empty());
     assert_eq!(bench.controller.led_levels()[10], 2000);
     let events = bench.run_for_ms(200);
     assert_eq!(bench.controller.led_levels()[10], 0);
-    assert!(events.contains(&ControllerMessage::Event(Event::Fault { code: FaultCode::HostSilent })));
+    assert!(events.contains(&ControllerMessage::Event(Event::Fault {
+        code: FaultCode::HostSilent
+    })));
 }
 
 #[test]
@@ -199,9 +296,23 @@ fn strobe_lights_one_led_for_its_duration() {
     let mut bench = Bench::new(ControllerConfig::default());
     bench.hello();
     bench.reply(2, Request::SetLight { led: 1, level: 5 });
-    assert_eq!(bench.reply(3, Request::Strobe { led: 4, level: 900, duration_us: 20_000 }), Response::Ack);
+    assert_eq!(
+        bench.reply(
+            3,
+            Request::Strobe {
+                led: 4,
+                level: 900,
+                duration_us: 20_000
+            }
+        ),
+        Response::Ack
+    );
     assert!(bench.controller.trigger_active());
-    assert_eq!(bench.controller.led_levels()[1], 0, "a strobe lights its LED alone");
+    assert_eq!(
+        bench.controller.led_levels()[1],
+        0,
+        "a strobe lights its LED alone"
+    );
     assert_eq!(bench.controller.led_levels()[4], 900);
     bench.run_for_ms(25);
     assert!(!bench.controller.trigger_active());
@@ -214,18 +325,31 @@ fn emergency_stop_halts_darkens_and_latches_until_cleared() {
     bench.hello();
     bench.send(2, Request::Home);
     bench.run_for_ms(10);
-    bench.send(3, Request::MoveTo { position_steps: 30000 });
+    bench.send(
+        3,
+        Request::MoveTo {
+            position_steps: 30000,
+        },
+    );
     bench.reply(4, Request::SetLight { led: 0, level: 100 });
     bench.run_for_ms(500);
     let stop = bench.send(5, Request::EmergencyStop);
-    assert!(stop.contains(&ControllerMessage::Event(Event::Fault { code: FaultCode::EmergencyStop })));
+    assert!(stop.contains(&ControllerMessage::Event(Event::Fault {
+        code: FaultCode::EmergencyStop
+    })));
     let stopped_at = bench.controller.position_steps();
     assert!(!bench.controller.is_moving());
     assert!(bench.controller.led_levels().iter().all(|&l| l == 0));
     bench.run_for_ms(100);
     assert_eq!(bench.controller.position_steps(), stopped_at);
-    assert_eq!(bench.reply(6, Request::SetLight { led: 0, level: 1 }), Response::Error(ErrorCode::Fault));
-    assert_eq!(bench.reply(7, Request::Home), Response::Error(ErrorCode::Fault));
+    assert_eq!(
+        bench.reply(6, Request::SetLight { led: 0, level: 1 }),
+        Response::Error(ErrorCode::Fault)
+    );
+    assert_eq!(
+        bench.reply(7, Request::Home),
+        Response::Error(ErrorCode::Fault)
+    );
     assert_eq!(bench.reply(8, Request::ClearFaults), Response::Ack);
     assert_eq!(
         bench.reply(9, Request::MoveTo { position_steps: 0 }),
@@ -240,11 +364,21 @@ fn a_stall_is_reported_and_latched() {
     bench.hello();
     bench.send(2, Request::Home);
     bench.run_for_ms(10);
-    bench.send(3, Request::MoveTo { position_steps: 30000 });
+    bench.send(
+        3,
+        Request::MoveTo {
+            position_steps: 30000,
+        },
+    );
     bench.run_for_ms(300);
     bench.controller.inject_fault(FaultCode::Stall);
     let events = bench.drain();
-    assert_eq!(events, vec![ControllerMessage::Event(Event::Fault { code: FaultCode::Stall })]);
+    assert_eq!(
+        events,
+        vec![ControllerMessage::Event(Event::Fault {
+            code: FaultCode::Stall
+        })]
+    );
     match bench.reply(4, Request::QueryStatus) {
         Response::Status(s) => {
             assert!(!s.moving && !s.homed && s.faults.contains(Faults::STALL));
@@ -256,14 +390,23 @@ fn a_stall_is_reported_and_latched() {
 #[test]
 fn garbage_gets_a_frame_error_and_an_unknown_request_an_error_reply() {
     let mut bench = Bench::new(ControllerConfig::default());
-    assert_eq!(bench.raw(&[0, 0x13, 0x37, 0x42, 0]), vec![ControllerMessage::FrameError(ErrorCode::BadFraming)]);
-    assert_eq!(bench.raw(&[0, 5, 1, 2, 3, 4, 0]), vec![ControllerMessage::FrameError(ErrorCode::BadCrc)]);
+    assert_eq!(
+        bench.raw(&[0, 0x13, 0x37, 0x42, 0]),
+        vec![ControllerMessage::FrameError(ErrorCode::BadFraming)]
+    );
+    assert_eq!(
+        bench.raw(&[0, 5, 1, 2, 3, 4, 0]),
+        vec![ControllerMessage::FrameError(ErrorCode::BadCrc)]
+    );
     // A well-formed frame whose request variant (200) does not exist, with seq 42.
     let mut frame = [0u8; MAX_FRAME_LEN];
     let n = encode_frame(&(42u16, 200u8), &mut frame).unwrap();
     assert_eq!(
         bench.raw(&frame[..n]),
-        vec![ControllerMessage::Reply { seq: 42, response: Response::Error(ErrorCode::UnknownMessage) }]
+        vec![ControllerMessage::Reply {
+            seq: 42,
+            response: Response::Error(ErrorCode::UnknownMessage)
+        }]
     );
 }
 
@@ -273,7 +416,12 @@ fn stop_decelerates_and_reports_where_the_motor_stopped() {
     bench.hello();
     bench.send(2, Request::Home);
     bench.run_for_ms(10);
-    bench.send(3, Request::MoveTo { position_steps: 60000 });
+    bench.send(
+        3,
+        Request::MoveTo {
+            position_steps: 60000,
+        },
+    );
     bench.run_for_ms(2000);
     assert_eq!(bench.reply(4, Request::Stop), Response::Ack);
     let done = motion_done(&bench.run_for_ms(1000)).expect("MotionDone after Stop");
@@ -285,11 +433,24 @@ fn stop_decelerates_and_reports_where_the_motor_stopped() {
 fn a_frame_whose_closing_delimiter_was_lost_is_ended_by_an_idle_line() {
     let mut bench = Bench::new(ControllerConfig::default());
     let mut frame = [0u8; MAX_FRAME_LEN];
-    let n = encode_frame(&HostMessage { seq: 3, request: Request::Ping }, &mut frame).unwrap();
+    let n = encode_frame(
+        &HostMessage {
+            seq: 3,
+            request: Request::Ping,
+        },
+        &mut frame,
+    )
+    .unwrap();
     // Everything but the closing 0x00.
     assert!(bench.raw(&frame[..n - 1]).is_empty());
     bench.now_us += 2_000;
     assert!(bench.raw(&[]).is_empty(), "2 ms is within a frame's burst");
     bench.now_us += 10_000;
-    assert_eq!(bench.raw(&[]), vec![ControllerMessage::Reply { seq: 3, response: Response::Pong }]);
+    assert_eq!(
+        bench.raw(&[]),
+        vec![ControllerMessage::Reply {
+            seq: 3,
+            response: Response::Pong
+        }]
+    );
 }

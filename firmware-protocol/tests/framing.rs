@@ -14,13 +14,17 @@ fn encode<T: serde::Serialize>(message: &T) -> Vec<u8> {
 /// Everything the decoder yields for `wire`: Ok(payload) or the frame error.
 fn decode_stream(wire: &[u8]) -> Vec<Result<Vec<u8>, FrameError>> {
     let mut decoder = FrameDecoder::new();
-    wire.iter().filter_map(|&b| decoder.push(b).map(|r| r.map(<[u8]>::to_vec))).collect()
+    wire.iter()
+        .filter_map(|&b| decoder.push(b).map(|r| r.map(<[u8]>::to_vec)))
+        .collect()
 }
 
 fn arb_request() -> impl Strategy<Value = Request> {
     prop_oneof![
-        (any::<u16>(), any::<u32>())
-            .prop_map(|(protocol_version, session)| Request::Hello { protocol_version, session }),
+        (any::<u16>(), any::<u32>()).prop_map(|(protocol_version, session)| Request::Hello {
+            protocol_version,
+            session
+        }),
         Just(Request::Home),
         any::<i32>().prop_map(|position_steps| Request::MoveTo { position_steps }),
         Just(Request::Stop),
@@ -28,8 +32,13 @@ fn arb_request() -> impl Strategy<Value = Request> {
         Just(Request::QueryStatus),
         (any::<u16>(), any::<u16>()).prop_map(|(led, level)| Request::SetLight { led, level }),
         Just(Request::AllLightsOff),
-        (any::<u16>(), any::<u16>(), any::<u32>())
-            .prop_map(|(led, level, duration_us)| Request::Strobe { led, level, duration_us }),
+        (any::<u16>(), any::<u16>(), any::<u32>()).prop_map(|(led, level, duration_us)| {
+            Request::Strobe {
+                led,
+                level,
+                duration_us,
+            }
+        }),
         Just(Request::Ping),
         Just(Request::ClearFaults),
     ]
@@ -191,11 +200,17 @@ proptest! {
 #[test]
 fn over_long_frames_are_rejected_and_the_next_one_decodes() {
     let mut wire = vec![0x11u8; 500];
-    let message = HostMessage { seq: 9, request: Request::Ping };
+    let message = HostMessage {
+        seq: 9,
+        request: Request::Ping,
+    };
     wire.extend(encode(&message));
     let frames = decode_stream(&wire);
     assert_eq!(frames[0], Err(FrameError::TooLong));
-    assert_eq!(decode_payload::<HostMessage>(frames[1].as_ref().unwrap()).unwrap(), message);
+    assert_eq!(
+        decode_payload::<HostMessage>(frames[1].as_ref().unwrap()).unwrap(),
+        message
+    );
 }
 
 #[test]

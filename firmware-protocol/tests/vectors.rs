@@ -4,13 +4,19 @@
 use firmware_protocol::*;
 
 fn bytes(hex: &str) -> Vec<u8> {
-    hex.split_whitespace().map(|b| u8::from_str_radix(b, 16).unwrap()).collect()
+    hex.split_whitespace()
+        .map(|b| u8::from_str_radix(b, 16).unwrap())
+        .collect()
 }
 
 fn decode_all<T: for<'a> serde::Deserialize<'a>>(wire: &[u8]) -> Vec<T> {
     let mut decoder = FrameDecoder::new();
     wire.iter()
-        .filter_map(|&b| decoder.push(b).map(|r| decode_payload::<T>(r.unwrap()).unwrap()))
+        .filter_map(|&b| {
+            decoder
+                .push(b)
+                .map(|r| decode_payload::<T>(r.unwrap()).unwrap())
+        })
         .collect()
 }
 
@@ -28,24 +34,56 @@ where
 fn host_examples_match_protocol_md() {
     let host = |seq, request| HostMessage { seq, request };
     check(
-        host(1, Request::Hello { protocol_version: 1, session: 0x1234_5678 }),
+        host(
+            1,
+            Request::Hello {
+                protocol_version: 1,
+                session: 0x1234_5678,
+            },
+        ),
         "00 02 01 0B 01 F8 AC D1 91 01 B9 65 3B 8E 00",
     );
     check(host(2, Request::Home), "00 07 02 01 EB 40 E8 04 00");
-    check(host(3, Request::MoveTo { position_steps: 8000 }), "00 09 03 02 80 7D 56 31 42 25 00");
-    check(host(4, Request::SetLight { led: 17, level: 4095 }), "00 0A 04 06 11 FF 1F C1 37 01 15 00");
-    check(host(300, Request::QueryStatus), "00 08 AC 02 05 1B EB 7F 6D 00");
+    check(
+        host(
+            3,
+            Request::MoveTo {
+                position_steps: 8000,
+            },
+        ),
+        "00 09 03 02 80 7D 56 31 42 25 00",
+    );
+    check(
+        host(
+            4,
+            Request::SetLight {
+                led: 17,
+                level: 4095,
+            },
+        ),
+        "00 0A 04 06 11 FF 1F C1 37 01 15 00",
+    );
+    check(
+        host(300, Request::QueryStatus),
+        "00 08 AC 02 05 1B EB 7F 6D 00",
+    );
 }
 
 #[test]
 fn controller_examples_match_protocol_md() {
     let reply = |seq, response| ControllerMessage::Reply { seq, response };
     check(
-        reply(1, Response::Capabilities(ControllerConfig::default().capabilities())),
+        reply(
+            1,
+            Response::Capabilities(ControllerConfig::default().capabilities()),
+        ),
         "00 01 17 01 01 01 60 80 FA 01 FF 1F 01 40 A0 1F C0 3E B0 EA 01 6F B2 C7 CE 00",
     );
     check(reply(3, Response::Ack), "00 01 02 03 05 D1 8A 6C D4 00");
-    check(reply(3, Response::Error(ErrorCode::NotHomed)), "00 01 08 03 04 03 FB F5 67 DE 00");
+    check(
+        reply(3, Response::Error(ErrorCode::NotHomed)),
+        "00 01 08 03 04 03 FB F5 67 DE 00",
+    );
     check(
         ControllerMessage::Event(Event::MotionDone { position: 8000 }),
         "00 02 01 07 80 7D B3 2D CF 8C 00",
@@ -63,5 +101,8 @@ fn controller_examples_match_protocol_md() {
         reply(300, Response::Status(status)),
         "00 01 08 AC 02 02 80 7D 80 7D 05 01 01 11 01 05 E1 26 0C 54 00",
     );
-    check(ControllerMessage::FrameError(ErrorCode::BadCrc), "00 07 02 01 EB 40 E8 04 00");
+    check(
+        ControllerMessage::FrameError(ErrorCode::BadCrc),
+        "00 07 02 01 EB 40 E8 04 00",
+    );
 }

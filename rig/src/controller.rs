@@ -22,8 +22,9 @@ use crate::port::PortSelector;
 use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
 use async_trait::async_trait;
 use firmware_protocol::{
-    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError, HostMessage,
-    MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload, encode_frame,
+    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError,
+    HostMessage, MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload,
+    encode_frame,
 };
 use serialport::SerialPort;
 use std::io::{self, Read, Write};
@@ -121,10 +122,8 @@ impl Dispatch {
             (Some(_), None) => true,
             (None, _) => false,
         };
-        if matches {
-            if let Some((_, tx)) = pending.take() {
-                let _ = tx.send(incoming);
-            }
+        if matches && let Some((_, tx)) = pending.take() {
+            let _ = tx.send(incoming);
         }
     }
 
@@ -143,7 +142,9 @@ impl Dispatch {
 
 fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
     // A panic in the reader thread must not take the driver down with it.
-    mutex.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    mutex
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// An open port with its reader thread.
@@ -243,7 +244,10 @@ impl SerialController {
             capabilities: OnceLock::new(),
             next_seq: AtomicU16::new(1),
             link: Mutex::new(None),
-            dispatch: Arc::new(Dispatch { pending: StdMutex::new(None), events }),
+            dispatch: Arc::new(Dispatch {
+                pending: StdMutex::new(None),
+                events,
+            }),
             requests: AtomicU64::new(0),
             retransmits: AtomicU64::new(0),
             reconnects: AtomicU64::new(0),
@@ -255,7 +259,11 @@ impl SerialController {
 
     /// What the controller reported at the handshake.
     pub fn capabilities(&self) -> Capabilities {
-        *self.inner.capabilities.get().expect("set by connect before Self exists")
+        *self
+            .inner
+            .capabilities
+            .get()
+            .expect("set by connect before Self exists")
     }
 
     /// The device path in use (resolved from the selector).
@@ -314,8 +322,12 @@ impl SerialController {
     pub async fn move_to_steps(&self, target: i32) -> Result<i32, ControllerError> {
         let start = self.status().await?.position;
         let events = self.subscribe();
-        self.acknowledged(Request::MoveTo { position_steps: target }).await?;
-        self.wait_for_motion(target, (target as f64 - start as f64).abs(), events).await
+        self.acknowledged(Request::MoveTo {
+            position_steps: target,
+        })
+        .await?;
+        self.wait_for_motion(target, (target as f64 - start as f64).abs(), events)
+            .await
     }
 
     /// Decelerates to a stop (does not wait for it).
@@ -345,8 +357,18 @@ impl SerialController {
     }
 
     /// Lights one LED alone for `duration_us` with the trigger line.
-    pub async fn strobe_led(&self, led: u16, level: u16, duration_us: u32) -> Result<(), ControllerError> {
-        self.acknowledged(Request::Strobe { led, level, duration_us }).await
+    pub async fn strobe_led(
+        &self,
+        led: u16,
+        level: u16,
+        duration_us: u32,
+    ) -> Result<(), ControllerError> {
+        self.acknowledged(Request::Strobe {
+            led,
+            level,
+            duration_us,
+        })
+        .await
     }
 
     async fn acknowledged(&self, request: Request) -> Result<(), ControllerError> {
@@ -435,7 +457,11 @@ impl Inner {
     }
 
     fn refused(&self, request: Request, code: ErrorCode) -> ControllerError {
-        ControllerError::Refused { port: self.port_name(), request: format!("{request:?}"), code }
+        ControllerError::Refused {
+            port: self.port_name(),
+            request: format!("{request:?}"),
+            code,
+        }
     }
 
     fn unexpected(&self, request: Request, response: Response) -> ControllerError {
@@ -450,7 +476,10 @@ impl Inner {
         let path = self.selector.resolve()?;
         *lock(&self.last_path) = path.clone();
         let path_text = path.display().to_string();
-        let open_error = |source| ControllerError::Open { port: path_text.clone(), source };
+        let open_error = |source| ControllerError::Open {
+            port: path_text.clone(),
+            source,
+        };
         let mut writer = serialport::new(path_text.clone(), self.options.baud_rate)
             .timeout(READ_POLL)
             .open()
@@ -466,24 +495,38 @@ impl Inner {
             .name(format!("rig-serial-{}", path.display()))
             .spawn(move || reader_loop(reader, dispatch, thread_alive))
             .map_err(|e| open_error(serialport::Error::from(e)))?;
-        Ok(Link { writer, alive, path })
+        Ok(Link {
+            writer,
+            alive,
+            path,
+        })
     }
 
     /// Opens the port and performs the handshake; on a reconnect also checks that the same
     /// kind of controller answered.
     async fn open_and_greet(&self) -> Result<Link, ControllerError> {
         let mut link = self.open()?;
-        let hello = Request::Hello { protocol_version: PROTOCOL_VERSION, session: self.session };
+        let hello = Request::Hello {
+            protocol_version: PROTOCOL_VERSION,
+            session: self.session,
+        };
         let port = link.path.display().to_string();
         let caps = match self.exchange(&mut link, self.next_seq(), hello).await {
             Ok(Response::Capabilities(caps)) => caps,
             Ok(Response::Error(code)) => return Err(self.refused(hello, code)),
             Ok(other) => return Err(self.unexpected(hello, other)),
             Err(ExchangeError::NoAnswer(attempts)) => {
-                return Err(ControllerError::NoAnswer { port, request: "Hello".into(), attempts });
+                return Err(ControllerError::NoAnswer {
+                    port,
+                    request: "Hello".into(),
+                    attempts,
+                });
             }
             Err(ExchangeError::LinkDown) => {
-                return Err(ControllerError::Disconnected { port, waited: Duration::ZERO });
+                return Err(ControllerError::Disconnected {
+                    port,
+                    waited: Duration::ZERO,
+                });
             }
         };
         if caps.protocol_version != PROTOCOL_VERSION {
@@ -530,7 +573,9 @@ impl Inner {
         let mut link = self.link.lock().await;
         let seq = self.next_seq();
         loop {
-            let usable = link.as_ref().is_some_and(|l| l.alive.load(Ordering::SeqCst));
+            let usable = link
+                .as_ref()
+                .is_some_and(|l| l.alive.load(Ordering::SeqCst));
             if !usable {
                 *link = None;
                 *link = Some(self.reconnect().await?);
@@ -569,7 +614,12 @@ impl Inner {
                 self.retransmits.fetch_add(1, Ordering::Relaxed);
             }
             let reply = self.dispatch.await_reply(seq);
-            if link.writer.write_all(&frame[..len]).and_then(|()| link.writer.flush()).is_err() {
+            if link
+                .writer
+                .write_all(&frame[..len])
+                .and_then(|()| link.writer.flush())
+                .is_err()
+            {
                 link.alive.store(false, Ordering::SeqCst);
                 return Err(ExchangeError::LinkDown);
             }
@@ -602,7 +652,9 @@ impl Turntable for SerialController {
 
     async fn move_to(&self, angle_rad: f64) -> Result<f64, HardwareError> {
         let steps_per_rev = self.capabilities().steps_per_rev;
-        let reached = self.move_to_steps(angle_to_steps(angle_rad, steps_per_rev)).await?;
+        let reached = self
+            .move_to_steps(angle_to_steps(angle_rad, steps_per_rev))
+            .await?;
         Ok(steps_to_angle(reached, steps_per_rev))
     }
 

@@ -86,8 +86,14 @@ mod tests {
 
     #[test]
     fn usb_prefix_selects_by_serial_number() {
-        assert_eq!("usb:A1B2".parse(), Ok(PortSelector::UsbSerial("A1B2".into())));
-        assert_eq!("/dev/ttyACM0".parse(), Ok(PortSelector::Path("/dev/ttyACM0".into())));
+        assert_eq!(
+            "usb:A1B2".parse(),
+            Ok(PortSelector::UsbSerial("A1B2".into()))
+        );
+        assert_eq!(
+            "/dev/ttyACM0".parse(),
+            Ok(PortSelector::Path("/dev/ttyACM0".into()))
+        );
     }
 
     #[test]

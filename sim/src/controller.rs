@@ -9,7 +9,9 @@
 //! (stall, end-stop, over-current), and unplugging for a while. Every executed request is logged
 //! with its answer, so tests can check that each command ran exactly once.
 
-use firmware_protocol::{Controller, ControllerConfig, ExecutionHook, FaultCode, Request, Response, Seq};
+use firmware_protocol::{
+    Controller, ControllerConfig, ExecutionHook, FaultCode, Request, Response, Seq,
+};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serialport::{SerialPort, TTYPort};
@@ -40,7 +42,12 @@ pub struct FaultInjection {
 
 impl Default for FaultInjection {
     fn default() -> Self {
-        Self { corrupt_rate: 0.0, drop_rate: 0.0, reply_delay: Duration::ZERO, seed: 1 }
+        Self {
+            corrupt_rate: 0.0,
+            drop_rate: 0.0,
+            reply_delay: Duration::ZERO,
+            seed: 1,
+        }
     }
 }
 
@@ -123,7 +130,12 @@ struct Logger<'a> {
 
 impl ExecutionHook for Logger<'_> {
     fn executed(&mut self, seq: Seq, request: &Request, response: &Response) {
-        self.log.push(ExecutedRequest { seq, request: *request, response: *response, at: self.at });
+        self.log.push(ExecutedRequest {
+            seq,
+            request: *request,
+            response: *response,
+            at: self.at,
+        });
     }
 }
 
@@ -134,7 +146,9 @@ struct Shared {
 
 impl Shared {
     fn state(&self) -> MutexGuard<'_, SimState> {
-        self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+        self.state
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 }
 
@@ -166,7 +180,10 @@ impl SimController {
                 (dir.clone(), Some(dir))
             }
         };
-        std::fs::create_dir_all(&dir).map_err(|source| SimError::Link { path: dir.clone(), source })?;
+        std::fs::create_dir_all(&dir).map_err(|source| SimError::Link {
+            path: dir.clone(),
+            source,
+        })?;
         let link = dir.join("ttyRIG");
         let plug = plug_in(&link)?;
         let shared = Arc::new(Shared {
@@ -185,8 +202,16 @@ impl SimController {
         let thread = std::thread::Builder::new()
             .name("sim-controller".into())
             .spawn(move || firmware_loop(thread_shared, plug, thread_link))
-            .map_err(|source| SimError::Link { path: link.clone(), source })?;
-        Ok(Self { shared, thread: Some(thread), link, owned_dir })
+            .map_err(|source| SimError::Link {
+                path: link.clone(),
+                source,
+            })?;
+        Ok(Self {
+            shared,
+            thread: Some(thread),
+            link,
+            owned_dir,
+        })
     }
 
     /// The port to open: a link that survives unplugging.
@@ -246,10 +271,16 @@ fn plug_in(link: &Path) -> Result<Plug, SimError> {
     })?;
     let staging = link.with_extension("new");
     let _ = std::fs::remove_file(&staging);
-    let link_error = |source| SimError::Link { path: link.to_path_buf(), source };
+    let link_error = |source| SimError::Link {
+        path: link.to_path_buf(),
+        source,
+    };
     std::os::unix::fs::symlink(&target, &staging).map_err(link_error)?;
     std::fs::rename(&staging, link).map_err(link_error)?;
-    Ok(Plug { master, _slave: slave })
+    Ok(Plug {
+        master,
+        _slave: slave,
+    })
 }
 
 fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
@@ -258,7 +289,10 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
     let mut input = [0u8; 512];
     let mut output = [0u8; 1024];
     while !shared.stop.load(Ordering::SeqCst) {
-        let unplugged = shared.state().unplug_until.is_some_and(|until| Instant::now() < until);
+        let unplugged = shared
+            .state()
+            .unplug_until
+            .is_some_and(|until| Instant::now() < until);
         if unplugged && plug.is_some() {
             plug = None;
             let _ = std::fs::remove_file(&link);
@@ -271,10 +305,8 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
         }
 
         let received = match plug.as_mut() {
-            Some(p) => match p.master.read(&mut input) {
-                Ok(n) => n,
-                Err(_) => 0, // time-out (no input), or the host side is closed
-            },
+            // An error is a time-out (no input) or a closed host side: nothing received.
+            Some(p) => p.master.read(&mut input).unwrap_or_default(),
             None => {
                 std::thread::sleep(LOOP_PERIOD);
                 0
@@ -287,7 +319,9 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
         let to_send = {
             let mut state = shared.state();
             let incoming = state.garble(&input[..received]);
-            let SimState { controller, log, .. } = &mut *state;
+            let SimState {
+                controller, log, ..
+            } = &mut *state;
             controller.receive(&incoming, now_us, &mut Logger { log, at: elapsed });
             controller.tick(now_us);
             let n = controller.pop_output(&mut output);

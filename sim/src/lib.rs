@@ -10,4 +10,6 @@
 
 pub mod controller;
 
-pub use controller::{ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError};
+pub use controller::{
+    ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,
+};

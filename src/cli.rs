@@ -1,0 +1,55 @@
+//! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
+
+use crate::commands::{controller, ports, sim};
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// Capture-and-reconstruct rig controller for multi-view photometric stereo.
+///
+/// A rig is a turntable and 72–96 LEDs on one controller (serial), plus a camera. `rig` drives
+/// it, and a simulated rig (`rig sim …`) stands in for the hardware anywhere.
+#[derive(Debug, Parser)]
+#[command(name = "rig", version, propagate_version = true, after_help = EXAMPLES)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+
+    /// More log output (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+
+    /// Log format on stderr: human-readable text, or one JSON object per line for unattended
+    /// runs.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    pub log: LogFormat,
+}
+
+/// How log lines are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// For a person at a terminal.
+    Text,
+    /// One JSON object per line.
+    Json,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
+    Controller(controller::ControllerArgs),
+    /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).
+    Sim(sim::SimArgs),
+    /// List the serial ports on this machine, with USB serial numbers.
+    Ports(ports::PortsArgs),
+}
+
+const EXAMPLES: &str = "\
+Examples:
+  rig sim controller                      start a simulated controller; prints its port
+  rig controller --port PORT status       what the controller reports
+  rig controller --port PORT home         find the index mark
+  rig controller --port PORT move 90      turn to 90 degrees
+  rig controller --port PORT light 17 2000
+  rig sim exercise --views 36 --lights 96 drive a simulated rig through a scan's sequence
+  rig ports                               list serial ports";

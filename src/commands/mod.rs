@@ -1,0 +1,5 @@
+//! One module per subcommand: its clap arguments and its `run`.
+
+pub mod controller;
+pub mod ports;
+pub mod sim;

@@ -1,0 +1,52 @@
+//! `rig`: the operator's command. Parses the command line, sets up logging, and runs the
+//! chosen command on a tokio runtime; errors are printed with their chain of causes.
+
+use anyhow::Result;
+use clap::Parser;
+use mvps_rig::cli::{Cli, Command, LogFormat};
+use mvps_rig::commands;
+use std::process::ExitCode;
+use tracing_subscriber::EnvFilter;
+
+fn init_logging(verbose: u8, format: LogFormat) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+async fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Controller(args) => commands::controller::run(args).await,
+        Command::Sim(args) => commands::sim::run(args).await,
+        Command::Ports(args) => commands::ports::run(args),
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose, cli.log);
+    let runtime = match tokio::runtime::Runtime::new() {
+        Ok(runtime) => runtime,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
