@@ -122,11 +122,20 @@ async fn an_unplugged_cable_mid_move_is_survived() {
         rig.stats().reconnects >= 1,
         "the driver must have re-opened the port"
     );
-    let mut saw_disconnect = false;
+    let (mut saw_disconnect, mut reread) = (false, None);
     while let Ok(event) = events.try_recv() {
-        saw_disconnect |= event == LinkEvent::Disconnected;
+        match event {
+            LinkEvent::Disconnected => saw_disconnect = true,
+            LinkEvent::Reconnected { status } => reread = Some(status),
+            LinkEvent::Controller(_) => {}
+        }
     }
     assert!(saw_disconnect);
+    let status = reread.expect("the controller state is re-read after reconnecting");
+    assert!(
+        status.homed,
+        "the controller kept its home through the unplug"
+    );
     // And the link works as before.
     rig.set_light(1, 10).await.unwrap();
     assert_eq!(sim.inspect(|c| c.led_levels()[1]), 10);
@@ -194,4 +203,29 @@ async fn a_port_that_does_not_exist_is_named_with_the_ports_that_do() {
     assert!(matches!(error, ControllerError::PortNotFound { .. }));
     let message = error.to_string();
     assert!(message.contains("/dev/rig-no-such-port"), "{message}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replies_slower_than_the_time_out_still_complete_each_command_once() {
+    // Every reply arrives after the driver's 100 ms time-out: each request is sent again, and
+    // the controller must answer the repeat from its cache instead of executing it again.
+    let slow = FaultInjection {
+        reply_delay: Duration::from_millis(150),
+        ..Default::default()
+    };
+    let sim = start(fast_rig(), slow);
+    let rig = connect(&sim).await;
+    for led in 0..5 {
+        rig.set_light(led, 100 + led).await.unwrap();
+    }
+    assert!(rig.stats().retransmits >= 5, "{:?}", rig.stats());
+    let lit: Vec<Request> = executed_commands(&sim);
+    let expected: Vec<Request> = (0..5)
+        .map(|led| Request::SetLight {
+            led,
+            level: 100 + led,
+        })
+        .collect();
+    assert_eq!(lit, expected);
+    assert_each_sequence_number_executed_once(&sim);
 }

@@ -81,8 +81,11 @@ pub enum LinkEvent {
     Controller(Event),
     /// The port failed; the next request will try to re-open it.
     Disconnected,
-    /// The port was re-opened and the controller answered `Hello`.
-    Reconnected,
+    /// The port was re-opened, the controller answered `Hello`, and its state was re-read.
+    Reconnected {
+        /// The controller's state right after reconnecting.
+        status: Status,
+    },
 }
 
 /// Counters of the link's health since connecting.
@@ -393,7 +396,6 @@ impl SerialController {
         );
         let allowed = expected.mul_f64(1.5) + self.inner.options.move_margin;
         let deadline = tokio::time::Instant::now() + allowed;
-        let mut last_position = i32::MIN;
         loop {
             let poll = tokio::time::sleep(self.inner.options.status_poll_interval);
             tokio::select! {
@@ -409,7 +411,6 @@ impl SerialController {
                 },
                 _ = poll => {
                     let status = self.status().await?;
-                    last_position = status.position;
                     if !status.moving {
                         if !status.faults.is_clear() {
                             return Err(ControllerError::MoveInterrupted {
@@ -424,10 +425,11 @@ impl SerialController {
                 }
             }
             if tokio::time::Instant::now() >= deadline {
+                let position = self.status().await?.position;
                 return Err(ControllerError::MoveTimeout {
                     port: self.port_name(),
                     target,
-                    position: last_position,
+                    position,
                     waited: allowed,
                 });
             }
@@ -549,12 +551,10 @@ impl Inner {
         let started = Instant::now();
         loop {
             match self.open_and_greet().await {
-                Ok(link) => {
-                    self.reconnects.fetch_add(1, Ordering::Relaxed);
-                    let _ = self.dispatch.events.send(LinkEvent::Reconnected);
-                    tracing::info!(port = %link.path.display(), "controller reconnected");
-                    return Ok(link);
-                }
+                Ok(link) => match self.reread_state(link).await {
+                    Some(link) => return Ok(link),
+                    None => tracing::debug!("controller answered Hello but not QueryStatus"),
+                },
                 // A different controller is not going to turn into the right one.
                 Err(e @ ControllerError::Changed { .. }) => return Err(e),
                 Err(e) => tracing::debug!(error = %e, "controller not back yet"),
@@ -567,6 +567,27 @@ impl Inner {
             }
             tokio::time::sleep(REOPEN_INTERVAL).await;
         }
+    }
+
+    /// Re-reads the controller's state after a reconnect (it may have restarted and lost its
+    /// home, or finished a move while the cable was out) and announces the reconnection.
+    async fn reread_state(&self, mut link: Link) -> Option<Link> {
+        let query = self
+            .exchange(&mut link, self.next_seq(), Request::QueryStatus)
+            .await;
+        let Ok(Response::Status(status)) = query else {
+            return None;
+        };
+        self.reconnects.fetch_add(1, Ordering::Relaxed);
+        let _ = self.dispatch.events.send(LinkEvent::Reconnected { status });
+        tracing::info!(
+            port = %link.path.display(),
+            position = status.position,
+            homed = status.homed,
+            faults = status.faults.0,
+            "controller reconnected"
+        );
+        Some(link)
     }
 
     async fn transact(&self, request: Request) -> Result<Response, ControllerError> {
