@@ -6,7 +6,6 @@ use firmware_protocol::{ControllerConfig, Event, FaultCode, Request};
 use mvps_rig::commands::sim::{executed_commands, exercise_sequence};
 use rig::{ControllerError, ControllerOptions, LightArray, LinkEvent, SerialController, Turntable};
 use sim::{FaultInjection, SimController, SimControllerConfig};
-use std::f64::consts::TAU;
 use std::time::Duration;
 
 const VIEWS: usize = 36;
@@ -38,6 +37,28 @@ async fn connect(sim: &SimController) -> SerialController {
     SerialController::connect(port, ControllerOptions::default())
         .await
         .expect("handshake")
+}
+
+/// A slow turntable, homed: half a turn (18 000 steps) takes about 2 s, time enough to pull
+/// the cable or stall the motor mid-move.
+async fn homed_slow_rig() -> (SimController, SerialController) {
+    let slow = ControllerConfig {
+        max_speed_steps_per_s: 10_000,
+        accel_steps_per_s2: 40_000,
+        ..fast_rig()
+    };
+    let sim = start(slow, FaultInjection::default());
+    let rig = connect(&sim).await;
+    Turntable::home(&rig).await.unwrap();
+    (sim, rig)
+}
+
+fn start_move(
+    rig: &SerialController,
+    target: i32,
+) -> tokio::task::JoinHandle<Result<i32, ControllerError>> {
+    let rig = rig.clone();
+    tokio::spawn(async move { rig.move_to_steps(target).await })
 }
 
 async fn scan_sequence(rig: &SerialController) -> Vec<Request> {
@@ -96,27 +117,16 @@ async fn every_command_runs_exactly_once_on_a_noisy_line() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_unplugged_cable_mid_move_is_survived() {
-    // A slow turntable: half a turn takes about 2 s, time enough to pull the cable.
-    let slow = ControllerConfig {
-        max_speed_steps_per_s: 10_000,
-        accel_steps_per_s2: 40_000,
-        ..fast_rig()
-    };
-    let sim = start(slow, FaultInjection::default());
-    let rig = connect(&sim).await;
-    Turntable::home(&rig).await.unwrap();
+    let (sim, rig) = homed_slow_rig().await;
     let mut events = rig.subscribe();
-    let mover = {
-        let rig = rig.clone();
-        tokio::spawn(async move { Turntable::move_to(&rig, TAU / 2.0).await })
-    };
+    let mover = start_move(&rig, 18_000);
     tokio::time::sleep(Duration::from_millis(300)).await;
     sim.unplug_for(Duration::from_millis(700));
     let reached = mover
         .await
         .unwrap()
         .expect("the move completes after reconnecting");
-    assert!((reached - TAU / 2.0).abs() < 1e-9);
+    assert_eq!(reached, 18_000);
     assert_eq!(sim.inspect(|c| c.position_steps()), 18_000);
     assert!(
         rig.stats().reconnects >= 1,
@@ -165,18 +175,8 @@ async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_motor_fails_the_move_with_the_fault() {
-    let slow = ControllerConfig {
-        max_speed_steps_per_s: 10_000,
-        accel_steps_per_s2: 40_000,
-        ..fast_rig()
-    };
-    let sim = start(slow, FaultInjection::default());
-    let rig = connect(&sim).await;
-    Turntable::home(&rig).await.unwrap();
-    let mover = {
-        let rig = rig.clone();
-        tokio::spawn(async move { rig.move_to_steps(18_000).await })
-    };
+    let (sim, rig) = homed_slow_rig().await;
+    let mover = start_move(&rig, 18_000);
     tokio::time::sleep(Duration::from_millis(200)).await;
     sim.inject_fault(FaultCode::Stall);
     match mover.await.unwrap() {

@@ -26,7 +26,15 @@ where
 {
     let mut out = [0u8; MAX_FRAME_LEN];
     let n = encode_frame(&message, &mut out).unwrap();
-    assert_eq!(out[..n], bytes(frame_hex)[..], "encoding of {message:?}");
+    let hex = out[..n]
+        .iter()
+        .map(|b| format!("{b:02X}"))
+        .collect::<Vec<_>>()
+        .join(" ");
+    assert_eq!(
+        hex, frame_hex,
+        "encoding of {message:?} differs from PROTOCOL.md"
+    );
     assert_eq!(decode_all::<T>(&bytes(frame_hex)), vec![message]);
 }
 
