@@ -11,5 +11,6 @@
 //! nothing about hardware or the simulator.
 
 pub mod camera;
+pub mod matlab;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};

@@ -8,7 +8,9 @@
 //! What it is not: a mock. It speaks the wire protocol over a real tty, and the state it
 //! exposes (turntable position, lit LEDs) is the firmware state machine's own.
 
+pub mod bvh;
 pub mod controller;
+pub mod mesh;
 
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,

@@ -1,0 +1,1 @@
+//! MATLAB v5 MAT-files: reading and writing numeric arrays.

@@ -1,0 +1,1 @@
+//! Triangle meshes: loading (OBJ, PLY), normalisation, normals, PLY export.
