@@ -11,6 +11,7 @@
 //! nothing about hardware or the simulator.
 
 pub mod camera;
+pub mod file;
 pub mod matlab;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};

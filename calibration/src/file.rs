@@ -1,0 +1,314 @@
+//! `calibration.toml`: the versioned calibration file every scan carries a copy of.
+//!
+//! It records the camera (intrinsics, distortion), the turntable axis (so every turntable angle
+//! gives the view pose), and the lights (distant directions or near positions, intensities),
+//! with the units, the date, quality figures where a procedure measured them, and the software
+//! that wrote it. All geometry is in the camera frame (OpenCV: x right, y down, z forward),
+//! millimetres and radians.
+
+use crate::camera::CameraModel;
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The format version this code writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Why a calibration file could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationFileError {
+    /// Reading or writing failed.
+    #[error("cannot {action} calibration file {path}: {source}")]
+    Io {
+        /// "read" or "write".
+        action: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// The text is not a valid calibration file.
+    #[error("calibration file {path} is invalid: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with line and column where TOML gives them.
+        message: String,
+    },
+    /// Written by a newer version of this software.
+    #[error(
+        "calibration file {path} has format version {found}; this software reads version {FORMAT_VERSION}"
+    )]
+    Version {
+        /// The file.
+        path: PathBuf,
+        /// Its version.
+        found: u32,
+    },
+}
+
+/// The turntable's rotation axis in the camera frame, which fixes the world (turntable) frame:
+/// origin on the axis at the object's nominal centre, +Y along the axis (up), +X at table angle 0
+/// along `zero_direction`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TurntableAxis {
+    /// Unit direction of the axis (world +Y), camera frame.
+    pub axis: Vector3<f64>,
+    /// World origin in the camera frame, mm.
+    pub origin: Point3<f64>,
+    /// World +X at table angle 0, camera frame (unit, orthogonal to `axis`).
+    pub zero_direction: Vector3<f64>,
+    /// Added to the controller's angle to get the world angle θ (index mark vs. world X), rad.
+    #[serde(default)]
+    pub angle_offset_rad: f64,
+    /// RMS residual of the axis fit, degrees, where a calibration measured it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rms_deg: Option<f64>,
+}
+
+impl TurntableAxis {
+    /// The axis that corresponds to a camera pose at table angle 0 (`x_cam = camera_from_lab · x`).
+    pub fn from_camera_from_lab(camera_from_lab: &Isometry3<f64>) -> Self {
+        let rotation = camera_from_lab.rotation;
+        Self {
+            axis: rotation * Vector3::y(),
+            origin: Point3::from(camera_from_lab.translation.vector),
+            zero_direction: rotation * Vector3::x(),
+            angle_offset_rad: 0.0,
+            rms_deg: None,
+        }
+    }
+
+    /// Camera pose at table angle 0.
+    pub fn camera_from_lab(&self) -> Isometry3<f64> {
+        let y = self.axis.normalize();
+        let x = (self.zero_direction - y * y.dot(&self.zero_direction)).normalize();
+        let z = x.cross(&y);
+        let rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x, y, z]));
+        Isometry3::from_parts(
+            Translation3::from(self.origin.coords),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+
+    /// View pose for the controller's turntable angle: `x_cam = camera_from_world · x_world`.
+    /// Positive angles turn counter-clockwise seen from above (right-handed about +Y).
+    pub fn camera_from_world(&self, table_angle_rad: f64) -> Isometry3<f64> {
+        let theta = table_angle_rad + self.angle_offset_rad;
+        let table = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta);
+        self.camera_from_lab() * Isometry3::from_parts(Translation3::identity(), table)
+    }
+}
+
+/// How the lights were calibrated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LightKind {
+    /// Directions only: each light is far compared with the object.
+    Distant,
+    /// Positions: directions and falloff vary over the object.
+    Near,
+}
+
+/// One calibrated light.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CalibratedLight {
+    /// Unit direction from the object's nominal centre toward the light, camera frame.
+    pub direction: Vector3<f64>,
+    /// Position, camera frame, mm (near lights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_mm: Option<Point3<f64>>,
+    /// Principal emission direction (near lights).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<Vector3<f64>>,
+    /// Relative intensity at the object's nominal centre.
+    pub intensity: f64,
+}
+
+/// The light array's calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LightCalibration {
+    /// Distant or near.
+    pub kind: LightKind,
+    /// Emission profile exponent of near lights (intensity ∝ cos^exponent off axis).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub profile_exponent: Option<f64>,
+    /// Median angular error of the directions, degrees, where measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direction_error_deg: Option<f64>,
+    /// One entry per LED, in controller order.
+    pub lights: Vec<CalibratedLight>,
+}
+
+/// The camera's calibration with its quality figures.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraCalibration {
+    /// The model.
+    #[serde(flatten)]
+    pub model: CameraModel,
+    /// RMS reprojection error, pixels, where measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rms_px: Option<f64>,
+}
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationFile {
+    /// [`FORMAT_VERSION`].
+    pub format_version: u32,
+    /// Program and version that wrote it.
+    pub software: String,
+    /// When it was made (RFC 3339).
+    pub created: String,
+    /// Where it came from: "simulator ground truth", "chessboard + chrome sphere", …
+    pub source: String,
+    /// Length unit of every value.
+    pub units: String,
+    /// The camera.
+    pub camera: CameraCalibration,
+    /// The turntable.
+    pub turntable: TurntableAxis,
+    /// The lights.
+    pub lights: LightCalibration,
+}
+
+impl CalibrationFile {
+    /// Parses TOML text; `path` is for messages.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Self, CalibrationFileError> {
+        #[derive(Deserialize)]
+        struct VersionOnly {
+            format_version: u32,
+        }
+        let invalid = |message: String| CalibrationFileError::Invalid {
+            path: path.to_path_buf(),
+            message,
+        };
+        let version: VersionOnly = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        if version.format_version > FORMAT_VERSION {
+            return Err(CalibrationFileError::Version {
+                path: path.to_path_buf(),
+                found: version.format_version,
+            });
+        }
+        let file: CalibrationFile = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        if file.units != "mm" {
+            return Err(invalid(format!(
+                "units are {:?}; only \"mm\" is supported",
+                file.units
+            )));
+        }
+        Ok(file)
+    }
+
+    /// The file as TOML text.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# serialisation failed: {e}\n"))
+    }
+
+    /// Reads a file.
+    pub fn load(path: &Path) -> Result<Self, CalibrationFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
+            action: "read",
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml(&text, path)
+    }
+
+    /// Writes a file.
+    pub fn save(&self, path: &Path) -> Result<(), CalibrationFileError> {
+        std::fs::write(path, self.to_toml()).map_err(|source| CalibrationFileError::Io {
+            action: "write",
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::CameraModel;
+
+    fn example() -> CalibrationFile {
+        let camera_from_lab = Isometry3::from_parts(
+            Translation3::new(1.0, -2.0, 500.0),
+            UnitQuaternion::from_euler_angles(0.2, 0.1, -0.05),
+        );
+        CalibrationFile {
+            format_version: FORMAT_VERSION,
+            software: "mvps-rig test".into(),
+            created: "2026-12-13T00:00:00Z".into(),
+            source: "test".into(),
+            units: "mm".into(),
+            camera: CameraCalibration {
+                model: CameraModel::pinhole(612, 512, 0.5),
+                rms_px: Some(0.12),
+            },
+            turntable: TurntableAxis::from_camera_from_lab(&camera_from_lab),
+            lights: LightCalibration {
+                kind: LightKind::Near,
+                profile_exponent: Some(1.0),
+                direction_error_deg: None,
+                lights: vec![CalibratedLight {
+                    direction: Vector3::new(0.1, -0.2, -0.97).normalize(),
+                    position_mm: Some(Point3::new(50.0, -100.0, 20.0)),
+                    axis: Some(Vector3::new(0.0, 0.0, 1.0)),
+                    intensity: 1.02,
+                }],
+            },
+        }
+    }
+
+    #[test]
+    fn a_calibration_survives_a_round_trip_through_toml() {
+        let file = example();
+        let text = file.to_toml();
+        let back = CalibrationFile::from_toml(&text, Path::new("calibration.toml")).unwrap();
+        assert_eq!(back.format_version, FORMAT_VERSION);
+        assert_eq!(back.camera, file.camera);
+        assert_eq!(back.lights, file.lights);
+        let (a, b) = (
+            back.turntable.camera_from_world(0.3),
+            file.turntable.camera_from_world(0.3),
+        );
+        assert!((a.to_homogeneous() - b.to_homogeneous()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn the_axis_reproduces_the_pose_it_came_from_at_every_angle() {
+        let camera_from_lab = Isometry3::from_parts(
+            Translation3::new(3.0, 40.0, 480.0),
+            UnitQuaternion::from_euler_angles(-0.3, 0.05, 0.02),
+        );
+        let axis = TurntableAxis::from_camera_from_lab(&camera_from_lab);
+        for angle in [0.0, 0.5, -2.0] {
+            let table = Isometry3::rotation(Vector3::y() * angle);
+            let expected = camera_from_lab * table;
+            let got = axis.camera_from_world(angle);
+            assert!((got.to_homogeneous() - expected.to_homogeneous()).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn a_newer_format_version_is_refused_with_the_path() {
+        let text = example()
+            .to_toml()
+            .replace("format_version = 1", "format_version = 7");
+        let error =
+            CalibrationFile::from_toml(&text, Path::new("/scans/x/calibration.toml")).unwrap_err();
+        let message = error.to_string();
+        assert!(
+            message.contains("/scans/x/calibration.toml") && message.contains('7'),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn broken_toml_is_reported_with_its_location() {
+        let error =
+            CalibrationFile::from_toml("format_version = 1\n[camera\n", Path::new("c.toml"))
+                .unwrap_err();
+        assert!(error.to_string().contains("c.toml"), "{error}");
+    }
+}
