@@ -112,6 +112,22 @@ pub enum HardwareError {
     /// From the native serial controller.
     #[error(transparent)]
     Controller(#[from] ControllerError),
+    /// A camera failed to deliver a frame in time.
+    #[error("camera {device} delivered no frame within {waited:?}")]
+    CameraTimeout {
+        /// The camera.
+        device: String,
+        /// How long it was given.
+        waited: Duration,
+    },
+    /// A camera failed otherwise.
+    #[error("camera {device}: {message}")]
+    Camera {
+        /// The camera.
+        device: String,
+        /// What went wrong.
+        message: String,
+    },
     /// The device cannot do what was asked (e.g. strobes without a trigger line).
     #[error("{device} does not support {capability}")]
     Unsupported {

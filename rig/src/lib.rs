@@ -4,6 +4,7 @@
 //!   any hardware: the native serial controller ([`SerialController`]), a G-code turntable, or
 //!   the simulator in `sim/`. Optional capabilities (hardware-triggered strobes) are trait
 //!   methods with a default "unsupported" answer, so a driver implements only what it has.
+//! - [`camera::Camera`]: the camera seam, delivering linear 16-bit [`Frame`]s.
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
@@ -11,12 +12,28 @@
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
 
+pub mod camera;
 pub mod controller;
 pub mod error;
 pub mod port;
 pub mod traits;
 
+pub use camera::{Camera, Frame};
 pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
 pub use error::{ControllerError, HardwareError};
 pub use port::{PortSelector, available_ports};
 pub use traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
+
+use std::sync::Arc;
+
+/// A whole rig as the sequencer sees it: turntable, lights and camera, behind their traits.
+/// One controller often plays both the turntable and the lights, hence the shared handles.
+#[derive(Clone)]
+pub struct Rig {
+    /// The turntable.
+    pub turntable: Arc<dyn Turntable>,
+    /// The light array.
+    pub lights: Arc<dyn LightArray>,
+    /// The camera.
+    pub camera: Arc<dyn Camera>,
+}

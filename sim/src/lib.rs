@@ -10,7 +10,16 @@
 
 pub mod bvh;
 pub mod controller;
+pub mod demo;
+pub mod diligent;
+pub mod lights;
+pub mod material;
 pub mod mesh;
+pub mod npy;
+pub mod render;
+pub mod scene;
+pub mod sensor;
+pub mod synthetic;
 
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,

@@ -2,4 +2,5 @@
 
 pub mod controller;
 pub mod ports;
+pub mod render;
 pub mod sim;

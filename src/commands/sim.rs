@@ -32,6 +32,9 @@ pub enum SimCommand {
     /// Drive a simulated rig through a scan's motion and lighting sequence with the real
     /// serial driver, and verify that every command ran exactly once.
     Exercise(ExerciseArgs),
+    /// Render a synthetic scan with exact ground truth (mask, normals, depth, mesh,
+    /// calibration), in the scan-store or the DiLiGenT-MV layout.
+    Render(super::render::RenderArgs),
 }
 
 /// The simulated firmware's settings and line faults.
@@ -142,6 +145,9 @@ pub async fn run(args: SimArgs) -> Result<()> {
     match args.command {
         SimCommand::Controller(args) => run_controller(args).await,
         SimCommand::Exercise(args) => run_exercise(args).await,
+        SimCommand::Render(args) => {
+            tokio::task::spawn_blocking(move || super::render::run(args).map(drop)).await?
+        }
     }
 }
 

@@ -1,0 +1,71 @@
+//! The camera seam: what the capture sequencer needs from any camera (V4L2, nokhwa, the
+//! simulator's virtual camera, dataset replay).
+//!
+//! Frames are linear sensor values in 16 bits per sample, never gamma-encoded: an 8-, 10- or
+//! 12-bit sensor's values are scaled to the 16-bit range by the backend, so downstream code sees
+//! one format.
+
+use crate::error::HardwareError;
+use async_trait::async_trait;
+use std::time::Duration;
+
+/// One captured image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Samples per pixel: 1 (mono) or 3 (RGB, interleaved).
+    pub channels: u8,
+    /// Linear samples, row-major, `width × height × channels` of them.
+    pub data: Vec<u16>,
+    /// Exposure the frame was taken with, microseconds.
+    pub exposure_us: u32,
+    /// Analogue gain the frame was taken with (1 = unity).
+    pub gain: f32,
+    /// The camera's frame counter (gaps mean dropped frames).
+    pub sequence: u64,
+    /// When the exposure started, on the camera's clock.
+    pub timestamp: Duration,
+}
+
+impl Frame {
+    /// Sample at pixel (x, y), channel c.
+    pub fn sample(&self, x: u32, y: u32, c: u8) -> u16 {
+        self.data[((y * self.width + x) * self.channels as u32 + c as u32) as usize]
+    }
+
+    /// Whether any sample is at the 16-bit ceiling (clipped).
+    pub fn has_clipped(&self) -> bool {
+        self.data.contains(&u16::MAX)
+    }
+}
+
+/// A camera that delivers linear frames with manual exposure and gain.
+#[async_trait]
+pub trait Camera: Send + Sync {
+    /// Human-readable identity for messages (device path, model, serial).
+    fn describe(&self) -> String;
+    /// Frame size, pixels.
+    fn resolution(&self) -> (u32, u32);
+    /// Sets the exposure; returns the value the camera actually uses (read back).
+    async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError>;
+    /// Sets the analogue gain; returns the value the camera actually uses (read back).
+    async fn set_gain(&self, gain: f32) -> Result<f32, HardwareError>;
+    /// The next frame of the stream. Frames started before a change of lighting may still show
+    /// the old lighting (as UVC cameras do): the sequencer discards those.
+    async fn capture(&self) -> Result<Frame, HardwareError>;
+    /// Whether [`Camera::capture_triggered`] works (a hardware trigger input is wired).
+    fn supports_trigger(&self) -> bool {
+        false
+    }
+    /// Waits for a frame exposed on the hardware trigger, up to `timeout`.
+    async fn capture_triggered(&self, timeout: Duration) -> Result<Frame, HardwareError> {
+        let _ = timeout;
+        Err(HardwareError::Unsupported {
+            device: self.describe(),
+            capability: "hardware-triggered capture",
+        })
+    }
+}

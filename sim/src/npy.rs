@@ -1,0 +1,136 @@
+//! NumPy `.npy` files of little-endian `f32` arrays: how exact ground truth (normals, depth)
+//! is stored, so it loads with `numpy.load` as well as here. Only what the project writes is
+//! read back: version 1.0, `<f4`, C order.
+
+use std::path::{Path, PathBuf};
+
+const MAGIC: &[u8] = b"\x93NUMPY";
+
+/// Why an `.npy` file could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum NpyError {
+    /// File system failure.
+    #[error("cannot {action} {path}: {source}")]
+    Io {
+        /// "read" or "write".
+        action: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What the OS said.
+        source: std::io::Error,
+    },
+    /// Not an array this reader understands.
+    #[error("{path} is not a little-endian float32 C-order .npy file: {reason}")]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Writes `data` (C order) with `shape`.
+pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), NpyError> {
+    debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+    let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
+    let shape_text = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {shape_text}, }}");
+    // Header padded with spaces and ended by a newline so the data starts 64-byte aligned.
+    let unpadded = MAGIC.len() + 2 + 2 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+    header.push('\n');
+    let mut bytes = Vec::with_capacity(MAGIC.len() + 4 + header.len() + data.len() * 4);
+    bytes.extend_from_slice(MAGIC);
+    bytes.extend_from_slice(&[1, 0]);
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    for value in data {
+        bytes.extend_from_slice(&value.to_le_bytes());
+    }
+    std::fs::write(path, bytes).map_err(|source| NpyError::Io {
+        action: "write",
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Reads an array written by [`write_f32`] (or NumPy, with the same dtype and order).
+pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
+    let bytes = std::fs::read(path).map_err(|source| NpyError::Io {
+        action: "read",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let format = |reason: &str| NpyError::Format {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    };
+    if bytes.len() < 10 || &bytes[..6] != MAGIC {
+        return Err(format("missing the NUMPY magic"));
+    }
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = bytes
+        .get(10..10 + header_len)
+        .ok_or_else(|| format("truncated header"))?;
+    let header = std::str::from_utf8(header).map_err(|_| format("header is not text"))?;
+    if !header.contains("'descr': '<f4'") || !header.contains("'fortran_order': False") {
+        return Err(format("dtype is not <f4 in C order"));
+    }
+    let shape_start = header
+        .find("'shape': (")
+        .ok_or_else(|| format("no shape"))?
+        + "'shape': (".len();
+    let shape_end = header[shape_start..]
+        .find(')')
+        .ok_or_else(|| format("unterminated shape"))?
+        + shape_start;
+    let shape: Vec<usize> = header[shape_start..shape_end]
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse()
+                .map_err(|_| format("shape is not a list of sizes"))
+        })
+        .collect::<Result<_, _>>()?;
+    let count: usize = shape.iter().product();
+    let data_bytes = &bytes[10 + header_len..];
+    if data_bytes.len() != count * 4 {
+        return Err(format("data length does not match the shape"));
+    }
+    let data = data_bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok((shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn arrays_round_trip_with_an_aligned_header() {
+        let dir = std::env::temp_dir().join(format!("npy-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("a.npy");
+        let data: Vec<f32> = (0..24).map(|i| i as f32 * 0.5 - 3.0).collect();
+        write_f32(&path, &[2, 3, 4], &data).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(
+            (bytes.len() - 24 * 4) % 64,
+            0,
+            "data must start 64-byte aligned"
+        );
+        assert_eq!(read_f32(&path).unwrap(), (vec![2, 3, 4], data));
+        write_f32(&path, &[5], &[1.0; 5]).unwrap();
+        assert_eq!(read_f32(&path).unwrap().0, vec![5]);
+        std::fs::write(&path, b"not numpy").unwrap();
+        assert!(read_f32(&path).unwrap_err().to_string().contains("a.npy"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,393 @@
+//! The scan store: one self-contained folder per scan, written so that no committed frame is
+//! ever lost or silently corrupted.
+//!
+//! ```text
+//! <object>/<YYYYmmdd-HHMMSS>/
+//!   scan.toml          object, views, lights, camera settings, software version, state
+//!   calibration.toml   the calibration the scan was taken with (a copy, never a link)
+//!   journal.jsonl      append-only, one line per committed frame
+//!   views/v000/dark.png, views/v000/l000.png … (16-bit linear PNG)
+//!   gt/                ground truth, for simulated scans only
+//! ```
+//!
+//! A frame is committed by writing a temporary file, fsync, rename, fsync of the folder, then
+//! appending its journal line (view, light, exposure, SHA-256, times) and fsync of the journal.
+//! A frame on disk without a journal line is therefore not committed, and a journal line always
+//! names a complete file whose checksum it holds. Nothing overwrites a committed frame.
+
+use anyhow::{Context, Result, bail};
+use calibration::file::CalibrationFile;
+use image::{ImageBuffer, ImageEncoder, Luma};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+/// Name of the manifest.
+pub const MANIFEST: &str = "scan.toml";
+/// Name of the calibration copy.
+pub const CALIBRATION: &str = "calibration.toml";
+/// Name of the journal.
+pub const JOURNAL: &str = "journal.jsonl";
+
+/// Where a scan stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ScanState {
+    /// Frames are being captured (or the capture was interrupted: resume it).
+    Capturing,
+    /// Every frame was committed.
+    Complete,
+}
+
+/// `scan.toml`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanManifest {
+    /// What was scanned.
+    pub object: String,
+    /// The scan profile used.
+    pub profile: String,
+    /// Which rig (or "simulated").
+    pub rig: String,
+    /// Program and version that captured it.
+    pub software: String,
+    /// When the scan started (RFC 3339, UTC).
+    pub started: String,
+    /// Capture state.
+    pub state: ScanState,
+    /// Turntable angles of the views, degrees.
+    pub view_angles_deg: Vec<f64>,
+    /// LED indices lit, in capture order (frame `lNNN` is LED NNN).
+    pub lights: Vec<u16>,
+    /// Whether each view has a dark frame.
+    pub dark_frames: bool,
+    /// Frame width, pixels.
+    pub width: u32,
+    /// Frame height, pixels.
+    pub height: u32,
+    /// Exposure, microseconds.
+    pub exposure_us: u32,
+    /// Analogue gain.
+    pub gain: f32,
+}
+
+/// Which frame of a view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameKind {
+    /// All LEDs off.
+    Dark,
+    /// One LED lit.
+    Light(u16),
+}
+
+impl FrameKind {
+    /// File name within the view folder.
+    pub fn file_name(self) -> String {
+        match self {
+            FrameKind::Dark => "dark.png".into(),
+            FrameKind::Light(led) => format!("l{led:03}.png"),
+        }
+    }
+}
+
+/// One line of `journal.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalEntry {
+    /// View index.
+    pub view: usize,
+    /// Which frame.
+    pub frame: FrameKind,
+    /// Path relative to the scan folder.
+    pub file: String,
+    /// Exposure, microseconds.
+    pub exposure_us: u32,
+    /// SHA-256 of the file, hex.
+    pub sha256: String,
+    /// When the camera captured it (RFC 3339).
+    pub captured: String,
+    /// When it was committed (RFC 3339).
+    pub committed: String,
+}
+
+/// Relative path of a frame in a scan folder.
+pub fn frame_path(view: usize, kind: FrameKind) -> PathBuf {
+    PathBuf::from("views")
+        .join(format!("v{view:03}"))
+        .join(kind.file_name())
+}
+
+/// A scan folder open for writing.
+pub struct ScanWriter {
+    dir: PathBuf,
+    journal: File,
+    manifest: ScanManifest,
+}
+
+impl ScanWriter {
+    /// Creates a new scan folder `dir` (which must not exist yet) with its manifest and
+    /// calibration copy.
+    pub fn create(
+        dir: &Path,
+        manifest: ScanManifest,
+        calibration: &CalibrationFile,
+    ) -> Result<Self> {
+        if dir.exists() {
+            bail!(
+                "scan folder {} already exists; nothing overwrites a scan",
+                dir.display()
+            );
+        }
+        std::fs::create_dir_all(dir.join("views"))
+            .with_context(|| format!("cannot create scan folder {}", dir.display()))?;
+        write_atomically(&dir.join(CALIBRATION), calibration.to_toml().as_bytes())?;
+        let writer_manifest = manifest.clone();
+        write_manifest(dir, &manifest)?;
+        let journal_path = dir.join(JOURNAL);
+        let journal = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&journal_path)
+            .with_context(|| format!("cannot open journal {}", journal_path.display()))?;
+        sync_dir(dir)?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            journal,
+            manifest: writer_manifest,
+        })
+    }
+
+    /// The scan folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Encodes and commits one 16-bit mono frame; returns its journal line once it is durable.
+    pub fn commit_frame(
+        &mut self,
+        view: usize,
+        kind: FrameKind,
+        width: u32,
+        height: u32,
+        samples: &[u16],
+        captured: SystemTime,
+    ) -> Result<JournalEntry> {
+        let relative = frame_path(view, kind);
+        let png = encode_png16(width, height, samples)
+            .with_context(|| format!("encoding {}", relative.display()))?;
+        self.commit_encoded(view, kind, &png, captured)
+    }
+
+    /// Commits an already encoded PNG (encoding can run on other threads than committing).
+    pub fn commit_encoded(
+        &mut self,
+        view: usize,
+        kind: FrameKind,
+        png: &[u8],
+        captured: SystemTime,
+    ) -> Result<JournalEntry> {
+        let relative = frame_path(view, kind);
+        let path = self.dir.join(&relative);
+        if path.exists() {
+            bail!(
+                "{} is already committed; nothing overwrites a committed frame",
+                path.display()
+            );
+        }
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        write_atomically(&path, png)?;
+        let entry = JournalEntry {
+            view,
+            frame: kind,
+            file: relative.to_string_lossy().into_owned(),
+            exposure_us: self.manifest.exposure_us,
+            sha256: hex(&Sha256::digest(png)),
+            captured: rfc3339(captured),
+            committed: rfc3339(SystemTime::now()),
+        };
+        let mut line = serde_json::to_string(&entry).context("serialising a journal line")?;
+        line.push('\n');
+        let journal_path = self.dir.join(JOURNAL);
+        self.journal
+            .write_all(line.as_bytes())
+            .and_then(|()| self.journal.sync_data())
+            .with_context(|| format!("cannot append to journal {}", journal_path.display()))?;
+        Ok(entry)
+    }
+
+    /// Marks the scan complete.
+    pub fn finish(mut self) -> Result<PathBuf> {
+        self.manifest.state = ScanState::Complete;
+        write_manifest(&self.dir, &self.manifest)?;
+        Ok(self.dir)
+    }
+}
+
+fn write_manifest(dir: &Path, manifest: &ScanManifest) -> Result<()> {
+    let text = toml::to_string_pretty(manifest).context("serialising scan.toml")?;
+    write_atomically(&dir.join(MANIFEST), text.as_bytes())
+}
+
+/// Reads a scan's manifest.
+pub fn read_manifest(dir: &Path) -> Result<ScanManifest> {
+    let path = dir.join(MANIFEST);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    toml::from_str(&text)
+        .with_context(|| format!("{} is not a valid scan manifest", path.display()))
+}
+
+/// Reads a scan's journal; a torn last line (power lost mid-append) is ignored, as its frame
+/// was never committed.
+pub fn read_journal(dir: &Path) -> Result<Vec<JournalEntry>> {
+    let path = dir.join(JOURNAL);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let lines: Vec<&str> = text.lines().collect();
+    let mut entries = Vec::with_capacity(lines.len());
+    for (n, line) in lines.iter().enumerate() {
+        match serde_json::from_str(line) {
+            Ok(entry) => entries.push(entry),
+            Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => break,
+            Err(e) => bail!("{} line {}: {e}", path.display(), n + 1),
+        }
+    }
+    Ok(entries)
+}
+
+/// Writes `bytes` to `path` through a temporary file, fsync and rename, so `path` is either
+/// absent or complete.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let temporary = path.with_file_name(format!(".{name}.tmp"));
+    let mut file = File::create(&temporary)
+        .with_context(|| format!("cannot create {}", temporary.display()))?;
+    file.write_all(bytes)
+        .and_then(|()| file.sync_all())
+        .with_context(|| format!("cannot write {}", temporary.display()))?;
+    drop(file);
+    std::fs::rename(&temporary, path).with_context(|| {
+        format!(
+            "cannot rename {} to {}",
+            temporary.display(),
+            path.display()
+        )
+    })?;
+    if let Some(parent) = path.parent() {
+        sync_dir(parent)?;
+    }
+    Ok(())
+}
+
+fn sync_dir(dir: &Path) -> Result<()> {
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .with_context(|| format!("cannot sync folder {}", dir.display()))
+}
+
+/// 16-bit grayscale PNG, fast compression (frames are noisy; stronger compression buys little
+/// and costs the capture throughput).
+pub fn encode_png16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>> {
+    if samples.len() != (width * height) as usize {
+        bail!("{} samples for a {width}×{height} frame", samples.len());
+    }
+    let mut bytes = Vec::with_capacity(samples.len() * 2 + 1024);
+    // The encoder takes native-endian samples and writes PNG's big-endian itself.
+    let native: Vec<u8> = samples.iter().flat_map(|s| s.to_ne_bytes()).collect();
+    image::codecs::png::PngEncoder::new_with_quality(
+        &mut bytes,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Sub,
+    )
+    .write_image(&native, width, height, image::ExtendedColorType::L16)?;
+    Ok(bytes)
+}
+
+/// Writes an 8-bit mask PNG (255 inside).
+pub fn write_mask_png(path: &Path, width: u32, height: u32, mask: &[bool]) -> Result<()> {
+    let image: ImageBuffer<Luma<u8>, Vec<u8>> = ImageBuffer::from_raw(
+        width,
+        height,
+        mask.iter().map(|&m| if m { 255 } else { 0 }).collect(),
+    )
+    .context("mask size does not match the image")?;
+    image
+        .save(path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// RFC 3339 UTC timestamp with milliseconds.
+pub fn rfc3339(time: SystemTime) -> String {
+    let since = time.duration_since(UNIX_EPOCH).unwrap_or_default();
+    let (date, seconds_of_day) = civil_date(since.as_secs());
+    let (h, m, s) = (
+        seconds_of_day / 3600,
+        seconds_of_day / 60 % 60,
+        seconds_of_day % 60,
+    );
+    format!("{date}T{h:02}:{m:02}:{s:02}.{:03}Z", since.subsec_millis())
+}
+
+/// `YYYYmmdd-HHMMSS` (UTC), the name of a scan folder.
+pub fn folder_timestamp(time: SystemTime) -> String {
+    let stamp = rfc3339(time);
+    format!(
+        "{}{}{}-{}{}{}",
+        &stamp[0..4],
+        &stamp[5..7],
+        &stamp[8..10],
+        &stamp[11..13],
+        &stamp[14..16],
+        &stamp[17..19]
+    )
+}
+
+/// `YYYY-MM-DD` and seconds into the day, for Unix seconds (Howard Hinnant's civil_from_days).
+fn civil_date(unix_seconds: u64) -> (String, u64) {
+    let days = (unix_seconds / 86_400) as i64;
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    (
+        format!("{year:04}-{month:02}-{day:02}"),
+        unix_seconds % 86_400,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn timestamps_are_utc_calendar_dates() {
+        let t = UNIX_EPOCH + Duration::from_millis(1_781_308_800_123); // 2026-06-13T00:00:00.123Z
+        assert_eq!(rfc3339(t), "2026-06-13T00:00:00.123Z");
+        assert_eq!(
+            rfc3339(UNIX_EPOCH + Duration::from_secs(951_782_400)),
+            "2000-02-29T00:00:00.000Z"
+        );
+        assert_eq!(
+            folder_timestamp(UNIX_EPOCH + Duration::from_secs(1_781_357_045)),
+            "20260613-132405"
+        );
+    }
+}
