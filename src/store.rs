@@ -391,3 +391,63 @@ mod tests {
         );
     }
 }
+
+/// A scan folder opened for reading its committed frames (e.g. to replay it through a
+/// simulated camera).
+#[derive(Debug, Clone)]
+pub struct ScanFolder {
+    dir: PathBuf,
+    manifest: ScanManifest,
+}
+
+impl ScanFolder {
+    /// Opens a scan folder by its manifest.
+    pub fn open(dir: &Path) -> Result<Self> {
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            manifest: read_manifest(dir)?,
+        })
+    }
+
+    /// The manifest.
+    pub fn manifest(&self) -> &ScanManifest {
+        &self.manifest
+    }
+
+    /// Reads one committed frame as 16-bit mono samples.
+    pub fn read_frame(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
+        let path = self.dir.join(frame_path(view, kind));
+        let (w, h, samples) = sim::diligent::read_mono16(&path)?;
+        if (w, h) != (self.manifest.width, self.manifest.height) {
+            bail!(
+                "{} is {w}×{h}; the scan's frames are {}×{}",
+                path.display(),
+                self.manifest.width,
+                self.manifest.height
+            );
+        }
+        Ok(samples)
+    }
+}
+
+impl sim::FrameSource for ScanFolder {
+    fn describe(&self) -> String {
+        format!("scan {}", self.dir.display())
+    }
+
+    fn views(&self) -> usize {
+        self.manifest.view_angles_deg.len()
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        (self.manifest.width, self.manifest.height)
+    }
+
+    fn frame(&self, view: usize, led: Option<usize>) -> std::result::Result<Vec<u16>, String> {
+        let kind = match led {
+            Some(led) => FrameKind::Light(led as u16),
+            None => FrameKind::Dark,
+        };
+        self.read_frame(view, kind).map_err(|e| format!("{e:#}"))
+    }
+}

@@ -64,3 +64,115 @@ fn bad_fault_rates_are_refused_with_the_flag_named() {
         text(&out.stderr)
     );
 }
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("rig-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn sim_render_writes_a_scan_store_folder_whose_journal_checks_out() {
+    use sha2::Digest;
+    let out = temp_dir("render-store");
+    let run = rig(&[
+        "sim",
+        "render",
+        "--views",
+        "2",
+        "--lights",
+        "4",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--material",
+        "glossy",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let journal = mvps_rig::store::read_journal(&out).unwrap();
+    assert_eq!(
+        journal.len(),
+        2 * (4 + 1),
+        "4 lights and a dark frame per view"
+    );
+    for entry in &journal {
+        let bytes = std::fs::read(out.join(&entry.file)).unwrap();
+        let digest: String = sha2::Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(digest, entry.sha256, "{}", entry.file);
+    }
+    let manifest = mvps_rig::store::read_manifest(&out).unwrap();
+    assert_eq!(manifest.state, mvps_rig::store::ScanState::Complete);
+    assert_eq!(manifest.view_angles_deg, vec![0.0, 180.0]);
+    let calibration =
+        calibration::file::CalibrationFile::load(&out.join("calibration.toml")).unwrap();
+    assert_eq!(calibration.lights.lights.len(), 4);
+    for file in [
+        "gt/mesh.ply",
+        "gt/v000/mask.png",
+        "gt/v001/normal.npy",
+        "gt/v001/depth.npy",
+    ] {
+        assert!(out.join(file).exists(), "{file} missing");
+    }
+    assert!(
+        !std::fs::read_dir(out.join("views/v000")).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .ends_with(".tmp"))
+    );
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn sim_render_writes_the_diligent_mv_layout() {
+    let out = temp_dir("render-diligent");
+    let run = rig(&[
+        "sim",
+        "render",
+        "--views",
+        "3",
+        "--lights",
+        "5",
+        "--width",
+        "40",
+        "--height",
+        "32",
+        "--layout",
+        "diligent-mv",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let dataset = sim::diligent::DiligentDataset::open(&out).unwrap();
+    assert_eq!(dataset.views(), 3);
+    let view = dataset.view(2).unwrap();
+    assert_eq!((view.width, view.height, view.images.len()), (40, 32, 5));
+    assert!(view.mask.iter().any(|&m| m), "the object is in view");
+    assert!(out.join("view_03/Normal_gt.png").exists() && out.join("mesh_Gt.ply").exists());
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn sim_render_names_a_missing_mesh_file() {
+    let run = rig(&[
+        "sim",
+        "render",
+        "--mesh",
+        "/nonexistent/cow.obj",
+        "--out",
+        "/tmp/never-written",
+    ]);
+    assert!(!run.status.success());
+    assert!(
+        text(&run.stderr).contains("/nonexistent/cow.obj"),
+        "{}",
+        text(&run.stderr)
+    );
+}

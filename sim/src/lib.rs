@@ -4,11 +4,20 @@
 //! - [`controller`]: the real controller state machine of `firmware-protocol`, driven in real
 //!   time behind a pseudo-terminal, with fault injection (corrupted and dropped bytes, slow
 //!   replies, stalls, unplugging). The host driver talks to it exactly as to the hardware.
+//! - The renderer: [`mesh`] loading, a [`bvh`], [`material`]s (Lambertian, GGX isotropic and
+//!   anisotropic, mixtures), [`lights`] (distant or near LEDs), the [`sensor`] model, and
+//!   [`render`] (primary rays, shading, shadows, one bounce), with [`scene`] geometry and the
+//!   procedural [`demo`] object; [`synthetic`] puts them together into a scan with exact
+//!   ground truth and calibration.
+//! - [`camera`]: the virtual camera (renders what the simulated firmware's state shows) and
+//!   dataset replay; [`simulated_rig`] assembles the whole simulated [`Rig`](::rig::Rig).
+//! - Dataset formats: [`diligent`] (DiLiGenT-MV layout), [`npy`] (ground-truth arrays).
 //!
 //! What it is not: a mock. It speaks the wire protocol over a real tty, and the state it
 //! exposes (turntable position, lit LEDs) is the firmware state machine's own.
 
 pub mod bvh;
+pub mod camera;
 pub mod controller;
 pub mod demo;
 pub mod diligent;
@@ -19,8 +28,11 @@ pub mod npy;
 pub mod render;
 pub mod scene;
 pub mod sensor;
+pub mod simulated_rig;
 pub mod synthetic;
 
+pub use camera::{CameraBehaviour, FrameSource, ReplayCamera, VirtualCamera};
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,
 };
+pub use simulated_rig::{SimulateRig, SimulatedRig, SimulatedRigConfig};

@@ -7,7 +7,11 @@
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+
+/// Samples per independently seeded noise stream (parallel exposure).
+const EXPOSE_CHUNK: usize = 8192;
 
 /// Above this mean the Poisson draw uses its Gaussian approximation (error < 0.1 % of σ).
 const POISSON_GAUSSIAN_ABOVE: f64 = 64.0;
@@ -80,25 +84,34 @@ impl SensorModel {
     }
 
     /// Exposes one frame: `radiance` per sample → 16-bit values. `frame_index` makes the noise
-    /// of every frame different and reproducible.
+    /// of every frame different and reproducible. Runs in parallel over fixed chunks, each with
+    /// its own generator, so the result does not depend on the number of threads.
     pub fn expose(&self, radiance: &[f32], frame_index: u64) -> Vec<u16> {
-        let mut rng =
-            StdRng::seed_from_u64(self.seed ^ frame_index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        radiance
-            .iter()
-            .map(|&r| {
-                let mean = self.mean_electrons(r as f64);
-                let electrons = if self.noiseless {
-                    mean.min(self.full_well_e)
-                } else {
-                    let shot = poisson(&mut rng, mean).min(self.full_well_e);
-                    shot + gaussian(&mut rng) * self.read_noise_e
-                };
-                (self.black_level + self.gain * electrons)
-                    .round()
-                    .clamp(0.0, 65535.0) as u16
-            })
-            .collect()
+        let mut out = vec![0u16; radiance.len()];
+        out.par_chunks_mut(EXPOSE_CHUNK)
+            .zip(radiance.par_chunks(EXPOSE_CHUNK))
+            .enumerate()
+            .for_each(|(chunk, (values, radiance))| {
+                let stream = frame_index.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                    ^ (chunk as u64).wrapping_mul(0xD1B5_4A32_D192_ED03);
+                let mut rng = StdRng::seed_from_u64(self.seed ^ stream);
+                for (value, &r) in values.iter_mut().zip(radiance) {
+                    *value = self.sample(&mut rng, r as f64);
+                }
+            });
+        out
+    }
+
+    fn sample(&self, rng: &mut StdRng, radiance: f64) -> u16 {
+        let mean = self.mean_electrons(radiance);
+        let electrons = if self.noiseless {
+            mean.min(self.full_well_e)
+        } else {
+            poisson(rng, mean).min(self.full_well_e) + gaussian(rng) * self.read_noise_e
+        };
+        (self.black_level + self.gain * electrons)
+            .round()
+            .clamp(0.0, 65535.0) as u16
     }
 
     /// A frame with the lights off: black level and read noise only.

@@ -321,3 +321,31 @@ fn a_diligent_mv_export_reads_back_identically() {
     assert_eq!(mesh.triangles, scene.mesh().triangles);
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+#[test]
+fn the_shared_real_meshes_render_when_present() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/meshes");
+    if !dir.exists() {
+        eprintln!("skipping: ../shared/data/meshes not found");
+        return;
+    }
+    for name in ["spot.obj", "stanford-bunny.obj"] {
+        let config = sim::synthetic::SyntheticScanConfig {
+            object: sim::synthetic::ObjectSource::Mesh(dir.join(name)),
+            views: 2,
+            lights: 4,
+            width: 80,
+            height: 64,
+            ..Default::default()
+        };
+        let scan = sim::synthetic::SyntheticScan::new(&config).unwrap();
+        let (lo, hi) = scan.mesh().bounds();
+        assert!(
+            ((hi - lo).norm() / 2.0 - config.object_radius_mm).abs() < 1e-6,
+            "{name} normalised to the working volume"
+        );
+        let gt = scan.trace(1).ground_truth();
+        let covered = gt.mask.iter().filter(|&&m| m).count();
+        assert!(covered > 300, "{name} covers {covered} pixels");
+    }
+}

@@ -1,0 +1,489 @@
+//! Cameras of the simulated rig, behind `rig::Camera` like the hardware backends:
+//!
+//! - [`VirtualCamera`] renders what the simulated controller's state shows — the turntable
+//!   angle and the lit LEDs are read from the firmware state machine itself, never passed in by
+//!   the sequencer — on demand, with caches for traced views and per-LED radiance.
+//! - [`ReplayCamera`] returns recorded frames of an existing dataset (DiLiGenT-MV, or anything
+//!   implementing [`FrameSource`], such as the scan store) for the current view and lit LED.
+//!
+//! Both behave like real cameras where it matters to a sequencer: a frame interval, the first
+//! frames after a change of lighting still showing the previous lighting (as UVC cameras do,
+//! since frames in the pipeline were exposed before the change), and, when fault injection asks,
+//! time-outs.
+
+use crate::controller::SimController;
+use crate::diligent::{DiligentDataset, DiligentError};
+use crate::render::ViewTrace;
+use crate::sensor::SensorModel;
+use crate::synthetic::SyntheticScan;
+use async_trait::async_trait;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rig::{Camera, Frame, HardwareError, steps_to_angle};
+use std::collections::{HashMap, VecDeque};
+use std::f64::consts::TAU;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+/// Traced views kept (≈40 MB each at 612×512).
+const TRACE_CACHE: usize = 4;
+/// Per-LED radiance images kept (1.25 MB each at 612×512): a whole view's worth of 96 LEDs.
+const RADIANCE_CACHE: usize = 128;
+
+/// Camera behaviour shared by the simulated cameras.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraBehaviour {
+    /// Time between frames of the stream; `None` delivers a frame at once (zero latency, for
+    /// throughput measurements).
+    pub frame_interval: Option<Duration>,
+    /// Frames after a change of lighting or position that still show the previous state.
+    pub stale_frames: u32,
+    /// Probability that a capture times out (fault injection).
+    pub timeout_rate: f64,
+    /// How long a timed-out capture waits before failing.
+    pub timeout: Duration,
+    /// Seed of the fault generator.
+    pub seed: u64,
+}
+
+impl Default for CameraBehaviour {
+    /// A 30 fps UVC-like camera with two frames in its pipeline, no faults.
+    fn default() -> Self {
+        Self {
+            frame_interval: Some(Duration::from_micros(33_333)),
+            stale_frames: 2,
+            timeout_rate: 0.0,
+            timeout: Duration::from_millis(500),
+            seed: 1,
+        }
+    }
+}
+
+/// What the camera sees: turntable position and LED levels.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+struct Illumination {
+    position_steps: i32,
+    leds: Vec<u16>,
+}
+
+/// Stream state common to both cameras.
+struct Stream {
+    behaviour: CameraBehaviour,
+    exposure_us: u32,
+    gain: f32,
+    shown: Option<Illumination>,
+    change_pending: bool,
+    stale_left: u32,
+    sequence: u64,
+    next_frame_at: Option<Instant>,
+    started: Instant,
+    rng: StdRng,
+}
+
+impl Stream {
+    fn new(behaviour: CameraBehaviour, exposure_us: u32) -> Self {
+        Self {
+            rng: StdRng::seed_from_u64(behaviour.seed),
+            behaviour,
+            exposure_us,
+            gain: 1.0,
+            shown: None,
+            change_pending: false,
+            stale_left: 0,
+            sequence: 0,
+            next_frame_at: None,
+            started: Instant::now(),
+        }
+    }
+
+    /// Decides what the next frame shows given the state now, when it is delivered, and whether
+    /// it times out.
+    fn next(&mut self, now_state: Illumination) -> (Illumination, Option<Instant>, bool) {
+        let timed_out = self.behaviour.timeout_rate > 0.0
+            && self
+                .rng
+                .random_bool(self.behaviour.timeout_rate.clamp(0.0, 1.0));
+        let shown = match self.shown.take() {
+            Some(shown) if shown != now_state => {
+                if !self.change_pending {
+                    // Frames already in the pipeline were exposed before the change.
+                    self.change_pending = true;
+                    self.stale_left = self.behaviour.stale_frames;
+                }
+                if self.stale_left > 0 {
+                    self.stale_left -= 1;
+                    shown
+                } else {
+                    self.change_pending = false;
+                    now_state
+                }
+            }
+            _ => {
+                self.change_pending = false;
+                now_state
+            }
+        };
+        self.shown = Some(shown.clone());
+        let deliver_at = self.behaviour.frame_interval.map(|interval| {
+            let period = interval.max(Duration::from_micros(self.exposure_us as u64));
+            let now = Instant::now();
+            let at = match self.next_frame_at {
+                Some(at) if at > now => at,
+                _ => now + period,
+            };
+            self.next_frame_at = Some(at + period);
+            at
+        });
+        self.sequence += 1;
+        (shown, deliver_at, timed_out)
+    }
+}
+
+/// Runs CPU-heavy work (rendering, PNG decoding) without stalling other tasks where the runtime
+/// allows it.
+fn blocking<R>(work: impl FnOnce() -> R) -> R {
+    match tokio::runtime::Handle::try_current() {
+        Ok(handle) if handle.runtime_flavor() == tokio::runtime::RuntimeFlavor::MultiThread => {
+            tokio::task::block_in_place(work)
+        }
+        _ => work(),
+    }
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn illumination(controller: &SimController) -> Illumination {
+    controller.inspect(|c| Illumination {
+        position_steps: c.position_steps(),
+        leds: c.led_levels().to_vec(),
+    })
+}
+
+/// Waits for the frame's delivery time, or fails as a timed-out camera does.
+async fn deliver(
+    device: &str,
+    deliver_at: Option<Instant>,
+    timed_out: bool,
+    timeout: Duration,
+) -> Result<(), HardwareError> {
+    if timed_out {
+        tokio::time::sleep(timeout).await;
+        return Err(HardwareError::CameraTimeout {
+            device: device.to_string(),
+            waited: timeout,
+        });
+    }
+    if let Some(at) = deliver_at {
+        tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await;
+    }
+    Ok(())
+}
+
+/// A camera that renders the simulated rig as the simulated controller has it right now.
+pub struct VirtualCamera {
+    scan: Arc<SyntheticScan>,
+    controller: Arc<SimController>,
+    stream: Mutex<Stream>,
+    traces: Mutex<VecDeque<(i32, Arc<ViewTrace>)>>,
+    radiance: Mutex<RadianceCache>,
+}
+
+/// Per-(position, LED) radiance images, oldest evicted first.
+#[derive(Default)]
+struct RadianceCache {
+    images: HashMap<(i32, usize), Arc<Vec<f32>>>,
+    order: VecDeque<(i32, usize)>,
+}
+
+impl VirtualCamera {
+    /// A camera on `controller`'s rig showing `scan`'s object; the LED count of the scan and
+    /// the controller must agree.
+    pub fn new(
+        scan: Arc<SyntheticScan>,
+        controller: Arc<SimController>,
+        behaviour: CameraBehaviour,
+    ) -> Self {
+        let exposure_us = scan.sensor.exposure_us;
+        Self {
+            scan,
+            controller,
+            stream: Mutex::new(Stream::new(behaviour, exposure_us)),
+            traces: Mutex::new(VecDeque::new()),
+            radiance: Mutex::new(RadianceCache::default()),
+        }
+    }
+
+    fn trace(&self, position_steps: i32) -> Arc<ViewTrace> {
+        if let Some((_, trace)) = lock(&self.traces)
+            .iter()
+            .find(|(p, _)| *p == position_steps)
+        {
+            return Arc::clone(trace);
+        }
+        let steps_per_rev = self.controller.inspect(|c| c.config().steps_per_rev);
+        let angle = steps_to_angle(position_steps, steps_per_rev);
+        let trace = Arc::new(crate::render::trace_view(
+            &self.scan.scene,
+            &self.scan.rig,
+            angle,
+        ));
+        let mut traces = lock(&self.traces);
+        traces.push_back((position_steps, Arc::clone(&trace)));
+        if traces.len() > TRACE_CACHE {
+            traces.pop_front();
+        }
+        trace
+    }
+
+    fn led_radiance(&self, position_steps: i32, led: usize) -> Arc<Vec<f32>> {
+        let key = (position_steps, led);
+        if let Some(r) = lock(&self.radiance).images.get(&key) {
+            return Arc::clone(r);
+        }
+        let trace = self.trace(position_steps);
+        let radiance = Arc::new(self.scan.radiance(&trace, led));
+        let mut cache = lock(&self.radiance);
+        cache.images.insert(key, Arc::clone(&radiance));
+        cache.order.push_back(key);
+        while cache.order.len() > RADIANCE_CACHE {
+            if let Some(old) = cache.order.pop_front() {
+                cache.images.remove(&old);
+            }
+        }
+        radiance
+    }
+
+    fn render(&self, state: &Illumination) -> Vec<f32> {
+        let (w, h) = self.resolution();
+        let mut total = vec![0.0f32; (w * h) as usize];
+        let max_level = self.controller.inspect(|c| c.config().max_led_level.max(1)) as f32;
+        for (led, &level) in state.leds.iter().enumerate() {
+            if level == 0 || led >= self.scan.lights.leds.len() {
+                continue;
+            }
+            let scale = level as f32 / max_level;
+            for (t, r) in total
+                .iter_mut()
+                .zip(self.led_radiance(state.position_steps, led).iter())
+            {
+                *t += scale * r;
+            }
+        }
+        total
+    }
+}
+
+#[async_trait]
+impl Camera for VirtualCamera {
+    fn describe(&self) -> String {
+        format!("simulated camera on {}", self.controller.path().display())
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        (self.scan.rig.camera.width, self.scan.rig.camera.height)
+    }
+
+    async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
+        let exposure_us = exposure_us.clamp(10, 10_000_000);
+        lock(&self.stream).exposure_us = exposure_us;
+        Ok(exposure_us)
+    }
+
+    async fn set_gain(&self, gain: f32) -> Result<f32, HardwareError> {
+        let gain = gain.clamp(1.0, 16.0);
+        lock(&self.stream).gain = gain;
+        Ok(gain)
+    }
+
+    async fn capture(&self) -> Result<Frame, HardwareError> {
+        let now_state = illumination(&self.controller);
+        let (shown, deliver_at, timed_out, exposure_us, gain, sequence, timestamp, timeout) = {
+            let mut stream = lock(&self.stream);
+            let (shown, at, timed_out) = stream.next(now_state);
+            let timestamp = stream.started.elapsed();
+            (
+                shown,
+                at,
+                timed_out,
+                stream.exposure_us,
+                stream.gain,
+                stream.sequence,
+                timestamp,
+                stream.behaviour.timeout,
+            )
+        };
+        let radiance = blocking(|| self.render(&shown));
+        let sensor = SensorModel {
+            exposure_us,
+            gain: self.scan.sensor.gain * gain as f64,
+            ..self.scan.sensor
+        };
+        let data = blocking(|| sensor.expose(&radiance, sequence));
+        deliver(&self.describe(), deliver_at, timed_out, timeout).await?;
+        let (width, height) = self.resolution();
+        Ok(Frame {
+            width,
+            height,
+            channels: 1,
+            data,
+            exposure_us,
+            gain,
+            sequence,
+            timestamp,
+        })
+    }
+}
+
+/// Recorded frames a [`ReplayCamera`] plays back.
+pub trait FrameSource: Send + Sync {
+    /// Human-readable identity (the folder).
+    fn describe(&self) -> String;
+    /// Number of views, evenly spaced over a revolution.
+    fn views(&self) -> usize;
+    /// Frame size.
+    fn resolution(&self) -> (u32, u32);
+    /// The frame of `view` under `led`, or the dark frame (`None`), as linear mono samples.
+    fn frame(&self, view: usize, led: Option<usize>) -> Result<Vec<u16>, String>;
+}
+
+impl FrameSource for DiligentDataset {
+    fn describe(&self) -> String {
+        format!("DiLiGenT-MV dataset {}", self.root.display())
+    }
+
+    fn views(&self) -> usize {
+        DiligentDataset::views(self)
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        self.image(0, 0).map(|(w, h, _)| (w, h)).unwrap_or((0, 0))
+    }
+
+    fn frame(&self, view: usize, led: Option<usize>) -> Result<Vec<u16>, String> {
+        match led {
+            Some(led) => self
+                .image(view, led)
+                .map(|(_, _, data)| data)
+                .map_err(|e: DiligentError| e.to_string()),
+            // DiLiGenT images are dark-subtracted already: the dark frame is zero.
+            None => {
+                let (w, h) = FrameSource::resolution(self);
+                Ok(vec![0; (w * h) as usize])
+            }
+        }
+    }
+}
+
+/// A camera that plays back a recorded dataset for the simulated controller's current view and
+/// lit LED: the view whose angle is nearest the turntable's, the frame of the one lit LED (the
+/// sum of frames when several are lit, the dark frame when none is).
+pub struct ReplayCamera<S: FrameSource> {
+    source: S,
+    controller: Arc<SimController>,
+    stream: Mutex<Stream>,
+}
+
+impl<S: FrameSource> ReplayCamera<S> {
+    /// Plays `source` back on `controller`'s rig.
+    pub fn new(source: S, controller: Arc<SimController>, behaviour: CameraBehaviour) -> Self {
+        Self {
+            source,
+            controller,
+            stream: Mutex::new(Stream::new(behaviour, 10_000)),
+        }
+    }
+
+    fn view_of(&self, position_steps: i32) -> usize {
+        let steps_per_rev = self.controller.inspect(|c| c.config().steps_per_rev);
+        let views = self.source.views().max(1);
+        let turns = steps_to_angle(position_steps, steps_per_rev) / TAU;
+        ((turns * views as f64).round() as i64).rem_euclid(views as i64) as usize
+    }
+
+    fn compose(&self, state: &Illumination) -> Result<Vec<u16>, HardwareError> {
+        let failed = |message: String| HardwareError::Camera {
+            device: self.source.describe(),
+            message,
+        };
+        let view = self.view_of(state.position_steps);
+        let lit: Vec<usize> = state
+            .leds
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| **l > 0)
+            .map(|(i, _)| i)
+            .collect();
+        if lit.is_empty() {
+            return self.source.frame(view, None).map_err(failed);
+        }
+        let mut sum: Vec<u32> = Vec::new();
+        for led in lit {
+            let frame = self.source.frame(view, Some(led)).map_err(failed)?;
+            if sum.is_empty() {
+                sum = vec![0; frame.len()];
+            }
+            for (s, &f) in sum.iter_mut().zip(&frame) {
+                *s += f as u32;
+            }
+        }
+        Ok(sum
+            .into_iter()
+            .map(|s| s.min(u16::MAX as u32) as u16)
+            .collect())
+    }
+}
+
+#[async_trait]
+impl<S: FrameSource> Camera for ReplayCamera<S> {
+    fn describe(&self) -> String {
+        format!("replay of {}", self.source.describe())
+    }
+
+    fn resolution(&self) -> (u32, u32) {
+        self.source.resolution()
+    }
+
+    async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
+        // Recorded frames have the exposure they were recorded with.
+        let _ = exposure_us;
+        Ok(lock(&self.stream).exposure_us)
+    }
+
+    async fn set_gain(&self, _gain: f32) -> Result<f32, HardwareError> {
+        Ok(1.0)
+    }
+
+    async fn capture(&self) -> Result<Frame, HardwareError> {
+        let now_state = illumination(&self.controller);
+        let (shown, deliver_at, timed_out, exposure_us, sequence, timestamp, timeout) = {
+            let mut stream = lock(&self.stream);
+            let (shown, at, timed_out) = stream.next(now_state);
+            (
+                shown,
+                at,
+                timed_out,
+                stream.exposure_us,
+                stream.sequence,
+                stream.started.elapsed(),
+                stream.behaviour.timeout,
+            )
+        };
+        let data = blocking(|| self.compose(&shown))?;
+        deliver(&self.describe(), deliver_at, timed_out, timeout).await?;
+        let (width, height) = self.resolution();
+        Ok(Frame {
+            width,
+            height,
+            channels: 1,
+            data,
+            exposure_us,
+            gain: 1.0,
+            sequence,
+            timestamp,
+        })
+    }
+}

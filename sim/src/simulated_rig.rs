@@ -1,0 +1,96 @@
+//! The whole simulated rig behind the same traits as the hardware: the controller firmware on
+//! a pseudo-terminal driven by the real serial driver (turntable and lights), and a virtual
+//! camera that renders what that firmware's state shows. The scan pipeline runs on it exactly
+//! the code path it runs on a real rig.
+
+use crate::camera::{CameraBehaviour, VirtualCamera};
+use crate::controller::{SimController, SimControllerConfig, SimError};
+use crate::mesh::MeshError;
+use crate::synthetic::{SyntheticScan, SyntheticScanConfig};
+use async_trait::async_trait;
+use rig::{ControllerError, ControllerOptions, Rig, SerialController};
+use std::sync::Arc;
+
+/// Everything a simulated rig is made of.
+#[derive(Debug, Clone, Default)]
+pub struct SimulatedRigConfig {
+    /// Object, material, lights, sensor (the LED count also sets the controller's).
+    pub scene: SyntheticScanConfig,
+    /// Controller firmware settings and line faults (its LED count is taken from `scene`).
+    pub controller: SimControllerConfig,
+    /// Camera frame rate, pipeline latency and faults.
+    pub camera: CameraBehaviour,
+    /// Serial driver tunables.
+    pub driver: ControllerOptions,
+}
+
+/// Why a simulated rig could not be assembled.
+#[derive(Debug, thiserror::Error)]
+pub enum SimulatedRigError {
+    /// The pseudo-terminal or link failed.
+    #[error(transparent)]
+    Controller(#[from] SimError),
+    /// The object could not be loaded.
+    #[error(transparent)]
+    Mesh(#[from] MeshError),
+    /// The driver could not talk to the simulated firmware.
+    #[error(transparent)]
+    Driver(#[from] ControllerError),
+}
+
+/// A running simulated rig: the [`Rig`] the sequencer uses plus handles to its insides for
+/// tests and fault injection. Dropping it stops the simulated firmware.
+pub struct SimulatedRig {
+    /// Turntable, lights and camera behind their traits.
+    pub rig: Rig,
+    /// The firmware, for fault injection and its execution log.
+    pub controller: Arc<SimController>,
+    /// The driver, for link statistics.
+    pub driver: SerialController,
+    /// The scene the camera renders, with its exact calibration and ground truth.
+    pub scene: Arc<SyntheticScan>,
+}
+
+/// `Rig::simulated(config)`: builds the simulated rig (import this trait to call it).
+#[async_trait]
+pub trait SimulateRig {
+    /// Starts the simulated firmware, connects the real driver to it and sets up the camera.
+    async fn simulated(config: SimulatedRigConfig) -> Result<SimulatedRig, SimulatedRigError>;
+}
+
+#[async_trait]
+impl SimulateRig for Rig {
+    async fn simulated(config: SimulatedRigConfig) -> Result<SimulatedRig, SimulatedRigError> {
+        let scene_config = config.scene.clone();
+        let scene = Arc::new(
+            tokio::task::spawn_blocking(move || SyntheticScan::new(&scene_config))
+                .await
+                .map_err(|e| SimError::Link {
+                    path: "simulated scene".into(),
+                    source: std::io::Error::other(e.to_string()),
+                })??,
+        );
+        let mut controller_config = config.controller;
+        controller_config.controller.led_count = scene.lights.leds.len() as u16;
+        let controller = Arc::new(SimController::start(controller_config)?);
+        let port = controller
+            .path()
+            .to_string_lossy()
+            .parse()
+            .unwrap_or_else(|never| match never {});
+        let driver = SerialController::connect(port, config.driver).await?;
+        let camera = VirtualCamera::new(Arc::clone(&scene), Arc::clone(&controller), config.camera);
+        let shared = Arc::new(driver.clone());
+        let rig = Rig {
+            turntable: shared.clone(),
+            lights: shared,
+            camera: Arc::new(camera),
+        };
+        Ok(SimulatedRig {
+            rig,
+            controller,
+            driver,
+            scene,
+        })
+    }
+}

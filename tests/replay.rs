@@ -1,0 +1,49 @@
+//! A rendered scan played back through the simulated rig: the replay camera returns, for the
+//! simulated turntable's view and lit LED, exactly the frame the scan store holds.
+
+use mvps_rig::store::{FrameKind, ScanFolder};
+use rig::{Camera, ControllerOptions, SerialController};
+use sim::{CameraBehaviour, ReplayCamera, SimController, SimControllerConfig};
+use std::process::Command;
+use std::sync::Arc;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replaying_a_scan_store_folder_returns_its_frames() {
+    let out = std::env::temp_dir().join(format!("rig-replay-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let status = Command::new(env!("CARGO_BIN_EXE_rig"))
+        .args([
+            "sim", "render", "--views", "4", "--lights", "3", "--width", "48", "--height", "40",
+            "--out",
+        ])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let folder = ScanFolder::open(&out).unwrap();
+
+    let controller = Arc::new(SimController::start(SimControllerConfig::default()).unwrap());
+    let port = controller.path().to_string_lossy().parse().unwrap();
+    let driver = SerialController::connect(port, ControllerOptions::default())
+        .await
+        .unwrap();
+    let behaviour = CameraBehaviour {
+        frame_interval: None,
+        stale_frames: 0,
+        ..CameraBehaviour::default()
+    };
+    let camera = ReplayCamera::new(folder.clone(), Arc::clone(&controller), behaviour);
+    driver.home().await.unwrap();
+    let quarter = driver.capabilities().steps_per_rev as i32 / 4;
+    driver.move_to_steps(3 * quarter).await.unwrap();
+    assert_eq!(
+        camera.capture().await.unwrap().data,
+        folder.read_frame(3, FrameKind::Dark).unwrap()
+    );
+    driver.set_led(2, 500).await.unwrap();
+    assert_eq!(
+        camera.capture().await.unwrap().data,
+        folder.read_frame(3, FrameKind::Light(2)).unwrap()
+    );
+    std::fs::remove_dir_all(&out).unwrap();
+}
