@@ -22,7 +22,16 @@ async fn replaying_a_scan_store_folder_returns_its_frames() {
     assert!(status.success());
     let folder = ScanFolder::open(&out).unwrap();
 
-    let controller = Arc::new(SimController::start(SimControllerConfig::default()).unwrap());
+    let fast = firmware_protocol::ControllerConfig {
+        max_speed_steps_per_s: 400_000,
+        accel_steps_per_s2: 4_000_000,
+        ..Default::default()
+    };
+    let config = SimControllerConfig {
+        controller: fast,
+        ..SimControllerConfig::default()
+    };
+    let controller = Arc::new(SimController::start(config).unwrap());
     let port = controller.path().to_string_lossy().parse().unwrap();
     let driver = SerialController::connect(port, ControllerOptions::default())
         .await

@@ -582,71 +582,13 @@ mod tests {
         mesh
     }
 
-    /// An icosahedron subdivided `levels` times and pushed onto the sphere, outward winding.
+    /// The demo module's icosphere, scaled to `radius`.
     fn icosphere(radius: f64, levels: usize) -> TriangleMesh {
-        let g = (1.0 + 5.0_f64.sqrt()) / 2.0;
-        let mut positions: Vec<Point3<f64>> = [
-            [-1.0, g, 0.0],
-            [1.0, g, 0.0],
-            [-1.0, -g, 0.0],
-            [1.0, -g, 0.0],
-            [0.0, -1.0, g],
-            [0.0, 1.0, g],
-            [0.0, -1.0, -g],
-            [0.0, 1.0, -g],
-            [g, 0.0, -1.0],
-            [g, 0.0, 1.0],
-            [-g, 0.0, -1.0],
-            [-g, 0.0, 1.0],
-        ]
-        .iter()
-        .map(|p| Point3::from(Vector3::from(*p).normalize() * radius))
-        .collect();
-        let mut triangles: Vec<[u32; 3]> = vec![
-            [0, 11, 5],
-            [0, 5, 1],
-            [0, 1, 7],
-            [0, 7, 10],
-            [0, 10, 11],
-            [1, 5, 9],
-            [5, 11, 4],
-            [11, 10, 2],
-            [10, 7, 6],
-            [7, 1, 8],
-            [3, 9, 4],
-            [3, 4, 2],
-            [3, 2, 6],
-            [3, 6, 8],
-            [3, 8, 9],
-            [4, 9, 5],
-            [2, 4, 11],
-            [6, 2, 10],
-            [8, 6, 7],
-            [9, 8, 1],
-        ];
-        for _ in 0..levels {
-            let mut midpoints = std::collections::HashMap::new();
-            let mut midpoint = |a: u32, b: u32, positions: &mut Vec<Point3<f64>>| {
-                *midpoints.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                    let m = nalgebra::center(&positions[a as usize], &positions[b as usize]);
-                    positions.push(Point3::from(m.coords.normalize() * radius));
-                    positions.len() as u32 - 1
-                })
-            };
-            triangles = triangles
-                .iter()
-                .flat_map(|&[a, b, c]| {
-                    let ab = midpoint(a, b, &mut positions);
-                    let bc = midpoint(b, c, &mut positions);
-                    let ca = midpoint(c, a, &mut positions);
-                    [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-                })
-                .collect();
-        }
-        TriangleMesh {
-            positions,
-            triangles,
-        }
+        crate::demo::icosphere(levels as u32).transformed(
+            radius,
+            &nalgebra::Rotation3::identity(),
+            &Vector3::zeros(),
+        )
     }
 
     fn assert_matches_brute_force(bvh: &MeshBvh, ray: &Ray, t_min: f64, t_max: f64) {

@@ -98,7 +98,7 @@ impl Stream {
 
     /// Decides what the next frame shows given the state now, when it is delivered, and whether
     /// it times out.
-    fn next(&mut self, now_state: Illumination) -> (Illumination, Option<Instant>, bool) {
+    fn next(&mut self, now_state: Illumination) -> Shot {
         let timed_out = self.behaviour.timeout_rate > 0.0
             && self
                 .rng
@@ -135,7 +135,60 @@ impl Stream {
             at
         });
         self.sequence += 1;
-        (shown, deliver_at, timed_out)
+        Shot {
+            shown,
+            deliver_at,
+            timed_out,
+            exposure_us: self.exposure_us,
+            gain: self.gain,
+            sequence: self.sequence,
+            timestamp: self.started.elapsed(),
+            timeout: self.behaviour.timeout,
+        }
+    }
+}
+
+/// One frame of the stream, decided but not yet delivered.
+struct Shot {
+    shown: Illumination,
+    deliver_at: Option<Instant>,
+    timed_out: bool,
+    exposure_us: u32,
+    gain: f32,
+    sequence: u64,
+    timestamp: Duration,
+    timeout: Duration,
+}
+
+impl Shot {
+    /// Waits for the frame's delivery time (or fails as a timed-out camera does) and wraps the
+    /// samples as a frame.
+    async fn deliver(
+        self,
+        device: &str,
+        (width, height): (u32, u32),
+        data: Vec<u16>,
+    ) -> Result<Frame, HardwareError> {
+        if self.timed_out {
+            tokio::time::sleep(self.timeout).await;
+            return Err(HardwareError::CameraTimeout {
+                device: device.to_string(),
+                waited: self.timeout,
+            });
+        }
+        if let Some(at) = self.deliver_at {
+            tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await;
+        }
+        Ok(Frame {
+            width,
+            height,
+            channels: 1,
+            data,
+            exposure_us: self.exposure_us,
+            gain: self.gain,
+            sequence: self.sequence,
+            timestamp: self.timestamp,
+        })
     }
 }
 
@@ -161,26 +214,6 @@ fn illumination(controller: &SimController) -> Illumination {
         position_steps: c.position_steps(),
         leds: c.led_levels().to_vec(),
     })
-}
-
-/// Waits for the frame's delivery time, or fails as a timed-out camera does.
-async fn deliver(
-    device: &str,
-    deliver_at: Option<Instant>,
-    timed_out: bool,
-    timeout: Duration,
-) -> Result<(), HardwareError> {
-    if timed_out {
-        tokio::time::sleep(timeout).await;
-        return Err(HardwareError::CameraTimeout {
-            device: device.to_string(),
-            waited: timeout,
-        });
-    }
-    if let Some(at) = deliver_at {
-        tokio::time::sleep_until(tokio::time::Instant::from_std(at)).await;
-    }
-    Ok(())
 }
 
 /// A camera that renders the simulated rig as the simulated controller has it right now.
@@ -300,41 +333,16 @@ impl Camera for VirtualCamera {
     }
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
-        let now_state = illumination(&self.controller);
-        let (shown, deliver_at, timed_out, exposure_us, gain, sequence, timestamp, timeout) = {
-            let mut stream = lock(&self.stream);
-            let (shown, at, timed_out) = stream.next(now_state);
-            let timestamp = stream.started.elapsed();
-            (
-                shown,
-                at,
-                timed_out,
-                stream.exposure_us,
-                stream.gain,
-                stream.sequence,
-                timestamp,
-                stream.behaviour.timeout,
-            )
-        };
-        let radiance = blocking(|| self.render(&shown));
+        let shot = lock(&self.stream).next(illumination(&self.controller));
+        let radiance = blocking(|| self.render(&shot.shown));
         let sensor = SensorModel {
-            exposure_us,
-            gain: self.scan.sensor.gain * gain as f64,
+            exposure_us: shot.exposure_us,
+            gain: self.scan.sensor.gain * shot.gain as f64,
             ..self.scan.sensor
         };
-        let data = blocking(|| sensor.expose(&radiance, sequence));
-        deliver(&self.describe(), deliver_at, timed_out, timeout).await?;
-        let (width, height) = self.resolution();
-        Ok(Frame {
-            width,
-            height,
-            channels: 1,
-            data,
-            exposure_us,
-            gain,
-            sequence,
-            timestamp,
-        })
+        let data = blocking(|| sensor.expose(&radiance, shot.sequence));
+        shot.deliver(&self.describe(), self.resolution(), data)
+            .await
     }
 }
 
@@ -458,32 +466,9 @@ impl<S: FrameSource> Camera for ReplayCamera<S> {
     }
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
-        let now_state = illumination(&self.controller);
-        let (shown, deliver_at, timed_out, exposure_us, sequence, timestamp, timeout) = {
-            let mut stream = lock(&self.stream);
-            let (shown, at, timed_out) = stream.next(now_state);
-            (
-                shown,
-                at,
-                timed_out,
-                stream.exposure_us,
-                stream.sequence,
-                stream.started.elapsed(),
-                stream.behaviour.timeout,
-            )
-        };
-        let data = blocking(|| self.compose(&shown))?;
-        deliver(&self.describe(), deliver_at, timed_out, timeout).await?;
-        let (width, height) = self.resolution();
-        Ok(Frame {
-            width,
-            height,
-            channels: 1,
-            data,
-            exposure_us,
-            gain: 1.0,
-            sequence,
-            timestamp,
-        })
+        let shot = lock(&self.stream).next(illumination(&self.controller));
+        let data = blocking(|| self.compose(&shot.shown))?;
+        shot.deliver(&self.describe(), self.resolution(), data)
+            .await
     }
 }
