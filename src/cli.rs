@@ -1,6 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{controller, ports, sim};
+use crate::commands::{controller, ports, scan, sim, verify};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -36,6 +36,10 @@ pub enum LogFormat {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Capture a scan (views × lights + dark frames) into the scan store, or resume one.
+    Scan(scan::ScanArgs),
+    /// Check a scan folder's completeness and every frame's checksum.
+    Verify(verify::VerifyArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).
@@ -46,6 +50,9 @@ pub enum Command {
 
 const EXAMPLES: &str = "\
 Examples:
+  rig scan --object demo --sim            a full simulated scan into ./scans/demo/<time>
+  rig scan --resume scans/demo/<time>     continue an interrupted scan
+  rig verify scans/demo/<time>            completeness and checksums; non-zero on problems
   rig sim controller                      start a simulated controller; prints its port
   rig controller --port PORT status       what the controller reports
   rig controller --port PORT home         find the index mark

@@ -26,6 +26,8 @@ fn init_logging(verbose: u8, format: LogFormat) {
 
 async fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Scan(args) => commands::scan::run(args).await,
+        Command::Verify(args) => commands::verify::run(args),
         Command::Controller(args) => commands::controller::run(args).await,
         Command::Sim(args) => commands::sim::run(args).await,
         Command::Ports(args) => commands::ports::run(args),

@@ -67,29 +67,70 @@ pub struct ScanManifest {
     pub width: u32,
     /// Frame height, pixels.
     pub height: u32,
-    /// Exposure, microseconds.
+    /// Exposure, microseconds (the base exposure; each journal line records the one used).
     pub exposure_us: u32,
     /// Analogue gain.
     pub gain: f32,
+    /// The rest of the capture plan, so a resumed scan captures exactly what was planned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan: Option<PlanSettings>,
+    /// For simulated scans: the scene, so a resumed scan renders the same object.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulation: Option<SimulationSettings>,
 }
 
-/// Which frame of a view.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum FrameKind {
-    /// All LEDs off.
-    Dark,
-    /// One LED lit.
-    Light(u16),
+/// The capture plan beyond views and lights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanSettings {
+    /// LED level.
+    pub level: u16,
+    /// How exposure is chosen.
+    pub exposure: rig::sequencer::ExposurePlan,
+    /// Settle time after each move, ms.
+    pub settle_ms: u64,
+    /// Frames discarded after each change of lighting.
+    pub discard_frames: u32,
+    /// Extra attempts per frame.
+    pub retries: u32,
 }
 
-impl FrameKind {
-    /// File name within the view folder.
-    pub fn file_name(self) -> String {
-        match self {
-            FrameKind::Dark => "dark.png".into(),
-            FrameKind::Light(led) => format!("l{led:03}.png"),
+/// The simulated scene of a simulated scan.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SimulationSettings {
+    /// Mesh file, or "demo".
+    pub mesh: String,
+    /// Material preset.
+    pub material: String,
+    /// Fast turntable and zero-latency camera.
+    pub fast: bool,
+    /// Virtual camera frame rate, if set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_fps: Option<f64>,
+    /// LEDs on the simulated rig (their layout depends on the count).
+    pub leds: u16,
+}
+
+impl ScanManifest {
+    /// Every frame the scan is meant to hold, in capture order.
+    pub fn planned_frames(&self) -> Vec<(usize, FrameKind)> {
+        let mut frames = Vec::new();
+        for view in 0..self.view_angles_deg.len() {
+            if self.dark_frames {
+                frames.push((view, FrameKind::Dark));
+            }
+            frames.extend(self.lights.iter().map(|&led| (view, FrameKind::Light(led))));
         }
+        frames
+    }
+}
+
+pub use rig::sequencer::FrameKind;
+
+/// File name of a frame within its view folder.
+pub fn frame_file_name(kind: FrameKind) -> String {
+    match kind {
+        FrameKind::Dark => "dark.png".into(),
+        FrameKind::Light(led) => format!("l{led:03}.png"),
     }
 }
 
@@ -116,7 +157,7 @@ pub struct JournalEntry {
 pub fn frame_path(view: usize, kind: FrameKind) -> PathBuf {
     PathBuf::from("views")
         .join(format!("v{view:03}"))
-        .join(kind.file_name())
+        .join(frame_file_name(kind))
 }
 
 /// A scan folder open for writing.
@@ -140,23 +181,27 @@ impl ScanWriter {
                 dir.display()
             );
         }
-        std::fs::create_dir_all(dir.join("views"))
+        // Build the folder under a temporary name and rename it into place, so a scan folder
+        // either does not exist or has its manifest, calibration and journal.
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let staging = dir.with_file_name(format!(".{name}.creating"));
+        let _ = std::fs::remove_dir_all(&staging);
+        std::fs::create_dir_all(staging.join("views"))
+            .with_context(|| format!("cannot create scan folder {}", staging.display()))?;
+        write_atomically(&staging.join(CALIBRATION), calibration.to_toml().as_bytes())?;
+        write_manifest(&staging, &manifest)?;
+        File::create(staging.join(JOURNAL))
+            .with_context(|| format!("cannot create the journal in {}", staging.display()))?;
+        sync_dir(&staging)?;
+        std::fs::rename(&staging, dir)
             .with_context(|| format!("cannot create scan folder {}", dir.display()))?;
-        write_atomically(&dir.join(CALIBRATION), calibration.to_toml().as_bytes())?;
-        let writer_manifest = manifest.clone();
-        write_manifest(dir, &manifest)?;
-        let journal_path = dir.join(JOURNAL);
-        let journal = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&journal_path)
-            .with_context(|| format!("cannot open journal {}", journal_path.display()))?;
-        sync_dir(dir)?;
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            journal,
-            manifest: writer_manifest,
-        })
+        if let Some(parent) = dir.parent() {
+            sync_dir(parent)?;
+        }
+        Self::reopen(dir)
     }
 
     /// The scan folder.
@@ -177,7 +222,8 @@ impl ScanWriter {
         let relative = frame_path(view, kind);
         let png = encode_png16(width, height, samples)
             .with_context(|| format!("encoding {}", relative.display()))?;
-        self.commit_encoded(view, kind, &png, captured)
+        let exposure_us = self.manifest.exposure_us;
+        self.commit_encoded(view, kind, &png, exposure_us, captured)
     }
 
     /// Commits an already encoded PNG (encoding can run on other threads than committing).
@@ -186,6 +232,7 @@ impl ScanWriter {
         view: usize,
         kind: FrameKind,
         png: &[u8],
+        exposure_us: u32,
         captured: SystemTime,
     ) -> Result<JournalEntry> {
         let relative = frame_path(view, kind);
@@ -205,7 +252,7 @@ impl ScanWriter {
             view,
             frame: kind,
             file: relative.to_string_lossy().into_owned(),
-            exposure_us: self.manifest.exposure_us,
+            exposure_us,
             sha256: hex(&Sha256::digest(png)),
             captured: rfc3339(captured),
             committed: rfc3339(SystemTime::now()),
@@ -218,6 +265,27 @@ impl ScanWriter {
             .and_then(|()| self.journal.sync_data())
             .with_context(|| format!("cannot append to journal {}", journal_path.display()))?;
         Ok(entry)
+    }
+
+    /// Re-opens an interrupted scan for appending (after [`prepare_resume`]).
+    pub fn reopen(dir: &Path) -> Result<Self> {
+        let manifest = read_manifest(dir)?;
+        let journal_path = dir.join(JOURNAL);
+        let journal = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&journal_path)
+            .with_context(|| format!("cannot open journal {}", journal_path.display()))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            journal,
+            manifest,
+        })
+    }
+
+    /// The manifest being written.
+    pub fn manifest(&self) -> &ScanManifest {
+        &self.manifest
     }
 
     /// Marks the scan complete.
@@ -450,4 +518,180 @@ impl sim::FrameSource for ScanFolder {
         };
         self.read_frame(view, kind).map_err(|e| format!("{e:#}"))
     }
+}
+
+/// Something wrong with a scan folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Problem {
+    /// A planned frame has no valid committed file.
+    Missing {
+        /// View.
+        view: usize,
+        /// Frame.
+        kind: FrameKind,
+    },
+    /// A journal line names a file that is not there.
+    FileGone {
+        /// Relative path.
+        file: String,
+    },
+    /// A committed file's SHA-256 differs from its journal line (truncated or corrupted).
+    ChecksumMismatch {
+        /// Relative path.
+        file: String,
+    },
+    /// A frame file no journal line commits (written, but the capture died before committing).
+    Uncommitted {
+        /// Relative path.
+        file: String,
+    },
+    /// A temporary file left by an interrupted write.
+    Temporary {
+        /// Relative path.
+        file: String,
+    },
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Problem::Missing { view, kind } => {
+                write!(f, "missing: view {view} {}", frame_file_name(*kind))
+            }
+            Problem::FileGone { file } => {
+                write!(f, "file gone: {file} is in the journal but not on disk")
+            }
+            Problem::ChecksumMismatch { file } => {
+                write!(f, "corrupt: {file} does not match its journal checksum")
+            }
+            Problem::Uncommitted { file } => write!(f, "uncommitted: {file} has no journal line"),
+            Problem::Temporary { file } => write!(f, "temporary file left behind: {file}"),
+        }
+    }
+}
+
+/// The state of a scan folder: which planned frames are validly committed, and what is wrong.
+#[derive(Debug, Clone, Default)]
+pub struct Inspection {
+    /// Planned frames with a valid committed file.
+    pub committed: std::collections::HashSet<(usize, FrameKind)>,
+    /// Everything wrong, missing frames included.
+    pub problems: Vec<Problem>,
+}
+
+/// Checks completeness and every checksum of a scan folder.
+pub fn inspect(dir: &Path) -> Result<Inspection> {
+    let manifest = read_manifest(dir)?;
+    let mut latest: std::collections::HashMap<(usize, FrameKind), JournalEntry> =
+        std::collections::HashMap::new();
+    for entry in read_journal(dir)? {
+        latest.insert((entry.view, entry.frame), entry);
+    }
+    let mut inspection = Inspection::default();
+    let mut valid_files = std::collections::HashSet::new();
+    // Frames whose file is gone or corrupt are reported as that, not again as missing.
+    let mut damaged = std::collections::HashSet::new();
+    let mut keys: Vec<_> = latest.keys().copied().collect();
+    keys.sort();
+    for key in keys {
+        let entry = &latest[&key];
+        match std::fs::read(dir.join(&entry.file)) {
+            Err(_) => {
+                damaged.insert(key);
+                inspection.problems.push(Problem::FileGone {
+                    file: entry.file.clone(),
+                })
+            }
+            Ok(bytes) if hex(&Sha256::digest(&bytes)) != entry.sha256 => {
+                damaged.insert(key);
+                inspection.problems.push(Problem::ChecksumMismatch {
+                    file: entry.file.clone(),
+                })
+            }
+            Ok(_) => {
+                inspection.committed.insert(key);
+                valid_files.insert(entry.file.clone());
+            }
+        }
+    }
+    let views_dir = dir.join("views");
+    let mut view_dirs: Vec<_> = match std::fs::read_dir(&views_dir) {
+        Ok(entries) => entries
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| p.is_dir())
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    view_dirs.sort();
+    for view_dir in view_dirs {
+        let mut files: Vec<_> = std::fs::read_dir(&view_dir)
+            .with_context(|| format!("cannot list {}", view_dir.display()))?
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .collect();
+        files.sort();
+        for path in files {
+            let relative = path
+                .strip_prefix(dir)
+                .unwrap_or(&path)
+                .to_string_lossy()
+                .into_owned();
+            let name = path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if name.ends_with(".tmp") {
+                inspection
+                    .problems
+                    .push(Problem::Temporary { file: relative });
+            } else if !valid_files.contains(&relative)
+                && !inspection
+                    .problems
+                    .iter()
+                    .any(|p| matches!(p, Problem::ChecksumMismatch { file } if *file == relative))
+            {
+                inspection
+                    .problems
+                    .push(Problem::Uncommitted { file: relative });
+            }
+        }
+    }
+    for (view, kind) in manifest.planned_frames() {
+        if !inspection.committed.contains(&(view, kind)) && !damaged.contains(&(view, kind)) {
+            inspection.problems.push(Problem::Missing { view, kind });
+        }
+    }
+    Ok(inspection)
+}
+
+/// Readies an interrupted or damaged scan for `--resume`: temporary files are removed, and
+/// corrupt or uncommitted frame files are moved to `quarantine/` (never deleted, never
+/// overwritten), so the frames they should have been are captured again.
+pub fn prepare_resume(dir: &Path) -> Result<Inspection> {
+    let inspection = inspect(dir)?;
+    let quarantine = dir.join("quarantine");
+    let stamp = folder_timestamp(SystemTime::now());
+    for problem in &inspection.problems {
+        match problem {
+            Problem::Temporary { file } => {
+                let path = dir.join(file);
+                std::fs::remove_file(&path)
+                    .with_context(|| format!("cannot remove {}", path.display()))?;
+            }
+            Problem::ChecksumMismatch { file } | Problem::Uncommitted { file } => {
+                std::fs::create_dir_all(&quarantine)
+                    .with_context(|| format!("cannot create {}", quarantine.display()))?;
+                let from = dir.join(file);
+                let to = quarantine.join(format!("{}.{stamp}", file.replace('/', "_")));
+                std::fs::rename(&from, &to).with_context(|| {
+                    format!("cannot move {} to {}", from.display(), to.display())
+                })?;
+                tracing::warn!(file = %file, "moved a damaged or uncommitted frame to quarantine; it will be recaptured");
+            }
+            Problem::Missing { .. } | Problem::FileGone { .. } => {}
+        }
+    }
+    sync_dir(dir)?;
+    Ok(inspection)
 }

@@ -8,6 +8,8 @@
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
+//! - [`sequencer`]: the capture sequence (views × lights, dark frames, discards, retries,
+//!   auto-exposure) on the traits, feeding a bounded channel of frames.
 //! - [`port`]: naming serial ports by path or USB serial number, and listing them.
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
@@ -16,6 +18,7 @@ pub mod camera;
 pub mod controller;
 pub mod error;
 pub mod port;
+pub mod sequencer;
 pub mod traits;
 
 pub use camera::{Camera, Frame};

@@ -43,12 +43,13 @@ pub enum SimulatedRigError {
 pub struct SimulatedRig {
     /// Turntable, lights and camera behind their traits.
     pub rig: Rig,
-    /// The firmware, for fault injection and its execution log.
-    pub controller: Arc<SimController>,
-    /// The driver, for link statistics.
+    /// The driver, for link statistics. (Fields drop in order: the driver closes its port
+    /// before the firmware goes away, so shutting down reports no lost link.)
     pub driver: SerialController,
     /// The scene the camera renders, with its exact calibration and ground truth.
     pub scene: Arc<SyntheticScan>,
+    /// The firmware, for fault injection and its execution log.
+    pub controller: Arc<SimController>,
 }
 
 /// `Rig::simulated(config)`: builds the simulated rig (import this trait to call it).

@@ -3,4 +3,6 @@
 pub mod controller;
 pub mod ports;
 pub mod render;
+pub mod scan;
 pub mod sim;
+pub mod verify;

@@ -211,6 +211,8 @@ fn write_scan_store(
         height: config.height,
         exposure_us: config.sensor.exposure_us,
         gain: config.sensor.gain as f32,
+        plan: None,
+        simulation: None,
     };
     let calibration = scan.calibration(&rfc3339(now));
     let mut writer = ScanWriter::create(&args.out, manifest, &calibration)?;
@@ -239,7 +241,13 @@ fn write_scan_store(
             })
             .collect();
         for (led, png) in encoded.into_iter().enumerate() {
-            writer.commit_encoded(view, FrameKind::Light(led as u16), &png?, SystemTime::now())?;
+            writer.commit_encoded(
+                view,
+                FrameKind::Light(led as u16),
+                &png?,
+                config.sensor.exposure_us,
+                SystemTime::now(),
+            )?;
             progress.inc(1);
         }
     }

@@ -1,0 +1,287 @@
+//! The capture sequencer: turns the turntable through the views and, at each, lights the LEDs
+//! one at a time and captures a frame per light (plus a dark frame), on nothing but the
+//! [`Rig`] traits — the same code drives hardware and the simulator.
+//!
+//! Frames go to a bounded channel: when the writer falls behind, `send` waits (backpressure),
+//! so a frame is never dropped. Frames already committed (a resumed scan) are skipped. The
+//! sequencer discards the frames a camera still has in its pipeline after a change of lighting
+//! or position, retries a capture that times out, lowers the exposure when the object clips
+//! (auto-exposure, recorded per frame), and on cancellation finishes the frame in flight,
+//! switches the lights off and returns, leaving a resumable scan.
+
+use crate::Rig;
+use crate::camera::Frame;
+use crate::error::HardwareError;
+use serde::{Deserialize, Serialize};
+use std::collections::HashSet;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, SystemTime};
+use tokio::sync::mpsc;
+
+/// Which frame of a view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameKind {
+    /// All LEDs off.
+    Dark,
+    /// One LED lit.
+    Light(u16),
+}
+
+/// How exposure is chosen.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ExposurePlan {
+    /// The same exposure for every frame, microseconds.
+    Fixed(u32),
+    /// One exposure per light, in the order of `ScanPlan::lights`.
+    PerLight(Vec<u32>),
+    /// Start at `start_us` each view and halve (down to `min_us`) whenever a frame clips, so no
+    /// pixel saturates; the exposure used is recorded with every frame.
+    Auto {
+        /// First exposure tried at each view, microseconds.
+        start_us: u32,
+        /// Shortest exposure allowed, microseconds.
+        min_us: u32,
+    },
+}
+
+/// What to capture.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanPlan {
+    /// Turntable angles, radians.
+    pub views: Vec<f64>,
+    /// LEDs, in capture order.
+    pub lights: Vec<u16>,
+    /// LED level while lit.
+    pub level: u16,
+    /// Exposure.
+    pub exposure: ExposurePlan,
+    /// Capture a dark frame per view.
+    pub dark_frames: bool,
+    /// Wait after each move before capturing (vibration dies down).
+    pub settle: Duration,
+    /// Frames to discard after each change of lighting or position.
+    pub discard_frames: u32,
+    /// Extra attempts at a capture that fails (camera time-out).
+    pub retries: u32,
+}
+
+impl ScanPlan {
+    /// Every frame of the plan, in capture order.
+    pub fn frames(&self) -> impl Iterator<Item = (usize, FrameKind)> + '_ {
+        (0..self.views.len()).flat_map(move |view| {
+            let dark = self.dark_frames.then_some((view, FrameKind::Dark));
+            dark.into_iter().chain(
+                self.lights
+                    .iter()
+                    .map(move |&led| (view, FrameKind::Light(led))),
+            )
+        })
+    }
+}
+
+/// One captured frame on its way to the store.
+#[derive(Debug, Clone)]
+pub struct CapturedFrame {
+    /// View index in the plan.
+    pub view: usize,
+    /// Which frame.
+    pub kind: FrameKind,
+    /// The image and its exposure.
+    pub frame: Frame,
+    /// When it was captured.
+    pub captured_at: SystemTime,
+}
+
+/// How a sequence ended without error.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SequenceOutcome {
+    /// Every frame of the plan was captured (or had been).
+    Complete,
+    /// Cancelled; the frames captured so far were handed over.
+    Interrupted,
+}
+
+/// Why a sequence stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum SequenceError {
+    /// A device failed, and kept failing through the retries.
+    #[error("view {view}, {kind:?}: {source}")]
+    Hardware {
+        /// View index.
+        view: usize,
+        /// Frame.
+        kind: FrameKind,
+        /// The device error.
+        #[source]
+        source: HardwareError,
+    },
+    /// The frame writer stopped accepting frames (it failed; its error says why).
+    #[error("the frame writer stopped")]
+    WriterGone,
+}
+
+/// Progress after each frame: (frames done, frames in the plan).
+pub type Progress = Box<dyn FnMut(usize, usize) + Send>;
+
+/// Runs `plan` on `rig`, sending every captured frame to `frames` and skipping those in
+/// `already_committed`. `cancel` is polled between frames.
+pub async fn run_sequence(
+    rig: &Rig,
+    plan: &ScanPlan,
+    already_committed: &HashSet<(usize, FrameKind)>,
+    frames: mpsc::Sender<CapturedFrame>,
+    cancel: Arc<AtomicBool>,
+    mut progress: Progress,
+) -> Result<SequenceOutcome, SequenceError> {
+    let total = plan.frames().count();
+    let mut done = plan
+        .frames()
+        .filter(|f| already_committed.contains(f))
+        .count();
+    progress(done, total);
+    let at = |view, kind| move |source| SequenceError::Hardware { view, kind, source };
+    rig.lights.all_off().await.map_err(at(0, FrameKind::Dark))?;
+    rig.turntable.home().await.map_err(at(0, FrameKind::Dark))?;
+    for (view, &angle) in plan.views.iter().enumerate() {
+        let wanted: Vec<FrameKind> = plan
+            .frames()
+            .filter(|(v, kind)| *v == view && !already_committed.contains(&(view, *kind)))
+            .map(|(_, kind)| kind)
+            .collect();
+        if wanted.is_empty() {
+            continue;
+        }
+        rig.turntable
+            .move_to(angle)
+            .await
+            .map_err(at(view, wanted[0]))?;
+        tokio::time::sleep(plan.settle).await;
+        let mut exposure = ViewExposure::new(&plan.exposure);
+        for kind in wanted {
+            if cancel.load(Ordering::SeqCst) {
+                rig.lights.all_off().await.map_err(at(view, kind))?;
+                return Ok(SequenceOutcome::Interrupted);
+            }
+            let frame = capture_one(rig, plan, kind, &mut exposure)
+                .await
+                .map_err(at(view, kind))?;
+            let captured = CapturedFrame {
+                view,
+                kind,
+                frame,
+                captured_at: SystemTime::now(),
+            };
+            frames
+                .send(captured)
+                .await
+                .map_err(|_| SequenceError::WriterGone)?;
+            done += 1;
+            progress(done, total);
+        }
+        rig.lights
+            .all_off()
+            .await
+            .map_err(at(view, FrameKind::Dark))?;
+    }
+    Ok(SequenceOutcome::Complete)
+}
+
+/// The exposure state within one view.
+struct ViewExposure<'a> {
+    plan: &'a ExposurePlan,
+    auto_us: Option<u32>,
+}
+
+impl<'a> ViewExposure<'a> {
+    fn new(plan: &'a ExposurePlan) -> Self {
+        let auto_us = match plan {
+            ExposurePlan::Auto { start_us, .. } => Some(*start_us),
+            _ => None,
+        };
+        Self { plan, auto_us }
+    }
+
+    fn for_light(&self, index: Option<usize>) -> u32 {
+        match (self.plan, index) {
+            (ExposurePlan::Fixed(us), _) => *us,
+            (ExposurePlan::PerLight(list), Some(i)) => list.get(i).copied().unwrap_or(10_000),
+            (ExposurePlan::PerLight(list), None) => list.iter().copied().max().unwrap_or(10_000),
+            (ExposurePlan::Auto { .. }, _) => self.auto_us.unwrap_or(10_000),
+        }
+    }
+
+    /// After a clipped frame: a shorter exposure to try, if auto-exposure has one left.
+    fn shorten(&mut self) -> Option<u32> {
+        let ExposurePlan::Auto { min_us, .. } = self.plan else {
+            return None;
+        };
+        let current = self.auto_us?;
+        if current <= *min_us {
+            return None;
+        }
+        let shorter = (current / 2).max(*min_us);
+        self.auto_us = Some(shorter);
+        Some(shorter)
+    }
+}
+
+async fn capture_one(
+    rig: &Rig,
+    plan: &ScanPlan,
+    kind: FrameKind,
+    exposure: &mut ViewExposure<'_>,
+) -> Result<Frame, HardwareError> {
+    let light_index = match kind {
+        FrameKind::Dark => None,
+        FrameKind::Light(led) => plan.lights.iter().position(|&l| l == led),
+    };
+    // A dark frame needs the exposure of the frames it corrects.
+    let mut exposure_us = exposure.for_light(light_index);
+    loop {
+        rig.camera.set_exposure_us(exposure_us).await?;
+        match kind {
+            FrameKind::Dark => rig.lights.all_off().await?,
+            FrameKind::Light(led) => rig.lights.set_light(led, plan.level).await?,
+        }
+        let frame = capture_fresh(rig, plan).await;
+        if let FrameKind::Light(led) = kind {
+            rig.lights.set_light(led, 0).await?;
+        }
+        let frame = frame?;
+        if kind != FrameKind::Dark
+            && frame.has_clipped()
+            && let Some(shorter) = exposure.shorten()
+        {
+            exposure_us = shorter;
+            continue;
+        }
+        return Ok(frame);
+    }
+}
+
+/// Discards the frames still in the camera's pipeline, then captures one, retrying time-outs.
+async fn capture_fresh(rig: &Rig, plan: &ScanPlan) -> Result<Frame, HardwareError> {
+    let mut attempts_left = plan.retries + 1;
+    loop {
+        let result = async {
+            for _ in 0..plan.discard_frames {
+                rig.camera.capture().await?;
+            }
+            rig.camera.capture().await
+        }
+        .await;
+        match result {
+            Ok(frame) => return Ok(frame),
+            Err(error @ HardwareError::CameraTimeout { .. }) => {
+                attempts_left -= 1;
+                if attempts_left == 0 {
+                    return Err(error);
+                }
+                tracing::warn!(%error, attempts_left, "camera timed out; retrying the frame");
+            }
+            Err(error) => return Err(error),
+        }
+    }
+}

@@ -1,0 +1,438 @@
+//! `rig scan --object NAME`: the operator's main command. Captures every view × light (plus
+//! dark frames) into a new scan folder of the store, or continues an interrupted one with
+//! `--resume DIR`, recapturing only what is missing or damaged.
+//!
+//! Capture and persistence overlap: the sequencer hands frames to a bounded channel, and a
+//! writer thread encodes them in parallel and commits them in order. A full channel makes the
+//! sequencer wait; a frame is never dropped. Ctrl-C finishes the frame in flight, commits what
+//! was captured and leaves a resumable scan.
+
+use crate::profile::{find_rig_toml, load_profile};
+use crate::store::{
+    FrameKind, PlanSettings, ScanManifest, ScanState, ScanWriter, SimulationSettings, encode_png16,
+    folder_timestamp, prepare_resume, read_manifest, rfc3339,
+};
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use rig::Rig;
+use rig::sequencer::{CapturedFrame, ScanPlan, SequenceOutcome, run_sequence};
+use sim::material::Material;
+use sim::synthetic::{ObjectSource, SyntheticScanConfig};
+use sim::{CameraBehaviour, SimulateRig, SimulatedRigConfig};
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant, SystemTime};
+use tokio::sync::mpsc;
+
+/// Frames in flight between capture and the writer: enough to ride out a slow fsync, few
+/// enough that a crash loses little work (uncommitted frames are recaptured on resume).
+const FRAME_QUEUE: usize = 8;
+/// Frames the writer encodes in parallel before committing them in order.
+const ENCODE_BATCH: usize = 4;
+/// LEDs on the simulated rig unless --lights says otherwise (the rig's usual 96).
+const DEFAULT_SIM_LEDS: u16 = 96;
+
+/// Arguments of `rig scan`.
+#[derive(Debug, Args)]
+pub struct ScanArgs {
+    /// What is on the turntable; names the scan folder (<store>/<object>/<timestamp>).
+    #[arg(long, required_unless_present = "resume")]
+    pub object: Option<String>,
+    /// Scan profile from rig.toml, or a built-in one (default, quick).
+    #[arg(long, default_value = "default")]
+    pub profile: String,
+    /// Use the simulated rig (controller firmware on a pty, rendering camera).
+    #[arg(long)]
+    pub sim: bool,
+    /// With --sim: the object, an OBJ/PLY file or `demo`.
+    #[arg(long, default_value = "demo", requires = "sim")]
+    pub mesh: String,
+    /// With --sim: material preset (diffuse, textured, glossy, anisotropic, mixed).
+    #[arg(long, default_value = "diffuse", requires = "sim")]
+    pub material: String,
+    /// With --sim: frame size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "612x512", requires = "sim", value_parser = parse_resolution)]
+    pub resolution: (u32, u32),
+    /// With --sim: a fast turntable and a zero-latency camera (tests, quick demos).
+    #[arg(long, requires = "sim")]
+    pub fast_sim: bool,
+    /// With --sim: the virtual camera's frame rate (default 30, or unlimited with --fast-sim).
+    #[arg(long, requires = "sim")]
+    pub camera_fps: Option<f64>,
+    /// Controller serial port (path or usb:SERIAL) of a real rig.
+    #[arg(long, conflicts_with = "sim")]
+    pub port: Option<String>,
+    /// Camera of a real rig (V4L2 path or name).
+    #[arg(long, conflicts_with = "sim")]
+    pub camera: Option<String>,
+    /// Store root: scans go to ROOT/<object>/<timestamp>.
+    #[arg(long, default_value = "scans")]
+    pub out: PathBuf,
+    /// Override the profile's number of views.
+    #[arg(long)]
+    pub views: Option<u32>,
+    /// Override the profile's lights: the first N LEDs.
+    #[arg(long)]
+    pub lights: Option<u16>,
+    /// Continue the interrupted scan in this folder.
+    #[arg(long, conflicts_with_all = ["object", "views", "lights"])]
+    pub resume: Option<PathBuf>,
+}
+
+fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
+    let (w, h) = text
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{text:?} is not WIDTHxHEIGHT"))?;
+    let parse = |v: &str| {
+        v.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("{text:?} is not WIDTHxHEIGHT"))
+    };
+    let (w, h) = (parse(w)?, parse(h)?);
+    if w < 8 || h < 8 {
+        return Err(format!("{text}: frames must be at least 8×8"));
+    }
+    Ok((w, h))
+}
+
+/// What `rig scan` did.
+#[derive(Debug)]
+pub struct ScanSummary {
+    /// The scan folder.
+    pub dir: PathBuf,
+    /// Frames committed in this run.
+    pub committed: usize,
+    /// Whether every planned frame is now committed.
+    pub complete: bool,
+    /// Wall time.
+    pub elapsed: Duration,
+}
+
+/// Runs `rig scan`.
+pub async fn run(args: ScanArgs) -> Result<()> {
+    let summary = scan(args).await?;
+    let rate = summary.committed as f64 / summary.elapsed.as_secs_f64().max(1e-9);
+    if summary.complete {
+        println!(
+            "scan complete: {} ({} frames committed in {:.1} s, {rate:.1} frames/s)",
+            summary.dir.display(),
+            summary.committed,
+            summary.elapsed.as_secs_f64()
+        );
+    } else {
+        println!(
+            "scan interrupted: {} ({} frames committed); continue with: rig scan --resume {}",
+            summary.dir.display(),
+            summary.committed,
+            summary.dir.display()
+        );
+    }
+    Ok(())
+}
+
+/// Captures (or resumes) a scan and returns where it stands.
+pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
+    let started = Instant::now();
+    let resumed = match &args.resume {
+        Some(dir) => {
+            let inspection =
+                prepare_resume(dir).with_context(|| format!("cannot resume {}", dir.display()))?;
+            Some((dir.clone(), read_manifest(dir)?, inspection.committed))
+        }
+        None => None,
+    };
+    let simulation = match &resumed {
+        Some((_, manifest, _)) => manifest.simulation.clone(),
+        None if args.sim => Some(SimulationSettings {
+            mesh: args.mesh.clone(),
+            material: args.material.clone(),
+            fast: args.fast_sim,
+            camera_fps: args.camera_fps,
+            leds: args.lights.unwrap_or(DEFAULT_SIM_LEDS),
+        }),
+        None => None,
+    };
+    let Some(simulation) = simulation else {
+        return hardware_unavailable(&args);
+    };
+    let resolution = resumed
+        .as_ref()
+        .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
+    let profile = load_profile(&args.profile, find_rig_toml().as_deref())?;
+    let sim = Rig::simulated(simulated_rig_config(&simulation, resolution)?)
+        .await
+        .context("starting the simulated rig")?;
+    let rig = sim.rig.clone();
+
+    let (dir, plan, mut writer, committed_before) = match resumed {
+        Some((dir, manifest, committed)) => {
+            let plan = plan_from_manifest(&manifest)?;
+            let writer = ScanWriter::reopen(&dir)?;
+            println!(
+                "resuming {} ({} frames already committed)",
+                dir.display(),
+                committed.len()
+            );
+            (dir, plan, writer, committed)
+        }
+        None => {
+            let mut plan = profile.plan(rig.lights.led_count())?;
+            if let Some(views) = args.views {
+                if views == 0 {
+                    bail!("--views must be at least 1");
+                }
+                plan.views = (0..views)
+                    .map(|i| std::f64::consts::TAU * i as f64 / views as f64)
+                    .collect();
+            }
+            if let Some(n) = args.lights {
+                plan.lights = (0..n).collect();
+                if let rig::sequencer::ExposurePlan::PerLight(list) = &plan.exposure
+                    && list.len() != plan.lights.len()
+                {
+                    bail!(
+                        "--lights {n} does not fit the profile's per-light exposures ({} entries)",
+                        list.len()
+                    );
+                }
+            }
+            let object = args.object.clone().context("--object names the scan")?;
+            let now = SystemTime::now();
+            let dir = unique_scan_dir(&args.out, &object, now);
+            let manifest =
+                manifest_for(&object, &args.profile, &plan, resolution, &simulation, now);
+            let calibration = sim.scene.calibration(&rfc3339(now));
+            let writer = ScanWriter::create(&dir, manifest, &calibration)?;
+            println!("scanning into {}", dir.display());
+            (dir, plan, writer, HashSet::new())
+        }
+    };
+
+    let cancel = Arc::new(AtomicBool::new(false));
+    let on_signal = Arc::clone(&cancel);
+    tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            eprintln!("interrupted: finishing the frame in flight");
+            on_signal.store(true, Ordering::SeqCst);
+        }
+    });
+
+    let progress = progress_bar(plan.frames().count() as u64);
+    let (tx, rx) = mpsc::channel::<CapturedFrame>(FRAME_QUEUE);
+    let persist = std::thread::Builder::new()
+        .name("scan-writer".into())
+        .spawn(move || persist_frames(rx, &mut writer).map(|n| (n, writer)))
+        .context("cannot start the writer thread")?;
+    let bar = progress.clone();
+    let outcome = run_sequence(
+        &rig,
+        &plan,
+        &committed_before,
+        tx,
+        cancel,
+        Box::new(move |done, total| {
+            bar.set_length(total as u64);
+            bar.set_position(done as u64);
+        }),
+    )
+    .await;
+    let persisted = persist
+        .join()
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
+    progress.finish_and_clear();
+    let (committed, writer) = persisted.context("writing frames")?;
+    let outcome = outcome.with_context(|| {
+        format!(
+            "scan stopped; it can be resumed: rig scan --resume {}",
+            dir.display()
+        )
+    })?;
+    let complete = outcome == SequenceOutcome::Complete;
+    if complete {
+        writer.finish()?;
+    }
+    Ok(ScanSummary {
+        dir,
+        committed,
+        complete,
+        elapsed: started.elapsed(),
+    })
+}
+
+fn hardware_unavailable(args: &ScanArgs) -> Result<ScanSummary> {
+    let port = args.port.as_deref().unwrap_or("(none given)");
+    let camera = args.camera.as_deref().unwrap_or("(none given)");
+    bail!(
+        "scanning with a real rig needs a camera backend (V4L2/nokhwa), which this build does not have yet \
+         (port {port}, camera {camera}); use --sim for the simulated rig"
+    )
+}
+
+fn simulated_rig_config(
+    simulation: &SimulationSettings,
+    (width, height): (u32, u32),
+) -> Result<SimulatedRigConfig> {
+    let material = Material::preset(&simulation.material).with_context(|| {
+        format!(
+            "unknown material {:?}; choose one of {}",
+            simulation.material,
+            Material::PRESETS.join(", ")
+        )
+    })?;
+    let object = if simulation.mesh == "demo" {
+        ObjectSource::Demo
+    } else {
+        let path = PathBuf::from(&simulation.mesh);
+        if !path.exists() {
+            bail!("mesh file {} does not exist", path.display());
+        }
+        ObjectSource::Mesh(path)
+    };
+    let mut config = SimulatedRigConfig {
+        scene: SyntheticScanConfig {
+            object,
+            material,
+            lights: simulation.leds as usize,
+            width,
+            height,
+            ..SyntheticScanConfig::default()
+        },
+        ..SimulatedRigConfig::default()
+    };
+    if simulation.fast {
+        let firmware = &mut config.controller.controller;
+        firmware.max_speed_steps_per_s = 400_000;
+        firmware.accel_steps_per_s2 = 4_000_000;
+        config.camera = CameraBehaviour {
+            frame_interval: None,
+            ..CameraBehaviour::default()
+        };
+    }
+    if let Some(fps) = simulation.camera_fps {
+        if !(fps > 0.0 && fps <= 10_000.0) {
+            bail!("--camera-fps {fps} is not a frame rate between 0 and 10000");
+        }
+        config.camera.frame_interval = Some(Duration::from_secs_f64(1.0 / fps));
+    }
+    Ok(config)
+}
+
+fn manifest_for(
+    object: &str,
+    profile: &str,
+    plan: &ScanPlan,
+    (width, height): (u32, u32),
+    simulation: &SimulationSettings,
+    now: SystemTime,
+) -> ScanManifest {
+    let base_exposure = match &plan.exposure {
+        rig::sequencer::ExposurePlan::Fixed(us) => *us,
+        rig::sequencer::ExposurePlan::PerLight(list) => list.iter().copied().max().unwrap_or(0),
+        rig::sequencer::ExposurePlan::Auto { start_us, .. } => *start_us,
+    };
+    ScanManifest {
+        object: object.to_string(),
+        profile: profile.to_string(),
+        rig: format!("simulated ({} material)", simulation.material),
+        software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+        started: rfc3339(now),
+        state: ScanState::Capturing,
+        view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
+        lights: plan.lights.clone(),
+        dark_frames: plan.dark_frames,
+        width,
+        height,
+        exposure_us: base_exposure,
+        gain: 1.0,
+        plan: Some(PlanSettings {
+            level: plan.level,
+            exposure: plan.exposure.clone(),
+            settle_ms: plan.settle.as_millis() as u64,
+            discard_frames: plan.discard_frames,
+            retries: plan.retries,
+        }),
+        simulation: Some(simulation.clone()),
+    }
+}
+
+fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
+    let settings = manifest
+        .plan
+        .clone()
+        .context("scan.toml has no [plan]; it was not written by rig scan")?;
+    Ok(ScanPlan {
+        views: manifest
+            .view_angles_deg
+            .iter()
+            .map(|d| d.to_radians())
+            .collect(),
+        lights: manifest.lights.clone(),
+        level: settings.level,
+        exposure: settings.exposure,
+        dark_frames: manifest.dark_frames,
+        settle: Duration::from_millis(settings.settle_ms),
+        discard_frames: settings.discard_frames,
+        retries: settings.retries,
+    })
+}
+
+/// `<root>/<object>/<timestamp>`, with a suffix if a scan started within the same second.
+fn unique_scan_dir(root: &Path, object: &str, now: SystemTime) -> PathBuf {
+    let base = root.join(object).join(folder_timestamp(now));
+    let mut candidate = base.clone();
+    let mut n = 2;
+    while candidate.exists() {
+        candidate = PathBuf::from(format!("{}-{n}", base.display()));
+        n += 1;
+    }
+    candidate
+}
+
+fn progress_bar(total: u64) -> ProgressBar {
+    ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} frames {per_sec} ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    )
+}
+
+/// The writer thread: takes frames off the queue, encodes a batch in parallel, commits them in
+/// capture order. Returns the number committed; stops at the first failure (the sequencer then
+/// sees the queue closed and stops too).
+fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter) -> Result<usize> {
+    let mut committed = 0;
+    while let Some(first) = rx.blocking_recv() {
+        let mut batch = vec![first];
+        while batch.len() < ENCODE_BATCH {
+            match rx.try_recv() {
+                Ok(frame) => batch.push(frame),
+                Err(_) => break,
+            }
+        }
+        let encoded: Vec<Result<Vec<u8>>> = batch
+            .par_iter()
+            .map(|c| encode_png16(c.frame.width, c.frame.height, &c.frame.data))
+            .collect();
+        for (captured, png) in batch.iter().zip(encoded) {
+            let png = png
+                .with_context(|| format!("encoding view {} {:?}", captured.view, captured.kind))?;
+            writer.commit_encoded(
+                captured.view,
+                captured.kind,
+                &png,
+                captured.frame.exposure_us,
+                captured.captured_at,
+            )?;
+            committed += 1;
+            if let FrameKind::Light(_) = captured.kind {
+                tracing::debug!(view = captured.view, kind = ?captured.kind, "frame committed");
+            }
+        }
+    }
+    Ok(committed)
+}

@@ -1,0 +1,273 @@
+//! `rig scan` as an operator and a power cut meet it: a full simulated scan; a scanner killed
+//! (SIGKILL) at 20 random moments and resumed each time, ending with every frame committed
+//! exactly once and no temporary files; damaged frames found by `rig verify` and recaptured by
+//! `--resume`; Ctrl-C leaving a resumable scan.
+
+use mvps_rig::store::{Problem, inspect, read_journal, read_manifest};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
+
+const SCAN: &[&str] = &[
+    "scan",
+    "--object",
+    "vase",
+    "--sim",
+    "--fast-sim",
+    "--resolution",
+    "96x72",
+];
+
+fn rig() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_rig"));
+    command.env("RUST_LOG", "error");
+    command
+}
+
+fn store(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rig-scan-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn the_scan_folder(root: &Path) -> Option<PathBuf> {
+    let object = root.join("vase");
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(&object)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| !p.file_name().unwrap().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(folders.len() <= 1, "one scan, not {folders:?}");
+    folders.pop()
+}
+
+fn run(command: &mut Command) -> Output {
+    let output = command.output().expect("run rig");
+    assert!(
+        output.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+/// Every planned frame has exactly one journal line, its file matches, nothing else is left.
+fn assert_complete_and_clean(dir: &Path) {
+    let inspection = inspect(dir).unwrap();
+    assert!(inspection.problems.is_empty(), "{:?}", inspection.problems);
+    let manifest = read_manifest(dir).unwrap();
+    let mut lines: HashMap<_, usize> = HashMap::new();
+    for entry in read_journal(dir).unwrap() {
+        *lines.entry((entry.view, entry.frame)).or_default() += 1;
+    }
+    for frame in manifest.planned_frames() {
+        assert_eq!(
+            lines.get(&frame),
+            Some(&1),
+            "frame {frame:?} must be committed exactly once"
+        );
+    }
+    assert_eq!(lines.len(), manifest.planned_frames().len());
+    let verify = rig().arg("verify").arg(dir).output().unwrap();
+    assert!(
+        verify.status.success(),
+        "{}",
+        String::from_utf8_lossy(&verify.stdout)
+    );
+}
+
+#[test]
+fn a_full_simulated_scan_is_complete_and_verified() {
+    let root = store("full");
+    run(rig()
+        .args(SCAN)
+        .args(["--views", "4", "--lights", "8", "--out"])
+        .arg(&root));
+    let dir = the_scan_folder(&root).expect("a scan folder");
+    assert_complete_and_clean(&dir);
+    assert_eq!(read_journal(&dir).unwrap().len(), 4 * (8 + 1));
+    assert!(
+        dir.join("calibration.toml").exists(),
+        "every scan carries its calibration"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_scanner_killed_twenty_times_resumes_to_a_complete_scan() {
+    let root = store("kill");
+    let mut seed: u64 = 0x5EED_1234;
+    let mut random_ms = |low: u64, high: u64| {
+        seed = seed
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        low + (seed >> 33) % (high - low)
+    };
+    let mut kills_mid_scan = 0;
+    for _ in 0..20 {
+        let mut command = rig();
+        match the_scan_folder(&root) {
+            Some(dir) => command.arg("scan").arg("--resume").arg(&dir),
+            // A 60 fps camera makes the scan take seconds, so the kills land mid-capture.
+            None => command
+                .args(SCAN)
+                .args([
+                    "--camera-fps",
+                    "60",
+                    "--views",
+                    "8",
+                    "--lights",
+                    "16",
+                    "--out",
+                ])
+                .arg(&root),
+        };
+        let mut child = command
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(random_ms(50, 900)));
+        let finished = child.try_wait().unwrap().is_some();
+        child.kill().ok(); // SIGKILL
+        child.wait().unwrap();
+        kills_mid_scan += usize::from(!finished);
+    }
+    assert!(
+        kills_mid_scan >= 10,
+        "only {kills_mid_scan} kills landed before the scan finished"
+    );
+    let dir = the_scan_folder(&root).expect("some run got as far as creating the scan");
+    let before_final = read_journal(&dir).unwrap().len();
+    run(rig().arg("scan").arg("--resume").arg(&dir));
+    assert_complete_and_clean(&dir);
+    let quarantined = std::fs::read_dir(dir.join("quarantine"))
+        .map(|d| d.count())
+        .unwrap_or(0);
+    eprintln!(
+        "{kills_mid_scan} of 20 kills landed mid-scan; {before_final} frames committed by then; \
+         {quarantined} uncommitted frame files quarantined and recaptured"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn damaged_frames_are_found_by_verify_and_recaptured_by_resume() {
+    let root = store("damage");
+    run(rig()
+        .args(SCAN)
+        .args(["--views", "3", "--lights", "4", "--out"])
+        .arg(&root));
+    let dir = the_scan_folder(&root).unwrap();
+    let truncated = dir.join("views/v001/l002.png");
+    let bytes = std::fs::read(&truncated).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let corrupted = dir.join("views/v002/l000.png");
+    let mut bytes = std::fs::read(&corrupted).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x5A;
+    std::fs::write(&corrupted, bytes).unwrap();
+    std::fs::remove_file(dir.join("views/v000/dark.png")).unwrap();
+
+    let verify = rig().arg("verify").arg(&dir).output().unwrap();
+    assert!(
+        !verify.status.success(),
+        "verify must fail on a damaged scan"
+    );
+    let report = String::from_utf8_lossy(&verify.stdout);
+    for damaged in [
+        "views/v001/l002.png",
+        "views/v002/l000.png",
+        "views/v000/dark.png",
+    ] {
+        assert!(
+            report.contains(damaged),
+            "{damaged} not reported in:\n{report}"
+        );
+    }
+    let problems = inspect(&dir).unwrap().problems;
+    assert_eq!(problems.len(), 3, "{problems:?}");
+    assert!(
+        problems
+            .iter()
+            .any(|p| matches!(p, Problem::FileGone { .. }))
+    );
+
+    run(rig().arg("scan").arg("--resume").arg(&dir));
+    assert!(inspect(&dir).unwrap().problems.is_empty());
+    assert_eq!(
+        std::fs::read_dir(dir.join("quarantine")).unwrap().count(),
+        2,
+        "damaged files are kept aside, not deleted"
+    );
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
+    let root = store("sigint");
+    let child = rig()
+        .args([
+            "scan",
+            "--object",
+            "vase",
+            "--sim",
+            "--resolution",
+            "96x72",
+            "--views",
+            "4",
+            "--lights",
+            "24",
+            "--out",
+        ])
+        .arg(&root)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until frames are being committed, then interrupt.
+    let folder = loop {
+        if let Some(dir) = the_scan_folder(&root)
+            && read_journal(&dir).map(|j| j.len() >= 3).unwrap_or(false)
+        {
+            break dir;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let output = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(
+        stdout.contains("scan interrupted") && stdout.contains("--resume"),
+        "{stdout}"
+    );
+    // Only frames not yet captured are missing: nothing half-written, nothing uncommitted.
+    let problems = inspect(&folder).unwrap().problems;
+    assert!(!problems.is_empty(), "interrupted before the end");
+    assert!(
+        problems
+            .iter()
+            .all(|p| matches!(p, Problem::Missing { .. })),
+        "{problems:?}"
+    );
+    run(rig()
+        .arg("scan")
+        .arg("--resume")
+        .arg(&folder)
+        .arg("--profile")
+        .arg("default"));
+    assert_complete_and_clean(&folder);
+    std::fs::remove_dir_all(&root).unwrap();
+}
