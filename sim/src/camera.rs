@@ -127,9 +127,16 @@ impl Stream {
         let deliver_at = self.behaviour.frame_interval.map(|interval| {
             let period = interval.max(Duration::from_micros(self.exposure_us as u64));
             let now = Instant::now();
+            // The sensor streams continuously: the next frame is the next boundary of the
+            // running clock, whenever the frame is asked for.
             let at = match self.next_frame_at {
                 Some(at) if at > now => at,
-                _ => now + period,
+                Some(at) => {
+                    let behind = now.duration_since(at).as_secs_f64();
+                    let periods = (behind / period.as_secs_f64()).floor() as u32 + 1;
+                    at + period * periods
+                }
+                None => now + period,
             };
             self.next_frame_at = Some(at + period);
             at

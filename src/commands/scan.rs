@@ -168,7 +168,7 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
         .context("starting the simulated rig")?;
     let rig = sim.rig.clone();
 
-    let (dir, plan, mut writer, committed_before) = match resumed {
+    let (dir, plan, writer, committed_before) = match resumed {
         Some((dir, manifest, committed)) => {
             let plan = plan_from_manifest(&manifest)?;
             let writer = ScanWriter::reopen(&dir)?;
@@ -222,29 +222,16 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
     });
 
     let progress = progress_bar(plan.frames().count() as u64);
-    let (tx, rx) = mpsc::channel::<CapturedFrame>(FRAME_QUEUE);
-    let persist = std::thread::Builder::new()
-        .name("scan-writer".into())
-        .spawn(move || persist_frames(rx, &mut writer).map(|n| (n, writer)))
-        .context("cannot start the writer thread")?;
-    let bar = progress.clone();
-    let outcome = run_sequence(
+    let (outcome, committed, writer) = capture(
         &rig,
         &plan,
         &committed_before,
-        tx,
+        writer,
         cancel,
-        Box::new(move |done, total| {
-            bar.set_length(total as u64);
-            bar.set_position(done as u64);
-        }),
+        progress.clone(),
     )
-    .await;
-    let persisted = persist
-        .join()
-        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
+    .await?;
     progress.finish_and_clear();
-    let (committed, writer) = persisted.context("writing frames")?;
     let outcome = outcome.with_context(|| {
         format!(
             "scan stopped; it can be resumed: rig scan --resume {}",
@@ -390,6 +377,46 @@ fn unique_scan_dir(root: &Path, object: &str, now: SystemTime) -> PathBuf {
         n += 1;
     }
     candidate
+}
+
+/// Runs the capture sequence on `rig` into `writer`: the sequencer feeds a bounded queue, a
+/// writer thread encodes and commits. Returns how the sequence ended, the frames committed and
+/// the writer (to finish the scan with).
+pub async fn capture(
+    rig: &Rig,
+    plan: &ScanPlan,
+    committed_before: &HashSet<(usize, FrameKind)>,
+    mut writer: ScanWriter,
+    cancel: Arc<AtomicBool>,
+    progress: ProgressBar,
+) -> Result<(
+    Result<SequenceOutcome, rig::sequencer::SequenceError>,
+    usize,
+    ScanWriter,
+)> {
+    let (tx, rx) = mpsc::channel::<CapturedFrame>(FRAME_QUEUE);
+    let persist = std::thread::Builder::new()
+        .name("scan-writer".into())
+        .spawn(move || persist_frames(rx, &mut writer).map(|n| (n, writer)))
+        .context("cannot start the writer thread")?;
+    let outcome = run_sequence(
+        rig,
+        plan,
+        committed_before,
+        tx,
+        cancel,
+        Box::new(move |done, total| {
+            progress.set_length(total as u64);
+            progress.set_position(done as u64);
+        }),
+    )
+    .await;
+    let persisted = tokio::task::spawn_blocking(move || persist.join())
+        .await
+        .context("waiting for the writer thread")?
+        .map_err(|_| anyhow::anyhow!("the writer thread panicked"))?;
+    let (committed, writer) = persisted.context("writing frames")?;
+    Ok((outcome, committed, writer))
 }
 
 fn progress_bar(total: u64) -> ProgressBar {
