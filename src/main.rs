@@ -28,6 +28,7 @@ async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Scan(args) => commands::scan::run(args).await,
         Command::Verify(args) => commands::verify::run(args),
+        Command::Export(args) => commands::export::run(args),
         Command::Controller(args) => commands::controller::run(args).await,
         Command::Sim(args) => commands::sim::run(args).await,
         Command::Ports(args) => commands::ports::run(args),

@@ -176,3 +176,107 @@ fn sim_render_names_a_missing_mesh_file() {
         text(&run.stderr)
     );
 }
+
+#[test]
+fn exporting_a_rendered_scan_gives_the_same_dataset_as_rendering_diligent_mv_directly() {
+    let (store, direct, exported) = (
+        temp_dir("export-store"),
+        temp_dir("export-direct"),
+        temp_dir("export-out"),
+    );
+    let scene = [
+        "sim",
+        "render",
+        "--views",
+        "2",
+        "--lights",
+        "3",
+        "--width",
+        "40",
+        "--height",
+        "32",
+        "--material",
+        "textured",
+    ];
+    assert!(
+        rig(&[&scene[..], &["--out", store.to_str().unwrap()]].concat())
+            .status
+            .success()
+    );
+    assert!(
+        rig(&[
+            &scene[..],
+            &["--layout", "diligent-mv", "--out", direct.to_str().unwrap()]
+        ]
+        .concat())
+        .status
+        .success()
+    );
+    let run = rig(&[
+        "export",
+        store.to_str().unwrap(),
+        "--layout",
+        "diligent-mv",
+        "--out",
+        exported.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let (a, b) = (
+        sim::diligent::DiligentDataset::open(&direct).unwrap(),
+        sim::diligent::DiligentDataset::open(&exported).unwrap(),
+    );
+    assert_eq!(a.intrinsics, b.intrinsics);
+    for view in 0..2 {
+        let (va, vb) = (a.view(view).unwrap(), b.view(view).unwrap());
+        assert_eq!(va.images, vb.images, "the same dark-subtracted frames");
+        assert_eq!(va.mask, vb.mask);
+        assert_eq!(va.normals, vb.normals);
+        assert!(
+            (va.rotation - vb.rotation).norm() < 1e-9
+                && (va.translation - vb.translation).norm() < 1e-9
+        );
+        for (x, y) in va.light_directions.iter().zip(&vb.light_directions) {
+            assert!((x - y).norm() < 1e-9);
+        }
+    }
+    for dir in [store, direct, exported] {
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}
+
+#[test]
+fn an_incomplete_scan_is_not_exported() {
+    let store = temp_dir("export-incomplete");
+    assert!(
+        rig(&[
+            "sim",
+            "render",
+            "--views",
+            "1",
+            "--lights",
+            "2",
+            "--width",
+            "16",
+            "--height",
+            "16",
+            "--out",
+            store.to_str().unwrap()
+        ])
+        .status
+        .success()
+    );
+    std::fs::remove_file(store.join("views/v000/l001.png")).unwrap();
+    let run = rig(&[
+        "export",
+        store.to_str().unwrap(),
+        "--out",
+        "/tmp/never-exported",
+    ]);
+    assert!(!run.status.success());
+    assert!(
+        text(&run.stderr).contains("not a complete scan"),
+        "{}",
+        text(&run.stderr)
+    );
+    std::fs::remove_dir_all(store).unwrap();
+}

@@ -87,8 +87,8 @@ pub struct DiligentView {
     pub light_intensities: Vec<[f64; 3]>,
     /// Object pixels.
     pub mask: Vec<bool>,
-    /// Unit normals per pixel (zero outside the mask).
-    pub normals: Vec<[f32; 3]>,
+    /// Ground-truth unit normals per pixel (zero outside the mask), where known.
+    pub normals: Option<Vec<[f32; 3]>>,
     /// Camera pose: `x_cam = rotation · x_world + translation` (mm).
     pub rotation: Matrix3<f64>,
     /// See `rotation`.
@@ -159,18 +159,31 @@ pub fn write_view(root: &Path, view: usize, data: &DiligentView) -> Result<(), D
             source,
         })?;
 
-    // Normal_gt: H×W×3, column-major, DiLiGenT frame.
+    if let Some(normals) = &data.normals {
+        write_normals(&dir, w, h, normals, &data.mask)?;
+    }
+    Ok(())
+}
+
+/// `Normal_gt.mat` (H×W×3, column-major, DiLiGenT frame) and its 8-bit picture.
+fn write_normals(
+    dir: &Path,
+    w: u32,
+    h: u32,
+    normals: &[[f32; 3]],
+    mask: &[bool],
+) -> Result<(), DiligentError> {
     let (wu, hu) = (w as usize, h as usize);
     let mut column_major = vec![0.0f64; wu * hu * 3];
     let mut preview = Vec::with_capacity(wu * hu * 3);
     for row in 0..hu {
         for col in 0..wu {
-            let n = data.normals[row * wu + col];
+            let n = normals[row * wu + col];
             let n = flip_yz(&Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64));
             for k in 0..3 {
                 column_major[row + hu * (col + wu * k)] = n[k];
             }
-            let inside = data.mask[row * wu + col];
+            let inside = mask[row * wu + col];
             preview.extend((0..3).map(|k| {
                 if inside {
                     ((n[k] + 1.0) / 2.0 * 255.0).round() as u8
@@ -203,12 +216,13 @@ pub fn write_view(root: &Path, view: usize, data: &DiligentView) -> Result<(), D
     Ok(())
 }
 
-/// Writes the object-level files: `Calib_Results.mat` (from each view's pose) and `mesh_Gt.ply`.
+/// Writes the object-level files: `Calib_Results.mat` (from each view's pose) and, where the
+/// ground truth is known, `mesh_Gt.ply`.
 pub fn write_object(
     root: &Path,
     intrinsics: &Matrix3<f64>,
     poses: &[(Matrix3<f64>, Vector3<f64>)],
-    mesh: &TriangleMesh,
+    mesh: Option<&TriangleMesh>,
 ) -> Result<(), DiligentError> {
     std::fs::create_dir_all(root).map_err(io("create", root))?;
     let mut arrays = vec![MatArray::from_matrix(
@@ -230,7 +244,9 @@ pub fn write_object(
         path: path.clone(),
         source,
     })?;
-    mesh.write_ply(&root.join("mesh_Gt.ply"))?;
+    if let Some(mesh) = mesh {
+        mesh.write_ply(&root.join("mesh_Gt.ply"))?;
+    }
     Ok(())
 }
 
@@ -345,27 +361,11 @@ impl DiligentDataset {
         })?;
         let mask: Vec<bool> = mask_image.to_luma8().pixels().map(|p| p.0[0] > 0).collect();
         let normal_path = dir.join("Normal_gt.mat");
-        let arrays = read_mat_file(&normal_path).map_err(|source| DiligentError::Mat {
-            path: normal_path.clone(),
-            source,
-        })?;
-        let normal = find(&arrays, "Normal_gt")
-            .ok_or_else(|| invalid(&normal_path, "no variable Normal_gt"))?;
-        let (hu, wu) = (height as usize, width as usize);
-        if normal.dims != [hu, wu, 3] {
-            return Err(invalid(
-                &normal_path,
-                &format!("Normal_gt is {:?}, the images {hu}×{wu}", normal.dims),
-            ));
-        }
-        let normals = (0..hu * wu)
-            .map(|i| {
-                let (row, col) = (i / wu, i % wu);
-                let n = Vector3::from_fn(|k, _| normal.data[row + hu * (col + wu * k)]);
-                let n = flip_yz(&n);
-                [n.x as f32, n.y as f32, n.z as f32]
-            })
-            .collect();
+        let normals = if normal_path.exists() {
+            Some(read_normals(&normal_path, width, height)?)
+        } else {
+            None
+        };
         let (rotation, translation) = self.poses[view];
         Ok(DiligentView {
             width,
@@ -379,6 +379,32 @@ impl DiligentDataset {
             translation,
         })
     }
+}
+
+/// Reads `Normal_gt` (H×W×3, DiLiGenT frame) as camera-frame normals, row-major.
+fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]>, DiligentError> {
+    let arrays = read_mat_file(path).map_err(|source| DiligentError::Mat {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let normal =
+        find(&arrays, "Normal_gt").ok_or_else(|| invalid(path, "no variable Normal_gt"))?;
+    let (hu, wu) = (height as usize, width as usize);
+    if normal.dims != [hu, wu, 3] {
+        return Err(invalid(
+            path,
+            &format!("Normal_gt is {:?}, the images {hu}×{wu}", normal.dims),
+        ));
+    }
+    Ok((0..hu * wu)
+        .map(|i| {
+            let (row, col) = (i / wu, i % wu);
+            let n = flip_yz(&Vector3::from_fn(|k, _| {
+                normal.data[row + hu * (col + wu * k)]
+            }));
+            [n.x as f32, n.y as f32, n.z as f32]
+        })
+        .collect())
 }
 
 /// Reads a 16-bit PNG (gray or RGB) as mono samples.

@@ -284,7 +284,7 @@ fn a_diligent_mv_export_reads_back_identically() {
             light_directions: (0..6).map(|i| lights.direction(i).into_inner()).collect(),
             light_intensities: lights.leds.iter().map(|l| [l.intensity; 3]).collect(),
             mask: gt.mask,
-            normals: gt.normals,
+            normals: Some(gt.normals),
             rotation: *pose.rotation.to_rotation_matrix().matrix(),
             translation: pose.translation.vector,
         };
@@ -292,7 +292,13 @@ fn a_diligent_mv_export_reads_back_identically() {
         poses.push((data.rotation, data.translation));
         written.push(data);
     }
-    write_object(&root, &rig.camera.intrinsics.matrix(), &poses, scene.mesh()).unwrap();
+    write_object(
+        &root,
+        &rig.camera.intrinsics.matrix(),
+        &poses,
+        Some(scene.mesh()),
+    )
+    .unwrap();
 
     let dataset = DiligentDataset::open(&root).unwrap();
     assert_eq!(dataset.views(), 2);

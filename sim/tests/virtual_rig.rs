@@ -155,7 +155,7 @@ async fn replay_returns_the_recorded_frame_of_the_current_view_and_led() {
             light_directions: vec![nalgebra::Vector3::new(0.0, 0.0, -1.0); leds],
             light_intensities: vec![[1.0; 3]; leds],
             mask: vec![true; (w * h) as usize],
-            normals: vec![[0.0, 0.0, -1.0]; (w * h) as usize],
+            normals: None,
             rotation: nalgebra::Matrix3::identity(),
             translation: nalgebra::Vector3::new(0.0, 0.0, 500.0),
         };
@@ -166,7 +166,7 @@ async fn replay_returns_the_recorded_frame_of_the_current_view_and_led() {
         &root,
         &nalgebra::Matrix3::identity(),
         &poses,
-        &sim::demo::icosphere(0),
+        Some(&sim::demo::icosphere(0)),
     )
     .unwrap();
     let dataset = DiligentDataset::open(&root).unwrap();

@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
 pub mod controller;
+pub mod export;
 pub mod ports;
 pub mod render;
 pub mod scan;

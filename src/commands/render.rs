@@ -314,7 +314,7 @@ fn write_diligent_mv(
             light_directions: light_directions.clone(),
             light_intensities: light_intensities.clone(),
             mask: gt.mask,
-            normals: gt.normals,
+            normals: Some(gt.normals),
             rotation,
             translation,
         };
@@ -324,7 +324,7 @@ fn write_diligent_mv(
         &args.out,
         &scan.rig.camera.intrinsics.matrix(),
         &poses,
-        scan.mesh(),
+        Some(scan.mesh()),
     )?;
     Ok(())
 }
