@@ -200,6 +200,7 @@ async fn main() {
         settle: Duration::ZERO,
         discard_frames: 0,
         retries: 0,
+        hardware_trigger: false,
     };
     let zero_latency = CameraBehaviour {
         frame_interval: None,
@@ -240,6 +241,7 @@ async fn main() {
         settle: Duration::from_millis(200),
         discard_frames: 2,
         retries: 0,
+        hardware_trigger: false,
     };
     // Each frame costs the discarded frames plus itself; each view after the first a move; every
     // view a settle.

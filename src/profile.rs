@@ -12,6 +12,7 @@
 //! settle_ms = 300
 //! discard_frames = 2
 //! retries = 3
+//! hardware_trigger = true   # strobe + camera trigger where both support it
 //! ```
 //!
 //! `rig.toml` is looked up in the working directory, then in `$XDG_CONFIG_HOME/rig/` (or
@@ -71,6 +72,9 @@ pub struct ScanProfile {
     /// Extra attempts for a frame whose capture fails.
     #[serde(default = "default_retries")]
     pub retries: u32,
+    /// Use hardware-triggered strobes where the controller and camera support them.
+    #[serde(default = "yes")]
+    pub hardware_trigger: bool,
 }
 
 fn all_lights() -> LightSelection {
@@ -110,6 +114,7 @@ impl ScanProfile {
             settle_ms: default_settle(),
             discard_frames: default_discard(),
             retries: default_retries(),
+            hardware_trigger: true,
         };
         match name {
             "default" => Some(base),
@@ -172,6 +177,7 @@ impl ScanProfile {
             settle: Duration::from_millis(self.settle_ms),
             discard_frames: self.discard_frames,
             retries: self.retries,
+            hardware_trigger: self.hardware_trigger,
         })
     }
 }

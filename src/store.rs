@@ -92,6 +92,9 @@ pub struct PlanSettings {
     pub discard_frames: u32,
     /// Extra attempts per frame.
     pub retries: u32,
+    /// Strobe + camera trigger where supported.
+    #[serde(default)]
+    pub hardware_trigger: bool,
 }
 
 /// The simulated scene of a simulated scan.

@@ -19,6 +19,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, SystemTime};
 use tokio::sync::mpsc;
 
+/// Time a triggered frame may take beyond its exposure (trigger latency, readout, transfer).
+const STROBE_TIMEOUT_MARGIN: Duration = Duration::from_secs(1);
+
 /// Which frame of a view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -65,6 +68,9 @@ pub struct ScanPlan {
     pub discard_frames: u32,
     /// Extra attempts at a capture that fails (camera time-out).
     pub retries: u32,
+    /// Light frames by hardware-triggered strobes where the controller and the camera both
+    /// support it (the LED is lit for exactly the exposure; no stale frames to discard).
+    pub hardware_trigger: bool,
 }
 
 impl ScanPlan {
@@ -233,6 +239,8 @@ async fn capture_one(
     kind: FrameKind,
     exposure: &mut ViewExposure<'_>,
 ) -> Result<Frame, HardwareError> {
+    let triggered =
+        plan.hardware_trigger && rig.lights.supports_strobe() && rig.camera.supports_trigger();
     let light_index = match kind {
         FrameKind::Dark => None,
         FrameKind::Light(led) => plan.lights.iter().position(|&l| l == led),
@@ -240,7 +248,17 @@ async fn capture_one(
     // A dark frame needs the exposure of the frames it corrects.
     let mut exposure_us = exposure.for_light(light_index);
     loop {
-        rig.camera.set_exposure_us(exposure_us).await?;
+        exposure_us = rig.camera.set_exposure_us(exposure_us).await?;
+        if let (true, FrameKind::Light(led)) = (triggered, kind) {
+            let frame = capture_strobed(rig, plan, led, exposure_us).await?;
+            if frame.has_clipped()
+                && let Some(shorter) = exposure.shorten()
+            {
+                exposure_us = shorter;
+                continue;
+            }
+            return Ok(frame);
+        }
         match kind {
             FrameKind::Dark => rig.lights.all_off().await?,
             FrameKind::Light(led) => rig.lights.set_light(led, plan.level).await?,
@@ -258,6 +276,36 @@ async fn capture_one(
             continue;
         }
         return Ok(frame);
+    }
+}
+
+/// One frame exposed by a strobe: the camera arms on its trigger input, the controller lights
+/// the LED for the exposure and pulses the trigger. Time-outs are retried.
+async fn capture_strobed(
+    rig: &Rig,
+    plan: &ScanPlan,
+    led: u16,
+    exposure_us: u32,
+) -> Result<Frame, HardwareError> {
+    let timeout = Duration::from_micros(exposure_us as u64) + STROBE_TIMEOUT_MARGIN;
+    let mut attempts_left = plan.retries + 1;
+    loop {
+        let (frame, strobe) = tokio::join!(
+            rig.camera.capture_triggered(timeout),
+            rig.lights.strobe(led, plan.level, exposure_us)
+        );
+        strobe?;
+        match frame {
+            Ok(frame) => return Ok(frame),
+            Err(error @ HardwareError::CameraTimeout { .. }) => {
+                attempts_left -= 1;
+                if attempts_left == 0 {
+                    return Err(error);
+                }
+                tracing::warn!(%error, attempts_left, "triggered frame timed out; strobing again");
+            }
+            Err(error) => return Err(error),
+        }
     }
 }
 

@@ -25,6 +25,9 @@ use std::f64::consts::TAU;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+/// How often a camera waiting for its trigger looks at the trigger line: well under any strobe.
+const TRIGGER_POLL: Duration = Duration::from_micros(500);
+
 /// Traced views kept (≈40 MB each at 612×512).
 const TRACE_CACHE: usize = 4;
 /// Per-LED radiance images kept (1.25 MB each at 612×512): a whole view's worth of 96 LEDs.
@@ -350,6 +353,71 @@ impl Camera for VirtualCamera {
         let data = blocking(|| sensor.expose(&radiance, shot.sequence));
         shot.deliver(&self.describe(), self.resolution(), data)
             .await
+    }
+
+    fn supports_trigger(&self) -> bool {
+        self.controller.inspect(|c| c.config().has_trigger)
+    }
+
+    async fn capture_triggered(&self, timeout: Duration) -> Result<Frame, HardwareError> {
+        // The exposure starts on the trigger edge, so the frame shows exactly what the strobe
+        // lights: no stale frames, no frame clock to wait for.
+        let deadline = Instant::now() + timeout;
+        // Triggers are edges: a pulse already under way when the camera arms is missed.
+        let mut seen_low = false;
+        let shown = loop {
+            let (active, state) = self.controller.inspect(|c| {
+                let state = Illumination {
+                    position_steps: c.position_steps(),
+                    leds: c.led_levels().to_vec(),
+                };
+                (c.trigger_active(), state)
+            });
+            if active && seen_low {
+                break state;
+            }
+            seen_low |= !active;
+            if Instant::now() >= deadline {
+                return Err(HardwareError::CameraTimeout {
+                    device: self.describe(),
+                    waited: timeout,
+                });
+            }
+            tokio::time::sleep(TRIGGER_POLL).await;
+        };
+        // The frame is read out when the exposure (the strobe) ends.
+        while self.controller.inspect(|c| c.trigger_active()) && Instant::now() < deadline {
+            tokio::time::sleep(TRIGGER_POLL).await;
+        }
+        let (exposure_us, gain, sequence, timestamp) = {
+            let mut stream = lock(&self.stream);
+            stream.sequence += 1;
+            stream.shown = Some(shown.clone());
+            (
+                stream.exposure_us,
+                stream.gain,
+                stream.sequence,
+                stream.started.elapsed(),
+            )
+        };
+        let radiance = blocking(|| self.render(&shown));
+        let sensor = SensorModel {
+            exposure_us,
+            gain: self.scan.sensor.gain * gain as f64,
+            ..self.scan.sensor
+        };
+        let data = blocking(|| sensor.expose(&radiance, sequence));
+        let (width, height) = self.resolution();
+        Ok(Frame {
+            width,
+            height,
+            channels: 1,
+            data,
+            exposure_us,
+            gain,
+            sequence,
+            timestamp,
+        })
     }
 }
 

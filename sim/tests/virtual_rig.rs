@@ -200,3 +200,37 @@ async fn replay_returns_the_recorded_frame_of_the_current_view_and_led() {
     assert_eq!(camera.capture().await.unwrap().data[0], 3021);
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_triggered_capture_images_exactly_what_the_strobe_lights() {
+    let config = SimulatedRigConfig {
+        scene: small_scene(),
+        controller: fast_controller(),
+        camera: CameraBehaviour {
+            stale_frames: 2,
+            ..CameraBehaviour::default()
+        },
+        ..SimulatedRigConfig::default()
+    };
+    let sim = Rig::simulated(config).await.unwrap();
+    let rig = &sim.rig;
+    assert!(rig.lights.supports_strobe() && rig.camera.supports_trigger());
+    rig.turntable.home().await.unwrap();
+    let (frame, strobe) = tokio::join!(
+        rig.camera.capture_triggered(Duration::from_secs(2)),
+        rig.lights.strobe(5, rig.lights.max_level(), 20_000)
+    );
+    strobe.unwrap();
+    // No stale frames: the very first triggered frame shows LED 5 at view 0.
+    let expected = sim.scene.frame(&sim.scene.trace(0), 5, 0);
+    assert_eq!(frame.unwrap().data, expected);
+    // Without a strobe the trigger never fires.
+    match rig
+        .camera
+        .capture_triggered(Duration::from_millis(50))
+        .await
+    {
+        Err(HardwareError::CameraTimeout { .. }) => {}
+        other => panic!("expected a time-out, got {other:?}"),
+    }
+}

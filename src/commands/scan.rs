@@ -341,6 +341,7 @@ fn manifest_for(
             settle_ms: plan.settle.as_millis() as u64,
             discard_frames: plan.discard_frames,
             retries: plan.retries,
+            hardware_trigger: plan.hardware_trigger,
         }),
         simulation: Some(simulation.clone()),
     }
@@ -364,6 +365,7 @@ fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
         settle: Duration::from_millis(settings.settle_ms),
         discard_frames: settings.discard_frames,
         retries: settings.retries,
+        hardware_trigger: settings.hardware_trigger,
     })
 }
 
