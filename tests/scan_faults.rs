@@ -1,0 +1,172 @@
+//! Hardware faults during a scan, on the simulated rig: camera time-outs are retried, a pulled
+//! serial cable is reconnected, and a fault that persists stops the scan cleanly — resumable,
+//! with the reason.
+
+use indicatif::ProgressBar;
+use mvps_rig::commands::scan::capture;
+use mvps_rig::store::{ScanManifest, ScanState, ScanWriter, inspect};
+use rig::Rig;
+use rig::sequencer::{ExposurePlan, ScanPlan};
+use sim::synthetic::SyntheticScanConfig;
+use sim::{CameraBehaviour, SimulateRig, SimulatedRig, SimulatedRigConfig};
+use std::collections::HashSet;
+use std::f64::consts::TAU;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+fn plan(views: usize, lights: u16) -> ScanPlan {
+    ScanPlan {
+        views: (0..views).map(|v| TAU * v as f64 / views as f64).collect(),
+        lights: (0..lights).collect(),
+        level: 3000,
+        exposure: ExposurePlan::Fixed(5_000),
+        dark_frames: true,
+        settle: Duration::ZERO,
+        discard_frames: 2,
+        retries: 3,
+        hardware_trigger: false,
+    }
+}
+
+async fn simulated(camera: CameraBehaviour) -> SimulatedRig {
+    let mut config = SimulatedRigConfig {
+        scene: SyntheticScanConfig {
+            views: 4,
+            lights: 8,
+            width: 48,
+            height: 40,
+            ..Default::default()
+        },
+        camera,
+        ..SimulatedRigConfig::default()
+    };
+    config.controller.controller.max_speed_steps_per_s = 20_000;
+    config.controller.controller.accel_steps_per_s2 = 80_000;
+    Rig::simulated(config).await.unwrap()
+}
+
+fn writer(name: &str, plan: &ScanPlan, sim: &SimulatedRig) -> (PathBuf, ScanWriter) {
+    let dir = std::env::temp_dir().join(format!("rig-faults-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let manifest = ScanManifest {
+        object: name.into(),
+        profile: "test".into(),
+        rig: "simulated".into(),
+        software: "test".into(),
+        started: String::new(),
+        state: ScanState::Capturing,
+        view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
+        lights: plan.lights.clone(),
+        dark_frames: true,
+        width: 48,
+        height: 40,
+        exposure_us: 5_000,
+        gain: 1.0,
+        plan: None,
+        simulation: None,
+    };
+    let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
+    (dir, writer)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_time_outs_are_retried_and_nothing_is_lost() {
+    let flaky = CameraBehaviour {
+        frame_interval: None,
+        timeout_rate: 0.1,
+        timeout: Duration::from_millis(5),
+        seed: 9,
+        ..Default::default()
+    };
+    let sim = simulated(flaky).await;
+    let plan = plan(3, 6);
+    let (dir, writer) = writer("timeouts", &plan, &sim);
+    let (outcome, committed, _) = capture(
+        &sim.rig,
+        &plan,
+        &HashSet::new(),
+        writer,
+        Arc::new(AtomicBool::new(false)),
+        ProgressBar::hidden(),
+    )
+    .await
+    .unwrap();
+    outcome.unwrap();
+    assert_eq!(committed, 3 * 7);
+    assert!(inspect(&dir).unwrap().problems.is_empty());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_pulled_serial_cable_mid_scan_is_reconnected_and_the_scan_continues() {
+    let sim = simulated(CameraBehaviour {
+        frame_interval: Some(Duration::from_millis(5)),
+        ..Default::default()
+    })
+    .await;
+    let plan = plan(4, 8);
+    let (dir, writer) = writer("unplug", &plan, &sim);
+    let controller = Arc::clone(&sim.controller);
+    let unplugger = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        controller.unplug_for(Duration::from_millis(600));
+    });
+    let (outcome, committed, _) = capture(
+        &sim.rig,
+        &plan,
+        &HashSet::new(),
+        writer,
+        Arc::new(AtomicBool::new(false)),
+        ProgressBar::hidden(),
+    )
+    .await
+    .unwrap();
+    unplugger.await.unwrap();
+    outcome.unwrap();
+    assert_eq!(committed, 4 * 9);
+    assert!(
+        sim.driver.stats().reconnects >= 1,
+        "the cable was pulled mid-scan"
+    );
+    assert!(inspect(&dir).unwrap().problems.is_empty());
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_camera_that_stays_dead_stops_the_scan_with_the_reason_and_leaves_it_resumable() {
+    let dead = CameraBehaviour {
+        frame_interval: None,
+        timeout_rate: 1.0,
+        timeout: Duration::from_millis(5),
+        ..Default::default()
+    };
+    let sim = simulated(dead).await;
+    let plan = plan(2, 4);
+    let (dir, writer) = writer("dead", &plan, &sim);
+    let (outcome, committed, _) = capture(
+        &sim.rig,
+        &plan,
+        &HashSet::new(),
+        writer,
+        Arc::new(AtomicBool::new(false)),
+        ProgressBar::hidden(),
+    )
+    .await
+    .unwrap();
+    let error = outcome.unwrap_err().to_string();
+    assert!(
+        error.contains("view 0") && error.contains("no frame within"),
+        "{error}"
+    );
+    assert_eq!(committed, 0);
+    let problems = inspect(&dir).unwrap().problems;
+    assert!(
+        problems
+            .iter()
+            .all(|p| matches!(p, mvps_rig::store::Problem::Missing { .. })),
+        "only missing frames: {problems:?}"
+    );
+    std::fs::remove_dir_all(dir).unwrap();
+}
