@@ -112,6 +112,12 @@ pub enum HardwareError {
     /// From the native serial controller.
     #[error(transparent)]
     Controller(#[from] ControllerError),
+    /// From the V4L2 camera backend.
+    #[error(transparent)]
+    V4l2(#[from] crate::v4l2::V4l2Error),
+    /// From a GRBL (G-code) turntable.
+    #[error(transparent)]
+    Grbl(#[from] crate::grbl::GrblError),
     /// A camera failed to deliver a frame in time.
     #[error("camera {device} delivered no frame within {waited:?}")]
     CameraTimeout {

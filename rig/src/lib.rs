@@ -17,13 +17,16 @@
 pub mod camera;
 pub mod controller;
 pub mod error;
+pub mod grbl;
 pub mod port;
 pub mod sequencer;
 pub mod traits;
+pub mod v4l2;
 
 pub use camera::{Camera, Frame};
 pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
 pub use error::{ControllerError, HardwareError};
+pub use grbl::{GrblError, GrblOptions, GrblTurntable};
 pub use port::{PortSelector, available_ports};
 pub use traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
 

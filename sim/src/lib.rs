@@ -21,6 +21,7 @@ pub mod camera;
 pub mod controller;
 pub mod demo;
 pub mod diligent;
+pub mod grbl;
 pub mod lights;
 pub mod material;
 pub mod mesh;
@@ -35,4 +36,5 @@ pub use camera::{CameraBehaviour, FrameSource, ReplayCamera, VirtualCamera};
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,
 };
+pub use grbl::{FakeGrbl, FakeGrblConfig, FakeGrblStatus};
 pub use simulated_rig::{SimulateRig, SimulatedRig, SimulatedRigConfig};

@@ -1,0 +1,460 @@
+//! The pixel formats the V4L2 backend can deliver, their order of preference, and their
+//! conversion to linear 16-bit samples.
+//!
+//! Pure functions on byte slices: no device involved, so every format is tested here.
+//!
+//! Scaling: an N-bit sample `v` becomes `v << (16 − N)` (left-justified, so the full scale of
+//! every format spans the 16-bit range and values stay proportional to light). The one
+//! exception is the sensor's ceiling `2^N − 1`, which becomes `u16::MAX`: a saturated pixel must
+//! read as clipped to [`crate::Frame::has_clipped`] (which the sequencer's auto-exposure relies
+//! on), and a clipped pixel carries no linear value anyway.
+
+use std::fmt;
+
+/// A pixel format this backend converts to linear 16-bit mono samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum PixelFormat {
+    /// `Y16 `: 16-bit mono, little-endian.
+    Y16,
+    /// `Y12 `: 12-bit mono in the low bits of little-endian 16-bit words.
+    Y12,
+    /// `Y12P`: 12-bit mono, MIPI CSI-2 packed (2 pixels in 3 bytes).
+    Y12Packed,
+    /// `Y10 `: 10-bit mono in the low bits of little-endian 16-bit words.
+    Y10,
+    /// `Y10P`: 10-bit mono, MIPI CSI-2 packed (4 pixels in 5 bytes).
+    Y10Packed,
+    /// `GREY`: 8-bit mono. Often gamma-encoded on UVC webcams.
+    Grey,
+    /// `YUYV`: 4:2:2 luma/chroma; only the luma is kept. Almost always gamma-encoded.
+    Yuyv,
+}
+
+impl PixelFormat {
+    /// Every supported format, most preferred first: deepest first, unpacked before packed at
+    /// the same depth (cheaper to convert), 8-bit formats last.
+    pub const PREFERENCE: [PixelFormat; 7] = [
+        PixelFormat::Y16,
+        PixelFormat::Y12,
+        PixelFormat::Y12Packed,
+        PixelFormat::Y10,
+        PixelFormat::Y10Packed,
+        PixelFormat::Grey,
+        PixelFormat::Yuyv,
+    ];
+
+    /// The V4L2 four-character code.
+    pub fn fourcc(self) -> [u8; 4] {
+        match self {
+            PixelFormat::Y16 => *b"Y16 ",
+            PixelFormat::Y12 => *b"Y12 ",
+            PixelFormat::Y12Packed => *b"Y12P",
+            PixelFormat::Y10 => *b"Y10 ",
+            PixelFormat::Y10Packed => *b"Y10P",
+            PixelFormat::Grey => *b"GREY",
+            PixelFormat::Yuyv => *b"YUYV",
+        }
+    }
+
+    /// The format of a four-character code, if this backend can convert it.
+    pub fn from_fourcc(fourcc: [u8; 4]) -> Option<Self> {
+        Self::PREFERENCE
+            .into_iter()
+            .find(|format| format.fourcc() == fourcc)
+    }
+
+    /// Bits per sample the sensor delivers.
+    pub fn bits(self) -> u32 {
+        match self {
+            PixelFormat::Y16 => 16,
+            PixelFormat::Y12 | PixelFormat::Y12Packed => 12,
+            PixelFormat::Y10 | PixelFormat::Y10Packed => 10,
+            PixelFormat::Grey | PixelFormat::Yuyv => 8,
+        }
+    }
+
+    /// Whether the format is usually gamma-encoded (8-bit formats of UVC webcams), which
+    /// photometric stereo cannot use: its shading is then not proportional to light.
+    pub fn may_be_gamma_encoded(self) -> bool {
+        matches!(self, PixelFormat::Grey | PixelFormat::Yuyv)
+    }
+
+    /// Bytes one row of `width` pixels occupies without padding.
+    ///
+    /// A packed row whose width is not a multiple of the group size ends in a partial group:
+    /// its pixels' high bytes, then one byte of their low bits.
+    pub fn min_row_bytes(self, width: u32) -> usize {
+        let width = width as usize;
+        match self {
+            PixelFormat::Y16 | PixelFormat::Y12 | PixelFormat::Y10 => 2 * width,
+            PixelFormat::Y12Packed => width / 2 * 3 + if width % 2 == 1 { 2 } else { 0 },
+            PixelFormat::Y10Packed => {
+                let rest = width % 4;
+                width / 4 * 5 + if rest > 0 { rest + 1 } else { 0 }
+            }
+            PixelFormat::Grey => width,
+            PixelFormat::Yuyv => width.div_ceil(2) * 4,
+        }
+    }
+}
+
+impl fmt::Display for PixelFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&fourcc_to_string(self.fourcc()))
+    }
+}
+
+/// A four-character code as text (non-printable bytes as `?`).
+pub fn fourcc_to_string(fourcc: [u8; 4]) -> String {
+    fourcc
+        .iter()
+        .map(|&b| {
+            if b.is_ascii_graphic() || b == b' ' {
+                b as char
+            } else {
+                '?'
+            }
+        })
+        .collect()
+}
+
+/// The most preferred convertible format among those a device offers.
+pub fn choose_format(offered: &[[u8; 4]]) -> Option<PixelFormat> {
+    PixelFormat::PREFERENCE
+        .into_iter()
+        .find(|format| offered.contains(&format.fourcc()))
+}
+
+/// Why a buffer could not be converted.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ConvertError {
+    /// The driver's bytes per line are fewer than a row needs.
+    #[error("{stride} bytes per line are fewer than the {needed} a row of {width} pixels needs")]
+    StrideTooSmall {
+        /// Bytes per line.
+        stride: usize,
+        /// Bytes a row needs.
+        needed: usize,
+        /// Width, pixels.
+        width: u32,
+    },
+    /// The buffer holds fewer bytes than the image (a truncated frame).
+    #[error("the buffer holds {got} bytes, the image needs {needed}")]
+    Short {
+        /// Bytes in the buffer.
+        got: usize,
+        /// Bytes needed.
+        needed: usize,
+    },
+}
+
+/// Converts one image to linear 16-bit mono samples, row-major, `width × height` of them.
+///
+/// `stride` is the driver's bytes per line (`bytesperline`); 0 means rows are not padded. The
+/// last row may end without its padding.
+pub fn to_linear16(
+    format: PixelFormat,
+    width: u32,
+    height: u32,
+    stride: usize,
+    data: &[u8],
+) -> Result<Vec<u16>, ConvertError> {
+    let row_bytes = format.min_row_bytes(width);
+    let stride = if stride == 0 { row_bytes } else { stride };
+    if stride < row_bytes {
+        return Err(ConvertError::StrideTooSmall {
+            stride,
+            needed: row_bytes,
+            width,
+        });
+    }
+    let needed = match height {
+        0 => 0,
+        h => stride * (h as usize - 1) + row_bytes,
+    };
+    if data.len() < needed {
+        return Err(ConvertError::Short {
+            got: data.len(),
+            needed,
+        });
+    }
+    let mut out = Vec::with_capacity(width as usize * height as usize);
+    for y in 0..height as usize {
+        let row = &data[y * stride..y * stride + row_bytes];
+        convert_row(format, width as usize, row, &mut out);
+    }
+    Ok(out)
+}
+
+/// An N-bit sample as a linear 16-bit one: left-justified, the ceiling to `u16::MAX`.
+fn scale(value: u16, bits: u32) -> u16 {
+    let ceiling = ((1u32 << bits) - 1) as u16;
+    let value = value & ceiling;
+    if value == ceiling {
+        u16::MAX
+    } else {
+        value << (16 - bits)
+    }
+}
+
+fn convert_row(format: PixelFormat, width: usize, row: &[u8], out: &mut Vec<u16>) {
+    let bits = format.bits();
+    match format {
+        PixelFormat::Y16 | PixelFormat::Y12 | PixelFormat::Y10 => out.extend(
+            row.chunks_exact(2)
+                .map(|b| scale(u16::from_le_bytes([b[0], b[1]]), bits)),
+        ),
+        PixelFormat::Grey => out.extend(row.iter().map(|&b| scale(b as u16, 8))),
+        PixelFormat::Yuyv => out.extend(
+            row.iter()
+                .step_by(2)
+                .take(width)
+                .map(|&b| scale(b as u16, 8)),
+        ),
+        PixelFormat::Y10Packed => {
+            // Per group of 4: the high 8 bits of each pixel, then a byte with the low 2 bits of
+            // pixel i in bits 2i+1..2i.
+            let mut left = width;
+            for group in row.chunks(5) {
+                let n = left.min(4);
+                let low = group[n];
+                for (i, &high) in group[..n].iter().enumerate() {
+                    let value = (high as u16) << 2 | ((low >> (2 * i)) & 0b11) as u16;
+                    out.push(scale(value, 10));
+                }
+                left -= n;
+            }
+        }
+        PixelFormat::Y12Packed => {
+            // Per pair: the high 8 bits of each pixel, then a byte with pixel 1's low 4 bits in
+            // the high nibble and pixel 0's in the low one.
+            let mut left = width;
+            for group in row.chunks(3) {
+                let n = left.min(2);
+                let low = group[n];
+                for (i, &high) in group[..n].iter().enumerate() {
+                    let value = (high as u16) << 4 | ((low >> (4 * i)) & 0x0f) as u16;
+                    out.push(scale(value, 12));
+                }
+                left -= n;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Packs 10-bit samples the way a MIPI sensor does (`Y10P`), the reference for unpacking.
+    fn pack_y10p(row: &[u16]) -> Vec<u8> {
+        let mut out = Vec::new();
+        for group in row.chunks(4) {
+            out.extend(group.iter().map(|&v| (v >> 2) as u8));
+            out.push(
+                group
+                    .iter()
+                    .enumerate()
+                    .fold(0u8, |low, (i, &v)| low | ((v & 0b11) as u8) << (2 * i)),
+            );
+        }
+        out
+    }
+
+    fn pack_y12p(row: &[u16]) -> Vec<u8> {
+        let mut out = Vec::new();
+        for group in row.chunks(2) {
+            out.extend(group.iter().map(|&v| (v >> 4) as u8));
+            out.push(
+                group
+                    .iter()
+                    .enumerate()
+                    .fold(0u8, |low, (i, &v)| low | ((v & 0x0f) as u8) << (4 * i)),
+            );
+        }
+        out
+    }
+
+    fn le_words(values: &[u16]) -> Vec<u8> {
+        values.iter().flat_map(|v| v.to_le_bytes()).collect()
+    }
+
+    #[test]
+    fn y16_is_taken_as_is_and_honours_the_stride() {
+        // 3 × 2 pixels, 8 bytes per line (2 bytes of padding, filled with junk).
+        let mut data = le_words(&[0, 1, 0xffff]);
+        data.extend([0xaa, 0xbb]);
+        data.extend(le_words(&[0x1234, 0x8000, 0xfffe]));
+        let out = to_linear16(PixelFormat::Y16, 3, 2, 8, &data).unwrap();
+        assert_eq!(out, [0, 1, 0xffff, 0x1234, 0x8000, 0xfffe]);
+    }
+
+    #[test]
+    fn y12_is_left_justified_with_the_ceiling_at_full_scale() {
+        // The high nibble of each word must be zero; junk there is masked off.
+        let data = le_words(&[0, 1, 0x0800, 0x0ffe, 0x0fff, 0xf001]);
+        let out = to_linear16(PixelFormat::Y12, 6, 1, 0, &data).unwrap();
+        assert_eq!(out, [0, 16, 0x8000, 0xffe0, 0xffff, 16]);
+    }
+
+    #[test]
+    fn y10_is_left_justified_with_the_ceiling_at_full_scale() {
+        let data = le_words(&[0, 1, 512, 1022, 1023]);
+        let out = to_linear16(PixelFormat::Y10, 5, 1, 0, &data).unwrap();
+        assert_eq!(out, [0, 64, 0x8000, 1022 << 6, 0xffff]);
+    }
+
+    #[test]
+    fn y10p_unpacks_a_known_group() {
+        // Pixels 0x3ff, 0x000, 0x155, 0x2aa: high bytes ff 00 55 aa; low bits 11 00 01 10.
+        let data = [0xff, 0x00, 0x55, 0xaa, 0b10_01_00_11];
+        let out = to_linear16(PixelFormat::Y10Packed, 4, 1, 0, &data).unwrap();
+        assert_eq!(out, [0xffff, 0, 0x155 << 6, 0x2aa << 6]);
+    }
+
+    #[test]
+    fn y10p_round_trips_every_width_with_padded_rows() {
+        for width in 1..=13u32 {
+            let rows: Vec<Vec<u16>> = (0..3u16)
+                .map(|y| {
+                    (0..width as u16)
+                        .map(|x| (x * 97 + y * 331 + 5) % 1023)
+                        .collect()
+                })
+                .collect();
+            let row_bytes = PixelFormat::Y10Packed.min_row_bytes(width);
+            assert_eq!(row_bytes, pack_y10p(&rows[0]).len(), "width {width}");
+            let stride = row_bytes + 3;
+            let mut data = Vec::new();
+            for row in &rows {
+                let mut packed = pack_y10p(row);
+                packed.resize(stride, 0xee);
+                data.extend(packed);
+            }
+            // The last row may come without its padding.
+            data.truncate(stride * 2 + row_bytes);
+            let out = to_linear16(PixelFormat::Y10Packed, width, 3, stride, &data).unwrap();
+            let expected: Vec<u16> = rows.iter().flatten().map(|&v| v << 6).collect();
+            assert_eq!(out, expected, "width {width}");
+        }
+    }
+
+    #[test]
+    fn y12p_round_trips_odd_and_even_widths() {
+        for width in 1..=7u32 {
+            let row: Vec<u16> = (0..width as u16).map(|x| (x * 1237 + 3) % 4095).collect();
+            let data = pack_y12p(&row);
+            assert_eq!(data.len(), PixelFormat::Y12Packed.min_row_bytes(width));
+            let out = to_linear16(PixelFormat::Y12Packed, width, 1, 0, &data).unwrap();
+            let expected: Vec<u16> = row.iter().map(|&v| v << 4).collect();
+            assert_eq!(out, expected, "width {width}");
+        }
+        let out = to_linear16(PixelFormat::Y12Packed, 1, 1, 0, &pack_y12p(&[4095])).unwrap();
+        assert_eq!(out, [0xffff]);
+    }
+
+    #[test]
+    fn grey_is_shifted_with_the_ceiling_at_full_scale_and_honours_the_stride() {
+        // 3 × 2, 4 bytes per line.
+        let data = [0, 1, 128, 0x99, 254, 255, 7, 0x99];
+        let out = to_linear16(PixelFormat::Grey, 3, 2, 4, &data).unwrap();
+        assert_eq!(out, [0, 256, 0x8000, 254 << 8, 0xffff, 7 << 8]);
+    }
+
+    #[test]
+    fn yuyv_keeps_the_luma() {
+        // Y0 U Y1 V | Y2 U Y3 V
+        let data = [10, 200, 20, 201, 30, 202, 255, 203];
+        let out = to_linear16(PixelFormat::Yuyv, 4, 1, 0, &data).unwrap();
+        assert_eq!(out, [10 << 8, 20 << 8, 30 << 8, 0xffff]);
+    }
+
+    #[test]
+    fn yuyv_of_odd_width_uses_whole_macropixels_and_the_stride() {
+        // Width 3 needs two macropixels (8 bytes); stride 10.
+        let data = [
+            1, 0, 2, 0, 3, 0, 99, 0, 0xee, 0xee, //
+            4, 0, 5, 0, 6, 0, 99, 0,
+        ];
+        let out = to_linear16(PixelFormat::Yuyv, 3, 2, 10, &data).unwrap();
+        assert_eq!(out, [1 << 8, 2 << 8, 3 << 8, 4 << 8, 5 << 8, 6 << 8]);
+    }
+
+    #[test]
+    fn a_short_buffer_is_refused() {
+        let err = to_linear16(PixelFormat::Y16, 4, 2, 0, &[0; 15]).unwrap_err();
+        assert_eq!(
+            err,
+            ConvertError::Short {
+                got: 15,
+                needed: 16
+            }
+        );
+        // With padding the last row needs no padding, but every earlier one does.
+        let err = to_linear16(PixelFormat::Grey, 4, 3, 6, &[0; 15]).unwrap_err();
+        assert_eq!(
+            err,
+            ConvertError::Short {
+                got: 15,
+                needed: 16
+            }
+        );
+        assert!(to_linear16(PixelFormat::Grey, 4, 3, 6, &[0; 16]).is_ok());
+    }
+
+    #[test]
+    fn a_stride_shorter_than_a_row_is_refused() {
+        let err = to_linear16(PixelFormat::Y10Packed, 8, 1, 9, &[0; 64]).unwrap_err();
+        assert_eq!(
+            err,
+            ConvertError::StrideTooSmall {
+                stride: 9,
+                needed: 10,
+                width: 8
+            }
+        );
+    }
+
+    #[test]
+    fn an_empty_image_converts_to_nothing() {
+        assert_eq!(to_linear16(PixelFormat::Y16, 0, 0, 0, &[]).unwrap(), []);
+        assert_eq!(to_linear16(PixelFormat::Y16, 5, 0, 0, &[]).unwrap(), []);
+    }
+
+    #[test]
+    fn preference_order_picks_the_deepest_convertible_format() {
+        let offered = [*b"YUYV", *b"MJPG", *b"GREY", *b"Y10P", *b"Y16 "];
+        assert_eq!(choose_format(&offered), Some(PixelFormat::Y16));
+        assert_eq!(
+            choose_format(&[*b"Y10P", *b"Y10 ", *b"GREY"]),
+            Some(PixelFormat::Y10)
+        );
+        assert_eq!(
+            choose_format(&[*b"GREY", *b"Y12P", *b"Y10 "]),
+            Some(PixelFormat::Y12Packed)
+        );
+        assert_eq!(
+            choose_format(&[*b"YUYV", *b"GREY"]),
+            Some(PixelFormat::Grey)
+        );
+        assert_eq!(
+            choose_format(&[*b"MJPG", *b"YUYV"]),
+            Some(PixelFormat::Yuyv)
+        );
+        assert_eq!(choose_format(&[*b"MJPG", *b"H264", *b"RGGB"]), None);
+        assert_eq!(choose_format(&[]), None);
+    }
+
+    #[test]
+    fn preference_is_by_depth_and_only_8_bit_formats_are_suspect() {
+        let bits: Vec<u32> = PixelFormat::PREFERENCE.iter().map(|f| f.bits()).collect();
+        assert!(bits.windows(2).all(|w| w[0] >= w[1]), "{bits:?}");
+        for format in PixelFormat::PREFERENCE {
+            assert_eq!(PixelFormat::from_fourcc(format.fourcc()), Some(format));
+            assert_eq!(format.may_be_gamma_encoded(), format.bits() == 8);
+        }
+        assert_eq!(PixelFormat::from_fourcc(*b"MJPG"), None);
+        assert_eq!(PixelFormat::Y10Packed.to_string(), "Y10P");
+        assert_eq!(fourcc_to_string([b'Y', b'1', b'6', 0]), "Y16?");
+    }
+}
