@@ -123,6 +123,7 @@ async fn run_capture(
         gain: 1.0,
         plan: None,
         simulation: None,
+        hardware: None,
     };
     let calibration = sim::synthetic::SyntheticScan::new(&sim::synthetic::SyntheticScanConfig {
         views: 1,

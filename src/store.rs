@@ -77,6 +77,21 @@ pub struct ScanManifest {
     /// For simulated scans: the scene, so a resumed scan renders the same object.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub simulation: Option<SimulationSettings>,
+    /// For scans on a real rig: the devices, so a resumed scan reconnects to them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hardware: Option<HardwareSettings>,
+}
+
+/// The devices of a scan on a real rig.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HardwareSettings {
+    /// Controller port (path or usb:SERIAL).
+    pub port: String,
+    /// Camera (V4L2 path or name).
+    pub camera: String,
+    /// GRBL turntable port, if the turntable is a G-code one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grbl_port: Option<String>,
 }
 
 /// The capture plan beyond views and lights.

@@ -66,6 +66,7 @@ fn writer(name: &str, plan: &ScanPlan, sim: &SimulatedRig) -> (PathBuf, ScanWrit
         gain: 1.0,
         plan: None,
         simulation: None,
+        hardware: None,
     };
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     (dir, writer)

@@ -213,6 +213,7 @@ fn write_scan_store(
         gain: config.sensor.gain as f32,
         plan: None,
         simulation: None,
+        hardware: None,
     };
     let calibration = scan.calibration(&rfc3339(now));
     let mut writer = ScanWriter::create(&args.out, manifest, &calibration)?;

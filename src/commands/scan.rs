@@ -9,8 +9,8 @@
 
 use crate::profile::{find_rig_toml, load_profile};
 use crate::store::{
-    FrameKind, PlanSettings, ScanManifest, ScanState, ScanWriter, SimulationSettings, encode_png16,
-    folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    FrameKind, HardwareSettings, PlanSettings, ScanManifest, ScanState, ScanWriter,
+    SimulationSettings, encode_png16, folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -63,12 +63,20 @@ pub struct ScanArgs {
     /// With --sim: the virtual camera's frame rate (default 30, or unlimited with --fast-sim).
     #[arg(long, requires = "sim")]
     pub camera_fps: Option<f64>,
-    /// Controller serial port (path or usb:SERIAL) of a real rig.
-    #[arg(long, conflicts_with = "sim")]
+    /// Controller serial port (path or usb:SERIAL) of a real rig: its LEDs, and its turntable
+    /// unless --grbl-port names a G-code turntable.
+    #[arg(long, conflicts_with = "sim", requires = "camera")]
     pub port: Option<String>,
-    /// Camera of a real rig (V4L2 path or name).
-    #[arg(long, conflicts_with = "sim")]
+    /// Camera of a real rig: a V4L2 device path (/dev/video0, /dev/v4l/by-id/…) or a part of
+    /// its name.
+    #[arg(long, conflicts_with = "sim", requires = "port")]
     pub camera: Option<String>,
+    /// A GRBL (G-code) turntable on this port instead of the controller's own.
+    #[arg(long, requires = "port")]
+    pub grbl_port: Option<String>,
+    /// The rig's calibration.toml (copied into the scan); required with a real rig.
+    #[arg(long, requires = "port")]
+    pub calibration: Option<PathBuf>,
     /// Store root: scans go to ROOT/<object>/<timestamp>.
     #[arg(long, default_value = "scans")]
     pub out: PathBuf,
@@ -156,17 +164,31 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
         }),
         None => None,
     };
-    let Some(simulation) = simulation else {
-        return hardware_unavailable(&args);
+    let hardware = match &resumed {
+        Some((_, manifest, _)) => manifest.hardware.clone(),
+        None => match (&args.port, &args.camera) {
+            (Some(port), Some(camera)) => Some(HardwareSettings {
+                port: port.clone(),
+                camera: camera.clone(),
+                grbl_port: args.grbl_port.clone(),
+            }),
+            _ => None,
+        },
     };
     let resolution = resumed
         .as_ref()
         .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
     let profile = load_profile(&args.profile, find_rig_toml().as_deref())?;
-    let sim = Rig::simulated(simulated_rig_config(&simulation, resolution)?)
-        .await
-        .context("starting the simulated rig")?;
-    let rig = sim.rig.clone();
+    let session = match (&simulation, &hardware) {
+        (Some(simulation), _) => Session::Simulated(
+            Rig::simulated(simulated_rig_config(simulation, resolution)?)
+                .await
+                .context("starting the simulated rig")?,
+        ),
+        (None, Some(hardware)) => Session::Hardware(connect_hardware(hardware).await?),
+        (None, None) => bail!("say which rig: --sim, or --port and --camera for a real one"),
+    };
+    let rig = session.rig();
 
     let (dir, plan, writer, committed_before) = match resumed {
         Some((dir, manifest, committed)) => {
@@ -203,9 +225,28 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             let object = args.object.clone().context("--object names the scan")?;
             let now = SystemTime::now();
             let dir = unique_scan_dir(&args.out, &object, now);
-            let manifest =
-                manifest_for(&object, &args.profile, &plan, resolution, &simulation, now);
-            let calibration = sim.scene.calibration(&rfc3339(now));
+            let frame_size = match &session {
+                Session::Simulated(_) => resolution,
+                Session::Hardware(_) => rig.camera.resolution(),
+            };
+            let mut manifest = manifest_for(
+                &object,
+                &args.profile,
+                &plan,
+                frame_size,
+                simulation.as_ref(),
+                now,
+            );
+            manifest.hardware = hardware.clone();
+            let calibration = match &session {
+                Session::Simulated(sim) => sim.scene.calibration(&rfc3339(now)),
+                Session::Hardware(_) => {
+                    let path = args.calibration.as_ref().context(
+                        "a real rig needs --calibration FILE (its calibration.toml); every scan keeps a copy",
+                    )?;
+                    calibration::file::CalibrationFile::load(path)?
+                }
+            };
             let writer = ScanWriter::create(&dir, manifest, &calibration)?;
             println!("scanning into {}", dir.display());
             (dir, plan, writer, HashSet::new())
@@ -250,13 +291,48 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
     })
 }
 
-fn hardware_unavailable(args: &ScanArgs) -> Result<ScanSummary> {
-    let port = args.port.as_deref().unwrap_or("(none given)");
-    let camera = args.camera.as_deref().unwrap_or("(none given)");
-    bail!(
-        "scanning with a real rig needs a camera backend (V4L2/nokhwa), which this build does not have yet \
-         (port {port}, camera {camera}); use --sim for the simulated rig"
-    )
+/// What keeps a rig alive for the scan: the simulated rig, or the hardware connections.
+enum Session {
+    Simulated(sim::SimulatedRig),
+    Hardware(Rig),
+}
+
+impl Session {
+    fn rig(&self) -> Rig {
+        match self {
+            Session::Simulated(sim) => sim.rig.clone(),
+            Session::Hardware(rig) => rig.clone(),
+        }
+    }
+}
+
+/// Connects the controller (LEDs, and the turntable unless a GRBL one is named) and the camera.
+async fn connect_hardware(hardware: &HardwareSettings) -> Result<Rig> {
+    let port: rig::PortSelector = hardware.port.parse().unwrap_or_else(|never| match never {});
+    let controller = Arc::new(
+        rig::SerialController::connect(port, rig::ControllerOptions::default())
+            .await
+            .with_context(|| format!("no rig controller on {}", hardware.port))?,
+    );
+    let turntable: Arc<dyn rig::Turntable> = match &hardware.grbl_port {
+        Some(grbl) => {
+            let selector: rig::PortSelector = grbl.parse().unwrap_or_else(|never| match never {});
+            Arc::new(
+                rig::GrblTurntable::connect(selector, rig::GrblOptions::default())
+                    .await
+                    .with_context(|| format!("no GRBL turntable on {grbl}"))?,
+            )
+        }
+        None => controller.clone(),
+    };
+    let camera = rig::v4l2::V4l2Camera::open(&hardware.camera, rig::v4l2::V4l2Options::default())
+        .await
+        .with_context(|| format!("cannot use camera {}", hardware.camera))?;
+    Ok(Rig {
+        turntable,
+        lights: controller,
+        camera: Arc::new(camera),
+    })
 }
 
 fn simulated_rig_config(
@@ -313,7 +389,7 @@ fn manifest_for(
     profile: &str,
     plan: &ScanPlan,
     (width, height): (u32, u32),
-    simulation: &SimulationSettings,
+    simulation: Option<&SimulationSettings>,
     now: SystemTime,
 ) -> ScanManifest {
     let base_exposure = match &plan.exposure {
@@ -324,7 +400,10 @@ fn manifest_for(
     ScanManifest {
         object: object.to_string(),
         profile: profile.to_string(),
-        rig: format!("simulated ({} material)", simulation.material),
+        rig: match simulation {
+            Some(simulation) => format!("simulated ({} material)", simulation.material),
+            None => "hardware".into(),
+        },
         software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
         started: rfc3339(now),
         state: ScanState::Capturing,
@@ -343,7 +422,8 @@ fn manifest_for(
             retries: plan.retries,
             hardware_trigger: plan.hardware_trigger,
         }),
-        simulation: Some(simulation.clone()),
+        simulation: simulation.cloned(),
+        hardware: None,
     }
 }
 
