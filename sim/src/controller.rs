@@ -9,16 +9,16 @@
 //! (stall, end-stop, over-current), and unplugging for a while. Every executed request is logged
 //! with its answer, so tests can check that each command ran exactly once.
 
+use crate::pty::{Plug, PtyLink};
 use firmware_protocol::{
     Controller, ControllerConfig, ExecutionHook, FaultCode, Request, Response, Seq,
 };
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use serialport::{SerialPort, TTYPort};
 use std::collections::VecDeque;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -152,40 +152,18 @@ impl Shared {
     }
 }
 
-/// The pty pair while "plugged in". The slave handle is kept open so the master never reads
-/// EIO while no host has the port open.
-struct Plug {
-    master: TTYPort,
-    _slave: TTYPort,
-}
-
 /// A running simulated controller. Dropping it stops the firmware loop and removes the link.
 pub struct SimController {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
-    link: PathBuf,
-    owned_dir: Option<PathBuf>,
+    link: Arc<PtyLink>,
 }
-
-static INSTANCE: AtomicU32 = AtomicU32::new(0);
 
 impl SimController {
     /// Starts the firmware loop on a fresh pseudo-terminal.
     pub fn start(config: SimControllerConfig) -> Result<Self, SimError> {
-        let (dir, owned_dir) = match config.link_dir {
-            Some(dir) => (dir, None),
-            None => {
-                let n = INSTANCE.fetch_add(1, Ordering::Relaxed);
-                let dir = std::env::temp_dir().join(format!("rig-sim-{}-{n}", std::process::id()));
-                (dir.clone(), Some(dir))
-            }
-        };
-        std::fs::create_dir_all(&dir).map_err(|source| SimError::Link {
-            path: dir.clone(),
-            source,
-        })?;
-        let link = dir.join("ttyRIG");
-        let plug = plug_in(&link)?;
+        let link = Arc::new(PtyLink::new(config.link_dir, "rig-sim", "ttyRIG")?);
+        let plug = link.plug_in(LOOP_PERIOD)?;
         let shared = Arc::new(Shared {
             state: Mutex::new(SimState {
                 controller: Controller::new(config.controller),
@@ -198,25 +176,24 @@ impl SimController {
             stop: AtomicBool::new(false),
         });
         let thread_shared = Arc::clone(&shared);
-        let thread_link = link.clone();
+        let thread_link = Arc::clone(&link);
         let thread = std::thread::Builder::new()
             .name("sim-controller".into())
             .spawn(move || firmware_loop(thread_shared, plug, thread_link))
             .map_err(|source| SimError::Link {
-                path: link.clone(),
+                path: link.path().to_path_buf(),
                 source,
             })?;
         Ok(Self {
             shared,
             thread: Some(thread),
             link,
-            owned_dir,
         })
     }
 
     /// The port to open: a link that survives unplugging.
     pub fn path(&self) -> &Path {
-        &self.link
+        self.link.path()
     }
 
     /// Requests executed so far, in order.
@@ -255,35 +232,11 @@ impl Drop for SimController {
         if let Some(thread) = self.thread.take() {
             let _ = thread.join();
         }
-        let _ = std::fs::remove_file(&self.link);
-        if let Some(dir) = &self.owned_dir {
-            let _ = std::fs::remove_dir(dir);
-        }
+        // The link itself goes when the last handle to it (this one) drops.
     }
 }
 
-/// Creates a pty pair and points the link at its slave side (atomically, by rename).
-fn plug_in(link: &Path) -> Result<Plug, SimError> {
-    let (mut master, slave) = TTYPort::pair()?;
-    master.set_timeout(LOOP_PERIOD)?;
-    let target = slave.name().ok_or_else(|| {
-        serialport::Error::new(serialport::ErrorKind::Unknown, "pty slave has no name")
-    })?;
-    let staging = link.with_extension("new");
-    let _ = std::fs::remove_file(&staging);
-    let link_error = |source| SimError::Link {
-        path: link.to_path_buf(),
-        source,
-    };
-    std::os::unix::fs::symlink(&target, &staging).map_err(link_error)?;
-    std::fs::rename(&staging, link).map_err(link_error)?;
-    Ok(Plug {
-        master,
-        _slave: slave,
-    })
-}
-
-fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
+fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: Arc<PtyLink>) {
     let started = Instant::now();
     let mut plug = Some(plug);
     let mut input = [0u8; 512];
@@ -295,9 +248,9 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: PathBuf) {
             .is_some_and(|until| Instant::now() < until);
         if unplugged && plug.is_some() {
             plug = None;
-            let _ = std::fs::remove_file(&link);
+            link.unplug();
         } else if !unplugged && plug.is_none() {
-            match plug_in(&link) {
+            match link.plug_in(LOOP_PERIOD) {
                 Ok(fresh) => plug = Some(fresh),
                 Err(e) => tracing::warn!(error = %e, "simulated controller cannot re-plug"),
             }

@@ -25,11 +25,11 @@
 //! in the critical alarm state; units are millimetres (degrees) only (`G20` is `error:20`).
 
 use crate::controller::SimError;
-use serialport::{SerialPort, TTYPort};
+use crate::pty::{Plug, PtyLink};
 use std::collections::{BTreeMap, VecDeque};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -866,38 +866,14 @@ impl Shared {
 pub struct FakeGrbl {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
-    link: PathBuf,
-    owned_dir: Option<PathBuf>,
+    link: PtyLink,
 }
-
-static INSTANCE: AtomicU32 = AtomicU32::new(0);
 
 impl FakeGrbl {
     /// Starts the fake on a fresh pseudo-terminal.
     pub fn start(config: FakeGrblConfig) -> Result<Self, SimError> {
-        let (dir, owned_dir) = match &config.link_dir {
-            Some(dir) => (dir.clone(), None),
-            None => {
-                let n = INSTANCE.fetch_add(1, Ordering::Relaxed);
-                let dir = std::env::temp_dir().join(format!("rig-grbl-{}-{n}", std::process::id()));
-                (dir.clone(), Some(dir))
-            }
-        };
-        let link_error = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| SimError::Link { path, source }
-        };
-        std::fs::create_dir_all(&dir).map_err(link_error(&dir))?;
-        let link = dir.join("ttyGRBL");
-        let (mut master, slave) = TTYPort::pair()?;
-        master.set_timeout(LOOP_PERIOD)?;
-        let target = slave.name().ok_or_else(|| {
-            serialport::Error::new(serialport::ErrorKind::Unknown, "pty slave has no name")
-        })?;
-        let staging = link.with_extension("new");
-        let _ = std::fs::remove_file(&staging);
-        std::os::unix::fs::symlink(&target, &staging).map_err(link_error(&link))?;
-        std::fs::rename(&staging, &link).map_err(link_error(&link))?;
+        let link = PtyLink::new(config.link_dir.clone(), "rig-grbl", "ttyGRBL")?;
+        let plug = link.plug_in(LOOP_PERIOD)?;
         let shared = Arc::new(Shared {
             machine: Mutex::new(Machine::new(&config)),
             stop: AtomicBool::new(false),
@@ -906,19 +882,21 @@ impl FakeGrbl {
         let thread = std::thread::Builder::new()
             .name("fake-grbl".into())
             // The slave handle stays open so the master never reads EIO between hosts.
-            .spawn(move || firmware_loop(thread_shared, master, slave))
-            .map_err(link_error(&link))?;
+            .spawn(move || firmware_loop(thread_shared, plug))
+            .map_err(|source| SimError::Link {
+                path: link.path().to_path_buf(),
+                source,
+            })?;
         Ok(Self {
             shared,
             thread: Some(thread),
             link,
-            owned_dir,
         })
     }
 
     /// The port to open.
     pub fn path(&self) -> &Path {
-        &self.link
+        self.link.path()
     }
 
     /// The fake's state now.
@@ -958,14 +936,11 @@ impl Drop for FakeGrbl {
         if let Some(thread) = self.thread.take() {
             let _ = thread.join();
         }
-        let _ = std::fs::remove_file(&self.link);
-        if let Some(dir) = &self.owned_dir {
-            let _ = std::fs::remove_dir(dir);
-        }
     }
 }
 
-fn firmware_loop(shared: Arc<Shared>, mut master: TTYPort, _slave: TTYPort) {
+fn firmware_loop(shared: Arc<Shared>, mut plug: Plug) {
+    let master = &mut plug.master;
     let mut input = [0u8; 256];
     while !shared.stop.load(Ordering::SeqCst) {
         // An error is a time-out (no input) or a closed host side: nothing received.

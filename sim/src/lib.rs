@@ -26,6 +26,7 @@ pub mod lights;
 pub mod material;
 pub mod mesh;
 pub mod npy;
+mod pty;
 pub mod render;
 pub mod scene;
 pub mod sensor;
