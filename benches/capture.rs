@@ -202,6 +202,7 @@ async fn main() {
         discard_frames: 0,
         retries: 0,
         hardware_trigger: false,
+        hdr_brackets: Vec::new(),
     };
     let zero_latency = CameraBehaviour {
         frame_interval: None,
@@ -243,6 +244,7 @@ async fn main() {
         discard_frames: 2,
         retries: 0,
         hardware_trigger: false,
+        hdr_brackets: Vec::new(),
     };
     // Each frame costs the discarded frames plus itself; each view after the first a move; every
     // view a settle.

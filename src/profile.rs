@@ -13,6 +13,7 @@
 //! discard_frames = 2
 //! retries = 3
 //! hardware_trigger = true   # strobe + camera trigger where both support it
+//! hdr_brackets = [1.0, 0.25] # optional: exposures merged into one linear frame per light
 //! ```
 //!
 //! `rig.toml` is looked up in the working directory, then in `$XDG_CONFIG_HOME/rig/` (or
@@ -75,6 +76,9 @@ pub struct ScanProfile {
     /// Use hardware-triggered strobes where the controller and camera support them.
     #[serde(default = "yes")]
     pub hardware_trigger: bool,
+    /// HDR bracketing: exposure multipliers merged into each light frame, e.g. [1.0, 0.25].
+    #[serde(default)]
+    pub hdr_brackets: Option<Vec<f64>>,
 }
 
 fn all_lights() -> LightSelection {
@@ -115,6 +119,7 @@ impl ScanProfile {
             discard_frames: default_discard(),
             retries: default_retries(),
             hardware_trigger: true,
+            hdr_brackets: None,
         };
         match name {
             "default" => Some(base),
@@ -150,6 +155,11 @@ impl ScanProfile {
                 led_count.saturating_sub(1)
             );
         }
+        if let Some(brackets) = &self.hdr_brackets
+            && brackets.iter().any(|m| !(*m > 0.0 && *m <= 64.0))
+        {
+            bail!("`hdr_brackets` are exposure multipliers between 0 and 64, not {brackets:?}");
+        }
         let exposure = match (&self.per_light_exposure_us, self.auto_exposure) {
             (Some(_), true) => {
                 bail!("choose either `per_light_exposure_us` or `auto_exposure`, not both")
@@ -178,6 +188,7 @@ impl ScanProfile {
             discard_frames: self.discard_frames,
             retries: self.retries,
             hardware_trigger: self.hardware_trigger,
+            hdr_brackets: self.hdr_brackets.clone().unwrap_or_default(),
         })
     }
 }

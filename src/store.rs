@@ -110,6 +110,9 @@ pub struct PlanSettings {
     /// Strobe + camera trigger where supported.
     #[serde(default)]
     pub hardware_trigger: bool,
+    /// HDR exposure multipliers (empty: plain frames).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hdr_brackets: Vec<f64>,
 }
 
 /// The simulated scene of a simulated scan.

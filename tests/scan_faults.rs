@@ -27,6 +27,7 @@ fn plan(views: usize, lights: u16) -> ScanPlan {
         discard_frames: 2,
         retries: 3,
         hardware_trigger: false,
+        hdr_brackets: Vec::new(),
     }
 }
 

@@ -71,6 +71,9 @@ pub struct ScanPlan {
     /// Light frames by hardware-triggered strobes where the controller and the camera both
     /// support it (the LED is lit for exactly the exposure; no stale frames to discard).
     pub hardware_trigger: bool,
+    /// HDR bracketing: exposure multipliers of the frames merged into each light frame (e.g.
+    /// `[1.0, 0.25]`); empty or one entry for plain frames.
+    pub hdr_brackets: Vec<f64>,
 }
 
 impl ScanPlan {
@@ -239,8 +242,6 @@ async fn capture_one(
     kind: FrameKind,
     exposure: &mut ViewExposure<'_>,
 ) -> Result<Frame, HardwareError> {
-    let triggered =
-        plan.hardware_trigger && rig.lights.supports_strobe() && rig.camera.supports_trigger();
     let light_index = match kind {
         FrameKind::Dark => None,
         FrameKind::Light(led) => plan.lights.iter().position(|&l| l == led),
@@ -248,26 +249,15 @@ async fn capture_one(
     // A dark frame needs the exposure of the frames it corrects.
     let mut exposure_us = exposure.for_light(light_index);
     loop {
-        exposure_us = rig.camera.set_exposure_us(exposure_us).await?;
-        if let (true, FrameKind::Light(led)) = (triggered, kind) {
-            let frame = capture_strobed(rig, plan, led, exposure_us).await?;
-            if frame.has_clipped()
-                && let Some(shorter) = exposure.shorten()
-            {
-                exposure_us = shorter;
-                continue;
+        let frame = match kind {
+            FrameKind::Light(_) if plan.hdr_brackets.len() > 1 => {
+                capture_hdr(rig, plan, kind, exposure_us).await?
             }
-            return Ok(frame);
-        }
-        match kind {
-            FrameKind::Dark => rig.lights.all_off().await?,
-            FrameKind::Light(led) => rig.lights.set_light(led, plan.level).await?,
-        }
-        let frame = capture_fresh(rig, plan).await;
-        if let FrameKind::Light(led) = kind {
-            rig.lights.set_light(led, 0).await?;
-        }
-        let frame = frame?;
+            _ => {
+                exposure_us = rig.camera.set_exposure_us(exposure_us).await?;
+                expose_once(rig, plan, kind, exposure_us).await?
+            }
+        };
         if kind != FrameKind::Dark
             && frame.has_clipped()
             && let Some(shorter) = exposure.shorten()
@@ -276,6 +266,97 @@ async fn capture_one(
             continue;
         }
         return Ok(frame);
+    }
+}
+
+/// One frame of `kind` at the exposure already set: strobed where both ends support it,
+/// otherwise light on, discard the stale frames, capture, light off.
+async fn expose_once(
+    rig: &Rig,
+    plan: &ScanPlan,
+    kind: FrameKind,
+    exposure_us: u32,
+) -> Result<Frame, HardwareError> {
+    let triggered =
+        plan.hardware_trigger && rig.lights.supports_strobe() && rig.camera.supports_trigger();
+    match kind {
+        FrameKind::Light(led) if triggered => capture_strobed(rig, plan, led, exposure_us).await,
+        FrameKind::Light(led) => {
+            rig.lights.set_light(led, plan.level).await?;
+            let frame = capture_fresh(rig, plan).await;
+            rig.lights.set_light(led, 0).await?;
+            frame
+        }
+        FrameKind::Dark => {
+            rig.lights.all_off().await?;
+            capture_fresh(rig, plan).await
+        }
+    }
+}
+
+/// HDR bracketing: one frame per exposure multiplier, merged into one linear frame at the
+/// shortest exposure (so it cannot clip), with the longer exposures adding their better
+/// signal-to-noise wherever they did not clip.
+async fn capture_hdr(
+    rig: &Rig,
+    plan: &ScanPlan,
+    kind: FrameKind,
+    base_us: u32,
+) -> Result<Frame, HardwareError> {
+    let mut brackets = Vec::with_capacity(plan.hdr_brackets.len());
+    for &multiplier in &plan.hdr_brackets {
+        let wanted = ((base_us as f64 * multiplier).round() as u32).max(1);
+        let exposure_us = rig.camera.set_exposure_us(wanted).await?;
+        brackets.push(expose_once(rig, plan, kind, exposure_us).await?);
+    }
+    Ok(merge_hdr(&brackets))
+}
+
+/// Samples at or above this are treated as clipped when merging brackets.
+const HDR_CLIP: u16 = 65_000;
+
+/// Merges frames of one scene at different exposures into one linear frame expressed at the
+/// shortest exposure. The sensor offset (black level) does not scale with exposure, so it is
+/// estimated from the darkest pixels of the shortest frame and kept out of the scaling.
+pub fn merge_hdr(brackets: &[Frame]) -> Frame {
+    let Some(shortest) = brackets.iter().min_by_key(|f| f.exposure_us) else {
+        return Frame {
+            width: 0,
+            height: 0,
+            channels: 1,
+            data: Vec::new(),
+            exposure_us: 0,
+            gain: 1.0,
+            sequence: 0,
+            timestamp: Duration::ZERO,
+        };
+    };
+    let mut sorted = shortest.data.clone();
+    sorted.sort_unstable();
+    let offset = sorted.get(sorted.len() / 100).copied().unwrap_or(0) as f64;
+    let reference = shortest.exposure_us.max(1) as f64;
+    let data = (0..shortest.data.len())
+        .map(|i| {
+            let (mut sum, mut weight) = (0.0, 0.0);
+            for frame in brackets {
+                let value = frame.data[i];
+                if value >= HDR_CLIP {
+                    continue;
+                }
+                // Weight by exposure: longer exposures collect more light, so less relative noise.
+                let w = frame.exposure_us as f64;
+                sum += w * (value as f64 - offset) * reference / frame.exposure_us.max(1) as f64;
+                weight += w;
+            }
+            if weight == 0.0 {
+                return shortest.data[i];
+            }
+            (offset + sum / weight).round().clamp(0.0, 65_535.0) as u16
+        })
+        .collect();
+    Frame {
+        data,
+        ..shortest.clone()
     }
 }
 

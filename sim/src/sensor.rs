@@ -40,11 +40,12 @@ pub struct SensorModel {
 
 impl Default for SensorModel {
     /// A 12-bit-class sensor read out at 16 bits: 20 ke⁻ full well, 3 e⁻ read noise; unit radiance
-    /// fills about 60 % of the full well at the default 10 ms exposure.
+    /// fills about 60 % of the full well at the default 10 ms exposure. The gain puts the full
+    /// well just above the top code, so a saturated pixel reads 65535, as on real cameras.
     fn default() -> Self {
         Self {
             exposure_us: 10_000,
-            gain: 3.0,
+            gain: 3.3,
             black_level: 256.0,
             read_noise_e: 3.0,
             full_well_e: 20_000.0,
@@ -182,7 +183,7 @@ mod tests {
     fn bright_pixels_saturate_at_the_full_well() {
         let sensor = SensorModel::default();
         let frame = sensor.expose(&[50.0; 100], 0);
-        let ceiling = sensor.black_level + sensor.gain * sensor.full_well_e;
+        let ceiling = (sensor.black_level + sensor.gain * sensor.full_well_e).min(65535.0);
         assert!(
             frame
                 .iter()

@@ -421,6 +421,7 @@ fn manifest_for(
             discard_frames: plan.discard_frames,
             retries: plan.retries,
             hardware_trigger: plan.hardware_trigger,
+            hdr_brackets: plan.hdr_brackets.clone(),
         }),
         simulation: simulation.cloned(),
         hardware: None,
@@ -446,6 +447,7 @@ fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
         discard_frames: settings.discard_frames,
         retries: settings.retries,
         hardware_trigger: settings.hardware_trigger,
+        hdr_brackets: settings.hdr_brackets,
     })
 }
 
