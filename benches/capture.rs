@@ -11,7 +11,7 @@
 use firmware_protocol::ControllerConfig;
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
-use mvps_rig::store::{ScanManifest, ScanState, ScanWriter};
+use mvps_rig::store::{ScanManifest, ScanWriter};
 use rig::sequencer::{ExposurePlan, ScanPlan};
 use rig::{ControllerOptions, Rig, SerialController};
 use sim::{CameraBehaviour, FrameSource, ReplayCamera, SimController, SimControllerConfig};
@@ -107,24 +107,12 @@ async fn run_capture(
         label.len()
     ));
     let _ = std::fs::remove_dir_all(&dir);
-    let manifest = ScanManifest {
-        object: "bench".into(),
-        profile: "bench".into(),
-        rig: "simulated".into(),
-        software: "bench".into(),
-        started: String::new(),
-        state: ScanState::Capturing,
-        view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
-        lights: plan.lights.clone(),
-        dark_frames: plan.dark_frames,
-        width,
-        height,
-        exposure_us: 10_000,
-        gain: 1.0,
-        plan: None,
-        simulation: None,
-        hardware: None,
-    };
+    let manifest = ScanManifest::for_plan(
+        "bench",
+        &plan,
+        (width, height),
+        std::time::SystemTime::now(),
+    );
     let calibration = sim::synthetic::SyntheticScan::new(&sim::synthetic::SyntheticScanConfig {
         views: 1,
         lights: 1,

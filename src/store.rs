@@ -132,6 +132,47 @@ pub struct SimulationSettings {
 }
 
 impl ScanManifest {
+    /// The manifest of a new scan of `object` that will capture `plan` at `frame_size`; the
+    /// profile, rig and simulation fields are left for the caller to name.
+    pub fn for_plan(
+        object: &str,
+        plan: &rig::sequencer::ScanPlan,
+        (width, height): (u32, u32),
+        now: SystemTime,
+    ) -> Self {
+        let base_exposure = match &plan.exposure {
+            rig::sequencer::ExposurePlan::Fixed(us) => *us,
+            rig::sequencer::ExposurePlan::PerLight(list) => list.iter().copied().max().unwrap_or(0),
+            rig::sequencer::ExposurePlan::Auto { start_us, .. } => *start_us,
+        };
+        Self {
+            object: object.to_string(),
+            profile: String::new(),
+            rig: String::new(),
+            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+            started: rfc3339(now),
+            state: ScanState::Capturing,
+            view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
+            lights: plan.lights.clone(),
+            dark_frames: plan.dark_frames,
+            width,
+            height,
+            exposure_us: base_exposure,
+            gain: 1.0,
+            plan: Some(PlanSettings {
+                level: plan.level,
+                exposure: plan.exposure.clone(),
+                settle_ms: plan.settle.as_millis() as u64,
+                discard_frames: plan.discard_frames,
+                retries: plan.retries,
+                hardware_trigger: plan.hardware_trigger,
+                hdr_brackets: plan.hdr_brackets.clone(),
+            }),
+            simulation: None,
+            hardware: None,
+        }
+    }
+
     /// Every frame the scan is meant to hold, in capture order.
     pub fn planned_frames(&self) -> Vec<(usize, FrameKind)> {
         let mut frames = Vec::new();

@@ -3,7 +3,7 @@
 
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
-use mvps_rig::store::{FrameKind, ScanFolder, ScanManifest, ScanState, ScanWriter, read_journal};
+use mvps_rig::store::{FrameKind, ScanFolder, ScanManifest, ScanWriter, read_journal};
 use rig::Rig;
 use rig::sequencer::{ExposurePlan, ScanPlan};
 use sim::sensor::SensorModel;
@@ -52,24 +52,7 @@ async fn bracketed_exposures_merge_into_an_unclipped_linear_frame() {
     };
     let dir = std::env::temp_dir().join(format!("rig-hdr-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let manifest = ScanManifest {
-        object: "hdr".into(),
-        profile: "test".into(),
-        rig: "simulated".into(),
-        software: "test".into(),
-        started: String::new(),
-        state: ScanState::Capturing,
-        view_angles_deg: vec![0.0],
-        lights: vec![0, 1],
-        dark_frames: false,
-        width: 64,
-        height: 48,
-        exposure_us: long_us,
-        gain: 1.0,
-        plan: None,
-        simulation: None,
-        hardware: None,
-    };
+    let manifest = ScanManifest::for_plan("hdr", &plan, (64, 48), std::time::SystemTime::now());
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     let (outcome, committed, _) = capture(
         &sim.rig,

@@ -4,7 +4,7 @@
 
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
-use mvps_rig::store::{ScanManifest, ScanState, ScanWriter, inspect};
+use mvps_rig::store::{ScanManifest, ScanWriter, inspect};
 use rig::Rig;
 use rig::sequencer::{ExposurePlan, ScanPlan};
 use sim::synthetic::SyntheticScanConfig;
@@ -51,24 +51,7 @@ async fn simulated(camera: CameraBehaviour) -> SimulatedRig {
 fn writer(name: &str, plan: &ScanPlan, sim: &SimulatedRig) -> (PathBuf, ScanWriter) {
     let dir = std::env::temp_dir().join(format!("rig-faults-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let manifest = ScanManifest {
-        object: name.into(),
-        profile: "test".into(),
-        rig: "simulated".into(),
-        software: "test".into(),
-        started: String::new(),
-        state: ScanState::Capturing,
-        view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
-        lights: plan.lights.clone(),
-        dark_frames: true,
-        width: 48,
-        height: 40,
-        exposure_us: 5_000,
-        gain: 1.0,
-        plan: None,
-        simulation: None,
-        hardware: None,
-    };
+    let manifest = ScanManifest::for_plan(name, plan, (48, 40), std::time::SystemTime::now());
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     (dir, writer)
 }

@@ -9,8 +9,8 @@
 
 use crate::profile::{find_rig_toml, load_profile};
 use crate::store::{
-    FrameKind, HardwareSettings, PlanSettings, ScanManifest, ScanState, ScanWriter,
-    SimulationSettings, encode_png16, folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings, encode_png16,
+    folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -388,44 +388,18 @@ fn manifest_for(
     object: &str,
     profile: &str,
     plan: &ScanPlan,
-    (width, height): (u32, u32),
+    frame_size: (u32, u32),
     simulation: Option<&SimulationSettings>,
     now: SystemTime,
 ) -> ScanManifest {
-    let base_exposure = match &plan.exposure {
-        rig::sequencer::ExposurePlan::Fixed(us) => *us,
-        rig::sequencer::ExposurePlan::PerLight(list) => list.iter().copied().max().unwrap_or(0),
-        rig::sequencer::ExposurePlan::Auto { start_us, .. } => *start_us,
+    let mut manifest = ScanManifest::for_plan(object, plan, frame_size, now);
+    manifest.profile = profile.to_string();
+    manifest.rig = match simulation {
+        Some(simulation) => format!("simulated ({} material)", simulation.material),
+        None => "hardware".into(),
     };
-    ScanManifest {
-        object: object.to_string(),
-        profile: profile.to_string(),
-        rig: match simulation {
-            Some(simulation) => format!("simulated ({} material)", simulation.material),
-            None => "hardware".into(),
-        },
-        software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
-        started: rfc3339(now),
-        state: ScanState::Capturing,
-        view_angles_deg: plan.views.iter().map(|a| a.to_degrees()).collect(),
-        lights: plan.lights.clone(),
-        dark_frames: plan.dark_frames,
-        width,
-        height,
-        exposure_us: base_exposure,
-        gain: 1.0,
-        plan: Some(PlanSettings {
-            level: plan.level,
-            exposure: plan.exposure.clone(),
-            settle_ms: plan.settle.as_millis() as u64,
-            discard_frames: plan.discard_frames,
-            retries: plan.retries,
-            hardware_trigger: plan.hardware_trigger,
-            hdr_brackets: plan.hdr_brackets.clone(),
-        }),
-        simulation: simulation.cloned(),
-        hardware: None,
-    }
+    manifest.simulation = simulation.cloned();
+    manifest
 }
 
 fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
