@@ -111,18 +111,11 @@ fn a_scanner_killed_twenty_times_resumes_to_a_complete_scan() {
         let mut command = rig();
         match the_scan_folder(&root) {
             Some(dir) => command.arg("scan").arg("--resume").arg(&dir),
-            // A 60 fps camera makes the scan take seconds, so the kills land mid-capture.
+            // 16 × 33 frames: several times what 20 short runs capture, so every kill lands
+            // mid-capture and the final resume still has work to do.
             None => command
                 .args(SCAN)
-                .args([
-                    "--camera-fps",
-                    "60",
-                    "--views",
-                    "8",
-                    "--lights",
-                    "16",
-                    "--out",
-                ])
+                .args(["--views", "16", "--lights", "32", "--out"])
                 .arg(&root),
         };
         let mut child = command
