@@ -178,7 +178,6 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
     let resolution = resumed
         .as_ref()
         .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
-    let profile = load_profile(&args.profile, find_rig_toml().as_deref())?;
     let session = match (&simulation, &hardware) {
         (Some(simulation), _) => Session::Simulated(
             Rig::simulated(simulated_rig_config(simulation, resolution)?)
@@ -202,6 +201,8 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             (dir, plan, writer, committed)
         }
         None => {
+            // A resumed scan follows its own recorded plan; only a new one reads the profile.
+            let profile = load_profile(&args.profile, find_rig_toml().as_deref())?;
             let mut plan = profile.plan(rig.lights.led_count())?;
             if let Some(views) = args.views {
                 if views == 0 {
@@ -263,6 +264,12 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
     });
 
     let progress = progress_bar(plan.frames().count() as u64);
+    let resume_hint = || {
+        format!(
+            "scan stopped; it can be resumed: rig scan --resume {}",
+            dir.display()
+        )
+    };
     let (outcome, committed, writer) = capture(
         &rig,
         &plan,
@@ -271,14 +278,10 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
         cancel,
         progress.clone(),
     )
-    .await?;
+    .await
+    .with_context(resume_hint)?;
     progress.finish_and_clear();
-    let outcome = outcome.with_context(|| {
-        format!(
-            "scan stopped; it can be resumed: rig scan --resume {}",
-            dir.display()
-        )
-    })?;
+    let outcome = outcome.with_context(resume_hint)?;
     let complete = outcome == SequenceOutcome::Complete;
     if complete {
         writer.finish()?;
