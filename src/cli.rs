@@ -1,6 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{controller, export, ports, scan, sim, verify};
+use crate::commands::{controller, export, import, ports, scan, sim, verify};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -42,6 +42,8 @@ pub enum Command {
     Verify(verify::VerifyArgs),
     /// Write a complete scan in another dataset layout (DiLiGenT-MV).
     Export(export::ExportArgs),
+    /// Make a scan-store folder from a DiLiGenT-MV object folder (fitting the turntable axis).
+    Import(import::ImportArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).

@@ -29,10 +29,25 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Scan(args) => commands::scan::run(args).await,
         Command::Verify(args) => commands::verify::run(args),
         Command::Export(args) => commands::export::run(args),
+        Command::Import(args) => commands::import::run(args),
         Command::Controller(args) => commands::controller::run(args).await,
         Command::Sim(args) => commands::sim::run(args).await,
         Command::Ports(args) => commands::ports::run(args),
     }
+}
+
+/// The error with its chain of causes, each cause shown once: library errors often already
+/// quote their source in their own message.
+fn describe(error: &anyhow::Error) -> String {
+    let mut message = error.to_string();
+    for cause in error.chain().skip(1) {
+        let text = cause.to_string();
+        if !message.contains(&text) {
+            message.push_str(": ");
+            message.push_str(&text);
+        }
+    }
+    message
 }
 
 fn main() -> ExitCode {
@@ -48,7 +63,7 @@ fn main() -> ExitCode {
     match runtime.block_on(run(cli)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            eprintln!("error: {}", describe(&error));
             ExitCode::FAILURE
         }
     }

@@ -280,3 +280,81 @@ fn an_incomplete_scan_is_not_exported() {
     );
     std::fs::remove_dir_all(store).unwrap();
 }
+
+#[test]
+fn importing_diligent_mv_recovers_the_turntable_and_keeps_every_frame() {
+    let (source, imported) = (temp_dir("import-src"), temp_dir("import-out"));
+    let render = [
+        "sim",
+        "render",
+        "--views",
+        "5",
+        "--lights",
+        "3",
+        "--width",
+        "40",
+        "--height",
+        "32",
+        "--layout",
+        "diligent-mv",
+        "--out",
+    ];
+    assert!(
+        rig(&[&render[..], &[source.to_str().unwrap()]].concat())
+            .status
+            .success()
+    );
+    let run = rig(&[
+        "import",
+        source.to_str().unwrap(),
+        "--out",
+        imported.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let dataset = sim::diligent::DiligentDataset::open(&source).unwrap();
+    let manifest = mvps_rig::store::read_manifest(&imported).unwrap();
+    let calibration =
+        calibration::file::CalibrationFile::load(&imported.join("calibration.toml")).unwrap();
+    // The views were rendered a fifth of a turn apart.
+    for (view, angle) in manifest.view_angles_deg.iter().enumerate() {
+        assert!(
+            (angle - 72.0 * view as f64).abs() < 1e-6,
+            "view {view} at {angle}°"
+        );
+    }
+    // The imported mesh, posed by the fitted turntable, lands where the dataset's poses put it.
+    let original = sim::mesh::TriangleMesh::load(&source.join("mesh_Gt.ply")).unwrap();
+    let moved = sim::mesh::TriangleMesh::load(&imported.join("gt/mesh.ply")).unwrap();
+    for (view, (rotation, translation)) in dataset.poses.iter().enumerate() {
+        let pose = calibration
+            .turntable
+            .camera_from_world(manifest.view_angles_deg[view].to_radians());
+        for (p, q) in original.positions.iter().zip(&moved.positions).step_by(97) {
+            let expected = rotation * p.coords + translation;
+            // PLY stores f32: positions survive to about 1e-5 mm at the 40 mm scale.
+            assert!(
+                ((pose * q).coords - expected).norm() < 1e-3,
+                "view {view}: {:?} vs {:?}",
+                (pose * q).coords,
+                expected
+            );
+        }
+    }
+    let folder = mvps_rig::store::ScanFolder::open(&imported).unwrap();
+    let view = dataset.view(3).unwrap();
+    assert_eq!(
+        folder
+            .read_frame(3, mvps_rig::store::FrameKind::Light(2))
+            .unwrap(),
+        view.images[2]
+    );
+    assert!(
+        mvps_rig::store::inspect(&imported)
+            .unwrap()
+            .problems
+            .is_empty()
+    );
+    for dir in [source, imported] {
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+}

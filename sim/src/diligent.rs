@@ -46,8 +46,8 @@ pub enum DiligentError {
         /// The codec's complaint.
         source: image::ImageError,
     },
-    /// A MAT-file failed.
-    #[error("{path}: {source}")]
+    /// A MAT-file failed (its error names the file).
+    #[error("{source}")]
     Mat {
         /// The file.
         path: PathBuf,

@@ -2,6 +2,7 @@
 
 pub mod controller;
 pub mod export;
+pub mod import;
 pub mod ports;
 pub mod render;
 pub mod scan;
