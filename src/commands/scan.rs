@@ -39,7 +39,7 @@ const DEFAULT_SIM_LEDS: u16 = 96;
 /// Arguments of `rig scan`.
 #[derive(Debug, Args)]
 pub struct ScanArgs {
-    /// What is on the turntable; names the scan folder (<store>/<object>/<timestamp>).
+    /// What is on the turntable; names the scan folder (STORE/OBJECT/TIMESTAMP).
     #[arg(long, required_unless_present = "resume")]
     pub object: Option<String>,
     /// Scan profile from rig.toml, or a built-in one (default, quick).
@@ -77,7 +77,7 @@ pub struct ScanArgs {
     /// The rig's calibration.toml (copied into the scan); required with a real rig.
     #[arg(long, requires = "port")]
     pub calibration: Option<PathBuf>,
-    /// Store root: scans go to ROOT/<object>/<timestamp>.
+    /// Store root: scans go to ROOT/OBJECT/TIMESTAMP.
     #[arg(long, default_value = "scans")]
     pub out: PathBuf,
     /// Override the profile's number of views.
