@@ -19,7 +19,7 @@ pub struct Cli {
     pub verbose: u8,
 
     /// Log format on stderr: human-readable text, or one JSON object per line for unattended
-    /// runs.
+    /// runs (which also logs progress, one record per view, at the default level).
     #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
     pub log: LogFormat,
 }

@@ -10,6 +10,8 @@ use tracing_subscriber::EnvFilter;
 
 fn init_logging(verbose: u8, format: LogFormat) {
     let default = match verbose {
+        // Unattended runs want their progress records without asking.
+        0 if format == LogFormat::Json => "info",
         0 => "warn",
         1 => "info",
         _ => "debug",

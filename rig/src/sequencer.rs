@@ -193,6 +193,14 @@ pub async fn run_sequence(
             .all_off()
             .await
             .map_err(at(view, FrameKind::Dark))?;
+        // One line per view: the progress record of unattended (--log json) runs.
+        tracing::info!(
+            view,
+            angle_deg = angle.to_degrees(),
+            frames_done = done,
+            frames_total = total,
+            "view captured"
+        );
     }
     Ok(SequenceOutcome::Complete)
 }
