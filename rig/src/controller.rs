@@ -19,7 +19,7 @@
 
 use crate::error::{ControllerError, HardwareError};
 use crate::port::PortSelector;
-use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
+use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle, trapezoid_duration};
 use async_trait::async_trait;
 use firmware_protocol::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError,
@@ -654,17 +654,6 @@ impl Inner {
     }
 }
 
-/// Duration of a trapezoidal (or, for short moves, triangular) velocity profile.
-fn trapezoid_duration(distance: f64, max_speed: f64, accel: f64) -> Duration {
-    let ramp_distance = max_speed * max_speed / accel;
-    let seconds = if distance >= ramp_distance {
-        distance / max_speed + max_speed / accel
-    } else {
-        2.0 * (distance / accel).sqrt()
-    };
-    Duration::from_secs_f64(seconds)
-}
-
 #[async_trait]
 impl Turntable for SerialController {
     async fn home(&self) -> Result<(), HardwareError> {
@@ -721,20 +710,5 @@ impl LightArray for SerialController {
 
     async fn strobe(&self, led: u16, level: u16, duration_us: u32) -> Result<(), HardwareError> {
         Ok(self.strobe_led(led, level, duration_us).await?)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn trapezoid_matches_hand_computed_profiles() {
-        // 8000 steps at 4000 steps/s, 8000 steps/s²: 1.5 s cruise-equivalent + 0.5 s ramps.
-        let t = trapezoid_duration(8000.0, 4000.0, 8000.0).as_secs_f64();
-        assert!((t - 2.5).abs() < 1e-9, "{t}");
-        // Too short to reach cruise speed: triangle, 2·sqrt(d/a).
-        let t = trapezoid_duration(200.0, 4000.0, 8000.0).as_secs_f64();
-        assert!((t - 2.0 * (200.0f64 / 8000.0).sqrt()).abs() < 1e-9, "{t}");
     }
 }

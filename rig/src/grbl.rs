@@ -29,9 +29,9 @@
 //! Moves are refused until the axis has been homed on this connection, and after an alarm or an
 //! emergency stop until [`GrblTurntable::clear_alarm`] and a new home.
 
-use crate::error::{ControllerError, HardwareError};
+use crate::error::{ControllerError, HardwareError, describe_ports};
 use crate::port::PortSelector;
-use crate::traits::{Turntable, angle_to_steps, steps_to_angle};
+use crate::traits::{Turntable, angle_to_steps, steps_to_angle, trapezoid_duration};
 use async_trait::async_trait;
 use serialport::SerialPort;
 use std::collections::BTreeMap;
@@ -349,14 +349,6 @@ fn describe_alarm(code: &Option<u8>) -> String {
     match code {
         Some(code) => format!("ALARM:{code} ({})", alarm_meaning(*code)),
         None => "the alarm state (no code reported, e.g. the homing lock)".to_string(),
-    }
-}
-
-fn describe_ports(available: &[String]) -> String {
-    if available.is_empty() {
-        "no serial ports were found on this machine".to_string()
-    } else {
-        format!("ports that exist: {}", available.join(", "))
     }
 }
 
@@ -1297,18 +1289,6 @@ impl Inner {
         });
         Ok(())
     }
-}
-
-/// Duration of a trapezoidal (or, for short moves, triangular) velocity profile from rest to
-/// rest: `distance` in degrees, `max_speed` in degrees/s, `accel` in degrees/s².
-fn trapezoid_duration(distance: f64, max_speed: f64, accel: f64) -> Duration {
-    let ramp_distance = max_speed * max_speed / accel;
-    let seconds = if distance >= ramp_distance {
-        distance / max_speed + max_speed / accel
-    } else {
-        2.0 * (distance / accel).sqrt()
-    };
-    Duration::from_secs_f64(seconds.max(0.0))
 }
 
 #[async_trait]

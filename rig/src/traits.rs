@@ -12,6 +12,7 @@
 use crate::error::HardwareError;
 use async_trait::async_trait;
 use std::f64::consts::TAU;
+use std::time::Duration;
 
 /// A motorised turntable.
 #[async_trait]
@@ -66,9 +67,30 @@ pub fn steps_to_angle(steps: i32, steps_per_rev: u32) -> f64 {
     steps as f64 / steps_per_rev as f64 * TAU
 }
 
+/// Duration of a trapezoidal (or, for short moves, triangular) velocity profile.
+pub(crate) fn trapezoid_duration(distance: f64, max_speed: f64, accel: f64) -> Duration {
+    let ramp_distance = max_speed * max_speed / accel;
+    let seconds = if distance >= ramp_distance {
+        distance / max_speed + max_speed / accel
+    } else {
+        2.0 * (distance / accel).sqrt()
+    };
+    Duration::from_secs_f64(seconds.max(0.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn trapezoid_matches_hand_computed_profiles() {
+        // 8000 steps at 4000 steps/s, 8000 steps/s²: 1.5 s cruise-equivalent + 0.5 s ramps.
+        let t = trapezoid_duration(8000.0, 4000.0, 8000.0).as_secs_f64();
+        assert!((t - 2.5).abs() < 1e-9, "{t}");
+        // Too short to reach cruise speed: triangle, 2·sqrt(d/a).
+        let t = trapezoid_duration(200.0, 4000.0, 8000.0).as_secs_f64();
+        assert!((t - 2.0 * (200.0f64 / 8000.0).sqrt()).abs() < 1e-9, "{t}");
+    }
 
     #[test]
     fn a_quarter_turn_is_a_quarter_of_the_steps() {
