@@ -56,6 +56,29 @@ fn writer(name: &str, plan: &ScanPlan, sim: &SimulatedRig) -> (PathBuf, ScanWrit
     (dir, writer)
 }
 
+/// Captures the whole plan, nothing committed before, never cancelled.
+async fn capture_all(
+    sim: &SimulatedRig,
+    plan: &ScanPlan,
+    writer: ScanWriter,
+) -> (
+    Result<rig::sequencer::SequenceOutcome, rig::sequencer::SequenceError>,
+    usize,
+    ScanWriter,
+) {
+    let cancel = Arc::new(AtomicBool::new(false));
+    capture(
+        &sim.rig,
+        plan,
+        &HashSet::new(),
+        writer,
+        cancel,
+        ProgressBar::hidden(),
+    )
+    .await
+    .unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_time_outs_are_retried_and_nothing_is_lost() {
     let flaky = CameraBehaviour {
@@ -68,16 +91,7 @@ async fn camera_time_outs_are_retried_and_nothing_is_lost() {
     let sim = simulated(flaky).await;
     let plan = plan(3, 6);
     let (dir, writer) = writer("timeouts", &plan, &sim);
-    let (outcome, committed, _) = capture(
-        &sim.rig,
-        &plan,
-        &HashSet::new(),
-        writer,
-        Arc::new(AtomicBool::new(false)),
-        ProgressBar::hidden(),
-    )
-    .await
-    .unwrap();
+    let (outcome, committed, _) = capture_all(&sim, &plan, writer).await;
     outcome.unwrap();
     assert_eq!(committed, 3 * 7);
     assert!(inspect(&dir).unwrap().problems.is_empty());
@@ -98,16 +112,7 @@ async fn a_pulled_serial_cable_mid_scan_is_reconnected_and_the_scan_continues() 
         tokio::time::sleep(Duration::from_millis(400)).await;
         controller.unplug_for(Duration::from_millis(600));
     });
-    let (outcome, committed, _) = capture(
-        &sim.rig,
-        &plan,
-        &HashSet::new(),
-        writer,
-        Arc::new(AtomicBool::new(false)),
-        ProgressBar::hidden(),
-    )
-    .await
-    .unwrap();
+    let (outcome, committed, _) = capture_all(&sim, &plan, writer).await;
     unplugger.await.unwrap();
     outcome.unwrap();
     assert_eq!(committed, 4 * 9);
@@ -130,16 +135,7 @@ async fn a_camera_that_stays_dead_stops_the_scan_with_the_reason_and_leaves_it_r
     let sim = simulated(dead).await;
     let plan = plan(2, 4);
     let (dir, writer) = writer("dead", &plan, &sim);
-    let (outcome, committed, _) = capture(
-        &sim.rig,
-        &plan,
-        &HashSet::new(),
-        writer,
-        Arc::new(AtomicBool::new(false)),
-        ProgressBar::hidden(),
-    )
-    .await
-    .unwrap();
+    let (outcome, committed, _) = capture_all(&sim, &plan, writer).await;
     let error = outcome.unwrap_err().to_string();
     assert!(
         error.contains("view 0") && error.contains("no frame within"),
