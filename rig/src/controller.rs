@@ -482,14 +482,9 @@ impl Inner {
             port: path_text.clone(),
             source,
         };
-        let mut writer = serialport::new(path_text.clone(), self.options.baud_rate)
-            .timeout(READ_POLL)
-            .open()
-            .map_err(open_error)?;
-        let reader = writer.try_clone().map_err(open_error)?;
-        writer.set_timeout(WRITE_TIMEOUT).map_err(open_error)?;
-        // Discard whatever an earlier session left in the buffers.
-        let _ = writer.clear(serialport::ClearBuffer::All);
+        let (writer, reader) =
+            crate::port::open_split(&path_text, self.options.baud_rate, READ_POLL, WRITE_TIMEOUT)
+                .map_err(open_error)?;
         let alive = Arc::new(AtomicBool::new(true));
         let dispatch = Arc::clone(&self.dispatch);
         let thread_alive = Arc::clone(&alive);

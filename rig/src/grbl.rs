@@ -707,13 +707,9 @@ impl GrblTurntable {
             port: port.clone(),
             source,
         };
-        let mut writer = serialport::new(port.clone(), options.baud_rate)
-            .timeout(READ_POLL)
-            .open()
-            .map_err(open_error)?;
-        let reader = writer.try_clone().map_err(open_error)?;
-        writer.set_timeout(WRITE_TIMEOUT).map_err(open_error)?;
-        let _ = writer.clear(serialport::ClearBuffer::All);
+        let (writer, reader) =
+            crate::port::open_split(&port, options.baud_rate, READ_POLL, WRITE_TIMEOUT)
+                .map_err(open_error)?;
         let (state, _) = watch::channel(LinkState::default());
         let shared = Arc::new(Shared {
             pending: StdMutex::new(None),

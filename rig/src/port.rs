@@ -59,6 +59,26 @@ impl PortSelector {
     }
 }
 
+/// Opens `path` as a writer/reader pair of handles (the reader for a dedicated thread), with
+/// the given time-outs, and discards whatever an earlier session left in the buffers.
+pub(crate) fn open_split(
+    path: &str,
+    baud_rate: u32,
+    read_timeout: std::time::Duration,
+    write_timeout: std::time::Duration,
+) -> serialport::Result<(
+    Box<dyn serialport::SerialPort>,
+    Box<dyn serialport::SerialPort>,
+)> {
+    let mut writer = serialport::new(path, baud_rate)
+        .timeout(read_timeout)
+        .open()?;
+    let reader = writer.try_clone()?;
+    writer.set_timeout(write_timeout)?;
+    let _ = writer.clear(serialport::ClearBuffer::All);
+    Ok((writer, reader))
+}
+
 /// Serial ports on this machine, each as `path` or `path (usb:SERIAL, product)`.
 pub fn available_ports() -> Vec<String> {
     serialport::available_ports()
