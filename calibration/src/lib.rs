@@ -11,7 +11,13 @@
 //! nothing about hardware or the simulator.
 
 pub mod camera;
+pub mod chessboard;
 pub mod file;
+pub mod image;
+pub mod intrinsics;
+pub mod lights;
 pub mod matlab;
+pub mod turntable;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};
+pub use image::GrayImage;

@@ -32,6 +32,7 @@ pub mod scene;
 pub mod sensor;
 pub mod simulated_rig;
 pub mod synthetic;
+pub mod targets;
 
 pub use camera::{CameraBehaviour, FrameSource, ReplayCamera, VirtualCamera};
 pub use controller::{
