@@ -111,7 +111,7 @@ fn sim_render_writes_a_scan_store_folder_whose_journal_checks_out() {
     assert_eq!(manifest.view_angles_deg, vec![0.0, 180.0]);
     let calibration =
         calibration::file::CalibrationFile::load(&out.join("calibration.toml")).unwrap();
-    assert_eq!(calibration.lights.lights.len(), 4);
+    assert_eq!(calibration.lights.unwrap().lights.len(), 4);
     for file in [
         "gt/mesh.ply",
         "gt/v000/mask.png",
@@ -328,6 +328,7 @@ fn importing_diligent_mv_recovers_the_turntable_and_keeps_every_frame() {
     for (view, (rotation, translation)) in dataset.poses.iter().enumerate() {
         let pose = calibration
             .turntable
+            .unwrap()
             .camera_from_world(manifest.view_angles_deg[view].to_radians());
         for (p, q) in original.positions.iter().zip(&moved.positions).step_by(97) {
             let expected = rotation * p.coords + translation;

@@ -35,6 +35,16 @@ pub enum CalibrationFileError {
         /// What is wrong, with line and column where TOML gives them.
         message: String,
     },
+    /// A section the caller needs has not been calibrated yet.
+    #[error("calibration file {path} has no [{section}] section yet; run `{command}` to add it")]
+    Incomplete {
+        /// The file.
+        path: PathBuf,
+        /// The missing section.
+        section: &'static str,
+        /// The command that calibrates it.
+        command: &'static str,
+    },
     /// Written by a newer version of this software.
     #[error(
         "calibration file {path} has format version {found}; this software reads version {FORMAT_VERSION}"
@@ -166,10 +176,31 @@ pub struct CalibrationFile {
     pub units: String,
     /// The camera.
     pub camera: CameraCalibration,
-    /// The turntable.
-    pub turntable: TurntableAxis,
-    /// The lights.
-    pub lights: LightCalibration,
+    /// The turntable; absent until `rig calibrate turntable` has run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turntable: Option<TurntableAxis>,
+    /// The lights; absent until `rig calibrate lights` has run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lights: Option<LightCalibration>,
+    /// How each section was made, newest last: a calibration is built up step by step
+    /// (intrinsics, then turntable, then lights), so each step records itself here.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub history: Vec<SectionRecord>,
+}
+
+/// One calibration step that wrote a section of the file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SectionRecord {
+    /// "camera", "turntable" or "lights".
+    pub section: String,
+    /// When (RFC 3339).
+    pub created: String,
+    /// Program and version.
+    pub software: String,
+    /// The procedure and its inputs, e.g. "chessboard 9x6 25 mm, 18 of 20 images".
+    pub method: String,
+    /// The quality figures it measured, e.g. "rms 0.08 px".
+    pub quality: String,
 }
 
 impl CalibrationFile {
@@ -198,6 +229,46 @@ impl CalibrationFile {
             )));
         }
         Ok(file)
+    }
+
+    /// The turntable section, or an error naming the file and the command that makes it.
+    pub fn require_turntable(&self, path: &Path) -> Result<&TurntableAxis, CalibrationFileError> {
+        self.turntable
+            .as_ref()
+            .ok_or_else(|| CalibrationFileError::Incomplete {
+                path: path.to_path_buf(),
+                section: "turntable",
+                command: "rig calibrate turntable",
+            })
+    }
+
+    /// The lights section, or an error naming the file and the command that makes it.
+    pub fn require_lights(&self, path: &Path) -> Result<&LightCalibration, CalibrationFileError> {
+        self.lights
+            .as_ref()
+            .ok_or_else(|| CalibrationFileError::Incomplete {
+                path: path.to_path_buf(),
+                section: "lights",
+                command: "rig calibrate lights",
+            })
+    }
+
+    /// Checks that every section a scan needs is present.
+    pub fn require_complete(&self, path: &Path) -> Result<(), CalibrationFileError> {
+        self.require_turntable(path)?;
+        self.require_lights(path)?;
+        Ok(())
+    }
+
+    /// Appends a history record for a section this software just wrote.
+    pub fn record(&mut self, section: &str, created: &str, method: String, quality: String) {
+        self.history.push(SectionRecord {
+            section: section.to_string(),
+            created: created.to_string(),
+            software: self.software.clone(),
+            method,
+            quality,
+        });
     }
 
     /// The file as TOML text.
@@ -245,8 +316,8 @@ mod tests {
                 model: CameraModel::pinhole(612, 512, 0.5),
                 rms_px: Some(0.12),
             },
-            turntable: TurntableAxis::from_camera_from_lab(&camera_from_lab),
-            lights: LightCalibration {
+            turntable: Some(TurntableAxis::from_camera_from_lab(&camera_from_lab)),
+            lights: Some(LightCalibration {
                 kind: LightKind::Near,
                 profile_exponent: Some(1.0),
                 direction_error_deg: None,
@@ -256,7 +327,8 @@ mod tests {
                     axis: Some(Vector3::new(0.0, 0.0, 1.0)),
                     intensity: 1.02,
                 }],
-            },
+            }),
+            history: Vec::new(),
         }
     }
 
@@ -269,8 +341,8 @@ mod tests {
         assert_eq!(back.camera, file.camera);
         assert_eq!(back.lights, file.lights);
         let (a, b) = (
-            back.turntable.camera_from_world(0.3),
-            file.turntable.camera_from_world(0.3),
+            back.turntable.unwrap().camera_from_world(0.3),
+            file.turntable.unwrap().camera_from_world(0.3),
         );
         assert!((a.to_homogeneous() - b.to_homogeneous()).norm() < 1e-12);
     }
@@ -300,6 +372,31 @@ mod tests {
         let message = error.to_string();
         assert!(
             message.contains("/scans/x/calibration.toml") && message.contains('7'),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn a_camera_only_file_reads_back_and_says_which_section_is_missing() {
+        let mut file = example();
+        file.turntable = None;
+        file.lights = None;
+        file.record(
+            "camera",
+            "2026-12-13T00:00:00Z",
+            "chessboard 9x6".into(),
+            "rms 0.1 px".into(),
+        );
+        let text = file.to_toml();
+        let path = Path::new("lab/calibration.toml");
+        let back = CalibrationFile::from_toml(&text, path).unwrap();
+        assert_eq!(back.history.len(), 1);
+        assert_eq!(back.history[0].section, "camera");
+        let message = back.require_complete(path).unwrap_err().to_string();
+        assert!(
+            message.contains("lab/calibration.toml")
+                && message.contains("[turntable]")
+                && message.contains("rig calibrate turntable"),
             "{message}"
         );
     }

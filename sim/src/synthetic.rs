@@ -198,8 +198,10 @@ impl SyntheticScan {
                 model: self.rig.camera,
                 rms_px: Some(0.0),
             },
-            turntable: TurntableAxis::from_camera_from_lab(&self.rig.camera_from_lab),
-            lights: LightCalibration {
+            turntable: Some(TurntableAxis::from_camera_from_lab(
+                &self.rig.camera_from_lab,
+            )),
+            lights: Some(LightCalibration {
                 kind: if near {
                     LightKind::Near
                 } else {
@@ -211,7 +213,8 @@ impl SyntheticScan {
                 },
                 direction_error_deg: Some(0.0),
                 lights,
-            },
+            }),
+            history: Vec::new(),
         }
     }
 

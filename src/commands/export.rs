@@ -65,10 +65,12 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
     }
     let folder = ScanFolder::open(dir)?;
     let manifest = folder.manifest().clone();
-    let calibration = CalibrationFile::load(&dir.join(crate::store::CALIBRATION))?;
+    let calibration_path = dir.join(crate::store::CALIBRATION);
+    let calibration = CalibrationFile::load(&calibration_path)?;
+    let lights = calibration.require_lights(&calibration_path)?;
+    let turntable = calibration.require_turntable(&calibration_path)?;
     let light_of = |led: u16| {
-        calibration
-            .lights
+        lights
             .lights
             .get(led as usize)
             .with_context(|| format!("calibration.toml of {} has no light {led}", dir.display()))
@@ -124,9 +126,7 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
             }
             false => None,
         };
-        let pose = calibration
-            .turntable
-            .camera_from_world(angle_deg.to_radians());
+        let pose = turntable.camera_from_world(angle_deg.to_radians());
         let rotation = *pose.rotation.to_rotation_matrix().matrix();
         let translation = pose.translation.vector;
         poses.push((rotation, translation));

@@ -191,8 +191,8 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
             model: camera,
             rms_px: None,
         },
-        turntable,
-        lights: LightCalibration {
+        turntable: Some(turntable),
+        lights: Some(LightCalibration {
             kind: LightKind::Distant,
             profile_exponent: None,
             direction_error_deg: None,
@@ -207,7 +207,8 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
                     intensity: (i[0] + i[1] + i[2]) / 3.0,
                 })
                 .collect(),
-        },
+        }),
+        history: Vec::new(),
     };
     let plan = ScanPlan {
         views: angles.clone(),
@@ -276,8 +277,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
     if mesh_path.exists() {
         let mesh = TriangleMesh::load(&mesh_path)?;
         let (r0, t0) = dataset.poses[0];
-        let world_from_dataset =
-            calibration.turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
+        let world_from_dataset = turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
         let moved = TriangleMesh {
             positions: mesh
                 .positions

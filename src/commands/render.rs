@@ -273,18 +273,13 @@ fn write_diligent_mv(
     progress: &ProgressBar,
 ) -> Result<()> {
     let calibration = scan.calibration(&rfc3339(SystemTime::now()));
-    let light_directions: Vec<_> = calibration
+    let lights = &calibration
         .lights
-        .lights
-        .iter()
-        .map(|l| l.direction)
-        .collect();
-    let light_intensities: Vec<[f64; 3]> = calibration
-        .lights
-        .lights
-        .iter()
-        .map(|l| [l.intensity; 3])
-        .collect();
+        .as_ref()
+        .expect("simulator calibrations are complete")
+        .lights;
+    let light_directions: Vec<_> = lights.iter().map(|l| l.direction).collect();
+    let light_intensities: Vec<[f64; 3]> = lights.iter().map(|l| [l.intensity; 3]).collect();
     let mut poses = Vec::with_capacity(config.views);
     for view in 0..config.views {
         let trace = scan.trace(view);
