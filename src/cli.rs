@@ -1,6 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{controller, export, import, ports, scan, sim, verify};
+use crate::commands::{controller, export, import, normals, ports, scan, sim, verify};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -44,6 +44,8 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Make a scan-store folder from a DiLiGenT-MV object folder (fitting the turntable axis).
     Import(import::ImportArgs),
+    /// Photometric-stereo normals of one view (DiLiGenT folder or scan view).
+    Normals(normals::NormalsArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).

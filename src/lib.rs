@@ -7,5 +7,6 @@
 
 pub mod cli;
 pub mod commands;
+pub mod priors;
 pub mod profile;
 pub mod store;

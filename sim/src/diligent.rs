@@ -382,7 +382,7 @@ impl DiligentDataset {
 }
 
 /// Reads `Normal_gt` (H×W×3, DiLiGenT frame) as camera-frame normals, row-major.
-fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]>, DiligentError> {
+pub fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]>, DiligentError> {
     let arrays = read_mat_file(path).map_err(|source| DiligentError::Mat {
         path: path.to_path_buf(),
         source,
@@ -422,7 +422,8 @@ pub fn read_mono16(path: &Path) -> Result<(u32, u32, Vec<u16>), DiligentError> {
     Ok((w, h, mono))
 }
 
-fn read_rows(path: &Path) -> Result<Vec<[f64; 3]>, DiligentError> {
+/// Reads a text file of three numbers per line (`light_directions.txt`, `light_intensities.txt`).
+pub fn read_rows(path: &Path) -> Result<Vec<[f64; 3]>, DiligentError> {
     let text = std::fs::read_to_string(path).map_err(io("read", path))?;
     text.lines()
         .enumerate()

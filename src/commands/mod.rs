@@ -3,6 +3,7 @@
 pub mod controller;
 pub mod export;
 pub mod import;
+pub mod normals;
 pub mod ports;
 pub mod render;
 pub mod scan;

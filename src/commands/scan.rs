@@ -81,13 +81,16 @@ pub struct ScanArgs {
     #[arg(long, default_value = "scans")]
     pub out: PathBuf,
     /// Override the profile's number of views.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "angles")]
     pub views: Option<u32>,
+    /// Override the profile's views with these turntable angles, degrees (comma-separated).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub angles: Option<Vec<f64>>,
     /// Override the profile's lights: the first N LEDs.
     #[arg(long)]
     pub lights: Option<u16>,
     /// Continue the interrupted scan in this folder.
-    #[arg(long, conflicts_with_all = ["object", "views", "lights"])]
+    #[arg(long, conflicts_with_all = ["object", "views", "angles", "lights"])]
     pub resume: Option<PathBuf>,
 }
 
@@ -212,6 +215,12 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
                     .map(|i| std::f64::consts::TAU * i as f64 / views as f64)
                     .collect();
             }
+            if let Some(angles) = &args.angles {
+                if angles.is_empty() || angles.iter().any(|a| !a.is_finite()) {
+                    bail!("--angles needs one or more angles in degrees, e.g. --angles 0,90,180");
+                }
+                plan.views = angles.iter().map(|a| a.to_radians()).collect();
+            }
             if let Some(n) = args.lights {
                 plan.lights = (0..n).collect();
                 if let rig::sequencer::ExposurePlan::PerLight(list) = &plan.exposure
@@ -245,7 +254,9 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
                     let path = args.calibration.as_ref().context(
                         "a real rig needs --calibration FILE (its calibration.toml); every scan keeps a copy",
                     )?;
-                    calibration::file::CalibrationFile::load(path)?
+                    let calibration = calibration::file::CalibrationFile::load(path)?;
+                    calibration.require_complete(path)?;
+                    calibration
                 }
             };
             let writer = ScanWriter::create(&dir, manifest, &calibration)?;
