@@ -16,6 +16,7 @@ pub mod file;
 pub mod image;
 pub mod intrinsics;
 pub mod lights;
+pub mod lm;
 pub mod matlab;
 pub mod turntable;
 
