@@ -529,7 +529,7 @@ fn normalising_transform(points: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
     let n = points.len() as f64;
     let centroid = points.iter().sum::<Vector2<f64>>() / n;
     let mean_distance = points.iter().map(|p| (p - centroid).norm()).sum::<f64>() / n;
-    if !(mean_distance > 0.0) {
+    if !(mean_distance.is_finite() && mean_distance > 0.0) {
         return None;
     }
     let s = std::f64::consts::SQRT_2 / mean_distance;
@@ -607,7 +607,7 @@ fn smallest_singular_vector(a: &DMatrix<f64>, tolerance: f64) -> Option<DVector<
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&i, &j| values[i].total_cmp(&values[j]));
     let largest = values[order[n - 1]];
-    if !(largest > 0.0) || values[order[1]] < tolerance * largest {
+    if !(largest.is_finite() && largest > 0.0) || values[order[1]] < tolerance * largest {
         return None;
     }
     Some(v_t.row(order[0]).transpose())
@@ -683,7 +683,7 @@ fn zhang_intrinsics(homographies: &[Matrix3<f64>], estimate_skew: bool) -> Optio
     }
     let v0 = (b12 * b13 - b11 * b23) / w;
     let lambda = b33 - (b13 * b13 + v0 * (b12 * b13 - b11 * b23)) / b11;
-    if !(lambda > 0.0) {
+    if !(lambda.is_finite() && lambda > 0.0) {
         return None;
     }
     let alpha = (lambda / b11).sqrt();

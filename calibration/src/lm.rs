@@ -194,8 +194,7 @@ pub fn minimise<P: LeastSquaresProblem + ?Sized>(
             });
         }
         iterations += 1;
-        let normal = jacobian.tr_mul(&jacobian);
-        let gradient = jacobian.tr_mul(&residuals);
+        let (normal, gradient) = normal_equations(&jacobian, &residuals);
         if cost == 0.0 || gradient.amax() <= options.gradient_tolerance {
             break Termination::GradientConverged;
         }
@@ -257,7 +256,7 @@ pub fn minimise<P: LeastSquaresProblem + ?Sized>(
     };
     // The normal matrix at the final parameters (the loop's last one may predate the last step).
     if problem.jacobian(&parameters, &mut jacobian) && jacobian.iter().all(|v| v.is_finite()) {
-        let normal_matrix = jacobian.tr_mul(&jacobian);
+        let (normal_matrix, _) = normal_equations(&jacobian, &residuals);
         Ok(LmSolution {
             parameters,
             residuals,
@@ -271,6 +270,16 @@ pub fn minimise<P: LeastSquaresProblem + ?Sized>(
             iteration: iterations,
         })
     }
+}
+
+/// `JᵀJ` and `Jᵀr`. Transposing first lets nalgebra hand the product to its blocked matrix
+/// multiply; `tr_mul` takes one dot product per entry, several times slower at these sizes.
+fn normal_equations(
+    jacobian: &DMatrix<f64>,
+    residuals: &DVector<f64>,
+) -> (DMatrix<f64>, DVector<f64>) {
+    let transposed = jacobian.transpose();
+    (&transposed * jacobian, &transposed * residuals)
 }
 
 fn all_finite(values: &DVector<f64>) -> bool {

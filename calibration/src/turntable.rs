@@ -209,7 +209,7 @@ fn initial_axis(
         }
     }
     let norm = sum.norm();
-    if !(norm > 1e-9) {
+    if !(norm.is_finite() && norm > 1e-9) {
         return Err(CalibrationError::Degenerate(
             "the board does not turn between the views: no turntable axis can be fitted".into(),
         ));
@@ -433,5 +433,256 @@ fn gauge_fixed_axis(
         zero_direction: rotation * Vector3::x(),
         angle_offset_rad: 0.0,
         rms_deg: Some(rms_deg),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::intrinsics::test_support::*;
+
+    /// A turntable seen by the test camera from 35° above the table, 550 mm from the axis,
+    /// slightly rolled, with a board lying flat on the table off the axis.
+    struct Rig {
+        camera_from_lab: Isometry3<f64>,
+        lab_from_board: Isometry3<f64>,
+    }
+
+    fn rig() -> Rig {
+        let elevation = 35f64.to_radians();
+        let distance = 550.0;
+        // Camera position in the lab, looking at a point 20 mm above the axis's origin.
+        let position = Vector3::new(
+            30.0,
+            distance * elevation.sin(),
+            -distance * elevation.cos(),
+        );
+        let target = Vector3::new(0.0, 20.0, 0.0);
+        let forward = (target - position).normalize();
+        let down = (-Vector3::y() - forward * forward.dot(&-Vector3::y())).normalize();
+        let right = down.cross(&forward);
+        let lab_from_camera_rotation =
+            Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, forward]))
+                * Rotation3::from_axis_angle(&Vector3::z_axis(), 2f64.to_radians());
+        let lab_from_camera = Isometry3::from_parts(
+            Translation3::from(position),
+            UnitQuaternion::from_rotation_matrix(&lab_from_camera_rotation),
+        );
+        // Board face up (its z, into the board, points down), centred 15 mm off the axis.
+        let board_rotation = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[
+            Vector3::x(),
+            Vector3::z(),
+            -Vector3::y(),
+        ]));
+        let board_centre = Vector3::new(15.0, 5.0, -10.0);
+        let centroid = Vector3::new(120.0, 75.0, 0.0);
+        let lab_from_board = Isometry3::from_parts(
+            Translation3::from(board_centre - board_rotation * centroid),
+            UnitQuaternion::from_rotation_matrix(&board_rotation),
+        );
+        Rig {
+            camera_from_lab: lab_from_camera.inverse(),
+            lab_from_board,
+        }
+    }
+
+    fn true_pose(rig: &Rig, angle: f64) -> Isometry3<f64> {
+        rig.camera_from_lab * table_rotation(angle) * rig.lab_from_board
+    }
+
+    /// Twelve angles 30° apart starting at 10°: 330° of coverage.
+    fn angles() -> Vec<f64> {
+        (0..12)
+            .map(|k| (10.0 + 30.0 * k as f64).to_radians())
+            .collect()
+    }
+
+    fn turntable_views(
+        rig: &Rig,
+        angles: &[f64],
+        sigma_px: f64,
+        seed: u64,
+    ) -> Vec<Vec<Point2<f64>>> {
+        let (camera, board) = (true_camera(), board());
+        let mut rng = rng(seed);
+        angles
+            .iter()
+            .map(|angle| {
+                let mut pixels = project_view(&camera, &board, &true_pose(rig, *angle))
+                    .expect("the board stays in view at every angle");
+                add_noise(&mut rng, &mut pixels, sigma_px);
+                pixels
+            })
+            .collect()
+    }
+
+    /// Distance from a point to the line through `on_line` along unit `direction`.
+    fn distance_to_line(
+        point: &Point3<f64>,
+        on_line: &Vector3<f64>,
+        direction: &Vector3<f64>,
+    ) -> f64 {
+        let offset = point.coords - on_line;
+        (offset - direction * direction.dot(&offset)).norm()
+    }
+
+    #[test]
+    fn twelve_noisy_views_fix_the_axis_within_a_tenth_of_a_degree() {
+        let rig = rig();
+        let angles = angles();
+        let views = turntable_views(&rig, &angles, 0.1, 1);
+        let fit = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap();
+        let true_axis = rig.camera_from_lab.rotation * Vector3::y();
+        let true_point = rig.camera_from_lab.translation.vector;
+        let axis_error_deg = fit.axis.axis.angle(&true_axis).to_degrees();
+        let point_error_mm = distance_to_line(&fit.axis.origin, &true_point, &true_axis);
+        let worst_angle = fit
+            .per_view_angle_residual_deg
+            .iter()
+            .fold(0.0f64, |m, r| m.max(r.abs()));
+        eprintln!(
+            "axis error {axis_error_deg:.4}°, origin {point_error_mm:.3} mm off the axis, \
+             angle residuals RMS {:.4}° (worst {worst_angle:.4}°), {:.4} px RMS",
+            fit.axis.rms_deg.unwrap(),
+            fit.rms_px
+        );
+        assert!(axis_error_deg < 0.1, "axis error {axis_error_deg}°");
+        assert!(
+            point_error_mm < 0.5,
+            "origin {point_error_mm} mm off the true axis"
+        );
+        assert!(worst_angle < 0.05, "{:?}", fit.per_view_angle_residual_deg);
+        assert!(
+            (fit.rms_px / (0.1 * std::f64::consts::SQRT_2) - 1.0).abs() < 0.1,
+            "{}",
+            fit.rms_px
+        );
+        // The axis points up: against the image's y for a camera above the table.
+        assert!(fit.axis.axis.y < -0.5, "{:?}", fit.axis.axis);
+        // Gauge: origin level with the board's centroid (5 mm above the lab origin, on the
+        // axis), +X orthogonal to the axis and near the camera's +x, no offset.
+        let true_origin = rig.camera_from_lab * Point3::new(0.0, 5.0, 0.0);
+        assert!(
+            (fit.axis.origin - true_origin).norm() < 0.5,
+            "{:?}",
+            fit.axis.origin
+        );
+        assert!(fit.axis.zero_direction.dot(&fit.axis.axis).abs() < 1e-12);
+        assert!(fit.axis.zero_direction.x > 0.9);
+        assert_eq!(fit.axis.angle_offset_rad, 0.0);
+    }
+
+    #[test]
+    fn the_fitted_axis_predicts_the_board_at_angles_it_never_saw() {
+        let rig = rig();
+        let angles = angles();
+        let views = turntable_views(&rig, &angles, 0.1, 2);
+        let fit = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap();
+        // The board in the world frame the axis defines.
+        let world_from_board =
+            fit.axis.camera_from_world(0.0).inverse() * fit.camera_from_board_at_zero;
+        let camera = true_camera();
+        for angle_deg in [-35.0f64, 25.0, 100.0, 197.0, 352.0] {
+            let angle = angle_deg.to_radians();
+            let predicted = fit.axis.camera_from_world(angle) * world_from_board;
+            let truth = true_pose(&rig, angle);
+            for corner in board() {
+                let (p, t) = (predicted * corner, truth * corner);
+                assert!(
+                    (p - t).norm() < 0.5,
+                    "{angle_deg}°: corner {corner:?} off by {} mm",
+                    (p - t).norm()
+                );
+                let pixel_error =
+                    (camera.project(&p).unwrap() - camera.project(&t).unwrap()).norm();
+                assert!(pixel_error < 0.2, "{angle_deg}°: {pixel_error} px");
+            }
+        }
+    }
+
+    #[test]
+    fn noiseless_views_give_the_axis_exactly() {
+        let rig = rig();
+        let angles = angles();
+        let views = turntable_views(&rig, &angles, 0.0, 3);
+        let fit = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap();
+        let true_axis = rig.camera_from_lab.rotation * Vector3::y();
+        assert!(fit.axis.axis.angle(&true_axis) < 1e-8);
+        let true_origin = rig.camera_from_lab * Point3::new(0.0, 5.0, 0.0);
+        assert!((fit.axis.origin - true_origin).norm() < 1e-6);
+        assert!(fit.rms_px < 1e-6);
+        assert!(fit.axis.rms_deg.unwrap() < 1e-6);
+    }
+
+    #[test]
+    fn angles_of_the_wrong_sign_are_refused_with_the_remedy() {
+        let rig = rig();
+        let angles = angles();
+        let views = turntable_views(&rig, &angles, 0.1, 4);
+        let negated: Vec<f64> = angles.iter().map(|a| -a).collect();
+        let error = calibrate_turntable(&true_camera(), &board(), &views, &negated).unwrap_err();
+        assert!(
+            matches!(error, CalibrationError::AnglesClockwise { .. }),
+            "{error}"
+        );
+        assert!(error.to_string().contains("negate the angles"), "{error}");
+    }
+
+    #[test]
+    fn a_small_arc_of_angles_is_refused() {
+        let rig = rig();
+        let angles: Vec<f64> = (0..5).map(|k| (10.0 * k as f64).to_radians()).collect();
+        let views = turntable_views(&rig, &angles, 0.1, 5);
+        let error = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap_err();
+        let CalibrationError::AngleSpanTooSmall { span_deg, .. } = error else {
+            panic!("{error}");
+        };
+        assert!((span_deg - 40.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn an_arc_across_zero_counts_as_one_arc() {
+        // 300°, 330°, 0°, 30°: 90° of coverage, not 330° or 30°.
+        let angles: Vec<f64> = [300.0f64, 330.0, 0.0, 30.0]
+            .iter()
+            .map(|a| a.to_radians())
+            .collect();
+        assert!((angular_coverage(&angles).to_degrees() - 90.0).abs() < 1e-9);
+        let rig = rig();
+        let views = turntable_views(&rig, &angles, 0.1, 6);
+        let fit = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap();
+        let true_axis = rig.camera_from_lab.rotation * Vector3::y();
+        assert!(fit.axis.axis.angle(&true_axis).to_degrees() < 0.5);
+    }
+
+    #[test]
+    fn one_angle_per_view_is_required() {
+        let rig = rig();
+        let angles = angles();
+        let views = turntable_views(&rig, &angles, 0.1, 7);
+        let error =
+            calibrate_turntable(&true_camera(), &board(), &views, &angles[..11]).unwrap_err();
+        assert_eq!(
+            error,
+            CalibrationError::AngleCountMismatch {
+                views: 12,
+                angles: 11
+            }
+        );
+    }
+
+    #[test]
+    fn a_mistyped_angle_shows_in_its_residual() {
+        let rig = rig();
+        let mut angles = angles();
+        let views = turntable_views(&rig, &angles, 0.1, 8);
+        angles[5] += 2f64.to_radians();
+        let fit = calibrate_turntable(&true_camera(), &board(), &views, &angles).unwrap();
+        let residuals = &fit.per_view_angle_residual_deg;
+        let worst = (0..residuals.len())
+            .max_by(|&i, &j| residuals[i].abs().total_cmp(&residuals[j].abs()))
+            .unwrap();
+        assert_eq!(worst, 5, "{residuals:?}");
+        assert!(residuals[5] < -1.0, "{residuals:?}");
     }
 }
