@@ -142,10 +142,16 @@ pub enum CalibrationError {
         /// Points on the board.
         expected: usize,
     },
-    /// A coordinate is NaN or infinite.
+    /// A board point is NaN or infinite.
+    #[error("board point {index} is not finite")]
+    BoardNotFinite {
+        /// Index in the board's point list.
+        index: usize,
+    },
+    /// An image point is NaN or infinite.
     #[error("view {view}, point {index} is not finite")]
     NotFinite {
-        /// Input index of the view (`usize::MAX` for the board itself).
+        /// Input index of the view.
         view: usize,
         /// Index of the point.
         index: usize,
@@ -337,7 +343,8 @@ pub fn calibrate_camera(
 
 /// Pose of a planar (z = 0) board seen by a known camera: homography initialisation on the
 /// undistorted rays, then Levenberg–Marquardt on the reprojection error. Returns the pose
-/// (`x_cam = pose · x_board`) and the reprojection RMS in pixels.
+/// (`x_cam = pose · x_board`) and the reprojection RMS in pixels. Errors about the image
+/// points name them view 0.
 pub fn estimate_board_pose(
     model: &CameraModel,
     board_points: &[Point3<f64>],
@@ -395,10 +402,7 @@ pub(crate) fn check_board(board_points: &[Point3<f64>]) -> Result<(), Calibratio
     }
     for (index, point) in board_points.iter().enumerate() {
         if !point.coords.iter().all(|v| v.is_finite()) {
-            return Err(CalibrationError::NotFinite {
-                view: usize::MAX,
-                index,
-            });
+            return Err(CalibrationError::BoardNotFinite { index });
         }
         if point.z.abs() > PLANAR_TOLERANCE_MM {
             return Err(CalibrationError::BoardNotPlanar { index, z: point.z });

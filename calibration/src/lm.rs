@@ -38,7 +38,8 @@ pub fn difference_step(x: f64) -> f64 {
     f64::EPSILON.cbrt() * x.abs().max(1.0)
 }
 
-/// The Jacobian of any problem by central differences over every parameter.
+/// The Jacobian of any problem by central differences over every parameter; one-sided where
+/// one side of a parameter leaves the problem's domain (a parameter at its boundary).
 pub fn central_difference_jacobian<P: LeastSquaresProblem + ?Sized>(
     problem: &P,
     parameters: &DVector<f64>,
@@ -47,6 +48,7 @@ pub fn central_difference_jacobian<P: LeastSquaresProblem + ?Sized>(
     let m = problem.residual_count();
     let mut plus = DVector::zeros(m);
     let mut minus = DVector::zeros(m);
+    let mut centre: Option<DVector<f64>> = None;
     let mut shifted = parameters.clone();
     for j in 0..parameters.len() {
         let h = difference_step(parameters[j]);
@@ -55,10 +57,29 @@ pub fn central_difference_jacobian<P: LeastSquaresProblem + ?Sized>(
         shifted[j] = parameters[j] - h;
         let ok_minus = problem.residuals(&shifted, &mut minus);
         shifted[j] = parameters[j];
-        if !(ok_plus && ok_minus) {
+        if ok_plus && ok_minus {
+            jacobian.set_column(j, &((&plus - &minus) / (2.0 * h)));
+            continue;
+        }
+        if !(ok_plus || ok_minus) {
             return false;
         }
-        jacobian.set_column(j, &((&plus - &minus) / (2.0 * h)));
+        if centre.is_none() {
+            let mut at_parameters = DVector::zeros(m);
+            if !problem.residuals(parameters, &mut at_parameters) {
+                return false;
+            }
+            centre = Some(at_parameters);
+        }
+        let Some(at_parameters) = centre.as_ref() else {
+            return false;
+        };
+        let column = if ok_plus {
+            (&plus - at_parameters) / h
+        } else {
+            (at_parameters - &minus) / h
+        };
+        jacobian.set_column(j, &column);
     }
     true
 }
@@ -365,9 +386,35 @@ mod tests {
         assert!(std_a > 1e-4 && std_a < 0.02, "std(a) = {std_a}");
     }
 
+    /// r = p + 1, defined only for p > 0: the unconstrained minimum lies outside the domain,
+    /// so every step towards it that crosses 0 must be rejected.
+    struct MinimumOutsideDomain;
+
+    impl LeastSquaresProblem for MinimumOutsideDomain {
+        fn residual_count(&self) -> usize {
+            1
+        }
+        fn residuals(&self, p: &DVector<f64>, r: &mut DVector<f64>) -> bool {
+            r[0] = p[0] + 1.0;
+            p[0] > 0.0
+        }
+    }
+
     #[test]
     fn steps_out_of_the_domain_are_rejected_not_taken() {
-        // From a = 0.01 the first Gauss–Newton step overshoots to a < 0 for this data.
+        let solution = minimise(
+            &MinimumOutsideDomain,
+            DVector::from_element(1, 2.0),
+            &LmOptions::default(),
+        )
+        .unwrap();
+        assert!(solution.parameters[0] > 0.0, "{solution:?}");
+        assert!(solution.parameters[0] < 1e-3, "{solution:?}");
+        assert!(solution.converged());
+    }
+
+    #[test]
+    fn a_far_start_still_reaches_the_exponential() {
         let samples: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, 5.0)).collect();
         let problem = ExponentialFit { samples };
         let solution = minimise(
