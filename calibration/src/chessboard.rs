@@ -277,9 +277,10 @@ pub struct ChessboardDetection {
     /// `r·columns + c` as in [`ChessboardPattern::board_points`].
     pub corners: Vec<Point2<f64>>,
     /// Mean over corners of the refinement residual, px: the gradient-weighted RMS distance
-    /// between the refined corner and the edge lines through its window's pixels. About
-    /// 0.1–0.3 px on sharp images; it grows with blur and noise, so a view with a much larger
-    /// value than its siblings is blurred or not a clean board.
+    /// between the refined corner and the edge lines through its window's pixels. It measures
+    /// how wide the edges are: about 1.3 px on a sharp image (the detector's own 1.5 px
+    /// smoothing), more with defocus, motion blur or noise, so a view whose value stands out
+    /// from its siblings' is worth a look before it enters a calibration.
     pub refinement_residual_px: f64,
     /// Weakest corner's Michelson contrast on the X-junction ring (0–1): how well lit and
     /// focused the worst part of the board is.
@@ -291,6 +292,7 @@ pub struct ChessboardDetection {
 ///
 /// A board that is not found whole — occluded, cropped, of another pattern — is an error,
 /// never a partial or possibly mis-ordered answer. The result depends only on the image.
+/// A 1920×1080 image takes about 0.15 s in a release build (one core, shared machine).
 pub fn detect_chessboard(
     image: &GrayImage,
     pattern: ChessboardPattern,
