@@ -84,6 +84,9 @@ const MIN_LIGHTS_PER_PIXEL: usize = 3;
 /// later ones correct for albedo variation; the change after three is below 1e-4.
 const INTENSITY_ROUNDS: usize = 3;
 
+/// A ray: origin (camera frame, mm) and unit direction.
+pub type Ray = (Point3<f64>, Unit<Vector3<f64>>);
+
 /// Which image of a capture set an error is about.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum CaptureImage {
@@ -807,7 +810,7 @@ pub fn calibrate_lights(
         LightKind::Near => 2,
     };
     let mut chrome_spheres = Vec::with_capacity(input.chrome.len());
-    let mut rays: Vec<Vec<(Point3<f64>, Unit<Vector3<f64>>)>> = vec![Vec::new(); light_count];
+    let mut rays: Vec<Vec<Ray>> = vec![Vec::new(); light_count];
     let mut residuals: Vec<LightResidual> = (0..light_count)
         .map(|_| LightResidual {
             highlight_positions: Vec::new(),
@@ -1055,7 +1058,7 @@ fn otsu(image: &GrayImage) -> Option<Classes> {
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
             (lo.min(v), hi.max(v))
         });
-    if !(high > low) {
+    if high <= low {
         return None;
     }
     let (low, high) = (low as f64, high as f64);
@@ -1503,7 +1506,7 @@ mod tests {
     /// Optical blur (Gaussian PSF), pixels.
     const PSF_SIGMA_PX: f64 = 0.8;
     /// Sub-samples per axis per pixel: everywhere, and where a highlight may fall.
-    const COARSE: usize = 4;
+    const COARSE: usize = 3;
     const FINE: usize = 16;
 
     /// 800×600, 1600 px focal length, mild barrel distortion and an off-centre principal point.
@@ -1622,12 +1625,50 @@ mod tests {
     }
 
     impl Sensor {
-        fn new(model: &CameraModel) -> Self {
-            let (width, height) = (model.width as usize, model.height as usize);
+        /// The image of per-pixel (box-filtered) radiance blurred by the PSF inside the region.
+        /// Box then blur loses where within a pixel a point source lies, but not where an edge
+        /// lies (coverage is linear in its position), so this serves for everything but the
+        /// highlights, which [`Sensor::splat`] adds.
+        fn blurred(
+            model: &CameraModel,
+            radiance: &[f64],
+            (x0, x1, y0, y1): (usize, usize, usize, usize),
+        ) -> Self {
+            let w = model.width as usize;
+            let reach = (3.5 * PSF_SIGMA_PX).ceil() as i64;
+            let kernel: Vec<f64> = (-reach..=reach)
+                .map(|d| {
+                    (-(d * d) as f64 / (2.0 * PSF_SIGMA_PX * PSF_SIGMA_PX)).exp()
+                        / (std::f64::consts::TAU.sqrt() * PSF_SIGMA_PX)
+                })
+                .collect();
+            let at = |img: &[f64], x: i64, y: i64| {
+                let x = x.clamp(0, model.width as i64 - 1) as usize;
+                let y = y.clamp(0, model.height as i64 - 1) as usize;
+                img[y * w + x]
+            };
+            let mut horizontal = radiance.to_vec();
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    horizontal[y * w + x] = (-reach..=reach)
+                        .zip(&kernel)
+                        .map(|(d, k)| k * at(radiance, x as i64 + d, y as i64))
+                        .sum();
+                }
+            }
+            let mut irradiance = horizontal.clone();
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    irradiance[y * w + x] = (-reach..=reach)
+                        .zip(&kernel)
+                        .map(|(d, k)| k * at(&horizontal, x as i64, y as i64 + d))
+                        .sum();
+                }
+            }
             Self {
-                width,
-                height,
-                irradiance: vec![BACKGROUND; width * height],
+                width: w,
+                height: model.height as usize,
+                irradiance,
             }
         }
 
@@ -1700,28 +1741,28 @@ mod tests {
             Some((p, r)) if emitter.is_some_and(|e| e.hit(&p, &r)) => LED_RADIANCE,
             Some((_, r)) => environment(&r),
         };
-        let mut ambient = Sensor::new(model);
-        let mut centres = vec![None; (model.width * model.height) as usize];
+        let mut radiance = vec![BACKGROUND; (model.width * model.height) as usize];
+        let mut centres = vec![None; radiance.len()];
         let coarse_area = 1.0 / (COARSE * COARSE) as f64;
         for y in y0..=y1 {
             for x in x0..=x1 {
-                for sub in subsamples(x, y, COARSE) {
-                    ambient.splat(sub, shade(&sub, None) - BACKGROUND, coarse_area);
-                }
+                radiance[y * w + x] = subsamples(x, y, COARSE)
+                    .map(|sub| shade(&sub, None) * coarse_area)
+                    .sum();
                 centres[y * w + x] = mirror(&Point2::new(x as f64, y as f64));
             }
         }
-        // How far the reflected ray turns from one pixel to the next: beyond a few of these
-        // from the LED, a pixel cannot see it and needs no fine sampling.
+        let ambient = Sensor::blurred(model, &radiance, (x0, x1, y0, y1));
+        // How far the reflected ray turns from one pixel to the next (between pixel centres on
+        // the sphere): beyond a few of these from the LED, a pixel cannot see it and needs no
+        // fine sampling.
         let footprint = |x: usize, y: usize| {
             let Some((_, r)) = centres[y * w + x] else {
                 return std::f64::consts::PI;
             };
             [(x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)]
                 .iter()
-                .map(|&(a, b)| {
-                    centres[b * w + a].map_or(std::f64::consts::PI, |(_, s)| r.angle(&s))
-                })
+                .filter_map(|&(a, b)| centres[b * w + a].map(|(_, s)| r.angle(&s)))
                 .fold(0.0, f64::max)
         };
         let fine_area = 1.0 / (FINE * FINE) as f64;
@@ -1746,10 +1787,13 @@ mod tests {
                         if offset > size + 3.0 * footprint(x, y) {
                             continue;
                         }
-                        // Replace this pixel's coarse samples by fine ones that see the LED.
-                        for sub in subsamples(x, y, COARSE) {
-                            sensor.splat(sub, BACKGROUND - shade(&sub, None), coarse_area);
-                        }
+                        // Replace this pixel's box-filtered radiance (blurred as if from its
+                        // centre) by fine samples that see the LED.
+                        sensor.splat(
+                            Point2::new(x as f64, y as f64),
+                            BACKGROUND - radiance[y * w + x],
+                            1.0,
+                        );
                         for sub in subsamples(x, y, FINE) {
                             sensor.splat(sub, shade(&sub, Some(emitter)) - BACKGROUND, fine_area);
                         }
@@ -1783,17 +1827,27 @@ mod tests {
             }
         }
         let area = 1.0 / (COARSE * COARSE) as f64;
+        let w = model.width as usize;
         (0..lights.len())
             .map(|k| {
-                let mut sensor = Sensor::new(model);
-                for (sub, hit) in &samples {
-                    if let Some((p, n)) = hit {
-                        let (_, shading) = lights.shading(k, n, Some(p)).unwrap();
-                        let radiance = albedo * intensities[k] * shading.max(0.0);
-                        sensor.splat(*sub, radiance - BACKGROUND, area);
+                let mut radiance = vec![BACKGROUND; (model.width * model.height) as usize];
+                for y in y0..=y1 {
+                    for x in x0..=x1 {
+                        radiance[y * w + x] = 0.0;
                     }
                 }
-                sensor.expose(seed + k as u64)
+                for (sub, hit) in &samples {
+                    let pixel = sub.y.round() as usize * w + sub.x.round() as usize;
+                    radiance[pixel] += area
+                        * match hit {
+                            None => BACKGROUND,
+                            Some((p, n)) => {
+                                let (_, shading) = lights.shading(k, n, Some(p)).unwrap();
+                                albedo * intensities[k] * shading.max(0.0)
+                            }
+                        };
+                }
+                Sensor::blurred(model, &radiance, (x0, x1, y0, y1)).expose(seed + k as u64)
             })
             .collect()
     }
@@ -2234,5 +2288,250 @@ mod tests {
             "{error}"
         );
         assert!(error.to_string().contains("light 2"), "{error}");
+    }
+
+    /// Times a full 96-light near calibration at 612×512 (three chrome positions and a matte
+    /// sphere); a measurement, not an assertion on time. Run with
+    /// `cargo test -p calibration --release -- --ignored --nocapture calibration_of_96`.
+    #[test]
+    #[ignore = "benchmark: renders 384 frames"]
+    fn calibration_of_96_lights_at_612_by_512() {
+        let model = CameraModel::pinhole(612, 512, 40f64.to_radians());
+        let radius = 20.0;
+        let leds = dome(96, 500.0);
+        let emitters: Vec<Option<Emitter>> = leds
+            .iter()
+            .map(|&position| {
+                Some(Emitter::Near {
+                    position,
+                    radius_mm: 3.0,
+                })
+            })
+            .collect();
+        let chrome = [
+            Point3::new(-70.0, -30.0, 500.0),
+            Point3::new(70.0, -20.0, 520.0),
+            Point3::new(0.0, 60.0, 480.0),
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, centre)| {
+            let (ambient, light_images) =
+                render_chrome(&model, centre, radius, &emitters, 10_000 * i as u64);
+            ChromePosition {
+                silhouette: Some(ambient),
+                light_images,
+            }
+        })
+        .collect();
+        let truth = LightGeometry::Near {
+            positions_mm: leds.clone(),
+            axes: leds
+                .iter()
+                .map(|p| Unit::new_normalize(object_centre() - p))
+                .collect(),
+            profile_exponent: 1.0,
+            object_centre_mm: object_centre(),
+        };
+        let intensities = vec![1.0; leds.len()];
+        let matte_images = render_matte(
+            &model,
+            &Point3::new(0.0, 0.0, 500.0),
+            40.0,
+            0.5,
+            &truth,
+            &intensities,
+            9,
+        );
+        let input = LightCaptureSet {
+            kind: LightKind::Near,
+            chrome,
+            chrome_radius_mm: radius,
+            matte: Some(MatteCapture {
+                silhouette: None,
+                light_images: matte_images,
+                radius_mm: 40.0,
+            }),
+            object_centre_mm: object_centre(),
+            profile_exponent: 1.0,
+            saturation_level: 1.0,
+        };
+        let started = std::time::Instant::now();
+        let report = calibrate_lights(&input, &model).unwrap();
+        let elapsed = started.elapsed();
+        let errors: Vec<f64> = report
+            .calibration
+            .lights
+            .iter()
+            .zip(&leds)
+            .map(|(l, t)| (l.position_mm.unwrap() - t).norm())
+            .collect();
+        eprintln!(
+            "96 near lights, 3 chrome positions + matte, 612×512: calibrate_lights took {elapsed:.2?}; position error median {:.2} mm, worst {:.2} mm",
+            median_of(errors.clone()),
+            errors.iter().copied().fold(0.0, f64::max)
+        );
+        assert_eq!(report.calibration.lights.len(), 96);
+    }
+
+    /// The DiLiGenT ball (`ballPNG`): real images, published light directions, intensities and
+    /// ground-truth normals.
+    mod diligent {
+        use super::*;
+        use std::path::{Path, PathBuf};
+
+        fn dataset() -> Option<PathBuf> {
+            let dir = PathBuf::from(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/../../shared/data/diligent/ballPNG"
+            ));
+            if dir.join("filenames.txt").is_file() {
+                Some(dir)
+            } else {
+                eprintln!(
+                    "skipped: the DiLiGenT ball is not at {} (copy ballPNG there to run this test)",
+                    dir.display()
+                );
+                None
+            }
+        }
+
+        /// Rows of whitespace-separated numbers.
+        fn table(path: &Path) -> Vec<Vec<f64>> {
+            std::fs::read_to_string(path)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .map(|l| l.split_whitespace().map(|v| v.parse().unwrap()).collect())
+                .collect()
+        }
+
+        /// DiLiGenT's frame (x right, y up, z toward the camera) to OpenCV's.
+        fn flip_yz(v: &[f64]) -> Vector3<f64> {
+            Vector3::new(v[0], -v[1], -v[2])
+        }
+
+        /// The three channels of each light image, 16-bit scaled to 0–1.
+        fn channels(dir: &Path) -> [Vec<GrayImage>; 3] {
+            let names = std::fs::read_to_string(dir.join("filenames.txt")).unwrap();
+            let mut out: [Vec<GrayImage>; 3] = Default::default();
+            for name in names.lines().map(str::trim).filter(|n| !n.is_empty()) {
+                let path = dir.join(name);
+                let rgb = image::open(&path)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+                    .to_rgb16();
+                let (w, h) = rgb.dimensions();
+                for (c, channel) in out.iter_mut().enumerate() {
+                    let values: Vec<u16> = rgb.pixels().map(|p| p.0[c]).collect();
+                    channel.push(GrayImage::from_u16(w, h, &values));
+                }
+            }
+            out
+        }
+
+        fn mask(dir: &Path) -> GrayImage {
+            let mask = image::open(dir.join("mask.png")).unwrap().to_luma8();
+            let (w, h) = mask.dimensions();
+            GrayImage::new(w, h, mask.pixels().map(|p| p.0[0] as f32 / 255.0).collect())
+        }
+
+        #[test]
+        fn intensities_recovered_from_the_ball_match_the_published_ones() {
+            let Some(dir) = dataset() else {
+                return;
+            };
+            let started = std::time::Instant::now();
+            let images = channels(&dir);
+            let loaded = started.elapsed();
+            let (width, height) = (images[0][0].width, images[0][0].height);
+            let mask = mask(&dir);
+            let arrays = crate::matlab::read_mat_file(&dir.join("Normal_gt.mat")).unwrap();
+            let normal_gt = crate::matlab::find(&arrays, "Normal_gt").unwrap();
+            assert_eq!(normal_gt.dims, [height as usize, width as usize, 3]);
+            let plane = (width * height) as usize;
+            let normals: Vec<Vector3<f64>> = (0..plane)
+                .map(|i| {
+                    let (row, col) = (i / width as usize, i % width as usize);
+                    let at = row + height as usize * col;
+                    let n = [0, 1, 2].map(|c| normal_gt.data[at + c * plane]);
+                    if mask.pixels[i] > 0.5 {
+                        flip_yz(&n)
+                    } else {
+                        Vector3::zeros()
+                    }
+                })
+                .collect();
+            let surface = LitSurface::from_normal_map(width, height, &normals);
+            let directions: Vec<Unit<Vector3<f64>>> = table(&dir.join("light_directions.txt"))
+                .iter()
+                .map(|d| Unit::new_normalize(flip_yz(d)))
+                .collect();
+            let published = table(&dir.join("light_intensities.txt"));
+            assert_eq!(directions.len(), images[0].len());
+            let geometry = LightGeometry::Distant { directions };
+            let solve_started = std::time::Instant::now();
+            for (c, channel_images) in images.iter().enumerate() {
+                let found = relative_intensities(channel_images, &surface, &geometry, 1.0).unwrap();
+                let truth: Vec<f64> = published.iter().map(|row| row[c]).collect();
+                let mean = truth.iter().sum::<f64>() / truth.len() as f64;
+                let errors: Vec<f64> = found
+                    .iter()
+                    .zip(&truth)
+                    .map(|(f, t)| (f / (t / mean) - 1.0).abs())
+                    .collect();
+                let median = median_of(errors.clone());
+                let worst = errors.iter().copied().fold(0.0, f64::max);
+                let above_2_percent = errors.iter().filter(|&&e| e > 0.02).count();
+                eprintln!(
+                    "DiLiGenT ball, channel {}: relative intensity error median {:.2} %, max {:.2} % ({above_2_percent} lights above 2 %) over {} lights, {} normal pixels",
+                    ["R", "G", "B"][c],
+                    100.0 * median,
+                    100.0 * worst,
+                    found.len(),
+                    surface.pixels.len()
+                );
+                // The published intensities were measured separately (on a white target) and
+                // the ball has a weak specular lobe and shadows near the terminator. Measured:
+                // medians 0.7–0.9 %; the worst are the four lights within 6° of the view axis,
+                // 4–6.3 % low in every channel and with every n·l threshold tried (0.3, 0.6), a
+                // systematic difference between ball and target, not noise. Bounds with margin.
+                assert!(median < 0.015, "channel {c}: median error {median}");
+                assert!(worst < 0.08, "channel {c}: max error {worst}");
+            }
+            eprintln!(
+                "DiLiGenT ball: loading 96 RGB images {:.2?}, intensities for 3 channels {:.2?}",
+                loaded,
+                solve_started.elapsed()
+            );
+        }
+
+        #[test]
+        fn the_ball_mask_fits_a_sphere_silhouette() {
+            let Some(dir) = dataset() else {
+                return;
+            };
+            let mask = mask(&dir);
+            // A pinhole so long that the projection is nearly orthographic, as DiLiGenT's is.
+            let focal_px = 1e5;
+            let model = CameraModel::pinhole(
+                mask.width,
+                mask.height,
+                2.0 * (mask.width as f64 / 2.0 / focal_px).atan(),
+            );
+            let fit = locate_sphere(&mask, &model, 50.0).unwrap();
+            let area = mask.pixels.iter().filter(|&&v| v > 0.5).count() as f64;
+            let radius_px = focal_px * 50.0 / fit.centre_mm.z;
+            eprintln!(
+                "DiLiGenT ball mask: centre ({:.2}, {:.2}) px, radius {radius_px:.2} px (area gives {:.2}), {} edge points, edge RMS {:.3} px",
+                fit.centre_px.x,
+                fit.centre_px.y,
+                (area / std::f64::consts::PI).sqrt(),
+                fit.edge_points,
+                fit.rms_px
+            );
+            // A binary mask's staircase edge is good to about a third of a pixel.
+            assert!(fit.rms_px < 0.4, "edge RMS {}", fit.rms_px);
+            assert!((radius_px - (area / std::f64::consts::PI).sqrt()).abs() < 1.0);
+        }
     }
 }
