@@ -731,7 +731,8 @@ pub struct ChromePosition {
 #[derive(Debug, Clone, PartialEq)]
 pub struct MatteCapture {
     /// An image where the sphere is brighter than the background; `None` uses the mean of the
-    /// light images.
+    /// light images, whose rim is soft where few lights reach it — an evenly lit (ambient)
+    /// frame gives the cleaner silhouette.
     pub silhouette: Option<GrayImage>,
     /// One image per LED.
     pub light_images: Vec<GrayImage>,
@@ -2297,14 +2298,14 @@ mod tests {
     #[ignore = "benchmark: renders 384 frames"]
     fn calibration_of_96_lights_at_612_by_512() {
         let model = CameraModel::pinhole(612, 512, 40f64.to_radians());
-        let radius = 20.0;
+        let radius = 30.0;
         let leds = dome(96, 500.0);
         let emitters: Vec<Option<Emitter>> = leds
             .iter()
             .map(|&position| {
                 Some(Emitter::Near {
                     position,
-                    radius_mm: 3.0,
+                    radius_mm: 5.0,
                 })
             })
             .collect();
