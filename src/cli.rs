@@ -1,6 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{controller, export, import, normals, ports, scan, sim, verify};
+use crate::commands::{calibrate, controller, export, import, normals, ports, scan, sim, verify};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -38,6 +38,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Capture a scan (views × lights + dark frames) into the scan store, or resume one.
     Scan(scan::ScanArgs),
+    /// Calibrate the rig: camera intrinsics, turntable axis, lights (writes calibration.toml).
+    Calibrate(calibrate::CalibrateArgs),
     /// Check a scan folder's completeness and every frame's checksum.
     Verify(verify::VerifyArgs),
     /// Write a complete scan in another dataset layout (DiLiGenT-MV).

@@ -1,5 +1,6 @@
 //! One module per subcommand: its clap arguments and its `run`.
 
+pub mod calibrate;
 pub mod controller;
 pub mod export;
 pub mod import;
