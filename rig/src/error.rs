@@ -115,6 +115,9 @@ pub enum HardwareError {
     /// From the V4L2 camera backend.
     #[error(transparent)]
     V4l2(#[from] crate::v4l2::V4l2Error),
+    /// From the nokhwa camera backend.
+    #[error(transparent)]
+    Nokhwa(#[from] crate::nokhwa_camera::NokhwaCameraError),
     /// From a GRBL (G-code) turntable.
     #[error(transparent)]
     Grbl(#[from] crate::grbl::GrblError),

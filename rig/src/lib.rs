@@ -4,7 +4,8 @@
 //!   any hardware: the native serial controller ([`SerialController`]), a G-code turntable, or
 //!   the simulator in `sim/`. Optional capabilities (hardware-triggered strobes) are trait
 //!   methods with a default "unsupported" answer, so a driver implements only what it has.
-//! - [`camera::Camera`]: the camera seam, delivering linear 16-bit [`Frame`]s.
+//! - [`camera::Camera`]: the camera seam, delivering linear 16-bit [`Frame`]s; its backends are
+//!   [`v4l2`] (Linux) and [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa).
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
@@ -18,6 +19,7 @@ pub mod camera;
 pub mod controller;
 pub mod error;
 pub mod grbl;
+pub mod nokhwa_camera;
 pub mod port;
 pub mod sequencer;
 pub mod traits;
