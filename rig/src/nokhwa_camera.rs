@@ -29,8 +29,8 @@
 //!   and settings re-applied and verified, before its next use ([`NokhwaCamera::reopen`] does it
 //!   at once).
 //!
-//! The decisions (format choice, control negotiation, conversion dispatch) run on the small
-//! [`Device`] trait, which nokhwa's camera implements and tests fake.
+//! The decisions (format choice, control negotiation, conversion dispatch) run on a small
+//! internal `Device` trait, which nokhwa's camera implements and tests fake.
 //!
 //! Limits:
 //! - Gamma: the 8-bit formats come out of the camera's image pipeline and are usually
@@ -49,6 +49,8 @@
 //!   V4L2), else the time since the camera was opened at which the frame was dequeued;
 //!   `sequence` counts frames dequeued, continued across re-opens.
 //! - Listing formats opens each camera, and nokhwa may leave it set to its first format.
+//! - A re-open uses the same index: a USB camera that comes back under another index (another
+//!   `/dev/videoN`) is not followed.
 
 use crate::camera::{Camera, Frame};
 use crate::error::HardwareError;
@@ -1038,8 +1040,8 @@ pub(crate) fn configure(
     })
 }
 
-/// Converts one frame of `format` to 16-bit samples with the V4L2 backend's converters;
-/// returns the samples and the samples per pixel.
+/// Converts one frame of `format` to 16-bit samples, [`NokhwaFormat::channels`] per pixel,
+/// with the V4L2 backend's converters (8-bit `v` becomes `v << 8`, 255 becomes `u16::MAX`).
 pub(crate) fn convert(format: &NokhwaFormat, data: &[u8]) -> Result<Vec<u16>, String> {
     let (width, height) = (format.width, format.height);
     let converted = match format.frame_format {
@@ -1669,6 +1671,8 @@ mod tests {
         /// `frame()` blocks while this is set (a hung camera).
         hang: AtomicBool,
         opens: AtomicUsize,
+        /// Frames `frame()` returned, across opens.
+        dequeued: AtomicUsize,
         /// Every control set, as (control, value), across opens.
         sets: StdMutex<Vec<(KnownCameraControl, ControlValueSetter)>>,
     }
@@ -1872,6 +1876,7 @@ mod tests {
                 std::thread::sleep(Duration::from_millis(5));
             }
             std::thread::sleep(self.frame_interval);
+            self.shared.dequeued.fetch_add(1, Ordering::SeqCst);
             let format = self.format.expect("a format was set");
             let (width, height) = (format.width, format.height);
             // YUYV with luma x + 16 y, chroma 0x80.
@@ -2456,6 +2461,32 @@ mod tests {
         );
         assert_eq!(first.sample(3, 2, 0), (3 + 16 * 2) << 8);
         assert!(second.sequence > first.sequence);
+    }
+
+    #[tokio::test]
+    async fn frames_are_dequeued_between_captures_so_a_capture_never_gets_a_stale_one() {
+        let shared = Arc::new(Shared::default());
+        let camera = NokhwaCamera::open_with(
+            "nokhwa:0 (fake)".to_string(),
+            fake_opener(&shared, Quirks::default()),
+            fast_options(),
+        )
+        .await
+        .unwrap();
+        let first = camera.capture().await.unwrap();
+        // Nobody captures meanwhile, yet the camera's thread keeps taking frames off the device.
+        while shared.dequeued.load(Ordering::SeqCst) < first.sequence as usize + 10 {
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let dequeued_before = shared.dequeued.load(Ordering::SeqCst) as u64;
+        let second = camera.capture().await.unwrap();
+        // Frame k is the (k+1)-th dequeued: this one was dequeued after the request.
+        assert!(
+            second.sequence >= dequeued_before,
+            "frame {} is older than the request (after frame {})",
+            second.sequence,
+            dequeued_before - 1
+        );
     }
 
     #[tokio::test]
