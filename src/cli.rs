@@ -56,6 +56,9 @@ const EXAMPLES: &str = "\
 Examples:
   rig scan --object demo --sim            a full simulated scan into ./scans/demo/<time>
   rig scan --resume scans/demo/<time>     continue an interrupted scan
+  rig scan --object cup --port PORT --calibration calibration.toml --camera /dev/video0
+                                          a real rig; --camera nokhwa:0 (index) or
+                                          nokhwa:NAME opens the camera through nokhwa
   rig verify scans/demo/<time>            completeness and checksums; non-zero on problems
   rig sim controller                      start a simulated controller; prints its port
   rig controller --port PORT status       what the controller reports

@@ -67,8 +67,9 @@ pub struct ScanArgs {
     /// unless --grbl-port names a G-code turntable.
     #[arg(long, conflicts_with = "sim", requires = "camera")]
     pub port: Option<String>,
-    /// Camera of a real rig: a V4L2 device path (/dev/video0, /dev/v4l/by-id/…) or a part of
-    /// its name.
+    /// Camera of a real rig. V4L2 (Linux): a device path (/dev/video0, /dev/v4l/by-id/…) or a
+    /// part of its name. nokhwa (Windows, macOS; Linux too): nokhwa:INDEX or nokhwa:NAME, a part
+    /// of the name nokhwa lists. Either way exposure and gain are set manually and verified.
     #[arg(long, conflicts_with = "sim", requires = "port")]
     pub camera: Option<String>,
     /// A GRBL (G-code) turntable on this port instead of the controller's own.
@@ -328,13 +329,31 @@ async fn connect_hardware(hardware: &HardwareSettings) -> Result<Rig> {
         }
         None => controller.clone(),
     };
-    let camera = rig::v4l2::V4l2Camera::open(&hardware.camera, rig::v4l2::V4l2Options::default())
-        .await
-        .with_context(|| format!("cannot use camera {}", hardware.camera))?;
     Ok(Rig {
         turntable,
         lights: controller,
-        camera: Arc::new(camera),
+        camera: open_camera(&hardware.camera).await?,
+    })
+}
+
+/// Opens the camera `--camera` names: `nokhwa:INDEX|NAME` through nokhwa, anything else
+/// through V4L2.
+async fn open_camera(spec: &str) -> Result<Arc<dyn rig::Camera>> {
+    let context = || format!("cannot use camera {spec}");
+    Ok(match rig::nokhwa_camera::NokhwaSelector::from_spec(spec) {
+        Some(selector) => Arc::new(
+            rig::nokhwa_camera::NokhwaCamera::open(
+                &selector,
+                rig::nokhwa_camera::NokhwaOptions::default(),
+            )
+            .await
+            .with_context(context)?,
+        ),
+        None => Arc::new(
+            rig::v4l2::V4l2Camera::open(spec, rig::v4l2::V4l2Options::default())
+                .await
+                .with_context(context)?,
+        ),
     })
 }
 
