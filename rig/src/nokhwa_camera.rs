@@ -405,7 +405,9 @@ impl NokhwaCameraInfo {
         matches!(&self.formats, Ok(formats) if !formats.is_empty())
     }
 
-    fn label(&self) -> String {
+    /// One line for listings and messages: `nokhwa:0 (HD Pro Webcam C920)`, marked when it
+    /// offers no formats (the selector to pass to `--camera` comes first).
+    pub fn label(&self) -> String {
         let kind = if self.usable() { "" } else { ", no formats" };
         format!("{SPEC_PREFIX}{} ({}{kind})", self.index, self.name)
     }
