@@ -2,7 +2,9 @@
 //!
 //! - [`VirtualCamera`] renders what the simulated controller's state shows — the turntable
 //!   angle and the lit LEDs are read from the firmware state machine itself, never passed in by
-//!   the sequencer — on demand, with caches for traced views and per-LED radiance.
+//!   the sequencer — on demand from a [`RadianceSource`] (an object scan, [`SyntheticScanSource`],
+//!   or a calibration target, [`crate::targets::CalibrationScene`]), with a per-LED radiance
+//!   cache.
 //! - [`ReplayCamera`] returns recorded frames of an existing dataset (DiLiGenT-MV, or anything
 //!   implementing [`FrameSource`], such as the scan store) for the current view and lit LED.
 //!
@@ -17,6 +19,7 @@ use crate::render::ViewTrace;
 use crate::sensor::SensorModel;
 use crate::synthetic::SyntheticScan;
 use async_trait::async_trait;
+use calibration::CameraModel;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rig::{Camera, Frame, HardwareError, steps_to_angle};
@@ -226,21 +229,116 @@ fn illumination(controller: &SimController) -> Illumination {
     })
 }
 
+/// What a [`VirtualCamera`] shows: the noise-free radiance of the scene on the rig for any
+/// turntable angle and LED, with the camera and sensor that image it.
+///
+/// A frame under several LEDs is the [`ambient`](RadianceSource::ambient) image plus each lit
+/// LED's [`radiance`](RadianceSource::radiance) scaled by its level, so a source must split its
+/// light that way: what is there whatever the LEDs do, and what each LED adds.
+pub trait RadianceSource: Send + Sync {
+    /// The camera (its size is the frame size).
+    fn camera(&self) -> &CameraModel;
+    /// The sensor that turns radiance into samples.
+    fn sensor(&self) -> &SensorModel;
+    /// LEDs the scene is lit by (the simulated controller gets as many).
+    fn led_count(&self) -> usize;
+    /// Radiance (row-major, photometric-stereo units) that LED `led` at full level adds at
+    /// turntable angle `angle_rad`.
+    fn radiance(&self, angle_rad: f64, led: usize) -> Vec<f32>;
+    /// Radiance present whatever the LEDs do (room light, a backdrop, the surround a mirror
+    /// reflects) at `angle_rad` — all a frame shows when no LED is lit — or `None` for a rig in
+    /// the dark.
+    fn ambient(&self, angle_rad: f64) -> Option<Vec<f32>>;
+    /// What the scene is, for messages.
+    fn describe(&self) -> String;
+}
+
+/// An object scan as a [`RadianceSource`]: the object traced once per turntable position
+/// (the last few traces kept, as they are the expensive part) and shaded per LED; dark when no
+/// LED is lit.
+pub struct SyntheticScanSource {
+    scan: Arc<SyntheticScan>,
+    traces: Mutex<VecDeque<(u64, Arc<ViewTrace>)>>,
+}
+
+impl SyntheticScanSource {
+    /// Renders `scan`.
+    pub fn new(scan: Arc<SyntheticScan>) -> Self {
+        Self {
+            scan,
+            traces: Mutex::new(VecDeque::new()),
+        }
+    }
+
+    /// The scan rendered.
+    pub fn scan(&self) -> &Arc<SyntheticScan> {
+        &self.scan
+    }
+
+    fn trace(&self, angle_rad: f64) -> Arc<ViewTrace> {
+        // The same controller position always gives bit-identical angles.
+        let key = angle_rad.to_bits();
+        if let Some((_, trace)) = lock(&self.traces).iter().find(|(k, _)| *k == key) {
+            return Arc::clone(trace);
+        }
+        let trace = Arc::new(crate::render::trace_view(
+            &self.scan.scene,
+            &self.scan.rig,
+            angle_rad,
+        ));
+        let mut traces = lock(&self.traces);
+        traces.push_back((key, Arc::clone(&trace)));
+        if traces.len() > TRACE_CACHE {
+            traces.pop_front();
+        }
+        trace
+    }
+}
+
+impl RadianceSource for SyntheticScanSource {
+    fn camera(&self) -> &CameraModel {
+        &self.scan.rig.camera
+    }
+
+    fn sensor(&self) -> &SensorModel {
+        &self.scan.sensor
+    }
+
+    fn led_count(&self) -> usize {
+        self.scan.lights.leds.len()
+    }
+
+    fn radiance(&self, angle_rad: f64, led: usize) -> Vec<f32> {
+        self.scan.radiance(&self.trace(angle_rad), led)
+    }
+
+    fn ambient(&self, _angle_rad: f64) -> Option<Vec<f32>> {
+        None
+    }
+
+    fn describe(&self) -> String {
+        "synthetic object scan".into()
+    }
+}
+
 /// A camera that renders the simulated rig as the simulated controller has it right now.
 pub struct VirtualCamera {
-    scan: Arc<SyntheticScan>,
+    source: Arc<dyn RadianceSource>,
     controller: Arc<SimController>,
     stream: Mutex<Stream>,
-    traces: Mutex<VecDeque<(i32, Arc<ViewTrace>)>>,
     radiance: Mutex<RadianceCache>,
 }
 
-/// Per-(position, LED) radiance images, oldest evicted first.
+/// Per-(position, LED) radiance images, oldest evicted first; LED `None` is the ambient image
+/// (absent where the source has none).
 #[derive(Default)]
 struct RadianceCache {
-    images: HashMap<(i32, usize), Arc<Vec<f32>>>,
-    order: VecDeque<(i32, usize)>,
+    images: HashMap<RadianceKey, Option<Arc<Vec<f32>>>>,
+    order: VecDeque<RadianceKey>,
 }
+
+/// Controller position and LED (`None`: the ambient image).
+type RadianceKey = (i32, Option<usize>);
 
 impl VirtualCamera {
     /// A camera on `controller`'s rig showing `scan`'s object; the LED count of the scan and
@@ -250,47 +348,50 @@ impl VirtualCamera {
         controller: Arc<SimController>,
         behaviour: CameraBehaviour,
     ) -> Self {
-        let exposure_us = scan.sensor.exposure_us;
+        Self::with_source(
+            Arc::new(SyntheticScanSource::new(scan)),
+            controller,
+            behaviour,
+        )
+    }
+
+    /// A camera on `controller`'s rig showing whatever `source` renders; the LED count of the
+    /// source and the controller must agree.
+    pub fn with_source(
+        source: Arc<dyn RadianceSource>,
+        controller: Arc<SimController>,
+        behaviour: CameraBehaviour,
+    ) -> Self {
+        let exposure_us = source.sensor().exposure_us;
         Self {
-            scan,
+            source,
             controller,
             stream: Mutex::new(Stream::new(behaviour, exposure_us)),
-            traces: Mutex::new(VecDeque::new()),
             radiance: Mutex::new(RadianceCache::default()),
         }
     }
 
-    fn trace(&self, position_steps: i32) -> Arc<ViewTrace> {
-        if let Some((_, trace)) = lock(&self.traces)
-            .iter()
-            .find(|(p, _)| *p == position_steps)
-        {
-            return Arc::clone(trace);
+    /// What the camera shows.
+    pub fn source(&self) -> &Arc<dyn RadianceSource> {
+        &self.source
+    }
+
+    /// Radiance of LED `led` (or, for `None`, the ambient image) at a controller position,
+    /// cached.
+    fn cached_radiance(&self, position_steps: i32, led: Option<usize>) -> Option<Arc<Vec<f32>>> {
+        let key = (position_steps, led);
+        if let Some(r) = lock(&self.radiance).images.get(&key) {
+            return r.clone();
         }
         let steps_per_rev = self.controller.inspect(|c| c.config().steps_per_rev);
         let angle = steps_to_angle(position_steps, steps_per_rev);
-        let trace = Arc::new(crate::render::trace_view(
-            &self.scan.scene,
-            &self.scan.rig,
-            angle,
-        ));
-        let mut traces = lock(&self.traces);
-        traces.push_back((position_steps, Arc::clone(&trace)));
-        if traces.len() > TRACE_CACHE {
-            traces.pop_front();
+        let radiance = match led {
+            Some(led) => Some(self.source.radiance(angle, led)),
+            None => self.source.ambient(angle),
         }
-        trace
-    }
-
-    fn led_radiance(&self, position_steps: i32, led: usize) -> Arc<Vec<f32>> {
-        let key = (position_steps, led);
-        if let Some(r) = lock(&self.radiance).images.get(&key) {
-            return Arc::clone(r);
-        }
-        let trace = self.trace(position_steps);
-        let radiance = Arc::new(self.scan.radiance(&trace, led));
+        .map(Arc::new);
         let mut cache = lock(&self.radiance);
-        cache.images.insert(key, Arc::clone(&radiance));
+        cache.images.insert(key, radiance.clone());
         cache.order.push_back(key);
         while cache.order.len() > RADIANCE_CACHE {
             if let Some(old) = cache.order.pop_front() {
@@ -302,32 +403,50 @@ impl VirtualCamera {
 
     fn render(&self, state: &Illumination) -> Vec<f32> {
         let (w, h) = self.resolution();
-        let mut total = vec![0.0f32; (w * h) as usize];
+        let mut total = match self.cached_radiance(state.position_steps, None) {
+            Some(ambient) => ambient.as_ref().clone(),
+            None => vec![0.0f32; (w * h) as usize],
+        };
         let max_level = self.controller.inspect(|c| c.config().max_led_level.max(1)) as f32;
+        let led_count = self.source.led_count();
         for (led, &level) in state.leds.iter().enumerate() {
-            if level == 0 || led >= self.scan.lights.leds.len() {
+            if level == 0 || led >= led_count {
                 continue;
             }
             let scale = level as f32 / max_level;
-            for (t, r) in total
-                .iter_mut()
-                .zip(self.led_radiance(state.position_steps, led).iter())
-            {
-                *t += scale * r;
+            if let Some(radiance) = self.cached_radiance(state.position_steps, Some(led)) {
+                for (t, r) in total.iter_mut().zip(radiance.iter()) {
+                    *t += scale * r;
+                }
             }
         }
         total
+    }
+
+    /// The sensor for a frame of this exposure and gain.
+    fn sensor(&self, exposure_us: u32, gain: f32) -> SensorModel {
+        let base = self.source.sensor();
+        SensorModel {
+            exposure_us,
+            gain: base.gain * gain as f64,
+            ..*base
+        }
     }
 }
 
 #[async_trait]
 impl Camera for VirtualCamera {
     fn describe(&self) -> String {
-        format!("simulated camera on {}", self.controller.path().display())
+        format!(
+            "simulated camera on {} showing {}",
+            self.controller.path().display(),
+            self.source.describe()
+        )
     }
 
     fn resolution(&self) -> (u32, u32) {
-        (self.scan.rig.camera.width, self.scan.rig.camera.height)
+        let camera = self.source.camera();
+        (camera.width, camera.height)
     }
 
     async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
@@ -345,11 +464,7 @@ impl Camera for VirtualCamera {
     async fn capture(&self) -> Result<Frame, HardwareError> {
         let shot = lock(&self.stream).next(illumination(&self.controller));
         let radiance = blocking(|| self.render(&shot.shown));
-        let sensor = SensorModel {
-            exposure_us: shot.exposure_us,
-            gain: self.scan.sensor.gain * shot.gain as f64,
-            ..self.scan.sensor
-        };
+        let sensor = self.sensor(shot.exposure_us, shot.gain);
         let data = blocking(|| sensor.expose(&radiance, shot.sequence));
         shot.deliver(&self.describe(), self.resolution(), data)
             .await
@@ -401,11 +516,7 @@ impl Camera for VirtualCamera {
             )
         };
         let radiance = blocking(|| self.render(&shown));
-        let sensor = SensorModel {
-            exposure_us,
-            gain: self.scan.sensor.gain * gain as f64,
-            ..self.scan.sensor
-        };
+        let sensor = self.sensor(exposure_us, gain);
         let data = blocking(|| sensor.expose(&radiance, sequence));
         let (width, height) = self.resolution();
         Ok(Frame {

@@ -10,7 +10,8 @@
 //!   procedural [`demo`] object; [`synthetic`] puts them together into a scan with exact
 //!   ground truth and calibration.
 //! - [`camera`]: the virtual camera (renders what the simulated firmware's state shows) and
-//!   dataset replay; [`simulated_rig`] assembles the whole simulated [`Rig`](::rig::Rig).
+//!   dataset replay; [`targets`]: calibration targets (chessboard, chrome and matte spheres)
+//!   with exact ground truth; [`simulated_rig`] assembles the whole simulated [`Rig`](::rig::Rig).
 //! - Dataset formats: [`diligent`] (DiLiGenT-MV layout), [`npy`] (ground-truth arrays).
 //!
 //! What it is not: a mock. It speaks the wire protocol over a real tty, and the state it
@@ -34,7 +35,9 @@ pub mod simulated_rig;
 pub mod synthetic;
 pub mod targets;
 
-pub use camera::{CameraBehaviour, FrameSource, ReplayCamera, VirtualCamera};
+pub use camera::{
+    CameraBehaviour, FrameSource, RadianceSource, ReplayCamera, SyntheticScanSource, VirtualCamera,
+};
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,
 };

@@ -1,9 +1,10 @@
 //! The whole simulated rig behind the same traits as the hardware: the controller firmware on
 //! a pseudo-terminal driven by the real serial driver (turntable and lights), and a virtual
 //! camera that renders what that firmware's state shows. The scan pipeline runs on it exactly
-//! the code path it runs on a real rig.
+//! the code path it runs on a real rig; so do the calibration procedures, with the camera
+//! showing a calibration target instead of the object ([`SimulatedRig::with_source`]).
 
-use crate::camera::{CameraBehaviour, VirtualCamera};
+use crate::camera::{CameraBehaviour, RadianceSource, SyntheticScanSource, VirtualCamera};
 use crate::controller::{SimController, SimControllerConfig, SimError};
 use crate::mesh::MeshError;
 use crate::synthetic::{SyntheticScan, SyntheticScanConfig};
@@ -36,6 +37,18 @@ pub enum SimulatedRigError {
     /// The driver could not talk to the simulated firmware.
     #[error(transparent)]
     Driver(#[from] ControllerError),
+    /// The camera's scene and the rig disagree about the LEDs.
+    #[error(
+        "the simulated camera's scene ({source_name}) has {source_leds} LEDs but the rig's scene configuration has {scene_leds}"
+    )]
+    LedCount {
+        /// What the camera shows.
+        source_name: String,
+        /// Its LEDs.
+        source_leds: usize,
+        /// The LEDs of `SimulatedRigConfig::scene`.
+        scene_leds: usize,
+    },
 }
 
 /// A running simulated rig: the [`Rig`] the sequencer uses plus handles to its insides for
@@ -46,8 +59,11 @@ pub struct SimulatedRig {
     /// The driver, for link statistics. (Fields drop in order: the driver closes its port
     /// before the firmware goes away, so shutting down reports no lost link.)
     pub driver: SerialController,
-    /// The scene the camera renders, with its exact calibration and ground truth.
+    /// The object scan of this rig, with its exact calibration and ground truth (what the
+    /// camera shows unless the rig was built [`with_source`](SimulatedRig::with_source)).
     pub scene: Arc<SyntheticScan>,
+    /// What the camera shows.
+    pub source: Arc<dyn RadianceSource>,
     /// The firmware, for fault injection and its execution log.
     pub controller: Arc<SimController>,
 }
@@ -62,6 +78,25 @@ pub trait SimulateRig {
 #[async_trait]
 impl SimulateRig for Rig {
     async fn simulated(config: SimulatedRigConfig) -> Result<SimulatedRig, SimulatedRigError> {
+        SimulatedRig::assemble(config, None).await
+    }
+}
+
+impl SimulatedRig {
+    /// The simulated rig of `config` with the camera showing `source` (a calibration target,
+    /// say) instead of the object; `scene` is still the object scan of `config`, so its
+    /// calibration is the ground truth of a source built from the same configuration.
+    pub async fn with_source(
+        config: SimulatedRigConfig,
+        source: Arc<dyn RadianceSource>,
+    ) -> Result<SimulatedRig, SimulatedRigError> {
+        Self::assemble(config, Some(source)).await
+    }
+
+    async fn assemble(
+        config: SimulatedRigConfig,
+        source: Option<Arc<dyn RadianceSource>>,
+    ) -> Result<SimulatedRig, SimulatedRigError> {
         let scene_config = config.scene.clone();
         let scene = Arc::new(
             tokio::task::spawn_blocking(move || SyntheticScan::new(&scene_config))
@@ -71,8 +106,21 @@ impl SimulateRig for Rig {
                     source: std::io::Error::other(e.to_string()),
                 })??,
         );
+        let source = match source {
+            Some(source) => {
+                if source.led_count() != scene.lights.leds.len() {
+                    return Err(SimulatedRigError::LedCount {
+                        source_name: source.describe(),
+                        source_leds: source.led_count(),
+                        scene_leds: scene.lights.leds.len(),
+                    });
+                }
+                source
+            }
+            None => Arc::new(SyntheticScanSource::new(Arc::clone(&scene))),
+        };
         let mut controller_config = config.controller;
-        controller_config.controller.led_count = scene.lights.leds.len() as u16;
+        controller_config.controller.led_count = source.led_count() as u16;
         let controller = Arc::new(SimController::start(controller_config)?);
         let port = controller
             .path()
@@ -80,7 +128,8 @@ impl SimulateRig for Rig {
             .parse()
             .unwrap_or_else(|never| match never {});
         let driver = SerialController::connect(port, config.driver).await?;
-        let camera = VirtualCamera::new(Arc::clone(&scene), Arc::clone(&controller), config.camera);
+        let camera =
+            VirtualCamera::with_source(Arc::clone(&source), Arc::clone(&controller), config.camera);
         let shared = Arc::new(driver.clone());
         let rig = Rig {
             turntable: shared.clone(),
@@ -92,6 +141,7 @@ impl SimulateRig for Rig {
             controller,
             driver,
             scene,
+            source,
         })
     }
 }

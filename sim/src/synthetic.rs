@@ -85,6 +85,32 @@ impl Default for SyntheticScanConfig {
     }
 }
 
+impl SyntheticScanConfig {
+    /// The camera and its placement this configuration describes (the object fills 80 % of
+    /// the image height). Calibration scenes use it too, so they share the scan's ground truth.
+    pub fn rig_geometry(&self) -> RigGeometry {
+        RigGeometry::framing(
+            self.width,
+            self.height,
+            self.object_radius_mm,
+            self.camera_distance_mm,
+            self.elevation_deg,
+            0.8,
+        )
+    }
+
+    /// The LED dome this configuration describes, with its light model.
+    pub fn light_rig(&self) -> LightRig {
+        LightRig::dome(
+            self.lights,
+            self.camera_distance_mm,
+            self.led_distance_mm,
+            self.led_max_polar_deg,
+        )
+        .with_model(self.light_model)
+    }
+}
+
 /// A scan ready to render.
 pub struct SyntheticScan {
     /// The object and its material, world frame.
@@ -120,21 +146,8 @@ impl SyntheticScan {
                 )
             }
         };
-        let rig = RigGeometry::framing(
-            config.width,
-            config.height,
-            config.object_radius_mm,
-            config.camera_distance_mm,
-            config.elevation_deg,
-            0.8,
-        );
-        let lights = LightRig::dome(
-            config.lights,
-            config.camera_distance_mm,
-            config.led_distance_mm,
-            config.led_max_polar_deg,
-        )
-        .with_model(config.light_model);
+        let rig = config.rig_geometry();
+        let lights = config.light_rig();
         Ok(Self {
             scene: Scene::new(mesh, config.material.clone()),
             rig,
@@ -176,47 +189,58 @@ impl SyntheticScan {
 
     /// The exact calibration of this simulated rig.
     pub fn calibration(&self, created: &str) -> CalibrationFile {
-        let near = matches!(self.lights.model, LightModel::Near { .. });
-        let lights = (0..self.lights.leds.len())
-            .map(|i| {
-                let led = &self.lights.leds[i];
-                CalibratedLight {
-                    direction: self.lights.direction(i).into_inner(),
-                    position_mm: near.then_some(led.position),
-                    axis: near.then_some(led.axis),
-                    intensity: led.intensity,
-                }
-            })
-            .collect();
-        CalibrationFile {
-            format_version: FORMAT_VERSION,
-            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
-            created: created.to_string(),
-            source: format!("simulator ground truth ({})", self.source),
-            units: "mm".into(),
-            camera: CameraCalibration {
-                model: self.rig.camera,
-                rms_px: Some(0.0),
-            },
-            turntable: TurntableAxis::from_camera_from_lab(&self.rig.camera_from_lab),
-            lights: LightCalibration {
-                kind: if near {
-                    LightKind::Near
-                } else {
-                    LightKind::Distant
-                },
-                profile_exponent: match self.lights.model {
-                    LightModel::Near { profile_exponent } => Some(profile_exponent),
-                    LightModel::Distant => None,
-                },
-                direction_error_deg: Some(0.0),
-                lights,
-            },
-        }
+        exact_calibration(&self.rig, &self.lights, &self.source, created)
     }
 
     /// The object as rendered, world frame, mm.
     pub fn mesh(&self) -> &TriangleMesh {
         self.scene.mesh()
+    }
+}
+
+/// The exact calibration of a simulated rig: its camera, turntable axis and LEDs as rendered;
+/// `source` says what was rendered (it goes into the file's `source`).
+pub fn exact_calibration(
+    rig: &RigGeometry,
+    lights: &LightRig,
+    source: &str,
+    created: &str,
+) -> CalibrationFile {
+    let near = matches!(lights.model, LightModel::Near { .. });
+    let calibrated = (0..lights.leds.len())
+        .map(|i| {
+            let led = &lights.leds[i];
+            CalibratedLight {
+                direction: lights.direction(i).into_inner(),
+                position_mm: near.then_some(led.position),
+                axis: near.then_some(led.axis),
+                intensity: led.intensity,
+            }
+        })
+        .collect();
+    CalibrationFile {
+        format_version: FORMAT_VERSION,
+        software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+        created: created.to_string(),
+        source: format!("simulator ground truth ({})", source),
+        units: "mm".into(),
+        camera: CameraCalibration {
+            model: rig.camera,
+            rms_px: Some(0.0),
+        },
+        turntable: TurntableAxis::from_camera_from_lab(&rig.camera_from_lab),
+        lights: LightCalibration {
+            kind: if near {
+                LightKind::Near
+            } else {
+                LightKind::Distant
+            },
+            profile_exponent: match lights.model {
+                LightModel::Near { profile_exponent } => Some(profile_exponent),
+                LightModel::Distant => None,
+            },
+            direction_error_deg: Some(0.0),
+            lights: calibrated,
+        },
     }
 }
