@@ -129,6 +129,10 @@ pub struct SimulationSettings {
     pub camera_fps: Option<f64>,
     /// LEDs on the simulated rig (their layout depends on the count).
     pub leds: u16,
+    /// A calibration target shown instead of the object (`board`, `chrome-sphere`,
+    /// `matte-sphere`), for calibration captures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<String>,
 }
 
 impl ScanManifest {

@@ -435,14 +435,15 @@ impl CalibrationTarget {
         }
     }
 
-    /// A chrome ball of 45 % of the visible half-height, 40 % of it off the axis (toward world
+    /// A chrome ball of 30 % of the visible half-height, 75 % of it off the axis (toward world
     /// +X), at the height of the table centre: it stays in view at every table angle and mirrors
-    /// every LED of a dome within 45° of the view axis.
+    /// every LED of a dome within 45° of the view axis, and turning the table moves it over a
+    /// circle wide enough (1.5 half-heights) to triangulate near LEDs.
     pub fn chrome_sphere_on_turntable(rig: &RigGeometry) -> Self {
         let half_height = visible_half_height_mm(rig);
         Self::ChromeSphereOnTurntable {
-            radius_mm: 0.45 * half_height,
-            centre_world: Point3::new(0.4 * half_height, 0.0, 0.0),
+            radius_mm: 0.3 * half_height,
+            centre_world: Point3::new(0.75 * half_height, 0.0, 0.0),
         }
     }
 
@@ -508,11 +509,15 @@ pub struct SceneRendering {
     pub background: f64,
     /// Room light on the target, irradiance (present whatever the LEDs do); 0 for a dark room.
     pub ambient_irradiance: f64,
+    /// Standard deviation of the lens's point-spread function on sphere renders, px: a real
+    /// lens spreads a LED's mirror image over a few pixels, which is what lets a highlight be
+    /// located to a small fraction of a pixel.
+    pub sphere_psf_sigma_px: f64,
 }
 
 impl Default for SceneRendering {
-    /// 4×4 boards, 8×8 spheres, 4 mm LED discs, polished steel in a dim room, a dark backdrop
-    /// and no room light.
+    /// 4×4 boards, 8×8 spheres, 4 mm LED discs, polished steel in a dim room, a dark backdrop,
+    /// no room light, and a lens PSF of 0.8 px on spheres.
     fn default() -> Self {
         Self {
             board_supersampling: 4,
@@ -522,6 +527,7 @@ impl Default for SceneRendering {
             chrome_environment: 0.2,
             background: 0.02,
             ambient_irradiance: 0.0,
+            sphere_psf_sigma_px: 0.8,
         }
     }
 }
@@ -663,11 +669,11 @@ impl RadianceSource for CalibrationScene {
                 )
             }
             _ => match self.sphere_shader(angle_rad, Some(led)) {
-                Some(shader) => render_sphere_with(
+                Some(shader) => self.through_lens(render_sphere_with(
                     &self.rig.camera,
                     &shader,
                     self.rendering.sphere_supersampling,
-                ),
+                )),
                 None => unreachable!("every target other than the board is a sphere"),
             },
         }
@@ -698,13 +704,32 @@ impl RadianceSource for CalibrationScene {
             }
             CalibrationTarget::MatteSphere { .. } if rendering.ambient_irradiance <= 0.0 => None,
             _ => self.sphere_shader(angle_rad, None).map(|shader| {
-                render_sphere_with(&self.rig.camera, &shader, rendering.sphere_supersampling)
+                self.through_lens(render_sphere_with(
+                    &self.rig.camera,
+                    &shader,
+                    rendering.sphere_supersampling,
+                ))
             }),
         }
     }
 
     fn describe(&self) -> String {
         format!("calibration scene: {}", self.target.describe())
+    }
+}
+
+impl CalibrationScene {
+    /// A sphere render blurred by the lens's point-spread function.
+    fn through_lens(&self, radiance: Vec<f32>) -> Vec<f32> {
+        match self.rendering.sphere_psf_sigma_px > 0.0 {
+            true => gaussian_blur(
+                &radiance,
+                self.rig.camera.width,
+                self.rig.camera.height,
+                self.rendering.sphere_psf_sigma_px,
+            ),
+            false => radiance,
+        }
     }
 }
 

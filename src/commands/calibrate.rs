@@ -9,7 +9,8 @@
 //! so a capture is crash-proof and checksummed like any scan, and they can capture those
 //! folders themselves on the rig (`--sim` for the simulated one) before solving.
 
-use crate::store::{FrameKind, ScanFolder, rfc3339};
+use crate::commands::scan::{self, ScanArgs};
+use crate::store::{FrameKind, ScanFolder, SimulationSettings, rfc3339};
 use anyhow::{Context, Result, bail};
 use calibration::GrayImage;
 use calibration::chessboard::{ChessboardPattern, detect_chessboard};
@@ -35,6 +36,163 @@ pub enum Step {
     /// Camera intrinsics and lens distortion from chessboard images (Zhang + Levenberg–Marquardt).
     #[command(after_help = INTRINSICS_EXAMPLES)]
     Intrinsics(IntrinsicsArgs),
+    /// The turntable axis from a chessboard standing on the turntable at several angles.
+    #[command(after_help = TURNTABLE_EXAMPLES)]
+    Turntable(TurntableArgs),
+    /// LED directions or positions (chrome sphere) and intensities (matte sphere).
+    #[command(after_help = LIGHTS_EXAMPLES)]
+    Lights(LightsArgs),
+}
+
+const TURNTABLE_EXAMPLES: &str = "\
+Stand a chessboard on the turntable, facing the camera, and capture it at angles spanning at
+least 60° (±60° is better); the camera's intrinsics must be calibrated first. The world frame
+this defines: origin on the axis at the height of the board's centre, +Y up the axis, +X
+orthogonal to it and nearest the camera's x axis; positive angles turn counter-clockwise seen
+from above.
+
+Examples:
+  rig calibrate turntable --sim                        capture on the simulated rig and solve
+  rig calibrate turntable --port usb:A1 --camera /dev/video0 --pattern 9x6 --square 25
+  rig calibrate turntable --scan scans/calibration-turntable/<time> --pattern 9x6 --square 25
+  rig calibrate turntable --images 'tt/*.png' --angles -60,-45,-30,-15,0,15,30,45,60 \\
+      --pattern 9x6 --square 25";
+
+const LIGHTS_EXAMPLES: &str = "\
+Put a chrome (mirror) sphere on the turntable off its axis: the capture turns the table to
+several angles, so the sphere is seen at several positions, and images it under every LED.
+Then a matte white sphere on the axis, imaged under every LED, gives the intensities. Near
+lights (positions) need two or more sphere positions spread apart; distant lights need one.
+The turntable must be calibrated first: directions and intensities refer to its origin.
+
+Examples:
+  rig calibrate lights --sim
+  rig calibrate lights --port usb:A1 --camera /dev/video0 --chrome-radius 12.7 --matte-radius 25
+  rig calibrate lights --chrome scans/chrome/<time> --matte scans/matte/<time> \\
+      --chrome-radius 12.7 --matte-radius 25";
+
+/// LEDs lit (one at a time) at each angle of the turntable capture: the board needs light,
+/// not every LED; the solve uses their mean image.
+const BOARD_CAPTURE_LEDS: u16 = 4;
+
+/// Where a calibration capture runs: the simulated rig or a real one.
+#[derive(Debug, Args)]
+pub struct CaptureArgs {
+    /// Capture on the simulated rig (which shows the calibration target), then solve.
+    #[arg(long)]
+    pub sim: bool,
+    /// With --sim: frame size, WIDTHxHEIGHT.
+    #[arg(long, default_value = "612x512", requires = "sim", value_parser = scan::parse_resolution)]
+    pub resolution: (u32, u32),
+    /// Controller port (path or usb:SERIAL) of a real rig to capture with.
+    #[arg(long, conflicts_with = "sim", requires = "camera")]
+    pub port: Option<String>,
+    /// Camera of a real rig (V4L2 path or name, or nokhwa:INDEX|NAME).
+    #[arg(long, conflicts_with = "sim", requires = "port")]
+    pub camera: Option<String>,
+    /// A GRBL (G-code) turntable on this port instead of the controller's own.
+    #[arg(long, requires = "port")]
+    pub grbl_port: Option<String>,
+    /// Store root for the capture (a scan folder, checksummed and resumable like any scan).
+    #[arg(long, default_value = "scans")]
+    pub store: PathBuf,
+}
+
+impl CaptureArgs {
+    fn captures(&self) -> bool {
+        self.sim || self.port.is_some()
+    }
+}
+
+/// Arguments of `rig calibrate turntable`.
+#[derive(Debug, Args)]
+pub struct TurntableArgs {
+    /// Capture the board at these angles and solve (see --sim, --port).
+    #[command(flatten)]
+    pub capture: CaptureArgs,
+    /// Solve from an existing capture (a scan folder of the board).
+    #[arg(long, conflicts_with_all = ["images", "sim", "port"])]
+    pub scan: Option<PathBuf>,
+    /// Solve from image files (a glob; sorted by name), with --angles.
+    #[arg(long, requires = "angles", conflicts_with_all = ["sim", "port"])]
+    pub images: Option<String>,
+    /// Turntable angles, degrees: the capture's (default -60 to 60 in 10° steps), or one per
+    /// --images file in name order.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub angles: Option<Vec<f64>>,
+    /// Inner corners of the board, COLUMNSxROWS (the simulated board's by default with --sim).
+    #[arg(long)]
+    pub pattern: Option<ChessboardPattern>,
+    /// Side of one square, millimetres (the simulated board's by default with --sim).
+    #[arg(long)]
+    pub square: Option<f64>,
+    /// The file with the camera's intrinsics (default: --out). With a simulated capture and no
+    /// such file, the simulator's exact camera is used, and said so.
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// The calibration file to write; an existing one keeps its other sections.
+    #[arg(long, default_value = "calibration.toml")]
+    pub out: PathBuf,
+    /// Print one JSON object with the result instead of the human summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `rig calibrate lights`.
+#[derive(Debug, Args)]
+pub struct LightsArgs {
+    /// Capture the spheres and solve (see --sim, --port).
+    #[command(flatten)]
+    pub capture: CaptureArgs,
+    /// Solve from an existing chrome-sphere capture (a scan folder; one sphere position per view).
+    #[arg(long, conflicts_with_all = ["sim", "port"])]
+    pub chrome: Option<PathBuf>,
+    /// Existing matte-sphere capture (a scan folder; its first view) for intensities.
+    #[arg(long, requires = "chrome")]
+    pub matte: Option<PathBuf>,
+    /// Chrome sphere radius, mm (the simulated sphere's by default with --sim).
+    #[arg(long)]
+    pub chrome_radius: Option<f64>,
+    /// Matte sphere radius, mm (the simulated sphere's by default with --sim).
+    #[arg(long)]
+    pub matte_radius: Option<f64>,
+    /// Calibrate near lights (positions; needs two or more sphere positions) or distant ones
+    /// (directions).
+    #[arg(long, value_enum, default_value_t = LightModelArg::Near)]
+    pub kind: LightModelArg,
+    /// Table angles of the chrome capture, degrees.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,90,180,270"
+    )]
+    pub angles: Vec<f64>,
+    /// Capture with the first N LEDs only (default: all of the rig's; with --sim, a rig of N).
+    #[arg(long)]
+    pub lights: Option<u16>,
+    /// Emission profile exponent of the LEDs (intensity ∝ cos^k off their axis; from the LED's
+    /// datasheet: 1 for a Lambertian emitter). Not measurable with spheres.
+    #[arg(long, default_value_t = 1.0)]
+    pub profile_exponent: f64,
+    /// The file with the camera and turntable sections (default: --out).
+    #[arg(long)]
+    pub calibration: Option<PathBuf>,
+    /// The calibration file to write; an existing one keeps its other sections.
+    #[arg(long, default_value = "calibration.toml")]
+    pub out: PathBuf,
+    /// Print one JSON object with the result instead of the human summary.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--kind` of `rig calibrate lights`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LightModelArg {
+    /// Directions only.
+    Distant,
+    /// Positions.
+    Near,
 }
 
 const INTRINSICS_EXAMPLES: &str = "\
@@ -82,9 +240,11 @@ pub struct IntrinsicsArgs {
 }
 
 /// Runs `rig calibrate`.
-pub fn run(args: CalibrateArgs) -> Result<()> {
+pub async fn run(args: CalibrateArgs) -> Result<()> {
     match args.step {
         Step::Intrinsics(args) => intrinsics(args),
+        Step::Turntable(args) => turntable(args).await,
+        Step::Lights(args) => lights(args).await,
     }
 }
 
@@ -186,7 +346,10 @@ struct ImageOutcome {
 
 fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
     if !(args.square.is_finite() && args.square > 0.0) {
-        bail!("--square {} is not a square size in millimetres", args.square);
+        bail!(
+            "--square {} is not a square size in millimetres",
+            args.square
+        );
     }
     let paths = expand_glob(&args.images)?;
     let bar = progress(paths.len(), "detecting chessboards");
@@ -354,4 +517,568 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Captures a calibration target into a new scan folder: on the simulated rig (`target` names
+/// what it shows) or on the real one (the operator has put the target in place).
+async fn capture_target(
+    capture: &CaptureArgs,
+    object: &str,
+    target: &str,
+    angles_deg: Vec<f64>,
+    lights: Option<u16>,
+    calibration: Option<PathBuf>,
+) -> Result<PathBuf> {
+    let args = ScanArgs {
+        object: Some(object.to_string()),
+        profile: "default".into(),
+        sim: capture.sim,
+        mesh: "demo".into(),
+        material: "diffuse".into(),
+        resolution: capture.resolution,
+        target: capture.sim.then(|| target.to_string()),
+        fast_sim: capture.sim,
+        camera_fps: None,
+        port: capture.port.clone(),
+        camera: capture.camera.clone(),
+        grbl_port: capture.grbl_port.clone(),
+        calibration,
+        out: capture.store.clone(),
+        views: None,
+        angles: Some(angles_deg),
+        lights,
+        resume: None,
+        calibration_capture: true,
+    };
+    let summary = scan::scan(args).await?;
+    if !summary.complete {
+        bail!(
+            "the capture was interrupted; finish it with `rig scan --resume {}` and solve from it",
+            summary.dir.display()
+        );
+    }
+    eprintln!("captured {}", summary.dir.display());
+    Ok(summary.dir)
+}
+
+/// The simulated rig's scene configuration for a capture at `resolution`.
+fn sim_scene(resolution: (u32, u32), leds: u16) -> Result<sim::synthetic::SyntheticScanConfig> {
+    let settings = SimulationSettings {
+        mesh: "demo".into(),
+        material: "diffuse".into(),
+        fast: true,
+        camera_fps: None,
+        leds,
+        target: None,
+    };
+    Ok(scan::simulated_rig_config(&settings, resolution)?.scene)
+}
+
+/// The camera model to solve with: from `path` when it exists, else (simulated captures only)
+/// the simulator's exact camera recorded in the capture, with a note.
+fn camera_for(path: &Path, capture_dir: Option<&Path>) -> Result<(CameraCalibration, String)> {
+    if path.exists() {
+        let file = CalibrationFile::load(path)?;
+        return Ok((file.camera, format!("camera of {}", path.display())));
+    }
+    let Some(dir) = capture_dir else {
+        bail!(
+            "{} does not exist: calibrate the camera first (rig calibrate intrinsics --out {})",
+            path.display(),
+            path.display()
+        );
+    };
+    let manifest = crate::store::read_manifest(dir)?;
+    if manifest.simulation.is_none() {
+        bail!(
+            "{} does not exist: calibrate the camera first (rig calibrate intrinsics)",
+            path.display()
+        );
+    }
+    let truth = CalibrationFile::load(&dir.join(crate::store::CALIBRATION))?;
+    eprintln!(
+        "note: {} does not exist; using the simulator's exact camera (run rig calibrate intrinsics for a measured one)",
+        path.display()
+    );
+    Ok((truth.camera, "the simulator's exact camera".into()))
+}
+
+/// The simulator's ground truth of a simulated capture, if `dir` is one.
+fn simulated_truth(dir: &Path) -> Option<CalibrationFile> {
+    let manifest = crate::store::read_manifest(dir).ok()?;
+    manifest.simulation.as_ref()?;
+    CalibrationFile::load(&dir.join(crate::store::CALIBRATION)).ok()
+}
+
+/// Updates (or creates) `out` with one section and its history record.
+fn save_section(
+    out: &Path,
+    camera: CameraCalibration,
+    section: &str,
+    method: String,
+    quality: String,
+    update: impl FnOnce(&mut CalibrationFile),
+) -> Result<()> {
+    let now = rfc3339(SystemTime::now());
+    let mut file = open_or_new(out, &now, camera)?;
+    update(&mut file);
+    file.record(section, &now, method, quality);
+    file.save(out)?;
+    Ok(())
+}
+
+async fn turntable(args: TurntableArgs) -> Result<()> {
+    let (pattern, square) = match (args.pattern, args.square) {
+        (Some(p), Some(s)) => (p, s),
+        (p, s) if args.capture.sim => {
+            let board = sim::targets::ChessboardTarget::for_rig(
+                &sim_scene(args.capture.resolution, BOARD_CAPTURE_LEDS)?.rig_geometry(),
+            );
+            (
+                p.unwrap_or(ChessboardPattern::new(board.columns, board.rows)?),
+                s.unwrap_or(board.square_mm),
+            )
+        }
+        _ => bail!("say which board: --pattern COLUMNSxROWS and --square MM"),
+    };
+    if !(square.is_finite() && square > 0.0) {
+        bail!("--square {square} is not a square size in millimetres");
+    }
+    let camera_path = args.calibration.clone().unwrap_or_else(|| args.out.clone());
+    let (capture_dir, images, angles_deg): (Option<PathBuf>, Vec<(String, GrayImage)>, Vec<f64>) =
+        if let Some(glob) = &args.images {
+            let paths = expand_glob(glob)?;
+            let angles = args.angles.clone().unwrap_or_default();
+            if angles.len() != paths.len() {
+                bail!(
+                    "{} images match {glob:?} but --angles lists {}: one angle per image, in name order",
+                    paths.len(),
+                    angles.len()
+                );
+            }
+            let images = paths
+                .iter()
+                .map(|p| Ok((p.display().to_string(), load_gray(p)?)))
+                .collect::<Result<_>>()?;
+            (None, images, angles)
+        } else {
+            let dir = match (&args.scan, args.capture.captures()) {
+                (Some(dir), _) => dir.clone(),
+                (None, true) => {
+                    let angles = args
+                        .angles
+                        .clone()
+                        .unwrap_or_else(|| (-6..=6).map(|i| f64::from(i) * 10.0).collect());
+                    let calibration = camera_path.exists().then(|| camera_path.clone());
+                    capture_target(
+                        &args.capture,
+                        "calibration-turntable",
+                        "board",
+                        angles,
+                        Some(BOARD_CAPTURE_LEDS),
+                        calibration,
+                    )
+                    .await?
+                }
+                (None, false) => bail!(
+                    "say where the board images come from: --sim or --port/--camera (capture), --scan DIR, or --images GLOB --angles LIST"
+                ),
+            };
+            let folder = ScanFolder::open(&dir)?;
+            let angles = folder.manifest().view_angles_deg.clone();
+            let images = (0..angles.len())
+                .map(|view| {
+                    Ok((
+                        format!("{} view {view}", dir.display()),
+                        mean_view_image(&folder, view)?,
+                    ))
+                })
+                .collect::<Result<_>>()?;
+            (Some(dir), images, angles)
+        };
+    let (camera, camera_source) = camera_for(&camera_path, capture_dir.as_deref())?;
+
+    let detections: Vec<_> = images
+        .par_iter()
+        .map(|(_, image)| detect_chessboard(image, pattern))
+        .collect();
+    let mut views = Vec::new();
+    let mut angles_rad = Vec::new();
+    let mut used_names = Vec::new();
+    for ((name, _), (detection, angle)) in
+        images.iter().zip(detections.into_iter().zip(&angles_deg))
+    {
+        match detection {
+            Ok(d) => {
+                views.push(d.corners);
+                angles_rad.push(angle.to_radians());
+                used_names.push(name.clone());
+            }
+            Err(e) => eprintln!("skipped {name} ({angle}°): {e}"),
+        }
+    }
+    let board = pattern.board_points(square);
+    let fit =
+        calibration::turntable::calibrate_turntable(&camera.model, &board, &views, &angles_rad)
+            .with_context(|| {
+                format!("fitting the turntable axis to {} board views", views.len())
+            })?;
+    let axis = fit.axis;
+    let truth = capture_dir.as_deref().and_then(simulated_truth);
+    let truth_errors = truth.as_ref().and_then(|t| t.turntable).map(|t| {
+        let angle = axis.axis.angle(&t.axis).to_degrees();
+        let offset = axis.origin - t.origin;
+        let distance = (offset - t.axis * t.axis.dot(&offset)).norm();
+        (angle, distance)
+    });
+    save_section(
+        &args.out,
+        camera,
+        "turntable",
+        format!(
+            "chessboard {pattern} {square} mm on the turntable, {} of {} views, {camera_source}",
+            views.len(),
+            images.len()
+        ),
+        format!(
+            "rms {:.3} px, angle residual rms {:.4}°",
+            fit.rms_px,
+            axis.rms_deg.unwrap_or(f64::NAN)
+        ),
+        |file| file.turntable = Some(axis),
+    )?;
+    if args.json {
+        let mut summary = serde_json::json!({
+            "axis": [axis.axis.x, axis.axis.y, axis.axis.z],
+            "origin_mm": [axis.origin.x, axis.origin.y, axis.origin.z],
+            "zero_direction": [axis.zero_direction.x, axis.zero_direction.y, axis.zero_direction.z],
+            "rms_px": fit.rms_px,
+            "angle_rms_deg": axis.rms_deg,
+            "per_view_angle_residual_deg": fit.per_view_angle_residual_deg,
+            "views_used": views.len(),
+            "views_total": images.len(),
+            "capture": capture_dir,
+            "out": args.out,
+        });
+        if let Some((angle, distance)) = truth_errors {
+            summary["truth_axis_error_deg"] = angle.into();
+            summary["truth_axis_offset_mm"] = distance.into();
+        }
+        println!("{summary}");
+    } else {
+        println!(
+            "turntable axis ({:.5}, {:.5}, {:.5}) through ({:.2}, {:.2}, {:.2}) mm (camera frame); \
+             rms {:.3} px, angle residuals rms {:.4}° over {} of {} views; wrote {}",
+            axis.axis.x,
+            axis.axis.y,
+            axis.axis.z,
+            axis.origin.x,
+            axis.origin.y,
+            axis.origin.z,
+            fit.rms_px,
+            axis.rms_deg.unwrap_or(f64::NAN),
+            views.len(),
+            images.len(),
+            args.out.display()
+        );
+        if let Some((angle, distance)) = truth_errors {
+            println!(
+                "against the simulator's ground truth: axis direction off by {angle:.4}°, axis {distance:.3} mm away"
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Every light frame of one view, dark-subtracted, scaled to 0–1.
+fn view_light_images(folder: &ScanFolder, view: usize) -> Result<Vec<GrayImage>> {
+    let manifest = folder.manifest();
+    let dark = match manifest.dark_frames {
+        true => Some(folder.read_frame(view, FrameKind::Dark)?),
+        false => None,
+    };
+    manifest
+        .lights
+        .iter()
+        .map(|&led| {
+            let frame = folder.read_frame(view, FrameKind::Light(led))?;
+            let pixels = frame
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| {
+                    let black = dark.as_ref().map_or(0, |d| d[i]);
+                    v.saturating_sub(black) as f32 / 65535.0
+                })
+                .collect();
+            Ok(GrayImage::new(manifest.width, manifest.height, pixels))
+        })
+        .collect()
+}
+
+/// The radius of the sphere a simulated capture shows (from its recorded settings), if `dir`
+/// is a simulated sphere capture.
+fn simulated_sphere_radius(dir: &Path) -> Option<f64> {
+    let manifest = crate::store::read_manifest(dir).ok()?;
+    let simulation = manifest.simulation?;
+    let rig = sim_scene((manifest.width, manifest.height), simulation.leds)
+        .ok()?
+        .rig_geometry();
+    match scan::sim_target(simulation.target.as_deref()?, &rig).ok()? {
+        sim::targets::CalibrationTarget::ChromeSphereOnTurntable { radius_mm, .. }
+        | sim::targets::CalibrationTarget::MatteSphere { radius_mm, .. } => Some(radius_mm),
+        sim::targets::CalibrationTarget::BoardOnTurntable { .. } => None,
+    }
+}
+
+/// The view's dark frame (LEDs off) as a silhouette image, when ambient light shows the sphere
+/// in it: a chrome sphere mirrors a lit surround there, while its LED frames minus the dark
+/// frame show little but highlights. `None` (use the mean of the light frames) otherwise.
+fn ambient_silhouette(
+    folder: &ScanFolder,
+    view: usize,
+    model: &calibration::CameraModel,
+    radius_mm: f64,
+) -> Result<Option<GrayImage>> {
+    let manifest = folder.manifest();
+    if !manifest.dark_frames {
+        return Ok(None);
+    }
+    let frame = folder.read_frame(view, FrameKind::Dark)?;
+    let image = GrayImage::from_u16(manifest.width, manifest.height, &frame);
+    Ok(calibration::lights::locate_sphere(&image, model, radius_mm)
+        .is_ok()
+        .then_some(image))
+}
+
+async fn lights(args: LightsArgs) -> Result<()> {
+    let calibration_path = args.calibration.clone().unwrap_or_else(|| args.out.clone());
+    let (chrome_dir, matte_dir) = match (&args.chrome, args.capture.captures()) {
+        (Some(chrome), _) => (chrome.clone(), args.matte.clone()),
+        (None, true) => {
+            let existing = calibration_path.exists().then(|| calibration_path.clone());
+            let chrome = capture_target(
+                &args.capture,
+                "calibration-chrome",
+                "chrome-sphere",
+                args.angles.clone(),
+                args.lights,
+                existing.clone(),
+            )
+            .await?;
+            if !args.capture.sim {
+                eprintln!(
+                    "replace the chrome sphere by the matte sphere on the axis, then press Enter"
+                );
+                let mut line = String::new();
+                std::io::stdin().read_line(&mut line)?;
+            }
+            let matte = capture_target(
+                &args.capture,
+                "calibration-matte",
+                "matte-sphere",
+                vec![0.0],
+                args.lights,
+                existing,
+            )
+            .await?;
+            (chrome, Some(matte))
+        }
+        (None, false) => bail!(
+            "say where the sphere images come from: --sim or --port/--camera (capture), or --chrome DIR [--matte DIR]"
+        ),
+    };
+    let chrome_radius = args
+        .chrome_radius
+        .or_else(|| simulated_sphere_radius(&chrome_dir))
+        .context("say the chrome sphere's radius: --chrome-radius MM")?;
+    let matte_radius = args
+        .matte_radius
+        .or_else(|| matte_dir.as_deref().and_then(simulated_sphere_radius));
+    // The camera and the nominal centre (the turntable's origin) come from the calibration.
+    let (camera, camera_source, centre) = if calibration_path.exists() {
+        let file = CalibrationFile::load(&calibration_path)?;
+        let turntable = *file.require_turntable(&calibration_path)?;
+        (
+            file.camera,
+            format!("{}", calibration_path.display()),
+            turntable.origin,
+        )
+    } else {
+        let truth = simulated_truth(&chrome_dir).with_context(|| {
+            format!(
+                "{} does not exist: calibrate the camera and the turntable first",
+                calibration_path.display()
+            )
+        })?;
+        eprintln!(
+            "note: {} does not exist; using the simulator's exact camera and turntable",
+            calibration_path.display()
+        );
+        let turntable = truth
+            .turntable
+            .context("the capture's calibration has no turntable")?;
+        (
+            truth.camera,
+            "the simulator's exact camera and turntable".into(),
+            turntable.origin,
+        )
+    };
+
+    let chrome_folder = ScanFolder::open(&chrome_dir)?;
+    let positions = chrome_folder.manifest().view_angles_deg.len();
+    let bar = progress(
+        positions + usize::from(matte_dir.is_some()),
+        "reading captures",
+    );
+    let chrome = (0..positions)
+        .map(|view| {
+            let images = view_light_images(&chrome_folder, view)?;
+            bar.inc(1);
+            Ok(calibration::lights::ChromePosition {
+                silhouette: ambient_silhouette(&chrome_folder, view, &camera.model, chrome_radius)?,
+                light_images: images,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let matte = match &matte_dir {
+        Some(dir) => {
+            let radius_mm =
+                matte_radius.context("say the matte sphere's radius: --matte-radius MM")?;
+            let folder = ScanFolder::open(dir)?;
+            let images = view_light_images(&folder, 0)?;
+            bar.inc(1);
+            Some(calibration::lights::MatteCapture {
+                silhouette: ambient_silhouette(&folder, 0, &camera.model, radius_mm)?,
+                light_images: images,
+                radius_mm,
+            })
+        }
+        None => None,
+    };
+    bar.finish_and_clear();
+    let kind = match args.kind {
+        LightModelArg::Distant => calibration::file::LightKind::Distant,
+        LightModelArg::Near => calibration::file::LightKind::Near,
+    };
+    let input = calibration::lights::LightCaptureSet {
+        kind,
+        chrome,
+        chrome_radius_mm: chrome_radius,
+        matte,
+        object_centre_mm: centre,
+        profile_exponent: args.profile_exponent,
+        saturation_level: 1.0,
+    };
+    let report = calibration::lights::calibrate_lights(&input, &camera.model)
+        .with_context(|| format!("calibrating the lights from {}", chrome_dir.display()))?;
+    let leds = chrome_folder.manifest().lights.clone();
+    let lights = report.calibration.clone();
+    let triangulation: Vec<f64> = report
+        .per_light
+        .iter()
+        .filter_map(|r| r.triangulation_rms_mm)
+        .collect();
+    let worst_triangulation = triangulation.iter().copied().fold(0.0, f64::max);
+
+    // Against the simulator's ground truth, when the capture is simulated.
+    let truth = simulated_truth(&chrome_dir).and_then(|t| t.lights);
+    let truth_errors = truth.as_ref().map(|t| {
+        let mut direction_deg: Vec<f64> = Vec::new();
+        let mut position_mm: Vec<f64> = Vec::new();
+        let mut intensity: Vec<f64> = Vec::new();
+        let mean_truth: f64 = leds
+            .iter()
+            .map(|&l| t.lights[l as usize].intensity)
+            .sum::<f64>()
+            / leds.len() as f64;
+        for (i, &led) in leds.iter().enumerate() {
+            let (got, want) = (&lights.lights[i], &t.lights[led as usize]);
+            direction_deg.push(got.direction.angle(&want.direction).to_degrees());
+            if let (Some(a), Some(b)) = (got.position_mm, want.position_mm) {
+                position_mm.push((a - b).norm());
+            }
+            intensity.push(
+                (got.intensity - want.intensity / mean_truth).abs() / (want.intensity / mean_truth),
+            );
+        }
+        (
+            median_of(&mut direction_deg),
+            median_of(&mut position_mm),
+            max_of(&position_mm),
+            median_of(&mut intensity),
+        )
+    });
+    save_section(
+        &args.out,
+        camera,
+        "lights",
+        format!(
+            "chrome sphere r {chrome_radius} mm at {positions} positions{}, {}",
+            match matte_radius.filter(|_| matte_dir.is_some()) {
+                Some(r) => format!(", matte sphere r {r} mm"),
+                None => String::new(),
+            },
+            camera_source
+        ),
+        match kind {
+            calibration::file::LightKind::Near => {
+                format!("worst triangulation rms {worst_triangulation:.3} mm")
+            }
+            calibration::file::LightKind::Distant => format!(
+                "median direction spread {:.3}°",
+                lights.direction_error_deg.unwrap_or(f64::NAN)
+            ),
+        },
+        |file| file.lights = Some(lights.clone()),
+    )?;
+    if args.json {
+        let mut summary = serde_json::json!({
+            "kind": format!("{:?}", kind).to_lowercase(),
+            "lights": lights.lights.len(),
+            "positions": positions,
+            "worst_triangulation_rms_mm": worst_triangulation,
+            "intensities_measured": report.intensities_measured,
+            "chrome": chrome_dir,
+            "matte": matte_dir,
+            "out": args.out,
+        });
+        if let Some((direction, position, worst_position, intensity)) = truth_errors {
+            summary["truth_median_direction_error_deg"] = direction.into();
+            summary["truth_median_position_error_mm"] = position.into();
+            summary["truth_max_position_error_mm"] = worst_position.into();
+            summary["truth_median_intensity_error"] = intensity.into();
+        }
+        println!("{summary}");
+    } else {
+        println!(
+            "{} {:?} lights from {positions} chrome-sphere positions{}; worst triangulation rms {worst_triangulation:.3} mm; wrote {}",
+            lights.lights.len(),
+            kind,
+            if report.intensities_measured {
+                " and the matte sphere"
+            } else {
+                " (intensities not measured: all 1)"
+            },
+            args.out.display()
+        );
+        if let Some((direction, position, worst_position, intensity)) = truth_errors {
+            println!(
+                "against the simulator's ground truth: direction median {direction:.3}°, position median {position:.2} mm (worst {worst_position:.2} mm), intensity median {:.2} %",
+                intensity * 100.0
+            );
+        }
+    }
+    Ok(())
+}
+
+fn median_of(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn max_of(values: &[f64]) -> f64 {
+    values.iter().copied().fold(f64::NAN, f64::max)
 }

@@ -20,7 +20,8 @@ use rig::Rig;
 use rig::sequencer::{CapturedFrame, ScanPlan, SequenceOutcome, run_sequence};
 use sim::material::Material;
 use sim::synthetic::{ObjectSource, SyntheticScanConfig};
-use sim::{CameraBehaviour, SimulateRig, SimulatedRigConfig};
+use sim::targets::{CalibrationScene, CalibrationTarget};
+use sim::{CameraBehaviour, SimulateRig, SimulatedRig, SimulatedRigConfig};
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -34,7 +35,7 @@ const FRAME_QUEUE: usize = 8;
 /// Frames the writer encodes in parallel before committing them in order.
 const ENCODE_BATCH: usize = 4;
 /// LEDs on the simulated rig unless --lights says otherwise (the rig's usual 96).
-const DEFAULT_SIM_LEDS: u16 = 96;
+pub const DEFAULT_SIM_LEDS: u16 = 96;
 
 /// Arguments of `rig scan`.
 #[derive(Debug, Args)]
@@ -57,6 +58,11 @@ pub struct ScanArgs {
     /// With --sim: frame size, WIDTHxHEIGHT.
     #[arg(long, default_value = "612x512", requires = "sim", value_parser = parse_resolution)]
     pub resolution: (u32, u32),
+    /// With --sim: show a calibration target instead of the object: `board` (a chessboard
+    /// standing on the turntable), `chrome-sphere` (a mirror ball off the axis, so turning the
+    /// table moves it) or `matte-sphere` (a white ball on the axis). `rig calibrate` uses these.
+    #[arg(long, requires = "sim", value_parser = SIM_TARGETS)]
+    pub target: Option<String>,
     /// With --sim: a fast turntable and a zero-latency camera (tests, quick demos).
     #[arg(long, requires = "sim")]
     pub fast_sim: bool,
@@ -93,9 +99,29 @@ pub struct ScanArgs {
     /// Continue the interrupted scan in this folder.
     #[arg(long, conflicts_with_all = ["object", "views", "angles", "lights"])]
     pub resume: Option<PathBuf>,
+    /// Set by `rig calibrate` for its captures: the rig is being calibrated, so its
+    /// calibration file may lack the sections being measured (or be absent).
+    #[arg(skip)]
+    pub calibration_capture: bool,
 }
 
-fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
+/// The calibration targets the simulated rig can show (`--target`).
+pub const SIM_TARGETS: [&str; 3] = ["board", "chrome-sphere", "matte-sphere"];
+
+/// The simulated calibration target called `name`, placed for `rig`.
+pub fn sim_target(name: &str, rig: &sim::scene::RigGeometry) -> Result<CalibrationTarget> {
+    Ok(match name {
+        "board" => CalibrationTarget::board_on_turntable(rig),
+        "chrome-sphere" => CalibrationTarget::chrome_sphere_on_turntable(rig),
+        "matte-sphere" => CalibrationTarget::matte_sphere(rig),
+        _ => bail!(
+            "unknown calibration target {name:?}; choose one of {}",
+            SIM_TARGETS.join(", ")
+        ),
+    })
+}
+
+pub fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
     let (w, h) = text
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("{text:?} is not WIDTHxHEIGHT"))?;
@@ -165,6 +191,7 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             fast: args.fast_sim,
             camera_fps: args.camera_fps,
             leds: args.lights.unwrap_or(DEFAULT_SIM_LEDS),
+            target: args.target.clone(),
         }),
         None => None,
     };
@@ -183,11 +210,18 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
         .as_ref()
         .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
     let session = match (&simulation, &hardware) {
-        (Some(simulation), _) => Session::Simulated(
-            Rig::simulated(simulated_rig_config(simulation, resolution)?)
-                .await
-                .context("starting the simulated rig")?,
-        ),
+        (Some(simulation), _) => {
+            let config = simulated_rig_config(simulation, resolution)?;
+            let rig = match &simulation.target {
+                Some(name) => {
+                    let target = sim_target(name, &config.scene.rig_geometry())?;
+                    let scene = CalibrationScene::from_config(&config.scene, target);
+                    SimulatedRig::with_source(config, Arc::new(scene)).await
+                }
+                None => Rig::simulated(config).await,
+            };
+            Session::Simulated(rig.context("starting the simulated rig")?)
+        }
         (None, Some(hardware)) => Session::Hardware(connect_hardware(hardware).await?),
         (None, None) => bail!("say which rig: --sim, or --port and --camera for a real one"),
     };
@@ -253,10 +287,12 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
                 Session::Simulated(sim) => sim.scene.calibration(&rfc3339(now)),
                 Session::Hardware(_) => {
                     let path = args.calibration.as_ref().context(
-                        "a real rig needs --calibration FILE (its calibration.toml); every scan keeps a copy",
+                        "a real rig needs --calibration FILE (its calibration.toml, at least its camera section); every scan keeps a copy",
                     )?;
                     let calibration = calibration::file::CalibrationFile::load(path)?;
-                    calibration.require_complete(path)?;
+                    if !args.calibration_capture {
+                        calibration.require_complete(path)?;
+                    }
                     calibration
                 }
             };
@@ -368,7 +404,7 @@ async fn open_camera(spec: &str) -> Result<Arc<dyn rig::Camera>> {
     })
 }
 
-fn simulated_rig_config(
+pub fn simulated_rig_config(
     simulation: &SimulationSettings,
     (width, height): (u32, u32),
 ) -> Result<SimulatedRigConfig> {
