@@ -64,6 +64,10 @@ Examples:
                                           a real rig; --camera nokhwa:0 (index) or
                                           nokhwa:NAME opens the camera through nokhwa
   rig verify scans/demo/<time>            completeness and checksums; non-zero on problems
+  rig calibrate intrinsics --images 'b/*.png' --pattern 9x6 --square 25
+                                          camera intrinsics from chessboard images
+  rig calibrate turntable --sim           turntable axis (board on the table); then lights
+  rig normals DIR --method robust         photometric-stereo normals of a DiLiGenT folder
   rig sim controller                      start a simulated controller; prints its port
   rig controller --port PORT status       what the controller reports
   rig controller --port PORT home         find the index mark

@@ -19,7 +19,7 @@ fn help_lists_every_command_with_its_purpose() {
     let out = rig(&["--help"]);
     assert!(out.status.success());
     let help = text(&out.stdout);
-    for command in ["controller", "sim", "ports"] {
+    for command in ["controller", "sim", "ports", "calibrate", "normals", "scan"] {
         assert!(
             help.contains(&format!("  {command} ")),
             "`{command}` missing from:\n{help}"
