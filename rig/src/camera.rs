@@ -69,3 +69,36 @@ pub trait Camera: Send + Sync {
         })
     }
 }
+
+/// What a panic carried, for messages.
+pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".to_string())
+}
+
+/// Locks a camera backend's shared state even when a worker thread panicked while holding it:
+/// a panic on a streaming thread must not take the camera down with it.
+pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Runs a backend's blocking device work off the async runtime; a panic or failure of the
+/// worker becomes the backend's error through `worker_failed` (given "panicked: …" or
+/// "failed: …").
+pub(crate) async fn run_blocking<T: Send + 'static, E: Send + 'static>(
+    work: impl FnOnce() -> Result<T, E> + Send + 'static,
+    worker_failed: impl FnOnce(String) -> E,
+) -> Result<T, E> {
+    tokio::task::spawn_blocking(work).await.map_err(|e| {
+        worker_failed(if e.is_panic() {
+            format!("panicked: {}", panic_message(&*e.into_panic()))
+        } else {
+            format!("failed: {e}")
+        })
+    })?
+}

@@ -52,6 +52,7 @@
 //! - A re-open uses the same index: a USB camera that comes back under another index (another
 //!   `/dev/videoN`) is not followed.
 
+use crate::camera::panic_message;
 use crate::camera::{Camera, Frame};
 use crate::error::HardwareError;
 use crate::v4l2::{GainMap, PixelFormat, to_linear16};
@@ -1593,19 +1594,8 @@ fn close_quietly<T>(camera: T) {
     }
 }
 
-fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
-    panic
-        .downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| panic.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic".to_string())
-}
-
 fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic on the camera thread must not take the camera down with it.
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
+    crate::camera::lock_unpoisoned(mutex)
 }
 
 /// Runs blocking nokhwa work off the async runtime.
@@ -1613,16 +1603,12 @@ async fn blocking<T: Send + 'static>(
     camera: &str,
     work: impl FnOnce() -> Result<T, NokhwaCameraError> + Send + 'static,
 ) -> Result<T, NokhwaCameraError> {
-    tokio::task::spawn_blocking(work)
-        .await
-        .map_err(|e| NokhwaCameraError::Open {
-            camera: camera.to_string(),
-            message: if e.is_panic() {
-                format!("nokhwa panicked: {}", panic_message(&*e.into_panic()))
-            } else {
-                format!("the blocking task failed: {e}")
-            },
-        })?
+    let camera = camera.to_string();
+    crate::camera::run_blocking(work, |what| NokhwaCameraError::Open {
+        camera,
+        message: format!("the nokhwa task {what}"),
+    })
+    .await
 }
 
 #[cfg(test)]

@@ -280,20 +280,15 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
 /// The mean of a scan view's light frames (dark frame subtracted where the scan has one), as
 /// one image scaled to 0–1: the picture of a target under all the rig's lights.
 pub fn mean_view_image(folder: &ScanFolder, view: usize) -> Result<GrayImage> {
+    let images = view_light_images(folder, view)?;
     let manifest = folder.manifest();
-    let dark = match manifest.dark_frames {
-        true => Some(folder.read_frame(view, FrameKind::Dark)?),
-        false => None,
-    };
     let mut sum = vec![0f32; manifest.width as usize * manifest.height as usize];
-    for &led in &manifest.lights {
-        let frame = folder.read_frame(view, FrameKind::Light(led))?;
-        for (i, (s, &v)) in sum.iter_mut().zip(&frame).enumerate() {
-            let black = dark.as_ref().map_or(0, |d| d[i]);
-            *s += v.saturating_sub(black) as f32;
+    for image in &images {
+        for (s, v) in sum.iter_mut().zip(&image.pixels) {
+            *s += v;
         }
     }
-    let scale = 1.0 / (65535.0 * manifest.lights.len().max(1) as f32);
+    let scale = 1.0 / images.len().max(1) as f32;
     Ok(GrayImage::new(
         manifest.width,
         manifest.height,

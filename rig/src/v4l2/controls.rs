@@ -309,7 +309,10 @@ impl DeviceControls {
             Err(panic) => {
                 return Err(V4l2Error::Worker {
                     device: name.to_string(),
-                    message: format!("enumerating controls failed: {}", panic_message(&panic)),
+                    message: format!(
+                        "enumerating controls failed: {}",
+                        crate::camera::panic_message(&panic)
+                    ),
                 });
             }
         };
@@ -350,17 +353,6 @@ impl Controls for DeviceControls {
 
     fn query(&self, id: u32) -> Option<ControlInfo> {
         self.infos.get(&id).copied()
-    }
-}
-
-/// The message of a caught panic.
-pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
-    if let Some(s) = panic.downcast_ref::<&str>() {
-        s.to_string()
-    } else if let Some(s) = panic.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "panic".to_string()
     }
 }
 

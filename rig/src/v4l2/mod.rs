@@ -49,7 +49,7 @@ pub use convert::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to
 use crate::camera::{Camera, Frame};
 use crate::error::HardwareError;
 use async_trait::async_trait;
-use controls::{ControlPlan, Controls, DeviceControls, panic_message};
+use controls::{ControlPlan, Controls, DeviceControls};
 use std::io;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -1231,10 +1231,7 @@ fn io_error<'a>(device: &'a str, operation: &'static str) -> impl Fn(io::Error) 
 }
 
 fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic on the streaming thread must not take the camera down with it.
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
+    crate::camera::lock_unpoisoned(mutex)
 }
 
 /// Runs blocking device work off the async runtime.
@@ -1242,16 +1239,12 @@ async fn blocking<T: Send + 'static>(
     device: &str,
     work: impl FnOnce() -> Result<T, V4l2Error> + Send + 'static,
 ) -> Result<T, V4l2Error> {
-    tokio::task::spawn_blocking(work)
-        .await
-        .map_err(|e| V4l2Error::Worker {
-            device: device.to_string(),
-            message: if e.is_panic() {
-                format!("device task panicked: {}", panic_message(&*e.into_panic()))
-            } else {
-                format!("device task failed: {e}")
-            },
-        })?
+    let device = device.to_string();
+    crate::camera::run_blocking(work, |what| V4l2Error::Worker {
+        device,
+        message: format!("device task {what}"),
+    })
+    .await
 }
 
 #[cfg(test)]
