@@ -46,9 +46,21 @@ const OCCLUDER_RADIANCE: f64 = 0.03;
 /// through the lens and bulge by far less (≈1e-6 of a pixel for any real distortion).
 const FOOTPRINT_CLEARANCE: f64 = 1e-3;
 
-/// A chrome pixel away from the LED's reflection takes one sample when its reflected rays miss
-/// the LED disc by this many times their own spread across the pixel.
+/// A chrome pixel away from the LED's reflection takes no highlight samples when its reflected
+/// rays miss the LED disc by this many times their own spread across the pixel.
 const HIGHLIGHT_CLEARANCE: f64 = 2.0;
+
+/// Sub-samples across the diameter of the LED's mirror image: its position in the image is
+/// then resolved to about 1/50 of its size (a few thousandths of a pixel for a 2.5–5 mm LED).
+pub const HIGHLIGHT_SAMPLES_ACROSS: f64 = 16.0;
+
+/// Most sub-samples per axis for a highlight pixel: 4096 a pixel, for the few pixels (about a
+/// dozen) around the mirror image of a LED.
+const MAX_HIGHLIGHT_SAMPLING: usize = 64;
+
+/// The PSF is spread over this many standard deviations either side (its tail beyond holds
+/// 1e-7 of the energy, far below a saturated highlight's noise).
+const PSF_REACH_SIGMAS: f64 = 5.3;
 
 /// Generated board poses keep every point of the board (margin included) this far inside the
 /// image, so blur and antialiasing never reach the border.
@@ -366,13 +378,20 @@ impl SphereSurface {
     pub const MATTE: SphereSurface = SphereSurface::Matte { albedo: 0.8 };
 }
 
-/// A sphere (centre in the camera frame, mm) lit by LED `led` of `lights`, as a radiance image.
+/// A sphere (centre in the camera frame, mm) lit by LED `led` of `lights`, as a radiance image
+/// through an ideal lens (no point spread): each pixel is the mean radiance over its area.
 ///
 /// Chrome: the LED is a disc of `led_radius_mm` facing along its axis (for the distant model, at
 /// the direction from the nominal centre, far away with the same angular size), whose radiance
 /// makes its irradiance at the object centre the LED's intensity; its mirror image is the
 /// highlight. Matte: Lambertian under [`LightRig::incident`]. Beyond the sphere the image is
-/// black. `supersampling` is per axis; 8 resolves a highlight of a pixel or less.
+/// black. `supersampling` is per axis, for the silhouette and matte shading; pixels that may see
+/// the LED's mirror image are sampled more finely, as its size demands (see
+/// [`HIGHLIGHT_SAMPLES_ACROSS`]).
+///
+/// A lens's blur must not be applied to this image afterwards where highlights matter: a mirror
+/// image smaller than a pixel has lost its position within the pixel once the pixel is
+/// integrated. Use [`render_sphere_through_lens`].
 #[allow(clippy::too_many_arguments)]
 pub fn render_sphere(
     camera: &CameraModel,
@@ -384,6 +403,37 @@ pub fn render_sphere(
     led_radius_mm: f64,
     supersampling: u32,
 ) -> Vec<f32> {
+    render_sphere_through_lens(
+        camera,
+        centre_mm,
+        radius_mm,
+        surface,
+        lights,
+        led,
+        led_radius_mm,
+        supersampling,
+        0.0,
+    )
+}
+
+/// [`render_sphere`] as a real lens images it: the radiance is spread by a Gaussian
+/// point-spread function of `psf_sigma_px` before the pixels integrate it, so a highlight
+/// smaller than a pixel lands on the sensor where its mirror image lies, to a small fraction of
+/// a pixel. The highlight's sub-samples are spread by the exact pixel-integrated PSF; the rest of
+/// the image, which varies smoothly or along edges (whose pixel coverage is linear in their
+/// position), is blurred after pixel integration, which is equivalent there.
+#[allow(clippy::too_many_arguments)]
+pub fn render_sphere_through_lens(
+    camera: &CameraModel,
+    centre_mm: &Point3<f64>,
+    radius_mm: f64,
+    surface: &SphereSurface,
+    lights: &LightRig,
+    led: usize,
+    led_radius_mm: f64,
+    supersampling: u32,
+    psf_sigma_px: f64,
+) -> Vec<f32> {
     let shader = SphereShader {
         centre: *centre_mm,
         radius: radius_mm,
@@ -394,7 +444,7 @@ pub fn render_sphere(
         include_environment: true,
         ambient_irradiance: 0.0,
     };
-    render_sphere_with(camera, &shader, supersampling)
+    render_sphere_with(camera, &shader, supersampling, psf_sigma_px)
 }
 
 /// What sits on (or beside) the turntable in a calibration scene.
@@ -669,11 +719,12 @@ impl RadianceSource for CalibrationScene {
                 )
             }
             _ => match self.sphere_shader(angle_rad, Some(led)) {
-                Some(shader) => self.through_lens(render_sphere_with(
+                Some(shader) => render_sphere_with(
                     &self.rig.camera,
                     &shader,
                     self.rendering.sphere_supersampling,
-                )),
+                    self.rendering.sphere_psf_sigma_px,
+                ),
                 None => unreachable!("every target other than the board is a sphere"),
             },
         }
@@ -704,32 +755,18 @@ impl RadianceSource for CalibrationScene {
             }
             CalibrationTarget::MatteSphere { .. } if rendering.ambient_irradiance <= 0.0 => None,
             _ => self.sphere_shader(angle_rad, None).map(|shader| {
-                self.through_lens(render_sphere_with(
+                render_sphere_with(
                     &self.rig.camera,
                     &shader,
                     rendering.sphere_supersampling,
-                ))
+                    rendering.sphere_psf_sigma_px,
+                )
             }),
         }
     }
 
     fn describe(&self) -> String {
         format!("calibration scene: {}", self.target.describe())
-    }
-}
-
-impl CalibrationScene {
-    /// A sphere render blurred by the lens's point-spread function.
-    fn through_lens(&self, radiance: Vec<f32>) -> Vec<f32> {
-        match self.rendering.sphere_psf_sigma_px > 0.0 {
-            true => gaussian_blur(
-                &radiance,
-                self.rig.camera.width,
-                self.rig.camera.height,
-                self.rendering.sphere_psf_sigma_px,
-            ),
-            false => radiance,
-        }
     }
 }
 
@@ -1186,6 +1223,16 @@ impl LedDisc {
         }
     }
 
+    /// Angular radius of the disc (its bounding cone) seen from `point`.
+    fn angular_radius_from(&self, point: &Point3<f64>) -> f64 {
+        match *self {
+            Self::Distant { angular_radius, .. } => angular_radius,
+            Self::Near {
+                position, radius, ..
+            } => (radius / (position - point).norm()).min(1.0).asin(),
+        }
+    }
+
     /// Angle by which `ray` from `point` misses the disc (negative when it may hit): an
     /// underestimate, using the disc's bounding cone.
     fn angular_gap(&self, point: &Point3<f64>, ray: &Vector3<f64>) -> f64 {
@@ -1241,7 +1288,9 @@ impl SphereShader<'_> {
         Some((point, (point - self.centre) / self.radius))
     }
 
-    fn shade(&self, ray: &Vector3<f64>) -> f64 {
+    /// Radiance along a camera ray without the LED's mirror image: the matte shading, or the
+    /// chrome's reflected surround. Smooth over the sphere but for its silhouette.
+    fn base_radiance(&self, ray: &Vector3<f64>) -> f64 {
         let Some((point, normal)) = self.hit(ray) else {
             return 0.0;
         };
@@ -1257,27 +1306,42 @@ impl SphereShader<'_> {
                 reflectance,
                 environment,
             } => {
-                let reflected = ray - normal * (2.0 * ray.dot(&normal));
-                let surround = if self.include_environment {
-                    environment
+                if self.include_environment {
+                    reflectance * environment
                 } else {
                     0.0
-                };
-                let led = self.emitter.map_or(0.0, |disc| {
-                    let radiance = disc.radiance_along(&point, &reflected);
-                    if radiance > 0.0 {
-                        radiance - environment
-                    } else {
-                        0.0
-                    }
-                });
-                reflectance * (surround + led)
+                }
             }
         }
     }
 
-    /// Whether a pixel (centre ray and corner rays) needs more than one sample: it straddles the
-    /// silhouette, or it is matte, or its reflected rays come near the LED.
+    /// What the LED's mirror image adds along a camera ray: its radiance less the surround it
+    /// hides (0 off the highlight, and always for a matte sphere).
+    fn highlight_excess(&self, ray: &Vector3<f64>) -> f64 {
+        let (
+            SphereSurface::Chrome {
+                reflectance,
+                environment,
+            },
+            Some(disc),
+        ) = (self.surface, self.emitter)
+        else {
+            return 0.0;
+        };
+        let Some((point, normal)) = self.hit(ray) else {
+            return 0.0;
+        };
+        let reflected = ray - normal * (2.0 * ray.dot(&normal));
+        let radiance = disc.radiance_along(&point, &reflected);
+        if radiance > 0.0 {
+            reflectance * (radiance - environment)
+        } else {
+            0.0
+        }
+    }
+
+    /// Whether a pixel (centre ray and corner rays) needs more than one sample for
+    /// [`SphereShader::base_radiance`]: it straddles the silhouette, or it is matte.
     fn needs_supersampling(&self, centre: &Vector3<f64>, corners: &[Vector3<f64>; 4]) -> bool {
         let distance = self.centre.coords.norm();
         if distance <= self.radius {
@@ -1296,43 +1360,166 @@ impl SphereShader<'_> {
         if from_centre >= silhouette - reach {
             return true;
         }
-        match (self.surface, self.emitter) {
-            (SphereSurface::Matte { .. }, _) => true,
-            (SphereSurface::Chrome { .. }, None) => false,
-            (SphereSurface::Chrome { .. }, Some(disc)) => {
-                let reflect = |ray: &Vector3<f64>| {
-                    self.hit(ray)
-                        .map(|(point, normal)| (point, ray - normal * (2.0 * ray.dot(&normal))))
-                };
-                let Some((point, centre_reflected)) = reflect(centre) else {
-                    return true;
-                };
-                let mut spread = 0.0f64;
-                let mut gap = disc.angular_gap(&point, &centre_reflected);
-                for corner in corners {
-                    let Some((point, reflected)) = reflect(corner) else {
-                        return true;
-                    };
-                    spread = spread.max(angle_between(&reflected, &centre_reflected));
-                    gap = gap.min(disc.angular_gap(&point, &reflected));
-                }
-                gap <= HIGHLIGHT_CLEARANCE * spread
+        matches!(self.surface, SphereSurface::Matte { .. })
+    }
+
+    /// Sub-samples per axis a pixel needs for the LED's mirror image, or `None` where its
+    /// reflected rays (centre and corners) provably miss the LED disc: enough that
+    /// [`HIGHLIGHT_SAMPLES_ACROSS`] span the mirror image's diameter, and never fewer than
+    /// `supersampling`.
+    fn highlight_sampling(
+        &self,
+        centre: &Vector3<f64>,
+        corners: &[Vector3<f64>; 4],
+        supersampling: usize,
+    ) -> Option<usize> {
+        let (SphereSurface::Chrome { .. }, Some(disc)) = (self.surface, self.emitter) else {
+            return None;
+        };
+        let reflect = |ray: &Vector3<f64>| {
+            self.hit(ray)
+                .map(|(point, normal)| (point, ray - normal * (2.0 * ray.dot(&normal))))
+        };
+        // A pixel on the silhouette, where the reflection swings through large angles within
+        // the pixel, takes the ordinary supersampling (a highlight there is a grazing sliver).
+        let Some((point, centre_reflected)) = reflect(centre) else {
+            return corners
+                .iter()
+                .any(|c| self.hit(c).is_some())
+                .then_some(supersampling);
+        };
+        let mut spread = 0.0f64;
+        let mut gap = disc.angular_gap(&point, &centre_reflected);
+        for corner in corners {
+            let Some((point, reflected)) = reflect(corner) else {
+                return Some(supersampling);
+            };
+            spread = spread.max(angle_between(&reflected, &centre_reflected));
+            gap = gap.min(disc.angular_gap(&point, &reflected));
+        }
+        if gap > HIGHLIGHT_CLEARANCE * spread {
+            return None;
+        }
+        // The corner rays lie ≈0.71 px from the centre: the reflected rays turn by
+        // spread / 0.71 per pixel, and the image of the disc spans its angular diameter over that.
+        let per_px = spread / std::f64::consts::FRAC_1_SQRT_2;
+        let diameter_px = 2.0 * disc.angular_radius_from(&point) / per_px.max(f64::MIN_POSITIVE);
+        let wanted = (HIGHLIGHT_SAMPLES_ACROSS / diameter_px).ceil();
+        Some((wanted.min(MAX_HIGHLIGHT_SAMPLING as f64) as usize).max(supersampling))
+    }
+}
+
+/// Renders a sphere through a lens of Gaussian PSF `psf_sigma_px` (0: ideal lens): the base
+/// radiance box-filtered over `supersampling`² sub-samples and then blurred, plus the LED's
+/// mirror image from finer sub-samples, each spread by the pixel-integrated PSF from where it
+/// lies (see [`render_sphere_through_lens`]).
+fn render_sphere_with(
+    camera: &CameraModel,
+    shader: &SphereShader<'_>,
+    supersampling: u32,
+    psf_sigma_px: f64,
+) -> Vec<f32> {
+    let base = render_pixels(
+        camera,
+        supersampling,
+        |_, centre, corners| shader.needs_supersampling(centre, corners),
+        |_, ray| shader.base_radiance(ray),
+    );
+    let mut image = gaussian_blur(&base, camera.width, camera.height, psf_sigma_px);
+    let supersampling = supersampling.max(1) as usize;
+    let corners = CornerRays::new(camera);
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    // Each highlight pixel's sub-samples that see the LED: (pixel position, excess × area).
+    let samples: Vec<(Point2<f64>, f64)> = (0..h)
+        .into_par_iter()
+        .flat_map_iter(|y| {
+            let corners = &corners;
+            (0..w).flat_map(move |x| {
+                let centre = Point2::new(x as f64, y as f64);
+                let centre_ray = camera.ray(&centre).into_inner();
+                let n = shader.highlight_sampling(&centre_ray, &corners.of(x, y), supersampling);
+                let offsets = n.map(subsample_offsets).unwrap_or_default();
+                let area = 1.0 / offsets.len().max(1) as f64;
+                offsets.into_iter().filter_map(move |(dx, dy)| {
+                    let at = Point2::new(centre.x + dx, centre.y + dy);
+                    let excess = shader.highlight_excess(&camera.ray(&at).into_inner());
+                    (excess != 0.0).then_some((at, excess * area))
+                })
+            })
+        })
+        .collect();
+    for (at, energy) in samples {
+        splat_through_psf(&mut image, w, h, &at, energy, psf_sigma_px);
+    }
+    image
+}
+
+/// Adds `energy` (radiance × pixel area) arriving at pixel position `at` to the pixels that a
+/// Gaussian PSF of `sigma_px`, integrated over each pixel's area, spreads it onto; with no PSF
+/// it falls in the pixel that holds `at`. The PSF is cut off where it drops below 1e-7 of its
+/// total (beyond 5.3 σ).
+fn splat_through_psf(
+    image: &mut [f32],
+    width: usize,
+    height: usize,
+    at: &Point2<f64>,
+    energy: f64,
+    sigma_px: f64,
+) {
+    let (cx, cy) = (at.x.round() as i64, at.y.round() as i64);
+    if sigma_px <= 0.0 {
+        if (0..width as i64).contains(&cx) && (0..height as i64).contains(&cy) {
+            image[cy as usize * width + cx as usize] += energy as f32;
+        }
+        return;
+    }
+    let reach = (PSF_REACH_SIGMAS * sigma_px).ceil() as i64 + 1;
+    // Share of the PSF over pixel k along one axis: Φ((k + ½ − a)/σ) − Φ((k − ½ − a)/σ).
+    let weights = |centre: i64, a: f64| -> Vec<(i64, f64)> {
+        (centre - reach..=centre + reach)
+            .map(|k| {
+                let upper = normal_cdf((k as f64 + 0.5 - a) / sigma_px);
+                let lower = normal_cdf((k as f64 - 0.5 - a) / sigma_px);
+                (k, upper - lower)
+            })
+            .collect()
+    };
+    let along_x = weights(cx, at.x);
+    for (y, wy) in weights(cy, at.y) {
+        if !(0..height as i64).contains(&y) {
+            continue;
+        }
+        for &(x, wx) in &along_x {
+            if (0..width as i64).contains(&x) {
+                image[y as usize * width + x as usize] += (energy * wx * wy) as f32;
             }
         }
     }
 }
 
-fn render_sphere_with(
-    camera: &CameraModel,
-    shader: &SphereShader<'_>,
-    supersampling: u32,
-) -> Vec<f32> {
-    render_pixels(
-        camera,
-        supersampling,
-        |_, centre, corners| shader.needs_supersampling(centre, corners),
-        |_, ray| shader.shade(ray),
-    )
+/// The standard normal cumulative distribution, Φ(z) = ½(1 + erf(z/√2)).
+fn normal_cdf(z: f64) -> f64 {
+    0.5 * (1.0 + erf(z / std::f64::consts::SQRT_2))
+}
+
+/// The error function, to 1.2e-7 everywhere (Numerical Recipes' `erfcc`, a Chebyshev fit):
+/// enough for PSF weights, whose errors then stay far below the sensor's noise.
+fn erf(x: f64) -> f64 {
+    let t = 1.0 / (1.0 + 0.5 * x.abs());
+    let polynomial = -x * x - 1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let complement = t * polynomial.exp();
+    if x >= 0.0 {
+        1.0 - complement
+    } else {
+        complement - 1.0
+    }
 }
 
 #[cfg(test)]
@@ -1381,6 +1568,75 @@ mod tests {
             assert!(
                 (irradiance / expected - 1.0).abs() < 2e-3,
                 "{model:?}: irradiance {irradiance} vs intensity {expected}"
+            );
+        }
+    }
+
+    /// The mirror image of a point light on a sphere (camera at the origin): the surface point
+    /// whose normal bisects the directions to the camera and to the light.
+    fn mirror_point(centre: &Point3<f64>, radius: f64, light: &Point3<f64>) -> Point3<f64> {
+        let mut point = centre + (light - centre).normalize() * radius;
+        for _ in 0..100 {
+            let normal = ((-point.coords).normalize() + (light - point).normalize()).normalize();
+            point = centre + normal * radius;
+        }
+        point
+    }
+
+    #[test]
+    fn a_highlight_smaller_than_a_pixel_lands_where_its_mirror_image_lies() {
+        // A 2.5 mm LED 450 mm away mirrored by a 30 mm ball at 500 mm is a spot of ≈0.2 px.
+        // Blurring after pixel integration put it at the centre of the pixel it fell in (errors
+        // up to ~0.4 px); the PSF must act before the pixels integrate.
+        let camera = CameraModel::pinhole(800, 600, 0.6);
+        let lights = LightRig::dome(8, 500.0, 450.0, 40.0).with_model(LightModel::Near {
+            profile_exponent: 1.0,
+        });
+        let centre = Point3::new(-61.3, 47.9, 523.0);
+        let radius = 30.0;
+        let surface = SphereSurface::CHROME;
+        let SphereSurface::Chrome {
+            reflectance,
+            environment,
+        } = surface
+        else {
+            unreachable!()
+        };
+        let w = camera.width as usize;
+        for led in 0..lights.leds.len() {
+            let expected = camera
+                .project(&mirror_point(&centre, radius, &lights.leds[led].position))
+                .unwrap();
+            let (sharp, blurred) = (
+                render_sphere(&camera, &centre, radius, &surface, &lights, led, 2.5, 8),
+                render_sphere_through_lens(
+                    &camera, &centre, radius, &surface, &lights, led, 2.5, 8, 0.8,
+                ),
+            );
+            // Energy and centroid of the highlight over the surround, in a window around it.
+            let moments = |image: &[f32]| {
+                let (mut energy, mut x, mut y) = (0.0, 0.0, 0.0);
+                for py in expected.y as usize - 8..=expected.y as usize + 8 {
+                    for px in expected.x as usize - 8..=expected.x as usize + 8 {
+                        let excess =
+                            (image[py * w + px] as f64 - reflectance * environment).max(0.0);
+                        energy += excess;
+                        x += excess * px as f64;
+                        y += excess * py as f64;
+                    }
+                }
+                (energy, Point2::new(x / energy, y / energy))
+            };
+            let (sharp_energy, _) = moments(&sharp);
+            let (energy, found) = moments(&blurred);
+            assert!(
+                (energy / sharp_energy - 1.0).abs() < 1e-3,
+                "LED {led}: the PSF changed the highlight's energy {sharp_energy} to {energy}"
+            );
+            let offset = (found - expected).norm();
+            assert!(
+                offset < 0.01,
+                "LED {led}: highlight at {found:?}, mirror image at {expected:?} ({offset:.4} px)"
             );
         }
     }

@@ -12,7 +12,8 @@ use sim::sensor::SensorModel;
 use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
 use sim::targets::{
     BoardRenderOptions, CalibrationScene, CalibrationTarget, ChessboardTarget, SphereSurface,
-    random_board_poses, render_chessboard, render_sphere, turntable_board_pose,
+    random_board_poses, render_chessboard, render_sphere, render_sphere_through_lens,
+    turntable_board_pose,
 };
 use sim::{CameraBehaviour, SimControllerConfig, SimulatedRig, SimulatedRigConfig};
 use std::sync::Arc;
@@ -653,7 +654,7 @@ async fn the_simulated_rig_shows_a_chrome_sphere_where_the_table_turned_it() {
         unreachable!()
     };
     let centre = scene.rig.camera_from_world(angle) * centre_world;
-    let expected = render_sphere(
+    let expected = render_sphere_through_lens(
         &scene.rig.camera,
         &centre,
         radius_mm,
@@ -665,6 +666,7 @@ async fn the_simulated_rig_shows_a_chrome_sphere_where_the_table_turned_it() {
         led as usize,
         scene.rendering.led_radius_mm,
         scene.rendering.sphere_supersampling,
+        scene.rendering.sphere_psf_sigma_px,
     );
     let mut saturated = 0;
     for (got, radiance) in frame.data.iter().zip(&expected) {
