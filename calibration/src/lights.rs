@@ -6,8 +6,14 @@
 //!   around the direction of the centre, whose half-angle α gives the distance, R / sin α. The
 //!   specular highlight of each LED, located to sub-pixel accuracy, gives a surface point and
 //!   normal; the mirror reflection of the viewing ray there points at the light. Distant lights
-//!   take that direction (averaged over sphere positions); near lights take the point closest to
-//!   the reflected rays of two or more sphere positions.
+//!   take that direction (averaged over sphere positions); near lights start from the point
+//!   closest to the reflected rays of two or more sphere positions and are refined to minimise
+//!   the highlights' reprojection error in pixels.
+//! - Highlights saturate (a LED mirrored by chrome is far brighter than full scale) and are a
+//!   pixel or less before the lens spreads them, so neither the brightest pixel nor a centroid
+//!   (biased by a few hundredths to a tenth of a pixel by the clipped, steep flanks) locates
+//!   them well enough for millimetre positions: the highlight is the centre of the radially
+//!   symmetric profile that best explains its unsaturated pixels, whatever the PSF's shape.
 //! - A matte (Lambertian) sphere, or any target with known normals, gives relative intensities:
 //!   each image divided by the shading the light geometry predicts, combined robustly.
 //!
@@ -22,7 +28,7 @@
 use crate::camera::CameraModel;
 use crate::file::{CalibratedLight, LightCalibration, LightKind};
 use crate::image::GrayImage;
-use nalgebra::{Matrix3, Point2, Point3, SymmetricEigen, Unit, Vector2, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, Point2, Point3, SymmetricEigen, Unit, Vector2, Vector3};
 use std::fmt;
 
 /// Fewest pixels in a blob taken for a sphere: smaller blobs are specks, and a disc this small
@@ -65,9 +71,30 @@ const HIGHLIGHT_MIN_PEAK_RATIO: f32 = 2.0;
 /// The highlight is the connected region above this fraction of its peak over the background;
 /// low enough to take in the blurred tails so the centroid is not biased by pixel boundaries.
 const HIGHLIGHT_FRACTION: f32 = 0.1;
+/// The pixels a highlight's radial profile is fitted to reach this far (px) beyond the farthest
+/// pixel of its thresholded region: out into the dim tail of a PSF of about a pixel.
+const PROFILE_WINDOW_MARGIN_PX: f64 = 3.0;
+/// Knot spacing of a highlight's radial profile, px: a saturated highlight's flank falls from
+/// full scale to a tenth within half a pixel, which coarser knots cannot follow (they bias the
+/// centre by a few hundredths of a pixel; at this spacing, a few thousandths).
+const PROFILE_KNOT_PX: f64 = 0.25;
+/// Weight of the profile's second differences against the data (relative to the mean weight
+/// per knot): just enough to bridge knots no pixel falls near (inside a saturated core).
+const PROFILE_SMOOTHING: f64 = 1e-3;
+/// Floor of the noise model of profile weights, as a fraction of the highlight's height.
+const PROFILE_NOISE_FLOOR: f32 = 0.01;
+/// Fewest unsaturated pixels a radial profile is fitted to.
+const MIN_PROFILE_SAMPLES: usize = 12;
+/// A profile fit may move the centre this far (px) from the centroid it starts from; beyond,
+/// it has fitted something else and the centroid stands.
+const MAX_PROFILE_SHIFT_PX: f64 = 1.0;
 /// A highlight covering more than this fraction of the disc is not compact: the image shows
 /// something else (a lit matte sphere, an over-exposed frame).
 const MAX_HIGHLIGHT_DISC_FRACTION: f64 = 0.05;
+/// Most fixed-point steps of [`mirror_point`] (it converges in about a dozen).
+const MIRROR_POINT_ITERATIONS: usize = 100;
+/// [`mirror_point`] stops when a step moves the point less than this, mm.
+const MIRROR_POINT_TOLERANCE_MM: f64 = 1e-12;
 /// Reflected rays for a near light must span at least this angle (deg): with nearly parallel
 /// rays the light's distance is undetermined.
 const MIN_RAY_SPREAD_DEG: f64 = 1.0;
@@ -408,8 +435,9 @@ pub fn locate_sphere(
 /// The specular highlight of one light on a chrome sphere, sub-pixel: the brightest pixel
 /// inside the disc must stand out (see [`LightCalibrationError::NoHighlight`]); the connected
 /// region above a tenth of its height over the disc's median is the highlight, and its centroid
-/// weighted by the height above that threshold is the position (saturated cores are flat tops
-/// of a symmetric spot, so they centre correctly).
+/// weighted by the height above that threshold starts the fit; the position is the centre of
+/// the radial profile fitted to the unsaturated pixels around it (see the module docs), or the
+/// centroid where too few pixels are unsaturated for that fit (a highlight of a few pixels).
 pub fn locate_highlight(
     image: &GrayImage,
     model: &CameraModel,
@@ -480,6 +508,88 @@ pub fn triangulate(
         })
         .sum();
     Ok((point, (squared / rays.len() as f64).sqrt()))
+}
+
+/// Where a point light at `light_mm` (camera frame) appears on a mirror sphere: the surface
+/// point whose normal bisects the directions to the camera and to the light. Found by
+/// fixed-point iteration (normal ← normalize(to camera + to light), point ← centre + R·normal),
+/// a contraction by about R / distance per step, so a dozen steps reach 1e-12 mm.
+pub fn mirror_point(sphere: &SphereFit, light_mm: &Point3<f64>) -> Point3<f64> {
+    let centre = sphere.centre_mm;
+    let toward = |point: &Point3<f64>| {
+        let to_camera = -point.coords.normalize();
+        let to_light = (light_mm - point).normalize();
+        (to_camera + to_light).normalize()
+    };
+    let mut point = centre + toward(&centre) * sphere.radius_mm;
+    for _ in 0..MIRROR_POINT_ITERATIONS {
+        let next = centre + toward(&point) * sphere.radius_mm;
+        let moved = (next - point).norm();
+        point = next;
+        if moved < MIRROR_POINT_TOLERANCE_MM {
+            break;
+        }
+    }
+    point
+}
+
+/// A near light's position refined from `start` (the rays' closest point) to minimise the image
+/// distance between each located highlight and the mirror image of the light on its sphere
+/// ([`mirror_point`], projected), with its RMS in pixels. Closest-point triangulation weights
+/// each ray by distance along it in millimetres; the highlights are measured in pixels, so this
+/// is the estimate their errors call for.
+pub fn refine_near_light(
+    model: &CameraModel,
+    observed: &[(SphereFit, Point2<f64>)],
+    start: &Point3<f64>,
+) -> Result<(Point3<f64>, f64), LightCalibrationError> {
+    if observed.len() < 2 {
+        return Err(LightCalibrationError::TooFewRays {
+            count: observed.len(),
+        });
+    }
+    let problem = HighlightReprojection { model, observed };
+    let solution = crate::lm::minimise(
+        &problem,
+        DVector::from_column_slice(start.coords.as_slice()),
+        &crate::lm::LmOptions::default(),
+    )
+    .map_err(|e| {
+        LightCalibrationError::InvalidInput(format!(
+            "refining the light position from {start:?} mm: {e}"
+        ))
+    })?;
+    let p = &solution.parameters;
+    let rms = (solution.cost / observed.len() as f64).sqrt();
+    Ok((Point3::new(p[0], p[1], p[2]), rms))
+}
+
+/// The least-squares problem of [`refine_near_light`]: the light position (x, y, z), mm.
+struct HighlightReprojection<'a> {
+    model: &'a CameraModel,
+    observed: &'a [(SphereFit, Point2<f64>)],
+}
+
+impl crate::lm::LeastSquaresProblem for HighlightReprojection<'_> {
+    fn residual_count(&self) -> usize {
+        2 * self.observed.len()
+    }
+
+    fn residuals(&self, parameters: &DVector<f64>, residuals: &mut DVector<f64>) -> bool {
+        let light = Point3::new(parameters[0], parameters[1], parameters[2]);
+        for (k, (sphere, pixel)) in self.observed.iter().enumerate() {
+            // A light inside the sphere has no mirror image.
+            if (light - sphere.centre_mm).norm() <= sphere.radius_mm {
+                return false;
+            }
+            let Some(projected) = self.model.project(&mirror_point(sphere, &light)) else {
+                return false;
+            };
+            residuals[2 * k] = projected.x - pixel.x;
+            residuals[2 * k + 1] = projected.y - pixel.y;
+        }
+        true
+    }
 }
 
 /// Surface samples with known normals: the pixels of a matte target that intensities are
@@ -771,8 +881,12 @@ pub struct LightResidual {
     /// Largest angle between a position's direction and the mean direction (distant lights,
     /// two or more positions), degrees.
     pub direction_spread_deg: Option<f64>,
-    /// RMS distance of the position from the reflected rays (near lights), mm.
+    /// RMS distance of the position from the reflected rays (near lights), mm: of the closest
+    /// point of the rays, which starts the refinement, not of the refined position.
     pub triangulation_rms_mm: Option<f64>,
+    /// RMS distance, px, between the located highlights and the mirror images of the refined
+    /// position (near lights; see [`refine_near_light`]).
+    pub reprojection_rms_px: Option<f64>,
 }
 
 /// A light calibration with its quality figures.
@@ -812,12 +926,15 @@ pub fn calibrate_lights(
     };
     let mut chrome_spheres = Vec::with_capacity(input.chrome.len());
     let mut rays: Vec<Vec<Ray>> = vec![Vec::new(); light_count];
+    // Per light: (chrome position, highlight pixel), for the reprojection refinement.
+    let mut highlights: Vec<Vec<(usize, Point2<f64>)>> = vec![Vec::new(); light_count];
     let mut residuals: Vec<LightResidual> = (0..light_count)
         .map(|_| LightResidual {
             highlight_positions: Vec::new(),
             missing_positions: Vec::new(),
             direction_spread_deg: None,
             triangulation_rms_mm: None,
+            reprojection_rms_px: None,
         })
         .collect();
     for (position, capture) in input.chrome.iter().enumerate() {
@@ -834,6 +951,7 @@ pub fn calibrate_lights(
             match highlight_in_disc(image, &disc) {
                 Ok(pixel) => {
                     rays[light].push(reflected_ray(model, &sphere, &pixel));
+                    highlights[light].push((position, pixel));
                     residuals[light].highlight_positions.push(position);
                 }
                 Err(LightCalibrationError::NoHighlight { .. }) => {
@@ -845,7 +963,9 @@ pub fn calibrate_lights(
         chrome_spheres.push(sphere);
     }
     let mut lights = Vec::with_capacity(light_count);
-    for (light, (light_rays, residual)) in rays.iter().zip(&mut residuals).enumerate() {
+    for (light, ((light_rays, residual), light_highlights)) in
+        rays.iter().zip(&mut residuals).zip(&highlights).enumerate()
+    {
         if light_rays.len() < needed {
             return Err(LightCalibrationError::HighlightMissing {
                 light,
@@ -871,8 +991,15 @@ pub fn calibrate_lights(
                 }
             }
             LightKind::Near => {
-                let (position, rms) = triangulate(light_rays).map_err(|e| e.for_light(light))?;
+                let (start, rms) = triangulate(light_rays).map_err(|e| e.for_light(light))?;
                 residual.triangulation_rms_mm = Some(rms);
+                let observed: Vec<(SphereFit, Point2<f64>)> = light_highlights
+                    .iter()
+                    .map(|&(position, pixel)| (chrome_spheres[position], pixel))
+                    .collect();
+                let (position, reprojection) =
+                    refine_near_light(model, &observed, &start).map_err(|e| e.for_light(light))?;
+                residual.reprojection_rms_px = Some(reprojection);
                 let direction = (position - input.object_centre_mm).normalize();
                 CalibratedLight {
                     direction,
@@ -1455,7 +1582,152 @@ fn highlight_in_disc(image: &GrayImage, disc: &Disc) -> Result<Point2<f64>, Ligh
         });
     }
     let centroid = moment / weight;
-    Ok(Point2::new(centroid.x, centroid.y))
+    let centroid = Point2::new(centroid.x, centroid.y);
+    let reach = seen
+        .iter()
+        .map(|&i| (Point2::new((i % width) as f64, (i / width) as f64) - centroid).norm())
+        .fold(0.0, f64::max);
+    let window = reach + PROFILE_WINDOW_MARGIN_PX;
+    let samples: Vec<ProfileSample> = disc
+        .pixels
+        .iter()
+        .zip(&values)
+        .filter(|(_, v)| **v < SATURATION_FRACTION * peak)
+        .map(|(&i, &v)| ProfileSample {
+            at: Point2::new((i % width) as f64, (i / width) as f64),
+            value: v - background,
+        })
+        .filter(|s| (s.at - centroid).norm() <= window)
+        .collect();
+    Ok(symmetric_spot_centre(&samples, centroid, window, peak - background).unwrap_or(centroid))
+}
+
+/// A pixel of a highlight: its position and its value over the background.
+#[derive(Debug, Clone, Copy)]
+struct ProfileSample {
+    at: Point2<f64>,
+    value: f32,
+}
+
+/// The centre of a radially symmetric spot: the point about which the pixels' values are best
+/// explained by one radial profile f(r), a piecewise-linear curve with knots every
+/// [`PROFILE_KNOT_PX`] (lightly smoothed), fitted by linear least squares for each trial centre
+/// (variable projection) while Levenberg–Marquardt moves the centre. No PSF shape is assumed, only
+/// its symmetry; saturated pixels are left out by the caller (their value is a bound, not a
+/// measurement), so a clipped highlight is located by its unclipped flanks. `None` when there are
+/// too few samples or the fit fails.
+fn symmetric_spot_centre(
+    samples: &[ProfileSample],
+    start: Point2<f64>,
+    window_px: f64,
+    height: f32,
+) -> Option<Point2<f64>> {
+    if samples.len() < MIN_PROFILE_SAMPLES {
+        return None;
+    }
+    let problem = RadialProfile::new(samples, window_px, height);
+    let solution = crate::lm::minimise(
+        &problem,
+        DVector::from_vec(vec![start.x, start.y]),
+        &crate::lm::LmOptions::default(),
+    )
+    .ok()?;
+    let centre = Point2::new(solution.parameters[0], solution.parameters[1]);
+    // A fit that wandered off the spot found something other than its centre.
+    ((centre - start).norm() <= MAX_PROFILE_SHIFT_PX).then_some(centre)
+}
+
+/// The least-squares problem of [`symmetric_spot_centre`] over the centre (x, y): residuals are
+/// the weighted misfit of each sample to the best profile about that centre, then the profile's
+/// smoothing terms.
+struct RadialProfile<'a> {
+    samples: &'a [ProfileSample],
+    /// √weight per sample: shot noise grows as √value; the floor keeps dim pixels from
+    /// dominating.
+    sqrt_weights: Vec<f64>,
+    knots: usize,
+    smoothing: f64,
+}
+
+impl<'a> RadialProfile<'a> {
+    fn new(samples: &'a [ProfileSample], window_px: f64, height: f32) -> Self {
+        let floor = (PROFILE_NOISE_FLOOR * height.max(f32::MIN_POSITIVE)) as f64;
+        let sqrt_weights: Vec<f64> = samples
+            .iter()
+            .map(|s| 1.0 / (s.value.abs() as f64 + floor).sqrt())
+            .collect();
+        // Room for the centre to move by MAX_PROFILE_SHIFT_PX and the last interval to close.
+        let knots = ((window_px + MAX_PROFILE_SHIFT_PX) / PROFILE_KNOT_PX).ceil() as usize + 2;
+        let total_weight: f64 = sqrt_weights.iter().map(|w| w * w).sum();
+        Self {
+            samples,
+            sqrt_weights,
+            knots,
+            smoothing: PROFILE_SMOOTHING * total_weight / knots as f64,
+        }
+    }
+
+    /// Knot interval and position within it of each sample, for a centre.
+    fn coordinates(&self, centre: &Point2<f64>) -> Vec<(usize, f64)> {
+        self.samples
+            .iter()
+            .map(|s| {
+                let t = (s.at - centre).norm() / PROFILE_KNOT_PX;
+                let interval = (t.floor() as usize).min(self.knots - 2);
+                (interval, t - interval as f64)
+            })
+            .collect()
+    }
+}
+
+impl crate::lm::LeastSquaresProblem for RadialProfile<'_> {
+    fn residual_count(&self) -> usize {
+        self.samples.len() + self.knots - 2
+    }
+
+    fn residuals(&self, parameters: &DVector<f64>, residuals: &mut DVector<f64>) -> bool {
+        let centre = Point2::new(parameters[0], parameters[1]);
+        let coordinates = self.coordinates(&centre);
+        let k = self.knots;
+        // Normal equations of the weighted fit plus a second-difference penalty.
+        let mut normal = DMatrix::<f64>::zeros(k, k);
+        let mut rhs = DVector::<f64>::zeros(k);
+        for ((&(i, f), sample), w) in coordinates.iter().zip(self.samples).zip(&self.sqrt_weights) {
+            let w2 = w * w;
+            let (a, b) = (1.0 - f, f);
+            normal[(i, i)] += w2 * a * a;
+            normal[(i, i + 1)] += w2 * a * b;
+            normal[(i + 1, i)] += w2 * a * b;
+            normal[(i + 1, i + 1)] += w2 * b * b;
+            rhs[i] += w2 * a * sample.value as f64;
+            rhs[i + 1] += w2 * b * sample.value as f64;
+        }
+        for j in 0..k - 2 {
+            for (p, cp) in [(j, 1.0), (j + 1, -2.0), (j + 2, 1.0)] {
+                for (q, cq) in [(j, 1.0), (j + 1, -2.0), (j + 2, 1.0)] {
+                    normal[(p, q)] += self.smoothing * cp * cq;
+                }
+            }
+        }
+        let Some(profile) = normal.cholesky().map(|c| c.solve(&rhs)) else {
+            return false;
+        };
+        for (n, ((&(i, f), sample), w)) in coordinates
+            .iter()
+            .zip(self.samples)
+            .zip(&self.sqrt_weights)
+            .enumerate()
+        {
+            let model = (1.0 - f) * profile[i] + f * profile[i + 1];
+            residuals[n] = w * (model - sample.value as f64);
+        }
+        let root = self.smoothing.sqrt();
+        for j in 0..k - 2 {
+            residuals[self.samples.len() + j] =
+                root * (profile[j] - 2.0 * profile[j + 1] + profile[j + 2]);
+        }
+        true
+    }
 }
 
 /// Median (mean of the middle two for even lengths); NaN when empty.
