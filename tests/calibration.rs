@@ -10,13 +10,16 @@
 use calibration::GrayImage;
 use calibration::camera::{CameraModel, Distortion, Intrinsics};
 use calibration::file::{CalibrationFile, LightKind};
-use calibration::lights::{ChromePosition, LightCaptureSet, MatteCapture, calibrate_lights};
+use calibration::lights::{
+    ChromePosition, LightCaptureSet, MatteCapture, SphereFit, calibrate_lights, locate_highlight,
+    mirror_point,
+};
 use nalgebra::Vector3;
 use sim::lights::{LightModel, LightRig};
 use sim::sensor::SensorModel;
 use sim::targets::{
     BoardRenderOptions, ChessboardTarget, SphereSurface, random_board_poses, render_chessboard,
-    render_sphere,
+    render_sphere_through_lens,
 };
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -202,11 +205,16 @@ fn lights_from_a_simulated_turntable_capture_have_accurate_directions_and_intens
 }
 
 #[test]
-#[ignore = "near-light positions come out 5–9 mm off (highlights located to ~0.15 px only); being fixed"]
 fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetres() {
+    /// Radius of each LED's emitting disc, mm (a diffused 5 mm LED).
+    const LED_RADIUS_MM: f64 = 3.0;
+    /// The lens's point-spread function, px.
+    const PSF_SIGMA_PX: f64 = 0.8;
     // A dome of 8 near LEDs 450 mm from the object centre 500 mm in front of the camera; the
     // chrome sphere is placed at four positions ~150 mm apart (on a stand moved around the
-    // working volume), and a matte sphere at the centre gives the intensities.
+    // working volume), and a matte sphere at the centre gives the intensities. The LEDs are
+    // 3 mm discs (a diffused 5 mm LED); the lens spreads their mirror images with a PSF of
+    // 0.8 px before the pixels integrate them, and the default sensor saturates the highlights.
     let camera = CameraModel::pinhole(800, 600, 0.6);
     let mut lights = LightRig::dome(8, 500.0, 450.0, 40.0).with_model(LightModel::Near {
         profile_exponent: 1.0,
@@ -236,18 +244,18 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
                 silhouette: None,
                 light_images: (0..lights.leds.len())
                     .map(|led| {
-                        let radiance = render_sphere(
+                        let radiance = render_sphere_through_lens(
                             &camera,
                             &position,
                             radius,
                             &chrome_surface,
                             &lights,
                             led,
-                            3.0,
+                            LED_RADIUS_MM,
                             8,
+                            PSF_SIGMA_PX,
                         );
-                        let blurred = sim::targets::gaussian_blur(&radiance, 800, 600, 0.8);
-                        exposure(&blurred, (p * 100 + led) as u64)
+                        exposure(&radiance, (p * 100 + led) as u64)
                     })
                     .collect(),
             }
@@ -258,15 +266,16 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
         silhouette: None,
         light_images: (0..lights.leds.len())
             .map(|led| {
-                let radiance = render_sphere(
+                let radiance = render_sphere_through_lens(
                     &camera,
                     &centre,
                     matte_radius,
                     &SphereSurface::MATTE,
                     &lights,
                     led,
-                    3.0,
+                    LED_RADIUS_MM,
                     2,
+                    PSF_SIGMA_PX,
                 );
                 exposure(&radiance, 1000 + led as u64)
             })
@@ -283,6 +292,10 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
         saturation_level: 1.0,
     };
     let report = calibrate_lights(&input, &camera).unwrap();
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
     for (fit, offset) in report.chrome_spheres.iter().zip(&offsets) {
         let error = fit.centre_mm - (centre + offset);
         eprintln!(
@@ -290,6 +303,36 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
             fit.rms_px
         );
     }
+    // Diagnostic: each located highlight against the mirror image of the LED's centre on the
+    // true sphere (the localisation and the rendering together; the sphere fit apart).
+    let mut highlight_errors: Vec<f64> = Vec::new();
+    for (capture, (fit, offset)) in input
+        .chrome
+        .iter()
+        .zip(report.chrome_spheres.iter().zip(&offsets))
+    {
+        let truth = SphereFit {
+            centre_mm: centre + offset,
+            ..*fit
+        };
+        for (image, led) in capture.light_images.iter().zip(&lights.leds) {
+            let found = locate_highlight(image, &camera, fit).unwrap();
+            let expected = camera
+                .project(&mirror_point(&truth, &led.position))
+                .unwrap();
+            highlight_errors.push((found - expected).norm());
+        }
+    }
+    let worst_highlight = highlight_errors.iter().copied().fold(0.0, f64::max);
+    let reprojection = report
+        .per_light
+        .iter()
+        .filter_map(|r| r.reprojection_rms_px)
+        .fold(0.0, f64::max);
+    eprintln!(
+        "highlights vs analytic mirror points: median {:.4} px, worst {worst_highlight:.4} px; worst reprojection rms {reprojection:.4} px",
+        median(&mut highlight_errors)
+    );
     let mut position_errors: Vec<f64> = Vec::new();
     let mut direction_errors: Vec<f64> = Vec::new();
     let mean_intensity: f64 =
@@ -307,10 +350,6 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
         let relative = truth.intensity / mean_intensity;
         intensity_errors.push((got.intensity - relative).abs() / relative);
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     let worst = position_errors.iter().copied().fold(0.0, f64::max);
     let (position, direction, intensity) = (
         median(&mut position_errors),
