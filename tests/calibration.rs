@@ -191,10 +191,10 @@ fn lights_from_a_simulated_turntable_capture_have_accurate_directions_and_intens
     );
     assert!(direction < 0.5, "{result}");
     assert!(intensity < 0.01, "{result}");
-    // A sphere turned on the table moves over a circle only ~75 mm wide, a short baseline for
-    // LEDs 450 mm away: positions come out within centimetres there, millimetres with a wider
-    // spread (the next test).
-    assert!(position < 20.0, "{result}");
+    // The sphere turned on the table moves over a circle only ~75 mm wide, a short baseline for
+    // LEDs 450 mm away, and this capture is small (400×320): still within the 2 mm the issue
+    // asks at 500 mm (1.1 mm measured).
+    assert!(position < 2.0, "{result}");
     let file = CalibrationFile::load(&dir.join("calibration.toml")).unwrap();
     let lights = file.lights.unwrap();
     assert_eq!(lights.kind, LightKind::Near);
