@@ -668,13 +668,6 @@ async fn the_simulated_rig_shows_a_chrome_sphere_where_the_table_turned_it() {
         scene.rendering.sphere_supersampling,
         scene.rendering.sphere_psf_sigma_px,
     );
-    // The scene's camera sees spheres through its lens's point-spread function.
-    let expected = sim::targets::gaussian_blur(
-        &expected,
-        scene.rig.camera.width,
-        scene.rig.camera.height,
-        scene.rendering.sphere_psf_sigma_px,
-    );
     let mut saturated = 0;
     for (got, radiance) in frame.data.iter().zip(&expected) {
         let want = scene.sensor.expected_value(*radiance as f64);
