@@ -1,6 +1,8 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{calibrate, controller, export, import, normals, ports, scan, sim, verify};
+use crate::commands::{
+    calibrate, controller, export, import, mvs, normals, ports, scan, sim, verify,
+};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -48,6 +50,8 @@ pub enum Command {
     Import(import::ImportArgs),
     /// Photometric-stereo normals of one view (DiLiGenT folder or scan view).
     Normals(normals::NormalsArgs),
+    /// Multi-view-stereo depth and confidence per view and a fused point cloud (scan folder).
+    Mvs(mvs::MvsArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).

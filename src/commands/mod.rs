@@ -4,6 +4,7 @@ pub mod calibrate;
 pub mod controller;
 pub mod export;
 pub mod import;
+pub mod mvs;
 pub mod normals;
 pub mod ports;
 pub mod render;

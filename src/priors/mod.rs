@@ -5,8 +5,10 @@
 //! - [`preprocess`]: one view's stack of images, dark-subtracted and intensity-normalised, its
 //!   mask and its multi-view image.
 //! - [`photometric`]: calibrated photometric stereo (least squares and a robust variant).
+//! - [`mvs`]: multi-view stereo depth and confidence per view, fused into a point cloud.
 //! - [`output`]: normal maps as DiLiGenT-style 16-bit PNG and `.npy`.
 
+pub mod mvs;
 pub mod output;
 pub mod photometric;
 pub mod preprocess;
