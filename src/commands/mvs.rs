@@ -5,7 +5,7 @@
 //! (simulated scans) it prints the depth error on the confident pixels.
 
 use crate::priors::mvs::{
-    MvsDevice, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
+    MvsDevice, MvsImage, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
 };
 use crate::store::write_atomically;
 use anyhow::{Context, Result, bail};
@@ -51,6 +51,10 @@ pub struct MvsArgs {
     /// Where the tensors run: auto (a GPU when the machine has one), wgpu, cpu (flex).
     #[arg(long, value_enum, default_value_t = MvsDevice::Auto)]
     pub device: MvsDevice,
+    /// The image matched across views: the photometric albedo (shading divided out; matches
+    /// better on the simulator's textured object) or the stack's median (the paper's).
+    #[arg(long, value_enum, default_value_t = MvsImage::Albedo)]
+    pub image: MvsImage,
     /// Shrink the images by this integer factor first.
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
@@ -76,7 +80,7 @@ pub fn run(args: MvsArgs) -> Result<()> {
     };
     options.validate()?;
     let loading = Instant::now();
-    let views = load_scan_views(&args.dir, args.downsample)?;
+    let views = load_scan_views(&args.dir, args.downsample, args.image)?;
     let loaded_s = loading.elapsed().as_secs_f64();
     let device = args.device.device();
     let started = Instant::now();

@@ -115,9 +115,20 @@ pub fn downsampled_camera(camera: &CameraModel, factor: u32) -> CameraModel {
     small
 }
 
-/// Every view of a scan-store folder: its median image and mask (shrunk by `downsample`), the
-/// calibrated camera and its turntable pose.
-pub fn load_scan_views(dir: &Path, downsample: u32) -> Result<Vec<MvsView>> {
+/// Which per-view image the sweep matches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MvsImage {
+    /// The per-pixel median over the view's stack (the paper's multi-view image).
+    Median,
+    /// The least-squares photometric-stereo albedo: the shading, which moves with the view
+    /// because the lights turn with the camera, divided out, so only the surface's texture is
+    /// matched (needs at least three lights).
+    Albedo,
+}
+
+/// Every view of a scan-store folder: its multi-view image (`image`) and mask (shrunk by
+/// `downsample`), the calibrated camera and its turntable pose.
+pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<Vec<MvsView>> {
     if downsample == 0 {
         bail!("the downsampling factor must be at least 1");
     }
@@ -144,10 +155,19 @@ pub fn load_scan_views(dir: &Path, downsample: u32) -> Result<Vec<MvsView>> {
         .enumerate()
         .map(|(view, angle_deg)| {
             let stack = PsStack::from_scan_view(dir, view)?.downsample(downsample);
+            let pixels = match image {
+                MvsImage::Median => stack.median_image(),
+                MvsImage::Albedo if stack.lights.len() < 3 => bail!(
+                    "{}: the albedo image needs at least 3 lights, the scan has {}",
+                    dir.display(),
+                    stack.lights.len()
+                ),
+                MvsImage::Albedo => crate::priors::photometric::least_squares(&stack).albedo,
+            };
             MvsView::new(
                 camera,
                 turntable.camera_from_world(angle_deg.to_radians()),
-                stack.median_image(),
+                pixels,
                 stack.mask,
             )
         })
@@ -238,17 +258,23 @@ impl MvsOptions {
         if self.sources == 0 {
             bail!("--sources must be at least 1");
         }
-        if self.window % 2 == 0 {
+        if self.window.is_multiple_of(2) {
             bail!("--window {} must be odd", self.window);
         }
         if self.temperature.is_nan() || self.temperature <= 0.0 {
-            bail!("the softmax temperature {} must be positive", self.temperature);
+            bail!(
+                "the softmax temperature {} must be positive",
+                self.temperature
+            );
         }
         if !(0.0..=1.0).contains(&self.tau) {
             bail!("--tau {} is not a probability", self.tau);
         }
         if self.hull_resolution < 8 {
-            bail!("a visual hull of {}³ cells is too coarse", self.hull_resolution);
+            bail!(
+                "a visual hull of {}³ cells is too coarse",
+                self.hull_resolution
+            );
         }
         Ok(())
     }
@@ -290,7 +316,15 @@ pub fn select_sources(views: &[MvsView], reference: usize, count: usize) -> Vec<
         .iter()
         .enumerate()
         .filter(|&(i, _)| i != reference)
-        .map(|(i, v)| (i, reference_direction.dot(&direction(v)).clamp(-1.0, 1.0).acos()))
+        .map(|(i, v)| {
+            (
+                i,
+                reference_direction
+                    .dot(&direction(v))
+                    .clamp(-1.0, 1.0)
+                    .acos(),
+            )
+        })
         .collect();
     others.sort_by(|a, b| a.1.total_cmp(&b.1));
     others.into_iter().take(count).map(|(i, _)| i).collect()
@@ -358,7 +392,10 @@ pub fn reconstruct(
 ) -> Result<MvsResult> {
     options.validate()?;
     if views.len() < 2 {
-        bail!("multi-view stereo needs at least 2 views, not {}", views.len());
+        bail!(
+            "multi-view stereo needs at least 2 views, not {}",
+            views.len()
+        );
     }
     let references: Vec<usize> = match references.is_empty() {
         true => (0..views.len()).collect(),
@@ -373,7 +410,14 @@ pub fn reconstruct(
     for &r in &references {
         let started = std::time::Instant::now();
         let sources = select_sources(views, r, options.sources);
-        let map = sweep::sweep_view(device, views, r, &sources, hull.depth_range(&views[r]), options)?;
+        let map = sweep::sweep_view(
+            device,
+            views,
+            r,
+            &sources,
+            hull.depth_range(&views[r]),
+            options,
+        )?;
         sweep_seconds[r] = Some(started.elapsed().as_secs_f64());
         maps[r] = Some(map);
     }

@@ -105,7 +105,10 @@ fn round_trip_agrees(
     let (Some(other_map), Some(other_rays)) = (other_map, other_rays) else {
         return false;
     };
-    let Some(landing) = other.camera.project(&(other.camera_from_world * point_in_world)) else {
+    let Some(landing) = other
+        .camera
+        .project(&(other.camera_from_world * point_in_world))
+    else {
         return false;
     };
     if !other.camera.contains(&landing) {
@@ -116,7 +119,8 @@ fn round_trip_agrees(
     if other_depth <= 0.0 {
         return false;
     }
-    let back_in_world = other.camera_from_world.inverse() * Point3::from(other_rays[j] * other_depth);
+    let back_in_world =
+        other.camera_from_world.inverse() * Point3::from(other_rays[j] * other_depth);
     let back_in_reference = reference.camera_from_world * back_in_world;
     let Some(back_pixel) = reference.camera.project(&back_in_reference) else {
         return false;
@@ -245,8 +249,7 @@ mod tests {
                 let angle = (i as f64 - 1.0) * 0.15;
                 let rotation = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), angle);
                 let centre = rotation * Vector3::new(0.0, 0.0, -400.0);
-                let world_from_camera =
-                    Isometry3::from_parts(Translation3::from(centre), rotation);
+                let world_from_camera = Isometry3::from_parts(Translation3::from(centre), rotation);
                 let camera = CameraModel::pinhole(40, 30, 0.5);
                 MvsView::new(
                     camera,
@@ -295,7 +298,10 @@ mod tests {
         let maps = wall_maps(&views, 20.0);
         let consistent = geometric_consistency(&views, &maps, &MvsOptions::default()).unwrap();
         let view0 = consistent[0].as_ref().unwrap();
-        assert!(!view0[15 * 40 + 20], "a 20 mm bump must fail the round trip");
+        assert!(
+            !view0[15 * 40 + 20],
+            "a 20 mm bump must fail the round trip"
+        );
         // The middle of the wall is seen by all three views.
         assert!(view0[15 * 40 + 10] && view0[15 * 40 + 30]);
         let points = fuse_view(0, &views[0], maps[0].as_ref().unwrap(), view0, 0.9);

@@ -17,7 +17,9 @@
 use super::{DepthMap, MvsOptions, MvsView};
 use anyhow::{Result, bail};
 use burn::tensor::module::avg_pool2d;
-use burn::tensor::ops::{AvgPoolOptions, GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+use burn::tensor::ops::{
+    AvgPoolOptions, GridSampleOptions, GridSamplePaddingMode, InterpolateMode,
+};
 use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::{Point2, Vector3};
 
@@ -181,7 +183,10 @@ fn to_vec(tensor: Tensor<1>) -> Result<Vec<f32>> {
 
 /// An image as `[1, 1, H, W]`.
 fn image_tensor(values: &[f32], width: usize, height: usize, device: &Device) -> Tensor<4> {
-    Tensor::from_data(TensorData::new(values.to_vec(), [1, 1, height, width]), device)
+    Tensor::from_data(
+        TensorData::new(values.to_vec(), [1, 1, height, width]),
+        device,
+    )
 }
 
 impl<'a> Sweep<'a> {
@@ -210,10 +215,8 @@ impl<'a> Sweep<'a> {
                 let source_from_reference = source.camera_from_world * world_from_reference;
                 let rotation = source_from_reference.rotation.to_rotation_matrix();
                 let component = |axis: usize| {
-                    let values: Vec<f32> = rays
-                        .iter()
-                        .map(|r| (rotation * r)[axis] as f32)
-                        .collect();
+                    let values: Vec<f32> =
+                        rays.iter().map(|r| (rotation * r)[axis] as f32).collect();
                     Tensor::<2>::from_data(TensorData::new(values, [1, width * height]), device)
                 };
                 let (sw, sh) = (source.camera.width as usize, source.camera.height as usize);
@@ -271,9 +274,12 @@ impl<'a> Sweep<'a> {
             first += size;
         }
         // `count` ≥ 2 is validated, so a chunk was added.
-        softmax
-            .finish()
-            .unwrap_or_else(|| (Tensor::zeros([n], self.device), Tensor::zeros([n], self.device)))
+        softmax.finish().unwrap_or_else(|| {
+            (
+                Tensor::zeros([n], self.device),
+                Tensor::zeros([n], self.device),
+            )
+        })
     }
 
     /// Aggregated NCC of hypotheses `depths` (`[hypotheses, pixels]`), same shape.
@@ -418,8 +424,14 @@ mod tests {
             let depth = depth.into_data().try_to_vec::<f32>().unwrap();
             let confidence = confidence.into_data().try_to_vec::<f32>().unwrap();
             let (sharp_depth, sharp_best) = softmax_reference(&sharp, &depths);
-            assert!((depth[0] as f64 - sharp_depth).abs() < 1e-3, "chunk {chunk}: {depth:?}");
-            assert!((confidence[0] as f64 - sharp_best).abs() < 1e-5, "{confidence:?}");
+            assert!(
+                (depth[0] as f64 - sharp_depth).abs() < 1e-3,
+                "chunk {chunk}: {depth:?}"
+            );
+            assert!(
+                (confidence[0] as f64 - sharp_best).abs() < 1e-5,
+                "{confidence:?}"
+            );
             // A flat cost: the middle of the range, confidence 1/7.
             assert!((depth[1] - 403.0).abs() < 1e-3, "{depth:?}");
             assert!((confidence[1] - 1.0 / 7.0).abs() < 1e-5, "{confidence:?}");
@@ -439,7 +451,11 @@ mod tests {
             k3: -0.03,
         };
         camera.intrinsics.skew = 0.4;
-        let points = [(12.0, -30.0, 400.0), (-45.0, 20.0, 380.0), (0.0, 0.0, 420.0)];
+        let points = [
+            (12.0, -30.0, 400.0),
+            (-45.0, 20.0, 380.0),
+            (0.0, 0.0, 420.0),
+        ];
         let xs: Vec<f32> = points.iter().map(|p| (p.0 / p.2) as f32).collect();
         let ys: Vec<f32> = points.iter().map(|p| (p.1 / p.2) as f32).collect();
         let (u, v) = project(
@@ -453,8 +469,18 @@ mod tests {
             let expected = camera
                 .project(&nalgebra::Point3::new(p.0, p.1, p.2))
                 .unwrap();
-            assert!((u[i] as f64 - expected.x).abs() < 1e-3, "{} vs {}", u[i], expected.x);
-            assert!((v[i] as f64 - expected.y).abs() < 1e-3, "{} vs {}", v[i], expected.y);
+            assert!(
+                (u[i] as f64 - expected.x).abs() < 1e-3,
+                "{} vs {}",
+                u[i],
+                expected.x
+            );
+            assert!(
+                (v[i] as f64 - expected.y).abs() < 1e-3,
+                "{} vs {}",
+                v[i],
+                expected.y
+            );
         }
     }
 }
