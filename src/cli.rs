@@ -1,6 +1,8 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
-use crate::commands::{calibrate, controller, export, import, normals, ports, scan, sim, verify};
+use crate::commands::{
+    calibrate, controller, export, import, normals, ports, scan, sim, train_ps, verify,
+};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -48,6 +50,8 @@ pub enum Command {
     Import(import::ImportArgs),
     /// Photometric-stereo normals of one view (DiLiGenT folder or scan view).
     Normals(normals::NormalsArgs),
+    /// Train the learned photometric-stereo prior (CNN-PS) on synthetic observation maps.
+    TrainPs(train_ps::TrainPsArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).

@@ -30,6 +30,7 @@ async fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Scan(args) => commands::scan::run(args).await,
         Command::Normals(args) => commands::normals::run(args),
+        Command::TrainPs(args) => commands::train_ps::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args),
         Command::Verify(args) => commands::verify::run(args),
         Command::Export(args) => commands::export::run(args),

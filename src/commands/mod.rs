@@ -9,4 +9,5 @@ pub mod ports;
 pub mod render;
 pub mod scan;
 pub mod sim;
+pub mod train_ps;
 pub mod verify;

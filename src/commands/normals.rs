@@ -1,7 +1,12 @@
 //! `rig normals DIR`: photometric-stereo normals of one view, from a DiLiGenT single-view object
 //! folder or from one view of a scan-store folder, written as a DiLiGenT-style normal PNG (and
-//! optionally `.npy`); with ground truth at hand it prints the angular error.
+//! optionally `.npy`); with ground truth at hand it prints the angular error. The learned method
+//! (`--method cnn`) also writes its per-pixel uncertainty (`--variance`) and prints the share of
+//! confident pixels.
 
+use crate::priors::cnn::{
+    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, committed_weights_path,
+};
 use crate::priors::output::{write_normal_npy, write_normal_png};
 use crate::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
 use crate::priors::preprocess::PsStack;
@@ -18,14 +23,21 @@ pub enum Method {
     /// Least squares on the observations the Lambertian model explains: shadows and
     /// highlights rejected per pixel.
     Robust,
+    /// The learned prior (CNN-PS on 32×32 observation maps) with Monte-Carlo dropout:
+    /// the mean normal of --mc-samples passes, and their variance.
+    Cnn,
 }
+
+/// Full scale of the --variance PNG: 65535 stands for this L1 variance (and above).
+pub const VARIANCE_PNG_FULL_SCALE: f32 = 0.1;
 
 /// Arguments of `rig normals`.
 #[derive(Debug, Args)]
 #[command(after_help = "\
 Examples:
   rig normals ../shared/data/diligent/ballPNG --method robust --out ball.png
-  rig normals scans/demo/20261213T101500Z --view 3 --method ls --out v3.png --npy")]
+  rig normals scans/demo/20261213T101500Z --view 3 --method ls --out v3.png --npy
+  rig normals ../shared/data/diligent/ballPNG --method cnn --mc-samples 10 --variance var.png")]
 pub struct NormalsArgs {
     /// A DiLiGenT object folder (NNN.png or filenames.txt, light_directions.txt,
     /// light_intensities.txt, mask.png) or a scan-store folder (then --view picks the view).
@@ -50,6 +62,31 @@ pub struct NormalsArgs {
     /// Shrink the images by this integer factor first.
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
+    /// With --method cnn: write the per-pixel uncertainty as a 16-bit gray PNG, the L1 norm of
+    /// the normal's variance over the passes scaled so that 65535 ≙ 0.1 (clipped above; the
+    /// default τ = 0.03 is 19661), 0 where no normal was estimated.
+    #[arg(long)]
+    pub variance: Option<PathBuf>,
+    /// With --method cnn: Monte-Carlo dropout passes.
+    #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
+    pub mc_samples: usize,
+    /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).
+    #[arg(long, default_value_t = DEFAULT_TAU)]
+    pub tau: f32,
+    /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this
+    /// source tree).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// With --method cnn: where the network runs, cpu (burn's flex) or wgpu.
+    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
+    pub device: ComputeDevice,
+    /// With --method cnn: seed of the dropout masks.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// With --method cnn: keep the lights fixed in every pass (by default each pass turns them
+    /// about the view axis by its own angle, test-time rotation augmentation).
+    #[arg(long)]
+    pub no_rotation: bool,
 }
 
 /// Runs `rig normals`.
@@ -66,12 +103,50 @@ pub fn run(args: NormalsArgs) -> Result<()> {
     }
     let stack = stack.downsample(args.downsample);
     let loaded = started.elapsed();
+    if args.variance.is_some() && args.method != Method::Cnn {
+        bail!("--variance needs --method cnn: only the learned method has an uncertainty");
+    }
+    let cnn = match args.method {
+        Method::Cnn => {
+            let weights = args.weights.clone().unwrap_or_else(committed_weights_path);
+            Some(CnnPs::load(&weights, args.device)?)
+        }
+        _ => None,
+    };
     let solve_started = Instant::now();
+    let mut uncertainty = None;
     let map = match args.method {
         Method::Ls => least_squares(&stack),
         Method::Robust => robust(&stack, &RobustOptions::default()),
+        Method::Cnn => {
+            let options = CnnOptions {
+                mc_samples: args.mc_samples,
+                tau: args.tau,
+                seed: args.seed,
+                rotate_passes: !args.no_rotation,
+                ..CnnOptions::default()
+            };
+            let estimate = cnn
+                .as_ref()
+                .context("the network was loaded above")?
+                .estimate(&stack, &options)?;
+            let map = estimate.map.clone();
+            uncertainty = Some(estimate);
+            map
+        }
     };
     let solve = solve_started.elapsed();
+    if let Some(estimate) = &uncertainty {
+        println!(
+            "{:.1} % of the pixels are confident (L1 variance < τ = {}) over {} Monte-Carlo passes",
+            100.0 * estimate.confident_share(),
+            args.tau,
+            args.mc_samples
+        );
+        if let Some(path) = &args.variance {
+            write_variance_png(path, map.width, map.height, &estimate.variance)?;
+        }
+    }
     let estimated = map.normals.iter().filter(|n| **n != [0.0; 3]).count();
     write_normal_png(&args.out, map.width, map.height, &map.normals)?;
     if args.npy {
@@ -130,6 +205,29 @@ pub fn run(args: NormalsArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Writes the L1 variance as a 16-bit gray PNG (65535 ≙ [`VARIANCE_PNG_FULL_SCALE`]).
+fn write_variance_png(
+    path: &std::path::Path,
+    width: u32,
+    height: u32,
+    variance: &[f32],
+) -> Result<()> {
+    let data: Vec<u16> = variance
+        .iter()
+        .map(|&v| ((v / VARIANCE_PNG_FULL_SCALE).clamp(0.0, 1.0) * 65535.0).round() as u16)
+        .collect();
+    let image: image::ImageBuffer<image::Luma<u16>, Vec<u16>> =
+        image::ImageBuffer::from_raw(width, height, data).context("variance map size mismatch")?;
+    let mut bytes = Vec::new();
+    image
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .with_context(|| format!("encoding the variance map {}", path.display()))?;
+    crate::store::write_atomically(path, &bytes)
 }
 
 /// Ground-truth normals (OpenCV frame) from a `.mat` (DiLiGenT) or `.npy` (scan store).

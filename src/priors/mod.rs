@@ -5,8 +5,11 @@
 //! - [`preprocess`]: one view's stack of images, dark-subtracted and intensity-normalised, its
 //!   mask and its multi-view image.
 //! - [`photometric`]: calibrated photometric stereo (least squares and a robust variant).
+//! - [`cnn`]: the learned prior (CNN-PS on observation maps) with Monte-Carlo-dropout
+//!   uncertainty, and its training on synthetic data.
 //! - [`output`]: normal maps as DiLiGenT-style 16-bit PNG and `.npy`.
 
+pub mod cnn;
 pub mod output;
 pub mod photometric;
 pub mod preprocess;

@@ -1,0 +1,125 @@
+//! `rig train-ps`: trains the learned photometric-stereo prior (CNN-PS) from scratch on
+//! synthetic observation maps and saves its weights with burn's recorder, plus a sidecar
+//! `.txt` that records the command, seed, steps, training time and final figures, so the
+//! committed weights can be reproduced.
+
+use crate::priors::cnn::{ComputeDevice, TrainConfig, TrainProgress, train};
+use anyhow::{Result, bail};
+use clap::Args;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Arguments of `rig train-ps`.
+#[derive(Debug, Args)]
+#[command(after_help = "\
+The training data are made on the fly from the seed alone: random normals facing the camera,
+DiLiGenT-like light sets (72–96 lights within 35–60° of the view axis) and the rig's dome,
+Lambertian / GGX isotropic and anisotropic / metal / mixed BRDFs (the simulator's), cast
+shadows, inter-reflection, sensor noise and saturation. Weights are saved every --report-every
+steps, so an interrupted run leaves its latest checkpoint.
+
+Example (the committed models/cnn-ps.bin):
+  cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 6000")]
+pub struct TrainPsArgs {
+    /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
+    #[arg(long, default_value = crate::priors::cnn::COMMITTED_WEIGHTS)]
+    pub out: PathBuf,
+    /// Seed of the initialisation and of the synthetic data.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Optimiser steps.
+    #[arg(long, default_value_t = 6000)]
+    pub steps: usize,
+    /// Pixels per step.
+    #[arg(long, default_value_t = 256)]
+    pub batch: usize,
+    /// Adam's initial learning rate (cosine decay to a tenth).
+    #[arg(long, default_value_t = 1e-3)]
+    pub learning_rate: f64,
+    /// L2 penalty on the weights (Adam weight decay; the paper's eq. 4).
+    #[arg(long, default_value_t = 1e-5)]
+    pub weight_decay: f32,
+    /// Where to train: cpu (burn's flex backend) or wgpu.
+    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
+    pub device: ComputeDevice,
+    /// Print progress and save a checkpoint every this many steps.
+    #[arg(long, default_value_t = 100)]
+    pub report_every: usize,
+}
+
+/// Runs `rig train-ps`.
+pub fn run(args: TrainPsArgs) -> Result<()> {
+    if args.steps == 0 || args.batch == 0 {
+        bail!("--steps and --batch must be at least 1");
+    }
+    let config = TrainConfig {
+        steps: args.steps,
+        batch: args.batch,
+        seed: args.seed,
+        learning_rate: args.learning_rate,
+        weight_decay: args.weight_decay,
+    };
+    let command = format!(
+        "rig train-ps --out {} --seed {} --steps {} --batch {} --learning-rate {} --weight-decay {} --device {}",
+        args.out.display(),
+        args.seed,
+        args.steps,
+        args.batch,
+        args.learning_rate,
+        args.weight_decay,
+        match args.device {
+            ComputeDevice::Cpu => "cpu",
+            ComputeDevice::Wgpu => "wgpu",
+        }
+    );
+    println!("{command}");
+    let started = Instant::now();
+    let device = args.device.device();
+    let mut last: Option<TrainProgress> = None;
+    train(&config, &device, args.report_every, |progress, net| {
+        let remaining = (args.steps - progress.step) as f64 / progress.steps_per_s.max(1e-9);
+        println!(
+            "step {:>6}/{}  loss {:.5}  validation {:.2}°  {:.2} steps/s  ETA {:.0} s",
+            progress.step,
+            args.steps,
+            progress.loss,
+            progress.validation_deg,
+            progress.steps_per_s,
+            remaining
+        );
+        net.save(&args.out)?;
+        write_sidecar(&args, &command, progress, started.elapsed().as_secs_f64())?;
+        last = Some(*progress);
+        Ok(())
+    })?;
+    if let Some(progress) = last {
+        println!(
+            "trained in {:.0} s; final loss {:.5}, validation {:.2}°; wrote {}",
+            started.elapsed().as_secs_f64(),
+            progress.loss,
+            progress.validation_deg,
+            args.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// The record of how the weights were made, beside them.
+fn write_sidecar(
+    args: &TrainPsArgs,
+    command: &str,
+    progress: &TrainProgress,
+    elapsed_s: f64,
+) -> Result<()> {
+    let text = format!(
+        "CNN-PS weights (burnpack), made by:\n  {command}\nsteps done: {} of {}\ntraining time: {elapsed_s:.0} s ({:.2} steps/s, {} threads)\nloss (1 - cos, mean of the last {} steps): {:.5}\nvalidation (512 synthetic pixels, no dropout): {:.2}° mean angular error\n",
+        progress.step,
+        args.steps,
+        progress.steps_per_s,
+        rayon::current_num_threads(),
+        args.report_every,
+        progress.loss,
+        progress.validation_deg,
+    );
+    crate::store::write_atomically(&args.out.with_extension("txt"), text.as_bytes())
+}

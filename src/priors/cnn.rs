@@ -1,0 +1,1032 @@
+//! The learned photometric-stereo prior: a small CNN on per-pixel observation maps (Ikehata's
+//! CNN-PS, ECCV 2018) with Monte-Carlo dropout for its uncertainty (paper, section 3.1).
+//!
+//! - [`observation_map`]: one pixel's observations as a 32×32 image over the light directions.
+//! - [`CnnPsNet`]: the network (three strided 3×3 convolutions, a dense layer, dropout with
+//!   p = 0.2 after every layer) mapping an observation map to a unit normal.
+//! - [`CnnPs`]: inference on a [`PsStack`] — N forward passes with dropout left on, giving the
+//!   mean normal, the per-pixel variance (L1 norm of the per-component variances) and the mask
+//!   of confident pixels (variance under τ).
+//! - [`Synthesizer`] and [`train`]: training data made on the fly from random normals, light
+//!   sets and analytic BRDFs (the simulator's [`Material`], so rendering and training share one
+//!   reflectance code), with cast shadows, inter-reflection, sensor noise and saturation.
+//!
+//! Conventions: light directions and normals are in the OpenCV camera frame (x right, y down,
+//! z forward; lights and normals face the camera, z < 0). A light `l` falls into the map cell
+//! at column `⌊(l.x + 1)/2 · 32⌋` and row `⌊(l.y + 1)/2 · 32⌋` (rows grow with y, i.e.
+//! downward, as image rows do). Cell values are the observation divided by the pixel's largest
+//! one; a saturated observation (NaN in a [`PsStack`]) counts as that largest, and cells without
+//! a light are 0.
+
+use super::photometric::NormalMap;
+use super::preprocess::PsStack;
+use anyhow::{Context, Result, bail};
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::store::ModuleRecord;
+use burn::tensor::activation::relu;
+use burn::tensor::{Bytes, Device, DeviceKind, Distribution, Tensor, TensorData};
+use nalgebra::{Point3, Unit, Vector3};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use sim::lights::LightRig;
+use sim::material::{Albedo, Material, ShadingFrame, Specular};
+use std::path::Path;
+use std::time::Instant;
+
+/// Side of an observation map, cells.
+pub const MAP_SIZE: usize = 32;
+/// Cells of an observation map.
+pub const MAP_CELLS: usize = MAP_SIZE * MAP_SIZE;
+/// Dropout probability after every layer, in training and in the Monte-Carlo passes.
+pub const DROPOUT: f64 = 0.2;
+/// Default confidence threshold on the L1 norm of the normal's variance (the paper's τ_ps).
+pub const DEFAULT_TAU: f32 = 0.03;
+/// Default number of Monte-Carlo dropout passes.
+pub const DEFAULT_MC_SAMPLES: usize = 10;
+/// The committed weights, relative to the package root.
+pub const COMMITTED_WEIGHTS: &str = "models/cnn-ps.bin";
+
+/// The committed weights' path in this source tree (resolved at compile time, so `rig` finds
+/// them wherever it is run from inside a checkout).
+pub fn committed_weights_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(COMMITTED_WEIGHTS)
+}
+
+/// Where the network runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ComputeDevice {
+    /// burn's pure-Rust CPU backend (flex); faster than wgpu on a software Vulkan driver.
+    Cpu,
+    /// burn's wgpu backend on the default adapter (a real GPU).
+    Wgpu,
+}
+
+impl ComputeDevice {
+    /// The burn device.
+    pub fn device(self) -> Device {
+        match self {
+            ComputeDevice::Cpu => Device::flex(),
+            ComputeDevice::Wgpu => Device::wgpu(DeviceKind::DefaultDevice),
+        }
+    }
+}
+
+/// Writes one pixel's observation map into `map` (`MAP_CELLS` values, row-major, see the module
+/// documentation). Returns false, leaving `map` zero, when no observation is positive.
+pub fn observation_map(values: &[f32], lights: &[Vector3<f32>], map: &mut [f32]) -> bool {
+    map.fill(0.0);
+    let brightest = values
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0.0f32, f32::max);
+    let saturated = values.iter().any(|v| v.is_nan());
+    if brightest <= 0.0 && !saturated {
+        return false;
+    }
+    let cell = |c: f32| (((c + 1.0) * 0.5 * MAP_SIZE as f32) as usize).min(MAP_SIZE - 1);
+    for (&value, light) in values.iter().zip(lights) {
+        let normalised = match value.is_nan() {
+            true => 1.0,
+            false if brightest > 0.0 => (value / brightest).clamp(0.0, 1.0),
+            false => 0.0,
+        };
+        let index = cell(light.y) * MAP_SIZE + cell(light.x);
+        // Two lights in one cell: keep the brighter, as one light's observation, not a sum.
+        map[index] = map[index].max(normalised);
+    }
+    true
+}
+
+/// The network: observation map `[B, 1, 32, 32]` → unit normal `[B, 3]` (OpenCV frame).
+#[derive(Module, Debug)]
+pub struct CnnPsNet {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
+    dense: Linear,
+    output: Linear,
+}
+
+impl CnnPsNet {
+    /// A freshly initialised network on `device`.
+    pub fn new(device: &Device) -> Self {
+        let conv = |input, output| {
+            Conv2dConfig::new([input, output], [3, 3])
+                .with_stride([2, 2])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .init(device)
+        };
+        Self {
+            // 32×32 → 16×16 → 8×8 → 4×4: strides keep inference of ~20k pixels × 10 passes
+            // within seconds on a CPU.
+            conv1: conv(1, 32),
+            conv2: conv(32, 32),
+            conv3: conv(32, 64),
+            dense: LinearConfig::new(64 * 4 * 4, 128).init(device),
+            output: LinearConfig::new(128, 3).init(device),
+        }
+    }
+
+    /// Unit normals of a batch of maps; with `dropout`, every layer's output is dropped at
+    /// p = [`DROPOUT`] (training, and the Monte-Carlo passes at inference; burn's own dropout
+    /// layer switches itself off outside autodiff, which MC dropout must not).
+    pub fn forward(&self, maps: Tensor<4>, dropout: bool) -> Tensor<2> {
+        let x = Self::drop(relu(self.conv1.forward(maps)), dropout);
+        let x = Self::drop(relu(self.conv2.forward(x)), dropout);
+        let x = Self::drop(relu(self.conv3.forward(x)), dropout);
+        let x: Tensor<2> = x.flatten(1, 3);
+        let x = Self::drop(relu(self.dense.forward(x)), dropout);
+        let raw = self.output.forward(x);
+        let length = raw
+            .clone()
+            .powi_scalar(2)
+            .sum_dim(1)
+            .sqrt()
+            .add_scalar(1e-6)
+            .repeat_dim(1, 3);
+        raw / length
+    }
+
+    fn drop<const D: usize>(x: Tensor<D>, dropout: bool) -> Tensor<D> {
+        if !dropout {
+            return x;
+        }
+        let keep = 1.0 - DROPOUT;
+        let mask = x.random_like(Distribution::Bernoulli(keep));
+        (x * mask).div_scalar(keep)
+    }
+
+    /// The weights as a burnpack byte buffer (burn's recorder format).
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let bytes = self
+            .valid()
+            .into_record()
+            .into_bytes()
+            .map_err(|e| anyhow::anyhow!("serialising the CNN-PS weights: {e:?}"))?;
+        Ok(bytes.to_vec())
+    }
+
+    /// A network on `device` with the weights of a burnpack byte buffer; `source` names where
+    /// the bytes came from, for the error.
+    pub fn from_bytes(bytes: Vec<u8>, device: &Device, source: &str) -> Result<Self> {
+        let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes))
+            .map_err(|e| anyhow::anyhow!("{source} is not a burnpack weights file: {e:?}"))?;
+        Self::new(device).try_load_record(record).map_err(|e| {
+            anyhow::anyhow!("{source} does not hold this CNN-PS network's weights: {e:?}")
+        })
+    }
+
+    /// Saves the weights to `path` (atomically).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent)
+                .with_context(|| format!("cannot create {}", parent.display()))?;
+        }
+        crate::store::write_atomically(path, &self.to_bytes()?)
+    }
+
+    /// Loads weights saved by [`CnnPsNet::save`].
+    pub fn load(path: &Path, device: &Device) -> Result<Self> {
+        let bytes = std::fs::read(path).with_context(|| {
+            format!(
+                "cannot read the CNN-PS weights {} (train them with `rig train-ps`)",
+                path.display()
+            )
+        })?;
+        Self::from_bytes(bytes, device, &path.display().to_string())
+    }
+}
+
+/// Settings of [`CnnPs::estimate`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CnnOptions {
+    /// Monte-Carlo dropout passes (1 or more).
+    pub mc_samples: usize,
+    /// A pixel is confident where the L1 norm of its normal's variance is below this.
+    pub tau: f32,
+    /// Pixels per forward pass (memory against overhead).
+    pub batch: usize,
+    /// Seed of the dropout masks, so a run is repeatable.
+    pub seed: u64,
+    /// Turn the lights about the view axis by a different angle in each pass (and the normal
+    /// back): test-time rotation augmentation on top of the dropout.
+    pub rotate_passes: bool,
+}
+
+impl Default for CnnOptions {
+    fn default() -> Self {
+        Self {
+            mc_samples: DEFAULT_MC_SAMPLES,
+            tau: DEFAULT_TAU,
+            batch: 4096,
+            seed: 0,
+            rotate_passes: true,
+        }
+    }
+}
+
+/// What the learned prior gives for one view.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CnnNormals {
+    /// Mean normals over the passes (and the albedo that fits them in least squares).
+    pub map: NormalMap,
+    /// Per pixel, the L1 norm of the per-component variance of the normal over the passes;
+    /// zero where no normal was estimated.
+    pub variance: Vec<f32>,
+    /// Pixels with a normal whose variance is below τ.
+    pub confident: Vec<bool>,
+}
+
+impl CnnNormals {
+    /// Share of the estimated pixels that are confident (0–1).
+    pub fn confident_share(&self) -> f64 {
+        let estimated = self.map.normals.iter().filter(|n| **n != [0.0; 3]).count();
+        let confident = self.confident.iter().filter(|&&c| c).count();
+        confident as f64 / estimated.max(1) as f64
+    }
+}
+
+/// The learned prior, ready for inference.
+#[derive(Debug)]
+pub struct CnnPs {
+    net: CnnPsNet,
+    device: Device,
+}
+
+impl CnnPs {
+    /// Wraps a network (on its inference device).
+    pub fn new(net: CnnPsNet, device: Device) -> Self {
+        Self { net, device }
+    }
+
+    /// Loads weights from `path` onto `device`.
+    pub fn load(path: &Path, device: ComputeDevice) -> Result<Self> {
+        let device = device.device();
+        Ok(Self::new(CnnPsNet::load(path, &device)?, device))
+    }
+
+    /// Normals, variance and confidence of every masked pixel of `stack`.
+    pub fn estimate(&self, stack: &PsStack, options: &CnnOptions) -> Result<CnnNormals> {
+        if options.mc_samples == 0 {
+            bail!("the number of Monte-Carlo passes must be at least 1");
+        }
+        if stack.lights.len() != stack.images.len() {
+            bail!(
+                "{} images but {} lights",
+                stack.images.len(),
+                stack.lights.len()
+            );
+        }
+        let n = stack.pixel_count();
+        let pixels: Vec<usize> = (0..n).filter(|&i| stack.mask[i]).collect();
+        let mut normals = vec![[0.0f32; 3]; n];
+        let mut albedo = vec![0.0f32; n];
+        let mut variance = vec![0.0f32; n];
+        let mut confident = vec![false; n];
+        self.device.seed(options.seed);
+        for chunk in pixels.chunks(options.batch.max(1)) {
+            let mut sum = vec![[0.0f64; 3]; chunk.len()];
+            let mut sum_sq = vec![[0.0f64; 3]; chunk.len()];
+            let mut lit = vec![false; chunk.len()];
+            for pass in 0..options.mc_samples {
+                // Each pass sees the lights turned about the view axis by its own angle and its
+                // normal is turned back: the passes then also average out where the map's grid
+                // happens to cut the light set.
+                let angle = match options.rotate_passes {
+                    true => std::f32::consts::TAU * pass as f32 / options.mc_samples as f32,
+                    false => 0.0,
+                };
+                let (sin, cos) = angle.sin_cos();
+                let lights: Vec<Vector3<f32>> = stack
+                    .lights
+                    .iter()
+                    .map(|l| Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z))
+                    .collect();
+                let built: Vec<(Vec<f32>, bool)> = chunk
+                    .par_iter()
+                    .map(|&i| {
+                        let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
+                        let mut map = vec![0.0; MAP_CELLS];
+                        let ok = observation_map(&values, &lights, &mut map);
+                        (map, ok)
+                    })
+                    .collect();
+                for (k, (_, ok)) in built.iter().enumerate() {
+                    lit[k] = *ok;
+                }
+                let flat: Vec<f32> = built.iter().flat_map(|(m, _)| m.iter().copied()).collect();
+                let maps = Tensor::<4>::from_data(
+                    TensorData::new(flat, [chunk.len(), 1, MAP_SIZE, MAP_SIZE]),
+                    &self.device,
+                );
+                let out = self.net.forward(maps, options.mc_samples > 1);
+                let data = out.into_data();
+                let values = data
+                    .as_slice::<f32>()
+                    .map_err(|e| anyhow::anyhow!("reading the network's output: {e:?}"))?;
+                for (k, v) in values.chunks_exact(3).enumerate() {
+                    let turned_back = [cos * v[0] + sin * v[1], -sin * v[0] + cos * v[1], v[2]];
+                    for c in 0..3 {
+                        sum[k][c] += turned_back[c] as f64;
+                        sum_sq[k][c] += (turned_back[c] as f64).powi(2);
+                    }
+                }
+            }
+            let passes = options.mc_samples as f64;
+            for (k, &i) in chunk.iter().enumerate() {
+                if !lit[k] {
+                    continue;
+                }
+                let mean = Vector3::from(sum[k].map(|s| s / passes));
+                if mean.norm() < 1e-9 {
+                    continue;
+                }
+                let var: f64 = (0..3)
+                    .map(|c| (sum_sq[k][c] / passes - (sum[k][c] / passes).powi(2)).max(0.0))
+                    .sum();
+                let normal = mean.normalize().cast::<f32>();
+                normals[i] = [normal.x, normal.y, normal.z];
+                variance[i] = var as f32;
+                confident[i] = (var as f32) < options.tau;
+                let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
+                albedo[i] = fitted_albedo(&values, &stack.lights, &normal);
+            }
+        }
+        Ok(CnnNormals {
+            map: NormalMap {
+                width: stack.width,
+                height: stack.height,
+                normals,
+                albedo,
+            },
+            variance,
+            confident,
+        })
+    }
+}
+
+/// The albedo that best explains the lit, unsaturated observations under `normal` (Lambertian
+/// least squares with the normal fixed).
+fn fitted_albedo(values: &[f32], lights: &[Vector3<f32>], normal: &Vector3<f32>) -> f32 {
+    let (mut numerator, mut denominator) = (0.0f32, 0.0f32);
+    for (&v, l) in values.iter().zip(lights) {
+        let shading = normal.dot(l);
+        if v.is_finite() && v > 0.0 && shading > 0.0 {
+            numerator += v * shading;
+            denominator += shading * shading;
+        }
+    }
+    if denominator > 0.0 {
+        numerator / denominator
+    } else {
+        0.0
+    }
+}
+
+/// One synthetic training pixel.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Unit directions toward the lights, camera frame.
+    pub lights: Vec<Vector3<f32>>,
+    /// Observations (light-intensity normalised; NaN where saturated).
+    pub values: Vec<f32>,
+    /// The true unit normal, camera frame.
+    pub normal: Vector3<f32>,
+    /// Whether some lights were cast-shadowed or the BRDF has a specular lobe: the hard cases.
+    pub hard: bool,
+}
+
+/// What kind of surface a [`Synthesizer`] draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SurfaceKind {
+    /// Any of the mixture below, with shadows, inter-reflection, noise and saturation.
+    Any,
+    /// Lambertian, no cast shadow, no inter-reflection, little noise: the easy case.
+    PlainLambertian,
+}
+
+/// Seeded source of synthetic observation pixels (see the module documentation).
+#[derive(Debug)]
+pub struct Synthesizer {
+    rng: StdRng,
+    dome_sizes: Vec<usize>,
+}
+
+impl Synthesizer {
+    /// A generator whose output depends only on `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: StdRng::seed_from_u64(seed),
+            dome_sizes: vec![48, 72, 96],
+        }
+    }
+
+    /// A light set: DiLiGenT-like (72–96 lights within 35–60° of the view axis, random on a
+    /// spherical cap or on a planar grid) or the rig's dome, turned by a random angle about the
+    /// view axis (the rotation augmentation).
+    pub fn light_set(&mut self) -> Vec<Vector3<f64>> {
+        let rng = &mut self.rng;
+        let max_polar = rng.random_range(35.0f64..60.0).to_radians();
+        let lights: Vec<Vector3<f64>> = match rng.random_range(0..3) {
+            0 => {
+                let count = rng.random_range(72..=96);
+                (0..count)
+                    .map(|_| {
+                        let cos = rng.random_range(max_polar.cos()..1.0);
+                        let sin = (1.0 - cos * cos).sqrt();
+                        let phi = rng.random_range(0.0..std::f64::consts::TAU);
+                        Vector3::new(sin * phi.cos(), sin * phi.sin(), -cos)
+                    })
+                    .collect()
+            }
+            1 => {
+                // A planar LED board in front of the object, as DiLiGenT's 8×12 array.
+                let rows = rng.random_range(6..=10);
+                let cols = rng.random_range(8..=12);
+                let half_extent = max_polar.tan() / 2f64.sqrt();
+                let jitter = 0.15 * 2.0 * half_extent / rows.max(cols) as f64;
+                let mut set = Vec::with_capacity(rows * cols);
+                for r in 0..rows {
+                    for c in 0..cols {
+                        let x = -half_extent + 2.0 * half_extent * c as f64 / (cols - 1) as f64;
+                        let y = -half_extent + 2.0 * half_extent * r as f64 / (rows - 1) as f64;
+                        let (jx, jy) = (
+                            rng.random_range(-jitter..=jitter),
+                            rng.random_range(-jitter..=jitter),
+                        );
+                        set.push(Vector3::new(x + jx, y + jy, -1.0).normalize());
+                    }
+                }
+                set
+            }
+            _ => {
+                let count = self.dome_sizes[rng.random_range(0..self.dome_sizes.len())];
+                let rig = LightRig::dome(count, 500.0, 450.0, max_polar.to_degrees());
+                (0..count)
+                    .map(|led| rig.direction(led).into_inner())
+                    .collect()
+            }
+        };
+        let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
+        let (s, c) = angle.sin_cos();
+        lights
+            .into_iter()
+            .map(|l| Vector3::new(c * l.x - s * l.y, s * l.x + c * l.y, l.z))
+            .collect()
+    }
+
+    /// A normal facing the camera, uniform on the hemisphere up to 85° from the view axis
+    /// (which favours oblique normals over a sphere image's own distribution).
+    fn normal(&mut self) -> Vector3<f64> {
+        let cos = self.rng.random_range(85f64.to_radians().cos()..1.0);
+        let sin = (1.0 - cos * cos).sqrt();
+        let phi = self.rng.random_range(0.0..std::f64::consts::TAU);
+        Vector3::new(sin * phi.cos(), sin * phi.sin(), -cos)
+    }
+
+    fn log_uniform(&mut self, low: f64, high: f64) -> f64 {
+        (self.rng.random_range(low.ln()..high.ln())).exp()
+    }
+
+    /// A random BRDF: Lambertian, isotropic or anisotropic GGX dielectric, metal-like, or a
+    /// mixture of two of these; and whether it has a specular lobe.
+    fn material(&mut self, allow_mix: bool) -> Material {
+        let choice = self.rng.random_range(0..if allow_mix { 100 } else { 85 });
+        let albedo = Albedo::Constant(self.rng.random_range(0.1..1.0));
+        match choice {
+            0..25 => Material::Lambertian { albedo },
+            25..55 => {
+                let alpha = self.log_uniform(0.03, 0.5);
+                Material::Microfacet {
+                    albedo: Albedo::Constant(self.rng.random_range(0.05..0.9)),
+                    specular: Specular {
+                        alpha_t: alpha,
+                        alpha_b: alpha,
+                        ior: self.rng.random_range(1.3..2.0),
+                        weight: self.rng.random_range(0.3..2.0),
+                    },
+                }
+            }
+            55..70 => Material::Microfacet {
+                albedo: Albedo::Constant(self.rng.random_range(0.05..0.8)),
+                specular: Specular {
+                    alpha_t: self.log_uniform(0.03, 0.5),
+                    alpha_b: self.log_uniform(0.03, 0.5),
+                    ior: self.rng.random_range(1.3..2.2),
+                    weight: self.rng.random_range(0.3..2.0),
+                },
+            },
+            70..85 => {
+                // A metal: little diffuse light, a strong Fresnel reflectance (f0 0.25–0.8).
+                let alpha = self.log_uniform(0.05, 0.5);
+                Material::Microfacet {
+                    albedo: Albedo::Constant(self.rng.random_range(0.0..0.15)),
+                    specular: Specular {
+                        alpha_t: alpha,
+                        alpha_b: alpha * self.rng.random_range(0.5..2.0),
+                        ior: self.rng.random_range(3.0..15.0),
+                        weight: self.rng.random_range(0.5..1.5),
+                    },
+                }
+            }
+            _ => Material::Mix {
+                a: Box::new(self.material(false)),
+                b: Box::new(self.material(false)),
+                weight: Albedo::Constant(self.rng.random_range(0.0..1.0)),
+            },
+        }
+    }
+
+    fn gaussian(&mut self) -> f64 {
+        // Box–Muller.
+        let u: f64 = self.rng.random_range(f64::EPSILON..1.0);
+        let v: f64 = self.rng.random_range(0.0..std::f64::consts::TAU);
+        (-2.0 * u.ln()).sqrt() * v.cos()
+    }
+
+    /// One pixel under `lights`.
+    pub fn sample(&mut self, lights: &[Vector3<f64>], kind: SurfaceKind) -> Sample {
+        loop {
+            if let Some(sample) = self.try_sample(lights, kind) {
+                return sample;
+            }
+        }
+    }
+
+    fn try_sample(&mut self, lights: &[Vector3<f64>], kind: SurfaceKind) -> Option<Sample> {
+        let normal = self.normal();
+        let any = kind == SurfaceKind::Any;
+        let material = match any {
+            true => self.material(true),
+            false => Material::Lambertian {
+                albedo: Albedo::Constant(self.rng.random_range(0.2..1.0)),
+            },
+        };
+        let has_lobe = !matches!(material, Material::Lambertian { .. });
+        let helper = if normal.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let tangent = normal.cross(&helper).normalize();
+        let phi = self.rng.random_range(0.0..std::f64::consts::TAU);
+        let tangent = (tangent * phi.cos() + normal.cross(&tangent) * phi.sin()).normalize();
+        let frame = ShadingFrame {
+            object_point: Point3::origin(),
+            normal: Unit::new_normalize(normal),
+            tangent: Unit::new_normalize(tangent),
+        };
+        let to_viewer = Vector3::new(0.0, 0.0, -1.0);
+        // Cast shadows: cones of directions blocked by other parts of the object.
+        let mut occluders: Vec<(Vector3<f64>, f64)> = Vec::new();
+        if any && self.rng.random_bool(0.4) {
+            for _ in 0..self.rng.random_range(1..=3) {
+                let centre = lights[self.rng.random_range(0..lights.len())];
+                let half_angle = self.rng.random_range(5f64..30.0).to_radians();
+                occluders.push((centre, half_angle.cos()));
+            }
+        }
+        let calibration_error = if any {
+            self.rng.random_range(0.0..0.03)
+        } else {
+            0.005
+        };
+        let ambient = match any && self.rng.random_bool(0.5) {
+            true => material.albedo(&Point3::origin()) * self.rng.random_range(0.0..0.05),
+            false => 0.0,
+        };
+        let mut values = Vec::with_capacity(lights.len());
+        let mut shadowed_any = false;
+        for l in lights {
+            let shading = normal.dot(l);
+            let mut value = if shading > 0.0 {
+                material.reflectance(&frame, l, &to_viewer) * shading
+            } else {
+                0.0
+            };
+            if occluders.iter().any(|(c, cos)| c.dot(l) > *cos) {
+                if shading > 0.0 {
+                    shadowed_any = true;
+                }
+                // The shadowed point still sees light bounced off the occluder.
+                value *= self.rng.random_range(0.0..0.15);
+            }
+            value = value * (1.0 + calibration_error * self.gaussian()) + ambient;
+            values.push(value.max(0.0));
+        }
+        let brightest = values.iter().copied().fold(0.0, f64::max);
+        if values
+            .iter()
+            .filter(|&&v| v > 1e-3 * brightest.max(1e-9))
+            .count()
+            < 3
+        {
+            return None;
+        }
+        let noise = match any {
+            true => self.log_uniform(1e-3, 0.02),
+            false => 1e-3,
+        } * brightest;
+        let saturation = match any && self.rng.random_bool(0.25) {
+            true => self.rng.random_range(0.5..1.0) * brightest,
+            false => f64::INFINITY,
+        };
+        let mut observed = Vec::with_capacity(values.len());
+        for v in values {
+            let noisy = (v + noise * self.gaussian()).max(0.0);
+            observed.push(if noisy >= saturation {
+                f32::NAN
+            } else {
+                noisy as f32
+            });
+        }
+        Some(Sample {
+            lights: lights.iter().map(|l| l.cast::<f32>()).collect(),
+            values: observed,
+            normal: normal.cast::<f32>(),
+            hard: shadowed_any || has_lobe,
+        })
+    }
+
+    /// A batch of `size` maps (flattened `[size, 1, 32, 32]`) and normals (flattened
+    /// `[size, 3]`), a new light set every 16 pixels.
+    pub fn batch(&mut self, size: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut maps = vec![0.0f32; size * MAP_CELLS];
+        let mut normals = Vec::with_capacity(size * 3);
+        let mut lights = self.light_set();
+        for (k, map) in maps.chunks_exact_mut(MAP_CELLS).enumerate() {
+            if k % 16 == 15 {
+                lights = self.light_set();
+            }
+            let sample = self.sample(&lights, SurfaceKind::Any);
+            observation_map(&sample.values, &sample.lights, map);
+            normals.extend_from_slice(sample.normal.as_slice());
+        }
+        (maps, normals)
+    }
+}
+
+/// Settings of [`train`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Pixels per step.
+    pub batch: usize,
+    /// Seed of the weights' initialisation and of the training data.
+    pub seed: u64,
+    /// Adam's learning rate at the start (cosine decay to a tenth of it).
+    pub learning_rate: f64,
+    /// L2 penalty on the weights (the paper's eq. 4), applied by Adam as weight decay.
+    pub weight_decay: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 6000,
+            batch: 256,
+            seed: 1,
+            learning_rate: 1e-3,
+            weight_decay: 1e-5,
+        }
+    }
+}
+
+/// Progress of [`train`], reported every `report_every` steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainProgress {
+    /// Steps done.
+    pub step: usize,
+    /// Mean training loss (1 − cos between predicted and true normal) since the last report.
+    pub loss: f32,
+    /// Mean angular error on the fixed validation set, degrees.
+    pub validation_deg: f64,
+    /// Steps per second since the start.
+    pub steps_per_s: f64,
+}
+
+/// Mean angular error, degrees, of `net` (no dropout) on a validation batch.
+pub fn validation_error(net: &CnnPsNet, maps: &[f32], normals: &[f32], device: &Device) -> f64 {
+    let count = normals.len() / 3;
+    let input = Tensor::<4>::from_data(
+        TensorData::new(maps.to_vec(), [count, 1, MAP_SIZE, MAP_SIZE]),
+        device,
+    );
+    let out = net.forward(input, false).into_data();
+    let predicted = out.as_slice::<f32>().unwrap_or(&[]);
+    predicted
+        .chunks_exact(3)
+        .zip(normals.chunks_exact(3))
+        .map(|(p, t)| {
+            let dot = (p[0] * t[0] + p[1] * t[1] + p[2] * t[2]).clamp(-1.0, 1.0);
+            dot.acos().to_degrees() as f64
+        })
+        .sum::<f64>()
+        / count.max(1) as f64
+}
+
+/// Trains a network from scratch on `device` (whose autodiff twin does the training) and
+/// returns it on `device`. `report` is called every `report_every` steps and after the last,
+/// and may save a checkpoint.
+pub fn train(
+    config: &TrainConfig,
+    device: &Device,
+    report_every: usize,
+    mut report: impl FnMut(&TrainProgress, &CnnPsNet) -> Result<()>,
+) -> Result<CnnPsNet> {
+    if config.steps == 0 || config.batch == 0 {
+        bail!("training needs at least one step of at least one pixel");
+    }
+    let autodiff = device.clone().autodiff();
+    autodiff.seed(config.seed);
+    let mut net = CnnPsNet::new(&autodiff);
+    let mut optimiser = AdamConfig::new()
+        .with_weight_decay(Some(WeightDecayConfig::new(config.weight_decay)))
+        .init();
+    let (validation_maps, validation_normals) =
+        Synthesizer::new(config.seed ^ 0x5EED_0F_7A11D).batch(512);
+    // One generator per worker thread would reorder samples with the thread count; one
+    // generator, batch by batch, keeps the data a function of the seed alone.
+    let mut synthesizer = Synthesizer::new(config.seed);
+    let started = Instant::now();
+    let (mut loss_sum, mut loss_count) = (0.0f64, 0usize);
+    for step in 1..=config.steps {
+        let (maps, normals) = synthesizer.batch(config.batch);
+        let maps = Tensor::<4>::from_data(
+            TensorData::new(maps, [config.batch, 1, MAP_SIZE, MAP_SIZE]),
+            &autodiff,
+        );
+        let truth = Tensor::<2>::from_data(TensorData::new(normals, [config.batch, 3]), &autodiff);
+        let predicted = net.forward(maps, true);
+        let loss = (predicted * truth).sum_dim(1).neg().add_scalar(1.0).mean();
+        loss_sum += loss.clone().into_scalar::<f32>() as f64;
+        loss_count += 1;
+        let gradients = GradientsParams::from_grads(loss.backward(), &net);
+        let progress = (step - 1) as f64 / config.steps as f64;
+        let rate = config.learning_rate
+            * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()));
+        net = optimiser.step(rate, net, gradients);
+        if step % report_every.max(1) == 0 || step == config.steps {
+            let inference = net.valid();
+            let validation_deg =
+                validation_error(&inference, &validation_maps, &validation_normals, device);
+            report(
+                &TrainProgress {
+                    step,
+                    loss: (loss_sum / loss_count.max(1) as f64) as f32,
+                    validation_deg,
+                    steps_per_s: step as f64 / started.elapsed().as_secs_f64().max(1e-9),
+                },
+                &inference,
+            )?;
+            (loss_sum, loss_count) = (0.0, 0);
+        }
+    }
+    Ok(net.valid())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::priors::photometric::{angular_error, least_squares};
+
+    #[test]
+    fn the_observation_map_puts_each_light_in_its_cell_normalised_by_the_brightest() {
+        let lights = [
+            Vector3::new(0.0f32, 0.0, -1.0),
+            Vector3::new(0.5, -0.5, -0.7071),
+            Vector3::new(-0.99, 0.99, -0.1),
+        ];
+        let mut map = vec![0.0; MAP_CELLS];
+        assert!(observation_map(&[0.2, 0.8, f32::NAN], &lights, &mut map));
+        // x = 0 → column 16; y = 0 → row 16.
+        assert_eq!(map[16 * MAP_SIZE + 16], 0.25);
+        // x = 0.5 → column 24; y = −0.5 (up in the image) → row 8.
+        assert_eq!(map[8 * MAP_SIZE + 24], 1.0);
+        // Saturated counts as the brightest; x = −0.99 → column 0, y = 0.99 → row 31.
+        assert_eq!(map[31 * MAP_SIZE], 1.0);
+        assert_eq!(map.iter().filter(|&&v| v > 0.0).count(), 3);
+        assert!(!observation_map(&[0.0, 0.0, 0.0], &lights, &mut map));
+        assert!(map.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn synthetic_pixels_follow_the_lambertian_model_when_plain() {
+        let mut synthesizer = Synthesizer::new(3);
+        let lights = synthesizer.light_set();
+        assert!((48..=120).contains(&lights.len()));
+        assert!(
+            lights
+                .iter()
+                .all(|l| l.z < 0.0 && (l.norm() - 1.0).abs() < 1e-9)
+        );
+        for _ in 0..20 {
+            let sample = synthesizer.sample(&lights, SurfaceKind::PlainLambertian);
+            assert!(sample.normal.z < 0.0 && !sample.hard);
+            // ρ·max(n·l, 0) with 0.5 % calibration error and 0.1 % noise: the ratio of two lit
+            // observations follows the ratio of their shadings.
+            let lit: Vec<(f32, f32)> = sample
+                .values
+                .iter()
+                .zip(&sample.lights)
+                .map(|(&v, l)| (v, sample.normal.dot(l)))
+                .filter(|&(_, s)| s > 0.3)
+                .collect();
+            if lit.len() >= 2 {
+                let albedo: Vec<f32> = lit.iter().map(|(v, s)| v / s).collect();
+                let spread = albedo.iter().cloned().fold(f32::MIN, f32::max)
+                    - albedo.iter().cloned().fold(f32::MAX, f32::min);
+                assert!(
+                    spread < 0.1 * albedo[0],
+                    "albedo spread {spread} of {albedo:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_few_training_steps_reduce_the_validation_error() {
+        let config = TrainConfig {
+            steps: 40,
+            batch: 64,
+            seed: 5,
+            learning_rate: 2e-3,
+            weight_decay: 1e-5,
+        };
+        let mut errors = Vec::new();
+        train(&config, &Device::flex(), 1, |progress, _| {
+            assert!(progress.loss.is_finite());
+            errors.push(progress.validation_deg);
+            Ok(())
+        })
+        .expect("training runs");
+        let (first, last) = (errors[0], *errors.last().unwrap());
+        eprintln!("validation error after 1 step {first:.1}°, after 40 steps {last:.1}°");
+        assert!(last < 0.8 * first, "{first:.1}° → {last:.1}°");
+    }
+
+    #[test]
+    fn saved_weights_load_back_to_identical_outputs() {
+        let device = Device::flex();
+        device.seed(11);
+        let net = CnnPsNet::new(&device);
+        let bytes = net.to_bytes().expect("serialises");
+        let other = CnnPsNet::new(&device);
+        let loaded = CnnPsNet::from_bytes(bytes, &device, "test buffer").expect("loads");
+        let (maps, _) = Synthesizer::new(2).batch(32);
+        let input = || {
+            Tensor::<4>::from_data(
+                TensorData::new(maps.clone(), [32, 1, MAP_SIZE, MAP_SIZE]),
+                &device,
+            )
+        };
+        let out = |n: &CnnPsNet| {
+            n.forward(input(), false)
+                .into_data()
+                .as_slice::<f32>()
+                .unwrap()
+                .to_vec()
+        };
+        assert_eq!(out(&net), out(&loaded));
+        assert_ne!(out(&net), out(&other), "a fresh network must differ");
+        let error = CnnPsNet::from_bytes(vec![1, 2, 3], &device, "junk.bin").unwrap_err();
+        assert!(error.to_string().contains("junk.bin"), "{error}");
+    }
+
+    fn committed() -> Option<CnnPs> {
+        let path = committed_weights_path();
+        if !path.exists() {
+            eprintln!("skipped: no committed weights at {}", path.display());
+            return None;
+        }
+        Some(CnnPs::load(&path, ComputeDevice::Cpu).expect("the committed weights load"))
+    }
+
+    /// A sphere (orthographic, radius 20 pixels) under a DiLiGenT-like grid of lights: the left
+    /// half Lambertian and unshadowed, the right half glossy, and below the equator lights from
+    /// the right blocked (a cast shadow). Returns the stack and, per pixel, whether it is hard.
+    fn sphere_stack() -> (PsStack, Vec<bool>) {
+        let size = 44u32;
+        let mut lights = Vec::new();
+        for r in 0..8 {
+            for c in 0..12 {
+                let (x, y) = (-0.7 + 1.4 * c as f64 / 11.0, -0.5 + 1.0 * r as f64 / 7.0);
+                lights.push(Vector3::new(x, y, -1.0).normalize());
+            }
+        }
+        let diffuse = Material::preset("diffuse").unwrap();
+        let glossy = Material::preset("glossy").unwrap();
+        let mut images = vec![vec![0.0f32; (size * size) as usize]; lights.len()];
+        let (mut mask, mut hard) = (vec![false; images[0].len()], vec![false; images[0].len()]);
+        for py in 0..size {
+            for px in 0..size {
+                let (x, y) = ((px as f64 - 21.5) / 20.0, (py as f64 - 21.5) / 20.0);
+                let r2 = x * x + y * y;
+                if r2 > 0.95 {
+                    continue;
+                }
+                let i = (py * size + px) as usize;
+                let normal = Vector3::new(x, y, -(1.0 - r2).sqrt());
+                let frame = ShadingFrame {
+                    object_point: Point3::origin(),
+                    normal: Unit::new_normalize(normal),
+                    tangent: Unit::new_normalize(normal.cross(&Vector3::y())),
+                };
+                let shadowed = y > 0.15;
+                let material = if x > 0.0 { &glossy } else { &diffuse };
+                mask[i] = true;
+                hard[i] = x > 0.0 || shadowed;
+                for (k, l) in lights.iter().enumerate() {
+                    let blocked = shadowed && l.x > 0.2;
+                    let value = match blocked {
+                        true => 0.0,
+                        false => {
+                            material.reflectance(&frame, l, &Vector3::new(0.0, 0.0, -1.0))
+                                * normal.dot(l).max(0.0)
+                        }
+                    };
+                    images[k][i] = value as f32;
+                }
+            }
+        }
+        let stack = PsStack {
+            width: size,
+            height: size,
+            images,
+            lights: lights.iter().map(|l| l.cast::<f32>()).collect(),
+            mask,
+        };
+        (stack, hard)
+    }
+
+    #[test]
+    fn the_committed_model_is_less_certain_on_shadows_and_highlights() {
+        let Some(cnn) = committed() else { return };
+        let (stack, hard) = sphere_stack();
+        let result = cnn
+            .estimate(&stack, &CnnOptions::default())
+            .expect("inference runs");
+        let mean_variance = |want_hard: bool| {
+            let values: Vec<f32> = (0..hard.len())
+                .filter(|&i| stack.mask[i] && hard[i] == want_hard)
+                .map(|i| result.variance[i])
+                .collect();
+            values.iter().sum::<f32>() / values.len() as f32
+        };
+        let (plain, difficult) = (mean_variance(false), mean_variance(true));
+        eprintln!("mean L1 variance: plain Lambertian {plain:.5}, shadowed/glossy {difficult:.5}");
+        assert!(difficult > plain, "plain {plain} vs hard {difficult}");
+    }
+
+    #[test]
+    fn on_the_diligent_ball_the_cnn_beats_least_squares() {
+        let dir = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../shared/data/diligent/ballPNG"
+        ));
+        if !dir.exists() {
+            eprintln!("skipped: no DiLiGenT ball at {}", dir.display());
+            return;
+        }
+        let Some(cnn) = committed() else { return };
+        let mut stack = PsStack::from_diligent_folder(dir).expect("the ball loads");
+        let truth =
+            sim::diligent::read_normals(&dir.join("Normal_gt.mat"), stack.width, stack.height)
+                .expect("the ball's ground truth loads");
+        // Every other pixel in x and y keeps this test to seconds in a debug build.
+        let width = stack.width as usize;
+        for (i, m) in stack.mask.iter_mut().enumerate() {
+            *m &= (i % width) % 2 == 0 && (i / width) % 2 == 0;
+        }
+        let masked: Vec<[f32; 3]> = truth
+            .iter()
+            .zip(&stack.mask)
+            .map(|(t, &m)| if m { *t } else { [0.0; 3] })
+            .collect();
+        let ls = angular_error(&least_squares(&stack).normals, &masked);
+        let options = CnnOptions {
+            mc_samples: 5,
+            ..CnnOptions::default()
+        };
+        let result = cnn.estimate(&stack, &options).expect("inference runs");
+        let learned = angular_error(&result.map.normals, &masked);
+        eprintln!(
+            "DiLiGenT ball ({} pixels): LS mean {:.2}° median {:.2}°, CNN mean {:.2}° median {:.2}° ({:.0} % confident)",
+            ls.pixels,
+            ls.mean_deg,
+            ls.median_deg,
+            learned.mean_deg,
+            learned.median_deg,
+            100.0 * result.confident_share()
+        );
+        assert_eq!(learned.pixels, ls.pixels);
+        assert!(learned.mean_deg < ls.mean_deg);
+    }
+}
