@@ -1,7 +1,7 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
 use crate::commands::{
-    calibrate, controller, export, import, mvs, normals, ports, scan, sim, verify,
+    calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
 };
 use clap::{Parser, Subcommand, ValueEnum};
 
@@ -52,6 +52,8 @@ pub enum Command {
     Normals(normals::NormalsArgs),
     /// Multi-view-stereo depth and confidence per view and a fused point cloud (scan folder).
     Mvs(mvs::MvsArgs),
+    /// Train the learned photometric-stereo prior (CNN-PS) on synthetic observation maps.
+    TrainPs(train_ps::TrainPsArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).
