@@ -2261,7 +2261,7 @@ mod tests {
     }
 
     #[test]
-    fn a_saturated_highlight_is_centred_to_a_tenth_of_a_pixel() {
+    fn a_saturated_highlight_is_centred_to_a_twentieth_of_a_pixel() {
         let model = camera();
         let centre = Point3::new(10.0, -5.0, 500.0);
         let radius = 25.0;
@@ -2296,7 +2296,92 @@ mod tests {
                 .collect();
             eprintln!("{y}: {}", row.join(" "));
         }
-        assert!(error < 0.1, "found {found:?}, truth {truth:?}");
+        assert!(error < 0.05, "found {found:?}, truth {truth:?}");
+    }
+
+    #[test]
+    fn a_clipped_spot_under_a_non_gaussian_psf_is_centred_to_three_hundredths_of_a_pixel() {
+        // A point source 80× brighter than full scale through a PSF with a wide halo (85 % in
+        // σ = 0.8 px, 15 % in σ = 2 px), integrated over each pixel, clipped and noisy, at
+        // sub-pixel positions all over a pixel: the profile fit assumes only symmetry.
+        let (width, height) = (61usize, 61usize);
+        let psf = |d2: f64| {
+            [(0.8f64, 0.85f64), (2.0, 0.15)]
+                .iter()
+                .map(|(s, share)| {
+                    share * (-d2 / (2.0 * s * s)).exp() / (std::f64::consts::TAU * s * s)
+                })
+                .sum::<f64>()
+        };
+        let disc = Disc {
+            width,
+            pixels: (0..width * height).collect(),
+        };
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut worst = 0.0f64;
+        for _ in 0..12 {
+            let truth = Point2::new(30.0 + rng.random::<f64>(), 30.0 + rng.random::<f64>());
+            let pixels: Vec<f32> = (0..width * height)
+                .map(|i| {
+                    let (x, y) = (i % width, i / width);
+                    let irradiance: f64 = subsamples(x, y, 8)
+                        .map(|s| psf((s - truth).norm_squared()))
+                        .sum::<f64>()
+                        / 64.0;
+                    let value = 0.1 + 400.0 * irradiance + NOISE_SIGMA * gaussian(&mut rng);
+                    value.clamp(0.0, 1.0) as f32
+                })
+                .collect();
+            let image = GrayImage::new(width as u32, height as u32, pixels);
+            assert!(image.pixels.contains(&1.0), "the spot saturates");
+            let found = highlight_in_disc(&image, &disc).unwrap();
+            worst = worst.max((found - truth).norm());
+        }
+        eprintln!("clipped spot, haloed PSF: worst error {worst:.4} px");
+        assert!(worst < 0.03, "worst error {worst} px");
+    }
+
+    #[test]
+    fn a_near_light_is_recovered_from_its_mirror_images_by_reprojection() {
+        let model = camera();
+        let light = Point3::new(150.0, -260.0, 180.0);
+        let spheres: Vec<SphereFit> = [
+            Point3::new(-60.0, -40.0, 480.0),
+            Point3::new(60.0, -40.0, 520.0),
+            Point3::new(0.0, 50.0, 500.0),
+        ]
+        .iter()
+        .map(|&centre_mm| SphereFit {
+            centre_mm,
+            radius_mm: 25.0,
+            centre_px: model.project(&centre_mm).unwrap(),
+            edge_points: 0,
+            rms_px: 0.0,
+        })
+        .collect();
+        let observed: Vec<(SphereFit, Point2<f64>)> = spheres
+            .iter()
+            .map(|sphere| {
+                let point = mirror_point(sphere, &light);
+                // The law of reflection holds there: the normal bisects camera and light.
+                let normal = (point - sphere.centre_mm).normalize();
+                let bisector =
+                    ((-point.coords).normalize() + (light - point).normalize()).normalize();
+                assert!(
+                    (normal - bisector).norm() < 1e-12,
+                    "{normal:?} vs {bisector:?}"
+                );
+                (*sphere, model.project(&point).unwrap())
+            })
+            .collect();
+        let start = light + Vector3::new(15.0, -10.0, 20.0);
+        let (found, rms_px) = refine_near_light(&model, &observed, &start).unwrap();
+        assert!((found - light).norm() < 1e-6, "{found:?} vs {light:?}");
+        assert!(rms_px < 1e-8, "{rms_px}");
+        assert!(matches!(
+            refine_near_light(&model, &observed[..1], &start),
+            Err(LightCalibrationError::TooFewRays { count: 1 })
+        ));
     }
 
     #[test]
