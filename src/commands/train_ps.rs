@@ -19,7 +19,9 @@ shadows, inter-reflection, sensor noise and saturation. Weights are saved every 
 steps, so an interrupted run leaves its latest checkpoint.
 
 Example (the committed models/cnn-ps.bin):
-  cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 6000")]
+  cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 4000 --batch 256 \
+      --learning-rate 0.002 --weight-decay 0.00001 --device cpu
+  (1178 s on 2 shared CPU cores; models/cnn-ps.txt records the run)")]
 pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
     #[arg(long, default_value = crate::priors::cnn::COMMITTED_WEIGHTS)]
@@ -28,13 +30,13 @@ pub struct TrainPsArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Optimiser steps.
-    #[arg(long, default_value_t = 6000)]
+    #[arg(long, default_value_t = 4000)]
     pub steps: usize,
     /// Pixels per step.
     #[arg(long, default_value_t = 256)]
     pub batch: usize,
     /// Adam's initial learning rate (cosine decay to a tenth).
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 2e-3)]
     pub learning_rate: f64,
     /// L2 penalty on the weights (Adam weight decay; the paper's eq. 4).
     #[arg(long, default_value_t = 1e-5)]

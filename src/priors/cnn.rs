@@ -690,10 +690,10 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            steps: 6000,
+            steps: 4000,
             batch: 256,
             seed: 1,
-            learning_rate: 1e-3,
+            learning_rate: 2e-3,
             weight_decay: 1e-5,
         }
     }
