@@ -7,10 +7,8 @@
 use crate::priors::mvs::{
     MvsDevice, MvsImage, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
 };
-use crate::store::write_atomically;
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use image::{ImageBuffer, Luma};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -113,7 +111,7 @@ pub fn run(args: MvsArgs) -> Result<()> {
             &map.depth_mm,
         )
         .with_context(|| format!("writing the depth of view {v}"))?;
-        write_confidence_png(
+        crate::priors::output::write_unit_png(
             &args.out.join(format!("confidence_v{v:03}.png")),
             map.width,
             map.height,
@@ -155,24 +153,6 @@ pub fn run(args: MvsArgs) -> Result<()> {
         ply.display()
     );
     Ok(())
-}
-
-/// Writes a 0–1 confidence map as a 16-bit greyscale PNG (65535 ≙ 1).
-fn write_confidence_png(path: &Path, width: u32, height: u32, confidence: &[f32]) -> Result<()> {
-    let data: Vec<u16> = confidence
-        .iter()
-        .map(|c| (c.clamp(0.0, 1.0) * 65535.0).round() as u16)
-        .collect();
-    let image: ImageBuffer<Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(width, height, data)
-        .with_context(|| format!("{}: confidence map size mismatch", path.display()))?;
-    let mut bytes = Vec::new();
-    image
-        .write_to(
-            &mut std::io::Cursor::new(&mut bytes),
-            image::ImageFormat::Png,
-        )
-        .with_context(|| format!("encoding {}", path.display()))?;
-    write_atomically(path, &bytes)
 }
 
 /// The scan's ground-truth depth of `view` (simulated scans), shrunk like the images: a block

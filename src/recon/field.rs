@@ -1,0 +1,552 @@
+//! The neural scene: the signed distance field f_θ, the radiance field r_ψ and the VolSDF
+//! density parameters, as one burn module (paper, sections 3.3–3.4 and 4.1c).
+//!
+//! Two architectures share the module:
+//! - [`Architecture::paper`]: f_θ is an MLP of 8 layers × 256 with the input concatenated again
+//!   before the 4th, Fourier features of the position (6 octaves), softplus(β = 100), and the
+//!   geometric initialisation of IDR/SAL (the zero level set starts as a sphere); r_ψ has 4
+//!   layers × 256 and takes the 256-wide feature vector z, the normal, the Fourier-encoded view
+//!   direction and the light direction.
+//! - [`Architecture::fast`]: a multi-resolution hash-grid encoding (Instant-NGP; the
+//!   representation of Neuralangelo and SuperNormal: 14 levels × 2 features, coarse-to-fine
+//!   level activation) in front of a small MLP, with the same geometric initialisation on its
+//!   position input and a zero-initialised encoding input, so it too starts as a sphere.
+//!
+//! The hash-grid lookup is split between host and device: the host computes each point's eight
+//! corner indices and trilinear weights per level (the points are ray samples the host made, and
+//! the loss never needs their gradient — normals are finite differences), the device gathers the
+//! table rows with `select` (whose backward is the scatter-add into the table) and blends them.
+//!
+//! Coordinates: the field lives in the *normalised* frame, `x_n = (x_world − centre) / radius`,
+//! in which the object fits the unit sphere; signed distances are in normalised units
+//! (multiply by `radius` for mm). Negative inside.
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::{relu, softplus};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr_normal::sample_normal;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// The hash-grid encoding's settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct HashGridSpec {
+    /// Resolution levels.
+    pub levels: usize,
+    /// Features per level.
+    pub features: usize,
+    /// log₂ of the table rows per level.
+    pub log2_table: u32,
+    /// Cells along the normalised cube [−1, 1]³ at the coarsest level.
+    pub base_resolution: usize,
+    /// Cells at the finest level.
+    pub max_resolution: usize,
+    /// Levels active at the start (coarse-to-fine).
+    pub initial_levels: usize,
+}
+
+impl HashGridSpec {
+    /// Cells along the cube at `level`: geometric from base to max.
+    pub fn resolution(&self, level: usize) -> usize {
+        if self.levels <= 1 {
+            return self.base_resolution;
+        }
+        let growth = ((self.max_resolution as f64).ln() - (self.base_resolution as f64).ln())
+            / (self.levels - 1) as f64;
+        ((self.base_resolution as f64) * (growth * level as f64).exp()).floor() as usize
+    }
+
+    /// Rows per level.
+    pub fn table_size(&self) -> usize {
+        1 << self.log2_table
+    }
+}
+
+/// Which encoding feeds f_θ.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub enum Encoding {
+    /// NeRF-style sin/cos of the position at `octaves` frequencies (plus the position itself).
+    Fourier {
+        /// Frequencies 2⁰π … 2^(octaves−1)π.
+        octaves: usize,
+    },
+    /// The multi-resolution hash grid (plus the position itself).
+    HashGrid(HashGridSpec),
+}
+
+/// The whole architecture; stored with every checkpoint so a resume rebuilds the same module.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Architecture {
+    /// Encoding of the position.
+    pub encoding: Encoding,
+    /// Hidden width of f_θ.
+    pub sdf_width: usize,
+    /// Linear layers of f_θ (hidden and output).
+    pub sdf_layers: usize,
+    /// Index of the layer before which the encoded input is concatenated again (none: 0).
+    pub skip_at: usize,
+    /// Length of the feature vector z passed from f_θ to r_ψ.
+    pub feature_dim: usize,
+    /// Hidden width of r_ψ.
+    pub radiance_width: usize,
+    /// Linear layers of r_ψ.
+    pub radiance_layers: usize,
+    /// Octaves of the Fourier encoding of the view direction in r_ψ.
+    pub view_octaves: usize,
+    /// Radius of the initial sphere, normalised units.
+    pub initial_radius: f64,
+    /// Initial VolSDF β, normalised units.
+    pub initial_beta: f64,
+}
+
+impl Architecture {
+    /// The paper's configuration (section 4.1c).
+    pub fn paper() -> Self {
+        Self {
+            encoding: Encoding::Fourier { octaves: 6 },
+            sdf_width: 256,
+            sdf_layers: 8,
+            skip_at: 4,
+            feature_dim: 256,
+            radiance_width: 256,
+            radiance_layers: 4,
+            view_octaves: 4,
+            initial_radius: 0.6,
+            initial_beta: 0.1,
+        }
+    }
+
+    /// The hash-grid configuration; `log2_table` 19 on a GPU, smaller on a CPU.
+    pub fn fast(log2_table: u32, max_resolution: usize) -> Self {
+        Self {
+            encoding: Encoding::HashGrid(HashGridSpec {
+                levels: 14,
+                features: 2,
+                log2_table,
+                base_resolution: 16,
+                max_resolution,
+                initial_levels: 4,
+            }),
+            sdf_width: 64,
+            sdf_layers: 3,
+            skip_at: 0,
+            feature_dim: 15,
+            radiance_width: 64,
+            radiance_layers: 3,
+            view_octaves: 2,
+            initial_radius: 0.6,
+            initial_beta: 0.1,
+        }
+    }
+
+    /// Width of the encoded position (what f_θ's first layer takes).
+    pub fn encoded_dim(&self) -> usize {
+        match self.encoding {
+            Encoding::Fourier { octaves } => 3 + 6 * octaves,
+            Encoding::HashGrid(spec) => 3 + spec.levels * spec.features,
+        }
+    }
+
+    /// Width of r_ψ's input: z, normal, encoded view direction, light direction.
+    pub fn radiance_input_dim(&self) -> usize {
+        self.feature_dim + 3 + (3 + 6 * self.view_octaves) + 3
+    }
+
+    /// The hash grid's settings, if it has one.
+    pub fn hash_grid(&self) -> Option<HashGridSpec> {
+        match self.encoding {
+            Encoding::HashGrid(spec) => Some(spec),
+            Encoding::Fourier { .. } => None,
+        }
+    }
+}
+
+/// A tiny Box–Muller normal sampler, so the initialisation needs no extra crate.
+mod rand_distr_normal {
+    use rand::Rng;
+
+    /// One N(mean, std²) sample.
+    pub fn sample_normal(rng: &mut impl Rng, mean: f64, std: f64) -> f64 {
+        let u1: f64 = rng.random::<f64>().max(1e-300);
+        let u2: f64 = rng.random();
+        mean + std * (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+}
+
+/// The scene module: f_θ, r_ψ and the density parameters.
+#[derive(Module, Debug)]
+pub struct SceneField {
+    sdf: Vec<Linear>,
+    /// `[levels · table, features]`; empty (one row) without a hash grid.
+    hash_table: Param<Tensor<2>>,
+    radiance: Vec<Linear>,
+    /// log of s in α = s / β (VolSDF ties α to 1/β; s lets the optimiser move α on its own).
+    log_alpha_scale: Param<Tensor<1>>,
+    /// log of β − β_min.
+    log_beta: Param<Tensor<1>>,
+    #[module(skip)]
+    architecture: Architecture,
+}
+
+/// Smallest β, normalised units: keeps the density finite.
+const BETA_MIN: f64 = 1e-4;
+
+/// A linear layer with the given weights (`[input, output]`, row-major) and biases.
+fn linear_from(weights: Vec<f32>, bias: Vec<f32>, input: usize, device: &Device) -> Linear {
+    let output = bias.len();
+    let mut layer = LinearConfig::new(input, output).init(device);
+    layer.weight = Param::from_tensor(Tensor::from_data(
+        TensorData::new(weights, [input, output]),
+        device,
+    ));
+    layer.bias = Some(Param::from_tensor(Tensor::from_data(
+        TensorData::new(bias, [output]),
+        device,
+    )));
+    layer
+}
+
+/// The IDR/SAL geometric initialisation of f_θ: hidden weights N(0, 2/out), the encoding's
+/// non-position inputs zeroed (at the first layer and at the skip), the output layer
+/// N(√π/√in, 10⁻⁴) with bias −r, so f_θ(x) ≈ |x| − r at the start.
+fn geometric_sdf_layers(arch: &Architecture, rng: &mut StdRng, device: &Device) -> Vec<Linear> {
+    let encoded = arch.encoded_dim();
+    let outputs = 1 + arch.feature_dim;
+    (0..arch.sdf_layers)
+        .map(|l| {
+            let mut input = if l == 0 { encoded } else { arch.sdf_width };
+            if arch.skip_at > 0 && l == arch.skip_at {
+                input += encoded;
+            }
+            let last = l + 1 == arch.sdf_layers;
+            let output = if last { outputs } else { arch.sdf_width };
+            let mut weights = vec![0.0f32; input * output];
+            let mut bias = vec![0.0f32; output];
+            for i in 0..input {
+                for o in 0..output {
+                    let w = if last {
+                        sample_normal(
+                            rng,
+                            std::f64::consts::PI.sqrt() / (input as f64).sqrt(),
+                            1e-4,
+                        )
+                    } else {
+                        sample_normal(rng, 0.0, 2f64.sqrt() / (output as f64).sqrt())
+                    };
+                    weights[i * output + o] = w as f32;
+                }
+            }
+            let zero_rows = |weights: &mut Vec<f32>, rows: std::ops::Range<usize>| {
+                for i in rows {
+                    weights[i * output..(i + 1) * output].fill(0.0);
+                }
+            };
+            if l == 0 && !last {
+                zero_rows(&mut weights, 3..input);
+            }
+            if arch.skip_at > 0 && l == arch.skip_at {
+                // The concatenated input comes last: keep its position, zero the rest.
+                zero_rows(&mut weights, input - encoded + 3..input);
+            }
+            if last {
+                bias[0] = -arch.initial_radius as f32;
+            }
+            linear_from(weights, bias, input, device)
+        })
+        .collect()
+}
+
+impl SceneField {
+    /// A freshly initialised scene on `device` (the sphere of the geometric initialisation).
+    pub fn new(architecture: Architecture, seed: u64, device: &Device) -> Self {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let sdf = geometric_sdf_layers(&architecture, &mut rng, device);
+        let hash_table = match architecture.hash_grid() {
+            Some(spec) => {
+                let rows = spec.levels * spec.table_size();
+                let values: Vec<f32> = (0..rows * spec.features)
+                    .map(|_| rng.random_range(-1e-4f32..1e-4))
+                    .collect();
+                Tensor::from_data(TensorData::new(values, [rows, spec.features]), device)
+            }
+            None => Tensor::zeros([1, 1], device),
+        };
+        let radiance = (0..architecture.radiance_layers)
+            .map(|l| {
+                let input = if l == 0 {
+                    architecture.radiance_input_dim()
+                } else {
+                    architecture.radiance_width
+                };
+                let output = if l + 1 == architecture.radiance_layers {
+                    1
+                } else {
+                    architecture.radiance_width
+                };
+                LinearConfig::new(input, output).init(device)
+            })
+            .collect();
+        let beta0 = (architecture.initial_beta - BETA_MIN).max(1e-6).ln() as f32;
+        Self {
+            sdf,
+            hash_table: Param::from_tensor(hash_table),
+            radiance,
+            log_alpha_scale: Param::from_tensor(Tensor::zeros([1], device)),
+            log_beta: Param::from_tensor(Tensor::from_data(
+                TensorData::new(vec![beta0], [1]),
+                device,
+            )),
+            architecture,
+        }
+    }
+
+    /// The architecture it was built with.
+    pub fn architecture(&self) -> &Architecture {
+        &self.architecture
+    }
+
+    /// VolSDF's β (a `[1]` tensor).
+    pub fn beta(&self) -> Tensor<1> {
+        self.log_beta.val().exp().add_scalar(BETA_MIN)
+    }
+
+    /// VolSDF's α = s/β (a `[1]` tensor).
+    pub fn alpha(&self) -> Tensor<1> {
+        self.log_alpha_scale.val().exp() / self.beta()
+    }
+
+    /// α and β as numbers (for the host-side sampler and the log).
+    pub fn alpha_beta(&self) -> (f32, f32) {
+        (
+            self.alpha().into_scalar::<f32>(),
+            self.beta().into_scalar::<f32>(),
+        )
+    }
+
+    /// f_θ's raw output `[N, 1 + feature_dim]` (signed distance, then z) at `points`
+    /// (normalised frame, `N·3` values), with the hash grid's first `active_levels` levels.
+    pub fn sdf_and_features(
+        &self,
+        points: &[f32],
+        active_levels: usize,
+        device: &Device,
+    ) -> Tensor<2> {
+        let n = points.len() / 3;
+        let x = Tensor::<2>::from_data(TensorData::new(points.to_vec(), [n, 3]), device);
+        let encoded = match self.architecture.encoding {
+            Encoding::Fourier { octaves } => fourier(x.clone(), octaves),
+            Encoding::HashGrid(spec) => {
+                let lookup = hash_lookup(points, &spec, active_levels);
+                let indices = Tensor::<1, Int>::from_data(
+                    TensorData::new(lookup.indices, [lookup.weights.len()]),
+                    device,
+                );
+                let weights = Tensor::<2>::from_data(
+                    TensorData::new(lookup.weights, [n * spec.levels * 8, 1]),
+                    device,
+                );
+                let rows = self.hash_table.val().select(0, indices) * weights;
+                let features: Tensor<2> = rows
+                    .reshape([n * spec.levels, 8, spec.features])
+                    .sum_dim(1)
+                    .reshape([n, spec.levels * spec.features]);
+                Tensor::cat(vec![x.clone(), features], 1)
+            }
+        };
+        let mut h = encoded.clone();
+        let layers = self.sdf.len();
+        for (l, layer) in self.sdf.iter().enumerate() {
+            if self.architecture.skip_at > 0 && l == self.architecture.skip_at {
+                h = Tensor::cat(vec![h, encoded.clone()], 1).div_scalar(2f32.sqrt());
+            }
+            h = layer.forward(h);
+            if l + 1 < layers {
+                h = softplus(h, 100.0);
+            }
+        }
+        h
+    }
+
+    /// r_ψ: radiance `[N]` from features z `[N, F]`, unit normals `[N, 3]`, unit view directions
+    /// (camera toward the point) `[N, 3]` and unit light directions (point toward the light)
+    /// `[N, 3]`, all in the normalised (= world-oriented) frame. Non-negative.
+    pub fn radiance(
+        &self,
+        features: Tensor<2>,
+        normals: Tensor<2>,
+        views: Tensor<2>,
+        lights: Tensor<2>,
+    ) -> Tensor<1> {
+        let mut h = Tensor::cat(
+            vec![
+                features,
+                normals,
+                fourier(views, self.architecture.view_octaves),
+                lights,
+            ],
+            1,
+        );
+        let layers = self.radiance.len();
+        for (l, layer) in self.radiance.iter().enumerate() {
+            h = layer.forward(h);
+            if l + 1 < layers {
+                h = relu(h);
+            }
+        }
+        let n = h.dims()[0];
+        softplus(h, 1.0).reshape([n])
+    }
+}
+
+/// `[x, sin(2^k π x), cos(2^k π x)]` for k < `octaves`.
+fn fourier(x: Tensor<2>, octaves: usize) -> Tensor<2> {
+    let mut parts = vec![x.clone()];
+    for k in 0..octaves {
+        let scaled = x
+            .clone()
+            .mul_scalar(std::f32::consts::PI * (1u32 << k) as f32);
+        parts.push(scaled.clone().sin());
+        parts.push(scaled.cos());
+    }
+    Tensor::cat(parts, 1)
+}
+
+/// Host-side corner indices (into the stacked table) and trilinear weights, point-major, then
+/// level, then corner.
+struct HashLookup {
+    indices: Vec<i32>,
+    weights: Vec<f32>,
+}
+
+/// The eight corners of every point's cell at every level. Levels at or beyond `active_levels`
+/// get weight 0 (their features read as zero), which is the coarse-to-fine activation.
+fn hash_lookup(points: &[f32], spec: &HashGridSpec, active_levels: usize) -> HashLookup {
+    let n = points.len() / 3;
+    let per_point = spec.levels * 8;
+    let table = spec.table_size();
+    let resolutions: Vec<usize> = (0..spec.levels).map(|l| spec.resolution(l)).collect();
+    let mut indices = vec![0i32; n * per_point];
+    let mut weights = vec![0f32; n * per_point];
+    indices
+        .par_chunks_mut(per_point)
+        .zip(weights.par_chunks_mut(per_point))
+        .enumerate()
+        .for_each(|(p, (idx, w))| {
+            let x = &points[3 * p..3 * p + 3];
+            for (level, &res) in resolutions.iter().enumerate() {
+                let dense = (res + 1).pow(3) <= table;
+                let mut cell = [0usize; 3];
+                let mut frac = [0f32; 3];
+                for a in 0..3 {
+                    let s =
+                        ((x[a].clamp(-1.0, 1.0) + 1.0) * 0.5 * res as f32).min(res as f32 - 1e-4);
+                    let c = s.floor().max(0.0);
+                    cell[a] = c as usize;
+                    frac[a] = s - c;
+                }
+                for corner in 0..8 {
+                    let offset = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
+                    let (cx, cy, cz) = (
+                        cell[0] + offset[0],
+                        cell[1] + offset[1],
+                        cell[2] + offset[2],
+                    );
+                    let row = if dense {
+                        cx + cy * (res + 1) + cz * (res + 1) * (res + 1)
+                    } else {
+                        // Instant-NGP's spatial hash.
+                        ((cx as u64)
+                            ^ (cy as u64).wrapping_mul(2_654_435_761)
+                            ^ (cz as u64).wrapping_mul(805_459_861))
+                            as usize
+                            % table
+                    };
+                    let weight: f32 = (0..3)
+                        .map(|a| {
+                            if offset[a] == 1 {
+                                frac[a]
+                            } else {
+                                1.0 - frac[a]
+                            }
+                        })
+                        .product();
+                    let k = level * 8 + corner;
+                    idx[k] = (level * table + row) as i32;
+                    w[k] = if level < active_levels { weight } else { 0.0 };
+                }
+            }
+        });
+    HashLookup { indices, weights }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sdf_at(field: &SceneField, points: &[f32], device: &Device) -> Vec<f32> {
+        let n = points.len() / 3;
+        let out = field.sdf_and_features(points, 99, device);
+        let values: Vec<f32> = out
+            .slice([0..n, 0..1])
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        values
+    }
+
+    #[test]
+    fn both_architectures_start_as_the_initial_sphere() {
+        let device = Device::flex();
+        let points = [
+            0.0f32, 0.0, 0.0, 0.9, 0.0, 0.0, 0.0, -0.3, 0.0, 0.2, 0.2, 0.2,
+        ];
+        for arch in [Architecture::paper(), Architecture::fast(12, 128)] {
+            let field = SceneField::new(arch, 1, &device);
+            let f = sdf_at(&field, &points, &device);
+            let truth = [-0.6f32, 0.3, -0.3, 0.2 * 3f32.sqrt() - 0.6];
+            for (got, want) in f.iter().zip(truth) {
+                assert!(
+                    (got - want).abs() < 0.08,
+                    "{arch:?}: f = {f:?}, want {truth:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn hash_weights_are_a_partition_of_unity_and_inactive_levels_read_zero() {
+        let spec = HashGridSpec {
+            levels: 4,
+            features: 2,
+            log2_table: 10,
+            base_resolution: 4,
+            max_resolution: 64,
+            initial_levels: 2,
+        };
+        assert_eq!(spec.resolution(0), 4);
+        assert_eq!(spec.resolution(3), 64);
+        let lookup = hash_lookup(&[0.13, -0.71, 0.5], &spec, 2);
+        for level in 0..4 {
+            let sum: f32 = lookup.weights[level * 8..level * 8 + 8].iter().sum();
+            let want = if level < 2 { 1.0 } else { 0.0 };
+            assert!((sum - want).abs() < 1e-5, "level {level}: {sum}");
+        }
+        assert!(
+            lookup
+                .indices
+                .iter()
+                .enumerate()
+                .all(|(k, &i)| (i as usize) / 1024 == k / 8)
+        );
+    }
+
+    #[test]
+    fn the_density_parameters_start_at_volsdf_defaults() {
+        let field = SceneField::new(Architecture::fast(10, 64), 3, &Device::flex());
+        let (alpha, beta) = field.alpha_beta();
+        assert!((beta - 0.1).abs() < 1e-4 && (alpha - 10.0).abs() < 0.02);
+    }
+}

@@ -1,0 +1,14 @@
+//! The reconstruction pipeline (paper, sections 3–4; DESIGN.md "Data flow"): a scan folder's
+//! views → the PS and MVS priors with their confidences → a neural signed distance field fitted
+//! by uncertainty-aware volume rendering → marching cubes → a watertight mesh in world mm, with
+//! the priors' maps, a checkpoint and `metrics.json` beside it.
+//!
+//! - [`data`]: views, priors and the normalisation of the field's frame;
+//! - [`field`]: the scene module (paper MLP or hash grid, radiance, VolSDF density);
+//! - [`optimise`]: rays, sampling, rendering, the loss of eq. 6, Adam, checkpoints;
+//! - [`pipeline`]: the whole run as `rig reconstruct` does it.
+
+pub mod data;
+pub mod field;
+pub mod optimise;
+pub mod pipeline;

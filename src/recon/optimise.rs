@@ -1,0 +1,870 @@
+//! Fitting the scene to the priors and the images: ray batches, VolSDF volume rendering, the
+//! loss of paper eq. 6, Adam, and checkpoints.
+//!
+//! Per iteration:
+//! 1. rays are drawn from the chosen views (pixels whose ray meets the unit sphere), each with
+//!    one light of its view (all lights over a run; `single_light` keeps the paper's variant:
+//!    one random light per iteration for every view);
+//! 2. coarse samples along each ray are evaluated without gradients, their VolSDF opacities
+//!    give a distribution, and the training samples are drawn from it (three quarters) and
+//!    stratified over the ray (one quarter) — hierarchical sampling after NeuS/VolSDF, not
+//!    VolSDF's error-bounded sampler;
+//! 3. every sample is evaluated at the four vertices of a small tetrahedron around it: their
+//!    mean is f, their differences the gradient (∇f ≈ Σₖ eₖ f(x + h eₖ) / 4h, exact to O(h²)),
+//!    so normals and the Eikonal term need only first-order backprop (burn has no double
+//!    backward); h follows the finest active hash level;
+//! 4. σ = α Φ_β(−f), w_j = T_j (1 − exp(−σ_j δ_j)), the rendered intensity Σ w_j r_ψ(z, n, v, l)
+//!    and normal Σ w_j n_j, and the loss
+//!    `mean_i [c_mvs |f(p_i)| + c_ps ‖n_r − n_ps‖ + (1 − c_mvs c_ps) |I − Î|]
+//!     + λ_m CE(max_j σ_j/α, 0) over rays outside the mask + λ_e E(‖∇f‖ − 1)²`
+//!    with the Eikonal expectation over the ray samples and uniform points in the cube.
+
+use super::data::{Normalisation, ReconView, ViewPriors, depth_point, pixel_rays};
+use super::field::{Architecture, SceneField};
+use anyhow::{Context, Result, bail};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use nalgebra::{Point3, Vector3};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+/// Which terms of eq. 6 are on (the paper's ablation, Table 3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LossTerms {
+    /// c_mvs |f(p_i)|.
+    pub mvs: bool,
+    /// c_ps ‖n_r − n_ps‖.
+    pub ps: bool,
+    /// (1 − c_mvs c_ps) |I − Î|.
+    pub render: bool,
+    /// Cross-entropy of the max density outside the mask.
+    pub mask: bool,
+    /// (‖∇f‖ − 1)².
+    pub eikonal: bool,
+}
+
+impl LossTerms {
+    /// Every term.
+    pub fn all() -> Self {
+        Self {
+            mvs: true,
+            ps: true,
+            render: true,
+            mask: true,
+            eikonal: true,
+        }
+    }
+}
+
+/// Settings of the optimisation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OptimiseOptions {
+    /// Adam steps.
+    pub iterations: usize,
+    /// Rays per view per batch.
+    pub rays_per_view: usize,
+    /// Views per batch (0: all, as the paper).
+    pub views_per_batch: usize,
+    /// Training samples per ray.
+    pub samples: usize,
+    /// Coarse samples per ray for the sampling distribution (evaluated without gradients).
+    pub coarse_samples: usize,
+    /// Uniform points in the cube for the Eikonal term, per batch.
+    pub eikonal_points: usize,
+    /// Peak learning rate (warm-up, then cosine decay to a tenth).
+    pub learning_rate: f64,
+    /// λ_m.
+    pub lambda_mask: f64,
+    /// λ_e.
+    pub lambda_eikonal: f64,
+    /// Which terms are on.
+    pub terms: LossTerms,
+    /// The paper's variant: one random light per iteration for all views.
+    pub single_light: bool,
+    /// Finite-difference step for architectures without a hash grid, normalised units.
+    pub fd_step: f64,
+    /// Seed of the initialisation and of every batch.
+    pub seed: u64,
+}
+
+/// One logged point of the loss curve (means since the previous point).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    /// Iteration (1-based) at which it was logged.
+    pub iter: usize,
+    /// The weighted total.
+    pub total: f64,
+    /// MVS term.
+    pub mvs: f64,
+    /// PS term.
+    pub ps: f64,
+    /// Rendering term.
+    pub render: f64,
+    /// Mask term (unweighted).
+    pub mask: f64,
+    /// Eikonal term (unweighted).
+    pub eikonal: f64,
+    /// VolSDF β at that point.
+    pub beta: f64,
+}
+
+impl LossPoint {
+    fn accumulate(&mut self, other: &LossPoint) {
+        self.total += other.total;
+        self.mvs += other.mvs;
+        self.ps += other.ps;
+        self.render += other.render;
+        self.mask += other.mask;
+        self.eikonal += other.eikonal;
+        self.beta = other.beta;
+    }
+
+    fn scaled(mut self, k: f64) -> Self {
+        self.total *= k;
+        self.mvs *= k;
+        self.ps *= k;
+        self.render *= k;
+        self.mask *= k;
+        self.eikonal *= k;
+        self
+    }
+}
+
+/// What a checkpoint records beside the weights.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Software that wrote it.
+    pub software: String,
+    /// Iterations done.
+    pub iteration: usize,
+    /// The architecture (rebuilt on resume).
+    pub architecture: Architecture,
+    /// The settings; a resume with other settings starts afresh.
+    pub options: OptimiseOptions,
+    /// The normalisation of the field's frame.
+    pub normalisation: Normalisation,
+    /// The loss curve so far.
+    pub loss_curve: Vec<LossPoint>,
+    /// Seconds of optimisation so far.
+    pub seconds: f64,
+}
+
+/// Checkpoint file names inside the reconstruction folder.
+pub const CHECKPOINT_WEIGHTS: &str = "checkpoint.bin";
+/// The checkpoint's state, JSON.
+pub const CHECKPOINT_STATE: &str = "checkpoint.json";
+
+/// The fitted scene and its record.
+pub struct Fitted {
+    /// The field, on the inference device.
+    pub field: SceneField,
+    /// The final state (also what the last checkpoint holds).
+    pub state: CheckpointState,
+    /// Whether the run continued a checkpoint, and from which iteration.
+    pub resumed_from: Option<usize>,
+}
+
+/// Per-view host data for ray sampling.
+struct ViewRays {
+    /// Pixels whose ray meets the unit sphere.
+    candidates: Vec<u32>,
+    /// Per pixel: normalised origin and unit direction.
+    rays: Vec<([f32; 3], [f32; 3])>,
+    /// Lights in the world frame.
+    lights_world: Vec<[f32; 3]>,
+    /// PS normals in the world frame (where confident).
+    ps_world: Vec<[f32; 3]>,
+    /// MVS points, normalised frame (where confident).
+    mvs_points: Vec<[f32; 3]>,
+}
+
+fn prepare_views(
+    views: &[ReconView],
+    priors: &[ViewPriors],
+    norm: &Normalisation,
+) -> Vec<ViewRays> {
+    views
+        .iter()
+        .zip(priors)
+        .map(|(view, prior)| {
+            let world_from_camera = view.camera_from_world.inverse().rotation;
+            let rays: Vec<([f32; 3], [f32; 3])> = pixel_rays(view)
+                .into_iter()
+                .map(|(o, d)| {
+                    let o = norm.to_field(&o);
+                    (
+                        [o.x as f32, o.y as f32, o.z as f32],
+                        [d.x as f32, d.y as f32, d.z as f32],
+                    )
+                })
+                .collect();
+            let candidates = rays
+                .iter()
+                .enumerate()
+                .filter(|(_, (o, d))| sphere_interval(o, d).is_some())
+                .map(|(i, _)| i as u32)
+                .collect();
+            let rotate = |v: &Vector3<f64>| {
+                let w = world_from_camera * v;
+                [w.x as f32, w.y as f32, w.z as f32]
+            };
+            let lights_world = view
+                .stack
+                .lights
+                .iter()
+                .map(|l| rotate(&l.cast::<f64>()))
+                .collect();
+            let ps_world = prior
+                .ps_normals
+                .iter()
+                .map(|n| rotate(&Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64)))
+                .collect();
+            let mvs_points = prior
+                .depth_mm
+                .iter()
+                .enumerate()
+                .map(|(i, &d)| {
+                    if d > 0.0 {
+                        let p = norm.to_field(&depth_point(view, i, d as f64));
+                        [p.x as f32, p.y as f32, p.z as f32]
+                    } else {
+                        [0.0; 3]
+                    }
+                })
+                .collect();
+            ViewRays {
+                candidates,
+                rays,
+                lights_world,
+                ps_world,
+                mvs_points,
+            }
+        })
+        .collect()
+}
+
+/// Where a ray meets the unit sphere: (near, far), near ≥ 0.
+fn sphere_interval(o: &[f32; 3], d: &[f32; 3]) -> Option<(f32, f32)> {
+    let b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2];
+    let c = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - 1.0;
+    let disc = b * b - c;
+    if disc <= 0.0 {
+        return None;
+    }
+    let root = disc.sqrt();
+    let far = -b + root;
+    (far > 0.0).then(|| ((-b - root).max(0.0), far))
+}
+
+/// Φ_β(s), the Laplace CDF.
+fn laplace_cdf(s: f32, beta: f32) -> f32 {
+    let e = 0.5 * (-s.abs() / beta).exp();
+    if s <= 0.0 { e } else { 1.0 - e }
+}
+
+/// The tetrahedron of the finite differences.
+const TETRAHEDRON: [[f32; 3]; 4] = [
+    [1.0, -1.0, -1.0],
+    [-1.0, -1.0, 1.0],
+    [-1.0, 1.0, -1.0],
+    [1.0, 1.0, 1.0],
+];
+
+/// One batch, assembled on the host.
+struct Batch {
+    rays: usize,
+    samples: usize,
+    /// `[rays · samples · 4 + eikonal · 4]` points × 3.
+    points: Vec<f32>,
+    eikonal_points: usize,
+    /// `[rays, samples]` interval lengths.
+    deltas: Vec<f32>,
+    /// Per ray: view direction, light direction (world), repeated per sample later.
+    view_dirs: Vec<f32>,
+    light_dirs: Vec<f32>,
+    /// Per ray weights of the terms (0 where a term does not apply).
+    w_render: Vec<f32>,
+    w_ps: Vec<f32>,
+    w_mask: Vec<f32>,
+    /// Per ray targets.
+    target: Vec<f32>,
+    ps_normal: Vec<f32>,
+    /// MVS points of the rays with c_mvs, normalised.
+    mvs_points: Vec<f32>,
+    inside_rays: usize,
+}
+
+/// Everything one optimisation needs.
+pub struct Optimiser<'a> {
+    views: &'a [ReconView],
+    priors: &'a [ViewPriors],
+    rays: Vec<ViewRays>,
+    norm: Normalisation,
+    architecture: Architecture,
+    options: OptimiseOptions,
+}
+
+impl<'a> Optimiser<'a> {
+    /// Prepares the per-view ray tables.
+    pub fn new(
+        views: &'a [ReconView],
+        priors: &'a [ViewPriors],
+        norm: Normalisation,
+        architecture: Architecture,
+        options: OptimiseOptions,
+    ) -> Result<Self> {
+        if views.is_empty() || views.len() != priors.len() {
+            bail!("{} views but {} prior sets", views.len(), priors.len());
+        }
+        if options.samples < 4 || options.coarse_samples < 4 || options.rays_per_view == 0 {
+            bail!(
+                "too few rays or samples: {} rays per view, {} samples, {} coarse",
+                options.rays_per_view,
+                options.samples,
+                options.coarse_samples
+            );
+        }
+        let rays = prepare_views(views, priors, &norm);
+        if rays.iter().all(|r| r.candidates.is_empty()) {
+            bail!("no pixel's ray meets the object's bounding sphere: check the calibration");
+        }
+        Ok(Self {
+            views,
+            priors,
+            rays,
+            norm,
+            architecture,
+            options,
+        })
+    }
+
+    /// Hash levels active at `iteration` and the finite-difference step that goes with them.
+    fn schedule(&self, iteration: usize) -> (usize, f32) {
+        match self.architecture.hash_grid() {
+            Some(spec) => {
+                // All levels by half-way through.
+                let ramp = (self.options.iterations / 2).max(1);
+                let extra = (spec.levels - spec.initial_levels.min(spec.levels)) * iteration / ramp;
+                let active = (spec.initial_levels + extra).min(spec.levels);
+                let res = spec.resolution(active - 1) as f32;
+                (active, 1.0 / res)
+            }
+            None => (usize::MAX, self.options.fd_step as f32),
+        }
+    }
+
+    fn learning_rate(&self, iteration: usize) -> f64 {
+        let n = self.options.iterations.max(1) as f64;
+        let warmup = (n * 0.02).max(1.0);
+        let i = iteration as f64;
+        let peak = self.options.learning_rate;
+        if i < warmup {
+            return peak * (i + 1.0) / warmup;
+        }
+        let progress = ((i - warmup) / (n - warmup).max(1.0)).min(1.0);
+        peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
+    }
+
+    /// Draws rays, samples them against the current field and assembles the batch.
+    fn batch(
+        &self,
+        field: &SceneField,
+        device: &Device,
+        iteration: usize,
+        active: usize,
+        h: f32,
+    ) -> Result<Batch> {
+        let mut rng = StdRng::seed_from_u64(
+            self.options.seed ^ (iteration as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        let n_views = self.views.len();
+        let chosen: Vec<usize> =
+            if self.options.views_per_batch == 0 || self.options.views_per_batch >= n_views {
+                (0..n_views).collect()
+            } else {
+                rand::seq::index::sample(&mut rng, n_views, self.options.views_per_batch).into_vec()
+            };
+        let single_light = self
+            .options
+            .single_light
+            .then(|| rng.random::<u32>() as usize);
+        // (view, pixel, light, near, far)
+        let mut picks = Vec::new();
+        for &v in &chosen {
+            let table = &self.rays[v];
+            if table.candidates.is_empty() {
+                continue;
+            }
+            let lights = self.views[v].stack.lights.len();
+            for _ in 0..self.options.rays_per_view {
+                let pixel = table.candidates[rng.random_range(0..table.candidates.len())] as usize;
+                let light = match single_light {
+                    Some(l) => l % lights,
+                    None => rng.random_range(0..lights),
+                };
+                let (o, d) = &table.rays[pixel];
+                let (near, far) = sphere_interval(o, d).expect("candidates meet the sphere");
+                picks.push((v, pixel, light, near, far));
+            }
+        }
+        let rays = picks.len();
+        let coarse = self.options.coarse_samples;
+        let samples = self.options.samples;
+        // Coarse pass: stratified, no gradients.
+        let mut coarse_t = Vec::with_capacity(rays * coarse);
+        let mut coarse_points = Vec::with_capacity(rays * coarse * 3);
+        for &(v, pixel, _, near, far) in &picks {
+            let (o, d) = &self.rays[v].rays[pixel];
+            for j in 0..coarse {
+                let t = near + (far - near) * (j as f32 + rng.random::<f32>()) / coarse as f32;
+                coarse_t.push(t);
+                coarse_points.extend((0..3).map(|a| o[a] + t * d[a]));
+            }
+        }
+        let f = evaluate_sdf(field, &coarse_points, active, device)?;
+        let (alpha, beta) = field.alpha_beta();
+        let imp = samples * 3 / 4;
+        let uniform = samples - imp;
+        let mut t_all = Vec::with_capacity(rays * samples);
+        for (r, &(_, _, _, near, far)) in picks.iter().enumerate() {
+            let ts = &coarse_t[r * coarse..(r + 1) * coarse];
+            let fs = &f[r * coarse..(r + 1) * coarse];
+            // Opacity of each coarse interval.
+            let mut weights = Vec::with_capacity(coarse);
+            let mut transmittance = 1.0f32;
+            for j in 0..coarse {
+                let next = if j + 1 < coarse { ts[j + 1] } else { far };
+                let sigma = alpha * laplace_cdf(-fs[j], beta);
+                let a = 1.0 - (-(sigma * (next - ts[j]).max(0.0))).exp();
+                weights.push(transmittance * a + 1e-4);
+                transmittance *= 1.0 - a;
+            }
+            let total: f32 = weights.iter().sum();
+            let mut cdf = Vec::with_capacity(coarse + 1);
+            cdf.push(0.0f32);
+            for w in &weights {
+                cdf.push(cdf.last().unwrap() + w / total);
+            }
+            let mut ray_t = Vec::with_capacity(samples);
+            for k in 0..imp {
+                let u = (k as f32 + rng.random::<f32>()) / imp as f32;
+                let j = cdf.partition_point(|&c| c <= u).clamp(1, coarse) - 1;
+                let lo = ts[j];
+                let hi = if j + 1 < coarse { ts[j + 1] } else { far };
+                let span = (cdf[j + 1] - cdf[j]).max(1e-9);
+                ray_t.push(lo + (hi - lo) * ((u - cdf[j]) / span).clamp(0.0, 1.0));
+            }
+            for k in 0..uniform {
+                ray_t.push(near + (far - near) * (k as f32 + rng.random::<f32>()) / uniform as f32);
+            }
+            ray_t.sort_by(|a, b| a.total_cmp(b));
+            t_all.extend(ray_t);
+        }
+        let eikonal_points = if self.options.terms.eikonal {
+            self.options.eikonal_points
+        } else {
+            0
+        };
+        let mut points = Vec::with_capacity((rays * samples + eikonal_points) * 12);
+        let mut deltas = Vec::with_capacity(rays * samples);
+        let mut view_dirs = Vec::with_capacity(rays * 3);
+        let mut light_dirs = Vec::with_capacity(rays * 3);
+        let (mut w_render, mut w_ps, mut w_mask) =
+            (vec![0.0; rays], vec![0.0; rays], vec![0.0; rays]);
+        let mut target = vec![0.0; rays];
+        let mut ps_normal = vec![0.0; rays * 3];
+        let mut mvs_points = Vec::new();
+        let mut inside_rays = 0;
+        let terms = self.options.terms;
+        for (r, &(v, pixel, light, _, far)) in picks.iter().enumerate() {
+            let (o, d) = &self.rays[v].rays[pixel];
+            let ts = &t_all[r * samples..(r + 1) * samples];
+            for j in 0..samples {
+                let next = if j + 1 < samples { ts[j + 1] } else { far };
+                deltas.push((next - ts[j]).max(1e-6));
+                for e in TETRAHEDRON {
+                    points.extend((0..3).map(|a| o[a] + ts[j] * d[a] + h * e[a]));
+                }
+            }
+            view_dirs.extend_from_slice(d);
+            light_dirs.extend_from_slice(&self.rays[v].lights_world[light]);
+            let stack = &self.views[v].stack;
+            let prior = &self.priors[v];
+            if stack.mask[pixel] {
+                inside_rays += 1;
+                let c_ps = terms.ps && prior.ps_confident[pixel];
+                let c_mvs = terms.mvs && prior.mvs_confident[pixel];
+                let value = stack.images[light][pixel];
+                if terms.render && value.is_finite() {
+                    // Binary confidences: the weight is 0 where both priors are confident.
+                    w_render[r] = if c_ps && c_mvs { 0.0 } else { 1.0 };
+                    target[r] = value;
+                }
+                if c_ps {
+                    w_ps[r] = 1.0;
+                    ps_normal[3 * r..3 * r + 3].copy_from_slice(&self.rays[v].ps_world[pixel]);
+                }
+                if c_mvs {
+                    mvs_points.extend_from_slice(&self.rays[v].mvs_points[pixel]);
+                }
+            } else if terms.mask {
+                w_mask[r] = 1.0;
+            }
+        }
+        for _ in 0..eikonal_points {
+            let c: [f32; 3] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
+            for e in TETRAHEDRON {
+                points.extend((0..3).map(|a| c[a] + h * e[a]));
+            }
+        }
+        Ok(Batch {
+            rays,
+            samples,
+            points,
+            eikonal_points,
+            deltas,
+            view_dirs,
+            light_dirs,
+            w_render,
+            w_ps,
+            w_mask,
+            target,
+            ps_normal,
+            mvs_points,
+            inside_rays,
+        })
+    }
+
+    /// One step's loss and its parts.
+    fn loss(
+        &self,
+        field: &SceneField,
+        batch: Batch,
+        active: usize,
+        h: f32,
+        device: &Device,
+    ) -> (Tensor<1>, LossPoint) {
+        let (b, s) = (batch.rays, batch.samples);
+        let f_dim = 1 + self.architecture.feature_dim;
+        let out = field.sdf_and_features(&batch.points, active, device);
+        let n_ray_points = b * s;
+        let n_all = n_ray_points + batch.eikonal_points;
+        let out: Tensor<3> = out.reshape([n_all, 4, f_dim]);
+        let taps: Tensor<2> = out
+            .clone()
+            .slice([0..n_all, 0..4, 0..1])
+            .reshape([n_all, 4]);
+        let tetra = Tensor::<2>::from_data(
+            TensorData::new(
+                TETRAHEDRON
+                    .iter()
+                    .flatten()
+                    .map(|v| v / (4.0 * h))
+                    .collect::<Vec<f32>>(),
+                [4, 3],
+            ),
+            device,
+        );
+        let gradient = taps.clone().matmul(tetra); // [n_all, 3]
+        let grad_norm = gradient
+            .clone()
+            .powi_scalar(2)
+            .sum_dim(1)
+            .add_scalar(1e-12)
+            .sqrt();
+        let eikonal = (grad_norm.clone().sub_scalar(1.0)).powi_scalar(2).mean();
+
+        let sdf: Tensor<2> = taps
+            .slice([0..n_ray_points, 0..4])
+            .mean_dim(1)
+            .reshape([b, s]);
+        let features: Tensor<2> = out
+            .slice([0..n_ray_points, 0..4, 1..f_dim])
+            .mean_dim(1)
+            .reshape([n_ray_points, f_dim - 1]);
+        let normals = gradient.slice([0..n_ray_points, 0..3])
+            / grad_norm.slice([0..n_ray_points, 0..1]).repeat_dim(1, 3);
+
+        let alpha = field.alpha();
+        let beta = field.beta();
+        // Φ_β(−f) = ½ + sign(−f)(½ − ½ exp(−|f|/β)).
+        let e = sdf
+            .clone()
+            .abs()
+            .div(
+                beta.clone()
+                    .reshape([1, 1])
+                    .repeat_dim(0, b)
+                    .repeat_dim(1, s),
+            )
+            .neg()
+            .exp()
+            .mul_scalar(0.5);
+        let phi = sdf.clone().neg().sign() * (e.neg().add_scalar(0.5)) + 0.5;
+        let sigma = phi.clone() * alpha.reshape([1, 1]).repeat_dim(0, b).repeat_dim(1, s);
+        let deltas = Tensor::<2>::from_data(TensorData::new(batch.deltas, [b, s]), device);
+        let tau = sigma * deltas;
+        // Exclusive prefix sum along the ray by a strictly upper-triangular matrix.
+        let upper: Vec<f32> = (0..s * s)
+            .map(|k| if k / s < k % s { 1.0 } else { 0.0 })
+            .collect();
+        let upper = Tensor::<2>::from_data(TensorData::new(upper, [s, s]), device);
+        let transmittance = tau.clone().matmul(upper).neg().exp();
+        let weights = transmittance * (tau.neg().exp().neg().add_scalar(1.0)); // [b, s]
+
+        let per_ray = |values: Vec<f32>, width: usize| {
+            Tensor::<2>::from_data(TensorData::new(values, [b, width]), device)
+        };
+        let repeat_samples = |t: Tensor<2>, width: usize| -> Tensor<2> {
+            t.reshape([b, 1, width])
+                .repeat_dim(1, s)
+                .reshape([b * s, width])
+        };
+        let views = repeat_samples(per_ray(batch.view_dirs, 3), 3);
+        let lights = repeat_samples(per_ray(batch.light_dirs, 3), 3);
+        let terms = self.options.terms;
+        let inside = batch.inside_rays.max(1) as f32;
+
+        let mut total = eikonal.clone().mul_scalar(if terms.eikonal {
+            self.options.lambda_eikonal as f32
+        } else {
+            0.0
+        });
+        let mut point = LossPoint {
+            eikonal: scalar(&eikonal),
+            ..LossPoint::default()
+        };
+        if terms.render {
+            let radiance = field
+                .radiance(features, normals.clone(), views, lights)
+                .reshape([b, s]);
+            let rendered: Tensor<1> = (weights.clone() * radiance).sum_dim(1).reshape([b]);
+            let target = Tensor::<1>::from_data(TensorData::new(batch.target, [b]), device);
+            let w = Tensor::<1>::from_data(TensorData::new(batch.w_render, [b]), device);
+            let render = ((rendered - target).abs() * w).sum().div_scalar(inside);
+            point.render = scalar(&render);
+            total = total + render;
+        }
+        if terms.ps {
+            let normal: Tensor<2> = (weights.clone().reshape([b, s, 1]).repeat_dim(2, 3)
+                * normals.reshape([b, s, 3]))
+            .sum_dim(1)
+            .reshape([b, 3]);
+            let prior = per_ray(batch.ps_normal, 3);
+            let w = Tensor::<1>::from_data(TensorData::new(batch.w_ps, [b]), device);
+            let ps_err: Tensor<1> = (normal - prior)
+                .powi_scalar(2)
+                .sum_dim(1)
+                .add_scalar(1e-10)
+                .sqrt()
+                .reshape([b]);
+            let ps = (ps_err * w).sum().div_scalar(inside);
+            point.ps = scalar(&ps);
+            total = total + ps;
+        }
+        if terms.mask {
+            let max_phi: Tensor<1> = phi.max_dim(1).reshape([b]);
+            let ce = max_phi.neg().add_scalar(1.0).clamp_min(1e-6).log().neg();
+            let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask.clone(), [b]), device);
+            let outside = batch.w_mask.iter().sum::<f32>().max(1.0);
+            let mask = (ce * w).sum().div_scalar(outside);
+            point.mask = scalar(&mask);
+            total = total + mask.mul_scalar(self.options.lambda_mask as f32);
+        }
+        let m = batch.mvs_points.len() / 3;
+        if terms.mvs && m > 0 {
+            let out = field.sdf_and_features(&batch.mvs_points, active, device);
+            let mvs = out.slice([0..m, 0..1]).abs().sum().div_scalar(inside);
+            point.mvs = scalar(&mvs);
+            total = total + mvs;
+        }
+        point.total = scalar(&total);
+        (total, point)
+    }
+
+    /// Runs the optimisation on `device` (its autodiff twin trains), continuing the checkpoint
+    /// in `checkpoint_dir` when it matches these settings, and saving one every
+    /// `checkpoint_every` iterations. `progress(iteration, point)` is called every `log_every`.
+    pub fn run(
+        &self,
+        device: &Device,
+        checkpoint_dir: &Path,
+        checkpoint_every: usize,
+        log_every: usize,
+        resume: bool,
+        mut progress: impl FnMut(usize, &LossPoint),
+    ) -> Result<Fitted> {
+        let autodiff = device.clone().autodiff();
+        let mut state = CheckpointState {
+            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+            iteration: 0,
+            architecture: self.architecture,
+            options: self.options.clone(),
+            normalisation: self.norm,
+            loss_curve: Vec::new(),
+            seconds: 0.0,
+        };
+        let mut field = SceneField::new(self.architecture, self.options.seed, &autodiff);
+        let mut resumed_from = None;
+        if resume && let Some((saved, weights)) = load_checkpoint(checkpoint_dir)? {
+            if saved.architecture == self.architecture
+                && saved.options == self.options
+                && saved.normalisation == self.norm
+            {
+                let record =
+                    ModuleRecord::from_bytes(Bytes::from_bytes_vec(weights)).map_err(|e| {
+                        anyhow::anyhow!("the checkpoint's weights are unreadable: {e:?}")
+                    })?;
+                field = field.try_load_record(record).map_err(|e| {
+                    anyhow::anyhow!("the checkpoint does not fit this architecture: {e:?}")
+                })?;
+                resumed_from = Some(saved.iteration);
+                state = saved;
+            } else {
+                tracing::warn!(
+                    "the checkpoint in {} was made with other settings; starting afresh",
+                    checkpoint_dir.display()
+                );
+            }
+        }
+        // Adam's moments are not checkpointed: a resumed run restarts them (a short warm-up
+        // of the step size), which costs a few iterations, not the run.
+        let mut optimiser = AdamConfig::new().with_epsilon(1e-15).init();
+        let started = Instant::now();
+        let seconds_before = state.seconds;
+        let mut window = LossPoint::default();
+        let mut window_count = 0usize;
+        for iteration in state.iteration..self.options.iterations {
+            let (active, h) = self.schedule(iteration);
+            let t0 = Instant::now();
+            let batch = self.batch(&field.valid(), device, iteration, active, h)?;
+            let t1 = Instant::now();
+            let (loss, point) = self.loss(&field, batch, active, h, &autodiff);
+            let t2 = Instant::now();
+            if !point.total.is_finite() {
+                bail!(
+                    "the loss became {} at iteration {} (lower --learning-rate?)",
+                    point.total,
+                    iteration + 1
+                );
+            }
+            let gradients = GradientsParams::from_grads(loss.backward(), &field);
+            let t3 = Instant::now();
+            field = optimiser.step(self.learning_rate(iteration), field, gradients);
+            if std::env::var_os("RIG_PROFILE").is_some() {
+                eprintln!(
+                    "batch {:.3} loss {:.3} backward {:.3} step {:.3}",
+                    (t1 - t0).as_secs_f64(),
+                    (t2 - t1).as_secs_f64(),
+                    (t3 - t2).as_secs_f64(),
+                    t3.elapsed().as_secs_f64()
+                );
+            }
+            window.accumulate(&LossPoint {
+                beta: field.alpha_beta().1 as f64,
+                ..point
+            });
+            window_count += 1;
+            let done = iteration + 1;
+            if done % log_every.max(1) == 0 || done == self.options.iterations {
+                let mean = LossPoint {
+                    iter: done,
+                    ..window.scaled(1.0 / window_count.max(1) as f64)
+                };
+                state.loss_curve.push(mean);
+                progress(done, &mean);
+                window = LossPoint::default();
+                window_count = 0;
+            }
+            state.iteration = done;
+            state.seconds = seconds_before + started.elapsed().as_secs_f64();
+            if done % checkpoint_every.max(1) == 0 || done == self.options.iterations {
+                save_checkpoint(checkpoint_dir, &state, &field)?;
+            }
+        }
+        if state.iteration == 0 {
+            save_checkpoint(checkpoint_dir, &state, &field)?;
+        }
+        Ok(Fitted {
+            field: field.valid(),
+            state,
+            resumed_from,
+        })
+    }
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone().into_scalar::<f32>() as f64
+}
+
+/// Signed distances (normalised units) of `points` (`N·3`) on the inference module, in batches.
+pub fn evaluate_sdf(
+    field: &SceneField,
+    points: &[f32],
+    active: usize,
+    device: &Device,
+) -> Result<Vec<f32>> {
+    const BATCH: usize = 65_536;
+    let mut values = Vec::with_capacity(points.len() / 3);
+    for chunk in points.chunks(BATCH * 3) {
+        let n = chunk.len() / 3;
+        let out = field.sdf_and_features(chunk, active, device);
+        let f: Vec<f32> = out
+            .slice([0..n, 0..1])
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| anyhow::anyhow!("reading the field's values back: {e:?}"))?;
+        values.extend(f);
+    }
+    Ok(values)
+}
+
+fn save_checkpoint(dir: &Path, state: &CheckpointState, field: &SceneField) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let bytes = field
+        .valid()
+        .into_record()
+        .into_bytes()
+        .map_err(|e| anyhow::anyhow!("serialising the field: {e:?}"))?;
+    // Weights first, then the state that points at them: a crash between the two leaves the
+    // old state, which a resume reads with weights one checkpoint newer — harmless.
+    crate::store::write_atomically(&dir.join(CHECKPOINT_WEIGHTS), &bytes)?;
+    crate::store::write_atomically(
+        &dir.join(CHECKPOINT_STATE),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )
+}
+
+fn load_checkpoint(dir: &Path) -> Result<Option<(CheckpointState, Vec<u8>)>> {
+    let state_path = dir.join(CHECKPOINT_STATE);
+    let weights_path = dir.join(CHECKPOINT_WEIGHTS);
+    if !state_path.exists() || !weights_path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&state_path)
+        .with_context(|| format!("cannot read {}", state_path.display()))?;
+    let state: CheckpointState = match serde_json::from_str(&text) {
+        Ok(state) => state,
+        Err(e) => {
+            tracing::warn!(
+                "{} is unreadable ({e}); starting afresh",
+                state_path.display()
+            );
+            return Ok(None);
+        }
+    };
+    let weights = std::fs::read(&weights_path)
+        .with_context(|| format!("cannot read {}", weights_path.display()))?;
+    Ok(Some((state, weights)))
+}
+
+/// The world points of the field's zero level set are found by the mesher; this converts a
+/// normalised-frame point back to world mm.
+pub fn to_world(norm: &Normalisation, p: [f32; 3]) -> Point3<f64> {
+    norm.to_world(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+}

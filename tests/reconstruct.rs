@@ -1,0 +1,142 @@
+//! The neural-SDF reconstruction on small simulated scans: the fitted field's zero level set
+//! lies on the ground-truth surface (mean |f| at ground-truth surface points, mm), much closer
+//! than the initial sphere does.
+
+use mvps_rig::priors::cnn::{CnnOptions, ComputeDevice};
+use mvps_rig::priors::mvs::{MvsImage, MvsOptions};
+use mvps_rig::recon::data::{PriorOptions, PsPrior, depth_point, load_scan};
+use mvps_rig::recon::field::Architecture;
+use mvps_rig::recon::optimise::{LossTerms, OptimiseOptions};
+use mvps_rig::recon::pipeline::{FieldConfig, ReconstructOptions, reconstruct, surface_error_mm};
+use nalgebra::Point3;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn rig() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_rig"))
+}
+
+fn render_scan(dir: &Path, views: usize, lights: usize, width: u32, height: u32) {
+    let status = rig()
+        .args(["sim", "render", "--mesh", "demo", "--material", "textured"])
+        .args([
+            "--views",
+            &views.to_string(),
+            "--lights",
+            &lights.to_string(),
+        ])
+        .args([
+            "--width",
+            &width.to_string(),
+            "--height",
+            &height.to_string(),
+        ])
+        .arg("--out")
+        .arg(dir)
+        .status()
+        .unwrap();
+    assert!(status.success());
+}
+
+/// Ground-truth surface points: every `stride`-th object pixel's depth of every view.
+fn ground_truth_points(dir: &Path, stride: usize) -> Vec<Point3<f64>> {
+    let views = load_scan(dir, 1).unwrap();
+    let mut points = Vec::new();
+    for (v, view) in views.iter().enumerate() {
+        let path = dir.join("gt").join(format!("v{v:03}")).join("depth.npy");
+        let (_, depth) = sim::npy::read_f32(&path).unwrap();
+        for (i, &d) in depth.iter().enumerate().step_by(stride) {
+            if d > 0.0 && d.is_finite() {
+                points.push(depth_point(view, i, d as f64));
+            }
+        }
+    }
+    points
+}
+
+fn options(iterations: usize) -> ReconstructOptions {
+    ReconstructOptions {
+        downsample: 1,
+        architecture: Architecture::fast(14, 256),
+        config: FieldConfig::Fast,
+        optimise: OptimiseOptions {
+            iterations,
+            rays_per_view: 96,
+            views_per_batch: 4,
+            samples: 24,
+            coarse_samples: 48,
+            eikonal_points: 512,
+            learning_rate: 5e-3,
+            lambda_mask: 0.1,
+            lambda_eikonal: 1.0,
+            terms: LossTerms::all(),
+            single_light: false,
+            fd_step: 2e-3,
+            seed: 1,
+        },
+        priors: PriorOptions {
+            ps: PsPrior::Robust,
+            cnn: CnnOptions::default(),
+            compute: ComputeDevice::Cpu,
+            mvs: MvsOptions {
+                depths: 48,
+                ..MvsOptions::default()
+            },
+            mvs_image: MvsImage::Albedo,
+            skip_mvs: false,
+            skip_ps: false,
+        },
+        mesh_resolution: 64,
+        resume: true,
+        checkpoint_every: 50,
+        log_every: 25,
+        device_name: "cpu (flex)".into(),
+    }
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rig-recon-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn the_fitted_field_passes_through_the_ground_truth_surface() {
+    let root = temp("fit");
+    let scan = root.join("scan");
+    render_scan(&scan, 8, 8, 120, 96);
+    let iterations: usize = std::env::var("RECON_TEST_ITERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(200);
+    let device = ComputeDevice::Cpu.device();
+    let started = std::time::Instant::now();
+    let result = reconstruct(
+        &scan,
+        &root.join("recon"),
+        &options(iterations),
+        &device,
+        |m| eprintln!("{m}"),
+        |i, p| eprintln!("{i}: {p:?}"),
+    )
+    .unwrap();
+    eprintln!(
+        "reconstruction took {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    let points = ground_truth_points(&scan, 7);
+    let fitted = surface_error_mm(&result.field, &result.normalisation, &points, &device).unwrap();
+    let initial = mvps_rig::recon::field::SceneField::new(*result.field.architecture(), 1, &device);
+    let before = surface_error_mm(&initial, &result.normalisation, &points, &device).unwrap();
+    eprintln!(
+        "mean |f| at {} ground-truth surface points: {fitted:.3} mm (initial sphere {before:.3} mm; \
+         bounding radius {:.1} mm)",
+        points.len(),
+        result.normalisation.radius
+    );
+    assert!(
+        fitted < before / 3.0,
+        "{fitted} mm vs {before} mm at the start"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
