@@ -113,3 +113,81 @@ fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
     assert!(!ok && stderr.contains("--view 7"), "{stderr}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The learned prior's uncertainty on a rendered scan view: higher on the pixels that are hard
+/// for photometric stereo by the ground truth (many lights in attached shadow, or a light's
+/// mirror direction near the view direction on the glossy material) than on the rest.
+#[test]
+fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder() {
+    use mvps_rig::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
+    use mvps_rig::priors::preprocess::PsStack;
+    use nalgebra::{Point2, Vector3};
+    let weights = committed_weights_path();
+    if !weights.exists() {
+        eprintln!(
+            "skipping: no committed CNN-PS weights at {}",
+            weights.display()
+        );
+        return;
+    }
+    let dir = temp_dir("cnn-uncertainty");
+    let scan = dir.join("scan");
+    let (ok, stdout, stderr) = rig(&[
+        "sim",
+        "render",
+        "--views",
+        "1",
+        "--lights",
+        "48",
+        "--width",
+        "128",
+        "--height",
+        "96",
+        "--material",
+        "glossy",
+        "--light-model",
+        "distant",
+        "--out",
+        scan.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stdout}{stderr}");
+    let stack = PsStack::from_scan_view(&scan, 0).unwrap();
+    let (_, truth) = sim::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    let calibration =
+        calibration::file::CalibrationFile::load(&scan.join("calibration.toml")).unwrap();
+    let camera = calibration.camera.model;
+    let hard: Vec<bool> = (0..stack.pixel_count())
+        .map(|i| {
+            let n = Vector3::new(truth[3 * i], truth[3 * i + 1], truth[3 * i + 2]);
+            let x = (i % stack.width as usize) as f64;
+            let y = (i / stack.width as usize) as f64;
+            let to_camera = -camera.ray(&Point2::new(x, y)).into_inner().cast::<f32>();
+            let shadowed = stack.lights.iter().filter(|l| n.dot(l) < 0.1).count();
+            let highlight = stack.lights.iter().any(|l| {
+                let mirror = 2.0 * n.dot(l) * n - l;
+                n.dot(l) > 0.0 && mirror.dot(&to_camera) > 10f32.to_radians().cos()
+            });
+            shadowed * 3 > stack.lights.len() || highlight
+        })
+        .collect();
+    let cnn = CnnPs::load(&weights, ComputeDevice::Cpu).unwrap();
+    let result = cnn.estimate(&stack, &CnnOptions::default()).unwrap();
+    let mean = |want: bool| {
+        let v: Vec<f32> = (0..hard.len())
+            .filter(|&i| stack.mask[i] && hard[i] == want && result.map.normals[i] != [0.0; 3])
+            .map(|i| result.variance[i])
+            .collect();
+        (v.iter().sum::<f32>() / v.len().max(1) as f32, v.len())
+    };
+    let ((easy, n_easy), (difficult, n_hard)) = (mean(false), mean(true));
+    eprintln!(
+        "mean L1 variance: {n_easy} easy pixels {easy:.5}, {n_hard} shadowed/highlight pixels \
+         {difficult:.5}"
+    );
+    assert!(
+        n_easy > 50 && n_hard > 50,
+        "{n_easy} easy and {n_hard} hard pixels"
+    );
+    assert!(difficult > easy, "easy {easy} vs hard {difficult}");
+    std::fs::remove_dir_all(&dir).ok();
+}
