@@ -140,3 +140,53 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// The optimisation on wgpu (in CI: Mesa's software Vulkan) computes what flex computes: the
+/// same seed gives the same initial field and batches, so the first steps' losses agree.
+#[test]
+fn the_optimisation_runs_on_wgpu_as_on_flex() {
+    let icds = std::fs::read_dir("/usr/share/vulkan/icd.d")
+        .map(|d| d.count())
+        .unwrap_or(0);
+    if icds == 0 && !Path::new("/dev/nvidia0").exists() {
+        eprintln!(
+            "skipping: no Vulkan driver (/usr/share/vulkan/icd.d is empty; CI installs \
+             mesa-vulkan-drivers)"
+        );
+        return;
+    }
+    let root = temp("wgpu");
+    let scan = root.join("scan");
+    render_scan(&scan, 4, 4, 64, 48);
+    let mut options = options(3);
+    options.optimise.rays_per_view = 32;
+    options.optimise.samples = 8;
+    options.optimise.coarse_samples = 16;
+    options.optimise.eikonal_points = 64;
+    options.priors.skip_mvs = true;
+    let mut curves = Vec::new();
+    for (name, compute) in [("flex", ComputeDevice::Cpu), ("wgpu", ComputeDevice::Wgpu)] {
+        options.log_every = 1;
+        let device = compute.device();
+        let result = reconstruct(
+            &scan,
+            &root.join(name),
+            &options,
+            &device,
+            |_| {},
+            |_, _| {},
+        )
+        .unwrap();
+        let totals: Vec<f64> = result.metrics.loss_curve.iter().map(|p| p.total).collect();
+        eprintln!("{name}: losses {totals:?}");
+        curves.push(totals);
+    }
+    assert_eq!(curves[0].len(), 3);
+    for (a, b) in curves[0].iter().zip(&curves[1]) {
+        assert!(
+            (a - b).abs() < 1e-3 * a.abs().max(1.0),
+            "flex {a} vs wgpu {b}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -274,6 +274,8 @@ impl SceneField {
             }
             None => Tensor::zeros([1, 1], device),
         };
+        // Host-side initialisation (burn's default U(±1/√in)), so a seed gives the same
+        // start on every backend.
         let radiance = (0..architecture.radiance_layers)
             .map(|l| {
                 let input = if l == 0 {
@@ -286,7 +288,12 @@ impl SceneField {
                 } else {
                     architecture.radiance_width
                 };
-                LinearConfig::new(input, output).init(device)
+                let k = (1.0 / input as f32).sqrt();
+                let weights = (0..input * output)
+                    .map(|_| rng.random_range(-k..k))
+                    .collect();
+                let bias = (0..output).map(|_| rng.random_range(-k..k)).collect();
+                linear_from(weights, bias, input, device)
             })
             .collect();
         let beta0 = (architecture.initial_beta - BETA_MIN).max(1e-6).ln() as f32;
