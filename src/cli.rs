@@ -3,7 +3,9 @@
 use crate::commands::{
     calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
 };
+use crate::commands::{config, doctor, report};
 use clap::{Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
 ///
@@ -24,6 +26,11 @@ pub struct Cli {
     /// runs (which also logs progress, one record per view, at the default level).
     #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
     pub log: LogFormat,
+
+    /// Scan store root (scans go to ROOT/OBJECT/TIMESTAMP); default: rig.toml's `store`, else
+    /// ./scans.
+    #[arg(long, global = true, value_name = "DIR")]
+    pub store: Option<PathBuf>,
 }
 
 /// How log lines are written.
@@ -60,6 +67,12 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// List the serial ports on this machine, with USB serial numbers.
     Ports(ports::PortsArgs),
+    /// Check rig.toml (`rig config check`): unknown keys, wrong types, missing files, ports.
+    Config(config::ConfigArgs),
+    /// Check this machine: serial ports, cameras, GPU, free disk, calibration age.
+    Doctor(doctor::DoctorArgs),
+    /// Write a reconstruction's self-contained HTML report (SCAN_DIR/recon/report.html).
+    Report(report::ReportArgs),
 }
 
 const EXAMPLES: &str = "\
@@ -80,4 +93,7 @@ Examples:
   rig controller --port PORT move 90      turn to 90 degrees
   rig controller --port PORT light 17 2000
   rig sim exercise --views 36 --lights 96 drive a simulated rig through a scan's sequence
-  rig ports                               list serial ports";
+  rig ports                               list serial ports
+  rig config check                        validate rig.toml (file:line:col per problem)
+  rig doctor                              ports, cameras, GPU, disk, calibration age
+  rig report scans/demo/<time>            write recon/report.html for a reconstruction";

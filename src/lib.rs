@@ -7,6 +7,8 @@
 
 pub mod cli;
 pub mod commands;
+pub mod config;
 pub mod priors;
 pub mod profile;
+pub mod report;
 pub mod store;

@@ -28,7 +28,11 @@ fn init_logging(verbose: u8, format: LogFormat) {
 
 async fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Scan(args) => commands::scan::run(args).await,
+        Command::Scan(mut args) => {
+            // The global --store, unless scan's older --out spelling was given.
+            args.out = args.out.or(cli.store);
+            commands::scan::run(args).await
+        }
         Command::Normals(args) => commands::normals::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args).await,
         Command::Mvs(args) => commands::mvs::run(args),
@@ -39,6 +43,9 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Controller(args) => commands::controller::run(args).await,
         Command::Sim(args) => commands::sim::run(args).await,
         Command::Ports(args) => commands::ports::run(args),
+        Command::Config(args) => commands::config::run(args),
+        Command::Doctor(args) => commands::doctor::run(args, cli.store.as_deref()),
+        Command::Report(args) => commands::report::run(args),
     }
 }
 

@@ -538,7 +538,7 @@ async fn capture_target(
         camera: capture.camera.clone(),
         grbl_port: capture.grbl_port.clone(),
         calibration,
-        out: capture.store.clone(),
+        out: Some(capture.store.clone()),
         views: None,
         angles: Some(angles_deg),
         lights,

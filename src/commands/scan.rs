@@ -7,7 +7,8 @@
 //! sequencer wait; a frame is never dropped. Ctrl-C finishes the frame in flight, commits what
 //! was captured and leaves a resumable scan.
 
-use crate::profile::{find_rig_toml, load_profile};
+use crate::config::{RigConfig, load_found, resolve_store_root};
+use crate::profile::load_profile;
 use crate::store::{
     FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings, encode_png16,
     folder_timestamp, prepare_resume, read_manifest, rfc3339,
@@ -70,23 +71,27 @@ pub struct ScanArgs {
     #[arg(long, requires = "sim")]
     pub camera_fps: Option<f64>,
     /// Controller serial port (path or usb:SERIAL) of a real rig: its LEDs, and its turntable
-    /// unless --grbl-port names a G-code turntable.
-    #[arg(long, conflicts_with = "sim", requires = "camera")]
+    /// unless --grbl-port names a G-code turntable. Default: rig.toml's `[controller]`.
+    // No `requires` between --port, --camera and --calibration: rig.toml may supply the rest.
+    #[arg(long, conflicts_with = "sim")]
     pub port: Option<String>,
     /// Camera of a real rig. V4L2 (Linux): a device path (/dev/video0, /dev/v4l/by-id/…) or a
     /// part of its name. nokhwa (Windows, macOS; Linux too): nokhwa:INDEX or nokhwa:NAME, a part
     /// of the name nokhwa lists. Either way exposure and gain are set manually and verified.
-    #[arg(long, conflicts_with = "sim", requires = "port")]
+    /// Default: rig.toml's `[camera] device`.
+    #[arg(long, conflicts_with = "sim")]
     pub camera: Option<String>,
     /// A GRBL (G-code) turntable on this port instead of the controller's own.
-    #[arg(long, requires = "port")]
+    #[arg(long, conflicts_with = "sim")]
     pub grbl_port: Option<String>,
-    /// The rig's calibration.toml (copied into the scan); required with a real rig.
-    #[arg(long, requires = "port")]
+    /// The rig's calibration.toml (copied into the scan); required with a real rig. Default:
+    /// rig.toml's `calibration`.
+    #[arg(long, conflicts_with = "sim")]
     pub calibration: Option<PathBuf>,
-    /// Store root: scans go to ROOT/OBJECT/TIMESTAMP.
-    #[arg(long, default_value = "scans")]
-    pub out: PathBuf,
+    /// The store root; the older spelling of the global --store (which `rig` puts here when
+    /// this is absent). `None`: rig.toml's `store`, else ./scans.
+    #[arg(long, hide = true)]
+    pub out: Option<PathBuf>,
     /// Override the profile's number of views.
     #[arg(long, conflicts_with = "angles")]
     pub views: Option<u32>,
@@ -173,8 +178,10 @@ pub async fn run(args: ScanArgs) -> Result<()> {
 }
 
 /// Captures (or resumes) a scan and returns where it stands.
-pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
+pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let started = Instant::now();
+    let config = load_found()?;
+    apply_rig_toml(&mut args, config.as_ref());
     let resumed = match &args.resume {
         Some(dir) => {
             let inspection =
@@ -222,8 +229,24 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             };
             Session::Simulated(rig.context("starting the simulated rig")?)
         }
-        (None, Some(hardware)) => Session::Hardware(connect_hardware(hardware).await?),
-        (None, None) => bail!("say which rig: --sim, or --port and --camera for a real one"),
+        (None, Some(hardware)) => {
+            let camera = config
+                .as_ref()
+                .map(|c| c.camera.clone())
+                .unwrap_or_default();
+            Session::Hardware(connect_hardware(hardware, &camera).await?)
+        }
+        (None, None) => match (&args.port, &args.camera) {
+            (Some(_), None) => bail!(
+                "a real rig needs a camera too: --camera DEVICE, or `[camera] device` in rig.toml"
+            ),
+            (None, Some(_)) => bail!(
+                "a real rig needs its controller too: --port PORT, or `[controller] port` in rig.toml"
+            ),
+            _ => bail!(
+                "say which rig: --sim, or --port and --camera for a real one (or set them in rig.toml)"
+            ),
+        },
     };
     let rig = session.rig();
 
@@ -240,7 +263,10 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
         }
         None => {
             // A resumed scan follows its own recorded plan; only a new one reads the profile.
-            let profile = load_profile(&args.profile, find_rig_toml().as_deref())?;
+            let profile = match &config {
+                Some(config) => config.profile(&args.profile)?,
+                None => load_profile(&args.profile, None)?,
+            };
             let mut plan = profile.plan(rig.lights.led_count())?;
             if let Some(views) = args.views {
                 if views == 0 {
@@ -269,7 +295,8 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             }
             let object = args.object.clone().context("--object names the scan")?;
             let now = SystemTime::now();
-            let dir = unique_scan_dir(&args.out, &object, now);
+            let store = resolve_store_root(args.out.as_deref(), config.as_ref());
+            let dir = unique_scan_dir(&store, &object, now);
             let frame_size = match &session {
                 Session::Simulated(_) => resolution,
                 Session::Hardware(_) => rig.camera.resolution(),
@@ -283,6 +310,14 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
                 now,
             );
             manifest.hardware = hardware.clone();
+            if let Some(config) = config.as_ref().filter(|_| hardware.is_some()) {
+                if let Some(name) = &config.rig_name {
+                    manifest.rig = name.clone();
+                }
+                if let Some(gain) = config.camera.gain {
+                    manifest.gain = gain;
+                }
+            }
             let calibration = match &session {
                 Session::Simulated(sim) => sim.scene.calibration(&rfc3339(now)),
                 Session::Hardware(_) => {
@@ -358,7 +393,10 @@ impl Session {
 }
 
 /// Connects the controller (LEDs, and the turntable unless a GRBL one is named) and the camera.
-async fn connect_hardware(hardware: &HardwareSettings) -> Result<Rig> {
+async fn connect_hardware(
+    hardware: &HardwareSettings,
+    camera: &crate::config::CameraConfig,
+) -> Result<Rig> {
     let port: rig::PortSelector = hardware.port.parse().unwrap_or_else(|never| match never {});
     let controller = Arc::new(
         rig::SerialController::connect(port, rig::ControllerOptions::default())
@@ -379,29 +417,59 @@ async fn connect_hardware(hardware: &HardwareSettings) -> Result<Rig> {
     Ok(Rig {
         turntable,
         lights: controller,
-        camera: open_camera(&hardware.camera).await?,
+        camera: open_camera(&hardware.camera, camera).await?,
     })
 }
 
 /// Opens the camera `--camera` names: `nokhwa:INDEX|NAME` through nokhwa, anything else
-/// through V4L2.
-async fn open_camera(spec: &str) -> Result<Arc<dyn rig::Camera>> {
+/// through V4L2; with rig.toml's `[camera]` exposure and gain where it sets them.
+async fn open_camera(
+    spec: &str,
+    settings: &crate::config::CameraConfig,
+) -> Result<Arc<dyn rig::Camera>> {
     let context = || format!("cannot use camera {spec}");
     Ok(match rig::nokhwa_camera::NokhwaSelector::from_spec(spec) {
-        Some(selector) => Arc::new(
-            rig::nokhwa_camera::NokhwaCamera::open(
-                &selector,
-                rig::nokhwa_camera::NokhwaOptions::default(),
+        Some(selector) => {
+            let mut options = rig::nokhwa_camera::NokhwaOptions::default();
+            options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
+            options.gain = settings.gain.unwrap_or(options.gain);
+            Arc::new(
+                rig::nokhwa_camera::NokhwaCamera::open(&selector, options)
+                    .await
+                    .with_context(context)?,
             )
-            .await
-            .with_context(context)?,
-        ),
-        None => Arc::new(
-            rig::v4l2::V4l2Camera::open(spec, rig::v4l2::V4l2Options::default())
-                .await
-                .with_context(context)?,
-        ),
+        }
+        None => {
+            let mut options = rig::v4l2::V4l2Options::default();
+            options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
+            options.gain = settings.gain.unwrap_or(options.gain);
+            Arc::new(
+                rig::v4l2::V4l2Camera::open(spec, options)
+                    .await
+                    .with_context(context)?,
+            )
+        }
     })
+}
+
+/// Fills what the command line left out of a real-rig scan from rig.toml: the controller port,
+/// the camera and the calibration. A simulated scan or a resume takes nothing from it (a
+/// resume reconnects to the devices its scan.toml records).
+fn apply_rig_toml(args: &mut ScanArgs, config: Option<&RigConfig>) {
+    let Some(config) = config else { return };
+    if args.sim || args.resume.is_some() {
+        return;
+    }
+    if args.port.is_none() {
+        args.port = config.controller.selector();
+    }
+    if args.camera.is_none() {
+        args.camera = config.camera.device.clone();
+    }
+    // A calibration capture may be making that very file.
+    if args.calibration.is_none() && !args.calibration_capture {
+        args.calibration = config.calibration.clone();
+    }
 }
 
 pub fn simulated_rig_config(

@@ -521,6 +521,47 @@ pub fn list_formats(path: &Path) -> Result<Vec<FormatInfo>, V4l2Error> {
         .collect())
 }
 
+/// The range of one camera control, as `rig doctor` reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ControlRange {
+    /// The control's name as `v4l2-ctl -l` shows it.
+    pub name: &'static str,
+    /// Smallest value.
+    pub min: i64,
+    /// Largest value.
+    pub max: i64,
+    /// Step.
+    pub step: u64,
+    /// The driver's default.
+    pub default: i64,
+}
+
+/// The exposure and gain controls this backend drives that the device at `path` has (auto
+/// exposure, exposure time, auto gain, gain or analogue gain), with their ranges; a control
+/// the device lacks is absent. Opens the node without changing any setting.
+pub fn exposure_and_gain_controls(path: &Path) -> Result<Vec<ControlRange>, V4l2Error> {
+    let device = path.display().to_string();
+    let controls = DeviceControls::new(Arc::new(open_node(path)?), &device)?;
+    Ok([
+        controls::EXPOSURE_AUTO,
+        controls::EXPOSURE_ABSOLUTE,
+        controls::AUTOGAIN,
+        controls::GAIN,
+        controls::ANALOGUE_GAIN,
+    ]
+    .into_iter()
+    .filter_map(|ctrl| {
+        controls.query(ctrl.id).map(|info| ControlRange {
+            name: ctrl.name,
+            min: info.min,
+            max: info.max,
+            step: info.step,
+            default: info.default,
+        })
+    })
+    .collect())
+}
+
 fn intervals(dev: &Device, fourcc: FourCC, width: u32, height: u32) -> Vec<FrameIntervalInfo> {
     use v4l::frameinterval::FrameIntervalEnum;
     let zero = Duration::ZERO;
