@@ -651,7 +651,7 @@ mod tests {
         let t = parse_rfc3339("2026-12-13T10:42:00.250Z").unwrap();
         assert_eq!(
             t.duration_since(UNIX_EPOCH).unwrap(),
-            Duration::from_millis(1_796_640_120_250)
+            Duration::from_millis(1_797_158_520_250)
         );
         // The same instant written in another zone.
         assert_eq!(parse_rfc3339("2026-12-13T12:42:00.25+02:00"), Some(t));
