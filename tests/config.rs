@@ -211,3 +211,99 @@ fn a_real_rig_scan_takes_its_devices_from_rig_toml() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Runs the cluster task script (docs/slurm/reconstruct-array.sbatch) for one array index.
+fn task(list: &Path, env: (&str, &str)) -> Output {
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/slurm/reconstruct-array.sbatch"
+    );
+    Command::new("bash")
+        .arg(script)
+        .env_remove("SLURM_ARRAY_TASK_ID")
+        .env_remove("JOB_COMPLETION_INDEX")
+        .env(env.0, env.1)
+        .env("RIG_SCAN_LIST", list)
+        .env("RIG_BIN", env!("CARGO_BIN_EXE_rig"))
+        .output()
+        .expect("run bash")
+}
+
+#[test]
+fn the_cluster_task_script_picks_its_line_and_skips_what_is_done() {
+    let script = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/slurm/reconstruct-array.sbatch"
+    );
+    let syntax = Command::new("bash").args(["-n", script]).output().unwrap();
+    assert!(syntax.status.success(), "{}", text(&syntax));
+
+    let dir = temp_dir("cluster");
+    let finished = dir.join("scans/cup/20260101-000000");
+    std::fs::create_dir_all(finished.join("recon")).unwrap();
+    for file in ["scan.toml", "recon/mesh.ply", "recon/metrics.json"] {
+        std::fs::write(finished.join(file), "").unwrap();
+    }
+    std::fs::create_dir_all(dir.join("not-a-scan")).unwrap();
+    let list = dir.join("scans.txt");
+    std::fs::write(
+        &list,
+        "# tonight's scans\nscans/cup/20260101-000000\n  not-a-scan  \n",
+    )
+    .unwrap();
+
+    // Slurm counts from 1: line 1 is a comment.
+    let out = task(&list, ("SLURM_ARRAY_TASK_ID", "1"));
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(
+        text(&out).contains("scans.txt:1: blank or comment"),
+        "{}",
+        text(&out)
+    );
+    // Kubernetes counts from 0: index 1 is line 2, finished, so skipped without running rig.
+    let out = task(&list, ("JOB_COMPLETION_INDEX", "1"));
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(
+        text(&out).contains("scans.txt:2:") && text(&out).contains("already reconstructed"),
+        "{}",
+        text(&out)
+    );
+    // A line that is no scan folder is an error naming the line and folder (blanks trimmed).
+    let out = task(&list, ("SLURM_ARRAY_TASK_ID", "3"));
+    assert_eq!(out.status.code(), Some(1), "{}", text(&out));
+    assert!(
+        text(&out).contains("scans.txt:3:")
+            && text(&out).contains("not-a-scan is not a scan folder"),
+        "{}",
+        text(&out)
+    );
+    // An array longer than the list.
+    let out = task(&list, ("SLURM_ARRAY_TASK_ID", "9"));
+    assert_eq!(out.status.code(), Some(2), "{}", text(&out));
+    assert!(text(&out).contains("only 3 line(s)"), "{}", text(&out));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn the_kubernetes_job_is_an_indexed_gpu_job_on_the_shared_volume() {
+    let manifest = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/docs/k8s/reconstruct-job.yaml"
+    ))
+    .unwrap();
+    // No YAML parser in the tree: check the keys the steps in docs/cluster.md rely on, and
+    // that indentation is spaces (a tab makes the whole file invalid YAML).
+    assert!(!manifest.contains('\t'));
+    for needle in [
+        "kind: Job",
+        "completionMode: Indexed",
+        "completions:",
+        "nvidia.com/gpu: 1",
+        "persistentVolumeClaim:",
+        "mountPath: /scans",
+        "/scans/bin/reconstruct-array.sbatch",
+        "restartPolicy: Never",
+    ] {
+        assert!(manifest.contains(needle), "{needle} missing");
+    }
+}
