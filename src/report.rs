@@ -431,7 +431,7 @@ fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -
     html.push_str("<p>PS normals (DiLiGenT colours), PS confidence, MVS confidence (dark → bright = low → high), depth (near = yellow).</p>\n");
     for view in views {
         let dir = priors.join(&view);
-        let _ = write!(html, "<div><h3>{}</h3>\n", escape(&view));
+        let _ = writeln!(html, "<div><h3>{}</h3>", escape(&view));
         html.push_str(&figure(
             normal_image(&dir.join("normals.png")).and_then(|im| data_uri(&shrink(im))),
             "PS normals",
@@ -541,10 +541,13 @@ const LOSS_TERMS: [(&str, &str); 6] = [
     ("eikonal", "#9467bd"),
 ];
 
+/// One loss term's plot: its name, colour and (iteration, value) points.
+type Series<'a> = (&'a str, &'a str, Vec<(f64, f64)>);
+
 /// The loss curve of `metrics.json`'s `loss_curve` as inline SVG, log-scaled (the terms span
 /// decades); `None` when there are fewer than two positive points.
 pub fn loss_curve_svg(curve: &[Value]) -> Option<String> {
-    let series: Vec<(&str, &str, Vec<(f64, f64)>)> = LOSS_TERMS
+    let series: Vec<Series> = LOSS_TERMS
         .iter()
         .map(|(term, colour)| {
             let points = curve
@@ -554,7 +557,7 @@ pub fn loss_curve_svg(curve: &[Value]) -> Option<String> {
                 .collect();
             (*term, *colour, points)
         })
-        .filter(|(_, _, points): &(_, _, Vec<_>)| points.len() >= 2)
+        .filter(|(_, _, points): &Series| points.len() >= 2)
         .collect();
     if series.is_empty() {
         return None;
