@@ -2,19 +2,19 @@
 //! image a PNG data URI, the loss curve inline SVG, no scripts or styles fetched) that can be
 //! mailed or archived with the scan.
 //!
-//! It shows a contact sheet of the views (each view's median PS image), per view the PS normal
-//! map, PS and MVS confidence and the depth (colour-mapped), the mesh rendered from four sides
-//! with the simulator's ray tracer under a headlight, the loss curve, metrics and stage timings
-//! from `metrics.json`, the calibration's quality and history, and the scan's warnings (state,
-//! `rig verify` problems). Anything missing is shown as "not available": a report of a
-//! half-finished reconstruction is still a report.
+//! It shows a contact sheet of the views (each view's median over a dozen of its lights), per
+//! view the PS normal map, PS and MVS confidence and the depth (colour-mapped), the mesh rendered
+//! from four sides with the simulator's ray tracer under a headlight, the loss curve, metrics and
+//! stage timings from `metrics.json`, the calibration's quality and history, and the scan's
+//! warnings (state, `rig verify` problems). Anything missing is shown as "not available": a
+//! report of a half-finished reconstruction is still a report.
 //!
 //! The page carries a few lines of script that count the images that decoded and write the
 //! count into `<html data-images-decoded="N/M">` and the footer, so a headless browser (the
 //! tests, CI) can tell the page rendered with its images.
 
 use crate::priors::output::read_normal_png;
-use crate::priors::preprocess::PsStack;
+use crate::priors::preprocess::median;
 use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest, write_atomically};
 use anyhow::Result;
 use image::{GrayImage, ImageBuffer, RgbImage};
@@ -23,6 +23,8 @@ use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+/// A view's contact-sheet image is the median over at most this many of its lights.
+const THUMB_LIGHTS: usize = 12;
 /// Thumbnails of per-view images are at most this wide, pixels: a 36-view report stays a few MB.
 const THUMB_WIDTH: u32 = 200;
 /// Size of each of the four mesh renders, pixels.
@@ -374,36 +376,63 @@ fn normal_image(path: &Path) -> Option<RgbImage> {
 }
 
 fn contact_sheet(scan_dir: &Path, manifest: Option<&crate::store::ScanManifest>) -> String {
+    use rayon::prelude::*;
     let mut html = String::from("<h2>Views</h2>\n");
     let Some(manifest) = manifest else {
         html.push_str(&not_available("scan.toml (the views)"));
         return html;
     };
-    html.push_str(
-        "<p>Each view's median over its lights (linear, tone-mapped for display).</p>\n<div>\n",
+    let _ = writeln!(
+        html,
+        "<p>Each view's median over up to {THUMB_LIGHTS} of its lights, dark frame subtracted (linear, tone-mapped for display).</p>\n<div>"
     );
-    for (view, angle) in manifest.view_angles_deg.iter().enumerate() {
-        let uri = view_thumbnail(scan_dir, manifest, view).and_then(|im| data_uri(&shrink(im)));
-        html.push_str(&figure(uri, &format!("v{view:03} · {angle:.1}°")));
-    }
+    let figures: Vec<String> = manifest
+        .view_angles_deg
+        .par_iter()
+        .enumerate()
+        .map(|(view, angle)| {
+            let uri = view_thumbnail(scan_dir, manifest, view).and_then(|im| data_uri(&shrink(im)));
+            figure(uri, &format!("v{view:03} · {angle:.1}°"))
+        })
+        .collect();
+    html.push_str(&figures.concat());
     html.push_str("</div>\n");
     html
 }
 
-/// The view's median PS image; without a usable calibration, its first light frame.
+/// The view's median image over up to [`THUMB_LIGHTS`] evenly spread lights, minus its dark
+/// frame: the multi-view image of the pipeline without reading all 72–96 frames of every view.
 fn view_thumbnail(
     scan_dir: &Path,
     manifest: &crate::store::ScanManifest,
     view: usize,
 ) -> Option<GrayImage> {
-    if let Ok(stack) = PsStack::from_scan_view(scan_dir, view) {
-        return tone_map(stack.width, stack.height, &stack.median_image());
-    }
     let folder = ScanFolder::open(scan_dir).ok()?;
-    let led = *manifest.lights.first()?;
-    let frame = folder.read_frame(view, FrameKind::Light(led)).ok()?;
-    let values: Vec<f32> = frame.iter().map(|&v| v as f32).collect();
-    tone_map(manifest.width, manifest.height, &values)
+    let dark = match manifest.dark_frames {
+        true => folder.read_frame(view, FrameKind::Dark).ok(),
+        false => None,
+    };
+    let step = manifest.lights.len().div_ceil(THUMB_LIGHTS).max(1);
+    let frames: Vec<Vec<u16>> = manifest
+        .lights
+        .iter()
+        .step_by(step)
+        .filter_map(|&led| folder.read_frame(view, FrameKind::Light(led)).ok())
+        .collect();
+    if frames.is_empty() {
+        return None;
+    }
+    let mut values = Vec::with_capacity(frames.len());
+    let pixels = (manifest.width * manifest.height) as usize;
+    let image: Vec<f32> = (0..pixels)
+        .map(|i| {
+            values.clear();
+            let black = dark.as_ref().map_or(0, |d| d[i]);
+            values.extend(frames.iter().map(|f| f[i].saturating_sub(black) as f32));
+            median(&mut values)
+        })
+        .collect();
+    tone_map(manifest.width, manifest.height, &image)
 }
 
 fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -> String {
