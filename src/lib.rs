@@ -7,7 +7,9 @@
 
 pub mod cli;
 pub mod commands;
+pub mod config;
 pub mod priors;
 pub mod profile;
 pub mod recon;
+pub mod report;
 pub mod store;
