@@ -3,6 +3,7 @@
 use crate::commands::{
     calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
 };
+use crate::commands::{eval, hull};
 use clap::{Parser, Subcommand, ValueEnum};
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -52,6 +53,10 @@ pub enum Command {
     Normals(normals::NormalsArgs),
     /// Multi-view-stereo depth and confidence per view and a fused point cloud (scan folder).
     Mvs(mvs::MvsArgs),
+    /// The visual-hull baseline of a scan: carved from the masks, meshed watertight (PLY).
+    Hull(hull::HullArgs),
+    /// A reconstructed mesh against the ground truth: Chamfer, F-score, normal error (JSON).
+    Eval(eval::EvalArgs),
     /// Train the learned photometric-stereo prior (CNN-PS) on synthetic observation maps.
     TrainPs(train_ps::TrainPsArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
@@ -74,6 +79,8 @@ Examples:
                                           camera intrinsics from chessboard images
   rig calibrate turntable --sim           turntable axis (board on the table); then lights
   rig normals DIR --method robust         photometric-stereo normals of a DiLiGenT folder
+  rig hull SCAN --out hull.ply            the visual-hull baseline mesh of a scan
+  rig eval --mesh M.ply --dataset SCAN    Chamfer, F-score and normal error against gt/mesh.ply
   rig sim controller                      start a simulated controller; prints its port
   rig controller --port PORT status       what the controller reports
   rig controller --port PORT home         find the index mark

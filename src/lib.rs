@@ -7,6 +7,8 @@
 
 pub mod cli;
 pub mod commands;
+pub mod eval;
+pub mod mesh;
 pub mod priors;
 pub mod profile;
 pub mod store;

@@ -32,6 +32,8 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Normals(args) => commands::normals::run(args),
         Command::Calibrate(args) => commands::calibrate::run(args).await,
         Command::Mvs(args) => commands::mvs::run(args),
+        Command::Hull(args) => commands::hull::run(args),
+        Command::Eval(args) => commands::eval::run(args),
         Command::TrainPs(args) => commands::train_ps::run(args),
         Command::Verify(args) => commands::verify::run(args),
         Command::Export(args) => commands::export::run(args),

@@ -2,7 +2,9 @@
 
 pub mod calibrate;
 pub mod controller;
+pub mod eval;
 pub mod export;
+pub mod hull;
 pub mod import;
 pub mod mvs;
 pub mod normals;
