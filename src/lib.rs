@@ -8,6 +8,8 @@
 pub mod cli;
 pub mod commands;
 pub mod config;
+pub mod eval;
+pub mod mesh;
 pub mod priors;
 pub mod profile;
 pub mod recon;

@@ -1,0 +1,351 @@
+//! `rig reconstruct DIR`: the whole pipeline on a scan-store folder or a DiLiGenT-MV object
+//! folder — priors, neural SDF, mesh — with progress, resumable checkpoints and
+//! `recon/metrics.json` (timings per stage, loss curve) beside the mesh.
+
+use crate::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
+use crate::priors::mvs::{MvsImage, MvsOptions};
+use crate::recon::data::{PriorOptions, PsPrior};
+use crate::recon::field::Architecture;
+use crate::recon::optimise::{LossTerms, OptimiseOptions};
+use crate::recon::pipeline::{FieldConfig, ReconstructOptions, reconstruct, write_metrics};
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+
+/// Where the tensors run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum DeviceChoice {
+    /// wgpu when the machine has a GPU device node, else the CPU (flex).
+    Auto,
+    /// burn's wgpu backend.
+    Wgpu,
+    /// burn's flex backend (pure-Rust CPU).
+    Cpu,
+}
+
+impl DeviceChoice {
+    /// The concrete device. `Auto` looks for a GPU device node rather than asking wgpu, which
+    /// would offer a software Vulkan adapter 4–6× slower than flex.
+    pub fn resolve(self) -> ComputeDevice {
+        let gpu_present = cfg!(target_os = "macos")
+            || Path::new("/dev/nvidia0").exists()
+            || Path::new("/dev/dri/renderD128").exists();
+        match self {
+            DeviceChoice::Wgpu => ComputeDevice::Wgpu,
+            DeviceChoice::Auto if gpu_present => ComputeDevice::Wgpu,
+            _ => ComputeDevice::Cpu,
+        }
+    }
+}
+
+/// Arguments of `rig reconstruct`.
+#[derive(Debug, Args)]
+#[command(after_help = "\
+Examples:
+  rig reconstruct scans/cup/20261213-101500                 mesh into scans/cup/…/recon/
+  rig reconstruct scans/cup/20261213-101500 --config paper  the paper's MLP (needs a GPU)
+  rig reconstruct scans/cup/… --no-render-loss --no-mask-loss   an ablation (paper, Table 3)
+  rig reconstruct /data/DiLiGenT-MV/mvpmsData/bearPNG --out bear/mesh.ply
+An interrupted run continues from recon/checkpoint.* when started again with the same
+settings (--restart ignores it). On a CPU the defaults are sized for a reduced scan
+(12 views × 24 lights, ~200×160) in about ten minutes; a GPU gets the full batch.")]
+pub struct ReconstructArgs {
+    /// A scan-store folder, or a DiLiGenT-MV object folder (Calib_Results.mat, view_01/ …).
+    pub dir: PathBuf,
+    /// The mesh to write (binary PLY; an OBJ is written beside it). Default: DIR/recon/mesh.ply
+    /// (for a DiLiGenT-MV folder: ./NAME-recon/mesh.ply).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Where the tensors run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    pub device: DeviceChoice,
+    /// Field architecture: fast (hash grid) or paper (8×256 MLP).
+    #[arg(long, value_enum, default_value_t = FieldConfig::Fast)]
+    pub config: FieldConfig,
+    /// Optimisation steps [default: fast 1500 on a CPU, 3000 on a GPU; paper 10000].
+    #[arg(long)]
+    pub iters: Option<usize>,
+    /// Marching-cubes cells along the object's longest side [default: 512 on a GPU, 192 on a
+    /// CPU].
+    #[arg(long)]
+    pub resolution: Option<usize>,
+    /// Rays per view per batch [default: 1024 on a GPU (the paper); 128 on a CPU].
+    #[arg(long)]
+    pub rays: Option<usize>,
+    /// Views per batch (0: all) [default: paper 1, as VolSDF's one image per step; fast 4].
+    #[arg(long)]
+    pub views_per_batch: Option<usize>,
+    /// Training samples per ray [default: 64 (the paper) on a GPU, 32 on a CPU].
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Peak learning rate [default: fast 5e-3, paper 5e-4].
+    #[arg(long)]
+    pub learning_rate: Option<f64>,
+    /// Shrink the images by this factor first.
+    #[arg(long, default_value_t = 1)]
+    pub downsample: u32,
+    /// Normal prior.
+    #[arg(long, value_enum, default_value_t = PsPrior::Cnn)]
+    pub ps: PsPrior,
+    /// MC-dropout passes of the CNN prior.
+    #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
+    pub mc_samples: usize,
+    /// τ_ps: a normal is confident where its variance's L1 norm is below this.
+    #[arg(long, default_value_t = DEFAULT_TAU)]
+    pub tau_ps: f32,
+    /// τ_mvs: a depth is confident where its softmax probability reaches this.
+    #[arg(long, default_value_t = MvsOptions::default().tau)]
+    pub tau_mvs: f32,
+    /// Turn the MVS term off (and skip multi-view stereo).
+    #[arg(long)]
+    pub no_mvs_loss: bool,
+    /// Turn the PS term off (and skip photometric stereo).
+    #[arg(long)]
+    pub no_ps_loss: bool,
+    /// Turn the rendering term off.
+    #[arg(long)]
+    pub no_render_loss: bool,
+    /// Turn the mask term off.
+    #[arg(long)]
+    pub no_mask_loss: bool,
+    /// Turn the Eikonal term off.
+    #[arg(long)]
+    pub no_eikonal: bool,
+    /// λ_m, the mask term's weight.
+    #[arg(long, default_value_t = 0.1)]
+    pub lambda_mask: f64,
+    /// λ_e, the Eikonal term's weight.
+    #[arg(long, default_value_t = 1.0)]
+    pub lambda_eikonal: f64,
+    /// The paper's rendering variant: one random light per iteration for all views (instead of
+    /// a random light per ray, which covers every light).
+    #[arg(long)]
+    pub single_light: bool,
+    /// Seed of the initialisation and of the batches.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Ignore an existing checkpoint and start afresh.
+    #[arg(long)]
+    pub restart: bool,
+    /// Save a checkpoint every this many iterations.
+    #[arg(long, default_value_t = 100)]
+    pub checkpoint_every: usize,
+    /// Record a loss-curve point every this many iterations.
+    #[arg(long, default_value_t = 25)]
+    pub log_every: usize,
+}
+
+/// Runs `rig reconstruct`.
+pub fn run(args: ReconstructArgs) -> Result<()> {
+    let compute = args.device.resolve();
+    let gpu = compute == ComputeDevice::Wgpu;
+    let (scan_dir, recon_dir, mesh_path) = resolve_paths(&args)?;
+    let options = options_from_args(&args, gpu);
+    let device = compute.device();
+    eprintln!(
+        "reconstructing {} on {} ({:?} configuration, {} iterations) into {}",
+        scan_dir.display(),
+        options.device_name,
+        args.config,
+        options.optimise.iterations,
+        recon_dir.display()
+    );
+    let bar = (std::io::stderr().is_terminal()).then(|| {
+        ProgressBar::new(options.optimise.iterations as u64).with_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:40}] {pos}/{len} iterations {per_sec} ETA {eta} {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        )
+    });
+    let total_iterations = options.optimise.iterations;
+    let reconstruction = reconstruct(
+        &scan_dir,
+        &recon_dir,
+        &options,
+        &device,
+        |message| match &bar {
+            Some(bar) => bar.println(message),
+            None => tracing::info!("{message}"),
+        },
+        |iteration, point| {
+            let line = format!(
+                "loss {:.4} (mvs {:.4}, ps {:.4}, render {:.4}, mask {:.4}, eikonal {:.4}), β {:.4}",
+                point.total,
+                point.mvs,
+                point.ps,
+                point.render,
+                point.mask,
+                point.eikonal,
+                point.beta
+            );
+            match &bar {
+                Some(bar) => {
+                    bar.set_position(iteration as u64);
+                    bar.set_message(line);
+                }
+                None => tracing::info!("iteration {iteration}/{total_iterations}: {line}"),
+            }
+        },
+    )?;
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
+    let mut metrics = reconstruction.metrics.clone();
+    let started = std::time::Instant::now();
+    let mesh = crate::recon::mesh::extract(
+        &reconstruction.field,
+        &reconstruction.normalisation,
+        options.mesh_resolution,
+        &device,
+    )?;
+    crate::recon::mesh::write(&mesh, &mesh_path)?;
+    metrics.stages.push(crate::recon::pipeline::StageTime {
+        name: "mesh".into(),
+        seconds: started.elapsed().as_secs_f64(),
+    });
+    metrics.mesh = crate::recon::mesh::summary(&mesh);
+    write_metrics(&reconstruction.metrics_path, &metrics)?;
+    // The report reads SCAN/recon; a reconstruction written elsewhere gets none.
+    if recon_dir == scan_dir.join("recon") {
+        match crate::report::write_report(&scan_dir) {
+            Ok(path) => eprintln!("report: {}", path.display()),
+            Err(e) => tracing::warn!("the report could not be written: {e:#}"),
+        }
+    }
+    let total: f64 = metrics.stages.iter().map(|s| s.seconds).sum();
+    eprintln!(
+        "wrote {} ({} triangles, watertight: {}) and {} in {total:.0} s",
+        mesh_path.display(),
+        metrics.mesh["triangles"],
+        metrics.mesh["watertight"],
+        reconstruction.metrics_path.display()
+    );
+    Ok(())
+}
+
+/// (scan folder, reconstruction folder, mesh path); a DiLiGenT-MV folder is imported first.
+fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> {
+    if !args.dir.is_dir() {
+        bail!("{} is not a folder", args.dir.display());
+    }
+    let is_scan = args.dir.join(crate::store::MANIFEST).exists();
+    let is_diligent_mv = args.dir.join("Calib_Results.mat").exists();
+    if !is_scan && !is_diligent_mv {
+        bail!(
+            "{} is neither a scan-store folder (no {}) nor a DiLiGenT-MV object folder (no \
+             Calib_Results.mat)",
+            args.dir.display(),
+            crate::store::MANIFEST
+        );
+    }
+    let recon_dir = match &args.out {
+        Some(out) => out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+        None if is_scan => args.dir.join("recon"),
+        None => {
+            let name = args
+                .dir
+                .file_name()
+                .map_or("object".into(), |n| n.to_string_lossy().to_string());
+            PathBuf::from(format!("{name}-recon"))
+        }
+    };
+    let mesh_path = args
+        .out
+        .clone()
+        .unwrap_or_else(|| recon_dir.join("mesh.ply"));
+    let scan_dir = if is_scan {
+        args.dir.clone()
+    } else {
+        let scan = recon_dir.join("scan");
+        if !scan.join(crate::store::MANIFEST).exists() {
+            eprintln!(
+                "importing the DiLiGenT-MV folder {} into {}",
+                args.dir.display(),
+                scan.display()
+            );
+            crate::commands::import::import_diligent_mv(&args.dir, &scan)
+                .with_context(|| format!("importing {}", args.dir.display()))?;
+        }
+        scan
+    };
+    Ok((scan_dir, recon_dir, mesh_path))
+}
+
+/// The options, with defaults sized for the device.
+pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOptions {
+    let (architecture, iterations, learning_rate) = match args.config {
+        FieldConfig::Fast => (
+            Architecture::fast(if gpu { 19 } else { 16 }, if gpu { 2048 } else { 512 }),
+            if gpu { 3000 } else { 1500 },
+            5e-3,
+        ),
+        FieldConfig::Paper => (Architecture::paper(), 10_000, 5e-4),
+    };
+    let terms = LossTerms {
+        mvs: !args.no_mvs_loss,
+        ps: !args.no_ps_loss,
+        render: !args.no_render_loss,
+        mask: !args.no_mask_loss,
+        eikonal: !args.no_eikonal,
+    };
+    let compute = if gpu {
+        ComputeDevice::Wgpu
+    } else {
+        ComputeDevice::Cpu
+    };
+    ReconstructOptions {
+        downsample: args.downsample,
+        architecture,
+        config: args.config,
+        optimise: OptimiseOptions {
+            iterations: args.iters.unwrap_or(iterations),
+            rays_per_view: args.rays.unwrap_or(if gpu { 1024 } else { 128 }),
+            // The paper draws each batch from one view (VolSDF's one image per step); the
+            // hash grid trains faster on rays from a few views at once.
+            views_per_batch: args.views_per_batch.unwrap_or(match args.config {
+                FieldConfig::Paper => 1,
+                FieldConfig::Fast => 4,
+            }),
+            samples: args.samples.unwrap_or(if gpu { 64 } else { 32 }),
+            coarse_samples: 64,
+            eikonal_points: if gpu { 8192 } else { 1024 },
+            learning_rate: args.learning_rate.unwrap_or(learning_rate),
+            lambda_mask: args.lambda_mask,
+            lambda_eikonal: args.lambda_eikonal,
+            terms,
+            single_light: args.single_light,
+            fd_step: 2e-3,
+            seed: args.seed,
+        },
+        priors: PriorOptions {
+            ps: args.ps,
+            cnn: CnnOptions {
+                mc_samples: args.mc_samples,
+                tau: args.tau_ps,
+                ..CnnOptions::default()
+            },
+            compute,
+            mvs: MvsOptions {
+                tau: args.tau_mvs,
+                ..MvsOptions::default()
+            },
+            mvs_image: MvsImage::Albedo,
+            skip_mvs: args.no_mvs_loss,
+            skip_ps: args.no_ps_loss,
+        },
+        mesh_resolution: args.resolution.unwrap_or(if gpu { 512 } else { 192 }),
+        resume: !args.restart,
+        checkpoint_every: args.checkpoint_every,
+        log_every: args.log_every,
+        device_name: match compute {
+            ComputeDevice::Wgpu => "wgpu".into(),
+            ComputeDevice::Cpu => "cpu (flex)".into(),
+        },
+    }
+}
