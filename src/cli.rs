@@ -1,5 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
+use crate::commands::queue;
 use crate::commands::{
     calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
 };
@@ -60,6 +61,8 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// List the serial ports on this machine, with USB serial numbers.
     Ports(ports::PortsArgs),
+    /// The overnight job queue: queue scans and reconstructions, list them, run them.
+    Queue(queue::QueueArgs),
 }
 
 const EXAMPLES: &str = "\
@@ -80,4 +83,8 @@ Examples:
   rig controller --port PORT move 90      turn to 90 degrees
   rig controller --port PORT light 17 2000
   rig sim exercise --views 36 --lights 96 drive a simulated rig through a scan's sequence
-  rig ports                               list serial ports";
+  rig ports                               list serial ports
+  rig queue add scan --object cup --sim   queue a scan (any rig scan option) and its reconstruction
+  rig queue add reconstruct DIR           queue a reconstruction of a scan folder
+  rig queue run                           work through the queue (captures and reconstructions overlap)
+  rig queue list                          every job's state, attempts, age and latest message";

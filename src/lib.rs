@@ -9,4 +9,5 @@ pub mod cli;
 pub mod commands;
 pub mod priors;
 pub mod profile;
+pub mod queue;
 pub mod store;

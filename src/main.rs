@@ -39,6 +39,7 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Controller(args) => commands::controller::run(args).await,
         Command::Sim(args) => commands::sim::run(args).await,
         Command::Ports(args) => commands::ports::run(args),
+        Command::Queue(args) => commands::queue::run(args).await,
     }
 }
 

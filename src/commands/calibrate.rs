@@ -543,6 +543,7 @@ async fn capture_target(
         angles: Some(angles_deg),
         lights,
         resume: None,
+        scan_dir: None,
         calibration_capture: true,
     };
     let summary = scan::scan(args).await?;

@@ -7,6 +7,7 @@ pub mod import;
 pub mod mvs;
 pub mod normals;
 pub mod ports;
+pub mod queue;
 pub mod render;
 pub mod scan;
 pub mod sim;

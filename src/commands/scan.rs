@@ -99,6 +99,11 @@ pub struct ScanArgs {
     /// Continue the interrupted scan in this folder.
     #[arg(long, conflicts_with_all = ["object", "views", "angles", "lights"])]
     pub resume: Option<PathBuf>,
+    /// Capture into exactly this new folder instead of ROOT/OBJECT/TIMESTAMP. `rig queue`
+    /// names each scan's folder before starting it, so a crash at any moment leaves no scan
+    /// folder the queue does not know of.
+    #[arg(long, conflicts_with = "resume", hide = true)]
+    pub scan_dir: Option<PathBuf>,
     /// Set by `rig calibrate` for its captures: the rig is being calibrated, so its
     /// calibration file may lack the sections being measured (or be absent).
     #[arg(skip)]
@@ -269,7 +274,10 @@ pub async fn scan(args: ScanArgs) -> Result<ScanSummary> {
             }
             let object = args.object.clone().context("--object names the scan")?;
             let now = SystemTime::now();
-            let dir = unique_scan_dir(&args.out, &object, now);
+            let dir = match &args.scan_dir {
+                Some(dir) => dir.clone(),
+                None => unique_scan_dir(&args.out, &object, now),
+            };
             let frame_size = match &session {
                 Session::Simulated(_) => resolution,
                 Session::Hardware(_) => rig.camera.resolution(),

@@ -1,0 +1,470 @@
+//! `rig queue`: the overnight job queue of a store. `add scan` (every option of `rig scan`),
+//! `add reconstruct DIR`, `list`, `cancel ID` and `run`; the queue itself is
+//! [`crate::queue`].
+
+use crate::commands::scan::ScanArgs;
+use crate::queue::runner::{self, RunOptions};
+use crate::queue::{CancelOutcome, Job, JobKind, JobState, Queue, ScanJobOptions, absolute, now};
+use anyhow::{Context, Result, bail};
+use clap::{Args, CommandFactory, Subcommand};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// Arguments of `rig queue`.
+#[derive(Debug, Args)]
+pub struct QueueArgs {
+    /// Store root: the queue lives in ROOT/.queue, scans go to ROOT/OBJECT/TIMESTAMP unless a
+    /// scan job says --out.
+    #[arg(long, default_value = "scans", global = true)]
+    pub store: PathBuf,
+    /// What to do with the queue.
+    #[command(subcommand)]
+    pub command: QueueCommand,
+}
+
+/// The `rig queue` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum QueueCommand {
+    /// Queue a job: a scan (followed by its reconstruction) or a reconstruction.
+    #[command(subcommand)]
+    Add(AddCommand),
+    /// Show every job: state, attempts, age and the latest word on it.
+    List(ListArgs),
+    /// Cancel a waiting job, or stop a running one (a scan stays resumable).
+    Cancel(CancelArgs),
+    /// Work through the queue: captures one at a time, reconstructions meanwhile.
+    Run(RunArgs),
+}
+
+/// The kinds of job `rig queue add` queues.
+#[derive(Debug, Subcommand)]
+pub enum AddCommand {
+    /// A scan, with every option of `rig scan`; its reconstruction is queued when it is done.
+    Scan(AddScanArgs),
+    /// A reconstruction of a scan folder (`rig reconstruct DIR`).
+    Reconstruct(AddReconstructArgs),
+}
+
+/// Arguments of `rig queue add scan`.
+#[derive(Debug, Args)]
+pub struct AddScanArgs {
+    /// The scan, exactly as `rig scan` takes it.
+    #[command(flatten)]
+    pub scan: ScanArgs,
+    /// Do not queue the scan's reconstruction.
+    #[arg(long)]
+    pub no_reconstruct: bool,
+    /// An extra argument of the reconstruction (repeat it: --reconstruct-arg=--iters
+    /// --reconstruct-arg=200).
+    #[arg(
+        long = "reconstruct-arg",
+        value_name = "ARG",
+        allow_hyphen_values = true
+    )]
+    pub reconstruct_args: Vec<String>,
+}
+
+/// Arguments of `rig queue add reconstruct`.
+#[derive(Debug, Args)]
+pub struct AddReconstructArgs {
+    /// The scan folder to reconstruct.
+    pub dir: PathBuf,
+    /// An extra argument of `rig reconstruct` (repeatable).
+    #[arg(
+        long = "reconstruct-arg",
+        value_name = "ARG",
+        allow_hyphen_values = true
+    )]
+    pub reconstruct_args: Vec<String>,
+}
+
+/// Arguments of `rig queue list`.
+#[derive(Debug, Args)]
+pub struct ListArgs {
+    /// One JSON document (jobs with their attempts) instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `rig queue cancel`.
+#[derive(Debug, Args)]
+pub struct CancelArgs {
+    /// The job's id (the first column of `rig queue list`).
+    pub id: i64,
+}
+
+/// Arguments of `rig queue run`.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Keep waiting for new jobs when the queue is empty (until Ctrl-C).
+    #[arg(long)]
+    pub forever: bool,
+    /// Failed attempts a job may have before it fails for good.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_attempts: u32,
+    /// Wait after a job's first failed attempt, seconds; it doubles with each further failure
+    /// (at most 15 minutes).
+    #[arg(long, default_value_t = 30.0, value_parser = parse_seconds)]
+    pub retry_delay: f64,
+}
+
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(seconds) if seconds.is_finite() && (0.0..=86_400.0).contains(&seconds) => Ok(seconds),
+        _ => Err(format!(
+            "{text:?} is not a number of seconds between 0 and 86400"
+        )),
+    }
+}
+
+/// Runs `rig queue`.
+pub async fn run(args: QueueArgs) -> Result<()> {
+    let cwd = std::env::current_dir().context("cannot read the current folder")?;
+    match args.command {
+        QueueCommand::Add(AddCommand::Scan(scan)) => {
+            if scan.scan.scan_dir.is_some() {
+                bail!(
+                    "--scan-dir is for the queue to choose; a scan job goes to --out/OBJECT/TIMESTAMP"
+                );
+            }
+            let mut scan_args = scan_args_from_command_line()?;
+            if !scan_args
+                .iter()
+                .any(|a| a == "--out" || a.starts_with("--out="))
+            {
+                scan_args.push(format!("--out={}", args.store.display()));
+            }
+            let options = ScanJobOptions {
+                no_reconstruct: scan.no_reconstruct,
+                reconstruct_args: scan.reconstruct_args,
+            };
+            let mut queue = Queue::open(&args.store)?;
+            let id = queue.add_scan(&scan_args, &cwd, &options)?;
+            println!("queued job {id}: rig scan {}", scan_args.join(" "));
+            Ok(())
+        }
+        QueueCommand::Add(AddCommand::Reconstruct(reconstruct)) => {
+            let mut queue = Queue::open(&args.store)?;
+            let id =
+                queue.add_reconstruct(&reconstruct.dir, &reconstruct.reconstruct_args, &cwd)?;
+            println!("queued job {id}: rig reconstruct {}", queue.job(id)?.target);
+            Ok(())
+        }
+        QueueCommand::List(list) => {
+            let queue = Queue::open(&args.store)?;
+            if list.json {
+                println!("{}", serde_json::to_string_pretty(&list_json(&queue)?)?);
+            } else {
+                print!("{}", list_table(&queue, &cwd)?);
+            }
+            Ok(())
+        }
+        QueueCommand::Cancel(cancel) => {
+            let mut queue = Queue::open(&args.store)?;
+            match queue.cancel(cancel.id)? {
+                CancelOutcome::Cancelled => println!("job {} cancelled", cancel.id),
+                CancelOutcome::Requested => println!(
+                    "job {} is running; the queue runner stops it and marks it cancelled",
+                    cancel.id
+                ),
+            }
+            Ok(())
+        }
+        QueueCommand::Run(run) => {
+            let exe = std::env::current_exe().context("cannot find the rig executable")?;
+            let mut options = RunOptions::new(exe);
+            options.forever = run.forever;
+            options.max_attempts = run.max_attempts;
+            options.retry_delay = Duration::from_secs_f64(run.retry_delay);
+            let stop = Arc::clone(&options.stop);
+            tokio::spawn(async move {
+                if tokio::signal::ctrl_c().await.is_ok() {
+                    eprintln!("interrupted: stopping the running jobs (scans stay resumable)");
+                    stop.store(true, Ordering::SeqCst);
+                }
+            });
+            let store = args.store.clone();
+            let summary = tokio::task::spawn_blocking(move || runner::run(&store, &options))
+                .await
+                .context("the queue runner panicked")??;
+            println!(
+                "queue run ended: {} done, {} failed, {} cancelled, {} interrupted, {} resumed from a previous run (rig queue --store {} list)",
+                summary.done,
+                summary.failed,
+                summary.cancelled,
+                summary.interrupted,
+                summary.recovered,
+                args.store.display()
+            );
+            Ok(())
+        }
+    }
+}
+
+/// The `rig scan` arguments of this `rig queue add scan` command line, rebuilt from what clap
+/// parsed (so their order, `=` forms and the queue's own options do not matter): every scan
+/// option the operator gave, as `--name` or `--name=VALUE`.
+fn scan_args_from_command_line() -> Result<Vec<String>> {
+    let matches = crate::cli::Cli::command()
+        .try_get_matches_from(std::env::args_os())
+        .context("re-reading the command line")?;
+    let scan = matches
+        .subcommand_matches("queue")
+        .and_then(|m| m.subcommand_matches("add"))
+        .and_then(|m| m.subcommand_matches("scan"))
+        .context("this is not a `rig queue add scan` command line")?;
+    Ok(scan_args_from_matches(scan))
+}
+
+/// The `rig scan` arguments held in `matches` (of a command that flattens [`ScanArgs`]).
+pub fn scan_args_from_matches(matches: &clap::ArgMatches) -> Vec<String> {
+    let definition = <ScanArgs as Args>::augment_args(clap::Command::new("scan"));
+    let mut argv = Vec::new();
+    for arg in definition.get_arguments() {
+        let id = arg.get_id().as_str();
+        if matches.value_source(id) != Some(clap::parser::ValueSource::CommandLine) {
+            continue;
+        }
+        let Some(long) = arg.get_long() else { continue };
+        if matches!(arg.get_action(), clap::ArgAction::SetTrue) {
+            argv.push(format!("--{long}"));
+            continue;
+        }
+        let Ok(Some(occurrences)) = matches.try_get_raw_occurrences(id) else {
+            continue;
+        };
+        let delimiter = arg
+            .get_value_delimiter()
+            .map(String::from)
+            .unwrap_or_default();
+        for values in occurrences {
+            let values: Vec<String> = values
+                .map(|value| value.to_string_lossy().into_owned())
+                .collect();
+            argv.push(format!("--{long}={}", values.join(&delimiter)));
+        }
+    }
+    argv
+}
+
+/// `rig queue list --json`: the store, whether a runner is at work, every job with its
+/// attempts.
+fn list_json(queue: &Queue) -> Result<serde_json::Value> {
+    let mut jobs = Vec::new();
+    for job in queue.jobs()? {
+        let mut value = serde_json::to_value(&job)?;
+        value["attempt_log"] = serde_json::to_value(queue.attempts(job.id)?)?;
+        value["created_at"] = crate::queue::rfc3339_of(job.created).into();
+        jobs.push(value);
+    }
+    Ok(serde_json::json!({
+        "store": queue.root(),
+        "runner_alive": queue.runner_alive()?,
+        "jobs": jobs,
+    }))
+}
+
+/// Longest message shown in the table (the full one is in `--json` and the job's log).
+const TABLE_MESSAGE_CHARS: usize = 110;
+
+/// `rig queue list`: one line per job, then a count per state and whether a runner is at work.
+pub fn list_table(queue: &Queue, cwd: &Path) -> Result<String> {
+    let jobs = queue.jobs()?;
+    let runner_alive = queue.runner_alive()?;
+    let now = now();
+    let mut rows = vec![[
+        "ID".to_string(),
+        "KIND".into(),
+        "STATE".into(),
+        "TRIES".into(),
+        "AGE".into(),
+        "TARGET".into(),
+        "MESSAGE".into(),
+    ]];
+    for job in &jobs {
+        let state = match job.state {
+            JobState::Running if !runner_alive => "running (stuck: no runner)".to_string(),
+            state => state.to_string(),
+        };
+        rows.push([
+            job.id.to_string(),
+            job.kind.to_string(),
+            state,
+            job.attempts.to_string(),
+            age(now - job.created),
+            target(job, cwd),
+            shorten(&message(queue, job, runner_alive, now), TABLE_MESSAGE_CHARS),
+        ]);
+    }
+    let widths: Vec<usize> = (0..7)
+        .map(|c| rows.iter().map(|r| r[c].chars().count()).max().unwrap_or(0))
+        .collect();
+    let mut table = String::new();
+    for row in &rows {
+        let mut line = String::new();
+        for (c, cell) in row.iter().enumerate() {
+            if c + 1 == row.len() {
+                line.push_str(cell);
+            } else {
+                line.push_str(&format!("{cell:<width$}  ", width = widths[c]));
+            }
+        }
+        table.push_str(line.trim_end());
+        table.push('\n');
+    }
+    let count = |state: JobState| jobs.iter().filter(|j| j.state == state).count();
+    table.push_str(&format!(
+        "{} jobs: {} queued, {} running, {} retrying, {} done, {} failed, {} cancelled; {}\n",
+        jobs.len(),
+        count(JobState::Queued),
+        count(JobState::Running),
+        count(JobState::Retrying),
+        count(JobState::Done),
+        count(JobState::Failed),
+        count(JobState::Cancelled),
+        if runner_alive {
+            "a queue runner is at work"
+        } else {
+            "no queue runner (start one: rig queue run)"
+        }
+    ));
+    Ok(table)
+}
+
+fn target(job: &Job, cwd: &Path) -> String {
+    let shown = |path: &Path| {
+        let path = absolute(path).unwrap_or_else(|_| path.to_path_buf());
+        path.strip_prefix(cwd)
+            .map(Path::to_path_buf)
+            .unwrap_or(path)
+            .display()
+            .to_string()
+    };
+    match (job.kind, &job.folder) {
+        (JobKind::Scan, Some(folder)) => format!("{} → {}", job.target, shown(folder)),
+        (JobKind::Scan, None) => job.target.clone(),
+        (JobKind::Reconstruct, _) => shown(Path::new(&job.target)),
+    }
+}
+
+fn message(queue: &Queue, job: &Job, runner_alive: bool, now: f64) -> String {
+    let said = job.message.clone().unwrap_or_default();
+    match job.state {
+        JobState::Running if !runner_alive => {
+            format!("the queue runner stopped under it; `rig queue run` resumes it ({said})")
+        }
+        JobState::Running => {
+            let running_for = age(now - job.started.unwrap_or(job.updated));
+            match queue.last_log_line(job) {
+                Some(line) => format!("running {running_for}; last output: {line}"),
+                None => format!("running {running_for}"),
+            }
+        }
+        JobState::Retrying => match job.not_before {
+            Some(at) if at > now => format!("next attempt in {}; {said}", age(at - now)),
+            _ => said,
+        },
+        _ => said,
+    }
+}
+
+/// `42s`, `5m`, `3h`, `2d`.
+fn age(seconds: f64) -> String {
+    let seconds = seconds.max(0.0) as u64;
+    match seconds {
+        0..60 => format!("{seconds}s"),
+        60..3600 => format!("{}m", seconds / 60),
+        3600..86_400 => format!("{}h", seconds / 3600),
+        _ => format!("{}d", seconds / 86_400),
+    }
+}
+
+fn shorten(text: &str, chars: usize) -> String {
+    let line = text.replace('\n', " ");
+    if line.chars().count() <= chars {
+        return line;
+    }
+    let mut short: String = line.chars().take(chars - 1).collect();
+    short.push('…');
+    short
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[test]
+    fn scan_arguments_are_rebuilt_whatever_their_order_and_form() {
+        let cli = crate::cli::Cli::command();
+        let matches = cli
+            .try_get_matches_from([
+                "rig",
+                "queue",
+                "--store",
+                "/s",
+                "add",
+                "scan",
+                "--sim",
+                "--no-reconstruct",
+                "--object=cup",
+                "--angles",
+                "-90,0,90",
+                "--reconstruct-arg=--iters",
+                "--lights",
+                "4",
+                "--fast-sim",
+            ])
+            .unwrap();
+        let scan = matches
+            .subcommand_matches("queue")
+            .and_then(|m| m.subcommand_matches("add"))
+            .and_then(|m| m.subcommand_matches("scan"))
+            .unwrap();
+        let mut argv = scan_args_from_matches(scan);
+        argv.sort();
+        assert_eq!(
+            argv,
+            [
+                "--angles=-90,0,90",
+                "--fast-sim",
+                "--lights=4",
+                "--object=cup",
+                "--sim"
+            ]
+        );
+        // And they replay as the same scan.
+        let args = crate::queue::parse_scan_args(&argv).unwrap();
+        assert_eq!(args.angles, Some(vec![-90.0, 0.0, 90.0]));
+        assert_eq!(args.lights, Some(4));
+        let parsed = crate::cli::Cli::try_parse_from([
+            "rig",
+            "queue",
+            "add",
+            "scan",
+            "--object",
+            "cup",
+            "--reconstruct-arg",
+            "--iters",
+        ])
+        .unwrap();
+        match parsed.command {
+            crate::cli::Command::Queue(QueueArgs {
+                command: QueueCommand::Add(AddCommand::Scan(scan)),
+                ..
+            }) => assert_eq!(scan.reconstruct_args, ["--iters"]),
+            other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    #[test]
+    fn ages_read_at_a_glance() {
+        assert_eq!(age(5.2), "5s");
+        assert_eq!(age(600.0), "10m");
+        assert_eq!(age(7300.0), "2h");
+        assert_eq!(age(200_000.0), "2d");
+        assert_eq!(shorten("abcdef", 4), "abc…");
+    }
+}
