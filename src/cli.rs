@@ -1,5 +1,6 @@
 //! The command line: `rig <command> …`. Every subcommand's `--help` explains its options.
 
+use crate::commands::queue;
 use crate::commands::{
     calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
 };
@@ -77,6 +78,8 @@ pub enum Command {
     Doctor(doctor::DoctorArgs),
     /// Write a reconstruction's self-contained HTML report (SCAN_DIR/recon/report.html).
     Report(report::ReportArgs),
+    /// The overnight job queue: queue scans and reconstructions, list them, run them.
+    Queue(queue::QueueArgs),
 }
 
 const EXAMPLES: &str = "\
@@ -102,4 +105,8 @@ Examples:
   rig ports                               list serial ports
   rig config check                        validate rig.toml (file:line:col per problem)
   rig doctor                              ports, cameras, GPU, disk, calibration age
-  rig report scans/demo/<time>            write recon/report.html for a reconstruction";
+  rig report scans/demo/<time>            write recon/report.html for a reconstruction
+  rig queue add scan --object cup --sim   queue a scan (any rig scan option) and its reconstruction
+  rig queue add reconstruct DIR           queue a reconstruction of a scan folder
+  rig queue run                           work through the queue (captures and reconstructions overlap)
+  rig queue list                          every job's state, attempts, age and latest message";

@@ -12,6 +12,7 @@ pub mod eval;
 pub mod mesh;
 pub mod priors;
 pub mod profile;
+pub mod queue;
 pub mod recon;
 pub mod report;
 pub mod store;

@@ -48,6 +48,7 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Config(args) => commands::config::run(args),
         Command::Doctor(args) => commands::doctor::run(args, cli.store.as_deref()),
         Command::Report(args) => commands::report::run(args),
+        Command::Queue(args) => commands::queue::run(args, cli.store.as_deref()).await,
     }
 }
 

@@ -11,6 +11,7 @@ pub mod import;
 pub mod mvs;
 pub mod normals;
 pub mod ports;
+pub mod queue;
 pub mod render;
 pub mod report;
 pub mod scan;

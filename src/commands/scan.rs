@@ -104,6 +104,11 @@ pub struct ScanArgs {
     /// Continue the interrupted scan in this folder.
     #[arg(long, conflicts_with_all = ["object", "views", "angles", "lights"])]
     pub resume: Option<PathBuf>,
+    /// Capture into exactly this new folder instead of ROOT/OBJECT/TIMESTAMP. `rig queue`
+    /// names each scan's folder before starting it, so a crash at any moment leaves no scan
+    /// folder the queue does not know of.
+    #[arg(long, conflicts_with = "resume", hide = true)]
+    pub scan_dir: Option<PathBuf>,
     /// Set by `rig calibrate` for its captures: the rig is being calibrated, so its
     /// calibration file may lack the sections being measured (or be absent).
     #[arg(skip)]
@@ -295,8 +300,13 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
             }
             let object = args.object.clone().context("--object names the scan")?;
             let now = SystemTime::now();
-            let store = resolve_store_root(args.out.as_deref(), config.as_ref());
-            let dir = unique_scan_dir(&store, &object, now);
+            let dir = match &args.scan_dir {
+                Some(dir) => dir.clone(),
+                None => {
+                    let store = resolve_store_root(args.out.as_deref(), config.as_ref());
+                    unique_scan_dir(&store, &object, now)
+                }
+            };
             let frame_size = match &session {
                 Session::Simulated(_) => resolution,
                 Session::Hardware(_) => rig.camera.resolution(),
