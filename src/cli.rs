@@ -2,7 +2,8 @@
 
 use crate::commands::queue;
 use crate::commands::{
-    calibrate, controller, export, import, mvs, normals, ports, scan, sim, train_ps, verify,
+    calibrate, controller, export, import, mvs, normals, ports, reconstruct, scan, sim, train_ps,
+    verify,
 };
 use crate::commands::{config, doctor, eval, hull, report};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -66,6 +67,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Train the learned photometric-stereo prior (CNN-PS) on synthetic observation maps.
     TrainPs(train_ps::TrainPsArgs),
+    /// Reconstruct a watertight mesh from a scan: priors, neural SDF, marching cubes.
+    Reconstruct(reconstruct::ReconstructArgs),
     /// Talk to the turntable/LED controller on a serial port (status, home, move, lights).
     Controller(controller::ControllerArgs),
     /// Run parts of the simulated rig (the controller firmware on a pseudo-terminal).

@@ -12,7 +12,8 @@ fn init_logging(verbose: u8, format: LogFormat) {
     let default = match verbose {
         // Unattended runs want their progress records without asking.
         0 if format == LogFormat::Json => "info",
-        0 => "warn",
+        // Long reconstructions report their progress lines even when nobody asked for more.
+        0 => "warn,mvps_rig::commands::reconstruct=info",
         1 => "info",
         _ => "debug",
     };
@@ -38,6 +39,7 @@ async fn run(cli: Cli) -> Result<()> {
         Command::Mvs(args) => commands::mvs::run(args),
         Command::Hull(args) => commands::hull::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Reconstruct(args) => commands::reconstruct::run(args),
         Command::TrainPs(args) => commands::train_ps::run(args),
         Command::Verify(args) => commands::verify::run(args),
         Command::Export(args) => commands::export::run(args),

@@ -190,3 +190,91 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
     }
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// `rig reconstruct` end to end on a small scan: killed mid-optimisation, started again with
+/// the same command it continues its checkpoint, and writes a watertight mesh near the truth
+/// with `metrics.json` (stages, loss curve) beside it.
+#[test]
+fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
+    let root = temp("cli");
+    let scan = root.join("scan");
+    render_scan(&scan, 6, 8, 96, 80);
+    let args = [
+        "reconstruct",
+        "--iters",
+        "120",
+        "--resolution",
+        "64",
+        "--ps",
+        "robust",
+        "--rays",
+        "64",
+        "--samples",
+        "24",
+        "--checkpoint-every",
+        "20",
+        "--log-every",
+        "10",
+    ];
+    let mut child = rig().args(args).arg(&scan).spawn().unwrap();
+    let state = scan.join("recon").join("checkpoint.json");
+    let started = std::time::Instant::now();
+    let killed_at = loop {
+        if let Ok(text) = std::fs::read_to_string(&state) {
+            let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+            let iteration = json["iteration"].as_u64().unwrap();
+            if iteration >= 20 {
+                child.kill().unwrap();
+                child.wait().unwrap();
+                break iteration;
+            }
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("rig reconstruct ended ({status}) before its first checkpoint");
+        }
+        assert!(
+            started.elapsed().as_secs() < 1200,
+            "no checkpoint after 20 minutes"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert!(!scan.join("recon").join("mesh.ply").exists());
+    let output = rig().args(args).arg(&scan).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    let metrics: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(scan.join("recon").join("metrics.json")).unwrap(),
+    )
+    .unwrap();
+    let resumed = metrics["resumed_from"]
+        .as_u64()
+        .expect("the second run resumed");
+    assert!(
+        resumed >= killed_at,
+        "resumed from {resumed}, killed at {killed_at}"
+    );
+    assert_eq!(metrics["iterations"], 120);
+    assert_eq!(metrics["mesh"]["watertight"], true);
+    let curve = metrics["loss_curve"].as_array().unwrap();
+    assert_eq!(
+        curve.len(),
+        12,
+        "one point per 10 iterations across both runs"
+    );
+    let stages: Vec<&str> = metrics["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["name"].as_str().unwrap())
+        .collect();
+    for stage in ["load", "ps_prior", "mvs_prior", "optimise", "mesh"] {
+        assert!(stages.contains(&stage), "{stages:?}");
+    }
+    let mesh = sim::mesh::TriangleMesh::load(&scan.join("recon").join("mesh.ply")).unwrap();
+    assert!(mvps_rig::mesh::is_watertight(&mesh));
+    for view in 0..6 {
+        let normals = scan.join(format!("recon/priors/v{view:03}/normals.png"));
+        assert!(normals.exists(), "{}", normals.display());
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -12,6 +12,7 @@ pub mod mvs;
 pub mod normals;
 pub mod ports;
 pub mod queue;
+pub mod reconstruct;
 pub mod render;
 pub mod report;
 pub mod scan;

@@ -96,7 +96,7 @@ pub struct ScanArgs {
     #[arg(long, conflicts_with = "angles")]
     pub views: Option<u32>,
     /// Override the profile's views with these turntable angles, degrees (comma-separated).
-    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub angles: Option<Vec<f64>>,
     /// Override the profile's lights: the first N LEDs.
     #[arg(long)]

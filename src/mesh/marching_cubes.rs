@@ -568,7 +568,7 @@ pub fn is_watertight(mesh: &TriangleMesh) -> bool {
         return false;
     }
     edges.par_iter().all(|&e| {
-        let reverse = (e << 32) | (e >> 32);
+        let reverse = e.rotate_right(32);
         edges.binary_search(&reverse).is_ok()
     })
 }

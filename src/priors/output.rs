@@ -57,6 +57,24 @@ pub fn read_normal_png(path: &Path) -> Result<(u32, u32, Vec<[f32; 3]>)> {
     Ok((width, height, normals))
 }
 
+/// Writes a 0–1 confidence map as a 16-bit greyscale PNG (65535 ≙ 1).
+pub fn write_unit_png(path: &Path, width: u32, height: u32, confidence: &[f32]) -> Result<()> {
+    let data: Vec<u16> = confidence
+        .iter()
+        .map(|c| (c.clamp(0.0, 1.0) * 65535.0).round() as u16)
+        .collect();
+    let image: ImageBuffer<image::Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(width, height, data)
+        .with_context(|| format!("{}: confidence map size mismatch", path.display()))?;
+    let mut bytes = Vec::new();
+    image
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Png,
+        )
+        .with_context(|| format!("encoding {}", path.display()))?;
+    write_atomically(path, &bytes)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -83,22 +101,4 @@ mod tests {
         }
         std::fs::remove_dir_all(&dir).ok();
     }
-}
-
-/// Writes a 0–1 confidence map as a 16-bit greyscale PNG (65535 ≙ 1).
-pub fn write_unit_png(path: &Path, width: u32, height: u32, confidence: &[f32]) -> Result<()> {
-    let data: Vec<u16> = confidence
-        .iter()
-        .map(|c| (c.clamp(0.0, 1.0) * 65535.0).round() as u16)
-        .collect();
-    let image: ImageBuffer<image::Luma<u16>, Vec<u16>> = ImageBuffer::from_raw(width, height, data)
-        .with_context(|| format!("{}: confidence map size mismatch", path.display()))?;
-    let mut bytes = Vec::new();
-    image
-        .write_to(
-            &mut std::io::Cursor::new(&mut bytes),
-            image::ImageFormat::Png,
-        )
-        .with_context(|| format!("encoding {}", path.display()))?;
-    write_atomically(path, &bytes)
 }

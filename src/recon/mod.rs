@@ -10,5 +10,6 @@
 
 pub mod data;
 pub mod field;
+pub mod mesh;
 pub mod optimise;
 pub mod pipeline;
