@@ -24,10 +24,20 @@ const SMALL_SCAN: &[&str] = &[
 ];
 /// A slower camera for the scans a test interrupts, so "mid-scan" lasts long enough to see.
 const SLOW_CAMERA: &[&str] = &["--camera-fps", "25"];
-/// Extra `rig reconstruct` arguments for the queued reconstructions, so they stay quick in CI.
-/// INTEGRATOR: set these to the quick settings of `rig reconstruct` (e.g. `--iters 50`) when
-/// merging it; they are passed as `--reconstruct-arg=ARG`.
-const RECONSTRUCT_ARGS: &[&str] = &[];
+/// Extra `rig reconstruct` arguments for the queued reconstructions, so they stay quick in CI
+/// (a few seconds each: the mesh is not meant to be good); passed as `--reconstruct-arg=ARG`.
+const RECONSTRUCT_ARGS: &[&str] = &[
+    "--iters",
+    "20",
+    "--resolution",
+    "32",
+    "--ps",
+    "least-squares",
+    "--rays",
+    "32",
+    "--samples",
+    "16",
+];
 /// Generous bound on any one `rig queue run` in these tests, so a hang fails instead of
 /// blocking CI (not a timing assertion: a healthy run takes seconds).
 const RUN_DEADLINE: Duration = Duration::from_secs(300);

@@ -9,7 +9,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, CommandFactory, Subcommand};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 /// Arguments of `rig queue`.
@@ -25,7 +25,7 @@ pub struct QueueArgs {
 pub enum QueueCommand {
     /// Queue a job: a scan (followed by its reconstruction) or a reconstruction.
     #[command(subcommand)]
-    Add(AddCommand),
+    Add(Box<AddCommand>),
     /// Show every job: state, attempts, age and the latest word on it.
     List(ListArgs),
     /// Cancel a waiting job, or stop a running one (a scan stays resumable).
@@ -38,7 +38,7 @@ pub enum QueueCommand {
 #[derive(Debug, Subcommand)]
 pub enum AddCommand {
     /// A scan, with every option of `rig scan`; its reconstruction is queued when it is done.
-    Scan(AddScanArgs),
+    Scan(Box<AddScanArgs>),
     /// A reconstruction of a scan folder (`rig reconstruct DIR`).
     Reconstruct(AddReconstructArgs),
 }
@@ -115,6 +115,14 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
     }
 }
 
+/// [`QueueCommand`] with the boxed arguments unboxed, to match on.
+enum Command {
+    Add(AddCommand),
+    List(ListArgs),
+    Cancel(CancelArgs),
+    Run(RunArgs),
+}
+
 /// Runs `rig queue`.
 ///
 /// The queue lives in the store root (`--store`, else rig.toml's `store`, else `./scans`), in
@@ -122,8 +130,14 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
 pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
     let store = crate::config::store_root(store_flag)?;
     let cwd = std::env::current_dir().context("cannot read the current folder")?;
-    match args.command {
-        QueueCommand::Add(AddCommand::Scan(scan)) => {
+    let command = match args.command {
+        QueueCommand::Add(add) => Command::Add(*add),
+        QueueCommand::List(list) => Command::List(list),
+        QueueCommand::Cancel(cancel) => Command::Cancel(cancel),
+        QueueCommand::Run(run) => Command::Run(run),
+    };
+    match command {
+        Command::Add(AddCommand::Scan(scan)) => {
             if scan.scan.scan_dir.is_some() {
                 bail!(
                     "--scan-dir is for the queue to choose; a scan job goes to --out/OBJECT/TIMESTAMP"
@@ -145,14 +159,14 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             println!("queued job {id}: rig scan {}", scan_args.join(" "));
             Ok(())
         }
-        QueueCommand::Add(AddCommand::Reconstruct(reconstruct)) => {
+        Command::Add(AddCommand::Reconstruct(reconstruct)) => {
             let mut queue = Queue::open(&store)?;
             let id =
                 queue.add_reconstruct(&reconstruct.dir, &reconstruct.reconstruct_args, &cwd)?;
             println!("queued job {id}: rig reconstruct {}", queue.job(id)?.target);
             Ok(())
         }
-        QueueCommand::List(list) => {
+        Command::List(list) => {
             let queue = Queue::open(&store)?;
             if list.json {
                 println!("{}", serde_json::to_string_pretty(&list_json(&queue)?)?);
@@ -161,7 +175,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             }
             Ok(())
         }
-        QueueCommand::Cancel(cancel) => {
+        Command::Cancel(cancel) => {
             let mut queue = Queue::open(&store)?;
             match queue.cancel(cancel.id)? {
                 CancelOutcome::Cancelled => println!("job {} cancelled", cancel.id),
@@ -172,7 +186,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             }
             Ok(())
         }
-        QueueCommand::Run(run) => {
+        Command::Run(run) => {
             let exe = std::env::current_exe().context("cannot find the rig executable")?;
             let mut options = RunOptions::new(exe);
             options.forever = run.forever;
@@ -186,8 +200,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
                 }
             });
             let runner_store = store.clone();
-            let summary =
-                tokio::task::spawn_blocking(move || runner::run(&runner_store, &options))
+            let summary = tokio::task::spawn_blocking(move || runner::run(&runner_store, &options))
                 .await
                 .context("the queue runner panicked")??;
             println!(
@@ -451,11 +464,15 @@ mod tests {
             "--iters",
         ])
         .unwrap();
-        match parsed.command {
-            crate::cli::Command::Queue(QueueArgs {
-                command: QueueCommand::Add(AddCommand::Scan(scan)),
-                ..
-            }) => assert_eq!(scan.reconstruct_args, ["--iters"]),
+        let crate::cli::Command::Queue(QueueArgs {
+            command: QueueCommand::Add(add),
+            ..
+        }) = parsed.command
+        else {
+            panic!("parsed as {:?}", parsed.command);
+        };
+        match *add {
+            AddCommand::Scan(scan) => assert_eq!(scan.reconstruct_args, ["--iters"]),
             other => panic!("parsed as {other:?}"),
         }
     }

@@ -207,6 +207,9 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         seconds: started.elapsed().as_secs_f64(),
     });
     metrics.mesh = crate::recon::mesh::summary(&mesh);
+    if let Some(evaluation) = evaluate_against_ground_truth(&scan_dir, &mesh_path) {
+        metrics.evaluation = evaluation;
+    }
     write_metrics(&reconstruction.metrics_path, &metrics)?;
     // The report reads SCAN/recon; a reconstruction written elsewhere gets none.
     if recon_dir == scan_dir.join("recon") {
@@ -214,6 +217,12 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
             Ok(path) => eprintln!("report: {}", path.display()),
             Err(e) => tracing::warn!("the report could not be written: {e:#}"),
         }
+    }
+    if let Some(chamfer) = metrics.evaluation["chamfer_mm"].as_f64() {
+        eprintln!(
+            "against the ground truth: Chamfer {chamfer:.3} mm, F-score@1mm {}",
+            metrics.evaluation["fscore"]["1"]
+        );
     }
     let total: f64 = metrics.stages.iter().map(|s| s.seconds).sum();
     eprintln!(
@@ -224,6 +233,36 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         reconstruction.metrics_path.display()
     );
     Ok(())
+}
+
+/// The written mesh against the scan's ground-truth mesh, when it has one (a simulated or
+/// imported scan), as `rig eval` reports it. A failure here only warns: the reconstruction
+/// itself is done and written.
+fn evaluate_against_ground_truth(scan_dir: &Path, mesh_path: &Path) -> Option<serde_json::Value> {
+    let evaluate = || -> Result<Option<serde_json::Value>> {
+        let Some(gt_path) = crate::mesh::views::ground_truth_mesh_path(scan_dir)? else {
+            return Ok(None);
+        };
+        let started = std::time::Instant::now();
+        let ground_truth = sim::mesh::TriangleMesh::load(&gt_path)?;
+        let reconstructed = sim::mesh::TriangleMesh::load(mesh_path)?;
+        let views = crate::mesh::load_masked_views(scan_dir)?;
+        let options = crate::eval::EvalOptions::default();
+        let evaluation = crate::eval::evaluate(&reconstructed, &ground_truth, &views, &options)?;
+        let mut json = evaluation.to_json();
+        if let Some(object) = json.as_object_mut() {
+            object.insert("ground_truth".into(), gt_path.display().to_string().into());
+            object.insert("seconds".into(), started.elapsed().as_secs_f64().into());
+        }
+        Ok(Some(json))
+    };
+    match evaluate() {
+        Ok(evaluation) => evaluation,
+        Err(e) => {
+            tracing::warn!("the mesh could not be evaluated against the ground truth: {e:#}");
+            None
+        }
+    }
 }
 
 /// (scan folder, reconstruction folder, mesh path); a DiLiGenT-MV folder is imported first.

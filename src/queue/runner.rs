@@ -829,7 +829,11 @@ fn new_scan_folder(tx: &rusqlite::Transaction<'_>, job: &Job) -> Result<PathBuf>
     let args =
         super::parse_scan_args(&job.args).with_context(|| format!("job {}'s arguments", job.id))?;
     let object = args.object.context("a scan job without --object")?;
-    let out = absolute(&job.cwd.join(&args.out))?;
+    // `rig queue add scan` records the store root as --out when the job names none.
+    let out = args
+        .out
+        .context("a scan job without --out (queued by an older rig?)")?;
+    let out = absolute(&job.cwd.join(out))?;
     let base = out.join(&object).join(folder_timestamp(SystemTime::now()));
     let mut candidate = base.clone();
     let mut n = 2;

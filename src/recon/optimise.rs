@@ -14,10 +14,13 @@
 //!    so normals and the Eikonal term need only first-order backprop (burn has no double
 //!    backward); h follows the finest active hash level;
 //! 4. σ = α Φ_β(−f), w_j = T_j (1 − exp(−σ_j δ_j)), the rendered intensity Σ w_j r_ψ(z, n, v, l)
-//!    and normal Σ w_j n_j, and the loss
-//!    `mean_i [c_mvs |f(p_i)| + c_ps ‖n_r − n_ps‖ + (1 − c_mvs c_ps) |I − Î|]
-//!     + λ_m CE(max_j σ_j/α, 0) over rays outside the mask + λ_e E(‖∇f‖ − 1)²`
-//!    with the Eikonal expectation over the ray samples and uniform points in the cube.
+//!    and normal Σ w_j n_j, and the loss (the Eikonal expectation over the ray samples and
+//!    uniform points in the cube)
+//!
+//! ```text
+//! mean_i [c_mvs |f(p_i)| + c_ps ‖n_r − n_ps‖ + (1 − c_mvs c_ps) |I − Î|]
+//!   + λ_m CE(max_j σ_j/α, 0) over rays outside the mask + λ_e E(‖∇f‖ − 1)²
+//! ```
 
 use super::data::{Normalisation, ReconView, ViewPriors, depth_point, pixel_rays};
 use super::field::{Architecture, SceneField};
@@ -756,15 +759,15 @@ impl<'a> Optimiser<'a> {
             let gradients = GradientsParams::from_grads(loss.backward(), &field);
             let t3 = Instant::now();
             field = optimiser.step(self.learning_rate(iteration), field, gradients);
-            if std::env::var_os("RIG_PROFILE").is_some() {
-                eprintln!(
-                    "batch {:.3} loss {:.3} backward {:.3} step {:.3}",
-                    (t1 - t0).as_secs_f64(),
-                    (t2 - t1).as_secs_f64(),
-                    (t3 - t2).as_secs_f64(),
-                    t3.elapsed().as_secs_f64()
-                );
-            }
+            // Where an iteration's time goes (`RUST_LOG=mvps_rig::recon::optimise=debug`).
+            tracing::debug!(
+                "iteration {}: batch {:.3} s, forward {:.3} s, backward {:.3} s, step {:.3} s",
+                iteration + 1,
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+                t3.elapsed().as_secs_f64()
+            );
             window.accumulate(&LossPoint {
                 beta: field.alpha_beta().1 as f64,
                 ..point

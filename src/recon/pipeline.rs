@@ -82,6 +82,10 @@ pub struct Metrics {
     pub priors: serde_json::Value,
     /// The mesh's figures.
     pub mesh: serde_json::Value,
+    /// The mesh against the scan's ground truth (`gt/mesh.ply` of a simulated or imported
+    /// scan) by [`crate::eval`]'s protocol; absent when there is none.
+    #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
+    pub evaluation: serde_json::Value,
     /// The settings, for the record.
     pub options: OptimiseOptions,
     /// The field's frame.
@@ -216,6 +220,7 @@ pub fn reconstruct(
         loss_curve: fitted.state.loss_curve.clone(),
         priors: priors_summary,
         mesh: serde_json::Value::Null,
+        evaluation: serde_json::Value::Null,
         options: options.optimise.clone(),
         normalisation: norm,
         alpha: alpha as f64,
