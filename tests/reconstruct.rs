@@ -73,6 +73,7 @@ fn options(iterations: usize) -> ReconstructOptions {
             single_light: false,
             fd_step: 2e-3,
             seed: 1,
+            final_beta: 0.005,
         },
         priors: PriorOptions {
             ps: PsPrior::Robust,
@@ -191,6 +192,10 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
+/// The Chamfer distance the small CLI reconstruction must reach (its object is about 60 mm
+/// across, seen at 96×80 pixels: a pixel covers about 0.8 mm).
+const CLI_CHAMFER_BOUND_MM: f64 = 1.0;
+
 /// `rig reconstruct` end to end on a small scan: killed mid-optimisation, started again with
 /// the same command it continues its checkpoint, and writes a watertight mesh near the truth
 /// with `metrics.json` (stages, loss curve) beside it.
@@ -272,9 +277,84 @@ fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
     }
     let mesh = sim::mesh::TriangleMesh::load(&scan.join("recon").join("mesh.ply")).unwrap();
     assert!(mvps_rig::mesh::is_watertight(&mesh));
+    // Against the simulator's ground truth, by rig eval's protocol (written by the command).
+    let chamfer = metrics["evaluation"]["chamfer_mm"].as_f64().unwrap();
+    let fscore = metrics["evaluation"]["fscore"]["1"].as_f64().unwrap();
+    eprintln!("Chamfer {chamfer:.3} mm, F-score at 1 mm {fscore:.3}");
+    assert!(
+        chamfer < CLI_CHAMFER_BOUND_MM,
+        "Chamfer {chamfer} mm (bound {CLI_CHAMFER_BOUND_MM} mm)"
+    );
     for view in 0..6 {
         let normals = scan.join(format!("recon/priors/v{view:03}/normals.png"));
         assert!(normals.exists(), "{}", normals.display());
     }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// `rig reconstruct` on a DiLiGenT-MV object folder (here rendered by the simulator in that
+/// layout): it imports the folder, reconstructs, and hands the mesh back in the dataset's own
+/// frame, where `rig eval` against the folder's mesh_Gt.ply scores it as metrics.json did in
+/// the imported scan's frame.
+#[test]
+fn rig_reconstruct_takes_a_diligent_mv_folder_and_answers_in_its_frame() {
+    let root = temp("diligent-mv");
+    let object = root.join("demoPNG");
+    let status = rig()
+        .args(["sim", "render", "--layout", "diligent-mv", "--mesh", "demo"])
+        .args(["--material", "textured", "--views", "4", "--lights", "6"])
+        .args(["--width", "80", "--height", "64", "--out"])
+        .arg(&object)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let mesh = root.join("out").join("mesh.ply");
+    let output = rig()
+        .arg("reconstruct")
+        .arg(&object)
+        .arg("--out")
+        .arg(&mesh)
+        .args([
+            "--iters",
+            "40",
+            "--resolution",
+            "48",
+            "--ps",
+            "least-squares",
+        ])
+        .args(["--rays", "48", "--samples", "16"])
+        .current_dir(&root)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(mesh.exists() && mesh.with_extension("obj").exists());
+    let metrics: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("out").join("metrics.json")).unwrap(),
+    )
+    .unwrap();
+    let in_scan_frame = metrics["evaluation"]["chamfer_mm"].as_f64().unwrap();
+    let eval = rig()
+        .args(["eval", "--mesh"])
+        .arg(&mesh)
+        .arg("--dataset")
+        .arg(&object)
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let in_dataset_frame = json["chamfer_mm"].as_f64().unwrap();
+    eprintln!(
+        "Chamfer {in_scan_frame:.3} mm (imported scan) vs {in_dataset_frame:.3} mm (dataset)"
+    );
+    // The same surfaces through the same pixels: equal up to the f32 of the PLY files.
+    assert!(
+        (in_scan_frame - in_dataset_frame).abs() < 0.02 * in_scan_frame.max(0.1),
+        "{in_scan_frame} vs {in_dataset_frame}"
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -153,6 +153,49 @@ fn fit_turntable(
     ))
 }
 
+/// File under an imported scan's `gt/` holding the rigid map from the dataset's own frame into
+/// the scan's world (turntable) frame, so a reconstruction can be handed back in the frame the
+/// dataset's users (and its `mesh_Gt.ply`) work in.
+pub const DATASET_FRAME: &str = "world_from_dataset.json";
+
+fn write_dataset_frame(gt: &Path, world_from_dataset: &Isometry3<f64>) -> Result<()> {
+    let rotation = world_from_dataset.rotation.to_rotation_matrix();
+    let m = rotation.matrix();
+    let rows: Vec<[f64; 3]> = (0..3).map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]).collect();
+    let t = world_from_dataset.translation.vector;
+    let json = serde_json::json!({
+        "rotation": rows,
+        "translation_mm": [t.x, t.y, t.z],
+    });
+    let path = gt.join(DATASET_FRAME);
+    std::fs::write(&path, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The map from a DiLiGenT-MV dataset's frame into the world frame of the scan imported from
+/// it (written by [`import_diligent_mv`]); `None` for a scan that was not imported.
+pub fn read_dataset_frame(scan_dir: &Path) -> Result<Option<Isometry3<f64>>> {
+    let path = scan_dir.join("gt").join(DATASET_FRAME);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    #[derive(serde::Deserialize)]
+    struct Frame {
+        rotation: [[f64; 3]; 3],
+        translation_mm: [f64; 3],
+    }
+    let frame: Frame =
+        serde_json::from_str(&text).with_context(|| format!("{} is malformed", path.display()))?;
+    let r = Matrix3::from_fn(|i, j| frame.rotation[i][j]);
+    let t = Vector3::from(frame.translation_mm);
+    Ok(Some(Isometry3::from_parts(
+        t.into(),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+    )))
+}
+
 fn isometry(r: &Matrix3<f64>, t: &Vector3<f64>) -> Isometry3<f64> {
     Isometry3::from_parts(
         (*t).into(),
@@ -273,11 +316,12 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
             )?;
         }
     }
+    let (r0, t0) = dataset.poses[0];
+    let world_from_dataset = turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
+    write_dataset_frame(&gt, &world_from_dataset)?;
     let mesh_path = src.join("mesh_Gt.ply");
     if mesh_path.exists() {
         let mesh = TriangleMesh::load(&mesh_path)?;
-        let (r0, t0) = dataset.poses[0];
-        let world_from_dataset = turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
         let moved = TriangleMesh {
             positions: mesh
                 .positions

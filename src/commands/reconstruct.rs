@@ -64,20 +64,20 @@ pub struct ReconstructArgs {
     /// Field architecture: fast (hash grid) or paper (8×256 MLP).
     #[arg(long, value_enum, default_value_t = FieldConfig::Fast)]
     pub config: FieldConfig,
-    /// Optimisation steps [default: fast 1500 on a CPU, 3000 on a GPU; paper 10000].
+    /// Optimisation steps [default: fast 800 on a CPU, 3000 on a GPU; paper 10000].
     #[arg(long)]
     pub iters: Option<usize>,
     /// Marching-cubes cells along the object's longest side [default: 512 on a GPU, 192 on a
     /// CPU].
     #[arg(long)]
     pub resolution: Option<usize>,
-    /// Rays per view per batch [default: 1024 on a GPU (the paper); 128 on a CPU].
+    /// Rays per view per batch [default: 1024 on a GPU (the paper); 64 on a CPU].
     #[arg(long)]
     pub rays: Option<usize>,
     /// Views per batch (0: all) [default: paper 1, as VolSDF's one image per step; fast 4].
     #[arg(long)]
     pub views_per_batch: Option<usize>,
-    /// Training samples per ray [default: 64 (the paper) on a GPU, 32 on a CPU].
+    /// Training samples per ray [default: 64 (the paper) on a GPU, 24 on a CPU].
     #[arg(long)]
     pub samples: Option<usize>,
     /// Peak learning rate [default: fast 5e-3, paper 5e-4].
@@ -123,6 +123,11 @@ pub struct ReconstructArgs {
     /// a random light per ray, which covers every light).
     #[arg(long)]
     pub single_light: bool,
+    /// Ceiling of VolSDF's β at the end, in units of the object's bounding radius (0: as
+    /// learned). Annealed from the initial 0.1 over the first three quarters of the run, so the
+    /// density sharpens onto the surface instead of keeping it a few β inside the silhouettes.
+    #[arg(long, default_value_t = 0.005)]
+    pub final_beta: f64,
     /// Seed of the initialisation and of the batches.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -201,13 +206,29 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         options.mesh_resolution,
         &device,
     )?;
-    crate::recon::mesh::write(&mesh, &mesh_path)?;
+    // A DiLiGenT-MV object's mesh goes back into the dataset's own frame, where its users
+    // (and its mesh_Gt.ply) work; a scan's stays in the calibration's world frame.
+    match crate::commands::import::read_dataset_frame(&scan_dir)? {
+        Some(world_from_dataset) => {
+            let dataset_from_world = world_from_dataset.inverse();
+            let in_dataset_frame = sim::mesh::TriangleMesh {
+                positions: mesh
+                    .positions
+                    .iter()
+                    .map(|p| dataset_from_world * p)
+                    .collect(),
+                triangles: mesh.triangles.clone(),
+            };
+            crate::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
+        }
+        None => crate::recon::mesh::write(&mesh, &mesh_path)?,
+    }
     metrics.stages.push(crate::recon::pipeline::StageTime {
         name: "mesh".into(),
         seconds: started.elapsed().as_secs_f64(),
     });
     metrics.mesh = crate::recon::mesh::summary(&mesh);
-    if let Some(evaluation) = evaluate_against_ground_truth(&scan_dir, &mesh_path) {
+    if let Some(evaluation) = evaluate_against_ground_truth(&scan_dir, &mesh) {
         metrics.evaluation = evaluation;
     }
     write_metrics(&reconstruction.metrics_path, &metrics)?;
@@ -235,20 +256,22 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     Ok(())
 }
 
-/// The written mesh against the scan's ground-truth mesh, when it has one (a simulated or
+/// The mesh (world frame) against the scan's ground-truth mesh, when it has one (a simulated or
 /// imported scan), as `rig eval` reports it. A failure here only warns: the reconstruction
 /// itself is done and written.
-fn evaluate_against_ground_truth(scan_dir: &Path, mesh_path: &Path) -> Option<serde_json::Value> {
+fn evaluate_against_ground_truth(
+    scan_dir: &Path,
+    reconstructed: &sim::mesh::TriangleMesh,
+) -> Option<serde_json::Value> {
     let evaluate = || -> Result<Option<serde_json::Value>> {
         let Some(gt_path) = crate::mesh::views::ground_truth_mesh_path(scan_dir)? else {
             return Ok(None);
         };
         let started = std::time::Instant::now();
         let ground_truth = sim::mesh::TriangleMesh::load(&gt_path)?;
-        let reconstructed = sim::mesh::TriangleMesh::load(mesh_path)?;
         let views = crate::mesh::load_masked_views(scan_dir)?;
         let options = crate::eval::EvalOptions::default();
-        let evaluation = crate::eval::evaluate(&reconstructed, &ground_truth, &views, &options)?;
+        let evaluation = crate::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;
         let mut json = evaluation.to_json();
         if let Some(object) = json.as_object_mut() {
             object.insert("ground_truth".into(), gt_path.display().to_string().into());
@@ -321,7 +344,7 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
     let (architecture, iterations, learning_rate) = match args.config {
         FieldConfig::Fast => (
             Architecture::fast(if gpu { 19 } else { 16 }, if gpu { 2048 } else { 512 }),
-            if gpu { 3000 } else { 1500 },
+            if gpu { 3000 } else { 800 },
             5e-3,
         ),
         FieldConfig::Paper => (Architecture::paper(), 10_000, 5e-4),
@@ -344,16 +367,16 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
         config: args.config,
         optimise: OptimiseOptions {
             iterations: args.iters.unwrap_or(iterations),
-            rays_per_view: args.rays.unwrap_or(if gpu { 1024 } else { 128 }),
+            rays_per_view: args.rays.unwrap_or(if gpu { 1024 } else { 64 }),
             // The paper draws each batch from one view (VolSDF's one image per step); the
             // hash grid trains faster on rays from a few views at once.
             views_per_batch: args.views_per_batch.unwrap_or(match args.config {
                 FieldConfig::Paper => 1,
                 FieldConfig::Fast => 4,
             }),
-            samples: args.samples.unwrap_or(if gpu { 64 } else { 32 }),
-            coarse_samples: 64,
-            eikonal_points: if gpu { 8192 } else { 1024 },
+            samples: args.samples.unwrap_or(if gpu { 64 } else { 24 }),
+            coarse_samples: if gpu { 64 } else { 48 },
+            eikonal_points: if gpu { 8192 } else { 512 },
             learning_rate: args.learning_rate.unwrap_or(learning_rate),
             lambda_mask: args.lambda_mask,
             lambda_eikonal: args.lambda_eikonal,
@@ -361,6 +384,7 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
             single_light: args.single_light,
             fd_step: 2e-3,
             seed: args.seed,
+            final_beta: args.final_beta,
         },
         priors: PriorOptions {
             ps: args.ps,

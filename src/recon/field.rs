@@ -333,11 +333,15 @@ impl SceneField {
             .slice([0..count, 0..1])
             .mean()
             .into_data()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .map_or(0.0, |v| v[0]);
         let last = self.sdf.last_mut().expect("f_θ has layers");
         if let Some(bias) = last.bias.take() {
-            let values = bias.val().into_data().to_vec::<f32>().unwrap_or_default();
+            let values = bias
+                .val()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap_or_default();
             let mut shifted = values;
             if let Some(first) = shifted.first_mut() {
                 *first -= offset;
@@ -356,21 +360,26 @@ impl SceneField {
         &self.architecture
     }
 
-    /// VolSDF's β (a `[1]` tensor).
-    pub fn beta(&self) -> Tensor<1> {
-        self.log_beta.val().exp().add_scalar(BETA_MIN)
+    /// VolSDF's β (a `[1]` tensor), at most `cap` (the optimiser's annealing schedule; pass
+    /// `f32::INFINITY` for the learned value alone).
+    pub fn beta(&self, cap: f32) -> Tensor<1> {
+        let learned = self.log_beta.val().exp().add_scalar(BETA_MIN);
+        match cap.is_finite() {
+            true => learned.clamp_max(cap),
+            false => learned,
+        }
     }
 
-    /// VolSDF's α = s/β (a `[1]` tensor).
-    pub fn alpha(&self) -> Tensor<1> {
-        self.log_alpha_scale.val().exp() / self.beta()
+    /// VolSDF's α = s/β (a `[1]` tensor), with β at most `cap`.
+    pub fn alpha(&self, cap: f32) -> Tensor<1> {
+        self.log_alpha_scale.val().exp() / self.beta(cap)
     }
 
-    /// α and β as numbers (for the host-side sampler and the log).
-    pub fn alpha_beta(&self) -> (f32, f32) {
+    /// α and β as numbers, β at most `cap` (for the host-side sampler and the log).
+    pub fn alpha_beta(&self, cap: f32) -> (f32, f32) {
         (
-            self.alpha().into_scalar::<f32>(),
-            self.beta().into_scalar::<f32>(),
+            self.alpha(cap).into_scalar::<f32>(),
+            self.beta(cap).into_scalar::<f32>(),
         )
     }
 
@@ -603,7 +612,7 @@ mod tests {
     #[test]
     fn the_density_parameters_start_at_volsdf_defaults() {
         let field = SceneField::new(Architecture::fast(10, 64), 3, &Device::flex());
-        let (alpha, beta) = field.alpha_beta();
+        let (alpha, beta) = field.alpha_beta(f32::INFINITY);
         assert!((beta - 0.1).abs() < 1e-4 && (alpha - 10.0).abs() < 0.02);
     }
 }

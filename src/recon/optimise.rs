@@ -93,6 +93,12 @@ pub struct OptimiseOptions {
     pub fd_step: f64,
     /// Seed of the initialisation and of every batch.
     pub seed: u64,
+    /// The annealed ceiling of VolSDF's β at the end, normalised units (0: β as learned
+    /// alone). β left to itself shrinks slowly, and a wide density keeps the surface a few β
+    /// inside the silhouettes (the mask term) — a systematic shrink of the mesh; the ceiling
+    /// falls geometrically from the initial β to this over the first three quarters.
+    #[serde(default)]
+    pub final_beta: f64,
 }
 
 /// One logged point of the loss curve (means since the previous point).
@@ -265,6 +271,18 @@ fn sphere_interval(o: &[f32; 3], d: &[f32; 3]) -> Option<(f32, f32)> {
 }
 
 /// Φ_β(s), the Laplace CDF.
+/// The ceiling of β at `iteration`: from the initial β down to `final_beta`, geometrically
+/// over the first three quarters of the run; unbounded when `final_beta` is 0.
+pub fn beta_cap(options: &OptimiseOptions, architecture: &Architecture, iteration: usize) -> f32 {
+    if options.final_beta <= 0.0 {
+        return f32::INFINITY;
+    }
+    let start = architecture.initial_beta.max(options.final_beta);
+    let span = (options.iterations as f64 * 0.75).max(1.0);
+    let progress = (iteration as f64 / span).min(1.0);
+    (start * (options.final_beta / start).powf(progress)) as f32
+}
+
 fn laplace_cdf(s: f32, beta: f32) -> f32 {
     let e = 0.5 * (-s.abs() / beta).exp();
     if s <= 0.0 { e } else { 1.0 - e }
@@ -361,6 +379,11 @@ impl<'a> Optimiser<'a> {
         }
     }
 
+    /// The ceiling of β at `iteration` (see [`OptimiseOptions::final_beta`]).
+    pub fn beta_cap(&self, iteration: usize) -> f32 {
+        beta_cap(&self.options, &self.architecture, iteration)
+    }
+
     fn learning_rate(&self, iteration: usize) -> f64 {
         let n = self.options.iterations.max(1) as f64;
         let warmup = (n * 0.02).max(1.0);
@@ -430,14 +453,18 @@ impl<'a> Optimiser<'a> {
             }
         }
         let f = evaluate_sdf(field, &coarse_points, active, device)?;
-        let (alpha, beta) = field.alpha_beta();
+        let (alpha, beta) = field.alpha_beta(self.beta_cap(iteration));
         let imp = samples * 3 / 4;
         let uniform = samples - imp;
         let mut t_all = Vec::with_capacity(rays * samples);
         for (r, &(_, _, _, near, far)) in picks.iter().enumerate() {
             let ts = &coarse_t[r * coarse..(r + 1) * coarse];
             let fs = &f[r * coarse..(r + 1) * coarse];
-            // Opacity of each coarse interval.
+            // Opacity of each coarse interval, with β no narrower than half the coarse
+            // spacing: a sharp density between two coarse samples must still draw the
+            // importance samples to it.
+            let wide = beta.max(0.5 * (far - near) / coarse as f32);
+            let (alpha, beta) = (alpha * beta / wide, wide);
             let mut weights = Vec::with_capacity(coarse);
             let mut transmittance = 1.0f32;
             for j in 0..coarse {
@@ -550,6 +577,7 @@ impl<'a> Optimiser<'a> {
         batch: Batch,
         active: usize,
         h: f32,
+        beta_cap: f32,
         device: &Device,
     ) -> (Tensor<1>, LossPoint) {
         let (b, s) = (batch.rays, batch.samples);
@@ -593,8 +621,8 @@ impl<'a> Optimiser<'a> {
         let normals = gradient.slice([0..n_ray_points, 0..3])
             / grad_norm.slice([0..n_ray_points, 0..1]).repeat_dim(1, 3);
 
-        let alpha = field.alpha();
-        let beta = field.beta();
+        let alpha = field.alpha(beta_cap);
+        let beta = field.beta(beta_cap);
         // Φ_β(−f) = ½ + sign(−f)(½ − ½ exp(−|f|/β)).
         let e = sdf
             .clone()
@@ -747,7 +775,8 @@ impl<'a> Optimiser<'a> {
             let t0 = Instant::now();
             let batch = self.batch(&field.valid(), device, iteration, active, h)?;
             let t1 = Instant::now();
-            let (loss, point) = self.loss(&field, batch, active, h, &autodiff);
+            let beta_cap = self.beta_cap(iteration);
+            let (loss, point) = self.loss(&field, batch, active, h, beta_cap, &autodiff);
             let t2 = Instant::now();
             if !point.total.is_finite() {
                 bail!(
@@ -769,7 +798,7 @@ impl<'a> Optimiser<'a> {
                 t3.elapsed().as_secs_f64()
             );
             window.accumulate(&LossPoint {
-                beta: field.alpha_beta().1 as f64,
+                beta: field.alpha_beta(beta_cap).1 as f64,
                 ..point
             });
             window_count += 1;

@@ -202,7 +202,12 @@ pub fn reconstruct(
     if let Some(from) = fitted.resumed_from {
         say(&format!("continued the checkpoint at iteration {from}"));
     }
-    let (alpha, beta) = fitted.field.alpha_beta();
+    let cap = crate::recon::optimise::beta_cap(
+        &options.optimise,
+        &options.architecture,
+        options.optimise.iterations,
+    );
+    let (alpha, beta) = fitted.field.alpha_beta(cap);
     let metrics = Metrics {
         software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
         config: options.config,
