@@ -183,10 +183,16 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
         curves.push(totals);
     }
     assert_eq!(curves[0].len(), 3);
-    for (a, b) in curves[0].iter().zip(&curves[1]) {
+    // The first step sees identical weights and batches: the losses agree to float rounding.
+    // Later steps agree less tightly: the backends' rounding differs in the last bits, and the
+    // host-side importance sampler, which reads the field, can then place a sample in the
+    // neighbouring interval.
+    for (step, (a, b)) in curves[0].iter().zip(&curves[1]).enumerate() {
+        let tolerance = if step == 0 { 1e-4 } else { 1e-2 };
         assert!(
-            (a - b).abs() < 1e-3 * a.abs().max(1.0),
-            "flex {a} vs wgpu {b}"
+            (a - b).abs() < tolerance * a.abs().max(1.0),
+            "step {}: flex {a} vs wgpu {b}",
+            step + 1
         );
     }
     let _ = std::fs::remove_dir_all(&root);
