@@ -29,6 +29,32 @@ use std::time::{SystemTime, UNIX_EPOCH};
 pub const MANIFEST: &str = "scan.toml";
 /// Name of the calibration copy.
 pub const CALIBRATION: &str = "calibration.toml";
+
+/// A scan folder's calibrated camera and turntable axis (from its `calibration.toml`), checked
+/// against the size of the scan's images (`width`×`height`): everything that turns a view's
+/// angle into a pose. Fails, naming the file, when the turntable section is missing or the
+/// camera was calibrated at another size.
+pub fn scan_camera_and_turntable(
+    dir: &Path,
+    width: u32,
+    height: u32,
+) -> Result<(calibration::CameraModel, calibration::file::TurntableAxis)> {
+    let calibration_path = dir.join(CALIBRATION);
+    let calibration = CalibrationFile::load(&calibration_path)?;
+    let turntable = *calibration.require_turntable(&calibration_path)?;
+    let camera = calibration.camera.model;
+    if (camera.width, camera.height) != (width, height) {
+        bail!(
+            "{}: the camera is calibrated at {}×{} but the scan's images are {}×{}",
+            calibration_path.display(),
+            camera.width,
+            camera.height,
+            width,
+            height
+        );
+    }
+    Ok((camera, turntable))
+}
 /// Name of the journal.
 pub const JOURNAL: &str = "journal.jsonl";
 

@@ -7,75 +7,18 @@ use mvps_rig::eval::{EvalOptions, SurfaceIndex, evaluate};
 use mvps_rig::mesh::MaskedView;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use sim::mesh::TriangleMesh;
-use std::collections::HashMap;
 
 /// Icosphere subdivisions: 20·4⁵ triangles, whose chords sit within 0.003 mm of a 20 mm sphere,
 /// far below the tolerances asserted here.
 const SUBDIVISIONS: usize = 5;
 
-/// A geodesic sphere: an icosahedron subdivided and pushed onto the sphere, wound outward.
+/// A geodesic sphere of `radius` mm centred on the origin (the simulator's unit icosphere,
+/// scaled), wound outward.
 fn icosphere(radius: f64, subdivisions: usize) -> TriangleMesh {
-    let t = (1.0 + 5f64.sqrt()) / 2.0;
-    let mut positions: Vec<Vector3<f64>> = [
-        [-1.0, t, 0.0],
-        [1.0, t, 0.0],
-        [-1.0, -t, 0.0],
-        [1.0, -t, 0.0],
-        [0.0, -1.0, t],
-        [0.0, 1.0, t],
-        [0.0, -1.0, -t],
-        [0.0, 1.0, -t],
-        [t, 0.0, -1.0],
-        [t, 0.0, 1.0],
-        [-t, 0.0, -1.0],
-        [-t, 0.0, 1.0],
-    ]
-    .iter()
-    .map(|p| Vector3::from(*p).normalize())
-    .collect();
-    let mut triangles: Vec<[u32; 3]> = vec![
-        [0, 11, 5],
-        [0, 5, 1],
-        [0, 1, 7],
-        [0, 7, 10],
-        [0, 10, 11],
-        [1, 5, 9],
-        [5, 11, 4],
-        [11, 10, 2],
-        [10, 7, 6],
-        [7, 1, 8],
-        [3, 9, 4],
-        [3, 4, 2],
-        [3, 2, 6],
-        [3, 6, 8],
-        [3, 8, 9],
-        [4, 9, 5],
-        [2, 4, 11],
-        [6, 2, 10],
-        [8, 6, 7],
-        [9, 8, 1],
-    ];
-    for _ in 0..subdivisions {
-        let mut midpoints = HashMap::new();
-        let mut midpoint = |a: u32, b: u32, positions: &mut Vec<Vector3<f64>>| {
-            *midpoints.entry((a.min(b), a.max(b))).or_insert_with(|| {
-                positions.push(((positions[a as usize] + positions[b as usize]) / 2.0).normalize());
-                positions.len() as u32 - 1
-            })
-        };
-        triangles = triangles
-            .iter()
-            .flat_map(|&[a, b, c]| {
-                let ab = midpoint(a, b, &mut positions);
-                let bc = midpoint(b, c, &mut positions);
-                let ca = midpoint(c, a, &mut positions);
-                [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-            })
-            .collect();
-    }
+    let unit = sim::demo::icosphere(subdivisions as u32);
     TriangleMesh {
-        positions: positions.iter().map(|p| Point3::from(p * radius)).collect(),
-        triangles,
+        positions: unit.positions.iter().map(|p| p * radius).collect(),
+        triangles: unit.triangles,
     }
 }
 

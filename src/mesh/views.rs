@@ -12,10 +12,9 @@
 
 use crate::priors::mvs::MvsView;
 use crate::priors::preprocess::PsStack;
-use crate::store::{CALIBRATION, MANIFEST, read_manifest};
+use crate::store::{MANIFEST, read_manifest};
 use anyhow::{Context, Result, bail};
 use calibration::camera::CameraModel;
-use calibration::file::CalibrationFile;
 use nalgebra::{Isometry3, Matrix3, Point2, Point3, Rotation3, UnitQuaternion, Vector3};
 use sim::diligent::DiligentDataset;
 use std::path::{Path, PathBuf};
@@ -121,20 +120,8 @@ pub fn load_masked_views(dir: &Path) -> Result<Vec<MaskedView>> {
 
 fn load_scan_store(dir: &Path) -> Result<Vec<MaskedView>> {
     let manifest = read_manifest(dir)?;
-    let calibration_path = dir.join(CALIBRATION);
-    let calibration = CalibrationFile::load(&calibration_path)?;
-    let turntable = calibration.require_turntable(&calibration_path)?;
-    let camera = calibration.camera.model;
-    if (camera.width, camera.height) != (manifest.width, manifest.height) {
-        bail!(
-            "{}: the camera is calibrated at {}×{} but the scan's images are {}×{}",
-            calibration_path.display(),
-            camera.width,
-            camera.height,
-            manifest.width,
-            manifest.height
-        );
-    }
+    let (camera, turntable) =
+        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     manifest
         .view_angles_deg
         .iter()

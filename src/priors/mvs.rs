@@ -26,11 +26,10 @@ pub mod hull;
 pub mod sweep;
 
 use crate::priors::preprocess::PsStack;
-use crate::store::{CALIBRATION, ScanFolder};
+use crate::store::ScanFolder;
 use anyhow::{Result, bail};
 use burn::tensor::{Device, DeviceKind};
 use calibration::camera::CameraModel;
-use calibration::file::CalibrationFile;
 use nalgebra::{Isometry3, Point3};
 use std::path::Path;
 
@@ -134,20 +133,8 @@ pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<V
     }
     let folder = ScanFolder::open(dir)?;
     let manifest = folder.manifest().clone();
-    let calibration_path = dir.join(CALIBRATION);
-    let calibration = CalibrationFile::load(&calibration_path)?;
-    let turntable = calibration.require_turntable(&calibration_path)?;
-    let camera = calibration.camera.model;
-    if (camera.width, camera.height) != (manifest.width, manifest.height) {
-        bail!(
-            "{}: the camera is calibrated at {}×{} but the scan's images are {}×{}",
-            calibration_path.display(),
-            camera.width,
-            camera.height,
-            manifest.width,
-            manifest.height
-        );
-    }
+    let (camera, turntable) =
+        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     let camera = downsampled_camera(&camera, downsample);
     manifest
         .view_angles_deg

@@ -9,11 +9,10 @@ use crate::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_pat
 use crate::priors::mvs::{self, MvsImage, MvsOptions, MvsView, downsampled_camera};
 use crate::priors::photometric::{RobustOptions, least_squares, robust};
 use crate::priors::preprocess::PsStack;
-use crate::store::{CALIBRATION, ScanFolder};
+use crate::store::ScanFolder;
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use calibration::camera::CameraModel;
-use calibration::file::CalibrationFile;
 use nalgebra::{Isometry3, Point2, Point3, Vector3};
 use std::path::Path;
 
@@ -35,20 +34,8 @@ pub fn load_scan(dir: &Path, downsample: u32) -> Result<Vec<ReconView>> {
     }
     let folder = ScanFolder::open(dir)?;
     let manifest = folder.manifest().clone();
-    let calibration_path = dir.join(CALIBRATION);
-    let calibration = CalibrationFile::load(&calibration_path)?;
-    let turntable = calibration.require_turntable(&calibration_path)?;
-    let camera = calibration.camera.model;
-    if (camera.width, camera.height) != (manifest.width, manifest.height) {
-        bail!(
-            "{}: the camera is calibrated at {}×{} but the scan's images are {}×{}",
-            calibration_path.display(),
-            camera.width,
-            camera.height,
-            manifest.width,
-            manifest.height
-        );
-    }
+    let (camera, turntable) =
+        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     let camera = downsampled_camera(&camera, downsample);
     manifest
         .view_angles_deg
