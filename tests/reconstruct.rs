@@ -74,6 +74,7 @@ fn options(iterations: usize) -> ReconstructOptions {
             fd_step: 2e-3,
             seed: 1,
             final_beta: 0.005,
+            surface_samples: 0.0,
         },
         priors: PriorOptions {
             ps: PsPrior::Robust,
@@ -203,7 +204,7 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
 const CLI_CHAMFER_BOUND_MM: f64 = 1.0;
 
 /// `rig reconstruct` end to end on a small scan: killed mid-optimisation, started again with
-/// the same command it continues its checkpoint, and writes a watertight mesh near the truth
+/// the same command it continues its checkpoint (and reuses its cached priors), and writes a watertight mesh near the truth
 /// with `metrics.json` (stages, loss curve) beside it.
 #[test]
 fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
@@ -263,6 +264,10 @@ fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
     assert!(
         resumed >= killed_at,
         "resumed from {resumed}, killed at {killed_at}"
+    );
+    assert_eq!(
+        metrics["priors"]["reused_from_cache"], true,
+        "the second run reads the priors the first one cached instead of recomputing them"
     );
     assert_eq!(metrics["iterations"], 120);
     assert_eq!(metrics["mesh"]["watertight"], true);

@@ -67,6 +67,15 @@ pub struct ReconstructArgs {
     /// Optimisation steps [default: fast 800 on a CPU, 3000 on a GPU; paper 10000].
     #[arg(long)]
     pub iters: Option<usize>,
+    /// Fast configuration: log₂ of the hash table's rows per level [default: 19 on a GPU, 16
+    /// on a CPU]. Larger tables mean fewer hash collisions at the fine levels, more memory and a
+    /// slower optimiser step.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(10..=24))]
+    pub hash_table_log2: Option<u32>,
+    /// Fast configuration: cells of the finest hash level along the field's cube [default:
+    /// 2048 on a GPU, 512 on a CPU].
+    #[arg(long, value_parser = clap::value_parser!(u64).range(32..=8192))]
+    pub hash_finest: Option<u64>,
     /// Marching-cubes cells along the object's longest side [default: 512 on a GPU, 192 on a
     /// CPU].
     #[arg(long)]
@@ -128,6 +137,10 @@ pub struct ReconstructArgs {
     /// density sharpens onto the surface instead of keeping it a few β inside the silhouettes.
     #[arg(long, default_value_t = 0.005)]
     pub final_beta: f64,
+    /// Share of each ray's importance samples placed around the surface crossing the coarse
+    /// pass found (the rest follow the coarse opacity), so a sharp density is still resolved.
+    #[arg(long, default_value_t = 0.0)]
+    pub surface_samples: f64,
     /// Seed of the initialisation and of the batches.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -343,7 +356,11 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
 pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOptions {
     let (architecture, iterations, learning_rate) = match args.config {
         FieldConfig::Fast => (
-            Architecture::fast(if gpu { 19 } else { 16 }, if gpu { 2048 } else { 512 }),
+            Architecture::fast(
+                args.hash_table_log2.unwrap_or(if gpu { 19 } else { 16 }),
+                args.hash_finest
+                    .map_or(if gpu { 2048 } else { 512 }, |cells| cells as usize),
+            ),
             if gpu { 3000 } else { 800 },
             5e-3,
         ),
@@ -385,6 +402,7 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
             fd_step: 2e-3,
             seed: args.seed,
             final_beta: args.final_beta,
+            surface_samples: args.surface_samples,
         },
         priors: PriorOptions {
             ps: args.ps,

@@ -6,10 +6,12 @@
 //! - [`data`]: views, priors and the normalisation of the field's frame;
 //! - [`field`]: the scene module (paper MLP or hash grid, radiance, VolSDF density);
 //! - [`optimise`]: rays, sampling, rendering, the loss of eq. 6, Adam, checkpoints;
-//! - [`pipeline`]: the whole run as `rig reconstruct` does it.
+//! - [`pipeline`]: the whole run as `rig reconstruct` does it;
+//! - [`prior_cache`]: the priors kept on disk, so a rerun does not recompute them.
 
 pub mod data;
 pub mod field;
 pub mod mesh;
 pub mod optimise;
 pub mod pipeline;
+pub mod prior_cache;

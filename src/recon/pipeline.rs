@@ -4,10 +4,12 @@
 //! priors' maps are written for the report.
 
 use super::data::{
-    Normalisation, PriorOptions, ReconView, compute_priors, load_scan, normalisation_from_hull,
+    Normalisation, PriorOptions, Priors, ReconView, compute_priors, load_scan,
+    normalisation_from_hull,
 };
 use super::field::{Architecture, SceneField};
 use super::optimise::{LossPoint, OptimiseOptions, Optimiser, evaluate_sdf};
+use super::prior_cache;
 use crate::priors::output::{write_normal_png, write_unit_png};
 use anyhow::{Context, Result};
 use burn::tensor::Device;
@@ -139,7 +141,30 @@ pub fn reconstruct(
         views[0].camera.width,
         views[0].camera.height
     ));
-    let priors = compute_priors(&views, &options.priors, device, &mut say)?;
+    let cache_path = recon_dir.join("priors").join("cache.bin");
+    let cache_key = prior_cache::cache_key(&views, &options.priors, options.downsample);
+    let (priors, priors_reused) = match prior_cache::load(&cache_path, &cache_key, &views) {
+        Some(cached) => {
+            say(&format!(
+                "priors: reusing {} (same images and settings)",
+                cache_path.display()
+            ));
+            let priors = Priors {
+                views: cached,
+                ps_seconds: 0.0,
+                mvs_seconds: 0.0,
+            };
+            (priors, true)
+        }
+        None => {
+            let priors = compute_priors(&views, &options.priors, device, &mut say)?;
+            // The cache only saves time: a failure to write it is reported, not fatal.
+            if let Err(error) = prior_cache::save(&cache_path, &cache_key, &priors.views) {
+                say(&format!("warning: the priors were not cached: {error:#}"));
+            }
+            (priors, false)
+        }
+    };
     stages.push(StageTime {
         name: "ps_prior".into(),
         seconds: priors.ps_seconds,
@@ -173,6 +198,7 @@ pub fn reconstruct(
         "mvs_confident_share": share(priors.views.iter().map(|p| &p.mvs_confident).collect(), masks),
         "ps_seconds": priors.ps_seconds,
         "mvs_seconds": priors.mvs_seconds,
+        "reused_from_cache": priors_reused,
     });
     say(&format!(
         "priors: {:.0} % of object pixels with a confident normal, {:.0} % with a confident depth",
