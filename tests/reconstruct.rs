@@ -74,7 +74,6 @@ fn options(iterations: usize) -> ReconstructOptions {
             fd_step: 2e-3,
             seed: 1,
             final_beta: 0.005,
-            surface_samples: 0.0,
         },
         priors: PriorOptions {
             ps: PsPrior::Robust,
@@ -204,8 +203,8 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
 const CLI_CHAMFER_BOUND_MM: f64 = 1.0;
 
 /// `rig reconstruct` end to end on a small scan: killed mid-optimisation, started again with
-/// the same command it continues its checkpoint (and reuses its cached priors), and writes a watertight mesh near the truth
-/// with `metrics.json` (stages, loss curve) beside it.
+/// the same command it continues its checkpoint (and reuses its cached priors), and writes a
+/// watertight mesh near the truth with `metrics.json` (stages, loss curve) beside it.
 #[test]
 fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
     let root = temp("cli");

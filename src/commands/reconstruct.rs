@@ -137,10 +137,6 @@ pub struct ReconstructArgs {
     /// density sharpens onto the surface instead of keeping it a few β inside the silhouettes.
     #[arg(long, default_value_t = 0.005)]
     pub final_beta: f64,
-    /// Share of each ray's importance samples placed around the surface crossing the coarse
-    /// pass found (the rest follow the coarse opacity), so a sharp density is still resolved.
-    #[arg(long, default_value_t = 0.0)]
-    pub surface_samples: f64,
     /// Seed of the initialisation and of the batches.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -402,7 +398,6 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
             fd_step: 2e-3,
             seed: args.seed,
             final_beta: args.final_beta,
-            surface_samples: args.surface_samples,
         },
         priors: PriorOptions {
             ps: args.ps,

@@ -99,13 +99,6 @@ pub struct OptimiseOptions {
     /// falls geometrically from the initial β to this over the first three quarters.
     #[serde(default)]
     pub final_beta: f64,
-    /// Share of the importance samples placed around the surface crossing the coarse pass
-    /// found on a ray (within a quarter of the coarse spacing either side), the rest drawn
-    /// from the coarse opacity. Once β is annealed far below the coarse spacing, samples drawn
-    /// from the (necessarily widened) coarse opacity are too sparse to resolve the density's
-    /// rise; these keep a few samples inside it. 0 turns it off.
-    #[serde(default)]
-    pub surface_samples: f64,
 }
 
 /// One logged point of the loss curve (means since the previous point).
@@ -488,22 +481,6 @@ impl<'a> Optimiser<'a> {
                 cdf.push(cdf.last().unwrap() + w / total);
             }
             let mut ray_t = Vec::with_capacity(samples);
-            // The first entry into the surface (f from + to −), linearly interpolated.
-            let crossing = (0..coarse.saturating_sub(1))
-                .find(|&j| fs[j] > 0.0 && fs[j + 1] <= 0.0)
-                .map(|j| ts[j] + (ts[j + 1] - ts[j]) * fs[j] / (fs[j] - fs[j + 1]));
-            let bracketing = match crossing {
-                Some(_) => ((imp as f64 * self.options.surface_samples).round() as usize).min(imp),
-                None => 0,
-            };
-            if let Some(t_hit) = crossing {
-                let half_width = 0.25 * (far - near) / coarse as f32;
-                for k in 0..bracketing {
-                    let u = (k as f32 + rng.random::<f32>()) / bracketing as f32;
-                    ray_t.push((t_hit + half_width * (2.0 * u - 1.0)).clamp(near, far));
-                }
-            }
-            let imp = imp - bracketing;
             for k in 0..imp {
                 let u = (k as f32 + rng.random::<f32>()) / imp as f32;
                 let j = cdf.partition_point(|&c| c <= u).clamp(1, coarse) - 1;

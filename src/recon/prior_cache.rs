@@ -3,7 +3,7 @@
 //! loss weights — does not spend minutes recomputing the PS and MVS priors it already has.
 //!
 //! The cache is keyed by everything the priors depend on: the prior settings, the downsampling,
-//! every view's camera and pose, and a hash of every image and mask. A key that does not match,
+//! the CNN's weights file, every view's camera and pose, and a hash of every image and mask. A key that does not match,
 //! or a file that is truncated or unreadable, is a miss (the priors are computed again and the
 //! cache rewritten); it is never an error, since the cache only saves time.
 //!
@@ -11,7 +11,8 @@
 //! view count (u64), then per view its pixel count (u64) and the six per-pixel arrays of
 //! [`ViewPriors`] in field order (normals as 3 × f32, booleans as one byte).
 
-use super::data::{PriorOptions, ReconView, ViewPriors};
+use super::data::{PriorOptions, PsPrior, ReconView, ViewPriors};
+use crate::priors::cnn::committed_weights_path;
 use anyhow::{Context, Result, bail};
 use std::hash::{Hash, Hasher};
 use std::path::Path;
@@ -41,8 +42,17 @@ pub fn cache_key(views: &[ReconView], options: &PriorOptions, downsample: u32) -
         .iter()
         .map(|v| format!("{:?} {:?}", v.camera, v.camera_from_world))
         .collect();
+    // The CNN's weights file may change between builds of one version: its size and
+    // modification time stand for its content (a touched file only costs a recomputation).
+    let weights = match options.ps {
+        PsPrior::Cnn => std::fs::metadata(committed_weights_path())
+            .map(|m| format!("{} bytes, modified {:?}", m.len(), m.modified().ok()))
+            .unwrap_or_else(|_| "absent".into()),
+        _ => "unused".into(),
+    };
     format!(
-        "mvps-rig {}; downsample {downsample}; {options:?}; views {}; pixels {:016x}; cameras {}",
+        "mvps-rig {}; downsample {downsample}; {options:?}; CNN weights {weights}; views {}; \
+         pixels {:016x}; cameras {}",
         env!("CARGO_PKG_VERSION"),
         views.len(),
         pixels.finish(),
@@ -206,7 +216,7 @@ mod tests {
         let path = dir.join("priors/cache.bin");
         let views = vec![view(4, 3, 0.5), view(4, 3, 0.25)];
         let options = PriorOptions {
-            ps: crate::recon::data::PsPrior::Robust,
+            ps: PsPrior::Robust,
             cnn: crate::priors::cnn::CnnOptions::default(),
             compute: crate::priors::cnn::ComputeDevice::Cpu,
             mvs: crate::priors::mvs::MvsOptions::default(),
