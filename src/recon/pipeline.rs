@@ -1,5 +1,6 @@
 //! The whole reconstruction of one scan folder, stage by stage, as `rig reconstruct` runs it:
-//! load → PS prior → MVS prior → normalisation (visual hull) → optimisation (resumable) →
+//! load → PS prior → MVS prior (both read from `priors/cache.bin` when a previous run of the
+//! same images and settings left them) → normalisation (visual hull) → optimisation (resumable) →
 //! mesh → `metrics.json`. Every stage's time and the loss curve go into the metrics; the
 //! priors' maps are written for the report.
 
