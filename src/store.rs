@@ -55,6 +55,7 @@ pub fn scan_camera_and_turntable(
     }
     Ok((camera, turntable))
 }
+
 /// Name of the journal.
 pub const JOURNAL: &str = "journal.jsonl";
 

@@ -3,9 +3,10 @@
 //! loss weights — does not spend minutes recomputing the PS and MVS priors it already has.
 //!
 //! The cache is keyed by everything the priors depend on: the prior settings, the downsampling,
-//! the CNN's weights file, every view's camera and pose, and a hash of every image and mask. A key that does not match,
-//! or a file that is truncated or unreadable, is a miss (the priors are computed again and the
-//! cache rewritten); it is never an error, since the cache only saves time.
+//! the CNN's weights file, every view's camera and pose, and a hash of every image and mask.
+//! A key that does not match, or a file that is truncated or unreadable, is a miss (the priors
+//! are computed again and the cache rewritten); it is never an error, since the cache only
+//! saves time.
 //!
 //! Layout (little-endian): the magic `MVPSPRI1`, the key's length (u64) and its UTF-8 text, the
 //! view count (u64), then per view its pixel count (u64) and the six per-pixel arrays of
@@ -19,8 +20,8 @@ use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"MVPSPRI1";
 
-/// The text that identifies one set of priors: settings, software version, cameras, poses and
-/// a hash of the pixels.
+/// The text that identifies one set of priors: settings, software version, CNN weights file,
+/// cameras, poses and a hash of the pixels.
 pub fn cache_key(views: &[ReconView], options: &PriorOptions, downsample: u32) -> String {
     let mut pixels = std::collections::hash_map::DefaultHasher::new();
     for view in views {
