@@ -191,3 +191,55 @@ fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder(
     assert!(difficult > easy, "easy {easy} vs hard {difficult}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Near LEDs and a perspective camera: the stack of a scan view carries each pixel's own light
+/// directions and falloff, and the robust fit through them is several times more accurate than
+/// on the same images taken as lit by distant lights from the nominal directions (the model
+/// before), whose error is a systematic outward tilt of a few degrees.
+#[test]
+fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
+    use mvps_rig::priors::photometric::{RobustOptions, angular_error, robust};
+    use mvps_rig::priors::preprocess::PsStack;
+    let dir = temp_dir("near");
+    let scan = dir.join("scan");
+    let (ok, stdout, stderr) = rig(&[
+        "sim",
+        "render",
+        "--views",
+        "1",
+        "--lights",
+        "24",
+        "--width",
+        "160",
+        "--height",
+        "128",
+        "--light-model",
+        "near",
+        "--out",
+        scan.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stdout}{stderr}");
+    let stack = PsStack::from_scan_view(&scan, 0).unwrap();
+    let geometry = stack
+        .geometry
+        .as_ref()
+        .expect("a scan view knows its camera");
+    assert_eq!(geometry.light_positions.len(), stack.lights.len());
+    let (_, truth) = sim::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+    let options = RobustOptions::default();
+    let per_pixel = angular_error(&robust(&stack, &options).normals, &truth);
+    let distant = PsStack {
+        geometry: None,
+        ..stack.clone()
+    };
+    let nominal = angular_error(&robust(&distant, &options).normals, &truth);
+    eprintln!("robust fit: per-pixel near lights {per_pixel:?}, nominal distant {nominal:?}");
+    assert!(per_pixel.pixels > 3000, "{per_pixel:?}");
+    assert!(per_pixel.mean_deg < 2.0, "{per_pixel:?}");
+    assert!(
+        per_pixel.mean_deg < 0.5 * nominal.mean_deg,
+        "{per_pixel:?} vs {nominal:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

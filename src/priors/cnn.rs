@@ -303,15 +303,21 @@ impl CnnPs {
                     false => 0.0,
                 };
                 let (sin, cos) = angle.sin_cos();
-                let lights: Vec<Vector3<f32>> = stack
-                    .lights
-                    .iter()
-                    .map(|l| Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z))
-                    .collect();
+                // Each pixel's lights in its own viewing frame (its ray as the axis: the
+                // network knows only orthographic views), then turned about that axis.
                 let built: Vec<(Vec<f32>, bool)> = chunk
                     .par_iter()
                     .map(|&i| {
                         let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
+                        let frame = stack.view_frame(i);
+                        let lights: Vec<Vector3<f32>> = stack
+                            .lights_at(i)
+                            .iter()
+                            .map(|l| {
+                                let l = frame * l;
+                                Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z)
+                            })
+                            .collect();
                         let mut map = vec![0.0; MAP_CELLS];
                         let ok = observation_map(&values, &lights, &mut map);
                         (map, ok)
@@ -331,7 +337,9 @@ impl CnnPs {
                     .as_slice::<f32>()
                     .map_err(|e| anyhow::anyhow!("reading the network's output: {e:?}"))?;
                 for (k, v) in values.chunks_exact(3).enumerate() {
-                    let turned_back = [cos * v[0] + sin * v[1], -sin * v[0] + cos * v[1], v[2]];
+                    let in_view_frame =
+                        Vector3::new(cos * v[0] + sin * v[1], -sin * v[0] + cos * v[1], v[2]);
+                    let turned_back = stack.view_frame(chunk[k]).inverse() * in_view_frame;
                     for c in 0..3 {
                         sum[k][c] += turned_back[c] as f64;
                         sum_sq[k][c] += (turned_back[c] as f64).powi(2);
@@ -355,7 +363,7 @@ impl CnnPs {
                 variance[i] = var as f32;
                 confident[i] = (var as f32) < options.tau;
                 let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
-                albedo[i] = fitted_albedo(&values, &stack.lights, &normal);
+                albedo[i] = fitted_albedo(&values, &stack.lights_at(i), &normal);
             }
         }
         Ok(CnnNormals {
@@ -962,6 +970,7 @@ mod tests {
             images,
             lights: lights.iter().map(|l| l.cast::<f32>()).collect(),
             mask,
+            geometry: None,
         };
         (stack, hard)
     }

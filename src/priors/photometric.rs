@@ -98,10 +98,11 @@ fn normal_and_albedo(b: &Vector3<f64>) -> ([f32; 3], f32) {
     ([n.x as f32, n.y as f32, n.z as f32], albedo as f32)
 }
 
-/// Runs `per_pixel` over every masked pixel in parallel.
+/// Runs `per_pixel` over every masked pixel in parallel, with the pixel's observations and
+/// its lights ([`PsStack::lights_at`]).
 fn map_pixels(
     stack: &PsStack,
-    per_pixel: impl Fn(&[f32]) -> Option<Vector3<f64>> + Sync,
+    per_pixel: impl Fn(&[f32], &[Vector3<f32>]) -> Option<Vector3<f64>> + Sync,
 ) -> NormalMap {
     let results: Vec<([f32; 3], f32)> = (0..stack.pixel_count())
         .into_par_iter()
@@ -114,7 +115,8 @@ fn map_pixels(
                 for (v, image) in values.iter_mut().zip(&stack.images) {
                     *v = image[i];
                 }
-                per_pixel(values).map_or(([0.0; 3], 0.0), |b| normal_and_albedo(&b))
+                per_pixel(values, &stack.lights_at(i))
+                    .map_or(([0.0; 3], 0.0), |b| normal_and_albedo(&b))
             },
         )
         .collect();
@@ -130,14 +132,13 @@ fn map_pixels(
 /// Woodham's least-squares photometric stereo over every unsaturated, unshadowed (non-zero)
 /// observation.
 pub fn least_squares(stack: &PsStack) -> NormalMap {
-    map_pixels(stack, |values| fit(values, &stack.lights, |_| true))
+    map_pixels(stack, |values, lights| fit(values, lights, |_| true))
 }
 
 /// Photometric stereo that rejects shadowed and specular observations per pixel (see the
 /// module documentation).
 pub fn robust(stack: &PsStack, options: &RobustOptions) -> NormalMap {
-    let lights = &stack.lights;
-    map_pixels(stack, |values| {
+    map_pixels(stack, |values, lights| {
         // Start from the middle of the brightness distribution: the darkest observations are
         // the likeliest shadows, the brightest the likeliest highlights.
         let mut sorted: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
@@ -272,6 +273,7 @@ mod tests {
             images,
             lights: lights.to_vec(),
             mask,
+            geometry: None,
         };
         (stack, truth)
     }

@@ -7,12 +7,17 @@
 //! both end up as the same [`PsStack`]. Light directions are unit vectors toward the light in
 //! the OpenCV camera frame (x right, y down, z forward). A saturated sample is not an
 //! observation of the surface's reflectance, so it is stored as NaN and every method skips it.
+//! A scan view also knows each pixel's ray and, for near LEDs, each pixel's own light
+//! directions and falloff ([`PixelGeometry`]); the methods ask the stack for a pixel's lights
+//! ([`PsStack::lights_at`]) and viewing frame ([`PsStack::view_frame`]) instead of assuming an
+//! orthographic camera under distant lights.
 
 use crate::store::{FrameKind, ScanFolder};
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
-use nalgebra::Vector3;
+use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use sim::diligent::{flip_yz, read_rows};
+use std::borrow::Cow;
 use std::collections::VecDeque;
 use std::path::Path;
 
@@ -33,12 +38,113 @@ pub struct PsStack {
     pub lights: Vec<Vector3<f32>>,
     /// Object pixels.
     pub mask: Vec<bool>,
+    /// Per-pixel viewing and lighting geometry, where the stack knows its camera (a scan view):
+    /// every method then takes each pixel's own view ray and, for near lights, its own light
+    /// directions. `None` (a DiLiGenT folder) is the orthographic, distant-light model.
+    pub geometry: Option<PixelGeometry>,
+}
+
+/// What makes a view's lighting differ from pixel to pixel: the perspective camera and near
+/// LEDs. A point 20 mm off the axis of a rig whose LEDs are 450 mm away sees every light turned
+/// by 2.5° from its nominal direction; taking the lights as distant tilts every estimated normal
+/// outward by about that much, a bias the reconstruction then integrates into a deformed shape.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PixelGeometry {
+    /// Per pixel: the unit ray through it, camera frame (toward the scene).
+    pub rays: Vec<Vector3<f32>>,
+    /// Per pixel: where its ray crosses the plane through the object's nominal centre facing
+    /// the camera, camera frame, mm. Only the lateral position matters to the light directions
+    /// (depth errors of the object's size change them a hundred times less).
+    pub points: Vec<Point3<f32>>,
+    /// Near lights' positions, camera frame, mm, one per light; empty for distant lights.
+    pub light_positions: Vec<Point3<f32>>,
+}
+
+impl PixelGeometry {
+    /// The geometry of a camera whose image holds the object's nominal centre at `centre`
+    /// (camera frame, mm), lit by lights at `light_positions` (empty: distant lights).
+    pub fn new(
+        camera: &calibration::CameraModel,
+        centre: &Point3<f64>,
+        light_positions: Vec<Point3<f32>>,
+    ) -> Self {
+        let (width, height) = (camera.width as usize, camera.height as usize);
+        let (rays, points) = (0..width * height)
+            .map(|i| {
+                let ray = camera
+                    .ray(&Point2::new((i % width) as f64, (i / width) as f64))
+                    .into_inner();
+                // The plane through the centre perpendicular to the camera's axis.
+                let point = Point3::from(ray * (centre.z / ray.z));
+                (ray.cast::<f32>(), point.cast::<f32>())
+            })
+            .unzip();
+        Self {
+            rays,
+            points,
+            light_positions,
+        }
+    }
+
+    /// The geometry shrunk by an integer `factor`: each block's mean ray and point.
+    fn downsample(&self, width: usize, height: usize, factor: usize) -> Self {
+        let (w, h) = (width / factor, height / factor);
+        let mut rays = Vec::with_capacity(w * h);
+        let mut points = Vec::with_capacity(w * h);
+        for y in 0..h {
+            for x in 0..w {
+                let (mut ray, mut point) = (Vector3::zeros(), Vector3::zeros());
+                for dy in 0..factor {
+                    for dx in 0..factor {
+                        let i = (y * factor + dy) * width + x * factor + dx;
+                        ray += self.rays[i];
+                        point += self.points[i].coords;
+                    }
+                }
+                rays.push(ray.normalize());
+                points.push(Point3::from(point / (factor * factor) as f32));
+            }
+        }
+        Self {
+            rays,
+            points,
+            light_positions: self.light_positions.clone(),
+        }
+    }
 }
 
 impl PsStack {
     /// Pixels per image.
     pub fn pixel_count(&self) -> usize {
         self.width as usize * self.height as usize
+    }
+
+    /// Unit directions toward each light from the surface seen at `pixel`, camera frame: the
+    /// near lights' own directions there, else the stack's distant ones.
+    pub fn lights_at(&self, pixel: usize) -> Cow<'_, [Vector3<f32>]> {
+        match &self.geometry {
+            Some(g) if !g.light_positions.is_empty() => {
+                let point = g.points[pixel];
+                Cow::Owned(
+                    g.light_positions
+                        .iter()
+                        .map(|p| (p - point).normalize())
+                        .collect(),
+                )
+            }
+            _ => Cow::Borrowed(&self.lights),
+        }
+    }
+
+    /// The rotation that turns the camera frame into `pixel`'s viewing frame, where the ray
+    /// through the pixel is the optical axis (+z): an orthographic method such as the CNN sees
+    /// a pixel's lights and normal in that frame. The identity without geometry.
+    pub fn view_frame(&self, pixel: usize) -> Rotation3<f32> {
+        match &self.geometry {
+            Some(g) => Rotation3::rotation_between(&g.rays[pixel], &Vector3::z())
+                .unwrap_or_else(Rotation3::identity),
+            None => Rotation3::identity(),
+        }
     }
 
     /// Checks that the parts fit together.
@@ -57,6 +163,19 @@ impl PsStack {
         }
         if let Some(bad) = self.images.iter().position(|i| i.len() != n) {
             bail!("{}: image {} has the wrong size", source.display(), bad + 1);
+        }
+        if let Some(g) = &self.geometry
+            && (g.rays.len() != n
+                || g.points.len() != n
+                || !(g.light_positions.is_empty() || g.light_positions.len() == self.lights.len()))
+        {
+            bail!(
+                "{}: the per-pixel geometry does not fit the {}×{} stack of {} lights",
+                source.display(),
+                self.width,
+                self.height,
+                self.lights.len()
+            );
         }
         if self.mask.len() != n {
             bail!(
@@ -153,15 +272,18 @@ impl PsStack {
             images,
             lights,
             mask,
+            geometry: None,
         };
         stack.validate(dir)?;
         Ok(stack)
     }
 
     /// Reads one view of a scan-store folder: its light frames minus its dark frame, divided by
-    /// the calibrated intensities, lit from the calibrated directions (near lights are taken as
-    /// distant from the object's nominal centre), with the ground-truth mask where the scan has
-    /// one (simulated scans) and a computed mask otherwise.
+    /// the calibrated intensities, lit from the calibrated directions, with the ground-truth
+    /// mask where the scan has one (simulated scans) and a computed mask otherwise. With the
+    /// calibrated camera and turntable it also gets each pixel's [`PixelGeometry`]; near lights
+    /// then light each pixel from their own positions, and its images are divided by its own
+    /// falloff as well.
     pub fn from_scan_view(dir: &Path, view: usize) -> Result<Self> {
         let folder = ScanFolder::open(dir)?;
         let manifest = folder.manifest().clone();
@@ -212,6 +334,7 @@ impl PsStack {
             lights.push(light.direction.normalize().cast::<f32>());
         }
         let (width, height) = (manifest.width, manifest.height);
+        let geometry = scan_view_geometry(dir, &manifest, lights_calibration, &mut images)?;
         let gt_mask = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
         let mask = if gt_mask.exists() {
             sim::diligent::read_mono16(&gt_mask)?
@@ -228,6 +351,7 @@ impl PsStack {
             images,
             lights,
             mask,
+            geometry,
         };
         stack.validate(dir)?;
         Ok(stack)
@@ -284,8 +408,65 @@ impl PsStack {
             images: self.images.iter().map(|im| shrink(im)).collect(),
             lights: self.lights.clone(),
             mask: shrink(&mask_values).into_iter().map(|v| v > 0.5).collect(),
+            geometry: self
+                .geometry
+                .as_ref()
+                .map(|g| g.downsample(self.width as usize, self.height as usize, f)),
         }
     }
+}
+
+/// A scan view's per-pixel geometry from its calibration, and for near lights the images
+/// divided by each pixel's own falloff (the calibrated intensities refer to the object's
+/// nominal centre; a point nearer a light or off its axis receives more or less than that).
+/// `None` when the calibration lacks the turntable axis that places the object, or was made
+/// at another image size: the stack then keeps the distant, orthographic model.
+fn scan_view_geometry(
+    dir: &Path,
+    manifest: &crate::store::ScanManifest,
+    lights_calibration: &calibration::file::LightCalibration,
+    images: &mut [Vec<f32>],
+) -> Result<Option<PixelGeometry>> {
+    let Ok((camera, turntable)) =
+        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)
+    else {
+        return Ok(None);
+    };
+    let centre = turntable.origin;
+    let near: Vec<&calibration::file::CalibratedLight> = manifest
+        .lights
+        .iter()
+        .filter_map(|&led| lights_calibration.lights.get(led as usize))
+        .collect();
+    let positions: Option<Vec<Point3<f64>>> = match lights_calibration.kind {
+        calibration::file::LightKind::Near => near.iter().map(|l| l.position_mm).collect(),
+        calibration::file::LightKind::Distant => None,
+    };
+    let Some(positions) = positions else {
+        return Ok(Some(PixelGeometry::new(&camera, &centre, Vec::new())));
+    };
+    let geometry = PixelGeometry::new(
+        &camera,
+        &centre,
+        positions.iter().map(|p| p.cast::<f32>()).collect(),
+    );
+    let exponent = lights_calibration.profile_exponent.unwrap_or(0.0) as f32;
+    for ((image, light), position) in images.iter_mut().zip(&near).zip(&positions) {
+        let position = position.cast::<f32>();
+        let centre = centre.cast::<f32>();
+        let axis = light.axis.map(|a| a.normalize().cast::<f32>());
+        let off_axis_cos = |from: &Point3<f32>| {
+            axis.map_or(1.0, |a| (from - position).normalize().dot(&a).max(1e-3))
+        };
+        let (reference, reference_cos) = ((position - centre).norm(), off_axis_cos(&centre));
+        for (value, point) in image.iter_mut().zip(&geometry.points) {
+            let distance = (position - point).norm();
+            let falloff = (reference / distance).powi(2)
+                * (off_axis_cos(point) / reference_cos).powf(exponent);
+            *value /= falloff;
+        }
+    }
+    Ok(Some(geometry))
 }
 
 /// Image names of a DiLiGenT folder: `filenames.txt`, else `001.png`, `002.png`, … while they exist.
@@ -517,6 +698,7 @@ mod tests {
             images: vec![vec![0.5], vec![0.52], vec![0.0], vec![3.0], vec![0.48]],
             lights: vec![Vector3::z(); 5],
             mask: vec![true],
+            geometry: None,
         };
         assert_eq!(stack.median_image(), vec![0.5]);
     }
@@ -529,6 +711,7 @@ mod tests {
             images: vec![vec![1.0, 2.0, 3.0, f32::NAN]],
             lights: vec![Vector3::z()],
             mask: vec![true, true, true, false],
+            geometry: None,
         };
         let small = stack.downsample(2);
         assert_eq!((small.width, small.height), (1, 1));

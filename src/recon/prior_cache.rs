@@ -195,6 +195,7 @@ mod tests {
                 images: vec![vec![value; n]; 3],
                 lights: vec![Vector3::z(); 3],
                 mask: vec![true; n],
+                geometry: None,
             },
         }
     }
