@@ -122,8 +122,8 @@ pub struct ReconstructArgs {
     /// Turn the Eikonal term off.
     #[arg(long)]
     pub no_eikonal: bool,
-    /// λ_m, the mask term's weight.
-    #[arg(long, default_value_t = 0.1)]
+    /// λ_m, the mask term's weight (the paper's is 0.1, for its one-sided term).
+    #[arg(long, default_value_t = 0.5)]
     pub lambda_mask: f64,
     /// λ_e, the Eikonal term's weight.
     #[arg(long, default_value_t = 1.0)]
@@ -137,6 +137,17 @@ pub struct ReconstructArgs {
     /// density sharpens onto the surface instead of keeping it a few β inside the silhouettes.
     #[arg(long, default_value_t = 0.005)]
     pub final_beta: f64,
+    /// Share of the training rays drawn from inside the masks; of the rest, two thirds come
+    /// from a thin band of background along the silhouettes and one third from the remaining
+    /// background. 0 draws every ray uniformly from the image (the object then gets only about
+    /// a fifth of them).
+    #[arg(long, default_value_t = 0.7, value_parser = parse_share)]
+    pub inside_ray_share: f64,
+    /// The paper's one-sided mask term: only keep rays outside the masks from meeting the
+    /// surface. By default rays inside must also meet it: otherwise only the photometric terms
+    /// keep the silhouettes from shrinking inward, and the meshes come out deflated.
+    #[arg(long)]
+    pub mask_outside_only: bool,
     /// Seed of the initialisation and of the batches.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -297,6 +308,15 @@ fn evaluate_against_ground_truth(
     }
 }
 
+/// A share between 0 and 1.
+fn parse_share(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        Ok(v) => Err(format!("{v} is not between 0 and 1")),
+        Err(e) => Err(format!("{text:?} is not a number: {e}")),
+    }
+}
+
 /// (scan folder, reconstruction folder, mesh path); a DiLiGenT-MV folder is imported first.
 fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> {
     if !args.dir.is_dir() {
@@ -398,6 +418,8 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
             fd_step: 2e-3,
             seed: args.seed,
             final_beta: args.final_beta,
+            inside_ray_share: args.inside_ray_share,
+            mask_inside: !args.mask_outside_only,
         },
         priors: PriorOptions {
             ps: args.ps,

@@ -99,6 +99,26 @@ pub struct OptimiseOptions {
     /// falls geometrically from the initial β to this over the first three quarters.
     #[serde(default)]
     pub final_beta: f64,
+    /// Share of each view's training rays drawn from the pixels inside its mask; of the rest,
+    /// two thirds come from a band of background pixels along the silhouette and one third
+    /// from anywhere else in the bounding sphere. 0 draws uniformly from every pixel whose ray
+    /// meets the sphere. The object covers a fifth of those pixels on a typical scan, so the
+    /// uniform draw spends four rays in five on background, most of them far from the object,
+    /// where the mask term has long been satisfied: the photometric terms then see a few dozen
+    /// rays a step and the silhouette's exact position is seldom tested.
+    #[serde(default)]
+    pub inside_ray_share: f64,
+    /// Also ask rays inside the mask to meet the surface: cross-entropy of their max density
+    /// against 1, beside the paper's term against 0 outside. Without it nothing but the
+    /// photometric terms keeps the silhouette from shrinking inward.
+    #[serde(default)]
+    pub mask_inside: bool,
+}
+
+/// Width of the background band along a view's silhouette for [`OptimiseOptions::inside_ray_share`],
+/// pixels: about 1.5 % of the image's larger side, at least two.
+pub fn silhouette_band_px(width: usize, height: usize) -> usize {
+    (width.max(height) / 64).max(2)
 }
 
 /// One logged point of the loss curve (means since the previous point).
@@ -182,6 +202,12 @@ pub struct Fitted {
 struct ViewRays {
     /// Pixels whose ray meets the unit sphere.
     candidates: Vec<u32>,
+    /// The candidates inside the mask.
+    inside: Vec<u32>,
+    /// The candidates outside the mask within [`silhouette_band_px`] of it.
+    band: Vec<u32>,
+    /// The remaining candidates.
+    far: Vec<u32>,
     /// Per pixel: normalised origin and unit direction.
     rays: Vec<([f32; 3], [f32; 3])>,
     /// Lights in the world frame.
@@ -246,8 +272,27 @@ fn prepare_views(
                     }
                 })
                 .collect();
+            let (width, height) = (view.stack.width as usize, view.stack.height as usize);
+            let near_mask = dilate(
+                &view.stack.mask,
+                width,
+                height,
+                silhouette_band_px(width, height),
+            );
+            let (mut inside, mut band, mut far) = (Vec::new(), Vec::new(), Vec::new());
+            for &pixel in &candidates {
+                let i = pixel as usize;
+                match (view.stack.mask[i], near_mask[i]) {
+                    (true, _) => inside.push(pixel),
+                    (false, true) => band.push(pixel),
+                    (false, false) => far.push(pixel),
+                }
+            }
             ViewRays {
                 candidates,
+                inside,
+                band,
+                far,
                 rays,
                 lights_world,
                 ps_world,
@@ -270,7 +315,25 @@ fn sphere_interval(o: &[f32; 3], d: &[f32; 3]) -> Option<(f32, f32)> {
     (far > 0.0).then(|| ((-b - root).max(0.0), far))
 }
 
-/// Φ_β(s), the Laplace CDF.
+/// `mask` dilated by a square of half-width `radius` pixels (separably: rows, then columns).
+fn dilate(mask: &[bool], width: usize, height: usize, radius: usize) -> Vec<bool> {
+    let mut rows = vec![false; mask.len()];
+    for y in 0..height {
+        for x in 0..width {
+            let (lo, hi) = (x.saturating_sub(radius), (x + radius).min(width - 1));
+            rows[y * width + x] = (lo..=hi).any(|k| mask[y * width + k]);
+        }
+    }
+    let mut out = vec![false; mask.len()];
+    for y in 0..height {
+        let (lo, hi) = (y.saturating_sub(radius), (y + radius).min(height - 1));
+        for x in 0..width {
+            out[y * width + x] = (lo..=hi).any(|k| rows[k * width + x]);
+        }
+    }
+    out
+}
+
 /// The ceiling of β at `iteration`: from the initial β down to `final_beta`, geometrically
 /// over the first three quarters of the run; unbounded when `final_beta` is 0.
 pub fn beta_cap(options: &OptimiseOptions, architecture: &Architecture, iteration: usize) -> f32 {
@@ -312,6 +375,8 @@ struct Batch {
     w_render: Vec<f32>,
     w_ps: Vec<f32>,
     w_mask: Vec<f32>,
+    /// Per ray: 1 where the two-sided mask term asks the ray to meet the surface.
+    w_mask_inside: Vec<f32>,
     /// Per ray targets.
     target: Vec<f32>,
     ps_normal: Vec<f32>,
@@ -427,8 +492,26 @@ impl<'a> Optimiser<'a> {
                 continue;
             }
             let lights = self.views[v].stack.lights.len();
+            let share = self.options.inside_ray_share.clamp(0.0, 1.0);
             for _ in 0..self.options.rays_per_view {
-                let pixel = table.candidates[rng.random_range(0..table.candidates.len())] as usize;
+                let pool = if share <= 0.0 {
+                    &table.candidates
+                } else {
+                    let u = rng.random::<f64>();
+                    let preferred = if u < share {
+                        &table.inside
+                    } else if u < share + (1.0 - share) * 2.0 / 3.0 {
+                        &table.band
+                    } else {
+                        &table.far
+                    };
+                    if preferred.is_empty() {
+                        &table.candidates
+                    } else {
+                        preferred
+                    }
+                };
+                let pixel = pool[rng.random_range(0..pool.len())] as usize;
                 let light = match single_light {
                     Some(l) => l % lights,
                     None => rng.random_range(0..lights),
@@ -506,6 +589,7 @@ impl<'a> Optimiser<'a> {
         let mut light_dirs = Vec::with_capacity(rays * 3);
         let (mut w_render, mut w_ps, mut w_mask) =
             (vec![0.0; rays], vec![0.0; rays], vec![0.0; rays]);
+        let mut w_mask_inside = vec![0.0; rays];
         let mut target = vec![0.0; rays];
         let mut ps_normal = vec![0.0; rays * 3];
         let mut mvs_points = Vec::new();
@@ -542,6 +626,9 @@ impl<'a> Optimiser<'a> {
                 if c_mvs {
                     mvs_points.extend_from_slice(&self.rays[v].mvs_points[pixel]);
                 }
+                if terms.mask && self.options.mask_inside {
+                    w_mask_inside[r] = 1.0;
+                }
             } else if terms.mask {
                 w_mask[r] = 1.0;
             }
@@ -563,6 +650,7 @@ impl<'a> Optimiser<'a> {
             w_render,
             w_ps,
             w_mask,
+            w_mask_inside,
             target,
             ps_normal,
             mvs_points,
@@ -700,10 +788,22 @@ impl<'a> Optimiser<'a> {
         }
         if terms.mask {
             let max_phi: Tensor<1> = phi.max_dim(1).reshape([b]);
-            let ce = max_phi.neg().add_scalar(1.0).clamp_min(1e-6).log().neg();
+            let ce = max_phi
+                .clone()
+                .neg()
+                .add_scalar(1.0)
+                .clamp_min(1e-6)
+                .log()
+                .neg();
             let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask.clone(), [b]), device);
             let outside = batch.w_mask.iter().sum::<f32>().max(1.0);
-            let mask = (ce * w).sum().div_scalar(outside);
+            let mut mask = (ce * w).sum().div_scalar(outside);
+            let inside_count = batch.w_mask_inside.iter().sum::<f32>();
+            if inside_count > 0.0 {
+                let ce_in = max_phi.clamp_min(1e-6).log().neg();
+                let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask_inside, [b]), device);
+                mask = mask + (ce_in * w).sum().div_scalar(inside_count);
+            }
             point.mask = scalar(&mask);
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
         }
@@ -899,4 +999,31 @@ fn load_checkpoint(dir: &Path) -> Result<Option<(CheckpointState, Vec<u8>)>> {
 /// normalised-frame point back to world mm.
 pub fn to_world(norm: &Normalisation, p: [f32; 3]) -> Point3<f64> {
     norm.to_world(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn dilation_grows_a_pixel_into_a_square_clipped_at_the_border() {
+        let (width, height) = (7, 5);
+        let mut mask = vec![false; width * height];
+        mask[width + 1] = true; // (x 1, y 1)
+        let grown = dilate(&mask, width, height, 2);
+        for y in 0..height {
+            for x in 0..width {
+                let expected = x <= 3 && y <= 3;
+                assert_eq!(grown[y * width + x], expected, "pixel ({x}, {y})");
+            }
+        }
+        assert_eq!(dilate(&mask, width, height, 0), mask);
+    }
+
+    #[test]
+    fn the_silhouette_band_scales_with_the_image_and_is_never_under_two_pixels() {
+        assert_eq!(silhouette_band_px(96, 80), 2);
+        assert_eq!(silhouette_band_px(200, 160), 3);
+        assert_eq!(silhouette_band_px(612, 512), 9);
+    }
 }
