@@ -2,9 +2,11 @@
 //! loss of paper eq. 6, Adam, and checkpoints.
 //!
 //! Per iteration:
-//! 1. rays are drawn from the chosen views (pixels whose ray meets the unit sphere), each with
-//!    one light of its view (all lights over a run; `single_light` keeps the paper's variant:
-//!    one random light per iteration for every view);
+//! 1. rays are drawn from the chosen views (pixels whose ray meets the unit sphere: by default
+//!    70 % inside the mask, 20 % in a band of background along the silhouette, 10 % from the
+//!    rest — see [`OptimiseOptions::inside_ray_share`]), each with one light of its view (all
+//!    lights over a run; `single_light` keeps the paper's variant: one random light per
+//!    iteration for every view);
 //! 2. coarse samples along each ray are evaluated without gradients, their VolSDF opacities
 //!    give a distribution, and the training samples are drawn from it (three quarters) and
 //!    stratified over the ray (one quarter) — hierarchical sampling after NeuS/VolSDF, not
@@ -19,8 +21,13 @@
 //!
 //! ```text
 //! mean_i [c_mvs |f(p_i)| + c_ps ‖n_r − n_ps‖ + (1 − c_mvs c_ps) |I − Î|]
-//!   + λ_m CE(max_j σ_j/α, 0) over rays outside the mask + λ_e E(‖∇f‖ − 1)²
+//!   + λ_m [CE(max_j σ_j/α, 0) over rays outside the mask + CE(max_j σ_j/α, 1) inside]
+//!   + λ_e E(‖∇f‖ − 1)²
 //! ```
+//!
+//! The paper's mask term is the outside half alone; the inside half is on by default
+//! ([`OptimiseOptions::mask_inside`]) because without it only the photometric terms keep the
+//! silhouettes from shrinking.
 
 use super::data::{Normalisation, ReconView, ViewPriors, depth_point, pixel_rays};
 use super::field::{Architecture, SceneField};
@@ -374,8 +381,10 @@ struct Batch {
     /// Per ray weights of the terms (0 where a term does not apply).
     w_render: Vec<f32>,
     w_ps: Vec<f32>,
+    /// Per ray outside the mask: the pixels it stands for (0 inside, or with the term off).
     w_mask: Vec<f32>,
-    /// Per ray: 1 where the two-sided mask term asks the ray to meet the surface.
+    /// Per ray inside the mask, where the two-sided mask term asks it to meet the surface: the
+    /// pixels it stands for (0 elsewhere).
     w_mask_inside: Vec<f32>,
     /// Per ray targets.
     target: Vec<f32>,
@@ -484,7 +493,7 @@ impl<'a> Optimiser<'a> {
             .options
             .single_light
             .then(|| rng.random::<u32>() as usize);
-        // (view, pixel, light, near, far)
+        // (view, pixel, light, near, far, pixels the draw stands for)
         let mut picks = Vec::new();
         for &v in &chosen {
             let table = &self.rays[v];
@@ -494,23 +503,28 @@ impl<'a> Optimiser<'a> {
             let lights = self.views[v].stack.lights.len();
             let share = self.options.inside_ray_share.clamp(0.0, 1.0);
             for _ in 0..self.options.rays_per_view {
-                let pool = if share <= 0.0 {
-                    &table.candidates
+                // The pool and the chance of drawing from it: the mask term weighs each ray by
+                // the pixels it stands for, so every pixel counts the same on either side of
+                // a silhouette however densely its pool is sampled.
+                let (pool, chance) = if share <= 0.0 {
+                    (&table.candidates, 1.0)
                 } else {
                     let u = rng.random::<f64>();
-                    let preferred = if u < share {
-                        &table.inside
-                    } else if u < share + (1.0 - share) * 2.0 / 3.0 {
-                        &table.band
+                    let band_share = (1.0 - share) * 2.0 / 3.0;
+                    let (preferred, chance) = if u < share {
+                        (&table.inside, share)
+                    } else if u < share + band_share {
+                        (&table.band, band_share)
                     } else {
-                        &table.far
+                        (&table.far, 1.0 - share - band_share)
                     };
                     if preferred.is_empty() {
-                        &table.candidates
+                        (&table.candidates, 1.0)
                     } else {
-                        preferred
+                        (preferred, chance)
                     }
                 };
+                let pixels_per_draw = (pool.len() as f64 / chance.max(1e-9)) as f32;
                 let pixel = pool[rng.random_range(0..pool.len())] as usize;
                 let light = match single_light {
                     Some(l) => l % lights,
@@ -518,7 +532,7 @@ impl<'a> Optimiser<'a> {
                 };
                 let (o, d) = &table.rays[pixel];
                 let (near, far) = sphere_interval(o, d).expect("candidates meet the sphere");
-                picks.push((v, pixel, light, near, far));
+                picks.push((v, pixel, light, near, far, pixels_per_draw));
             }
         }
         let rays = picks.len();
@@ -527,7 +541,7 @@ impl<'a> Optimiser<'a> {
         // Coarse pass: stratified, no gradients.
         let mut coarse_t = Vec::with_capacity(rays * coarse);
         let mut coarse_points = Vec::with_capacity(rays * coarse * 3);
-        for &(v, pixel, _, near, far) in &picks {
+        for &(v, pixel, _, near, far, _) in &picks {
             let (o, d) = &self.rays[v].rays[pixel];
             for j in 0..coarse {
                 let t = near + (far - near) * (j as f32 + rng.random::<f32>()) / coarse as f32;
@@ -540,7 +554,7 @@ impl<'a> Optimiser<'a> {
         let imp = samples * 3 / 4;
         let uniform = samples - imp;
         let mut t_all = Vec::with_capacity(rays * samples);
-        for (r, &(_, _, _, near, far)) in picks.iter().enumerate() {
+        for (r, &(_, _, _, near, far, _)) in picks.iter().enumerate() {
             let ts = &coarse_t[r * coarse..(r + 1) * coarse];
             let fs = &f[r * coarse..(r + 1) * coarse];
             // Opacity of each coarse interval, with β no narrower than half the coarse
@@ -595,7 +609,7 @@ impl<'a> Optimiser<'a> {
         let mut mvs_points = Vec::new();
         let mut inside_rays = 0;
         let terms = self.options.terms;
-        for (r, &(v, pixel, light, _, far)) in picks.iter().enumerate() {
+        for (r, &(v, pixel, light, _, far, pixels_per_draw)) in picks.iter().enumerate() {
             let (o, d) = &self.rays[v].rays[pixel];
             let ts = &t_all[r * samples..(r + 1) * samples];
             for j in 0..samples {
@@ -627,10 +641,10 @@ impl<'a> Optimiser<'a> {
                     mvs_points.extend_from_slice(&self.rays[v].mvs_points[pixel]);
                 }
                 if terms.mask && self.options.mask_inside {
-                    w_mask_inside[r] = 1.0;
+                    w_mask_inside[r] = pixels_per_draw;
                 }
             } else if terms.mask {
-                w_mask[r] = 1.0;
+                w_mask[r] = pixels_per_draw;
             }
         }
         for _ in 0..eikonal_points {
@@ -795,14 +809,19 @@ impl<'a> Optimiser<'a> {
                 .clamp_min(1e-6)
                 .log()
                 .neg();
+            // Each ray weighs the pixels it stands for. One-sided (the paper): the mean over
+            // background pixels. Two-sided: the sum over all pixels per object pixel, so the
+            // silhouette feels the same pull from either side.
             let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask.clone(), [b]), device);
-            let outside = batch.w_mask.iter().sum::<f32>().max(1.0);
-            let mut mask = (ce * w).sum().div_scalar(outside);
-            let inside_count = batch.w_mask_inside.iter().sum::<f32>();
-            if inside_count > 0.0 {
+            let outside = batch.w_mask.iter().sum::<f32>();
+            let object = batch.w_mask_inside.iter().sum::<f32>();
+            let mut mask = (ce * w).sum();
+            if object > 0.0 {
                 let ce_in = max_phi.clamp_min(1e-6).log().neg();
                 let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask_inside, [b]), device);
-                mask = mask + (ce_in * w).sum().div_scalar(inside_count);
+                mask = (mask + (ce_in * w).sum()).div_scalar(object);
+            } else {
+                mask = mask.div_scalar(outside.max(1e-6));
             }
             point.mask = scalar(&mask);
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
