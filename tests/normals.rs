@@ -33,6 +33,15 @@ fn temp_dir(name: &str) -> PathBuf {
     dir
 }
 
+/// Renders a simulated scan into `scan` with `rig sim render` and these options (separated by
+/// spaces).
+fn render_scan(scan: &Path, options: &str) {
+    let mut args = vec!["sim", "render", "--out", scan.to_str().unwrap()];
+    args.extend(options.split_whitespace());
+    let (ok, stdout, stderr) = rig(&args);
+    assert!(ok, "{stdout}{stderr}");
+}
+
 #[test]
 fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_literature() {
     let ball = Path::new(concat!(
@@ -73,23 +82,10 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
 fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
     let dir = temp_dir("scan");
     let scan = dir.join("scan");
-    let (ok, stdout, stderr) = rig(&[
-        "sim",
-        "render",
-        "--views",
-        "2",
-        "--lights",
-        "24",
-        "--width",
-        "160",
-        "--height",
-        "128",
-        "--light-model",
-        "distant",
-        "--out",
-        scan.to_str().unwrap(),
-    ]);
-    assert!(ok, "{stdout}{stderr}");
+    render_scan(
+        &scan,
+        "--views 2 --lights 24 --width 160 --height 128 --light-model distant",
+    );
     let out = dir.join("v1.png");
     let (ok, stdout, stderr) = rig(&[
         "normals",
@@ -132,25 +128,10 @@ fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder(
     }
     let dir = temp_dir("cnn-uncertainty");
     let scan = dir.join("scan");
-    let (ok, stdout, stderr) = rig(&[
-        "sim",
-        "render",
-        "--views",
-        "1",
-        "--lights",
-        "48",
-        "--width",
-        "128",
-        "--height",
-        "96",
-        "--material",
-        "glossy",
-        "--light-model",
-        "distant",
-        "--out",
-        scan.to_str().unwrap(),
-    ]);
-    assert!(ok, "{stdout}{stderr}");
+    render_scan(
+        &scan,
+        "--views 1 --lights 48 --width 128 --height 96 --material glossy --light-model distant",
+    );
     let stack = PsStack::from_scan_view(&scan, 0).unwrap();
     let (_, truth) = sim::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
     let calibration =
@@ -202,23 +183,10 @@ fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
     use mvps_rig::priors::preprocess::PsStack;
     let dir = temp_dir("near");
     let scan = dir.join("scan");
-    let (ok, stdout, stderr) = rig(&[
-        "sim",
-        "render",
-        "--views",
-        "1",
-        "--lights",
-        "24",
-        "--width",
-        "160",
-        "--height",
-        "128",
-        "--light-model",
-        "near",
-        "--out",
-        scan.to_str().unwrap(),
-    ]);
-    assert!(ok, "{stdout}{stderr}");
+    render_scan(
+        &scan,
+        "--views 1 --lights 24 --width 160 --height 128 --light-model near",
+    );
     let stack = PsStack::from_scan_view(&scan, 0).unwrap();
     let geometry = stack
         .geometry
