@@ -201,8 +201,9 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
 }
 
 /// The Chamfer distance the small CLI reconstruction must reach (its object is about 60 mm
-/// across, seen at 96×80 pixels: a pixel covers about 0.8 mm).
-const CLI_CHAMFER_BOUND_MM: f64 = 1.0;
+/// across, seen at 96×80 pixels: a pixel covers about 0.8 mm). It measured 0.369 mm before the
+/// near-light priors and the focused, two-sided mask term, 0.131 mm after.
+const CLI_CHAMFER_BOUND_MM: f64 = 0.4;
 
 /// `rig reconstruct` end to end on a small scan: killed mid-optimisation, started again with
 /// the same command it continues its checkpoint (and reuses its cached priors), and writes a
