@@ -334,7 +334,7 @@ impl PsStack {
             lights.push(light.direction.normalize().cast::<f32>());
         }
         let (width, height) = (manifest.width, manifest.height);
-        let geometry = scan_view_geometry(dir, &manifest, lights_calibration, &mut images)?;
+        let geometry = scan_view_geometry(dir, &manifest, lights_calibration, &mut images);
         let gt_mask = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
         let mask = if gt_mask.exists() {
             sim::diligent::read_mono16(&gt_mask)?
@@ -426,24 +426,21 @@ fn scan_view_geometry(
     manifest: &crate::store::ScanManifest,
     lights_calibration: &calibration::file::LightCalibration,
     images: &mut [Vec<f32>],
-) -> Result<Option<PixelGeometry>> {
-    let Ok((camera, turntable)) =
-        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)
-    else {
-        return Ok(None);
-    };
+) -> Option<PixelGeometry> {
+    let (camera, turntable) =
+        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height).ok()?;
     let centre = turntable.origin;
-    let near: Vec<&calibration::file::CalibratedLight> = manifest
+    let calibrated: Vec<&calibration::file::CalibratedLight> = manifest
         .lights
         .iter()
         .filter_map(|&led| lights_calibration.lights.get(led as usize))
         .collect();
     let positions: Option<Vec<Point3<f64>>> = match lights_calibration.kind {
-        calibration::file::LightKind::Near => near.iter().map(|l| l.position_mm).collect(),
+        calibration::file::LightKind::Near => calibrated.iter().map(|l| l.position_mm).collect(),
         calibration::file::LightKind::Distant => None,
     };
     let Some(positions) = positions else {
-        return Ok(Some(PixelGeometry::new(&camera, &centre, Vec::new())));
+        return Some(PixelGeometry::new(&camera, &centre, Vec::new()));
     };
     let geometry = PixelGeometry::new(
         &camera,
@@ -451,7 +448,7 @@ fn scan_view_geometry(
         positions.iter().map(|p| p.cast::<f32>()).collect(),
     );
     let exponent = lights_calibration.profile_exponent.unwrap_or(0.0) as f32;
-    for ((image, light), position) in images.iter_mut().zip(&near).zip(&positions) {
+    for ((image, light), position) in images.iter_mut().zip(&calibrated).zip(&positions) {
         let position = position.cast::<f32>();
         let centre = centre.cast::<f32>();
         let axis = light.axis.map(|a| a.normalize().cast::<f32>());
@@ -466,7 +463,7 @@ fn scan_view_geometry(
             *value /= falloff;
         }
     }
-    Ok(Some(geometry))
+    Some(geometry)
 }
 
 /// Image names of a DiLiGenT folder: `filenames.txt`, else `001.png`, `002.png`, … while they exist.
