@@ -15,19 +15,20 @@
 //! # assert_eq!(n, 0);
 //! ```
 //!
-//! It owns the stepper model and the LED levels, answers every request exactly once per
+//! It owns the LED levels and drives an [`Axis`] — the simulator's motion model
+//! ([`ModelAxis`], the default) or real firmware's step generator —, answers every request exactly once per
 //! sequence number (a repeat is answered from a small reply cache), reports `MotionDone` only
 //! when the motor has stopped, and switches every LED off when the host falls silent.
 //! Time is passed in (`now_us`, microseconds from any fixed origin), so tests need no clock.
 
+use crate::axis::{Axis, AxisEvent, ModelAxis, MotionLimits};
 use crate::frame::{
     FrameDecoder, FrameError, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, decode_payload, encode_frame,
 };
 use crate::message::{
-    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage,
+    Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, Faults, HostMessage, Identity,
     PROTOCOL_VERSION, Request, Response, Seq, Status,
 };
-use crate::stepper::Stepper;
 
 /// Most LEDs one controller drives (the rig uses 72–96).
 pub const MAX_LEDS: usize = 128;
@@ -66,9 +67,11 @@ pub struct ControllerConfig {
     pub safety_timeout_ms: u32,
     /// Largest |target| a move may have, steps (cable wind-up limit of the turntable).
     pub position_limit_steps: i32,
-    /// Where the index mark sits relative to the power-on position, steps. Real firmware reads
-    /// an index sensor instead; the model needs to know where that sensor would fire.
+    /// Where the index mark sits relative to the power-on position, steps, for the
+    /// [`ModelAxis`]. Real firmware reads an index sensor instead and ignores this.
     pub index_offset_steps: i32,
+    /// Which board and firmware this is (reported by `Hello`).
+    pub identity: Identity,
 }
 
 impl Default for ControllerConfig {
@@ -86,12 +89,28 @@ impl Default for ControllerConfig {
             safety_timeout_ms: 30_000,
             position_limit_steps: 32_000 * 4,
             index_offset_steps: 0,
+            identity: Identity {
+                firmware_version: [0, 1, 0],
+                build_id: 0,
+                board_serial: [0; 8],
+                boot_count: 1,
+            },
         }
     }
 }
 
 impl ControllerConfig {
-    /// What the controller reports in answer to `Hello`.
+    /// The speeds an axis runs this configuration with.
+    pub fn motion_limits(&self) -> MotionLimits {
+        MotionLimits {
+            steps_per_rev: self.steps_per_rev,
+            max_speed_steps_per_s: self.max_speed_steps_per_s,
+            accel_steps_per_s2: self.accel_steps_per_s2,
+        }
+    }
+
+    /// What the controller reports in answer to the first `Hello` of a session
+    /// (`session_resumed` false).
     pub fn capabilities(&self) -> Capabilities {
         Capabilities {
             protocol_version: PROTOCOL_VERSION,
@@ -103,6 +122,8 @@ impl ControllerConfig {
             max_speed_steps_per_s: self.max_speed_steps_per_s,
             accel_steps_per_s2: self.accel_steps_per_s2,
             safety_timeout_ms: self.safety_timeout_ms,
+            identity: self.identity,
+            session_resumed: false,
         }
     }
 }
@@ -168,21 +189,16 @@ impl ByteQueue {
 }
 
 /// The controller state machine. See the [module documentation](self).
-pub struct Controller {
+pub struct Controller<A: Axis = ModelAxis> {
     config: ControllerConfig,
     decoder: FrameDecoder,
     output: ByteQueue,
     dropped_frames: u32,
     leds: [u16; MAX_LEDS],
     strobe_off_at_us: Option<u64>,
-    stepper: Stepper,
-    homing: bool,
+    axis: A,
     homed: bool,
-    /// Counter position of the next index mark (meaningful until homed).
-    index_at_steps: i32,
     faults: Faults,
-    /// A zero-length move finished at once; announce it after its reply.
-    motion_done_pending: bool,
     now_us: u64,
     last_byte_us: u64,
     last_host_frame_us: u64,
@@ -191,10 +207,19 @@ pub struct Controller {
     next_reply_slot: usize,
 }
 
-impl Controller {
-    /// A controller at power-on: not homed, all LEDs off. `config.led_count` is clamped to
-    /// [`MAX_LEDS`].
-    pub fn new(mut config: ControllerConfig) -> Self {
+impl Controller<ModelAxis> {
+    /// A controller at power-on with the modelled axis: not homed, all LEDs off.
+    /// `config.led_count` is clamped to [`MAX_LEDS`].
+    pub fn new(config: ControllerConfig) -> Self {
+        let axis = ModelAxis::new(config.motion_limits(), config.index_offset_steps);
+        Self::with_axis(config, axis)
+    }
+}
+
+impl<A: Axis> Controller<A> {
+    /// A controller at power-on driving `axis`: not homed, all LEDs off. `config.led_count` is
+    /// clamped to [`MAX_LEDS`].
+    pub fn with_axis(mut config: ControllerConfig, axis: A) -> Self {
         config.led_count = config.led_count.min(MAX_LEDS as u16);
         Self {
             config,
@@ -203,12 +228,9 @@ impl Controller {
             dropped_frames: 0,
             leds: [0; MAX_LEDS],
             strobe_off_at_us: None,
-            stepper: Stepper::new(),
-            homing: false,
+            axis,
             homed: false,
-            index_at_steps: config.index_offset_steps,
             faults: Faults::default(),
-            motion_done_pending: false,
             now_us: 0,
             last_byte_us: 0,
             last_host_frame_us: 0,
@@ -261,12 +283,8 @@ impl Controller {
 
     /// Advances time: motor motion, strobe ends, the LED safety timeout.
     pub fn tick(&mut self, now_us: u64) {
-        let dt_s = now_us.saturating_sub(self.now_us) as f64 / 1e6;
         self.now_us = self.now_us.max(now_us);
-        let (speed, accel) = self.motion_limits();
-        if self.stepper.advance(dt_s, speed, accel) {
-            self.finish_motion();
-        }
+        self.poll_axis();
         if let Some(off_at) = self.strobe_off_at_us
             && self.now_us >= off_at
         {
@@ -301,11 +319,9 @@ impl Controller {
             FaultCode::OverCurrent => self.leds = [0; MAX_LEDS],
             _ => {}
         }
-        self.stepper.halt();
-        self.homing = false;
+        self.axis.halt();
         // Lost steps: the position is no longer referenced to the index mark.
         self.homed = false;
-        self.motion_done_pending = false;
         if let Some(flag) = code.flag() {
             self.faults.0 |= flag;
         }
@@ -319,12 +335,28 @@ impl Controller {
 
     /// Current motor position, steps.
     pub fn position_steps(&self) -> i32 {
-        self.stepper.position()
+        self.axis.position()
     }
 
     /// Whether the motor is turning.
     pub fn is_moving(&self) -> bool {
-        self.stepper.is_moving()
+        self.axis.is_moving()
+    }
+
+    /// The axis this controller drives.
+    pub fn axis(&self) -> &A {
+        &self.axis
+    }
+
+    /// The axis, mutably (a firmware main loop's access to its step generator).
+    pub fn axis_mut(&mut self) -> &mut A {
+        &mut self.axis
+    }
+
+    /// Whether the LEDs must be dark now: a fault is latched (hardware drivers blank their
+    /// outputs then, whatever the levels say).
+    pub fn must_blank(&self) -> bool {
+        !self.faults.is_clear()
     }
 
     /// Whether the position is referenced to the index mark.
@@ -355,9 +387,9 @@ impl Controller {
     /// The status as `QueryStatus` reports it.
     pub fn status(&self) -> Status {
         Status {
-            position: self.stepper.position(),
-            target: self.stepper.target(),
-            moving: self.stepper.is_moving(),
+            position: self.axis.position(),
+            target: self.axis.target(),
+            moving: self.axis.is_moving(),
             homed: self.homed,
             lit: self
                 .led_levels()
@@ -371,13 +403,6 @@ impl Controller {
 
     fn lit_count(&self) -> u16 {
         self.led_levels().iter().filter(|&&l| l > 0).count() as u16
-    }
-
-    fn motion_limits(&self) -> (f64, f64) {
-        (
-            self.config.max_speed_steps_per_s as f64,
-            self.config.accel_steps_per_s2 as f64,
-        )
     }
 
     fn handle_payload(&mut self, payload: &[u8], hook: &mut impl ExecutionHook) {
@@ -397,12 +422,14 @@ impl Controller {
             }
         };
         self.last_host_frame_us = self.now_us;
+        let mut session_resumed = true;
         if let Request::Hello { session, .. } = message.request
             && self.session != Some(session)
         {
             // A new host process: its sequence numbers say nothing about the old replies.
             self.replies = [None; REPLY_CACHE_LEN];
             self.session = Some(session);
+            session_resumed = false;
         }
         if let Some(cached) = self.replies.iter().flatten().find(|r| r.seq == message.seq) {
             let (bytes, len) = (cached.bytes, cached.len);
@@ -411,7 +438,13 @@ impl Controller {
             }
             return;
         }
-        let response = self.execute(&message.request);
+        let response = match self.execute(&message.request) {
+            Response::Capabilities(caps) => Response::Capabilities(Capabilities {
+                session_resumed,
+                ..caps
+            }),
+            other => other,
+        };
         hook.executed(message.seq, &message.request, &response);
         let reply = ControllerMessage::Reply {
             seq: message.seq,
@@ -429,11 +462,8 @@ impl Controller {
                 self.dropped_frames += 1;
             }
         }
-        if core::mem::take(&mut self.motion_done_pending) {
-            self.send(&ControllerMessage::Event(Event::MotionDone {
-                position: self.stepper.position(),
-            }));
-        }
+        // A run that ended at once (a zero-length move) is announced after its reply.
+        self.poll_axis();
     }
 
     fn execute(&mut self, request: &Request) -> Response {
@@ -442,7 +472,9 @@ impl Controller {
                 protocol_version, ..
             } => {
                 if protocol_version != PROTOCOL_VERSION {
-                    return Response::Error(ErrorCode::VersionMismatch);
+                    return Response::ProtocolMismatch {
+                        protocol_version: PROTOCOL_VERSION,
+                    };
                 }
                 Response::Capabilities(self.config.capabilities())
             }
@@ -450,16 +482,13 @@ impl Controller {
             Request::MoveTo { position_steps } => self.start_move(position_steps),
             Request::Stop => {
                 // A homing run cut short has not found the index: the axis stays unhomed.
-                self.homing = false;
-                let (_, accel) = self.motion_limits();
-                self.stepper.stop(accel);
+                self.axis.stop();
                 Response::Ack
             }
             Request::EmergencyStop => {
-                self.stepper.halt();
+                self.axis.halt();
                 self.leds = [0; MAX_LEDS];
                 self.strobe_off_at_us = None;
-                self.homing = false;
                 self.homed = false;
                 self.faults.0 |= Faults::EMERGENCY_STOP;
                 self.send(&ControllerMessage::Event(Event::Fault {
@@ -519,19 +548,12 @@ impl Controller {
         if !self.faults.is_clear() {
             return Response::Error(ErrorCode::Fault);
         }
-        if self.stepper.is_moving() {
+        if self.axis.is_moving() {
             return Response::Error(ErrorCode::Busy);
         }
-        let position = self.stepper.position();
-        let steps_per_rev = self.config.steps_per_rev.max(1) as i64;
-        // Turn forward (never backward, as an index sensor needs) to the next index mark.
-        let ahead = (self.index_at_steps as i64 - position as i64).rem_euclid(steps_per_rev);
-        self.homing = true;
-        self.stepper.move_to(position + ahead as i32);
-        if !self.stepper.is_moving() {
-            self.finish_homing();
-            self.motion_done_pending = true;
-        }
+        // Homing redefines the position: until it ends on the index, the old one is void.
+        self.homed = false;
+        self.axis.home();
         Response::Ack
     }
 
@@ -545,35 +567,36 @@ impl Controller {
         if target.unsigned_abs() > self.config.position_limit_steps.unsigned_abs() {
             return Response::Error(ErrorCode::OutOfRange);
         }
-        if self.stepper.is_moving() {
+        if self.axis.is_moving() {
             // The same target again is a harmless repeat; a different one must wait.
-            return if self.stepper.target() == target {
+            return if self.axis.target() == target {
                 Response::Ack
             } else {
                 Response::Error(ErrorCode::Busy)
             };
         }
-        self.stepper.move_to(target);
-        if !self.stepper.is_moving() {
-            self.motion_done_pending = true;
-        }
+        self.axis.move_to(target);
         Response::Ack
     }
 
-    fn finish_homing(&mut self) {
-        self.stepper.set_position(0);
-        self.index_at_steps = 0;
-        self.homing = false;
-        self.homed = true;
-    }
-
-    fn finish_motion(&mut self) {
-        if self.homing {
-            self.finish_homing();
-        }
-        self.send(&ControllerMessage::Event(Event::MotionDone {
-            position: self.stepper.position(),
-        }));
+    /// Hands the axis the time and announces motion that ended.
+    fn poll_axis(&mut self) {
+        let event = match self.axis.poll(self.now_us) {
+            None => return,
+            Some(AxisEvent::Stopped) => Event::MotionDone {
+                position: self.axis.position(),
+            },
+            Some(AxisEvent::Homed) => {
+                self.homed = true;
+                Event::MotionDone {
+                    position: self.axis.position(),
+                }
+            }
+            Some(AxisEvent::IndexNotFound) => Event::Fault {
+                code: FaultCode::IndexNotFound,
+            },
+        };
+        self.send(&ControllerMessage::Event(event));
     }
 
     fn send(&mut self, message: &ControllerMessage) {

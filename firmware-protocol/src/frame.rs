@@ -16,11 +16,13 @@ use crc::{CRC_32_ISO_HDLC, Crc};
 use serde::{Deserialize, Serialize};
 
 /// Largest postcard payload of one message, bytes. Every message of this protocol fits with
-/// room to spare (the largest, `Capabilities`, is at most 41 bytes).
-pub const MAX_PAYLOAD_LEN: usize = 56;
+/// room to spare (the largest, `Capabilities` with the controller's identity, is at most 63
+/// bytes).
+pub const MAX_PAYLOAD_LEN: usize = 88;
 
-/// Largest frame on the wire, both delimiters included.
-pub const MAX_FRAME_LEN: usize = 64;
+/// Largest frame on the wire, both delimiters included (64 in protocol version 1, before the
+/// `Hello` answer carried the controller's identity).
+pub const MAX_FRAME_LEN: usize = 96;
 
 /// Bytes between the delimiters of the largest frame: COBS adds one byte per 254 bytes of input.
 const MAX_ENCODED_LEN: usize = MAX_FRAME_LEN - 2;

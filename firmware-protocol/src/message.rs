@@ -10,7 +10,14 @@
 use serde::{Deserialize, Serialize};
 
 /// Version of this protocol; the host refuses a controller that reports another one.
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
+
+/// The protocol versions whose `Hello` request and mismatch answer look the same on the wire,
+/// so two ends of different versions can always tell each other which version they speak:
+/// `Request::Hello` keeps variant 0 and its two fields, and a controller answers a `Hello` of
+/// another version with [`Response::ProtocolMismatch`] naming its own (version 1 controllers
+/// answered `Error(VersionMismatch)` instead).
+pub const FIRST_VERSION_WITH_MISMATCH_REPLY: u16 = 2;
 
 /// Request sequence number. The host increments it per request (wrapping); a retry of the same
 /// request reuses it, which is how the controller recognises a repeat and answers it again
@@ -32,7 +39,9 @@ pub enum Request {
     /// Start (or resume) a session. `session` is a random number chosen once per host process:
     /// a new value clears the controller's memory of answered sequence numbers, so a restarted
     /// host that reuses numbers is never answered from a previous session's replies.
-    /// Answered with [`Response::Capabilities`].
+    /// Answered with [`Response::Capabilities`] (which carries the controller's [`Identity`]),
+    /// or [`Response::ProtocolMismatch`] when `protocol_version` is not the controller's.
+    /// This variant's index and fields never change between protocol versions.
     Hello {
         /// The host's [`PROTOCOL_VERSION`].
         protocol_version: u16,
@@ -104,6 +113,45 @@ pub enum Response {
     Pong,
     /// Refused; nothing was executed.
     Error(ErrorCode),
+    /// Answer to a [`Request::Hello`] of another protocol version: the version this controller
+    /// speaks. Nothing else is answered until a `Hello` of that version arrives.
+    ProtocolMismatch {
+        /// The controller's [`PROTOCOL_VERSION`].
+        protocol_version: u16,
+    },
+}
+
+/// Which board and firmware answered, and whether it restarted: part of every `Hello` answer.
+///
+/// The host compares it across reconnects: another `board_serial` is another board (its LEDs
+/// and calibration are not this scan's); the same board with `session_resumed == false` (or a
+/// different `boot_count`) restarted, so its home position and everything lit are gone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct Identity {
+    /// Firmware version, `[major, minor, patch]`.
+    pub firmware_version: [u8; 3],
+    /// Identifies the firmware build (the first 8 hex digits of its git commit, or a hash of
+    /// the image); 0 when unknown.
+    pub build_id: u32,
+    /// The board's unique id (the RP2040's flash unique id; the MAC address on the LM3S6965).
+    /// Its hexadecimal form is the USB serial number `--port usb:SERIAL` selects.
+    pub board_serial: [u8; 8],
+    /// Boots since the board was powered (watchdog and reset-pin restarts count), or since its
+    /// counter was last lost; 1 for the first boot.
+    pub boot_count: u32,
+}
+
+impl Identity {
+    /// `board_serial` as the 16 upper-case hexadecimal digits a USB descriptor carries.
+    pub fn serial_hex(&self) -> [u8; 16] {
+        const HEX: &[u8; 16] = b"0123456789ABCDEF";
+        let mut out = [0u8; 16];
+        for (i, byte) in self.board_serial.iter().enumerate() {
+            out[2 * i] = HEX[(byte >> 4) as usize];
+            out[2 * i + 1] = HEX[(byte & 0xF) as usize];
+        }
+        out
+    }
 }
 
 /// What a controller is and can do, reported once per [`Request::Hello`].
@@ -127,6 +175,11 @@ pub struct Capabilities {
     pub accel_steps_per_s2: u32,
     /// The controller switches every LED off after this long without a valid frame from the host.
     pub safety_timeout_ms: u32,
+    /// Which board and firmware this is.
+    pub identity: Identity,
+    /// Whether the controller already held this `Hello`'s session before it (a reconnect to a
+    /// controller that kept running); false on the first `Hello` after the controller started.
+    pub session_resumed: bool,
 }
 
 /// A snapshot of the controller's state.
@@ -202,6 +255,10 @@ pub enum FaultCode {
     /// No valid frame from the host within the safety timeout, so every LED was switched off.
     /// Not latched: the next `SetLight` works as usual.
     HostSilent,
+    /// Homing turned a full revolution (and a margin) without the index sensor firing: the
+    /// sensor is unplugged, misaligned or broken, or the table is blocked. Not latched; the
+    /// axis stays unhomed.
+    IndexNotFound,
 }
 
 impl FaultCode {
@@ -212,7 +269,7 @@ impl FaultCode {
             FaultCode::Endstop => Some(Faults::ENDSTOP),
             FaultCode::OverCurrent => Some(Faults::OVER_CURRENT),
             FaultCode::EmergencyStop => Some(Faults::EMERGENCY_STOP),
-            FaultCode::HostSilent => None,
+            FaultCode::HostSilent | FaultCode::IndexNotFound => None,
         }
     }
 }

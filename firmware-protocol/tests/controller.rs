@@ -98,6 +98,7 @@ fn hello_reports_the_configured_capabilities() {
     let mut bench = Bench::new(config);
     let caps = bench.hello();
     assert_eq!(caps, config.capabilities());
+    assert!(!caps.session_resumed, "the first Hello of a session");
     assert_eq!(caps.protocol_version, PROTOCOL_VERSION);
     assert_eq!(caps.max_frame as usize, MAX_FRAME_LEN);
 }
@@ -112,7 +113,13 @@ fn another_protocol_version_is_refused() {
             session: 1,
         },
     );
-    assert_eq!(answer, Response::Error(ErrorCode::VersionMismatch));
+    assert_eq!(
+        answer,
+        Response::ProtocolMismatch {
+            protocol_version: PROTOCOL_VERSION
+        },
+        "the answer names the controller's version, so the host can name both"
+    );
 }
 
 #[test]
@@ -453,4 +460,41 @@ fn a_frame_whose_closing_delimiter_was_lost_is_ended_by_an_idle_line() {
             response: Response::Pong
         }]
     );
+}
+
+#[test]
+fn hello_says_whether_the_controller_kept_the_session_so_the_host_can_tell_a_restart() {
+    let hello = |session| Request::Hello {
+        protocol_version: PROTOCOL_VERSION,
+        session,
+    };
+    let resumed = |response: Response| match response {
+        Response::Capabilities(caps) => caps.session_resumed,
+        other => panic!("hello answered {other:?}"),
+    };
+    let mut bench = Bench::new(ControllerConfig::default());
+    assert!(!resumed(bench.reply(1, hello(77))));
+    // A reconnect of the same host process: the controller kept running.
+    assert!(resumed(bench.reply(2, hello(77))));
+    // The controller restarted (a fresh state machine, as after a reset): the same host's
+    // Hello is no longer recognised.
+    let mut rebooted = Bench::new(ControllerConfig::default());
+    assert!(!resumed(rebooted.reply(3, hello(77))));
+}
+
+#[test]
+fn homing_on_a_model_axis_turns_forward_to_the_index_and_a_stop_leaves_it_unhomed() {
+    let mut bench = Bench::new(ControllerConfig {
+        index_offset_steps: 8000,
+        ..Default::default()
+    });
+    bench.hello();
+    bench.send(2, Request::Home);
+    bench.run_for_ms(300);
+    assert_eq!(bench.reply(3, Request::Stop), Response::Ack);
+    bench.run_for_ms(1000);
+    assert!(!bench.controller.is_homed(), "a homing run cut short");
+    bench.send(4, Request::Home);
+    assert_eq!(motion_done(&bench.run_for_ms(4000)), Some(0));
+    assert!(bench.controller.is_homed());
 }

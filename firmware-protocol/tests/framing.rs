@@ -66,6 +66,7 @@ fn arb_fault_code() -> impl Strategy<Value = FaultCode> {
         Just(FaultCode::OverCurrent),
         Just(FaultCode::EmergencyStop),
         Just(FaultCode::HostSilent),
+        Just(FaultCode::IndexNotFound),
     ]
 }
 
@@ -74,11 +75,15 @@ prop_compose! {
         protocol_version in any::<u16>(), led_count in any::<u16>(), steps_per_rev in any::<u32>(),
         max_led_level in any::<u16>(), has_trigger in any::<bool>(), max_frame in any::<u16>(),
         max_speed_steps_per_s in any::<u32>(), accel_steps_per_s2 in any::<u32>(),
-        safety_timeout_ms in any::<u32>(),
+        safety_timeout_ms in any::<u32>(), firmware_version in any::<[u8; 3]>(),
+        build_id in any::<u32>(), board_serial in any::<[u8; 8]>(), boot_count in any::<u32>(),
+        session_resumed in any::<bool>(),
     ) -> Capabilities {
         Capabilities {
             protocol_version, led_count, steps_per_rev, max_led_level, has_trigger, max_frame,
             max_speed_steps_per_s, accel_steps_per_s2, safety_timeout_ms,
+            identity: Identity { firmware_version, build_id, board_serial, boot_count },
+            session_resumed,
         }
     }
 }
@@ -100,6 +105,7 @@ fn arb_response() -> impl Strategy<Value = Response> {
         arb_status().prop_map(Response::Status),
         Just(Response::Pong),
         arb_error_code().prop_map(Response::Error),
+        any::<u16>().prop_map(|protocol_version| Response::ProtocolMismatch { protocol_version }),
     ]
 }
 
@@ -227,10 +233,18 @@ fn the_largest_message_fits_with_room_to_spare() {
             max_speed_steps_per_s: u32::MAX,
             accel_steps_per_s2: u32::MAX,
             safety_timeout_ms: u32::MAX,
+            identity: Identity {
+                firmware_version: [u8::MAX; 3],
+                build_id: u32::MAX,
+                board_serial: [u8::MAX; 8],
+                boot_count: u32::MAX,
+            },
+            session_resumed: true,
         }),
     };
     let mut payload = [0u8; 128];
     let len = postcard::to_slice(&worst, &mut payload).unwrap().len();
-    assert!(len <= 41, "worst-case payload is {len} bytes");
+    assert!(len <= 63, "worst-case payload is {len} bytes");
+    assert!(len <= MAX_PAYLOAD_LEN);
     assert!(encode(&worst).len() <= MAX_FRAME_LEN);
 }

@@ -38,6 +38,20 @@ where
     assert_eq!(decode_all::<T>(&bytes(frame_hex)), vec![message]);
 }
 
+/// The controller of PROTOCOL.md's `Capabilities` example: the default rig, firmware 0.2.0
+/// build 1a2b3c4d on board E661410403 5A2B31, third boot.
+fn example_config() -> ControllerConfig {
+    ControllerConfig {
+        identity: Identity {
+            firmware_version: [0, 2, 0],
+            build_id: 0x1a2b_3c4d,
+            board_serial: [0xE6, 0x61, 0x41, 0x04, 0x03, 0x5A, 0x2B, 0x31],
+            boot_count: 3,
+        },
+        ..ControllerConfig::default()
+    }
+}
+
 #[test]
 fn host_examples_match_protocol_md() {
     let host = |seq, request| HostMessage { seq, request };
@@ -45,11 +59,11 @@ fn host_examples_match_protocol_md() {
         host(
             1,
             Request::Hello {
-                protocol_version: 1,
+                protocol_version: 2,
                 session: 0x1234_5678,
             },
         ),
-        "00 02 01 0B 01 F8 AC D1 91 01 B9 65 3B 8E 00",
+        "00 02 01 0B 02 F8 AC D1 91 01 17 17 AF 08 00",
     );
     check(host(2, Request::Home), "00 07 02 01 EB 40 E8 04 00");
     check(
@@ -83,9 +97,27 @@ fn controller_examples_match_protocol_md() {
     check(
         reply(
             1,
-            Response::Capabilities(ControllerConfig::default().capabilities()),
+            Response::Capabilities(Capabilities {
+                session_resumed: true,
+                ..example_config().capabilities()
+            }),
         ),
-        "00 01 17 01 01 01 60 80 FA 01 FF 1F 01 40 A0 1F C0 3E B0 EA 01 6F B2 C7 CE 00",
+        "00 01 13 01 01 02 60 80 FA 01 FF 1F 01 60 A0 1F C0 3E B0 EA 01 02 02 14 CD F8 AC D1 01 E6 61 41 04 03 5A 2B 31 03 01 80 55 E2 C6 00",
+    );
+    check(
+        reply(
+            1,
+            Response::ProtocolMismatch {
+                protocol_version: 2,
+            },
+        ),
+        "00 01 08 01 05 02 42 20 FF B3 00",
+    );
+    check(
+        ControllerMessage::Event(Event::Fault {
+            code: FaultCode::IndexNotFound,
+        }),
+        "00 08 01 01 05 EB 76 F2 97 00",
     );
     check(reply(3, Response::Ack), "00 01 02 03 05 D1 8A 6C D4 00");
     check(
