@@ -312,13 +312,15 @@ impl<A: Axis> Controller<A> {
     }
 
     /// Reports a hardware fault (stall detection, end-stop switch, driver over-current). The
-    /// motor halts, the fault latches, and an [`Event::Fault`] is sent.
+    /// motor halts, every LED goes off, the fault latches, and an [`Event::Fault`] is sent.
     pub fn inject_fault(&mut self, code: FaultCode) {
-        match code {
-            FaultCode::HostSilent => return,
-            FaultCode::OverCurrent => self.leds = [0; MAX_LEDS],
-            _ => {}
+        if matches!(code, FaultCode::HostSilent | FaultCode::IndexNotFound) {
+            return;
         }
+        // Every latched fault darkens the rig: a scan must not go on lighting an object whose
+        // table stalled, and over-current may be the LEDs' own.
+        self.leds = [0; MAX_LEDS];
+        self.strobe_off_at_us = None;
         self.axis.halt();
         // Lost steps: the position is no longer referenced to the index mark.
         self.homed = false;
