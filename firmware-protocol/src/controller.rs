@@ -440,7 +440,13 @@ impl<A: Axis> Controller<A> {
             }
             return;
         }
-        let response = match self.execute(&message.request) {
+        let response = if self.session.is_none() && !message.request.is_query() {
+            // A command from a host that greeted an earlier run of this controller.
+            Response::Error(ErrorCode::NotGreeted)
+        } else {
+            self.execute(&message.request)
+        };
+        let response = match response {
             Response::Capabilities(caps) => Response::Capabilities(Capabilities {
                 session_resumed,
                 ..caps

@@ -297,6 +297,10 @@ pub enum ErrorCode {
     VersionMismatch,
     /// The request needs hardware this controller lacks (e.g. a trigger line).
     Unsupported,
+    /// No `Hello` since the controller started: it restarted (reset, watchdog, power) since the
+    /// host last greeted it, so its home position and lights are gone. The host greets it again
+    /// (and re-homes) before repeating the request. Queries are answered without a greeting.
+    NotGreeted,
 }
 
 /// Everything the controller sends.

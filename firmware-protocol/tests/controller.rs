@@ -498,3 +498,18 @@ fn homing_on_a_model_axis_turns_forward_to_the_index_and_a_stop_leaves_it_unhome
     assert_eq!(motion_done(&bench.run_for_ms(4000)), Some(0));
     assert!(bench.controller.is_homed());
 }
+
+#[test]
+fn a_restarted_controller_refuses_commands_until_greeted_but_answers_queries() {
+    let mut bench = Bench::new(ControllerConfig::default());
+    assert_eq!(bench.reply(1, Request::Ping), Response::Pong);
+    assert_eq!(
+        bench.reply(2, Request::SetLight { led: 0, level: 1 }),
+        Response::Error(ErrorCode::NotGreeted)
+    );
+    bench.hello();
+    assert_eq!(
+        bench.reply(3, Request::SetLight { led: 0, level: 1 }),
+        Response::Ack
+    );
+}

@@ -53,6 +53,7 @@ fn arb_error_code() -> impl Strategy<Value = ErrorCode> {
         Just(ErrorCode::Busy),
         Just(ErrorCode::Fault),
         Just(ErrorCode::FrameTooLong),
+        Just(ErrorCode::NotGreeted),
         Just(ErrorCode::BadFraming),
         Just(ErrorCode::VersionMismatch),
         Just(ErrorCode::Unsupported),

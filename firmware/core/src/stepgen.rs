@@ -67,16 +67,25 @@ pub struct StepGenerator {
 impl StepGenerator {
     /// A generator at rest at position 0, ticked `tick_hz` times a second. Speeds above half
     /// the tick rate are clamped to it.
-    pub fn new(limits: MotionLimits, tick_hz: u32) -> Self {
-        let tick_hz = tick_hz.max(1) as u64;
-        let accel_q = ((limits.accel_steps_per_s2.max(1) as u64) << 32) / (tick_hz * tick_hz);
-        let accel_q = accel_q.max(1);
-        let vmax_q = (((limits.max_speed_steps_per_s.max(1) as u64) << 32) / tick_hz)
-            .min(ONE_STEP / 2 - 1)
-            .max(accel_q);
-        let max_brake_steps = ((vmax_q as u128 * vmax_q as u128 / (2 * accel_q as u128)) >> 32)
-            .min(u32::MAX as u128 - 2) as u32
-            + 2;
+    pub const fn new(limits: MotionLimits, tick_hz: u32) -> Self {
+        const fn at_least(value: u64, floor: u64) -> u64 {
+            if value < floor { floor } else { value }
+        }
+        let tick_hz = at_least(tick_hz as u64, 1);
+        let accel = at_least(limits.accel_steps_per_s2 as u64, 1);
+        let speed = at_least(limits.max_speed_steps_per_s as u64, 1);
+        let accel_q = at_least((accel << 32) / (tick_hz * tick_hz), 1);
+        let mut vmax_q = (speed << 32) / tick_hz;
+        if vmax_q > ONE_STEP / 2 - 1 {
+            vmax_q = ONE_STEP / 2 - 1;
+        }
+        let vmax_q = at_least(vmax_q, accel_q);
+        let brake = (vmax_q as u128 * vmax_q as u128 / (2 * accel_q as u128)) >> 32;
+        let max_brake_steps = if brake > (u32::MAX - 2) as u128 {
+            u32::MAX
+        } else {
+            brake as u32 + 2
+        };
         Self {
             limits,
             accel_q,

@@ -183,3 +183,18 @@ fn halt_stops_dead_without_an_event() {
     assert_eq!(generator.position(), at);
     assert_eq!(generator.take_event(), None);
 }
+
+#[test]
+fn homing_from_power_on_with_the_qemu_boards_settings() {
+    let qemu = MotionLimits {
+        steps_per_rev: 3200,
+        max_speed_steps_per_s: 4000,
+        accel_steps_per_s2: 40_000,
+    };
+    let mut generator = StepGenerator::new(qemu, TICK_HZ);
+    let mut table = EmulatedTurntable::new(3200, 700, 16);
+    generator.home();
+    let (event, ticks) = run(&mut generator, &mut table);
+    assert_eq!(event, AxisEvent::Homed, "after {ticks} ticks");
+    assert_eq!(table.mechanical_steps(), 700);
+}
