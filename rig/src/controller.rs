@@ -10,6 +10,11 @@
 //!   serial number — repeats `Hello` with the same session nonce (so the controller's reply
 //!   cache still recognises the interrupted request), checks the controller is the same one,
 //!   and carries on.
+//! - A controller that restarted (reset, watchdog, power) is noticed — by `session_resumed`
+//!   and the boot counter in its `Hello` answer after a reconnect, or by `NotGreeted` when the
+//!   port stayed open — greeted again, counted in [`SerialController::restarts`], re-homed
+//!   before the next move if it had been homed, and announced as [`LinkEvent::Restarted`]. A
+//!   different board (another serial) after a reconnect is refused.
 //! - `move_to` resolves on `MotionDone`; it also polls the status, since an event can be lost on
 //!   a noisy line or during a reconnect, and gives up after the trapezoidal move time plus a
 //!   margin.
@@ -23,7 +28,7 @@ use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle, trape
 use async_trait::async_trait;
 use firmware_protocol::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError,
-    HostMessage, MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload,
+    HostMessage, Identity, MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload,
     encode_frame,
 };
 use serialport::SerialPort;
@@ -55,6 +60,10 @@ pub struct ControllerOptions {
     pub attempts: u32,
     /// How long to keep trying to re-open a port that disappeared.
     pub reconnect_timeout: Duration,
+    /// How long the first connect keeps greeting a controller that does not answer yet: a
+    /// board that resets when its port opens (Arduino-style auto-reset, a USB CDC device
+    /// still enumerating, QEMU noticing its pty was opened) needs a second or two.
+    pub connect_timeout: Duration,
     /// Status poll interval while waiting for a move.
     pub status_poll_interval: Duration,
     /// Slack added to the computed move time before a move counts as stuck.
@@ -68,6 +77,7 @@ impl Default for ControllerOptions {
             reply_timeout: Duration::from_millis(100),
             attempts: 10,
             reconnect_timeout: Duration::from_secs(10),
+            connect_timeout: Duration::from_secs(5),
             status_poll_interval: Duration::from_millis(250),
             move_margin: Duration::from_secs(2),
         }
@@ -86,6 +96,12 @@ pub enum LinkEvent {
         /// The controller's state right after reconnecting.
         status: Status,
     },
+    /// The controller restarted since the host last greeted it: its home position and lights
+    /// were lost. Frames captured across it must be retaken.
+    Restarted {
+        /// The controller's boot counter now.
+        boot_count: u32,
+    },
 }
 
 /// Counters of the link's health since connecting.
@@ -97,6 +113,8 @@ pub struct LinkStats {
     pub retransmits: u64,
     /// Times the port was re-opened.
     pub reconnects: u64,
+    /// Times the controller was found restarted.
+    pub restarts: u64,
 }
 
 enum Incoming {
@@ -222,6 +240,11 @@ struct Inner {
     options: ControllerOptions,
     session: u32,
     capabilities: OnceLock<Capabilities>,
+    /// The identity of the last `Hello` answer.
+    identity: StdMutex<Option<Identity>>,
+    /// Whether the axis was homed through this driver (so a restart must re-home it).
+    homed: AtomicBool,
+    restarts: AtomicU64,
     next_seq: AtomicU16,
     /// Holding this lock is holding the right to have a request in flight.
     link: Mutex<Option<Link>>,
@@ -245,6 +268,9 @@ impl SerialController {
             options,
             session: rand::random(),
             capabilities: OnceLock::new(),
+            identity: StdMutex::new(None),
+            homed: AtomicBool::new(false),
+            restarts: AtomicU64::new(0),
             next_seq: AtomicU16::new(1),
             link: Mutex::new(None),
             dispatch: Arc::new(Dispatch {
@@ -255,9 +281,37 @@ impl SerialController {
             retransmits: AtomicU64::new(0),
             reconnects: AtomicU64::new(0),
         });
-        let link = inner.open_and_greet().await?;
+        let started = Instant::now();
+        let link = loop {
+            match inner.open_and_greet().await {
+                Ok(link) => break link,
+                // Silence or a vanishing port may be a board still starting; anything else
+                // (no such port, another protocol, permissions) will not change by waiting.
+                Err(
+                    e @ (ControllerError::NoAnswer { .. } | ControllerError::Disconnected { .. }),
+                ) => {
+                    if started.elapsed() >= inner.options.connect_timeout {
+                        return Err(e);
+                    }
+                    tracing::debug!(error = %e, "controller not answering yet");
+                    tokio::time::sleep(REOPEN_INTERVAL).await;
+                }
+                Err(e) => return Err(e),
+            }
+        };
         *inner.link.lock().await = Some(link);
         Ok(Self { inner })
+    }
+
+    /// Which board and firmware answered the last `Hello`.
+    pub fn identity(&self) -> Option<Identity> {
+        *lock(&self.inner.identity)
+    }
+
+    /// Times the controller was found restarted since connecting. A frame captured while this
+    /// changed was lit (or not) by a controller that lost its state: retake it.
+    pub fn restarts(&self) -> u64 {
+        self.inner.restarts.load(Ordering::Relaxed)
     }
 
     /// What the controller reported at the handshake.
@@ -280,6 +334,7 @@ impl SerialController {
             requests: self.inner.requests.load(Ordering::Relaxed),
             retransmits: self.inner.retransmits.load(Ordering::Relaxed),
             reconnects: self.inner.reconnects.load(Ordering::Relaxed),
+            restarts: self.inner.restarts.load(Ordering::Relaxed),
         }
     }
 
@@ -318,11 +373,28 @@ impl SerialController {
         // The index mark is at most one revolution ahead.
         let homing_distance = self.capabilities().steps_per_rev as f64;
         self.wait_for_motion(0, homing_distance, events).await?;
+        self.inner.homed.store(true, Ordering::SeqCst);
         Ok(())
     }
 
     /// Moves to an absolute position and waits until the motor has stopped there.
     pub async fn move_to_steps(&self, target: i32) -> Result<i32, ControllerError> {
+        match self.move_once(target).await {
+            // Homed before, unhomed now: the controller restarted under us. Its reference is
+            // gone, and a move without one would offset every view: re-home first.
+            Err(ControllerError::Refused {
+                code: ErrorCode::NotHomed,
+                ..
+            }) if self.inner.homed.load(Ordering::SeqCst) => {
+                tracing::warn!(port = %self.port_name(), "controller lost its home; re-homing");
+                self.home().await?;
+                self.move_once(target).await
+            }
+            other => other,
+        }
+    }
+
+    async fn move_once(&self, target: i32) -> Result<i32, ControllerError> {
         let start = self.status().await?.position;
         let events = self.subscribe();
         self.acknowledged(Request::MoveTo {
@@ -510,6 +582,13 @@ impl Inner {
         let port = link.path.display().to_string();
         let caps = match self.exchange(&mut link, self.next_seq(), hello).await {
             Ok(Response::Capabilities(caps)) => caps,
+            Ok(Response::ProtocolMismatch { protocol_version }) => {
+                return Err(self.mismatch(&port, protocol_version.to_string()));
+            }
+            // Version 1 controllers refused without saying which version they speak.
+            Ok(Response::Error(ErrorCode::VersionMismatch)) => {
+                return Err(self.mismatch(&port, "1 (or another without mismatch answers)".into()));
+            }
             Ok(Response::Error(code)) => return Err(self.refused(hello, code)),
             Ok(other) => return Err(self.unexpected(hello, other)),
             Err(ExchangeError::NoAnswer(attempts)) => {
@@ -527,8 +606,9 @@ impl Inner {
             }
         };
         if caps.protocol_version != PROTOCOL_VERSION {
-            return Err(self.refused(hello, ErrorCode::VersionMismatch));
+            return Err(self.mismatch(&port, caps.protocol_version.to_string()));
         }
+        self.check_identity(&port, &caps)?;
         let known = *self.capabilities.get_or_init(|| caps);
         if known.led_count != caps.led_count || known.steps_per_rev != caps.steps_per_rev {
             return Err(ControllerError::Changed {
@@ -540,6 +620,71 @@ impl Inner {
             });
         }
         Ok(link)
+    }
+
+    fn mismatch(&self, port: &str, controller_version: String) -> ControllerError {
+        ControllerError::ProtocolMismatch {
+            port: port.to_string(),
+            host_version: PROTOCOL_VERSION,
+            controller_version,
+        }
+    }
+
+    /// Compares the identity in a `Hello` answer with the last one: another board is refused,
+    /// a restart of the same board is counted and announced.
+    fn check_identity(&self, port: &str, caps: &Capabilities) -> Result<(), ControllerError> {
+        let now = caps.identity;
+        let before = lock(&self.identity).replace(now);
+        let Some(before) = before else {
+            return Ok(());
+        };
+        if before.board_serial != now.board_serial {
+            *lock(&self.identity) = Some(before);
+            return Err(ControllerError::Changed {
+                port: port.to_string(),
+                what: format!(
+                    "board {} before, {} now (its LEDs and calibration are not this scan's)",
+                    String::from_utf8_lossy(&before.serial_hex()),
+                    String::from_utf8_lossy(&now.serial_hex())
+                ),
+            });
+        }
+        if !caps.session_resumed || before.boot_count != now.boot_count {
+            self.note_restart(port, now.boot_count);
+        }
+        Ok(())
+    }
+
+    fn note_restart(&self, port: &str, boot_count: u32) {
+        self.restarts.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(port, boot_count, "controller restarted: home and lights lost");
+        let _ = self.dispatch.events.send(LinkEvent::Restarted { boot_count });
+    }
+
+    /// Greets a controller that answered `NotGreeted` (it restarted with the port open).
+    async fn greet_again(&self, link: &mut Link) -> Result<(), ControllerError> {
+        let hello = Request::Hello {
+            protocol_version: PROTOCOL_VERSION,
+            session: self.session,
+        };
+        let port = link.path.display().to_string();
+        match self.exchange(link, self.next_seq(), hello).await {
+            Ok(Response::Capabilities(caps)) => {
+                self.check_identity(&port, &caps)?;
+                // A Hello answer that claims the session resumed cannot follow NotGreeted;
+                // count the restart either way.
+                if caps.session_resumed {
+                    self.note_restart(&port, caps.identity.boot_count);
+                }
+                Ok(())
+            }
+            Ok(other) => Err(self.unexpected(hello, other)),
+            Err(_) => Err(ControllerError::NoAnswer {
+                port,
+                request: "Hello".into(),
+                attempts: self.options.attempts,
+            }),
+        }
     }
 
     async fn reconnect(&self) -> Result<Link, ControllerError> {
@@ -587,7 +732,8 @@ impl Inner {
 
     async fn transact(&self, request: Request) -> Result<Response, ControllerError> {
         let mut link = self.link.lock().await;
-        let seq = self.next_seq();
+        let mut seq = self.next_seq();
+        let mut greetings = 0;
         loop {
             let usable = link
                 .as_ref()
@@ -598,6 +744,16 @@ impl Inner {
             }
             let Some(open) = link.as_mut() else { continue };
             match self.exchange(open, seq, request).await {
+                Ok(Response::Error(ErrorCode::NotGreeted)) if !request.is_query() => {
+                    greetings += 1;
+                    if greetings > 2 {
+                        return Err(self.refused(request, ErrorCode::NotGreeted));
+                    }
+                    self.greet_again(open).await?;
+                    // The restarted controller executed nothing: send the request again under
+                    // a fresh number (this one is answered from its cache).
+                    seq = self.next_seq();
+                }
                 Ok(response) => {
                     self.requests.fetch_add(1, Ordering::Relaxed);
                     return Ok(response);
@@ -705,5 +861,8 @@ impl LightArray for SerialController {
 
     async fn strobe(&self, led: u16, level: u16, duration_us: u32) -> Result<(), HardwareError> {
         Ok(self.strobe_led(led, level, duration_us).await?)
+    }
+    fn restarts(&self) -> u64 {
+        SerialController::restarts(self)
     }
 }

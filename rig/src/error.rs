@@ -62,6 +62,19 @@ pub enum ControllerError {
         /// What differs.
         what: String,
     },
+    /// The controller speaks another protocol version (its firmware is older or newer than
+    /// this program).
+    #[error(
+        "controller on {port} speaks protocol version {controller_version}, this program version {host_version}: flash the firmware that matches this rig program (docs/hardware.md)"
+    )]
+    ProtocolMismatch {
+        /// The port path.
+        port: String,
+        /// This program's protocol version.
+        host_version: u16,
+        /// The controller's, as text ("1 or older" when a version 1 controller only refused).
+        controller_version: String,
+    },
     /// The port went away and did not come back in time.
     #[error("serial port {port} disappeared and did not come back within {waited:?}")]
     Disconnected {
@@ -168,5 +181,6 @@ fn describe_code(code: ErrorCode) -> &'static str {
         ErrorCode::BadFraming => "the frame was garbled",
         ErrorCode::VersionMismatch => "it speaks another protocol version",
         ErrorCode::Unsupported => "its hardware lacks this feature",
+        ErrorCode::NotGreeted => "it restarted and has not been greeted since",
     }
 }

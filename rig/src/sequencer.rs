@@ -173,9 +173,21 @@ pub async fn run_sequence(
                 rig.lights.all_off().await.map_err(at(view, kind))?;
                 return Ok(SequenceOutcome::Interrupted);
             }
-            let frame = capture_one(rig, plan, kind, &mut exposure)
-                .await
-                .map_err(at(view, kind))?;
+            let frame = loop {
+                let restarts = rig.lights.restarts();
+                let frame = capture_one(rig, plan, kind, &mut exposure)
+                    .await
+                    .map_err(at(view, kind))?;
+                if rig.lights.restarts() == restarts {
+                    break frame;
+                }
+                // The controller restarted while this frame was lit: its light cannot be
+                // trusted, and the table may have lost its reference. Re-home, return, retake.
+                tracing::warn!(view, ?kind, "controller restarted during the frame; retaking it");
+                rig.turntable.home().await.map_err(at(view, kind))?;
+                rig.turntable.move_to(angle).await.map_err(at(view, kind))?;
+                tokio::time::sleep(plan.settle).await;
+            };
             let captured = CapturedFrame {
                 view,
                 kind,

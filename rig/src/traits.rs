@@ -55,6 +55,12 @@ pub trait LightArray: Send + Sync {
             capability: "hardware-triggered strobes",
         })
     }
+    /// How often the controller behind these lights was found restarted (it lost its state,
+    /// so a frame captured while this changed must be retaken). Lights without a controller
+    /// that can restart report 0.
+    fn restarts(&self) -> u64 {
+        0
+    }
 }
 
 /// Radians to the nearest whole motor step.

@@ -427,6 +427,9 @@ fn main() -> ! {
             pending_len = firmware.pop_output(&mut pending);
         }
         pending_at += uart.write_some(&pending[pending_at..pending_len]);
+        // Sleep until the next step tick (50 µs): the loop still runs 20 000 times a second,
+        // and QEMU idles instead of spinning a host core.
+        cortex_m::asm::wfi();
     }
 }
 
