@@ -28,8 +28,8 @@ use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle, trape
 use async_trait::async_trait;
 use firmware_protocol::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError,
-    HostMessage, Identity, MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status, decode_payload,
-    encode_frame,
+    HostMessage, Identity, MAX_FRAME_LEN, PROTOCOL_VERSION, Request, Response, Seq, Status,
+    decode_payload, encode_frame,
 };
 use serialport::SerialPort;
 use std::io::{self, Read, Write};
@@ -657,8 +657,15 @@ impl Inner {
 
     fn note_restart(&self, port: &str, boot_count: u32) {
         self.restarts.fetch_add(1, Ordering::Relaxed);
-        tracing::warn!(port, boot_count, "controller restarted: home and lights lost");
-        let _ = self.dispatch.events.send(LinkEvent::Restarted { boot_count });
+        tracing::warn!(
+            port,
+            boot_count,
+            "controller restarted: home and lights lost"
+        );
+        let _ = self
+            .dispatch
+            .events
+            .send(LinkEvent::Restarted { boot_count });
     }
 
     /// Greets a controller that answered `NotGreeted` (it restarted with the port open).

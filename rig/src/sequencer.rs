@@ -183,7 +183,11 @@ pub async fn run_sequence(
                 }
                 // The controller restarted while this frame was lit: its light cannot be
                 // trusted, and the table may have lost its reference. Re-home, return, retake.
-                tracing::warn!(view, ?kind, "controller restarted during the frame; retaking it");
+                tracing::warn!(
+                    view,
+                    ?kind,
+                    "controller restarted during the frame; retaking it"
+                );
                 rig.turntable.home().await.map_err(at(view, kind))?;
                 rig.turntable.move_to(angle).await.map_err(at(view, kind))?;
                 tokio::time::sleep(plan.settle).await;

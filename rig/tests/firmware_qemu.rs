@@ -37,12 +37,22 @@ fn firmware_dir() -> PathBuf {
 
 /// Why the emulated-firmware tests cannot run here, if they cannot.
 fn missing_tools() -> Option<String> {
-    if Command::new("qemu-system-arm").arg("--version").output().is_err() {
+    if Command::new("qemu-system-arm")
+        .arg("--version")
+        .output()
+        .is_err()
+    {
         return Some("qemu-system-arm not found (Debian: apt-get install qemu-system-arm)".into());
     }
-    let sysroot = Command::new("rustc").args(["--print", "sysroot"]).output().ok()?;
+    let sysroot = Command::new("rustc")
+        .args(["--print", "sysroot"])
+        .output()
+        .ok()?;
     let sysroot = String::from_utf8_lossy(&sysroot.stdout).trim().to_string();
-    if !Path::new(&sysroot).join("lib/rustlib/thumbv7m-none-eabi").exists() {
+    if !Path::new(&sysroot)
+        .join("lib/rustlib/thumbv7m-none-eabi")
+        .exists()
+    {
         return Some(
             "Rust target thumbv7m-none-eabi missing (rustup target add thumbv7m-none-eabi)".into(),
         );
@@ -63,14 +73,23 @@ fn firmware_elf() -> &'static Result<PathBuf, String> {
         let status = Command::new(env!("CARGO"))
             // From the crate's folder, so its .cargo/config.toml (linker script) applies.
             .current_dir(firmware_dir())
-            .args(["build", "--release", "--locked", "--target", "thumbv7m-none-eabi"])
+            .args([
+                "build",
+                "--release",
+                "--locked",
+                "--target",
+                "thumbv7m-none-eabi",
+            ])
             .env("CARGO_TARGET_DIR", &target_dir)
             .env("RIG_SAFETY_TIMEOUT_MS", SAFETY_TIMEOUT_MS.to_string())
             .env_remove("RUSTFLAGS")
             .status()
             .map_err(|e| format!("cannot run cargo: {e}"))?;
         if !status.success() {
-            return Err(format!("cross-building {} failed", firmware_dir().display()));
+            return Err(format!(
+                "cross-building {} failed",
+                firmware_dir().display()
+            ));
         }
         let elf = target_dir.join("thumbv7m-none-eabi/release/firmware-lm3s6965");
         let bytes = std::fs::read(&elf).map_err(|e| format!("{}: {e}", elf.display()))?;
@@ -92,7 +111,11 @@ fn memory_use(elf: &[u8]) -> Option<(u64, u64)> {
     if elf.get(..5)? != b"\x7fELF\x01" {
         return None;
     }
-    let (shoff, shentsize, shnum) = (u32_at(0x20)? as usize, u16_at(0x2E)? as usize, u16_at(0x30)?);
+    let (shoff, shentsize, shnum) = (
+        u32_at(0x20)? as usize,
+        u16_at(0x2E)? as usize,
+        u16_at(0x30)?,
+    );
     const SHF_ALLOC: u32 = 2;
     const SHT_NOBITS: u32 = 8;
     let (mut flash, mut ram) = (0u64, 0u64);
@@ -139,15 +162,19 @@ mod tempdir {
 
 impl Qemu {
     fn boot(elf: &Path) -> Qemu {
-        let dir = std::env::temp_dir().join(format!(
-            "rig-qemu-{}-{}",
-            std::process::id(),
-            rand_suffix()
-        ));
+        let dir =
+            std::env::temp_dir().join(format!("rig-qemu-{}-{}", std::process::id(), rand_suffix()));
         std::fs::create_dir_all(&dir).unwrap();
         let monitor = dir.join("monitor.sock");
         let mut child = Command::new("qemu-system-arm")
-            .args(["-M", "lm3s6965evb", "-nographic", "-serial", "pty", "-monitor"])
+            .args([
+                "-M",
+                "lm3s6965evb",
+                "-nographic",
+                "-serial",
+                "pty",
+                "-monitor",
+            ])
             .arg(format!("unix:{},server,nowait", monitor.display()))
             .arg("-kernel")
             .arg(elf)
@@ -166,7 +193,11 @@ impl Qemu {
             std::thread::spawn(move || {
                 for line in BufReader::new(stream).lines().map_while(Result::ok) {
                     if let Some(at) = line.find("/dev/pts/") {
-                        let path = line[at..].split_whitespace().next().unwrap_or("").to_string();
+                        let path = line[at..]
+                            .split_whitespace()
+                            .next()
+                            .unwrap_or("")
+                            .to_string();
                         let _ = tx.send(path);
                     }
                 }
@@ -247,7 +278,11 @@ impl NoisyLine {
                         if random() < drop_rate {
                             continue;
                         }
-                        out.push(if random() < corrupt_rate { byte ^ 0x5A } else { byte });
+                        out.push(if random() < corrupt_rate {
+                            byte ^ 0x5A
+                        } else {
+                            byte
+                        });
                     }
                     let _ = to.write_all(&out);
                 }
@@ -279,7 +314,10 @@ async fn connect(port: &Path) -> SerialController {
     let rig = SerialController::connect(selector, options)
         .await
         .expect("the emulated firmware answers Hello");
-    eprintln!("first Hello answered after {:.2} s", started.elapsed().as_secs_f64());
+    eprintln!(
+        "first Hello answered after {:.2} s",
+        started.elapsed().as_secs_f64()
+    );
     rig
 }
 
@@ -309,7 +347,9 @@ fn motion_done(events: &mut tokio::sync::broadcast::Receiver<LinkEvent>) -> Vec<
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hello_home_and_moves_end_with_motion_done() {
-    let Some((_guard, qemu)) = board() else { return };
+    let Some((_guard, qemu)) = board() else {
+        return;
+    };
     let started = Instant::now();
     let rig = connect(&qemu.pty).await;
     let caps = rig.capabilities();
@@ -321,7 +361,9 @@ async fn hello_home_and_moves_end_with_motion_done() {
     assert_eq!(identity.firmware_version, [0, 2, 0]);
 
     let mut events = rig.subscribe();
-    rig.home().await.expect("homing on the emulated index sensor");
+    rig.home()
+        .await
+        .expect("homing on the emulated index sensor");
     assert_eq!(motion_done(&mut events), vec![0]);
     assert!(rig.status().await.unwrap().homed);
     for view in 0..8 {
@@ -332,12 +374,17 @@ async fn hello_home_and_moves_end_with_motion_done() {
     assert!(seen.len() >= 7, "MotionDone for each move: {seen:?}");
     assert_eq!(rig.status().await.unwrap().position, 7 * 400);
     assert_eq!(rig.stats().retransmits, 0, "a clean line needs no retries");
-    eprintln!("emulated: hello, home, 8 moves in {:.2} s", started.elapsed().as_secs_f64());
+    eprintln!(
+        "emulated: hello, home, 8 moves in {:.2} s",
+        started.elapsed().as_secs_f64()
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lights_levels_and_a_strobe() {
-    let Some((_guard, qemu)) = board() else { return };
+    let Some((_guard, qemu)) = board() else {
+        return;
+    };
     let rig = connect(&qemu.pty).await;
     for led in [0u16, 23, 24, 95] {
         rig.set_led(led, 100 + led).await.unwrap();
@@ -345,7 +392,10 @@ async fn lights_levels_and_a_strobe() {
     let status = rig.status().await.unwrap();
     assert_eq!((status.lit, status.lit_count), (Some(0), 4));
     let refused = rig.set_led(96, 1).await.unwrap_err();
-    assert!(matches!(refused, ControllerError::Refused { .. }), "{refused}");
+    assert!(
+        matches!(refused, ControllerError::Refused { .. }),
+        "{refused}"
+    );
     rig.all_leds_off().await.unwrap();
     assert_eq!(rig.status().await.unwrap().lit_count, 0);
     rig.strobe_led(42, 4095, 300_000).await.unwrap();
@@ -354,15 +404,23 @@ async fn lights_levels_and_a_strobe() {
     // than the host's, so allow it time, and report what it took.
     let started = Instant::now();
     while rig.status().await.unwrap().lit.is_some() {
-        assert!(started.elapsed() < Duration::from_secs(3), "the strobe never ended");
+        assert!(
+            started.elapsed() < Duration::from_secs(3),
+            "the strobe never ended"
+        );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    eprintln!("300 ms strobe ended {:.0} ms after its Ack (host clock)", started.elapsed().as_secs_f64() * 1000.0);
+    eprintln!(
+        "300 ms strobe ended {:.0} ms after its Ack (host clock)",
+        started.elapsed().as_secs_f64() * 1000.0
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
-    let Some((_guard, qemu)) = board() else { return };
+    let Some((_guard, qemu)) = board() else {
+        return;
+    };
     let rig = connect(&qemu.pty).await;
     let mut events = rig.subscribe();
     rig.set_led(7, 2000).await.unwrap();
@@ -386,7 +444,9 @@ async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scan_sequence_survives_corrupted_and_dropped_bytes() {
-    let Some((_guard, qemu)) = board() else { return };
+    let Some((_guard, qemu)) = board() else {
+        return;
+    };
     let line = NoisyLine::new(&qemu.pty, 0.01, 0.01);
     let rig = connect(&line.host_side).await;
     rig.home().await.unwrap();
@@ -401,13 +461,18 @@ async fn a_scan_sequence_survives_corrupted_and_dropped_bytes() {
     let status = rig.status().await.unwrap();
     assert_eq!(status.position, 5 * STEPS_PER_REV as i32 / 6);
     assert_eq!(status.lit_count, 0);
-    assert!(rig.stats().retransmits > 0, "1 % noise must have cost retries");
+    assert!(
+        rig.stats().retransmits > 0,
+        "1 % noise must have cost retries"
+    );
     eprintln!("noisy line: {:?}", rig.stats());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_board_reset_mid_scan_is_noticed_rehomed_and_counted() {
-    let Some((_guard, qemu)) = board() else { return };
+    let Some((_guard, qemu)) = board() else {
+        return;
+    };
     let rig = connect(&qemu.pty).await;
     rig.home().await.unwrap();
     rig.move_to_steps(800).await.unwrap();
@@ -416,10 +481,15 @@ async fn a_board_reset_mid_scan_is_noticed_rehomed_and_counted() {
     qemu.monitor("system_reset");
     tokio::time::sleep(Duration::from_millis(300)).await;
     // The next command reaches a controller that has not been greeted since it restarted.
-    rig.set_led(6, 3000).await.expect("greeted again and executed");
+    rig.set_led(6, 3000)
+        .await
+        .expect("greeted again and executed");
     assert_eq!(rig.restarts(), 1);
     let identity = rig.identity().unwrap();
-    assert_eq!(identity.boot_count, 2, "the boot counter survived the reset");
+    assert_eq!(
+        identity.boot_count, 2,
+        "the boot counter survived the reset"
+    );
     let mut restarted = false;
     while let Ok(event) = events.try_recv() {
         restarted |= matches!(event, LinkEvent::Restarted { boot_count: 2 });
