@@ -19,7 +19,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
 /// The emulated board's settings (firmware/lm3s6965/src/main.rs).
@@ -29,7 +29,10 @@ const LEDS: u16 = 96;
 const SAFETY_TIMEOUT_MS: u32 = 1500;
 
 /// One QEMU at a time: each emulated Cortex-M takes a host core.
-static SERIAL: Mutex<()> = Mutex::new(());
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// One direction of the noisy line: (noise seed, from, to).
+type Direction = (u64, Box<dyn SerialPort>, Box<dyn SerialPort>);
 
 fn firmware_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware/lm3s6965")
@@ -256,7 +259,7 @@ impl NoisyLine {
         let stop = Arc::new(AtomicBool::new(false));
         let master_reader = master.try_clone_native().expect("pty clone");
         let board_reader = board.try_clone_native().expect("pty clone");
-        let directions: [(u64, Box<dyn SerialPort>, Box<dyn SerialPort>); 2] = [
+        let directions: [Direction; 2] = [
             (1, Box::new(master_reader), Box::new(board)),
             (2, Box::new(board_reader), Box::new(master)),
         ];
@@ -322,12 +325,12 @@ async fn connect(port: &Path) -> SerialController {
 }
 
 /// Boots the emulated board, or explains why not (the test then passes, skipped).
-fn board() -> Option<(std::sync::MutexGuard<'static, ()>, Qemu)> {
+async fn board() -> Option<(tokio::sync::MutexGuard<'static, ()>, Qemu)> {
     if let Some(why) = missing_tools() {
         eprintln!("skipping the emulated-firmware test: {why}");
         return None;
     }
-    let guard = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let guard = SERIAL.lock().await;
     let elf = match firmware_elf() {
         Ok(elf) => elf,
         Err(e) => panic!("{e}"),
@@ -347,7 +350,7 @@ fn motion_done(events: &mut tokio::sync::broadcast::Receiver<LinkEvent>) -> Vec<
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn hello_home_and_moves_end_with_motion_done() {
-    let Some((_guard, qemu)) = board() else {
+    let Some((_guard, qemu)) = board().await else {
         return;
     };
     let started = Instant::now();
@@ -382,7 +385,7 @@ async fn hello_home_and_moves_end_with_motion_done() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn lights_levels_and_a_strobe() {
-    let Some((_guard, qemu)) = board() else {
+    let Some((_guard, qemu)) = board().await else {
         return;
     };
     let rig = connect(&qemu.pty).await;
@@ -418,7 +421,7 @@ async fn lights_levels_and_a_strobe() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
-    let Some((_guard, qemu)) = board() else {
+    let Some((_guard, qemu)) = board().await else {
         return;
     };
     let rig = connect(&qemu.pty).await;
@@ -444,7 +447,7 @@ async fn a_host_that_falls_silent_gets_its_leds_switched_off() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scan_sequence_survives_corrupted_and_dropped_bytes() {
-    let Some((_guard, qemu)) = board() else {
+    let Some((_guard, qemu)) = board().await else {
         return;
     };
     let line = NoisyLine::new(&qemu.pty, 0.01, 0.01);
@@ -470,7 +473,7 @@ async fn a_scan_sequence_survives_corrupted_and_dropped_bytes() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_board_reset_mid_scan_is_noticed_rehomed_and_counted() {
-    let Some((_guard, qemu)) = board() else {
+    let Some((_guard, qemu)) = board().await else {
         return;
     };
     let rig = connect(&qemu.pty).await;

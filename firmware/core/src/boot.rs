@@ -25,6 +25,21 @@ impl BootRecord {
         }
     }
 
+    /// The record as three words (for boards that keep it in registers that survive a reset,
+    /// like the RP2040's watchdog scratch registers).
+    pub const fn from_words(words: [u32; 3]) -> Self {
+        Self {
+            magic: words[0],
+            count: words[1],
+            check: words[2],
+        }
+    }
+
+    /// The three words to store.
+    pub const fn words(&self) -> [u32; 3] {
+        [self.magic, self.count, self.check]
+    }
+
     /// Counts this boot and returns its number: 1 when the record was not valid (first boot
     /// since power-up), else one more than the last.
     pub fn count_boot(&mut self) -> u32 {

@@ -465,8 +465,10 @@ fn the_boot_counter_counts_restarts_and_starts_at_one_after_power_up() {
     assert_eq!(record.count_boot(), 1);
     assert_eq!(record.count_boot(), 2);
     assert_eq!(record.count_boot(), 3);
-    let mut corrupted = record;
+    let mut words = record.words();
+    let mut kept = BootRecord::from_words(words);
+    assert_eq!(kept.count_boot(), 4, "kept in registers across a reset");
     // A bit flipped by a power dip: not trusted.
-    unsafe { *(&mut corrupted as *mut BootRecord as *mut u32).add(1) ^= 4 };
-    assert_eq!(corrupted.count_boot(), 1);
+    words[1] ^= 4;
+    assert_eq!(BootRecord::from_words(words).count_boot(), 1);
 }
