@@ -6,7 +6,8 @@
 //! real device's `/dev/ttyACM*` can; the link plays the part of `/dev/serial/by-id/…`).
 //!
 //! Fault injection: corrupted and dropped bytes in both directions, slow replies, hardware faults
-//! (stall, end-stop, over-current), and unplugging for a while. Every executed request is logged
+//! (stall, end-stop, over-current), unplugging for a while, a restart of the firmware (reset or
+//! watchdog: its state is lost, its boot counter goes up) and a swap for another board. Every executed request is logged
 //! with its answer, so tests can check that each command ran exactly once.
 
 use crate::pty::{Plug, PtyLink};
@@ -93,6 +94,8 @@ pub enum SimError {
 
 struct SimState {
     controller: Controller,
+    /// The configuration the firmware boots with (its boot counter advances per restart).
+    boot_config: ControllerConfig,
     log: Vec<ExecutedRequest>,
     faults: FaultInjection,
     rng: StdRng,
@@ -167,6 +170,7 @@ impl SimController {
         let shared = Arc::new(Shared {
             state: Mutex::new(SimState {
                 controller: Controller::new(config.controller),
+                boot_config: config.controller,
                 log: Vec::new(),
                 rng: StdRng::seed_from_u64(config.faults.seed),
                 faults: config.faults,
@@ -217,6 +221,23 @@ impl SimController {
     /// Raises a hardware fault as the motor driver or a sensor would.
     pub fn inject_fault(&self, code: FaultCode) {
         self.shared.state().controller.inject_fault(code);
+    }
+
+    /// Restarts the firmware as a reset or the watchdog would: motion, home, lights, session
+    /// and reply cache are lost, the boot counter goes up; the port stays open.
+    pub fn restart(&self) {
+        let mut state = self.shared.state();
+        state.boot_config.identity.boot_count += 1;
+        state.controller = Controller::new(state.boot_config);
+    }
+
+    /// Replaces the board by another one with serial `board_serial` (as if a different
+    /// controller were plugged into the same port), freshly booted.
+    pub fn swap_board(&self, board_serial: [u8; 8]) {
+        let mut state = self.shared.state();
+        state.boot_config.identity.board_serial = board_serial;
+        state.boot_config.identity.boot_count = 1;
+        state.controller = Controller::new(state.boot_config);
     }
 
     /// Pulls the cable for `duration`: the pty disappears (the host's reads fail), the firmware

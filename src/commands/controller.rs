@@ -157,6 +157,7 @@ pub fn describe(port: &str, caps: &Capabilities, status: &Status) -> String {
     };
     format!(
         "port       {port}\n\
+         board      {} (firmware {}.{}.{}, build {:08x}, boot {})\n\
          protocol   v{}\n\
          LEDs       {} (levels 0–{}), camera trigger: {}\n\
          turntable  {} steps/rev, {} steps/s, {} steps/s²\n\
@@ -164,6 +165,12 @@ pub fn describe(port: &str, caps: &Capabilities, status: &Status) -> String {
          lit        {lit}\n\
          faults     {}\n\
          safety     LEDs off after {:.1} s without host traffic\n",
+        String::from_utf8_lossy(&caps.identity.serial_hex()),
+        caps.identity.firmware_version[0],
+        caps.identity.firmware_version[1],
+        caps.identity.firmware_version[2],
+        caps.identity.build_id,
+        caps.identity.boot_count,
         caps.protocol_version,
         caps.led_count,
         caps.max_led_level,
