@@ -47,15 +47,7 @@ fn missing_tools() -> Option<String> {
     {
         return Some("qemu-system-arm not found (Debian: apt-get install qemu-system-arm)".into());
     }
-    let sysroot = Command::new("rustc")
-        .args(["--print", "sysroot"])
-        .output()
-        .ok()?;
-    let sysroot = String::from_utf8_lossy(&sysroot.stdout).trim().to_string();
-    if !Path::new(&sysroot)
-        .join("lib/rustlib/thumbv7m-none-eabi")
-        .exists()
-    {
+    if !has_rust_target("thumbv7m-none-eabi") {
         return Some(
             "Rust target thumbv7m-none-eabi missing (rustup target add thumbv7m-none-eabi)".into(),
         );
@@ -68,42 +60,76 @@ fn missing_tools() -> Option<String> {
 fn firmware_elf() -> &'static Result<PathBuf, String> {
     static ELF: OnceLock<Result<PathBuf, String>> = OnceLock::new();
     ELF.get_or_init(|| {
-        let outer = std::env::var_os("CARGO_TARGET_DIR")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
-        let target_dir = outer.join("firmware-cross");
-        let started = Instant::now();
-        let status = Command::new(env!("CARGO"))
-            // From the crate's folder, so its .cargo/config.toml (linker script) applies.
-            .current_dir(firmware_dir())
-            .args([
-                "build",
-                "--release",
-                "--locked",
-                "--target",
-                "thumbv7m-none-eabi",
-            ])
-            .env("CARGO_TARGET_DIR", &target_dir)
-            .env("RIG_SAFETY_TIMEOUT_MS", SAFETY_TIMEOUT_MS.to_string())
-            .env_remove("RUSTFLAGS")
-            .status()
-            .map_err(|e| format!("cannot run cargo: {e}"))?;
-        if !status.success() {
-            return Err(format!(
-                "cross-building {} failed",
-                firmware_dir().display()
-            ));
-        }
-        let elf = target_dir.join("thumbv7m-none-eabi/release/firmware-lm3s6965");
-        let bytes = std::fs::read(&elf).map_err(|e| format!("{}: {e}", elf.display()))?;
-        let (flash, ram) = memory_use(&bytes).ok_or("not a 32-bit ELF")?;
-        eprintln!(
-            "firmware-lm3s6965 (thumbv7m-none-eabi, release): flash {flash} bytes, RAM {ram} bytes \
-             (static, without stack); built in {:.1} s",
-            started.elapsed().as_secs_f64()
-        );
-        Ok(elf)
+        cross_build(
+            &firmware_dir(),
+            "thumbv7m-none-eabi",
+            "firmware-lm3s6965",
+            &[("RIG_SAFETY_TIMEOUT_MS", SAFETY_TIMEOUT_MS.to_string())],
+        )
     })
+}
+
+/// `cargo build --release` of a board crate for `target`; prints the image's flash and RAM.
+fn cross_build(
+    crate_dir: &Path,
+    target: &str,
+    binary: &str,
+    env: &[(&str, String)],
+) -> Result<PathBuf, String> {
+    let outer = std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
+    let target_dir = outer.join(format!("{binary}-cross"));
+    let started = Instant::now();
+    let status = Command::new(env!("CARGO"))
+        // From the crate's folder, so its .cargo/config.toml (linker scripts) applies.
+        .current_dir(crate_dir)
+        .args(["build", "--release", "--locked", "--target", target])
+        .env("CARGO_TARGET_DIR", &target_dir)
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
+        .env_remove("RUSTFLAGS")
+        .status()
+        .map_err(|e| format!("cannot run cargo: {e}"))?;
+    if !status.success() {
+        return Err(format!("cross-building {} failed", crate_dir.display()));
+    }
+    let elf = target_dir.join(target).join("release").join(binary);
+    let bytes = std::fs::read(&elf).map_err(|e| format!("{}: {e}", elf.display()))?;
+    let (flash, ram) = memory_use(&bytes).ok_or("not a 32-bit ELF")?;
+    eprintln!(
+        "{binary} ({target}, release): flash {flash} bytes, RAM {ram} bytes (static; the \
+         stack comes on top); built in {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    Ok(elf)
+}
+
+fn has_rust_target(target: &str) -> bool {
+    let Ok(sysroot) = Command::new("rustc").args(["--print", "sysroot"]).output() else {
+        return false;
+    };
+    let sysroot = String::from_utf8_lossy(&sysroot.stdout).trim().to_string();
+    Path::new(&sysroot)
+        .join("lib/rustlib")
+        .join(target)
+        .exists()
+}
+
+#[test]
+fn the_rp2040_firmware_cross_builds_and_fits_the_pico() {
+    if !has_rust_target("thumbv6m-none-eabi") {
+        eprintln!(
+            "skipping: Rust target thumbv6m-none-eabi missing (rustup target add thumbv6m-none-eabi)"
+        );
+        return;
+    }
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware/rp2040");
+    let elf = cross_build(&dir, "thumbv6m-none-eabi", "firmware-rp2040", &[]).unwrap();
+    let (flash, ram) = memory_use(&std::fs::read(elf).unwrap()).unwrap();
+    assert!(
+        flash < 2 * 1024 * 1024 && ram < 256 * 1024,
+        "{flash} B flash, {ram} B RAM"
+    );
 }
 
 /// Flash and RAM bytes of an ELF32 image: allocated sections in flash (below 0x2000_0000),
