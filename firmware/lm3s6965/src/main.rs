@@ -356,11 +356,16 @@ const SAFETY_TIMEOUT_MS: u32 = parse_u32_or(option_env!("RIG_SAFETY_TIMEOUT_MS")
 fn main() -> ! {
     clock_init();
     gpio_init();
-    let mut core = cortex_m::Peripherals::take().unwrap_or_else(|| cortex_m::peripheral::SCB::sys_reset());
+    let mut core =
+        cortex_m::Peripherals::take().unwrap_or_else(|| cortex_m::peripheral::SCB::sys_reset());
 
     // SAFETY: read once at boot, before interrupts are enabled; any bit pattern is a valid
     // BootRecord (count_boot validates it).
-    let boot_count = unsafe { (*core::ptr::addr_of_mut!(BOOT_RECORD)).assume_init_mut().count_boot() };
+    let boot_count = unsafe {
+        (*core::ptr::addr_of_mut!(BOOT_RECORD))
+            .assume_init_mut()
+            .count_boot()
+    };
 
     let config = ControllerConfig {
         led_count: (CHIPS * firmware_core::leds::CHANNELS_PER_CHIP) as u16,
