@@ -137,7 +137,7 @@ async fn an_unplugged_cable_mid_move_is_survived() {
         match event {
             LinkEvent::Disconnected => saw_disconnect = true,
             LinkEvent::Reconnected { status } => reread = Some(status),
-            LinkEvent::Controller(_) => {}
+            LinkEvent::Controller(_) | LinkEvent::Restarted { .. } => {}
         }
     }
     assert!(saw_disconnect);
