@@ -70,7 +70,7 @@ async fn another_board_behind_the_same_port_after_a_reconnect_is_refused() {
     sim.unplug_for(Duration::from_millis(300));
     sim.swap_board(*b"OTHERBRD");
     tokio::time::sleep(Duration::from_millis(100)).await;
-    let error = rig.status().await.err().expect("refused");
+    let error = rig.status().await.expect_err("refused");
     assert!(matches!(error, ControllerError::Changed { .. }), "{error}");
     assert!(error.to_string().contains("4F54484552425244"), "{error}");
 }
