@@ -20,6 +20,17 @@
 //!   `$X` or `$H`. Codes 1 and 2 (hard and soft limit) are critical: `[MSG:Reset to continue]`
 //!   and every line is ignored until a soft reset.
 //!
+//! - Cable pulls and resets: [`FakeGrbl::pull_cable`] removes the pty for a while (the host's
+//!   reads fail, the link reappears behind the same path); with `power_lost` the board also
+//!   restarts as at power-up. [`FakeGrbl::power_cycle`] restarts it with the port open (a
+//!   brown-out, a watchdog): the step counters start again at 0 wherever the table physically
+//!   stands ([`FakeGrblStatus::table_position`] keeps the physical angle), `G92` is gone, a
+//!   homing machine is locked, and the banner is printed.
+//! - Personalities ([`Personality`]): GRBL 1.1h, or FluidNC speaking GRBL's protocol: its banner
+//!   `Grbl 3.9 [FluidNC v3.9.1 (noradio) '$' for help]`, `$I` naming FluidNC, `$$` listing only
+//!   the numbered settings FluidNC proxies from its YAML config (no `$24`–`$27`: homing rates
+//!   live in the config), and the homing lock at power-up raised as `ALARM:14` (Unhomed).
+//!
 //! Simplifications: homing is a seek to machine zero at `$25`, without the locate and pull-off
 //! phases; blocks do not blend (each starts and ends at rest); status reports are answered even
 //! in the critical alarm state; units are millimetres (degrees) only (`G20` is `error:20`).
@@ -38,6 +49,29 @@ use std::time::{Duration, Instant};
 const LOOP_PERIOD: Duration = Duration::from_millis(1);
 /// What a reset prints.
 pub const BANNER: &str = "Grbl 1.1h ['$' for help]";
+/// What FluidNC's reset prints (its default `Start/Message`).
+pub const FLUIDNC_BANNER: &str = "Grbl 3.9 [FluidNC v3.9.1 (noradio) '$' for help]";
+/// FluidNC's alarm code for "axes with homing configured are not homed yet".
+pub const FLUIDNC_UNHOMED_ALARM: u8 = 14;
+
+/// Which firmware the fake answers as.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Personality {
+    /// GRBL 1.1h on an AVR.
+    #[default]
+    Grbl,
+    /// FluidNC 3.9 on an ESP32, speaking GRBL's protocol.
+    FluidNc,
+}
+
+impl Personality {
+    fn banner(self) -> &'static str {
+        match self {
+            Personality::Grbl => BANNER,
+            Personality::FluidNc => FLUIDNC_BANNER,
+        }
+    }
+}
 const AXES: usize = 3;
 /// GRBL's line buffer; longer lines get `error:11`.
 const MAX_LINE: usize = 80;
@@ -63,6 +97,8 @@ pub struct FakeGrblConfig {
     pub start_position: f64,
     /// Where to put the port link; a fresh temporary folder when `None`.
     pub link_dir: Option<PathBuf>,
+    /// Which firmware it answers as.
+    pub personality: Personality,
 }
 
 impl Default for FakeGrblConfig {
@@ -77,6 +113,7 @@ impl Default for FakeGrblConfig {
             work_offset: 0.0,
             start_position: 0.0,
             link_dir: None,
+            personality: Personality::Grbl,
         }
     }
 }
@@ -94,6 +131,9 @@ pub struct FakeGrblStatus {
     pub queued: usize,
     /// Whether an axis is moving.
     pub moving: bool,
+    /// Where the table physically stands, degrees from the homing switch (machine zero at
+    /// start): the machine position until a power cycle restarts the step counters at 0.
+    pub table_position: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -212,7 +252,10 @@ enum Wait {
 }
 
 struct Machine {
+    personality: Personality,
     settings: BTreeMap<u16, f64>,
+    /// Physical angle minus machine position of X: what power cycles made the counters forget.
+    lost_offset: f64,
     pos: [f64; AXES],
     /// The parser's position: the end of the last queued block.
     planned: [f64; AXES],
@@ -342,8 +385,10 @@ impl Machine {
             },
         );
         let pos = [config.start_position, 0.0, 0.0];
-        Self {
+        let mut machine = Self {
+            personality: config.personality,
             settings,
+            lost_offset: 0.0,
             pos,
             planned: pos,
             g54: [config.work_offset, 0.0, 0.0],
@@ -369,6 +414,46 @@ impl Machine {
             wco_changed: true,
             inject_error: None,
             received: Vec::new(),
+        };
+        if machine.state == State::Alarm && machine.personality == Personality::FluidNc {
+            machine.say(&format!("ALARM:{FLUIDNC_UNHOMED_ALARM}"));
+        }
+        machine
+    }
+
+    /// A restart as at power-up: motion stops, the step counters start at 0 where the table
+    /// stands, offsets and modal state are lost, a homing machine is locked.
+    fn power_cycle(&mut self, now: Instant) {
+        self.advance(now);
+        self.lost_offset += self.quantise(self.pos)[0];
+        self.pos = [0.0; AXES];
+        self.planned = self.pos;
+        self.segment = None;
+        self.queue.clear();
+        self.waiting = None;
+        self.lines.clear();
+        self.input.clear();
+        self.overflow = false;
+        self.critical = false;
+        self.g92 = [0.0; AXES];
+        self.motion_mode = 0;
+        self.relative = false;
+        self.feed = None;
+        self.wco_changed = true;
+        self.reports = 0;
+        self.output.clear();
+        let homing = self.setting(22) != 0.0;
+        self.state = if homing { State::Alarm } else { State::Idle };
+        if self.personality == Personality::FluidNc {
+            self.say("[MSG:INFO: FluidNC v3.9.1 https://github.com/bdring/FluidNC]");
+        }
+        self.say("");
+        self.say(self.personality.banner());
+        if homing {
+            match self.personality {
+                Personality::Grbl => self.say("[MSG:'$H'|'$X' to unlock]"),
+                Personality::FluidNc => self.say(&format!("ALARM:{FLUIDNC_UNHOMED_ALARM}")),
+            }
         }
     }
 
@@ -462,6 +547,9 @@ impl Machine {
                     // Hold:0; the rest of the block stays in the planner for `~`.
                     Kind::Decelerate => {}
                     Kind::Homing => {
+                        // The switch is found: the counters are right again.
+                        self.pos[0] += self.lost_offset;
+                        self.lost_offset = 0.0;
                         self.planned = self.pos;
                         self.state = State::Idle;
                         self.waiting = None;
@@ -613,7 +701,7 @@ impl Machine {
             self.state = State::Idle;
         }
         self.say("");
-        self.say(BANNER);
+        self.say(self.personality.banner());
         if self.state == State::Alarm {
             self.say("[MSG:'$H'|'$X' to unlock]");
         }
@@ -684,9 +772,14 @@ impl Machine {
                 if !idle_or_alarm {
                     return Err(8);
                 }
+                let fluidnc = self.personality == Personality::FluidNc;
                 let lines: Vec<String> = self
                     .settings
                     .iter()
+                    // FluidNC proxies only these from its YAML config.
+                    .filter(|(n, _)| {
+                        !fluidnc || matches!(n, 10 | 13 | 20..=23 | 30 | 32 | 100..=132)
+                    })
                     .map(|(&n, &v)| match is_decimal_setting(n) {
                         true => format!("${n}={v:.3}"),
                         false => format!("${n}={}", v as i64),
@@ -709,6 +802,17 @@ impl Machine {
                 self.say("[TLO:0.000]");
                 self.say("[PRB:0.000,0.000,0.000:0]");
             }
+            "I" => match self.personality {
+                Personality::Grbl => {
+                    self.say("[VER:1.1h.20190830:]");
+                    self.say("[OPT:V,15,128]");
+                }
+                Personality::FluidNc => {
+                    self.say("[VER:3.9 FluidNC v3.9.1 (esp32-noradio) :]");
+                    self.say("[OPT:PHSEW]");
+                    self.say("[MSG: Machine: rig turntable]");
+                }
+            },
             "G" => {
                 let distance = if self.relative { 91 } else { 90 };
                 let feed = self.feed.unwrap_or(0.0);
@@ -735,7 +839,9 @@ impl Machine {
                     return Err(8);
                 }
                 let seek = self.setting(25);
-                let segment = self.segment_to(Kind::Homing, [0.0; AXES], Some(seek), now);
+                // The switch sits at physical zero, wherever the counters think that is.
+                let target = [-self.lost_offset, 0.0, 0.0];
+                let segment = self.segment_to(Kind::Homing, target, Some(seek), now);
                 self.segment = Some(segment);
                 self.state = State::Home;
                 self.waiting = Some(Wait::Homing);
@@ -852,6 +958,8 @@ impl Machine {
 struct Shared {
     machine: Mutex<Machine>,
     stop: AtomicBool,
+    /// The cable is out until then; restart as at power-up on re-plugging if the flag is set.
+    unplug_until: Mutex<Option<(Instant, bool)>>,
 }
 
 impl Shared {
@@ -866,23 +974,29 @@ impl Shared {
 pub struct FakeGrbl {
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
-    link: PtyLink,
+    link: Arc<PtyLink>,
 }
 
 impl FakeGrbl {
     /// Starts the fake on a fresh pseudo-terminal.
     pub fn start(config: FakeGrblConfig) -> Result<Self, SimError> {
-        let link = PtyLink::new(config.link_dir.clone(), "rig-grbl", "ttyGRBL")?;
+        let link = Arc::new(PtyLink::new(
+            config.link_dir.clone(),
+            "rig-grbl",
+            "ttyGRBL",
+        )?);
         let plug = link.plug_in(LOOP_PERIOD)?;
         let shared = Arc::new(Shared {
             machine: Mutex::new(Machine::new(&config)),
             stop: AtomicBool::new(false),
+            unplug_until: Mutex::new(None),
         });
         let thread_shared = Arc::clone(&shared);
+        let thread_link = Arc::clone(&link);
         let thread = std::thread::Builder::new()
             .name("fake-grbl".into())
             // The slave handle stays open so the master never reads EIO between hosts.
-            .spawn(move || firmware_loop(thread_shared, plug))
+            .spawn(move || firmware_loop(thread_shared, plug, thread_link))
             .map_err(|source| SimError::Link {
                 path: link.path().to_path_buf(),
                 source,
@@ -910,7 +1024,27 @@ impl FakeGrbl {
             work_position: position - machine.wco()[0],
             queued: machine.queue.len(),
             moving: machine.segment.is_some(),
+            table_position: position + machine.lost_offset,
         }
+    }
+
+    /// Pulls the USB cable for `duration`: the pty disappears (the host's reads fail) and a new
+    /// one appears behind the same path. Without `power_lost` the board runs on (a move in
+    /// progress finishes); with it, the board restarts as at power-up when plugged back, and
+    /// its banner goes to nobody.
+    pub fn pull_cable(&self, duration: Duration, power_lost: bool) {
+        *self
+            .shared
+            .unplug_until
+            .lock()
+            .unwrap_or_else(|p| p.into_inner()) = Some((Instant::now() + duration, power_lost));
+    }
+
+    /// Restarts the board as at power-up with the port open (a brown-out, a watchdog): the
+    /// host sees the banner; the table stays where it physically is while the counters restart
+    /// at 0, and a homing machine is locked.
+    pub fn power_cycle(&self) {
+        self.shared.machine().power_cycle(Instant::now());
     }
 
     /// Every line received and executed so far, as sent.
@@ -939,12 +1073,43 @@ impl Drop for FakeGrbl {
     }
 }
 
-fn firmware_loop(shared: Arc<Shared>, mut plug: Plug) {
-    let master = &mut plug.master;
+fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: Arc<PtyLink>) {
+    let mut plug = Some(plug);
     let mut input = [0u8; 256];
     while !shared.stop.load(Ordering::SeqCst) {
-        // An error is a time-out (no input) or a closed host side: nothing received.
-        let received = master.read(&mut input).unwrap_or_default();
+        let unplug = *shared
+            .unplug_until
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        match unplug {
+            Some((until, _)) if Instant::now() < until => {
+                if plug.take().is_some() {
+                    link.unplug();
+                }
+            }
+            Some((_, power_lost)) => {
+                if power_lost {
+                    shared.machine().power_cycle(Instant::now());
+                }
+                match link.plug_in(LOOP_PERIOD) {
+                    Ok(fresh) => plug = Some(fresh),
+                    Err(e) => tracing::warn!(error = %e, "fake GRBL cannot re-plug"),
+                }
+                *shared
+                    .unplug_until
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner()) = None;
+            }
+            None => {}
+        }
+        let received = match plug.as_mut() {
+            // An error is a time-out (no input) or a closed host side: nothing received.
+            Some(p) => p.master.read(&mut input).unwrap_or_default(),
+            None => {
+                std::thread::sleep(LOOP_PERIOD);
+                0
+            }
+        };
         let output = {
             let mut machine = shared.machine();
             let now = Instant::now();
@@ -954,10 +1119,10 @@ fn firmware_loop(shared: Arc<Shared>, mut plug: Plug) {
             machine.run_lines(now);
             std::mem::take(&mut machine.output)
         };
-        if !output.is_empty() {
+        if let Some(p) = plug.as_mut().filter(|_| !output.is_empty()) {
             // With no host reading, the pty buffer fills and the write times out: the bytes are
-            // lost, as on a real line with nobody listening.
-            let _ = master.write_all(output.as_bytes());
+            // lost, as on a real line with nobody listening. Unplugged, they go nowhere.
+            let _ = p.master.write_all(output.as_bytes());
         }
     }
 }

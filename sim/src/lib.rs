@@ -41,5 +41,5 @@ pub use camera::{
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,
 };
-pub use grbl::{FakeGrbl, FakeGrblConfig, FakeGrblStatus};
+pub use grbl::{FakeGrbl, FakeGrblConfig, FakeGrblStatus, Personality};
 pub use simulated_rig::{SimulateRig, SimulatedRig, SimulatedRigConfig};
