@@ -28,6 +28,26 @@
 //!
 //! Moves are refused until the axis has been homed on this connection, and after an alarm or an
 //! emergency stop until [`GrblTurntable::clear_alarm`] and a new home.
+//!
+//! Cable pulls and resets: when the port fails (unplugged, the board lost power) the next
+//! operation, or the move waiting when it happened, reopens it — [`GrblOptions::reconnect_attempts`]
+//! tries with doubling pauses, then [`GrblError::ReconnectFailed`] naming the port. It then asks
+//! for a status report, lets a move that ran on while the cable was out finish, and decides
+//! whether GRBL kept its position: it did not if a banner came that this driver did not ask
+//! for, if GRBL is in the alarm state, or if the machine position is not where the last
+//! command left it. A kept position is carried on (the `G92` zero restored after the flushing
+//! reset). A lost one must be re-referenced before the next move: a machine with homing
+//! (`$22=1`) is re-homed by the move itself; a table without homing switches is refused with
+//! [`GrblError::ReferenceLost`] until the operator confirms where the table stands
+//! ([`GrblOptions::assume_position_deg`], [`GrblTurntable::confirm_position_deg`]), since
+//! declaring wherever it stands angle 0 would offset every view that follows. A resumed scan
+//! on such a table ([`GrblOptions::resumed`]) starts in that state.
+//!
+//! FluidNC is accepted where it speaks GRBL's protocol: its banner (`Grbl 3.9 [FluidNC v3.9.1
+//! (…) '$' for help]`), `$I` naming it ([`GrblTurntable::firmware`]), its `$$` that lists only
+//! the settings it proxies from its YAML config (no homing rates: homing then gets
+//! [`GrblOptions::homing_timeout`]), its `Starting` state while it boots, and its homing lock
+//! raised as `ALARM:14` (Unhomed), which homing clears.
 
 use crate::error::{ControllerError, HardwareError, describe_ports};
 use crate::port::PortSelector;
@@ -36,7 +56,7 @@ use async_trait::async_trait;
 use serialport::SerialPort;
 use std::collections::BTreeMap;
 use std::io::{self, Read, Write};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex as StdMutex, OnceLock};
 use std::time::Duration;
 use tokio::sync::{Mutex, oneshot, watch};
@@ -54,6 +74,10 @@ const MAX_LINE: usize = 256;
 const STATUS_ATTEMPTS: u32 = 3;
 /// Reports carry three decimals: a position within this of the target is at the target.
 const REPORT_RESOLUTION_DEG: f64 = 0.0015;
+/// Longest pause between two attempts to reopen a vanished port.
+const MAX_RECONNECT_BACKOFF: Duration = Duration::from_secs(4);
+/// FluidNC's alarm for "axes with homing configured are not homed" (its homing lock).
+const FLUIDNC_UNHOMED_ALARM: u8 = 14;
 
 /// Which GRBL axis drives the turntable.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -113,6 +137,21 @@ pub struct GrblOptions {
     pub status_poll_interval: Duration,
     /// Slack added to the computed motion time before a move counts as stuck.
     pub move_margin: Duration,
+    /// How many times a vanished or failed port is reopened before giving up.
+    pub reconnect_attempts: u32,
+    /// Pause before the first reopening attempt; it doubles after each failed one (at most 4 s).
+    pub reconnect_backoff: Duration,
+    /// How long `$H` may take when `$$` does not list the homing rates (FluidNC keeps them in
+    /// its YAML config).
+    pub homing_timeout: Duration,
+    /// This connection continues an interrupted scan: on a table without homing switches the
+    /// position is unknown (the table stands wherever the scan stopped), so homing is refused
+    /// until the operator confirms it ([`GrblOptions::assume_position_deg`]).
+    pub resumed: bool,
+    /// The operator's confirmation that the table now stands at this angle (degrees from its
+    /// index mark; 0 = on the mark). Used once, by the first re-reference it is needed for (a
+    /// resumed scan's home, or the move after a reset on a table without homing switches).
+    pub assume_position_deg: Option<f64>,
 }
 
 impl Default for GrblOptions {
@@ -125,7 +164,52 @@ impl Default for GrblOptions {
             reset_timeout: Duration::from_millis(2500),
             status_poll_interval: Duration::from_millis(100),
             move_margin: Duration::from_secs(2),
+            reconnect_attempts: 6,
+            reconnect_backoff: Duration::from_millis(200),
+            homing_timeout: Duration::from_secs(120),
+            resumed: false,
+            assume_position_deg: None,
         }
+    }
+}
+
+/// Which GRBL-speaking firmware answered.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum GrblFirmware {
+    /// GRBL 1.1 (AVR, or a port of it).
+    Grbl {
+        /// As the banner says, e.g. `1.1h`.
+        version: String,
+    },
+    /// grblHAL.
+    GrblHal {
+        /// As the banner says.
+        version: String,
+    },
+    /// FluidNC (ESP32), speaking GRBL 1.1's protocol.
+    FluidNc {
+        /// As the banner says, e.g. `v3.9.1`.
+        version: String,
+    },
+}
+
+impl GrblFirmware {
+    /// Recognises the banner; `None` if it is not one this driver speaks to (GRBL 0.9, …).
+    pub fn from_banner(line: &str) -> Option<Self> {
+        let version = banner_version(line)?;
+        if let Some(rest) = line.split_once("[FluidNC ").map(|(_, rest)| rest) {
+            let version = rest.split_whitespace().next().unwrap_or("").to_string();
+            return Some(GrblFirmware::FluidNc { version });
+        }
+        if !version.starts_with("1.") {
+            return None;
+        }
+        let version = version.to_string();
+        Some(if line.starts_with("GrblHAL") {
+            GrblFirmware::GrblHal { version }
+        } else {
+            GrblFirmware::Grbl { version }
+        })
     }
 }
 
@@ -297,8 +381,19 @@ pub fn alarm_meaning(code: u8) -> &'static str {
         7 => "homing fail: the safety door was opened during homing",
         8 => "homing fail: pulling off did not clear the limit switch",
         9 => "homing fail: no limit switch within the search distance",
-        10 => "homing fail: the second switch of a dual axis was not found",
-        _ => "an alarm code GRBL 1.1 does not define",
+        10 => {
+            "homing fail: the second switch of a dual axis was not found (FluidNC: spindle control)"
+        }
+        // Codes past 10 are FluidNC's.
+        11 => "an input pin was active at startup (FluidNC)",
+        12 => "homing fail: ambiguous switch (FluidNC)",
+        13 => "hard stop (FluidNC)",
+        14 => "unhomed: axes with homing configured must be homed first (FluidNC)",
+        15 => "initialisation alarm (FluidNC)",
+        16 => "I/O expander reset (FluidNC)",
+        17 => "G-code error in a macro or file (FluidNC)",
+        18 => "probe hit a hard limit (FluidNC)",
+        _ => "an alarm code neither GRBL 1.1 nor FluidNC defines",
     }
 }
 
@@ -496,6 +591,31 @@ pub enum GrblError {
         /// Why, as far as the driver knows.
         reason: String,
     },
+    /// The port vanished or failed and could not be reopened.
+    #[error(
+        "GRBL port {port} failed and did not come back after {attempts} attempts to reopen it over {waited:?} (last: {last}); check the cable and the board's power, then resume the scan"
+    )]
+    ReconnectFailed {
+        /// The port as the user named it.
+        port: String,
+        /// Reopening attempts made.
+        attempts: u32,
+        /// Time spent trying.
+        waited: Duration,
+        /// Why the last attempt failed.
+        last: String,
+    },
+    /// A table without homing switches whose position is not known: refused rather than
+    /// offsetting every view.
+    #[error(
+        "turntable on {port} has no homing switches ($22=0) and its position is unknown: {why}. Taking wherever it stands as angle 0 would offset every view that follows. Turn the table to its index mark and confirm it (GrblOptions::assume_position_deg = Some(0.0), or GrblTurntable::confirm_position_deg(0.0)), or confirm the angle it stands at now"
+    )]
+    ReferenceLost {
+        /// The port path.
+        port: String,
+        /// Why the position is unknown.
+        why: String,
+    },
     /// GRBL said something the driver cannot use.
     #[error("GRBL on {port} sent {what}")]
     Unexpected {
@@ -651,9 +771,12 @@ fn reader_loop(mut port: Box<dyn SerialPort>, shared: Arc<Shared>, alive: Arc<At
             }
         }
     }
-    shared.state.send_modify(|s| s.disconnected = true);
-    // Dropping the sender wakes a waiting line with "disconnected".
-    lock(&shared.pending).take();
+    // A reader told to stop (the driver dropped, or a new port replaced this one) says nothing.
+    if alive.swap(false, Ordering::SeqCst) {
+        shared.state.send_modify(|s| s.disconnected = true);
+        // Dropping the sender wakes a waiting line with "disconnected".
+        lock(&shared.pending).take();
+    }
 }
 
 /// How a line ended, short of an error.
@@ -668,72 +791,145 @@ pub struct GrblTurntable {
     inner: Arc<Inner>,
 }
 
+/// The open port: its writing half and the flag that keeps its reader thread going.
+struct Link {
+    writer: Box<dyn SerialPort>,
+    alive: Arc<AtomicBool>,
+}
+
 struct Inner {
+    selector: PortSelector,
     port: String,
     options: GrblOptions,
     settings: OnceLock<GrblSettings>,
-    writer: StdMutex<Box<dyn SerialPort>>,
+    firmware: OnceLock<GrblFirmware>,
+    link: StdMutex<Link>,
     shared: Arc<Shared>,
-    alive: Arc<AtomicBool>,
     /// Holding this lock is holding the right to have a line in flight.
     commands: Mutex<()>,
     homed: AtomicBool,
     /// Angle 0 is a `G92` offset, to be restored after a reset.
     zero_by_g92: AtomicBool,
+    /// Soft resets this driver sent; more banners than these mean GRBL restarted on its own.
+    requested_resets: AtomicU64,
+    /// The machine position the axis is at (or heading to) by the last command, while referenced.
+    expected_mpos: StdMutex<Option<f64>>,
+    /// Why the reference is lost, until the table is re-referenced.
+    reference_lost: StdMutex<Option<String>>,
+    /// The operator's confirmation of the table's angle, degrees, for the next re-reference.
+    confirmed_deg: StdMutex<Option<f64>>,
+    reconnects: AtomicU64,
 }
 
 impl Drop for Inner {
     fn drop(&mut self) {
         // The reader thread sees this within one READ_POLL and exits.
-        self.alive.store(false, Ordering::SeqCst);
+        lock(&self.link).alive.store(false, Ordering::SeqCst);
     }
+}
+
+/// Resolves the selector (again: a `usb:SERIAL` device may come back under another path).
+fn resolve_port(selector: &PortSelector) -> Result<String, GrblError> {
+    let path = selector.resolve().map_err(|e| match e {
+        ControllerError::PortNotFound { port, available } => {
+            GrblError::PortNotFound { port, available }
+        }
+        other => GrblError::Open {
+            port: selector.to_string(),
+            source: serialport::Error::new(serialport::ErrorKind::Unknown, other.to_string()),
+        },
+    })?;
+    Ok(path.display().to_string())
+}
+
+/// Opens `port` and starts its reader thread.
+fn open_link(port: &str, baud_rate: u32, shared: &Arc<Shared>) -> Result<Link, GrblError> {
+    let open_error = |source| GrblError::Open {
+        port: port.to_string(),
+        source,
+    };
+    let (writer, reader) =
+        crate::port::open_split(port, baud_rate, READ_POLL, WRITE_TIMEOUT).map_err(open_error)?;
+    let alive = Arc::new(AtomicBool::new(true));
+    shared.state.send_modify(|s| s.disconnected = false);
+    let (thread_shared, thread_alive) = (Arc::clone(shared), Arc::clone(&alive));
+    std::thread::Builder::new()
+        .name(format!("rig-grbl-{port}"))
+        .spawn(move || reader_loop(reader, thread_shared, thread_alive))
+        .map_err(|e| open_error(serialport::Error::from(e)))?;
+    Ok(Link { writer, alive })
+}
+
+/// A failure of the port itself (as opposed to GRBL's answer): worth reopening it.
+fn is_link_error(error: &GrblError) -> bool {
+    matches!(
+        error,
+        GrblError::Disconnected { .. } | GrblError::Write { .. }
+    )
 }
 
 impl GrblTurntable {
     /// Opens the port, soft-resets GRBL, waits for its banner and reads its settings and work
     /// offsets. The axis is not homed yet: call [`Turntable::home`] before moving.
     pub async fn connect(selector: PortSelector, options: GrblOptions) -> Result<Self, GrblError> {
-        let path = selector.resolve().map_err(|e| match e {
-            ControllerError::PortNotFound { port, available } => {
-                GrblError::PortNotFound { port, available }
-            }
-            other => GrblError::Open {
-                port: selector.to_string(),
-                source: serialport::Error::new(serialport::ErrorKind::Unknown, other.to_string()),
-            },
-        })?;
-        let port = path.display().to_string();
-        let open_error = |source| GrblError::Open {
-            port: port.clone(),
-            source,
-        };
-        let (writer, reader) =
-            crate::port::open_split(&port, options.baud_rate, READ_POLL, WRITE_TIMEOUT)
-                .map_err(open_error)?;
+        let port = resolve_port(&selector)?;
         let (state, _) = watch::channel(LinkState::default());
         let shared = Arc::new(Shared {
             pending: StdMutex::new(None),
             state,
         });
-        let alive = Arc::new(AtomicBool::new(true));
-        let (thread_shared, thread_alive) = (Arc::clone(&shared), Arc::clone(&alive));
-        std::thread::Builder::new()
-            .name(format!("rig-grbl-{port}"))
-            .spawn(move || reader_loop(reader, thread_shared, thread_alive))
-            .map_err(|e| open_error(serialport::Error::from(e)))?;
+        let link = open_link(&port, options.baud_rate, &shared)?;
+        let confirmed = options.assume_position_deg;
         let inner = Arc::new(Inner {
+            selector,
             port,
             options,
             settings: OnceLock::new(),
-            writer: StdMutex::new(writer),
+            firmware: OnceLock::new(),
+            link: StdMutex::new(link),
             shared,
-            alive,
             commands: Mutex::new(()),
             homed: AtomicBool::new(false),
             zero_by_g92: AtomicBool::new(false),
+            requested_resets: AtomicU64::new(0),
+            expected_mpos: StdMutex::new(None),
+            reference_lost: StdMutex::new(None),
+            confirmed_deg: StdMutex::new(confirmed),
+            reconnects: AtomicU64::new(0),
         });
         inner.greet().await?;
+        if inner.options.resumed && !inner.settings().homing_enabled {
+            *lock(&inner.reference_lost) = Some(
+                "this connection resumes an interrupted scan, so the table stands wherever that \
+                 scan left it (or was turned to since)"
+                    .into(),
+            );
+        }
         Ok(Self { inner })
+    }
+
+    /// The firmware that answered (from its banner and `$I`).
+    pub fn firmware(&self) -> &GrblFirmware {
+        self.inner
+            .firmware
+            .get()
+            .expect("set by connect before GrblTurntable exists")
+    }
+
+    /// How many times the port was reopened after failing.
+    pub fn reconnects(&self) -> u64 {
+        self.inner.reconnects.load(Ordering::Relaxed)
+    }
+
+    /// Why the table's position is unknown (a reset, a resumed scan), until it is re-referenced.
+    pub fn reference_lost(&self) -> Option<String> {
+        lock(&self.inner.reference_lost).clone()
+    }
+
+    /// The operator confirms that the table now stands at `degrees` from its index mark (0 = on
+    /// the mark): the next re-reference a table without homing switches needs uses it, once.
+    pub fn confirm_position_deg(&self, degrees: f64) {
+        *lock(&self.inner.confirmed_deg) = Some(degrees);
     }
 
     /// The device path in use.
@@ -816,6 +1012,7 @@ impl GrblTurntable {
     /// [`GrblTurntable::clear_alarm`] and home again. Either way the axis counts as not homed.
     pub async fn soft_reset_now(&self) -> Result<(), GrblError> {
         self.inner.homed.store(false, Ordering::SeqCst);
+        *lock(&self.inner.expected_mpos) = None;
         self.inner.soft_reset().await
     }
 
@@ -838,14 +1035,211 @@ impl Inner {
     }
 
     fn write(&self, bytes: &[u8]) -> Result<(), GrblError> {
-        let mut writer = lock(&self.writer);
-        writer
+        let mut link = lock(&self.link);
+        if !link.alive.load(Ordering::SeqCst) {
+            return Err(self.disconnected());
+        }
+        link.writer
             .write_all(bytes)
-            .and_then(|()| writer.flush())
+            .and_then(|()| link.writer.flush())
             .map_err(|source| GrblError::Write {
                 port: self.port.clone(),
                 source,
             })
+    }
+
+    fn link_down(&self) -> bool {
+        !lock(&self.link).alive.load(Ordering::SeqCst) || self.link_state().disconnected
+    }
+
+    /// The machine position of the axis in the last report.
+    fn machine_position(&self, state: &LinkState) -> Option<f64> {
+        let report = state.status.as_ref()?;
+        let i = self.options.axis.index();
+        match (&report.mpos, &report.wpos) {
+            (Some(mpos), _) => mpos.get(i).copied(),
+            (None, Some(wpos)) => wpos.get(i).map(|w| w + state.wco[i]),
+            (None, None) => None,
+        }
+    }
+
+    fn tolerance(&self) -> f64 {
+        (0.5 / self.settings().steps_per_degree).max(REPORT_RESOLUTION_DEG)
+    }
+
+    fn lose_reference(&self, why: String) {
+        tracing::warn!(port = %self.port, why, "GRBL turntable lost its reference");
+        self.homed.store(false, Ordering::SeqCst);
+        *lock(&self.expected_mpos) = None;
+        *lock(&self.reference_lost) = Some(why);
+    }
+
+    /// A banner this driver did not ask for means GRBL restarted (power, watchdog, DTR).
+    fn note_unexpected_resets(&self) -> bool {
+        let resets = self.link_state().resets;
+        let requested = self.requested_resets.swap(resets, Ordering::SeqCst);
+        if resets > requested && self.homed.load(Ordering::SeqCst) {
+            self.lose_reference(
+                "GRBL restarted (it printed its banner without a reset from this driver)".into(),
+            );
+            return true;
+        }
+        false
+    }
+
+    /// Reopens a vanished or failed port: bounded attempts with doubling pauses. Caller holds
+    /// `commands`.
+    async fn reconnect(&self) -> Result<(), GrblError> {
+        let started = Instant::now();
+        let attempts = self.options.reconnect_attempts.max(1);
+        let mut pause = self.options.reconnect_backoff;
+        let mut last = String::new();
+        tracing::warn!(port = %self.port, "GRBL port failed; reopening it");
+        for attempt in 1..=attempts {
+            // USB re-enumeration takes a moment; so does a board that resets on open.
+            tokio::time::sleep(pause).await;
+            pause = (pause * 2).min(MAX_RECONNECT_BACKOFF);
+            match self.reopen().await {
+                Ok(()) => {
+                    self.reconnects.fetch_add(1, Ordering::Relaxed);
+                    tracing::info!(port = %self.port, attempt, "GRBL port reopened");
+                    return Ok(());
+                }
+                Err(e) => {
+                    tracing::debug!(port = %self.port, attempt, error = %e, "GRBL not back yet");
+                    lock(&self.link).alive.store(false, Ordering::SeqCst);
+                    last = e.to_string();
+                }
+            }
+        }
+        Err(GrblError::ReconnectFailed {
+            port: self.selector.to_string(),
+            attempts,
+            waited: started.elapsed(),
+            last,
+        })
+    }
+
+    /// One reopening: the port, a status report, the end of a move that ran on, whether GRBL
+    /// kept its position, a flushing reset, the `G92` zero back.
+    async fn reopen(&self) -> Result<(), GrblError> {
+        let resets_before = self.link_state().resets;
+        let port = resolve_port(&self.selector)?;
+        let link = open_link(&port, self.options.baud_rate, &self.shared)?;
+        let old = std::mem::replace(&mut *lock(&self.link), link);
+        old.alive.store(false, Ordering::SeqCst);
+        drop(old);
+        let (mut report, _) = self.status().await?;
+        // A move (or FluidNC's boot) goes on without the host: wait for it to end.
+        let allowed = self.allowance(720.0, self.settings().max_rate);
+        let started = Instant::now();
+        while matches!(
+            &report.state,
+            MachineState::Run
+                | MachineState::Jog
+                | MachineState::Home
+                | MachineState::Hold(1)
+                | MachineState::Other(_)
+        ) {
+            if started.elapsed() > allowed {
+                return Err(GrblError::NoAnswer {
+                    port: self.port.clone(),
+                    line: format!("? (until {:?} ends after the reconnect)", report.state),
+                    waited: allowed,
+                });
+            }
+            tokio::time::sleep(self.options.status_poll_interval).await;
+            report = self.status().await?.0;
+        }
+        let state = self.link_state();
+        let referenced = self.homed.load(Ordering::SeqCst);
+        let expected = *lock(&self.expected_mpos);
+        let mpos = self.machine_position(&state);
+        let lost = if state.resets > resets_before {
+            Some("GRBL restarted: it printed its banner when the port was reopened".to_string())
+        } else if report.state == MachineState::Alarm {
+            Some("GRBL is in the alarm state after the port was reopened (it restarted, or raised an alarm while the cable was out)".to_string())
+        } else {
+            match (expected, mpos) {
+                (Some(expected), Some(mpos)) if (mpos - expected).abs() > self.tolerance() => {
+                    Some(format!(
+                        "GRBL's machine position is {mpos}° after the port was reopened, not the {expected}° it was commanded to (it restarted: power lost with the cable?)"
+                    ))
+                }
+                _ => None,
+            }
+        };
+        let wco = state.wco[self.options.axis.index()];
+        // Whatever part of a line was in flight when the cable went must not run.
+        self.soft_reset().await?;
+        match lost {
+            Some(why) if referenced => self.lose_reference(why),
+            Some(_) => {}
+            None if referenced && self.zero_by_g92.load(Ordering::SeqCst) => {
+                if let Some(mpos) = mpos {
+                    let work = mpos - wco;
+                    self.line(&format!("G92 {}{work:.4}", self.options.axis.letter()))
+                        .await?;
+                }
+            }
+            None => {}
+        }
+        self.requested_resets
+            .store(self.link_state().resets, Ordering::SeqCst);
+        self.status().await?;
+        Ok(())
+    }
+
+    /// Before a move: the port up, and a lost reference re-established (re-homing a machine
+    /// with homing, the operator's confirmation on one without) or the move refused.
+    async fn prepare_move(&self) -> Result<(), GrblError> {
+        if self.link_down() {
+            self.reconnect().await?;
+        }
+        self.note_unexpected_resets();
+        let Some(why) = lock(&self.reference_lost).clone() else {
+            return Ok(());
+        };
+        if self.settings().homing_enabled {
+            tracing::warn!(port = %self.port, why, "re-homing the turntable before the next move");
+            self.home_locked().await
+        } else {
+            self.rereference(why).await
+        }
+    }
+
+    /// A table without homing switches whose position is unknown: the operator's confirmed
+    /// angle becomes the work position, or the request is refused.
+    async fn rereference(&self, why: String) -> Result<(), GrblError> {
+        let Some(degrees) = lock(&self.confirmed_deg).take() else {
+            return Err(GrblError::ReferenceLost {
+                port: self.port.clone(),
+                why,
+            });
+        };
+        let (report, _) = self.status().await?;
+        if report.state == MachineState::Alarm {
+            // The operator vouched for the position: unlock.
+            self.line("$X").await?;
+            self.shared.state.send_modify(|s| s.alarm = None);
+        }
+        self.line(&format!("G92 {}{degrees:.4}", self.options.axis.letter()))
+            .await?;
+        self.zero_by_g92.store(true, Ordering::SeqCst);
+        self.settle_reference().await?;
+        tracing::info!(port = %self.port, degrees, "turntable re-referenced at the operator's confirmed angle");
+        Ok(())
+    }
+
+    /// Records a fresh reference: homed, nothing lost, the machine position to keep.
+    async fn settle_reference(&self) -> Result<(), GrblError> {
+        self.status().await?;
+        *lock(&self.expected_mpos) = self.machine_position(&self.link_state());
+        *lock(&self.reference_lost) = None;
+        self.requested_resets
+            .store(self.link_state().resets, Ordering::SeqCst);
+        self.homed.store(true, Ordering::SeqCst);
+        Ok(())
     }
 
     fn disconnected(&self) -> GrblError {
@@ -857,12 +1251,25 @@ impl Inner {
     async fn greet(&self) -> Result<(), GrblError> {
         self.soft_reset().await?;
         let banner = self.link_state().banner.unwrap_or_default();
-        if !banner_version(&banner).is_some_and(|v| v.starts_with("1.")) {
+        let Some(mut firmware) = GrblFirmware::from_banner(&banner) else {
             return Err(GrblError::UnsupportedVersion {
                 port: self.port.clone(),
                 banner,
             });
+        };
+        // Build info: FluidNC names itself here even with a customised start message.
+        match self.line("$I").await {
+            Ok(lines) => {
+                let version = lines.iter().find_map(|l| l.strip_prefix("[VER:"));
+                if let Some(rest) = version.and_then(|v| v.split_once(" FluidNC ")) {
+                    let version = rest.1.split_whitespace().next().unwrap_or("").to_string();
+                    firmware = GrblFirmware::FluidNc { version };
+                }
+            }
+            Err(GrblError::Command { .. }) => tracing::debug!("GRBL has no build info ($I)"),
+            Err(e) => return Err(e),
         }
+        let _ = self.firmware.set(firmware);
         let lines = self.line("$$").await?;
         let settings = GrblSettings::parse(&lines, self.options.axis).map_err(|message| {
             GrblError::Settings {
@@ -899,6 +1306,9 @@ impl Inner {
             Err(e) => return Err(e),
         }
         self.status().await?;
+        // The banner of a board that reset on open was no surprise.
+        self.requested_resets
+            .store(self.link_state().resets, Ordering::SeqCst);
         Ok(())
     }
 
@@ -907,6 +1317,7 @@ impl Inner {
         let mut rx = self.shared.state.subscribe();
         let before = rx.borrow_and_update().resets;
         for _ in 0..2 {
+            self.requested_resets.fetch_add(1, Ordering::SeqCst);
             self.write(&[SOFT_RESET])?;
             let banner = tokio::time::timeout(
                 self.options.reset_timeout,
@@ -1092,16 +1503,60 @@ impl Inner {
 
     async fn home(&self) -> Result<(), GrblError> {
         let _line = self.commands.lock().await;
-        self.check_unlocked()?;
-        self.homed.store(false, Ordering::SeqCst);
+        let mut reconnected = false;
+        loop {
+            if self.link_down() {
+                self.reconnect().await?;
+            }
+            match self.home_locked().await {
+                // Homing again after the port came back is the same request.
+                Err(e) if is_link_error(&e) && !reconnected => reconnected = true,
+                other => return other,
+            }
+        }
+    }
+
+    /// Homes (caller holds `commands`).
+    async fn home_locked(&self) -> Result<(), GrblError> {
         let settings = self.settings().clone();
+        let latched = self.link_state().alarm;
+        // Homing is the remedy for the alarms that say the position is lost (a reset while
+        // moving, FluidNC's homing lock); other alarms want clear_alarm() first.
+        let homing_clears = settings.homing_enabled
+            && matches!(latched, Some(3) | Some(FLUIDNC_UNHOMED_ALARM))
+            && !self.link_state().needs_reset;
+        if !homing_clears {
+            self.check_unlocked()?;
+        }
+        if !settings.homing_enabled {
+            self.note_unexpected_resets();
+            let lost = lock(&self.reference_lost).clone();
+            if let Some(why) = lost {
+                return self.rereference(why).await;
+            }
+        }
+        self.homed.store(false, Ordering::SeqCst);
         if settings.homing_enabled {
-            // Search up to one and a half turns at the seek rate, then locate and pull off.
-            let locate_rate = settings.all.get(&24).copied().unwrap_or(25.0).max(1e-3);
-            let pull_off = settings.all.get(&27).copied().unwrap_or(1.0);
-            let allowed = self.allowance(540.0, settings.homing_seek_rate)
-                + Duration::from_secs_f64(4.0 * pull_off / locate_rate * 60.0);
-            if let Outcome::Reset = self.exchange("$H", allowed, true).await? {
+            let allowed = if settings.all.contains_key(&25) {
+                // Search up to one and a half turns at the seek rate, then locate and pull off.
+                let locate_rate = settings.all.get(&24).copied().unwrap_or(25.0).max(1e-3);
+                let pull_off = settings.all.get(&27).copied().unwrap_or(1.0);
+                self.allowance(540.0, settings.homing_seek_rate)
+                    + Duration::from_secs_f64(4.0 * pull_off / locate_rate * 60.0)
+            } else {
+                // FluidNC keeps its homing rates in its config, not in `$$`.
+                self.options.homing_timeout
+            };
+            if homing_clears {
+                self.shared.state.send_modify(|s| s.alarm = None);
+            }
+            let outcome = self.exchange("$H", allowed, true).await;
+            if homing_clears && outcome.is_err() {
+                self.shared
+                    .state
+                    .send_modify(|s| s.alarm = s.alarm.or(latched));
+            }
+            if let Outcome::Reset = outcome? {
                 return Err(GrblError::ResetDuring {
                     port: self.port.clone(),
                     line: "$H".into(),
@@ -1124,12 +1579,34 @@ impl Inner {
                 .await?;
         }
         self.zero_by_g92.store(needs_g92, Ordering::SeqCst);
-        self.homed.store(true, Ordering::SeqCst);
-        Ok(())
+        self.settle_reference().await
     }
 
     async fn move_to_steps(&self, target_steps: i32) -> Result<i32, GrblError> {
         let _line = self.commands.lock().await;
+        let mut retries = 0;
+        loop {
+            self.prepare_move().await?;
+            match self.move_once(target_steps).await {
+                // The port failed mid-move: reopen it (which waits for the motion to end and
+                // checks the position), then the same absolute move again: a no-op if it
+                // finished, the rest of it if not, after re-referencing if GRBL restarted.
+                Err(e) if is_link_error(&e) && retries < 2 => {
+                    tracing::warn!(port = %self.port, error = %e, "GRBL port failed during a move");
+                    retries += 1;
+                }
+                // GRBL restarted under the move with the port open.
+                Err(e) if retries < 2 && self.note_unexpected_resets() => {
+                    tracing::warn!(port = %self.port, error = %e, "GRBL restarted during a move");
+                    retries += 1;
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// One attempt at a move (caller holds `commands`).
+    async fn move_once(&self, target_steps: i32) -> Result<i32, GrblError> {
         let settings = self.settings().clone();
         let spr = settings.steps_per_rev();
         let target_deg = target_steps as f64 * 360.0 / spr as f64;
@@ -1158,6 +1635,9 @@ impl Inner {
             ),
         };
         let allowed = self.allowance((target_deg - start).abs(), rate);
+        // Where the axis will be when the motion is over, so a reconnect can check it.
+        let wco = self.link_state().wco[self.options.axis.index()];
+        *lock(&self.expected_mpos) = Some(target_deg + wco);
         let interrupted = |position_deg: f64, reason: &str| GrblError::MoveInterrupted {
             port: self.port.clone(),
             target_deg,
@@ -1265,6 +1745,9 @@ impl Inner {
         }
         // Re-read the position, so the link state holds the offset as GRBL now has it.
         self.status().await?;
+        if self.homed.load(Ordering::SeqCst) {
+            *lock(&self.expected_mpos) = self.machine_position(&self.link_state());
+        }
         Ok(())
     }
 
