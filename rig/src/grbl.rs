@@ -1870,6 +1870,29 @@ mod tests {
     }
 
     #[test]
+    fn firmware_is_told_from_the_banner() {
+        assert_eq!(
+            GrblFirmware::from_banner("Grbl 3.9 [FluidNC v3.9.1 (wifi) '$' for help]"),
+            Some(GrblFirmware::FluidNc {
+                version: "v3.9.1".into()
+            })
+        );
+        assert_eq!(
+            GrblFirmware::from_banner("Grbl 1.1h ['$' for help]"),
+            Some(GrblFirmware::Grbl {
+                version: "1.1h".into()
+            })
+        );
+        assert!(matches!(
+            GrblFirmware::from_banner("GrblHAL 1.1f ['$' or '$HELP' for help]"),
+            Some(GrblFirmware::GrblHal { .. })
+        ));
+        assert_eq!(GrblFirmware::from_banner("Grbl 0.9j ['$' for help]"), None);
+        assert_eq!(GrblFirmware::from_banner("Grbl 3.9 ['$' for help]"), None);
+        assert!(alarm_meaning(14).contains("unhomed"));
+    }
+
+    #[test]
     fn codes_have_meanings() {
         for code in 1..=9 {
             assert!(!alarm_meaning(code).contains("does not define"), "{code}");

@@ -1082,11 +1082,9 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: Arc<PtyLink>) {
             .lock()
             .unwrap_or_else(|p| p.into_inner());
         match unplug {
-            Some((until, _)) if Instant::now() < until => {
-                if plug.take().is_some() {
-                    link.unplug();
-                }
-            }
+            Some((until, _)) if Instant::now() < until && plug.take().is_some() => link.unplug(),
+            // Still out.
+            Some((until, _)) if Instant::now() < until => {}
             Some((_, power_lost)) => {
                 if power_lost {
                     shared.machine().power_cycle(Instant::now());
