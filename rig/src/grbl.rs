@@ -947,13 +947,15 @@ impl GrblTurntable {
         self.inner.link_state().banner
     }
 
-    /// A fresh status report.
+    /// A fresh status report (reopening the port first if it failed).
     pub async fn status(&self) -> Result<StatusReport, GrblError> {
+        self.inner.ensure_link().await?;
         Ok(self.inner.status().await?.0)
     }
 
-    /// The axis' work position, degrees.
+    /// The axis' work position, degrees (reopening the port first if it failed).
     pub async fn position_deg(&self) -> Result<f64, GrblError> {
+        self.inner.ensure_link().await?;
         Ok(self.inner.status().await?.1)
     }
 
@@ -1046,6 +1048,17 @@ impl Inner {
                 port: self.port.clone(),
                 source,
             })
+    }
+
+    /// Reopens the port if it failed.
+    async fn ensure_link(&self) -> Result<(), GrblError> {
+        if self.link_down() {
+            let _line = self.commands.lock().await;
+            if self.link_down() {
+                self.reconnect().await?;
+            }
+        }
+        Ok(())
     }
 
     fn link_down(&self) -> bool {

@@ -98,6 +98,17 @@ async fn a_cable_pulled_mid_move_with_the_board_powered_finishes_the_move_withou
         90.0,
         "table after the next move",
     );
+
+    // Pulled while idle: reading the angle reopens the port and finds the table where it was.
+    fake.pull_cable(Duration::from_millis(300), false);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_at(
+        rig.angle().await.unwrap().to_degrees(),
+        90.0,
+        "angle after an idle pull",
+    );
+    assert_eq!(rig.reconnects(), 2);
+    assert_eq!(rig.reference_lost(), None);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
