@@ -102,6 +102,24 @@ const SEARCH_RADIUS_FRACTION: f64 = 0.35;
 const MAX_SEED_STEP_RATIO: f64 = 1.6;
 /// Seeds tried (strongest candidates first) before giving up on an image.
 const MAX_SEEDS: usize = 300;
+/// A grid may grow to this many times the pattern's longer side before growth stops: corners
+/// beyond the pattern (clutter at the board's edge, a larger board) must be seen to be told
+/// apart from the board, but growth need not follow them across the whole image.
+const GROWTH_LIMIT_FACTOR: u32 = 2;
+/// Corners outside the pattern-sized window, along any one line parallel to a window side,
+/// must be fewer than this fraction of that side: more, and they are a row of a larger board
+/// rather than a few stray X-junctions in the clutter beside it.
+const MAX_STRAY_LINE_FRACTION: f64 = 0.5;
+
+/// Where the four squares around a corner are sampled, as fractions of the local grid
+/// spacing along the bisectors of its edge lines: beyond the blurred edges near the corner,
+/// and inside even a foreshortened outer square (whose centre lies at ≈0.7).
+const SQUARE_SAMPLE_DISTANCES: [f64; 3] = [0.25, 0.35, 0.45];
+/// The two squares of one colour around a corner must be separated from the two of the other
+/// colour by at least this fraction of the colours' mean difference: a true inner corner
+/// has four board squares (≈0.9 even under a 3:1 light gradient), while a junction beyond the
+/// board's edge has margin or background in two of them (≈0).
+const MIN_SQUARE_GAP_FRACTION: f64 = 0.5;
 
 /// Refinement window half-size as a fraction of the local spacing: the window then holds the
 /// corner's own four edges and, blurred, barely touches its neighbours' edges.
@@ -228,20 +246,31 @@ pub enum ChessboardError {
     /// A grid was found but it is smaller than the pattern or has holes: the board is
     /// occluded, cropped by the image edge, too dark or blurred in places, or a smaller board.
     #[error(
-        "found {found} of the {expected} corners of the {pattern} chessboard \
-         (occluded, cropped, or a different pattern)"
+        "found {found} of the {expected} corners of the {pattern} chessboard{}",
+        if *cut_by_image_edge {
+            ": the board runs out of the image, keep all of it in view"
+        } else {
+            " (occluded, too dark or blurred in places, or a smaller board)"
+        }
     )]
     Incomplete {
-        /// Corners in the largest grid found.
+        /// Most corners of the grid found that fit in one pattern-sized window.
         found: usize,
         /// `pattern.corner_count()`.
         expected: usize,
         /// The pattern looked for.
         pattern: ChessboardPattern,
+        /// Corners missing from the grid would lie outside the image (or too near its edge
+        /// to be tested): the board is cropped, not occluded.
+        cut_by_image_edge: bool,
     },
-    /// A grid at least as large as the pattern was found, but of another shape: a larger
-    /// board, or a grid with corners beyond the pattern's.
-    #[error("found a {found_columns}×{found_rows} corner grid, which is not the {pattern} pattern")]
+    /// A grid larger than the pattern was found: more than one pattern-sized window of it is
+    /// complete, or rows of corners run on beyond the one that is — a larger board (or a
+    /// pattern given wrongly), which could not be ordered with certainty.
+    #[error(
+        "found a {found_columns}×{found_rows} corner grid, larger than the {pattern} pattern \
+         (a larger board, or the pattern given wrongly?)"
+    )]
     WrongGrid {
         /// Extent of the grid found along its first axis.
         found_columns: u32,
@@ -320,9 +349,10 @@ pub fn detect_chessboard(
     let candidate_count = candidates.len();
     let mut detector = GridDetector::new(image, &smoothed, candidates);
 
-    let max_extent = pattern.columns.max(pattern.rows);
+    let growth_limit = GROWTH_LIMIT_FACTOR * pattern.columns.max(pattern.rows);
     let mut seeded = HashSet::new();
-    let mut largest: Option<Grid> = None;
+    let mut best_partial: Option<(Grid, Window)> = None;
+    let mut too_large: Option<(u32, u32)> = None;
     for seed in 0..candidate_count.min(MAX_SEEDS) {
         if seeded.contains(&seed) {
             continue;
@@ -330,31 +360,40 @@ pub fn detect_chessboard(
         let Some(mut grid) = detector.seed_grid(seed) else {
             continue;
         };
-        detector.grow(&mut grid, max_extent);
+        detector.grow(&mut grid, growth_limit);
         // Every corner of this grid would grow the same grid again.
         seeded.extend(grid.cells.values().copied());
-        if grid.matches(pattern) {
-            return detector.finish(&grid, pattern);
-        }
-        if largest.as_ref().is_none_or(|best| grid.len() > best.len()) {
-            largest = Some(grid);
+        match grid.fit_pattern(pattern) {
+            PatternFit::Board(board) => return detector.finish(&board, pattern),
+            PatternFit::LargerBoard => too_large = too_large.or(Some(grid.extent())),
+            PatternFit::Partial(window) => {
+                if best_partial
+                    .as_ref()
+                    .is_none_or(|(_, best)| window.filled > best.filled)
+                {
+                    best_partial = Some((grid, window));
+                }
+            }
         }
     }
-    Err(match largest {
+    if let Some((found_columns, found_rows)) = too_large {
+        return Err(ChessboardError::WrongGrid {
+            found_columns,
+            found_rows,
+            pattern,
+        });
+    }
+    Err(match best_partial {
         None => ChessboardError::NoBoardFound {
             candidates: candidate_count,
         },
-        Some(grid) if grid.len() < pattern.corner_count() => ChessboardError::Incomplete {
-            found: grid.len(),
-            expected: pattern.corner_count(),
-            pattern,
-        },
-        Some(grid) => {
-            let (found_columns, found_rows) = grid.extent();
-            ChessboardError::WrongGrid {
-                found_columns,
-                found_rows,
+        Some((grid, window)) => {
+            let cut = detector.runs_out_of_image(&grid, &window);
+            ChessboardError::Incomplete {
+                found: window.filled,
+                expected: pattern.corner_count(),
                 pattern,
+                cut_by_image_edge: cut,
             }
         }
     })
@@ -781,16 +820,45 @@ struct Grid {
     /// Cell → candidate id; ordered, so that growth is deterministic.
     cells: BTreeMap<Cell, usize>,
     used: HashSet<usize>,
+    /// Whether the squares along the (+i, +j) diagonal of cell (0, 0) are the dark ones: it
+    /// fixes which diagonal is dark at every cell, so growth accepts only corners whose
+    /// square colours continue the board's.
+    origin_dark_diagonal: bool,
+}
+
+/// A pattern-sized window over a grid.
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    /// Lowest (i, j) of the window.
+    origin: Cell,
+    /// Cells along i and j.
+    size: (u32, u32),
+    /// Grid corners inside it.
+    filled: usize,
+}
+
+impl Window {
+    fn contains(&self, (i, j): Cell) -> bool {
+        (self.origin.0..self.origin.0 + self.size.0 as i32).contains(&i)
+            && (self.origin.1..self.origin.1 + self.size.1 as i32).contains(&j)
+    }
+}
+
+/// How a grown grid relates to the pattern.
+enum PatternFit {
+    /// Exactly one window is complete and the corners outside it are strays: the board,
+    /// cut down to the window.
+    Board(Grid),
+    /// The grid holds more board than the pattern.
+    LargerBoard,
+    /// No window is complete; the fullest one.
+    Partial(Window),
 }
 
 impl Grid {
     fn insert(&mut self, cell: Cell, id: usize) {
         self.cells.insert(cell, id);
         self.used.insert(id);
-    }
-
-    fn len(&self) -> usize {
-        self.cells.len()
     }
 
     /// (min i, min j, max i, max j).
@@ -807,12 +875,77 @@ impl Grid {
         ((i1 - i0 + 1) as u32, (j1 - j0 + 1) as u32)
     }
 
-    /// Whether the grid is the pattern, whole, in either of its two axis assignments.
-    fn matches(&self, pattern: ChessboardPattern) -> bool {
-        let extent = self.extent();
-        let shape_fits =
-            extent == (pattern.columns, pattern.rows) || extent == (pattern.rows, pattern.columns);
-        shape_fits && self.len() == pattern.corner_count()
+    /// Whether the squares along cell's (+i, +j) diagonal should be the dark ones.
+    fn dark_diagonal_at(&self, (i, j): Cell) -> bool {
+        self.origin_dark_diagonal ^ ((i + j).rem_euclid(2) == 1)
+    }
+
+    /// Finds the pattern in the grid: every placement of a pattern-sized window (both axis
+    /// assignments) that overlaps it. A grid larger than the pattern is not refused outright:
+    /// stray X-junctions beside a board (a hand, the clipboard's edge, a monitor) can join a
+    /// grid that is otherwise the board, and one complete window with only strays around it
+    /// is the board. Two complete windows, or a line of corners beyond the window, are a
+    /// larger board.
+    fn fit_pattern(&self, pattern: ChessboardPattern) -> PatternFit {
+        let (i0, j0, i1, j1) = self.bounds();
+        let mut sizes = vec![(pattern.columns, pattern.rows)];
+        if pattern.columns != pattern.rows {
+            sizes.push((pattern.rows, pattern.columns));
+        }
+        let mut complete: Vec<Window> = Vec::new();
+        let mut fullest: Option<Window> = None;
+        for size in sizes {
+            let (w, h) = (size.0 as i32, size.1 as i32);
+            let (first_i, last_i) = ((i1 - w + 1).min(i0), (i1 - w + 1).max(i0));
+            let (first_j, last_j) = ((j1 - h + 1).min(j0), (j1 - h + 1).max(j0));
+            for oj in first_j..=last_j {
+                for oi in first_i..=last_i {
+                    let mut window = Window {
+                        origin: (oi, oj),
+                        size,
+                        filled: 0,
+                    };
+                    window.filled = self.cells.keys().filter(|&&c| window.contains(c)).count();
+                    if window.filled == pattern.corner_count() {
+                        complete.push(window);
+                    }
+                    if fullest.is_none_or(|best| window.filled > best.filled) {
+                        fullest = Some(window);
+                    }
+                }
+            }
+        }
+        match complete.as_slice() {
+            [] => match fullest {
+                Some(window) => PatternFit::Partial(window),
+                None => PatternFit::LargerBoard,
+            },
+            [window] if self.strays_only(window) => {
+                let mut board = Grid {
+                    origin_dark_diagonal: self.origin_dark_diagonal,
+                    ..Grid::default()
+                };
+                for (&cell, &id) in self.cells.iter().filter(|(c, _)| window.contains(**c)) {
+                    board.insert(cell, id);
+                }
+                PatternFit::Board(board)
+            }
+            _ => PatternFit::LargerBoard,
+        }
+    }
+
+    /// Whether the corners outside `window` are too few, on every line parallel to its
+    /// sides, to be a row or column of a larger board.
+    fn strays_only(&self, window: &Window) -> bool {
+        let mut per_column: HashMap<i32, usize> = HashMap::new();
+        let mut per_row: HashMap<i32, usize> = HashMap::new();
+        for &(i, j) in self.cells.keys().filter(|&&c| !window.contains(c)) {
+            *per_column.entry(i).or_default() += 1;
+            *per_row.entry(j).or_default() += 1;
+        }
+        let few = |count: usize, side: u32| (count as f64) < MAX_STRAY_LINE_FRACTION * side as f64;
+        per_column.values().all(|&n| few(n, window.size.1))
+            && per_row.values().all(|&n| few(n, window.size.0))
     }
 
     /// Placed corners within two cells of `cell`: how well its position can be predicted.
@@ -828,6 +961,60 @@ impl Grid {
 struct Prediction {
     position: Point2<f64>,
     spacing_px: f64,
+    /// The grid's (+i, +j) direction there, see [`dark_diagonal`].
+    diagonal: Vector2<f64>,
+}
+
+/// Which diagonal's squares are dark around a corner: `Some(true)` when the two squares
+/// along ±`diagonal` (the grid's (+i, +j) direction) are the dark ones, `None` when the four
+/// squares do not read as two dark ones facing each other and two light ones (a junction at
+/// the board's edge, in the background, or in the margin). The squares are sampled along
+/// the bisectors of the corner's own edge lines, a fraction of `spacing_px` out, so the
+/// samples stay inside the squares under any perspective and lens distortion.
+fn dark_diagonal(
+    image: &GrayImage,
+    corner: Point2<f64>,
+    junction: &XJunction,
+    diagonal: Vector2<f64>,
+    spacing_px: f64,
+) -> Option<bool> {
+    let [alpha, beta] = junction.line_angles_rad;
+    let bisector = (alpha + beta) / 2.0;
+    let unit = |angle: f64| Vector2::new(angle.cos(), angle.sin());
+    // Of the two bisectors (90° apart), the one nearer the grid's diagonal runs through the
+    // (+i, +j) and (−i, −j) squares.
+    let (along, across) =
+        if unit(bisector).dot(&diagonal).abs() >= unit(bisector + PI / 2.0).dot(&diagonal).abs() {
+            (unit(bisector), unit(bisector + PI / 2.0))
+        } else {
+            (unit(bisector + PI / 2.0), unit(bisector))
+        };
+    let level = |direction: Vector2<f64>| {
+        SQUARE_SAMPLE_DISTANCES
+            .iter()
+            .map(|&fraction| {
+                let p = corner + direction * (fraction * spacing_px);
+                image.sample(p.x, p.y) as f64
+            })
+            .sum::<f64>()
+            / SQUARE_SAMPLE_DISTANCES.len() as f64
+    };
+    let diagonal_levels = [level(along), level(-along)];
+    let anti_diagonal_levels = [level(across), level(-across)];
+    let reads_as = |dark: [f64; 2], light: [f64; 2]| {
+        let gap = light[0].min(light[1]) - dark[0].max(dark[1]);
+        let (dark_mean, light_mean) = ((dark[0] + dark[1]) / 2.0, (light[0] + light[1]) / 2.0);
+        let difference = light_mean - dark_mean;
+        let contrast = difference / (light_mean.abs() + dark_mean.abs()).max(f64::MIN_POSITIVE);
+        gap > 0.0 && gap >= MIN_SQUARE_GAP_FRACTION * difference && contrast >= RING_MIN_CONTRAST
+    };
+    if reads_as(diagonal_levels, anti_diagonal_levels) {
+        Some(true)
+    } else if reads_as(anti_diagonal_levels, diagonal_levels) {
+        Some(false)
+    } else {
+        None
+    }
 }
 
 /// The grid-building state: the image, the candidates (growing as weak corners are probed)
@@ -887,7 +1074,30 @@ impl<'a> GridDetector<'a> {
         {
             return None;
         }
-        let mut grid = Grid::default();
+        // The squares around the seed and each neighbour, along the seed's local axes: the
+        // colours must alternate from the seed to each neighbour.
+        let position = |slot: usize| self.candidates[neighbours[slot].0].position;
+        let diagonal = (position(0) - position(1)) + (position(2) - position(3));
+        let spacing_px = neighbours.iter().map(|n| n.1).fold(f64::INFINITY, f64::min);
+        let colour = |candidate: &Candidate| {
+            dark_diagonal(
+                self.image,
+                candidate.position,
+                &candidate.junction,
+                diagonal,
+                spacing_px,
+            )
+        };
+        let origin_dark_diagonal = colour(origin)?;
+        for &(id, _) in &neighbours {
+            if colour(&self.candidates[id])? == origin_dark_diagonal {
+                return None;
+            }
+        }
+        let mut grid = Grid {
+            origin_dark_diagonal,
+            ..Grid::default()
+        };
         grid.insert((0, 0), seed);
         for (&cell, &(id, _)) in NEIGHBOUR_STEPS.iter().zip(&neighbours) {
             grid.insert(cell, id);
@@ -945,11 +1155,24 @@ impl<'a> GridDetector<'a> {
         let nearby = self
             .index
             .within(&self.candidates, prediction.position, radius);
+        let expected_dark_diagonal = grid.dark_diagonal_at(cell);
+        let colours_continue = |candidate: &Candidate| {
+            dark_diagonal(
+                self.image,
+                candidate.position,
+                &candidate.junction,
+                prediction.diagonal,
+                prediction.spacing_px,
+            ) == Some(expected_dark_diagonal)
+        };
         if !nearby.is_empty() {
             let chosen = nearby
                 .into_iter()
                 .filter(|id| !grid.used.contains(id))
-                .find(|&id| self.steps_follow_edges(grid, cell, &self.candidates[id]));
+                .find(|&id| {
+                    let candidate = &self.candidates[id];
+                    self.steps_follow_edges(grid, cell, candidate) && colours_continue(candidate)
+                });
             return match chosen {
                 Some(id) => {
                     grid.insert(cell, id);
@@ -975,7 +1198,7 @@ impl<'a> GridDetector<'a> {
             position: refined.position,
             junction,
         };
-        if !self.steps_follow_edges(grid, cell, &candidate) {
+        if !self.steps_follow_edges(grid, cell, &candidate) || !colours_continue(&candidate) {
             return false;
         }
         let id = self.candidates.len();
@@ -1020,10 +1243,43 @@ impl<'a> GridDetector<'a> {
         let step_i = (at(0.5, 0.0)? - at(-0.5, 0.0)?).norm();
         let step_j = (at(0.0, 0.5)? - at(0.0, -0.5)?).norm();
         let spacing_px = step_i.min(step_j);
+        let diagonal = at(0.5, 0.5)? - at(-0.5, -0.5)?;
         (spacing_px.is_finite() && spacing_px >= MIN_SPACING_PX).then_some(Prediction {
             position,
             spacing_px,
+            diagonal,
         })
+    }
+
+    /// Whether the cells of `window` that the grid lacks would lie outside the image, or too
+    /// near its edge to be tested, by a homography fitted to the corners it has.
+    fn runs_out_of_image(&self, grid: &Grid, window: &Window) -> bool {
+        let (cells, positions): (Vec<Point2<f64>>, Vec<Point2<f64>>) = grid
+            .cells
+            .iter()
+            .filter(|(cell, _)| window.contains(**cell))
+            .map(|(&(i, j), &id)| {
+                (
+                    Point2::new(i as f64, j as f64),
+                    self.candidates[id].position,
+                )
+            })
+            .unzip();
+        let Some(map) = fit_homography(&cells, &positions) else {
+            return false;
+        };
+        let margin = CANDIDATE_BORDER_PX as f64;
+        let inside = |p: Point2<f64>| {
+            p.x >= margin
+                && p.y >= margin
+                && p.x <= self.image.width as f64 - 1.0 - margin
+                && p.y <= self.image.height as f64 - 1.0 - margin
+        };
+        let (oi, oj) = window.origin;
+        (oj..oj + window.size.1 as i32)
+            .flat_map(|j| (oi..oi + window.size.0 as i32).map(move |i| (i, j)))
+            .filter(|cell| !grid.cells.contains_key(cell))
+            .any(|(i, j)| apply(&map, Point2::new(i as f64, j as f64)).is_none_or(|p| !inside(p)))
     }
 
     /// The ordered, refined corners of a grid that matches the pattern.
@@ -1682,7 +1938,8 @@ mod tests {
             ChessboardError::Incomplete {
                 found: 35,
                 expected: 54,
-                pattern: nine_by_six()
+                pattern: nine_by_six(),
+                cut_by_image_edge: false,
             }
         );
         // The other way round, the grid outgrows the pattern.
