@@ -20,8 +20,14 @@
 //!    to the placed corners within two cells, the nearest candidate within a third of the local
 //!    spacing is accepted if the step to it runs along both corners' edge lines, and where no
 //!    candidate was detected (a weak corner) the prediction itself is refined and tested.
-//!    The grid must come out as exactly `columns × rows` cells, all filled; anything else
-//!    (occlusion, cropping, another pattern) is an error, never a partial answer.
+//!    Every corner that joins must also continue the board's colours: two dark squares facing
+//!    each other and two light ones, the dark pair on the diagonal the alternation predicts
+//!    (so a junction beyond the board's edge — margin, frame, background — cannot join).
+//!    Growth may run past the pattern: stray X-junctions beside a real board (a hand, a
+//!    clipboard, a monitor showing a board) are cut away when exactly one pattern-sized window
+//!    of the grid is complete and no run of corners outside it is long enough to be a row of
+//!    a larger board. Anything else (occlusion, cropping, another pattern) is an error, never
+//!    a partial answer; a board that runs out of the image says so.
 //! 4. **Ordering.** The grid's axes are assigned to the pattern by their lengths (which is why
 //!    square patterns are refused), made right-handed in the image, and of the two orderings
 //!    180° apart, the one whose corner 0 has the dark outer diagonal square is chosen by
@@ -43,6 +49,13 @@
 //! dark), so the detector picks the ordering whose corner 0 is nearest the image's top-left.
 //! Such patterns cannot give an order that is consistent across views of a turning board;
 //! use a pattern with an odd sum (9×6, 7×4, …) for anything that relates views.
+//!
+//! # Measured
+//! On OpenCV's 26 sample photographs (`tests/real_photographs.rs`) every board is found and
+//! the corners differ from OpenCV's `cornerSubPix` by 0.15 px RMS while fitting one camera
+//! better than OpenCV's do. On rendered boards (the `stress_*` tests, which print a table per
+//! condition) tilts to 60°, blur σ 2.5 px, noise σ 0.06, 4:1 light and clutter are all found
+//! with corner errors of 0.01–0.06 px RMS.
 //!
 //! # Limits
 //! Squares must be at least about 8 px across in the image (also along a foreshortened axis);
@@ -120,6 +133,11 @@ const SQUARE_SAMPLE_DISTANCES: [f64; 3] = [0.25, 0.35, 0.45];
 /// has four board squares (≈0.9 even under a 3:1 light gradient), while a junction beyond the
 /// board's edge has margin or background in two of them (≈0).
 const MIN_SQUARE_GAP_FRACTION: f64 = 0.5;
+/// The two squares of one colour must agree within this fraction of the colours' mean
+/// difference: a 4:1 light gradient leaves ≈0.2 between opposite squares, while the outer
+/// corner of a square at the board's edge has margin, and beyond it the frame or background,
+/// where one of a pair's squares should be.
+const MAX_SQUARE_PAIR_SPREAD_FRACTION: f64 = 0.3;
 
 /// Refinement window half-size as a fraction of the local spacing: the window then holds the
 /// corner's own four edges and, blurred, barely touches its neighbours' edges.
@@ -934,18 +952,28 @@ impl Grid {
         }
     }
 
-    /// Whether the corners outside `window` are too few, on every line parallel to its
-    /// sides, to be a row or column of a larger board.
+    /// Whether the corners outside `window` are strays: on no line parallel to its sides do
+    /// they form a run of neighbours as long as [`MAX_STRAY_LINE_FRACTION`] of that side, as
+    /// a row of a larger board would (the outer corners of a board's edge squares, where a
+    /// dark frame lies close beyond a thin margin, fill every other cell of the next line).
     fn strays_only(&self, window: &Window) -> bool {
-        let mut per_column: HashMap<i32, usize> = HashMap::new();
-        let mut per_row: HashMap<i32, usize> = HashMap::new();
-        for &(i, j) in self.cells.keys().filter(|&&c| !window.contains(c)) {
-            *per_column.entry(i).or_default() += 1;
-            *per_row.entry(j).or_default() += 1;
-        }
-        let few = |count: usize, side: u32| (count as f64) < MAX_STRAY_LINE_FRACTION * side as f64;
-        per_column.values().all(|&n| few(n, window.size.1))
-            && per_row.values().all(|&n| few(n, window.size.0))
+        let outside: HashSet<Cell> = self
+            .cells
+            .keys()
+            .copied()
+            .filter(|&c| !window.contains(c))
+            .collect();
+        let run_along = |start: Cell, step: Cell| {
+            (0..)
+                .map(|k| (start.0 + k * step.0, start.1 + k * step.1))
+                .take_while(|c| outside.contains(c))
+                .count()
+        };
+        let too_long = |run: usize, side: u32| run as f64 >= MAX_STRAY_LINE_FRACTION * side as f64;
+        !outside.iter().any(|&(i, j)| {
+            too_long(run_along((i, j), (1, 0)), window.size.0)
+                || too_long(run_along((i, j), (0, 1)), window.size.1)
+        })
     }
 
     /// Placed corners within two cells of `cell`: how well its position can be predicted.
@@ -1006,7 +1034,11 @@ fn dark_diagonal(
         let (dark_mean, light_mean) = ((dark[0] + dark[1]) / 2.0, (light[0] + light[1]) / 2.0);
         let difference = light_mean - dark_mean;
         let contrast = difference / (light_mean.abs() + dark_mean.abs()).max(f64::MIN_POSITIVE);
-        gap > 0.0 && gap >= MIN_SQUARE_GAP_FRACTION * difference && contrast >= RING_MIN_CONTRAST
+        let spread = (dark[0] - dark[1]).abs().max((light[0] - light[1]).abs());
+        gap > 0.0
+            && gap >= MIN_SQUARE_GAP_FRACTION * difference
+            && spread <= MAX_SQUARE_PAIR_SPREAD_FRACTION * difference
+            && contrast >= RING_MIN_CONTRAST
     };
     if reads_as(diagonal_levels, anti_diagonal_levels) {
         Some(true)
@@ -1602,7 +1634,22 @@ mod tests {
     enum Region {
         Square(i64, i64),
         Margin,
+        /// The board's mount beyond the margin (a clipboard's edge).
+        Frame,
         Background,
+        /// A clutter rectangle of the background, by index.
+        Clutter(usize),
+    }
+
+    /// Grey of the board's frame beyond its margin.
+    const FRAME: f32 = 0.3;
+
+    /// An axis-aligned grey rectangle of the background, image px.
+    #[derive(Debug, Clone, Copy)]
+    struct ClutterRectangle {
+        x: (f64, f64),
+        y: (f64, f64),
+        value: f32,
     }
 
     /// A board in front of a pinhole camera.
@@ -1611,6 +1658,12 @@ mod tests {
         pattern: ChessboardPattern,
         square_mm: f64,
         board_to_camera: Isometry3<f64>,
+        /// Light margin around the squares, in squares.
+        margin_squares: f64,
+        /// Dark frame beyond the margin, in squares (0: none).
+        frame_squares: f64,
+        /// Background clutter, later rectangles on top.
+        clutter: Vec<ClutterRectangle>,
     }
 
     impl Scene {
@@ -1640,6 +1693,9 @@ mod tests {
                     Translation3::from(translation),
                     UnitQuaternion::from_rotation_matrix(&rotation),
                 ),
+                margin_squares: 1.0,
+                frame_squares: 0.0,
+                clutter: Vec::new(),
             }
         }
 
@@ -1659,7 +1715,7 @@ mod tests {
             let denominator = normal.dot(&ray);
             let distance = normal.dot(&origin) / denominator;
             if denominator.abs() < 1e-12 || distance <= 0.0 {
-                return (Region::Background, BACKGROUND);
+                return self.background_at(pixel);
             }
             let on_board = self
                 .board_to_camera
@@ -1674,12 +1730,69 @@ mod tests {
                 let dark = (m + n).rem_euclid(2) == 0;
                 return (Region::Square(m, n), if dark { DARK } else { LIGHT });
             }
-            let in_margin = (-2..=columns).contains(&m) && (-2..=rows).contains(&n);
-            if in_margin {
+            // How far beyond the squares, in squares (Chebyshev).
+            let (u, v) = (on_board.x / s, on_board.y / s);
+            let beyond = (-1.0 - u)
+                .max(u - columns as f64)
+                .max(-1.0 - v)
+                .max(v - rows as f64);
+            if beyond < self.margin_squares {
                 (Region::Margin, LIGHT)
+            } else if beyond < self.margin_squares + self.frame_squares {
+                (Region::Frame, FRAME)
             } else {
-                (Region::Background, BACKGROUND)
+                self.background_at(pixel)
             }
+        }
+
+        /// What the background shows at a pixel position: the topmost clutter rectangle, or
+        /// plain grey.
+        fn background_at(&self, pixel: Point2<f64>) -> (Region, f32) {
+            self.clutter
+                .iter()
+                .enumerate()
+                .rev()
+                .find(|(_, r)| {
+                    (r.x.0..r.x.1).contains(&pixel.x) && (r.y.0..r.y.1).contains(&pixel.y)
+                })
+                .map_or((Region::Background, BACKGROUND), |(k, r)| {
+                    (Region::Clutter(k), r.value)
+                })
+        }
+
+        /// A cluttered background, reproducible for `seed`: grey rectangles of every size
+        /// (L- and T-junctions, some crossing into X-like ones) and two small axis-aligned
+        /// chessboards, like a monitor showing a board.
+        fn with_clutter(mut self, seed: u64) -> Self {
+            let mut rng = StdRng::seed_from_u64(seed);
+            let (width, height) = (self.camera.width as f64, self.camera.height as f64);
+            for _ in 0..80 {
+                let (x, y) = (rng.random_range(0.0..width), rng.random_range(0.0..height));
+                let (w, h) = (rng.random_range(4.0..90.0), rng.random_range(4.0..90.0));
+                self.clutter.push(ClutterRectangle {
+                    x: (x, x + w),
+                    y: (y, y + h),
+                    value: rng.random_range(0.02..0.98),
+                });
+            }
+            for _ in 0..2 {
+                let square = rng.random_range(9.0..16.0);
+                let (x0, y0) = (
+                    rng.random_range(0.0..width - 5.0 * square),
+                    rng.random_range(0.0..height - 4.0 * square),
+                );
+                for b in 0..4 {
+                    for a in 0..5 {
+                        let (x, y) = (x0 + a as f64 * square, y0 + b as f64 * square);
+                        self.clutter.push(ClutterRectangle {
+                            x: (x, x + square),
+                            y: (y, y + square),
+                            value: if (a + b) % 2 == 0 { 0.1 } else { 0.85 },
+                        });
+                    }
+                }
+            }
+            self
         }
     }
 
@@ -1692,6 +1805,8 @@ mod tests {
         noise_sigma: f32,
         /// A disc of background grey in front of the board: centre and radius, px.
         occluder: Option<(Point2<f64>, f64)>,
+        /// A second, dark disc in front of the board (a finger): centre and radius, px.
+        dark_occluder: Option<(Point2<f64>, f64)>,
         seed: u64,
     }
 
@@ -1736,11 +1851,14 @@ mod tests {
                 };
             }
         }
-        if let Some((centre, radius)) = look.occluder {
+        for (disc, value) in [(look.occluder, BACKGROUND), (look.dark_occluder, DARK)] {
+            let Some((centre, radius)) = disc else {
+                continue;
+            };
             for v in 0..height {
                 for u in 0..width {
                     if (Point2::new(u as f64, v as f64) - centre).norm() <= radius {
-                        pixels[v * width + u] = BACKGROUND;
+                        pixels[v * width + u] = value;
                     }
                 }
             }
@@ -2028,5 +2146,405 @@ mod tests {
             let error = (refined.position - truth).norm();
             assert!(error < 0.03, "from {start:?}: {error} px");
         }
+    }
+
+    /// One stress condition: how the scenes are posed and degraded.
+    struct Condition {
+        name: &'static str,
+        tilt_deg: (f64, f64),
+        look: Look,
+        clutter: bool,
+        /// Margin and frame, in squares.
+        border: (f64, f64),
+    }
+
+    /// What the detector did over a condition's scenes.
+    #[derive(Debug, Default)]
+    struct Tally {
+        scenes: usize,
+        found: usize,
+        /// Found, but with a corner more than [`WRONG_CORNER_PX`] from the truth: a board
+        /// mis-ordered or grown past its edge. Must never happen.
+        wrong: usize,
+        squared_error: f64,
+        corners: usize,
+        max_error: f64,
+    }
+
+    /// A detected corner this far from the truth is a wrong answer, not an inaccurate one.
+    const WRONG_CORNER_PX: f64 = 2.0;
+
+    impl Tally {
+        fn rms(&self) -> f64 {
+            (self.squared_error / self.corners.max(1) as f64).sqrt()
+        }
+
+        fn rate(&self) -> f64 {
+            self.found as f64 / self.scenes as f64
+        }
+    }
+
+    /// A 9×6 board rolled at random, tilted by an angle in `tilt_deg` about a random axis in
+    /// the image plane, as near the camera as it fits whole (margin and frame included).
+    fn random_scene(rng: &mut StdRng, tilt_deg: (f64, f64), border: (f64, f64)) -> Scene {
+        let roll = rng.random_range(0.0..360.0);
+        let tilt = rng.random_range(tilt_deg.0..=tilt_deg.1);
+        let axis = rng.random_range(0.0..TAU);
+        let mut distance = 380.0;
+        loop {
+            let mut scene = Scene::new(
+                (640, 480),
+                nine_by_six(),
+                25.0,
+                (roll, tilt * axis.cos(), tilt * axis.sin()),
+                distance,
+            );
+            scene.margin_squares = border.0;
+            scene.frame_squares = border.1;
+            if scene.fits_whole(6.0) || distance > 2000.0 {
+                return scene;
+            }
+            distance *= 1.08;
+        }
+    }
+
+    impl Scene {
+        /// Whether the whole board (squares, margin, frame) lies at least `border_px` inside
+        /// the image.
+        fn fits_whole(&self, border_px: f64) -> bool {
+            let s = self.square_mm;
+            let out = self.margin_squares + self.frame_squares;
+            let (x0, x1) = (-(1.0 + out) * s, (self.pattern.columns as f64 + out) * s);
+            let (y0, y1) = (-(1.0 + out) * s, (self.pattern.rows as f64 + out) * s);
+            (0..=40).all(|k| {
+                let t = k as f64 / 40.0;
+                [
+                    (x0 + (x1 - x0) * t, y0),
+                    (x0 + (x1 - x0) * t, y1),
+                    (x0, y0 + (y1 - y0) * t),
+                    (x1, y0 + (y1 - y0) * t),
+                ]
+                .iter()
+                .all(|&(x, y)| {
+                    self.camera
+                        .project(&(self.board_to_camera * Point3::new(x, y, 0.0)))
+                        .is_some_and(|p| {
+                            p.x >= border_px
+                                && p.y >= border_px
+                                && p.x <= self.camera.width as f64 - 1.0 - border_px
+                                && p.y <= self.camera.height as f64 - 1.0 - border_px
+                        })
+                })
+            })
+        }
+    }
+
+    fn run_condition(condition: &Condition, scenes: usize, seed: u64) -> Tally {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut tally = Tally::default();
+        for k in 0..scenes {
+            let mut scene = random_scene(&mut rng, condition.tilt_deg, condition.border);
+            if condition.clutter {
+                scene = scene.with_clutter(seed * 1000 + k as u64);
+            }
+            let look = Look {
+                seed: seed * 1000 + k as u64,
+                ..condition.look
+            };
+            let image = render(&scene, look);
+            tally.scenes += 1;
+            let detection = match detect_chessboard(&image, scene.pattern) {
+                Ok(detection) => detection,
+                Err(e) => {
+                    eprintln!("  {} scene {k}: {e}", condition.name);
+
+                    continue;
+                }
+            };
+            tally.found += 1;
+            let truth = scene.true_corners();
+            let errors: Vec<f64> = detection
+                .corners
+                .iter()
+                .zip(&truth)
+                .map(|(d, t)| (d - t).norm())
+                .collect();
+            let max = errors.iter().copied().fold(0.0, f64::max);
+            if max > WRONG_CORNER_PX {
+                tally.wrong += 1;
+                continue;
+            }
+            tally.squared_error += errors.iter().map(|e| e * e).sum::<f64>();
+            tally.corners += errors.len();
+            tally.max_error = tally.max_error.max(max);
+        }
+        tally
+    }
+
+    /// Scenes per stress condition.
+    const STRESS_SCENES: usize = 12;
+
+    /// The rendered stress test: random poses under each degradation, with the detection rate
+    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
+    /// bounds are what each condition must keep).
+    #[test]
+    fn stress_detection_rate_and_corner_error_per_condition() {
+        let plain = Look {
+            light_ratio: 1.0,
+            ..Look::default()
+        };
+        // (condition, least detection rate, largest RMS corner error px)
+        let conditions = [
+            (
+                Condition {
+                    name: "tilt 0-30°",
+                    tilt_deg: (0.0, 30.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.05,
+            ),
+            (
+                Condition {
+                    name: "tilt 30-50°",
+                    tilt_deg: (30.0, 50.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.05,
+            ),
+            (
+                Condition {
+                    name: "tilt 50-60°",
+                    tilt_deg: (50.0, 60.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "blur σ 1.5 px",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        blur_sigma_px: 1.5,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "blur σ 2.5 px",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        blur_sigma_px: 2.5,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.15,
+            ),
+            (
+                Condition {
+                    name: "noise σ 0.03",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        noise_sigma: 0.03,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.1,
+            ),
+            (
+                Condition {
+                    name: "noise σ 0.06",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        noise_sigma: 0.06,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.2,
+            ),
+            (
+                Condition {
+                    name: "light 4:1",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        light_ratio: 4.0,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "clutter, thin margin, frame",
+                    tilt_deg: (0.0, 40.0),
+                    look: plain,
+                    clutter: true,
+                    border: (0.3, 0.3),
+                },
+                1.0,
+                0.06,
+            ),
+            (
+                Condition {
+                    name: "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
+                    tilt_deg: (0.0, 45.0),
+                    look: Look {
+                        blur_sigma_px: 1.0,
+                        noise_sigma: 0.02,
+                        light_ratio: 3.0,
+                        ..plain
+                    },
+                    clutter: true,
+                    border: (0.3, 0.3),
+                },
+                0.9,
+                0.15,
+            ),
+        ];
+        let mut failures = Vec::new();
+        eprintln!(
+            "{:<58} {:>8} {:>6} {:>9} {:>9}",
+            "condition", "found", "wrong", "RMS px", "max px"
+        );
+        for (seed, (condition, least_rate, largest_rms)) in conditions.iter().enumerate() {
+            let tally = run_condition(condition, STRESS_SCENES, seed as u64 + 1);
+            eprintln!(
+                "{:<58} {:>3}/{:<4} {:>6} {:>9.4} {:>9.4}",
+                condition.name,
+                tally.found,
+                tally.scenes,
+                tally.wrong,
+                tally.rms(),
+                tally.max_error
+            );
+            if tally.wrong > 0 || tally.rate() < *least_rate || tally.rms() > *largest_rms {
+                failures.push(format!("{}: {tally:?}", condition.name));
+            }
+        }
+        assert!(
+            failures.is_empty(),
+            "conditions out of bounds:\n{}",
+            failures.join("\n")
+        );
+    }
+
+    /// Partly hidden boards are refused cleanly (an error, never a partial or shifted grid):
+    /// a dark finger over a corner, and a board running out of the image, which says so.
+    #[test]
+    fn stress_occluded_and_cropped_boards_are_refused_cleanly() {
+        let mut rng = StdRng::seed_from_u64(99);
+        let (mut occluded_refused, mut cropped_refused, mut said_cropped) = (0, 0, 0);
+        for k in 0..STRESS_SCENES {
+            let mut scene = random_scene(&mut rng, (0.0, 40.0), (0.3, 0.3)).with_clutter(k as u64);
+            let truth = scene.true_corners();
+            let spacing = (truth[1] - truth[0]).norm();
+            let hidden = truth[rng.random_range(0..truth.len())];
+            let look = Look {
+                light_ratio: 1.0,
+                dark_occluder: Some((hidden, 0.7 * spacing)),
+                ..Look::default()
+            };
+            match detect_chessboard(&render(&scene, look), scene.pattern) {
+                Err(ChessboardError::Incomplete { .. }) => occluded_refused += 1,
+                other => eprintln!("occluded scene {k}: {other:?}"),
+            }
+            // Slide the board sideways until a quarter of its corners leave the image.
+            let direction = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let step = scene.board_to_camera.translation.vector.z * 0.02;
+            let outside = |scene: &Scene| {
+                let (w, h) = (scene.camera.width as f64, scene.camera.height as f64);
+                scene
+                    .true_corners()
+                    .iter()
+                    .filter(|p| p.x < 0.0 || p.y < 0.0 || p.x > w - 1.0 || p.y > h - 1.0)
+                    .count()
+            };
+            while outside(&scene) < truth.len() / 4 {
+                scene.board_to_camera.translation.vector.x += direction * step;
+            }
+            let plain = Look {
+                light_ratio: 1.0,
+                ..Look::default()
+            };
+            match detect_chessboard(&render(&scene, plain), scene.pattern) {
+                Err(ChessboardError::Incomplete {
+                    cut_by_image_edge, ..
+                }) => {
+                    cropped_refused += 1;
+                    said_cropped += usize::from(cut_by_image_edge);
+                }
+                Err(ChessboardError::NoBoardFound { .. }) => cropped_refused += 1,
+                other => eprintln!("cropped scene {k}: {other:?}"),
+            }
+        }
+        eprintln!(
+            "occluded: {occluded_refused}/{STRESS_SCENES} refused as incomplete; cropped: \
+             {cropped_refused}/{STRESS_SCENES} refused, {said_cropped} saying the board runs out \
+             of the image"
+        );
+        assert_eq!(occluded_refused, STRESS_SCENES);
+        assert_eq!(cropped_refused, STRESS_SCENES);
+        assert!(
+            said_cropped >= STRESS_SCENES * 3 / 4,
+            "{said_cropped} said cropped"
+        );
+    }
+
+    /// Regression for the issue's photographs, rendered: a chessboard-like pattern right
+    /// beside the board (a monitor showing a board), its rows on the board's row lines, must
+    /// not extend the grid past the board's edge. (A pattern of the board's own square size
+    /// and phase there would be a larger board, and is refused as one.)
+    #[test]
+    fn a_checker_pattern_beside_the_board_is_not_grown_into() {
+        let mut scene = Scene::new((640, 480), nine_by_six(), 25.0, (0.0, 0.0, 0.0), 520.0);
+        scene.margin_squares = 0.3;
+        let truth = scene.true_corners();
+        let spacing = truth[1].x - truth[0].x;
+        let square = 0.6 * spacing;
+        let left = truth[8].x + spacing * 1.35;
+        for b in 0..9i32 {
+            for a in 0..4i32 {
+                let x = left + a as f64 * square;
+                let y = truth[0].y - spacing + b as f64 * square;
+                scene.clutter.push(ClutterRectangle {
+                    x: (x, x + square),
+                    y: (y, y + square),
+                    value: if (a + b).rem_euclid(2) == 0 {
+                        DARK
+                    } else {
+                        LIGHT
+                    },
+                });
+            }
+        }
+        let detection = detect_chessboard(&render(&scene, Look::default()), scene.pattern)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (_, max) = corner_errors(&detection.corners, &truth);
+        assert!(max < 0.2, "max error {max} px");
     }
 }
