@@ -18,6 +18,7 @@ pub mod intrinsics;
 pub mod lights;
 pub mod lm;
 pub mod matlab;
+pub mod quality;
 pub mod turntable;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};

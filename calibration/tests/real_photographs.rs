@@ -223,6 +223,22 @@ fn intrinsics_from_the_photographs_are_within_the_issue_bounds_of_opencvs() {
             result.rms_px,
             on_theirs.rms_px
         );
+        let report = calibration::quality::assess(&result, &views);
+        eprintln!(
+            "{camera}: coverage {:.0} % of cells, reach {:.0} %, principal point std \
+             ({:.2}, {:.2}) px, problems {:?}\n{}",
+            100.0 * report.coverage.covered_fraction(),
+            100.0 * report.radial_reach,
+            report.principal_point_std_px.0,
+            report.principal_point_std_px.1,
+            report.problems,
+            report.coverage.to_text()
+        );
+        assert!(
+            report.problems.is_empty(),
+            "{camera}: {:?}",
+            report.problems
+        );
         for (ours, key) in [(k.fx, "fx"), (k.fy, "fy")] {
             let relative = (ours - value(key)).abs() / value(key);
             assert!(
