@@ -239,6 +239,11 @@ fn intrinsics_from_the_photographs_are_within_the_issue_bounds_of_opencvs() {
             "{camera}: {:?}",
             report.problems
         );
+        // What `rig calibrate intrinsics --json` prints under "quality".
+        let json = serde_json::to_value(&report).unwrap();
+        assert_eq!(json["coverage"]["counts"].as_array().unwrap().len(), 48);
+        assert_eq!(json["per_view_rms_px"].as_array().unwrap().len(), 13);
+        assert!(json["problems"].as_array().unwrap().is_empty());
         for (ours, key) in [(k.fx, "fx"), (k.fy, "fy")] {
             let relative = (ours - value(key)).abs() / value(key);
             assert!(
