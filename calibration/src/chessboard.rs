@@ -1268,7 +1268,11 @@ impl<'a> GridDetector<'a> {
                 }
             }
         }
-        let map = fit_homography(&grid_points, &image_points)
+        // Four points fit a homography exactly, noise and all: with so few, an affine map
+        // predicts better.
+        let map = (grid_points.len() >= 5)
+            .then(|| fit_homography(&grid_points, &image_points))
+            .flatten()
             .or_else(|| fit_affine(&grid_points, &image_points))?;
         let at = |i: f64, j: f64| apply(&map, Point2::new(i, j));
         let position = at(0.0, 0.0)?;
@@ -1519,7 +1523,7 @@ fn orient(
 }
 
 /// Applies a projective map to a point; `None` at or beyond the line at infinity.
-fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
+pub(crate) fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
     let mapped = map * Vector3::new(point.x, point.y, 1.0);
     (mapped.z.abs() > 1e-12).then(|| Point2::new(mapped.x / mapped.z, mapped.y / mapped.z))
 }
@@ -1529,9 +1533,10 @@ fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
 const HOMOGRAPHY_MIN_CONDITION: f64 = 1e-9;
 
 /// Least-squares homography (normalised DLT) from `from` to `to`; `None` with fewer than
-/// five points or a degenerate configuration.
-fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    if from.len() < 5 {
+/// four points or a degenerate configuration. (The ArUco reader maps a marker's four corners
+/// with it; grid prediction asks for five or more, see [`GridDetector::predict`].)
+pub(crate) fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
+    if from.len() < 4 || from.len() != to.len() {
         return None;
     }
     let count = to.len() as f64;

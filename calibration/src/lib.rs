@@ -10,6 +10,7 @@
 //! lengths in millimetres, geometry in `f64`. This crate stands alone on nalgebra; it knows
 //! nothing about hardware or the simulator.
 
+pub mod aruco;
 pub mod camera;
 pub mod chessboard;
 pub mod file;
