@@ -41,6 +41,17 @@ fn rig(args: &[&str], dir: &Path) -> (String, String) {
     (stdout, stderr)
 }
 
+/// Runs `rig` expecting it to fail; its stderr.
+fn rig_failing(args: &[&str], dir: &Path) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_rig"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("run rig");
+    assert!(!out.status.success(), "rig {args:?} succeeded");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rig-calibration-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -363,4 +374,110 @@ fn near_lights_from_a_chrome_sphere_at_spread_positions_are_within_two_millimetr
     assert!(position < 2.0, "position errors {position_errors:?}");
     assert!(direction < 0.5, "direction errors {direction_errors:?}");
     assert!(intensity < 0.01, "intensity errors {intensity_errors:?}");
+}
+
+/// The real-photograph check, through the command a user runs: OpenCV's sample
+/// photographs (committed in calibration/tests/data/opencv-samples) give every board and
+/// intrinsics within 0.5 % focal length and 1.5 px principal point of OpenCV's own answer.
+#[test]
+fn intrinsics_from_real_photographs_agree_with_opencv_through_the_cli() {
+    let dir = temp_dir("real-photographs");
+    let samples =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("calibration/tests/data/opencv-samples");
+    let reference: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(samples.join("opencv_reference.json")).unwrap(),
+    )
+    .unwrap();
+    let images = samples.join("left*.jpg");
+    let (stdout, _) = rig(
+        &[
+            "calibrate",
+            "intrinsics",
+            "--images",
+            images.to_str().unwrap(),
+            "--pattern",
+            "9x6",
+            "--square",
+            "25",
+            "--json",
+        ],
+        &dir,
+    );
+    let result = json(&stdout);
+    let opencv = &reference["cameras"]["left"];
+    assert_eq!(result["images_found"], 13, "{result}");
+    for key in ["fx", "fy"] {
+        let (ours, theirs) = (result[key].as_f64().unwrap(), opencv[key].as_f64().unwrap());
+        assert!(
+            (ours - theirs).abs() / theirs < 0.005,
+            "{key}: {ours} vs OpenCV {theirs}"
+        );
+    }
+    for key in ["cx", "cy"] {
+        let (ours, theirs) = (result[key].as_f64().unwrap(), opencv[key].as_f64().unwrap());
+        assert!(
+            (ours - theirs).abs() < 1.5,
+            "{key}: {ours} vs OpenCV {theirs}"
+        );
+    }
+    let quality = &result["quality"];
+    assert!(
+        quality["problems"].as_array().unwrap().is_empty(),
+        "{quality}"
+    );
+    assert_eq!(quality["coverage"]["counts"].as_array().unwrap().len(), 48);
+    assert_eq!(quality["per_view_rms_px"].as_array().unwrap().len(), 13);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Boards kept small in the middle of the image cannot pin the lens distortion down: the
+/// command refuses, says why and what to capture, shows where the corners fell, and writes
+/// nothing — unless told to accept it.
+#[test]
+fn a_set_that_cannot_constrain_the_distortion_is_refused_with_the_reason() {
+    use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+    let dir = temp_dir("poor-coverage");
+    let camera = lab_camera();
+    let target = ChessboardTarget::new(9, 6, 20.0);
+    let sensor = SensorModel::default();
+    for (i, (ax, ay)) in [
+        (0.5, 0.0),
+        (-0.5, 0.1),
+        (0.1, 0.5),
+        (-0.2, -0.5),
+        (0.35, 0.35),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let rotation = UnitQuaternion::from_scaled_axis(Vector3::new(*ax, *ay, 0.0));
+        let pose = Isometry3::from_parts(
+            Translation3::from(Vector3::new(0.0, 0.0, 900.0) - rotation * target.centre().coords),
+            rotation,
+        );
+        let radiance = render_chessboard(&camera, &target, &pose, &BoardRenderOptions::default());
+        let frame = sensor.expose(&radiance, i as u64);
+        let image = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(640, 480, frame).unwrap();
+        image.save(dir.join(format!("board_{i:02}.png"))).unwrap();
+    }
+    let args = [
+        "calibrate",
+        "intrinsics",
+        "--images",
+        "board_*.png",
+        "--pattern",
+        "9x6",
+        "--square",
+        "20",
+    ];
+    let stderr = rig_failing(&args, &dir);
+    assert!(stderr.contains("distortion is not constrained"), "{stderr}");
+    assert!(stderr.contains("where the corners fell"), "{stderr}");
+    assert!(!dir.join("calibration.toml").exists(), "{stderr}");
+    let mut accepting = args.to_vec();
+    accepting.push("--accept-poor-coverage");
+    let (_, stderr) = rig(&accepting, &dir);
+    assert!(stderr.contains("written anyway"), "{stderr}");
+    assert!(dir.join("calibration.toml").exists());
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -237,6 +237,10 @@ pub struct IntrinsicsArgs {
     /// way).
     #[arg(long)]
     pub keep_outliers: bool,
+    /// Write the calibration even when the quality gates find the views too poor to constrain
+    /// the principal point or the distortion (the reasons are printed either way).
+    #[arg(long)]
+    pub accept_poor_coverage: bool,
 }
 
 /// Runs `rig calibrate`.
@@ -413,6 +417,23 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
         .iter()
         .map(|&i| found[i].path.as_path())
         .collect();
+    let quality = calibration::quality::assess(&result, &views);
+    let coverage_text = format!(
+        "where the corners fell ({}×{} cells, . = none, digits on a log scale):\n{}",
+        quality.coverage.columns,
+        quality.coverage.rows,
+        quality.coverage.to_text()
+    );
+    if let Err(refusal) = quality.refusal() {
+        if !args.accept_poor_coverage {
+            eprint!("{coverage_text}");
+            bail!(
+                "{refusal}\nnothing was written to {}; --accept-poor-coverage writes it anyway",
+                args.out.display()
+            );
+        }
+        eprintln!("warning (written anyway, --accept-poor-coverage): {refusal}");
+    }
 
     let now = rfc3339(SystemTime::now());
     let camera = CameraCalibration {
@@ -432,7 +453,12 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
             args.square,
             paths.len()
         ),
-        format!("rms {:.3} px", result.rms_px),
+        format!(
+            "rms {:.3} px, corners in {:.0} % of the image, reaching {:.0} % of its half-diagonal",
+            result.rms_px,
+            100.0 * quality.coverage.covered_fraction(),
+            100.0 * quality.radial_reach
+        ),
     );
     file.save(&args.out)?;
 
@@ -466,6 +492,7 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
             "images_total": paths.len(),
             "width": size.0, "height": size.1,
             "outliers": outlier_paths,
+            "quality": serde_json::to_value(&quality).context("encoding the quality report")?,
             "images": images,
             "out": args.out,
         });
@@ -486,6 +513,15 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
                 "{}: {:.3} px{mark}",
                 o.path.display(),
                 result.per_view_rms_px[i]
+            );
+        }
+        eprint!("{coverage_text}");
+        let empty = quality.coverage.empty_outer_corners();
+        if !empty.is_empty() {
+            eprintln!(
+                "no corners in the image's {} corner region(s): views there would pin the \
+                 distortion down further",
+                empty.join(", ")
             );
         }
         println!(
