@@ -20,8 +20,14 @@
 //!    to the placed corners within two cells, the nearest candidate within a third of the local
 //!    spacing is accepted if the step to it runs along both corners' edge lines, and where no
 //!    candidate was detected (a weak corner) the prediction itself is refined and tested.
-//!    The grid must come out as exactly `columns × rows` cells, all filled; anything else
-//!    (occlusion, cropping, another pattern) is an error, never a partial answer.
+//!    Every corner that joins must also continue the board's colours: two dark squares facing
+//!    each other and two light ones, the dark pair on the diagonal the alternation predicts
+//!    (so a junction beyond the board's edge — margin, frame, background — cannot join).
+//!    Growth may run past the pattern: stray X-junctions beside a real board (a hand, a
+//!    clipboard, a monitor showing a board) are cut away when exactly one pattern-sized window
+//!    of the grid is complete and no run of corners outside it is long enough to be a row of
+//!    a larger board. Anything else (occlusion, cropping, another pattern) is an error, never
+//!    a partial answer; a board that runs out of the image says so.
 //! 4. **Ordering.** The grid's axes are assigned to the pattern by their lengths (which is why
 //!    square patterns are refused), made right-handed in the image, and of the two orderings
 //!    180° apart, the one whose corner 0 has the dark outer diagonal square is chosen by
@@ -43,6 +49,13 @@
 //! dark), so the detector picks the ordering whose corner 0 is nearest the image's top-left.
 //! Such patterns cannot give an order that is consistent across views of a turning board;
 //! use a pattern with an odd sum (9×6, 7×4, …) for anything that relates views.
+//!
+//! # Measured
+//! On OpenCV's 26 sample photographs (`tests/real_photographs.rs`) every board is found and
+//! the corners differ from OpenCV's `cornerSubPix` by 0.15 px RMS while fitting one camera
+//! better than OpenCV's do. On rendered boards (the `stress_*` tests, which print a table per
+//! condition) tilts to 60°, blur σ 2.5 px, noise σ 0.06, 4:1 light and clutter are all found
+//! with corner errors of 0.01–0.06 px RMS.
 //!
 //! # Limits
 //! Squares must be at least about 8 px across in the image (also along a foreshortened axis);
@@ -102,6 +115,29 @@ const SEARCH_RADIUS_FRACTION: f64 = 0.35;
 const MAX_SEED_STEP_RATIO: f64 = 1.6;
 /// Seeds tried (strongest candidates first) before giving up on an image.
 const MAX_SEEDS: usize = 300;
+/// A grid may grow to this many times the pattern's longer side before growth stops: corners
+/// beyond the pattern (clutter at the board's edge, a larger board) must be seen to be told
+/// apart from the board, but growth need not follow them across the whole image.
+const GROWTH_LIMIT_FACTOR: u32 = 2;
+/// Corners outside the pattern-sized window, along any one line parallel to a window side,
+/// must be fewer than this fraction of that side: more, and they are a row of a larger board
+/// rather than a few stray X-junctions in the clutter beside it.
+const MAX_STRAY_LINE_FRACTION: f64 = 0.5;
+
+/// Where the four squares around a corner are sampled, as fractions of the local grid
+/// spacing along the bisectors of its edge lines: beyond the blurred edges near the corner,
+/// and inside even a foreshortened outer square (whose centre lies at ≈0.7).
+const SQUARE_SAMPLE_DISTANCES: [f64; 3] = [0.25, 0.35, 0.45];
+/// The two squares of one colour around a corner must be separated from the two of the other
+/// colour by at least this fraction of the colours' mean difference: a true inner corner
+/// has four board squares (≈0.9 even under a 3:1 light gradient), while a junction beyond the
+/// board's edge has margin or background in two of them (≈0).
+const MIN_SQUARE_GAP_FRACTION: f64 = 0.5;
+/// The two squares of one colour must agree within this fraction of the colours' mean
+/// difference: a 4:1 light gradient leaves ≈0.2 between opposite squares, while the outer
+/// corner of a square at the board's edge has margin, and beyond it the frame or background,
+/// where one of a pair's squares should be.
+const MAX_SQUARE_PAIR_SPREAD_FRACTION: f64 = 0.3;
 
 /// Refinement window half-size as a fraction of the local spacing: the window then holds the
 /// corner's own four edges and, blurred, barely touches its neighbours' edges.
@@ -228,20 +264,31 @@ pub enum ChessboardError {
     /// A grid was found but it is smaller than the pattern or has holes: the board is
     /// occluded, cropped by the image edge, too dark or blurred in places, or a smaller board.
     #[error(
-        "found {found} of the {expected} corners of the {pattern} chessboard \
-         (occluded, cropped, or a different pattern)"
+        "found {found} of the {expected} corners of the {pattern} chessboard{}",
+        if *cut_by_image_edge {
+            ": the board runs out of the image, keep all of it in view"
+        } else {
+            " (occluded, too dark or blurred in places, or a smaller board)"
+        }
     )]
     Incomplete {
-        /// Corners in the largest grid found.
+        /// Most corners of the grid found that fit in one pattern-sized window.
         found: usize,
         /// `pattern.corner_count()`.
         expected: usize,
         /// The pattern looked for.
         pattern: ChessboardPattern,
+        /// Corners missing from the grid would lie outside the image (or too near its edge
+        /// to be tested): the board is cropped, not occluded.
+        cut_by_image_edge: bool,
     },
-    /// A grid at least as large as the pattern was found, but of another shape: a larger
-    /// board, or a grid with corners beyond the pattern's.
-    #[error("found a {found_columns}×{found_rows} corner grid, which is not the {pattern} pattern")]
+    /// A grid larger than the pattern was found: more than one pattern-sized window of it is
+    /// complete, or rows of corners run on beyond the one that is — a larger board (or a
+    /// pattern given wrongly), which could not be ordered with certainty.
+    #[error(
+        "found a {found_columns}×{found_rows} corner grid, larger than the {pattern} pattern \
+         (a larger board, or the pattern given wrongly?)"
+    )]
     WrongGrid {
         /// Extent of the grid found along its first axis.
         found_columns: u32,
@@ -320,9 +367,10 @@ pub fn detect_chessboard(
     let candidate_count = candidates.len();
     let mut detector = GridDetector::new(image, &smoothed, candidates);
 
-    let max_extent = pattern.columns.max(pattern.rows);
+    let growth_limit = GROWTH_LIMIT_FACTOR * pattern.columns.max(pattern.rows);
     let mut seeded = HashSet::new();
-    let mut largest: Option<Grid> = None;
+    let mut best_partial: Option<(Grid, Window)> = None;
+    let mut too_large: Option<(u32, u32)> = None;
     for seed in 0..candidate_count.min(MAX_SEEDS) {
         if seeded.contains(&seed) {
             continue;
@@ -330,31 +378,40 @@ pub fn detect_chessboard(
         let Some(mut grid) = detector.seed_grid(seed) else {
             continue;
         };
-        detector.grow(&mut grid, max_extent);
+        detector.grow(&mut grid, growth_limit);
         // Every corner of this grid would grow the same grid again.
         seeded.extend(grid.cells.values().copied());
-        if grid.matches(pattern) {
-            return detector.finish(&grid, pattern);
-        }
-        if largest.as_ref().is_none_or(|best| grid.len() > best.len()) {
-            largest = Some(grid);
+        match grid.fit_pattern(pattern) {
+            PatternFit::Board(board) => return detector.finish(&board, pattern),
+            PatternFit::LargerBoard => too_large = too_large.or(Some(grid.extent())),
+            PatternFit::Partial(window) => {
+                if best_partial
+                    .as_ref()
+                    .is_none_or(|(_, best)| window.filled > best.filled)
+                {
+                    best_partial = Some((grid, window));
+                }
+            }
         }
     }
-    Err(match largest {
+    if let Some((found_columns, found_rows)) = too_large {
+        return Err(ChessboardError::WrongGrid {
+            found_columns,
+            found_rows,
+            pattern,
+        });
+    }
+    Err(match best_partial {
         None => ChessboardError::NoBoardFound {
             candidates: candidate_count,
         },
-        Some(grid) if grid.len() < pattern.corner_count() => ChessboardError::Incomplete {
-            found: grid.len(),
-            expected: pattern.corner_count(),
-            pattern,
-        },
-        Some(grid) => {
-            let (found_columns, found_rows) = grid.extent();
-            ChessboardError::WrongGrid {
-                found_columns,
-                found_rows,
+        Some((grid, window)) => {
+            let cut = detector.runs_out_of_image(&grid, &window);
+            ChessboardError::Incomplete {
+                found: window.filled,
+                expected: pattern.corner_count(),
                 pattern,
+                cut_by_image_edge: cut,
             }
         }
     })
@@ -781,16 +838,45 @@ struct Grid {
     /// Cell → candidate id; ordered, so that growth is deterministic.
     cells: BTreeMap<Cell, usize>,
     used: HashSet<usize>,
+    /// Whether the squares along the (+i, +j) diagonal of cell (0, 0) are the dark ones: it
+    /// fixes which diagonal is dark at every cell, so growth accepts only corners whose
+    /// square colours continue the board's.
+    origin_dark_diagonal: bool,
+}
+
+/// A pattern-sized window over a grid.
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    /// Lowest (i, j) of the window.
+    origin: Cell,
+    /// Cells along i and j.
+    size: (u32, u32),
+    /// Grid corners inside it.
+    filled: usize,
+}
+
+impl Window {
+    fn contains(&self, (i, j): Cell) -> bool {
+        (self.origin.0..self.origin.0 + self.size.0 as i32).contains(&i)
+            && (self.origin.1..self.origin.1 + self.size.1 as i32).contains(&j)
+    }
+}
+
+/// How a grown grid relates to the pattern.
+enum PatternFit {
+    /// Exactly one window is complete and the corners outside it are strays: the board,
+    /// cut down to the window.
+    Board(Grid),
+    /// The grid holds more board than the pattern.
+    LargerBoard,
+    /// No window is complete; the fullest one.
+    Partial(Window),
 }
 
 impl Grid {
     fn insert(&mut self, cell: Cell, id: usize) {
         self.cells.insert(cell, id);
         self.used.insert(id);
-    }
-
-    fn len(&self) -> usize {
-        self.cells.len()
     }
 
     /// (min i, min j, max i, max j).
@@ -807,12 +893,87 @@ impl Grid {
         ((i1 - i0 + 1) as u32, (j1 - j0 + 1) as u32)
     }
 
-    /// Whether the grid is the pattern, whole, in either of its two axis assignments.
-    fn matches(&self, pattern: ChessboardPattern) -> bool {
-        let extent = self.extent();
-        let shape_fits =
-            extent == (pattern.columns, pattern.rows) || extent == (pattern.rows, pattern.columns);
-        shape_fits && self.len() == pattern.corner_count()
+    /// Whether the squares along cell's (+i, +j) diagonal should be the dark ones.
+    fn dark_diagonal_at(&self, (i, j): Cell) -> bool {
+        self.origin_dark_diagonal ^ ((i + j).rem_euclid(2) == 1)
+    }
+
+    /// Finds the pattern in the grid: every placement of a pattern-sized window (both axis
+    /// assignments) that overlaps it. A grid larger than the pattern is not refused outright:
+    /// stray X-junctions beside a board (a hand, the clipboard's edge, a monitor) can join a
+    /// grid that is otherwise the board, and one complete window with only strays around it
+    /// is the board. Two complete windows, or a line of corners beyond the window, are a
+    /// larger board.
+    fn fit_pattern(&self, pattern: ChessboardPattern) -> PatternFit {
+        let (i0, j0, i1, j1) = self.bounds();
+        let mut sizes = vec![(pattern.columns, pattern.rows)];
+        if pattern.columns != pattern.rows {
+            sizes.push((pattern.rows, pattern.columns));
+        }
+        let mut complete: Vec<Window> = Vec::new();
+        let mut fullest: Option<Window> = None;
+        for size in sizes {
+            let (w, h) = (size.0 as i32, size.1 as i32);
+            let (first_i, last_i) = ((i1 - w + 1).min(i0), (i1 - w + 1).max(i0));
+            let (first_j, last_j) = ((j1 - h + 1).min(j0), (j1 - h + 1).max(j0));
+            for oj in first_j..=last_j {
+                for oi in first_i..=last_i {
+                    let mut window = Window {
+                        origin: (oi, oj),
+                        size,
+                        filled: 0,
+                    };
+                    window.filled = self.cells.keys().filter(|&&c| window.contains(c)).count();
+                    if window.filled == pattern.corner_count() {
+                        complete.push(window);
+                    }
+                    if fullest.is_none_or(|best| window.filled > best.filled) {
+                        fullest = Some(window);
+                    }
+                }
+            }
+        }
+        match complete.as_slice() {
+            [] => match fullest {
+                Some(window) => PatternFit::Partial(window),
+                None => PatternFit::LargerBoard,
+            },
+            [window] if self.strays_only(window) => {
+                let mut board = Grid {
+                    origin_dark_diagonal: self.origin_dark_diagonal,
+                    ..Grid::default()
+                };
+                for (&cell, &id) in self.cells.iter().filter(|(c, _)| window.contains(**c)) {
+                    board.insert(cell, id);
+                }
+                PatternFit::Board(board)
+            }
+            _ => PatternFit::LargerBoard,
+        }
+    }
+
+    /// Whether the corners outside `window` are strays: on no line parallel to its sides do
+    /// they form a run of neighbours as long as [`MAX_STRAY_LINE_FRACTION`] of that side, as
+    /// a row of a larger board would (the outer corners of a board's edge squares, where a
+    /// dark frame lies close beyond a thin margin, fill every other cell of the next line).
+    fn strays_only(&self, window: &Window) -> bool {
+        let outside: HashSet<Cell> = self
+            .cells
+            .keys()
+            .copied()
+            .filter(|&c| !window.contains(c))
+            .collect();
+        let run_along = |start: Cell, step: Cell| {
+            (0..)
+                .map(|k| (start.0 + k * step.0, start.1 + k * step.1))
+                .take_while(|c| outside.contains(c))
+                .count()
+        };
+        let too_long = |run: usize, side: u32| run as f64 >= MAX_STRAY_LINE_FRACTION * side as f64;
+        !outside.iter().any(|&(i, j)| {
+            too_long(run_along((i, j), (1, 0)), window.size.0)
+                || too_long(run_along((i, j), (0, 1)), window.size.1)
+        })
     }
 
     /// Placed corners within two cells of `cell`: how well its position can be predicted.
@@ -828,6 +989,64 @@ impl Grid {
 struct Prediction {
     position: Point2<f64>,
     spacing_px: f64,
+    /// The grid's (+i, +j) direction there, see [`dark_diagonal`].
+    diagonal: Vector2<f64>,
+}
+
+/// Which diagonal's squares are dark around a corner: `Some(true)` when the two squares
+/// along ±`diagonal` (the grid's (+i, +j) direction) are the dark ones, `None` when the four
+/// squares do not read as two dark ones facing each other and two light ones (a junction at
+/// the board's edge, in the background, or in the margin). The squares are sampled along
+/// the bisectors of the corner's own edge lines, a fraction of `spacing_px` out, so the
+/// samples stay inside the squares under any perspective and lens distortion.
+fn dark_diagonal(
+    image: &GrayImage,
+    corner: Point2<f64>,
+    junction: &XJunction,
+    diagonal: Vector2<f64>,
+    spacing_px: f64,
+) -> Option<bool> {
+    let [alpha, beta] = junction.line_angles_rad;
+    let bisector = (alpha + beta) / 2.0;
+    let unit = |angle: f64| Vector2::new(angle.cos(), angle.sin());
+    // Of the two bisectors (90° apart), the one nearer the grid's diagonal runs through the
+    // (+i, +j) and (−i, −j) squares.
+    let (along, across) =
+        if unit(bisector).dot(&diagonal).abs() >= unit(bisector + PI / 2.0).dot(&diagonal).abs() {
+            (unit(bisector), unit(bisector + PI / 2.0))
+        } else {
+            (unit(bisector + PI / 2.0), unit(bisector))
+        };
+    let level = |direction: Vector2<f64>| {
+        SQUARE_SAMPLE_DISTANCES
+            .iter()
+            .map(|&fraction| {
+                let p = corner + direction * (fraction * spacing_px);
+                image.sample(p.x, p.y) as f64
+            })
+            .sum::<f64>()
+            / SQUARE_SAMPLE_DISTANCES.len() as f64
+    };
+    let diagonal_levels = [level(along), level(-along)];
+    let anti_diagonal_levels = [level(across), level(-across)];
+    let reads_as = |dark: [f64; 2], light: [f64; 2]| {
+        let gap = light[0].min(light[1]) - dark[0].max(dark[1]);
+        let (dark_mean, light_mean) = ((dark[0] + dark[1]) / 2.0, (light[0] + light[1]) / 2.0);
+        let difference = light_mean - dark_mean;
+        let contrast = difference / (light_mean.abs() + dark_mean.abs()).max(f64::MIN_POSITIVE);
+        let spread = (dark[0] - dark[1]).abs().max((light[0] - light[1]).abs());
+        gap > 0.0
+            && gap >= MIN_SQUARE_GAP_FRACTION * difference
+            && spread <= MAX_SQUARE_PAIR_SPREAD_FRACTION * difference
+            && contrast >= RING_MIN_CONTRAST
+    };
+    if reads_as(diagonal_levels, anti_diagonal_levels) {
+        Some(true)
+    } else if reads_as(anti_diagonal_levels, diagonal_levels) {
+        Some(false)
+    } else {
+        None
+    }
 }
 
 /// The grid-building state: the image, the candidates (growing as weak corners are probed)
@@ -887,7 +1106,30 @@ impl<'a> GridDetector<'a> {
         {
             return None;
         }
-        let mut grid = Grid::default();
+        // The squares around the seed and each neighbour, along the seed's local axes: the
+        // colours must alternate from the seed to each neighbour.
+        let position = |slot: usize| self.candidates[neighbours[slot].0].position;
+        let diagonal = (position(0) - position(1)) + (position(2) - position(3));
+        let spacing_px = neighbours.iter().map(|n| n.1).fold(f64::INFINITY, f64::min);
+        let colour = |candidate: &Candidate| {
+            dark_diagonal(
+                self.image,
+                candidate.position,
+                &candidate.junction,
+                diagonal,
+                spacing_px,
+            )
+        };
+        let origin_dark_diagonal = colour(origin)?;
+        for &(id, _) in &neighbours {
+            if colour(&self.candidates[id])? == origin_dark_diagonal {
+                return None;
+            }
+        }
+        let mut grid = Grid {
+            origin_dark_diagonal,
+            ..Grid::default()
+        };
         grid.insert((0, 0), seed);
         for (&cell, &(id, _)) in NEIGHBOUR_STEPS.iter().zip(&neighbours) {
             grid.insert(cell, id);
@@ -945,11 +1187,24 @@ impl<'a> GridDetector<'a> {
         let nearby = self
             .index
             .within(&self.candidates, prediction.position, radius);
+        let expected_dark_diagonal = grid.dark_diagonal_at(cell);
+        let colours_continue = |candidate: &Candidate| {
+            dark_diagonal(
+                self.image,
+                candidate.position,
+                &candidate.junction,
+                prediction.diagonal,
+                prediction.spacing_px,
+            ) == Some(expected_dark_diagonal)
+        };
         if !nearby.is_empty() {
             let chosen = nearby
                 .into_iter()
                 .filter(|id| !grid.used.contains(id))
-                .find(|&id| self.steps_follow_edges(grid, cell, &self.candidates[id]));
+                .find(|&id| {
+                    let candidate = &self.candidates[id];
+                    self.steps_follow_edges(grid, cell, candidate) && colours_continue(candidate)
+                });
             return match chosen {
                 Some(id) => {
                     grid.insert(cell, id);
@@ -975,7 +1230,7 @@ impl<'a> GridDetector<'a> {
             position: refined.position,
             junction,
         };
-        if !self.steps_follow_edges(grid, cell, &candidate) {
+        if !self.steps_follow_edges(grid, cell, &candidate) || !colours_continue(&candidate) {
             return false;
         }
         let id = self.candidates.len();
@@ -1013,17 +1268,54 @@ impl<'a> GridDetector<'a> {
                 }
             }
         }
-        let map = fit_homography(&grid_points, &image_points)
+        // Four points fit a homography exactly, noise and all: with so few, an affine map
+        // predicts better.
+        let map = (grid_points.len() >= 5)
+            .then(|| fit_homography(&grid_points, &image_points))
+            .flatten()
             .or_else(|| fit_affine(&grid_points, &image_points))?;
         let at = |i: f64, j: f64| apply(&map, Point2::new(i, j));
         let position = at(0.0, 0.0)?;
         let step_i = (at(0.5, 0.0)? - at(-0.5, 0.0)?).norm();
         let step_j = (at(0.0, 0.5)? - at(0.0, -0.5)?).norm();
         let spacing_px = step_i.min(step_j);
+        let diagonal = at(0.5, 0.5)? - at(-0.5, -0.5)?;
         (spacing_px.is_finite() && spacing_px >= MIN_SPACING_PX).then_some(Prediction {
             position,
             spacing_px,
+            diagonal,
         })
+    }
+
+    /// Whether the cells of `window` that the grid lacks would lie outside the image, or too
+    /// near its edge to be tested, by a homography fitted to the corners it has.
+    fn runs_out_of_image(&self, grid: &Grid, window: &Window) -> bool {
+        let (cells, positions): (Vec<Point2<f64>>, Vec<Point2<f64>>) = grid
+            .cells
+            .iter()
+            .filter(|(cell, _)| window.contains(**cell))
+            .map(|(&(i, j), &id)| {
+                (
+                    Point2::new(i as f64, j as f64),
+                    self.candidates[id].position,
+                )
+            })
+            .unzip();
+        let Some(map) = fit_homography(&cells, &positions) else {
+            return false;
+        };
+        let margin = CANDIDATE_BORDER_PX as f64;
+        let inside = |p: Point2<f64>| {
+            p.x >= margin
+                && p.y >= margin
+                && p.x <= self.image.width as f64 - 1.0 - margin
+                && p.y <= self.image.height as f64 - 1.0 - margin
+        };
+        let (oi, oj) = window.origin;
+        (oj..oj + window.size.1 as i32)
+            .flat_map(|j| (oi..oi + window.size.0 as i32).map(move |i| (i, j)))
+            .filter(|cell| !grid.cells.contains_key(cell))
+            .any(|(i, j)| apply(&map, Point2::new(i as f64, j as f64)).is_none_or(|p| !inside(p)))
     }
 
     /// The ordered, refined corners of a grid that matches the pattern.
@@ -1231,7 +1523,7 @@ fn orient(
 }
 
 /// Applies a projective map to a point; `None` at or beyond the line at infinity.
-fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
+pub(crate) fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
     let mapped = map * Vector3::new(point.x, point.y, 1.0);
     (mapped.z.abs() > 1e-12).then(|| Point2::new(mapped.x / mapped.z, mapped.y / mapped.z))
 }
@@ -1241,9 +1533,10 @@ fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
 const HOMOGRAPHY_MIN_CONDITION: f64 = 1e-9;
 
 /// Least-squares homography (normalised DLT) from `from` to `to`; `None` with fewer than
-/// five points or a degenerate configuration.
-fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    if from.len() < 5 {
+/// four points or a degenerate configuration. (The ArUco reader maps a marker's four corners
+/// with it; grid prediction asks for five or more, see [`GridDetector::predict`].)
+pub(crate) fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
+    if from.len() < 4 || from.len() != to.len() {
         return None;
     }
     let count = to.len() as f64;
@@ -1346,7 +1639,22 @@ mod tests {
     enum Region {
         Square(i64, i64),
         Margin,
+        /// The board's mount beyond the margin (a clipboard's edge).
+        Frame,
         Background,
+        /// A clutter rectangle of the background, by index.
+        Clutter(usize),
+    }
+
+    /// Grey of the board's frame beyond its margin.
+    const FRAME: f32 = 0.3;
+
+    /// An axis-aligned grey rectangle of the background, image px.
+    #[derive(Debug, Clone, Copy)]
+    struct ClutterRectangle {
+        x: (f64, f64),
+        y: (f64, f64),
+        value: f32,
     }
 
     /// A board in front of a pinhole camera.
@@ -1355,6 +1663,12 @@ mod tests {
         pattern: ChessboardPattern,
         square_mm: f64,
         board_to_camera: Isometry3<f64>,
+        /// Light margin around the squares, in squares.
+        margin_squares: f64,
+        /// Dark frame beyond the margin, in squares (0: none).
+        frame_squares: f64,
+        /// Background clutter, later rectangles on top.
+        clutter: Vec<ClutterRectangle>,
     }
 
     impl Scene {
@@ -1384,6 +1698,9 @@ mod tests {
                     Translation3::from(translation),
                     UnitQuaternion::from_rotation_matrix(&rotation),
                 ),
+                margin_squares: 1.0,
+                frame_squares: 0.0,
+                clutter: Vec::new(),
             }
         }
 
@@ -1403,7 +1720,7 @@ mod tests {
             let denominator = normal.dot(&ray);
             let distance = normal.dot(&origin) / denominator;
             if denominator.abs() < 1e-12 || distance <= 0.0 {
-                return (Region::Background, BACKGROUND);
+                return self.background_at(pixel);
             }
             let on_board = self
                 .board_to_camera
@@ -1418,12 +1735,69 @@ mod tests {
                 let dark = (m + n).rem_euclid(2) == 0;
                 return (Region::Square(m, n), if dark { DARK } else { LIGHT });
             }
-            let in_margin = (-2..=columns).contains(&m) && (-2..=rows).contains(&n);
-            if in_margin {
+            // How far beyond the squares, in squares (Chebyshev).
+            let (u, v) = (on_board.x / s, on_board.y / s);
+            let beyond = (-1.0 - u)
+                .max(u - columns as f64)
+                .max(-1.0 - v)
+                .max(v - rows as f64);
+            if beyond < self.margin_squares {
                 (Region::Margin, LIGHT)
+            } else if beyond < self.margin_squares + self.frame_squares {
+                (Region::Frame, FRAME)
             } else {
-                (Region::Background, BACKGROUND)
+                self.background_at(pixel)
             }
+        }
+
+        /// What the background shows at a pixel position: the topmost clutter rectangle, or
+        /// plain grey.
+        fn background_at(&self, pixel: Point2<f64>) -> (Region, f32) {
+            self.clutter
+                .iter()
+                .enumerate()
+                .rev()
+                .find(|(_, r)| {
+                    (r.x.0..r.x.1).contains(&pixel.x) && (r.y.0..r.y.1).contains(&pixel.y)
+                })
+                .map_or((Region::Background, BACKGROUND), |(k, r)| {
+                    (Region::Clutter(k), r.value)
+                })
+        }
+
+        /// A cluttered background, reproducible for `seed`: grey rectangles of every size
+        /// (L- and T-junctions, some crossing into X-like ones) and two small axis-aligned
+        /// chessboards, like a monitor showing a board.
+        fn with_clutter(mut self, seed: u64) -> Self {
+            let mut rng = StdRng::seed_from_u64(seed);
+            let (width, height) = (self.camera.width as f64, self.camera.height as f64);
+            for _ in 0..80 {
+                let (x, y) = (rng.random_range(0.0..width), rng.random_range(0.0..height));
+                let (w, h) = (rng.random_range(4.0..90.0), rng.random_range(4.0..90.0));
+                self.clutter.push(ClutterRectangle {
+                    x: (x, x + w),
+                    y: (y, y + h),
+                    value: rng.random_range(0.02..0.98),
+                });
+            }
+            for _ in 0..2 {
+                let square = rng.random_range(9.0..16.0);
+                let (x0, y0) = (
+                    rng.random_range(0.0..width - 5.0 * square),
+                    rng.random_range(0.0..height - 4.0 * square),
+                );
+                for b in 0..4 {
+                    for a in 0..5 {
+                        let (x, y) = (x0 + a as f64 * square, y0 + b as f64 * square);
+                        self.clutter.push(ClutterRectangle {
+                            x: (x, x + square),
+                            y: (y, y + square),
+                            value: if (a + b) % 2 == 0 { 0.1 } else { 0.85 },
+                        });
+                    }
+                }
+            }
+            self
         }
     }
 
@@ -1436,6 +1810,8 @@ mod tests {
         noise_sigma: f32,
         /// A disc of background grey in front of the board: centre and radius, px.
         occluder: Option<(Point2<f64>, f64)>,
+        /// A second, dark disc in front of the board (a finger): centre and radius, px.
+        dark_occluder: Option<(Point2<f64>, f64)>,
         seed: u64,
     }
 
@@ -1480,11 +1856,14 @@ mod tests {
                 };
             }
         }
-        if let Some((centre, radius)) = look.occluder {
+        for (disc, value) in [(look.occluder, BACKGROUND), (look.dark_occluder, DARK)] {
+            let Some((centre, radius)) = disc else {
+                continue;
+            };
             for v in 0..height {
                 for u in 0..width {
                     if (Point2::new(u as f64, v as f64) - centre).norm() <= radius {
-                        pixels[v * width + u] = BACKGROUND;
+                        pixels[v * width + u] = value;
                     }
                 }
             }
@@ -1682,7 +2061,8 @@ mod tests {
             ChessboardError::Incomplete {
                 found: 35,
                 expected: 54,
-                pattern: nine_by_six()
+                pattern: nine_by_six(),
+                cut_by_image_edge: false,
             }
         );
         // The other way round, the grid outgrows the pattern.
@@ -1771,5 +2151,405 @@ mod tests {
             let error = (refined.position - truth).norm();
             assert!(error < 0.03, "from {start:?}: {error} px");
         }
+    }
+
+    /// One stress condition: how the scenes are posed and degraded.
+    struct Condition {
+        name: &'static str,
+        tilt_deg: (f64, f64),
+        look: Look,
+        clutter: bool,
+        /// Margin and frame, in squares.
+        border: (f64, f64),
+    }
+
+    /// What the detector did over a condition's scenes.
+    #[derive(Debug, Default)]
+    struct Tally {
+        scenes: usize,
+        found: usize,
+        /// Found, but with a corner more than [`WRONG_CORNER_PX`] from the truth: a board
+        /// mis-ordered or grown past its edge. Must never happen.
+        wrong: usize,
+        squared_error: f64,
+        corners: usize,
+        max_error: f64,
+    }
+
+    /// A detected corner this far from the truth is a wrong answer, not an inaccurate one.
+    const WRONG_CORNER_PX: f64 = 2.0;
+
+    impl Tally {
+        fn rms(&self) -> f64 {
+            (self.squared_error / self.corners.max(1) as f64).sqrt()
+        }
+
+        fn rate(&self) -> f64 {
+            self.found as f64 / self.scenes as f64
+        }
+    }
+
+    /// A 9×6 board rolled at random, tilted by an angle in `tilt_deg` about a random axis in
+    /// the image plane, as near the camera as it fits whole (margin and frame included).
+    fn random_scene(rng: &mut StdRng, tilt_deg: (f64, f64), border: (f64, f64)) -> Scene {
+        let roll = rng.random_range(0.0..360.0);
+        let tilt = rng.random_range(tilt_deg.0..=tilt_deg.1);
+        let axis = rng.random_range(0.0..TAU);
+        let mut distance = 380.0;
+        loop {
+            let mut scene = Scene::new(
+                (640, 480),
+                nine_by_six(),
+                25.0,
+                (roll, tilt * axis.cos(), tilt * axis.sin()),
+                distance,
+            );
+            scene.margin_squares = border.0;
+            scene.frame_squares = border.1;
+            if scene.fits_whole(6.0) || distance > 2000.0 {
+                return scene;
+            }
+            distance *= 1.08;
+        }
+    }
+
+    impl Scene {
+        /// Whether the whole board (squares, margin, frame) lies at least `border_px` inside
+        /// the image.
+        fn fits_whole(&self, border_px: f64) -> bool {
+            let s = self.square_mm;
+            let out = self.margin_squares + self.frame_squares;
+            let (x0, x1) = (-(1.0 + out) * s, (self.pattern.columns as f64 + out) * s);
+            let (y0, y1) = (-(1.0 + out) * s, (self.pattern.rows as f64 + out) * s);
+            (0..=40).all(|k| {
+                let t = k as f64 / 40.0;
+                [
+                    (x0 + (x1 - x0) * t, y0),
+                    (x0 + (x1 - x0) * t, y1),
+                    (x0, y0 + (y1 - y0) * t),
+                    (x1, y0 + (y1 - y0) * t),
+                ]
+                .iter()
+                .all(|&(x, y)| {
+                    self.camera
+                        .project(&(self.board_to_camera * Point3::new(x, y, 0.0)))
+                        .is_some_and(|p| {
+                            p.x >= border_px
+                                && p.y >= border_px
+                                && p.x <= self.camera.width as f64 - 1.0 - border_px
+                                && p.y <= self.camera.height as f64 - 1.0 - border_px
+                        })
+                })
+            })
+        }
+    }
+
+    fn run_condition(condition: &Condition, scenes: usize, seed: u64) -> Tally {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let mut tally = Tally::default();
+        for k in 0..scenes {
+            let mut scene = random_scene(&mut rng, condition.tilt_deg, condition.border);
+            if condition.clutter {
+                scene = scene.with_clutter(seed * 1000 + k as u64);
+            }
+            let look = Look {
+                seed: seed * 1000 + k as u64,
+                ..condition.look
+            };
+            let image = render(&scene, look);
+            tally.scenes += 1;
+            let detection = match detect_chessboard(&image, scene.pattern) {
+                Ok(detection) => detection,
+                Err(e) => {
+                    eprintln!("  {} scene {k}: {e}", condition.name);
+
+                    continue;
+                }
+            };
+            tally.found += 1;
+            let truth = scene.true_corners();
+            let errors: Vec<f64> = detection
+                .corners
+                .iter()
+                .zip(&truth)
+                .map(|(d, t)| (d - t).norm())
+                .collect();
+            let max = errors.iter().copied().fold(0.0, f64::max);
+            if max > WRONG_CORNER_PX {
+                tally.wrong += 1;
+                continue;
+            }
+            tally.squared_error += errors.iter().map(|e| e * e).sum::<f64>();
+            tally.corners += errors.len();
+            tally.max_error = tally.max_error.max(max);
+        }
+        tally
+    }
+
+    /// Scenes per stress condition.
+    const STRESS_SCENES: usize = 12;
+
+    /// The rendered stress test: random poses under each degradation, with the detection rate
+    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
+    /// bounds are what each condition must keep).
+    #[test]
+    fn stress_detection_rate_and_corner_error_per_condition() {
+        let plain = Look {
+            light_ratio: 1.0,
+            ..Look::default()
+        };
+        // (condition, least detection rate, largest RMS corner error px)
+        let conditions = [
+            (
+                Condition {
+                    name: "tilt 0-30°",
+                    tilt_deg: (0.0, 30.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.05,
+            ),
+            (
+                Condition {
+                    name: "tilt 30-50°",
+                    tilt_deg: (30.0, 50.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.05,
+            ),
+            (
+                Condition {
+                    name: "tilt 50-60°",
+                    tilt_deg: (50.0, 60.0),
+                    look: plain,
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "blur σ 1.5 px",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        blur_sigma_px: 1.5,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "blur σ 2.5 px",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        blur_sigma_px: 2.5,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.15,
+            ),
+            (
+                Condition {
+                    name: "noise σ 0.03",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        noise_sigma: 0.03,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.1,
+            ),
+            (
+                Condition {
+                    name: "noise σ 0.06",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        noise_sigma: 0.06,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                0.9,
+                0.2,
+            ),
+            (
+                Condition {
+                    name: "light 4:1",
+                    tilt_deg: (0.0, 40.0),
+                    look: Look {
+                        light_ratio: 4.0,
+                        ..plain
+                    },
+                    clutter: false,
+                    border: (1.0, 0.0),
+                },
+                1.0,
+                0.08,
+            ),
+            (
+                Condition {
+                    name: "clutter, thin margin, frame",
+                    tilt_deg: (0.0, 40.0),
+                    look: plain,
+                    clutter: true,
+                    border: (0.3, 0.3),
+                },
+                1.0,
+                0.06,
+            ),
+            (
+                Condition {
+                    name: "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
+                    tilt_deg: (0.0, 45.0),
+                    look: Look {
+                        blur_sigma_px: 1.0,
+                        noise_sigma: 0.02,
+                        light_ratio: 3.0,
+                        ..plain
+                    },
+                    clutter: true,
+                    border: (0.3, 0.3),
+                },
+                0.9,
+                0.15,
+            ),
+        ];
+        let mut failures = Vec::new();
+        eprintln!(
+            "{:<58} {:>8} {:>6} {:>9} {:>9}",
+            "condition", "found", "wrong", "RMS px", "max px"
+        );
+        for (seed, (condition, least_rate, largest_rms)) in conditions.iter().enumerate() {
+            let tally = run_condition(condition, STRESS_SCENES, seed as u64 + 1);
+            eprintln!(
+                "{:<58} {:>3}/{:<4} {:>6} {:>9.4} {:>9.4}",
+                condition.name,
+                tally.found,
+                tally.scenes,
+                tally.wrong,
+                tally.rms(),
+                tally.max_error
+            );
+            if tally.wrong > 0 || tally.rate() < *least_rate || tally.rms() > *largest_rms {
+                failures.push(format!("{}: {tally:?}", condition.name));
+            }
+        }
+        assert!(
+            failures.is_empty(),
+            "conditions out of bounds:\n{}",
+            failures.join("\n")
+        );
+    }
+
+    /// Partly hidden boards are refused cleanly (an error, never a partial or shifted grid):
+    /// a dark finger over a corner, and a board running out of the image, which says so.
+    #[test]
+    fn stress_occluded_and_cropped_boards_are_refused_cleanly() {
+        let mut rng = StdRng::seed_from_u64(99);
+        let (mut occluded_refused, mut cropped_refused, mut said_cropped) = (0, 0, 0);
+        for k in 0..STRESS_SCENES {
+            let mut scene = random_scene(&mut rng, (0.0, 40.0), (0.3, 0.3)).with_clutter(k as u64);
+            let truth = scene.true_corners();
+            let spacing = (truth[1] - truth[0]).norm();
+            let hidden = truth[rng.random_range(0..truth.len())];
+            let look = Look {
+                light_ratio: 1.0,
+                dark_occluder: Some((hidden, 0.7 * spacing)),
+                ..Look::default()
+            };
+            match detect_chessboard(&render(&scene, look), scene.pattern) {
+                Err(ChessboardError::Incomplete { .. }) => occluded_refused += 1,
+                other => eprintln!("occluded scene {k}: {other:?}"),
+            }
+            // Slide the board sideways until a quarter of its corners leave the image.
+            let direction = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let step = scene.board_to_camera.translation.vector.z * 0.02;
+            let outside = |scene: &Scene| {
+                let (w, h) = (scene.camera.width as f64, scene.camera.height as f64);
+                scene
+                    .true_corners()
+                    .iter()
+                    .filter(|p| p.x < 0.0 || p.y < 0.0 || p.x > w - 1.0 || p.y > h - 1.0)
+                    .count()
+            };
+            while outside(&scene) < truth.len() / 4 {
+                scene.board_to_camera.translation.vector.x += direction * step;
+            }
+            let plain = Look {
+                light_ratio: 1.0,
+                ..Look::default()
+            };
+            match detect_chessboard(&render(&scene, plain), scene.pattern) {
+                Err(ChessboardError::Incomplete {
+                    cut_by_image_edge, ..
+                }) => {
+                    cropped_refused += 1;
+                    said_cropped += usize::from(cut_by_image_edge);
+                }
+                Err(ChessboardError::NoBoardFound { .. }) => cropped_refused += 1,
+                other => eprintln!("cropped scene {k}: {other:?}"),
+            }
+        }
+        eprintln!(
+            "occluded: {occluded_refused}/{STRESS_SCENES} refused as incomplete; cropped: \
+             {cropped_refused}/{STRESS_SCENES} refused, {said_cropped} saying the board runs out \
+             of the image"
+        );
+        assert_eq!(occluded_refused, STRESS_SCENES);
+        assert_eq!(cropped_refused, STRESS_SCENES);
+        assert!(
+            said_cropped >= STRESS_SCENES * 3 / 4,
+            "{said_cropped} said cropped"
+        );
+    }
+
+    /// Regression for the issue's photographs, rendered: a chessboard-like pattern right
+    /// beside the board (a monitor showing a board), its rows on the board's row lines, must
+    /// not extend the grid past the board's edge. (A pattern of the board's own square size
+    /// and phase there would be a larger board, and is refused as one.)
+    #[test]
+    fn a_checker_pattern_beside_the_board_is_not_grown_into() {
+        let mut scene = Scene::new((640, 480), nine_by_six(), 25.0, (0.0, 0.0, 0.0), 520.0);
+        scene.margin_squares = 0.3;
+        let truth = scene.true_corners();
+        let spacing = truth[1].x - truth[0].x;
+        let square = 0.6 * spacing;
+        let left = truth[8].x + spacing * 1.35;
+        for b in 0..9i32 {
+            for a in 0..4i32 {
+                let x = left + a as f64 * square;
+                let y = truth[0].y - spacing + b as f64 * square;
+                scene.clutter.push(ClutterRectangle {
+                    x: (x, x + square),
+                    y: (y, y + square),
+                    value: if (a + b).rem_euclid(2) == 0 {
+                        DARK
+                    } else {
+                        LIGHT
+                    },
+                });
+            }
+        }
+        let detection = detect_chessboard(&render(&scene, Look::default()), scene.pattern)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (_, max) = corner_errors(&detection.corners, &truth);
+        assert!(max < 0.2, "max error {max} px");
     }
 }

@@ -10,6 +10,7 @@
 //! lengths in millimetres, geometry in `f64`. This crate stands alone on nalgebra; it knows
 //! nothing about hardware or the simulator.
 
+pub mod aruco;
 pub mod camera;
 pub mod chessboard;
 pub mod file;
@@ -18,6 +19,7 @@ pub mod intrinsics;
 pub mod lights;
 pub mod lm;
 pub mod matlab;
+pub mod quality;
 pub mod turntable;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};
