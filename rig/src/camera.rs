@@ -7,7 +7,19 @@
 
 use crate::error::HardwareError;
 use async_trait::async_trait;
-use std::time::Duration;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+/// The camera backends in this build, by the name of their cargo feature: `v4l2` (Linux),
+/// `nokhwa`, `aravis`.
+pub const BACKENDS: &[&str] = &[
+    #[cfg(all(target_os = "linux", feature = "v4l2"))]
+    "v4l2",
+    #[cfg(feature = "nokhwa")]
+    "nokhwa",
+    #[cfg(feature = "aravis")]
+    "aravis",
+];
 
 /// One captured image.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +54,36 @@ impl Frame {
     }
 }
 
+/// How a gain (1 = unity) maps to the device's raw gain control:
+/// `raw = raw_at_unity + (gain − 1) × raw_per_unit`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GainMap {
+    /// Raw control value at unity gain.
+    pub raw_at_unity: i64,
+    /// Raw control steps per unit of gain.
+    pub raw_per_unit: f64,
+}
+
+/// Which physical camera a backend opened: recorded in a scan and checked when it resumes, so a
+/// scan is never continued with another camera.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CameraIdentity {
+    /// The backend (`aravis`, `v4l2`, `nokhwa`, `sim`).
+    pub backend: String,
+    /// Vendor.
+    pub vendor: String,
+    /// Model.
+    pub model: String,
+    /// Serial number (the device id where the camera reports none).
+    pub serial: String,
+}
+
+impl std::fmt::Display for CameraIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {} serial {}", self.vendor, self.model, self.serial)
+    }
+}
+
 /// A camera that delivers linear frames with manual exposure and gain.
 #[async_trait]
 pub trait Camera: Send + Sync {
@@ -56,6 +98,19 @@ pub trait Camera: Send + Sync {
     /// The next frame of the stream. Frames started before a change of lighting may still show
     /// the old lighting (as UVC cameras do): the sequencer discards those.
     async fn capture(&self) -> Result<Frame, HardwareError>;
+    /// Which camera this is (vendor, model, serial), where the backend can tell.
+    fn identity(&self) -> Option<CameraIdentity> {
+        None
+    }
+    /// The host-clock instant `frame`'s exposure began, or the earliest it can have begun,
+    /// where the backend can relate its frames to the host clock (frame metadata: a V4L2
+    /// buffer timestamp, the trigger a GenICam frame answered, the simulator's clock). The
+    /// sequencer rejects a frame that began before the LED it is wanted for switched on; for a
+    /// frame without it (`None`) it falls back to discarding a fixed number of frames.
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        let _ = frame;
+        None
+    }
     /// Whether [`Camera::capture_triggered`] works (a hardware trigger input is wired).
     fn supports_trigger(&self) -> bool {
         false

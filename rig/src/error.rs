@@ -113,11 +113,17 @@ pub enum HardwareError {
     #[error(transparent)]
     Controller(#[from] ControllerError),
     /// From the V4L2 camera backend.
+    #[cfg(all(target_os = "linux", feature = "v4l2"))]
     #[error(transparent)]
     V4l2(#[from] crate::v4l2::V4l2Error),
     /// From the nokhwa camera backend.
+    #[cfg(feature = "nokhwa")]
     #[error(transparent)]
     Nokhwa(#[from] crate::nokhwa_camera::NokhwaCameraError),
+    /// From the Aravis (GenICam) camera backend.
+    #[cfg(feature = "aravis")]
+    #[error(transparent)]
+    Aravis(#[from] crate::aravis::AravisError),
     /// From a GRBL (G-code) turntable.
     #[error(transparent)]
     Grbl(#[from] crate::grbl::GrblError),

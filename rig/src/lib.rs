@@ -5,7 +5,10 @@
 //!   the simulator in `sim/`. Optional capabilities (hardware-triggered strobes) are trait
 //!   methods with a default "unsupported" answer, so a driver implements only what it has.
 //! - [`camera::Camera`]: the camera seam, delivering linear 16-bit [`Frame`]s; its backends are
-//!   [`v4l2`] (Linux) and [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa).
+//!   [`v4l2`] (Linux), [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa) and
+//!   [`aravis`] (GenICam cameras, GigE Vision and USB3 Vision, through libaravis loaded at run
+//!   time), each behind its cargo feature ([`camera::BACKENDS`] lists those built in); their
+//!   pixel formats and conversions live in [`pixel`].
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
@@ -15,14 +18,19 @@
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
 
+#[cfg(feature = "aravis")]
+pub mod aravis;
 pub mod camera;
 pub mod controller;
 pub mod error;
 pub mod grbl;
+#[cfg(feature = "nokhwa")]
 pub mod nokhwa_camera;
+pub mod pixel;
 pub mod port;
 pub mod sequencer;
 pub mod traits;
+#[cfg(all(target_os = "linux", feature = "v4l2"))]
 pub mod v4l2;
 
 pub use camera::{Camera, Frame};

@@ -1,7 +1,9 @@
 //! A camera behind [`Camera`] through the `nokhwa` crate: the backend for platforms the V4L2
 //! one does not cover (Windows Media Foundation, macOS AVFoundation). It builds and runs on
-//! Linux too, where nokhwa wraps the same `v4l` crate as [`crate::v4l2`]; there the V4L2 backend
-//! is the better choice (deep mono formats, more controls).
+//! Linux too, where nokhwa wraps the same `v4l` crate as the V4L2 backend (`crate::v4l2`, cargo
+//! feature `v4l2`); there the V4L2 backend is the better choice (deep mono formats, more
+//! controls). This module uses nothing of the V4L2 one: it builds with the `nokhwa` feature
+//! alone, on any platform nokhwa supports.
 //!
 //! What it does:
 //! - Opens a camera by index or by a substring of its name ([`NokhwaSelector`], on the command
@@ -9,8 +11,8 @@
 //! - Picks a format at the requested size ([`choose_format`]): every format nokhwa 0.10 knows is
 //!   8-bit, so "deepest" means least processed — uncompressed mono, then YUYV and NV12 (full
 //!   resolution luma), then packed RGB, and MJPEG last (lossy).
-//! - Converts every frame to 16-bit samples with the V4L2 backend's converters
-//!   ([`to_linear16`]): the luma of `GRAY`, `YUYV`, `NV12` and (decoded) `MJPEG` as one
+//! - Converts every frame to 16-bit samples with the shared converters of
+//!   [`crate::pixel`] ([`to_linear16`]): the luma of `GRAY`, `YUYV`, `NV12` and (decoded) `MJPEG` as one
 //!   channel, `RAWRGB`/`RAWBGR` as three.
 //! - Puts exposure and gain in manual mode and sets them, then reads each back: a camera whose
 //!   control stays automatic, or whose value does not stick, is refused with an error naming the
@@ -53,9 +55,9 @@
 //!   `/dev/videoN`) is not followed.
 
 use crate::camera::panic_message;
-use crate::camera::{Camera, Frame};
+use crate::camera::{Camera, Frame, GainMap};
 use crate::error::HardwareError;
-use crate::v4l2::{GainMap, PixelFormat, to_linear16};
+use crate::pixel::{PixelFormat, to_linear16};
 use async_trait::async_trait;
 use nokhwa::Buffer;
 use nokhwa::NokhwaError;
@@ -1044,7 +1046,7 @@ pub(crate) fn configure(
 }
 
 /// Converts one frame of `format` to 16-bit samples, [`NokhwaFormat::channels`] per pixel,
-/// with the V4L2 backend's converters (8-bit `v` becomes `v << 8`, 255 becomes `u16::MAX`).
+/// with the shared converters of `crate::pixel` (8-bit `v` becomes `v << 8`, 255 becomes `u16::MAX`).
 pub(crate) fn convert(format: &NokhwaFormat, data: &[u8]) -> Result<Vec<u16>, String> {
     let (width, height) = (format.width, format.height);
     let converted = match format.frame_format {
@@ -2350,6 +2352,7 @@ mod tests {
         );
     }
 
+    #[cfg(all(target_os = "linux", feature = "v4l2"))]
     #[test]
     fn the_v4l2_control_ids_are_those_of_the_kernel_headers() {
         use v4l::v4l_sys;

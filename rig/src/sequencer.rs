@@ -4,8 +4,11 @@
 //!
 //! Frames go to a bounded channel: when the writer falls behind, `send` waits (backpressure),
 //! so a frame is never dropped. Frames already committed (a resumed scan) are skipped. The
-//! sequencer discards the frames a camera still has in its pipeline after a change of lighting
-//! or position, retries a capture that times out, lowers the exposure when the object clips
+//! sequencer rejects the frames a camera still has in its pipeline after a change of lighting
+//! or position by their metadata — a frame whose exposure began before the LED switched
+//! ([`crate::Camera::exposure_start`]) is never filed under that LED — falling back to
+//! discarding `discard_frames` frames only for a camera that cannot date its frames; it retries
+//! a capture that times out, lowers the exposure when the object clips
 //! (auto-exposure, recorded per frame), and on cancellation finishes the frame in flight,
 //! switches the lights off and returns, leaving a resumable scan.
 
@@ -16,11 +19,14 @@ use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, SystemTime};
+use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::mpsc;
 
 /// Time a triggered frame may take beyond its exposure (trigger latency, readout, transfer).
 const STROBE_TIMEOUT_MARGIN: Duration = Duration::from_secs(1);
+/// Frames exposed before a change of lighting that a camera may still deliver before the first
+/// one after it; more means the camera's clock or pipeline is not what it claims.
+const MAX_STALE_FRAMES: u32 = 32;
 
 /// Which frame of a view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -64,7 +70,9 @@ pub struct ScanPlan {
     pub dark_frames: bool,
     /// Wait after each move before capturing (vibration dies down).
     pub settle: Duration,
-    /// Frames to discard after each change of lighting or position.
+    /// Frames to discard after each change of lighting or position, for a camera that cannot
+    /// date its frames ([`crate::Camera::exposure_start`] is `None`); frames that carry their
+    /// exposure start are matched to the change by it instead.
     pub discard_frames: u32,
     /// Extra attempts at a capture that fails (camera time-out).
     pub retries: u32,
@@ -291,13 +299,15 @@ async fn expose_once(
         FrameKind::Light(led) if triggered => capture_strobed(rig, plan, led, exposure_us).await,
         FrameKind::Light(led) => {
             rig.lights.set_light(led, plan.level).await?;
-            let frame = capture_fresh(rig, plan).await;
+            // The controller acknowledged the LED: it is on by now.
+            let switched_at = Instant::now();
+            let frame = capture_fresh(rig, plan, switched_at).await;
             rig.lights.set_light(led, 0).await?;
             frame
         }
         FrameKind::Dark => {
             rig.lights.all_off().await?;
-            capture_fresh(rig, plan).await
+            capture_fresh(rig, plan, Instant::now()).await
         }
     }
 }
@@ -398,15 +408,43 @@ async fn capture_strobed(
     }
 }
 
-/// Discards the frames still in the camera's pipeline, then captures one, retrying time-outs.
-async fn capture_fresh(rig: &Rig, plan: &ScanPlan) -> Result<Frame, HardwareError> {
+/// Captures the first frame exposed after `switched_at` (when the lighting took its state),
+/// retrying time-outs. A frame the camera dates ([`crate::Camera::exposure_start`]) is
+/// rejected when its exposure began before `switched_at`; an undated one is taken after
+/// `plan.discard_frames` others.
+async fn capture_fresh(
+    rig: &Rig,
+    plan: &ScanPlan,
+    switched_at: Instant,
+) -> Result<Frame, HardwareError> {
     let mut attempts_left = plan.retries + 1;
     loop {
         let result = async {
-            for _ in 0..plan.discard_frames {
-                rig.camera.capture().await?;
+            let (mut stale, mut discarded) = (0u32, 0u32);
+            loop {
+                let frame = rig.camera.capture().await?;
+                match rig.camera.exposure_start(&frame) {
+                    Some(start) if start < switched_at => {
+                        stale += 1;
+                        tracing::debug!(
+                            sequence = frame.sequence,
+                            early_us = (switched_at - start).as_micros() as u64,
+                            "frame exposed before the lighting changed; rejected"
+                        );
+                        if stale > MAX_STALE_FRAMES {
+                            return Err(HardwareError::Camera {
+                                device: rig.camera.describe(),
+                                message: format!(
+                                    "{stale} frames in a row were exposed before the lighting changed"
+                                ),
+                            });
+                        }
+                    }
+                    Some(_) => return Ok(frame),
+                    None if discarded < plan.discard_frames => discarded += 1,
+                    None => return Ok(frame),
+                }
             }
-            rig.camera.capture().await
         }
         .await;
         match result {
@@ -419,6 +457,246 @@ async fn capture_fresh(rig: &Rig, plan: &ScanPlan) -> Result<Frame, HardwareErro
                 tracing::warn!(%error, attempts_left, "camera timed out; retrying the frame");
             }
             Err(error) => return Err(error),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Camera;
+    use crate::traits::{LightArray, Turntable};
+    use async_trait::async_trait;
+    use std::sync::Mutex;
+
+    /// What the fake rig's LEDs show, and when it last changed.
+    struct Lighting {
+        lit: Option<u16>,
+        changed_at: Instant,
+    }
+
+    struct FakeTable;
+
+    #[async_trait]
+    impl Turntable for FakeTable {
+        async fn home(&self) -> Result<(), HardwareError> {
+            Ok(())
+        }
+        async fn move_to(&self, angle_rad: f64) -> Result<f64, HardwareError> {
+            Ok(angle_rad)
+        }
+        async fn angle(&self) -> Result<f64, HardwareError> {
+            Ok(0.0)
+        }
+        async fn stop(&self) -> Result<(), HardwareError> {
+            Ok(())
+        }
+        async fn emergency_stop(&self) -> Result<(), HardwareError> {
+            Ok(())
+        }
+        fn steps_per_rev(&self) -> u32 {
+            3600
+        }
+    }
+
+    struct FakeLights(Arc<Mutex<Lighting>>);
+
+    #[async_trait]
+    impl LightArray for FakeLights {
+        fn led_count(&self) -> u16 {
+            8
+        }
+        fn max_level(&self) -> u16 {
+            255
+        }
+        async fn set_light(&self, led: u16, level: u16) -> Result<(), HardwareError> {
+            let mut lighting = self.0.lock().unwrap();
+            lighting.lit = (level > 0).then_some(led);
+            lighting.changed_at = Instant::now();
+            Ok(())
+        }
+        async fn all_off(&self) -> Result<(), HardwareError> {
+            let mut lighting = self.0.lock().unwrap();
+            lighting.lit = None;
+            lighting.changed_at = Instant::now();
+            Ok(())
+        }
+    }
+
+    /// A streaming camera with `pipeline` frames in flight: after a change of lighting, that
+    /// many frames still show the old lighting, exposed before the change. Every frame's one
+    /// sample is the lit LED + 1 (0 when dark). `dated` says whether it reports exposure starts.
+    struct PipelineCamera {
+        lighting: Arc<Mutex<Lighting>>,
+        pipeline: u32,
+        dated: bool,
+        state: Mutex<CameraState>,
+    }
+
+    struct CameraState {
+        shown: Option<u16>,
+        shown_since: Instant,
+        stale_left: u32,
+        seen_change: Instant,
+        sequence: u64,
+        starts: Vec<(u64, Instant)>,
+    }
+
+    #[async_trait]
+    impl Camera for PipelineCamera {
+        fn describe(&self) -> String {
+            "pipeline camera".into()
+        }
+        fn resolution(&self) -> (u32, u32) {
+            (1, 1)
+        }
+        async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
+            Ok(exposure_us)
+        }
+        async fn set_gain(&self, gain: f32) -> Result<f32, HardwareError> {
+            Ok(gain)
+        }
+        async fn capture(&self) -> Result<Frame, HardwareError> {
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            let (lit, changed_at) = {
+                let l = self.lighting.lock().unwrap();
+                (l.lit, l.changed_at)
+            };
+            let mut s = self.state.lock().unwrap();
+            if changed_at != s.seen_change {
+                s.seen_change = changed_at;
+                s.stale_left = self.pipeline;
+            }
+            let (shown, start) = if s.stale_left > 0 {
+                s.stale_left -= 1;
+                // Exposed before the change, under the old lighting.
+                (
+                    s.shown,
+                    s.shown_since.min(changed_at - Duration::from_micros(10)),
+                )
+            } else {
+                if s.shown != lit {
+                    s.shown = lit;
+                    s.shown_since = Instant::now();
+                }
+                (lit, Instant::now())
+            };
+            s.sequence += 1;
+            let sequence = s.sequence;
+            s.starts.push((sequence, start));
+            Ok(Frame {
+                width: 1,
+                height: 1,
+                channels: 1,
+                data: vec![shown.map_or(0, |led| led + 1)],
+                exposure_us: 1000,
+                gain: 1.0,
+                sequence,
+                timestamp: Duration::ZERO,
+            })
+        }
+        fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+            let s = self.state.lock().unwrap();
+            self.dated
+                .then(|| {
+                    s.starts
+                        .iter()
+                        .find(|(q, _)| *q == frame.sequence)
+                        .map(|&(_, t)| t)
+                })
+                .flatten()
+        }
+    }
+
+    async fn scan_with(dated: bool, discard_frames: u32) -> Vec<(FrameKind, u16)> {
+        let now = Instant::now();
+        let lighting = Arc::new(Mutex::new(Lighting {
+            lit: None,
+            changed_at: now,
+        }));
+        let camera = PipelineCamera {
+            lighting: Arc::clone(&lighting),
+            pipeline: 2,
+            dated,
+            state: Mutex::new(CameraState {
+                shown: None,
+                shown_since: now,
+                stale_left: 0,
+                seen_change: now,
+                sequence: 0,
+                starts: Vec::new(),
+            }),
+        };
+        let rig = Rig {
+            turntable: Arc::new(FakeTable),
+            lights: Arc::new(FakeLights(lighting)),
+            camera: Arc::new(camera),
+        };
+        let plan = ScanPlan {
+            views: vec![0.0, 1.0],
+            lights: vec![0, 3, 5],
+            level: 255,
+            exposure: ExposurePlan::Fixed(1000),
+            dark_frames: true,
+            settle: Duration::ZERO,
+            discard_frames,
+            retries: 0,
+            hardware_trigger: false,
+            hdr_brackets: Vec::new(),
+        };
+        let (tx, mut rx) = mpsc::channel(64);
+        let outcome = run_sequence(
+            &rig,
+            &plan,
+            &HashSet::new(),
+            tx,
+            Arc::new(AtomicBool::new(false)),
+            Box::new(|_, _| {}),
+        )
+        .await
+        .unwrap();
+        assert_eq!(outcome, SequenceOutcome::Complete);
+        let mut frames = Vec::new();
+        while let Ok(f) = rx.try_recv() {
+            frames.push((f.kind, f.frame.data[0]));
+        }
+        frames
+    }
+
+    #[tokio::test]
+    async fn a_frame_exposed_before_the_led_switched_is_not_stored_under_that_led() {
+        // No fixed discard count: the camera's exposure starts alone reject the two frames
+        // still in its pipeline after each switch.
+        let frames = scan_with(true, 0).await;
+        assert_eq!(frames.len(), 8);
+        for (kind, shown) in frames {
+            let expected = match kind {
+                FrameKind::Dark => 0,
+                FrameKind::Light(led) => led + 1,
+            };
+            assert_eq!(
+                shown, expected,
+                "{kind:?} stored a frame lit by another LED"
+            );
+        }
+    }
+
+    #[tokio::test]
+    async fn an_undated_camera_needs_the_discard_count_and_without_it_files_stale_frames() {
+        // The same camera without metadata: discarding nothing files the previous lighting
+        // under the LED (what the metadata check prevents), discarding its pipeline does not.
+        let frames = scan_with(false, 0).await;
+        assert!(
+            frames
+                .iter()
+                .any(|&(kind, shown)| kind == FrameKind::Light(3) && shown != 4),
+            "{frames:?}"
+        );
+        let frames = scan_with(false, 2).await;
+        for (kind, shown) in frames {
+            if let FrameKind::Light(led) = kind {
+                assert_eq!(shown, led + 1);
+            }
         }
     }
 }

@@ -16,7 +16,10 @@
 //! - Streams memory-mapped buffers on a dedicated thread that keeps dequeuing, so buffers never
 //!   pile up stale in the driver; [`Camera::capture`] returns the first frame dequeued after it
 //!   was called. Frames already in the camera's pipeline when the lighting changed are the
-//!   sequencer's to discard (`discard_frames`).
+//!   sequencer's to reject: where the driver stamps buffers with `CLOCK_MONOTONIC`, each frame's
+//!   earliest possible exposure start ([`Camera::exposure_start`]: the stamp at start of
+//!   exposure, or the end-of-frame stamp less the exposure and a frame interval) tells it which
+//!   began before the LED switched; other drivers fall back to `discard_frames`.
 //! - A capture that gets no frame in time fails with [`HardwareError::CameraTimeout`]; the
 //!   stream is then torn down and the device re-opened (format and controls re-applied) before
 //!   the next capture or setting, so a hung camera recovers between retries.
@@ -42,9 +45,9 @@
 //!   than unmapped under the driver (the `v4l` crate would panic).
 
 mod controls;
-mod convert;
 
-pub use convert::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
+pub use crate::camera::GainMap;
+pub use crate::pixel::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
 
 use crate::camera::{Camera, Frame};
 use crate::error::HardwareError;
@@ -75,16 +78,6 @@ const POLLIN: i16 = 0x001;
 const ENODEV: i32 = 19;
 /// Pause between attempts to re-open a device.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(250);
-
-/// How a gain (1 = unity) maps to the device's raw gain control:
-/// `raw = raw_at_unity + (gain − 1) × raw_per_unit`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GainMap {
-    /// Raw control value at unity gain.
-    pub raw_at_unity: i64,
-    /// Raw control steps per unit of gain.
-    pub raw_per_unit: f64,
-}
 
 /// Settings of a V4L2 camera.
 #[derive(Debug, Clone, PartialEq)]
@@ -631,6 +624,47 @@ struct Decoded {
     data: Vec<u16>,
     sequence: u32,
     timestamp: Duration,
+    /// The buffer timestamp on the host clock, where the driver stamps with `CLOCK_MONOTONIC`
+    /// (the clock of [`Instant`]), and whether it marks the start of exposure (`SOE`) rather than
+    /// the end of the frame.
+    stamped: Option<(Instant, bool)>,
+}
+
+/// Frames whose exposure starts are remembered for [`Camera::exposure_start`].
+const REMEMBERED_STARTS: usize = 16;
+
+/// A `CLOCK_MONOTONIC` time as an [`Instant`] (std's `Instant` is that clock on Linux, but has
+/// no constructor from it): now, less how long ago `at` was.
+fn monotonic_instant(at: Duration) -> Option<Instant> {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    let instant_now = Instant::now();
+    // SAFETY: a valid out-pointer to a timespec.
+    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut now) } != 0 {
+        return None;
+    }
+    let now = Duration::new(now.tv_sec as u64, now.tv_nsec as u32);
+    instant_now.checked_sub(now.checked_sub(at)?)
+}
+
+/// The earliest the exposure of a frame stamped `stamped` can have begun: the stamp itself at
+/// start of exposure; at end of frame, the stamp less the exposure and one frame interval (the
+/// longest readout), so a frame is never dated later than it began.
+fn earliest_start(
+    stamped: Option<(Instant, bool)>,
+    exposure_us: u32,
+    frame_interval: Option<Duration>,
+) -> Option<Instant> {
+    let (at, start_of_exposure) = stamped?;
+    if start_of_exposure {
+        return Some(at);
+    }
+    at.checked_sub(
+        Duration::from_micros(exposure_us as u64)
+            + frame_interval.unwrap_or(Duration::from_millis(100)),
+    )
 }
 
 /// An open device with its streaming thread.
@@ -682,6 +716,8 @@ pub struct V4l2Camera {
     options: V4l2Options,
     format: StreamFormat,
     state: Mutex<State>,
+    /// Exposure starts of recent frames, by sequence (see [`earliest_start`]).
+    starts: StdMutex<std::collections::VecDeque<(u64, Instant)>>,
 }
 
 /// What opening a device produced.
@@ -734,6 +770,7 @@ impl V4l2Camera {
             options,
             format,
             state: Mutex::new(state),
+            starts: StdMutex::new(std::collections::VecDeque::new()),
         })
     }
 
@@ -1108,10 +1145,19 @@ fn stream_frames(stream: &mut MmapStream<'static>, context: &StreamContext) -> R
         ) {
             Ok(data) => {
                 context.wanted.store(false, Ordering::SeqCst);
+                let timestamp: Duration = meta.timestamp.into();
+                let monotonic =
+                    meta.flags & BufferFlags::TIMESTAMP_MASK == BufferFlags::TIMESTAMP_MONOTONIC;
+                let start_of_exposure =
+                    meta.flags & BufferFlags::TSTAMP_SRC_MASK == BufferFlags::TSTAMP_SRC_SOE;
                 let decoded = Decoded {
                     data,
                     sequence: meta.sequence,
-                    timestamp: meta.timestamp.into(),
+                    timestamp,
+                    stamped: monotonic
+                        .then(|| monotonic_instant(timestamp))
+                        .flatten()
+                        .map(|at| (at, start_of_exposure)),
                 };
                 if let Err(mpsc::error::TrySendError::Closed(_)) = context.frames.try_send(decoded)
                 {
@@ -1195,6 +1241,13 @@ impl Camera for V4l2Camera {
         Ok(read)
     }
 
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        lock(&self.starts)
+            .iter()
+            .find(|(sequence, _)| *sequence == frame.sequence)
+            .map(|&(_, at)| at)
+    }
+
     async fn capture(&self) -> Result<Frame, HardwareError> {
         let mut state = self.state.lock().await;
         self.ensure_open(&mut state).await?;
@@ -1211,6 +1264,17 @@ impl Camera for V4l2Camera {
             Ok(Some(decoded)) => {
                 let sequence = state.sequence_offset + decoded.sequence as u64;
                 state.last_sequence = Some(sequence);
+                if let Some(start) = earliest_start(
+                    decoded.stamped,
+                    state.exposure_us,
+                    self.format.frame_interval,
+                ) {
+                    let mut starts = lock(&self.starts);
+                    starts.push_back((sequence, start));
+                    while starts.len() > REMEMBERED_STARTS {
+                        starts.pop_front();
+                    }
+                }
                 Ok(Frame {
                     width: self.format.width,
                     height: self.format.height,

@@ -1,5 +1,5 @@
-//! The pixel formats the V4L2 backend can deliver, their order of preference, and their
-//! conversion to linear 16-bit samples.
+//! Pixel formats of every camera backend (V4L2 four-character codes, nokhwa's, GenICam's
+//! through [`PixelFormat`]), their order of preference, and their conversion to linear 16-bit.
 //!
 //! Pure functions on byte slices: no device involved, so every format is tested here.
 //!
@@ -242,9 +242,129 @@ fn convert_row(format: PixelFormat, width: usize, row: &[u8], out: &mut Vec<u16>
     }
 }
 
+/// The colour filter layout of a Bayer sensor, named by its top-left 2×2 block read row by row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum BayerPattern {
+    /// R G / G B.
+    Rggb,
+    /// G R / B G.
+    Grbg,
+    /// G B / R G.
+    Gbrg,
+    /// B G / G R.
+    Bggr,
+}
+
+impl BayerPattern {
+    /// The channel (0 red, 1 green, 2 blue) the filter at pixel (x, y) passes.
+    pub fn channel_at(self, x: usize, y: usize) -> usize {
+        let (even_row, odd_row) = match self {
+            BayerPattern::Rggb => ([0, 1], [1, 2]),
+            BayerPattern::Grbg => ([1, 0], [2, 1]),
+            BayerPattern::Gbrg => ([1, 2], [0, 1]),
+            BayerPattern::Bggr => ([2, 1], [1, 0]),
+        };
+        if y.is_multiple_of(2) {
+            even_row[x % 2]
+        } else {
+            odd_row[x % 2]
+        }
+    }
+}
+
+/// Demosaics a linear 16-bit Bayer mosaic (`width × height` samples, as [`to_linear16`] gives
+/// for a raw Bayer buffer) into interleaved linear RGB, `width × height × 3` samples.
+///
+/// Bilinear: each channel of each pixel is the mean of the samples of that colour in its 3×3
+/// neighbourhood (the pixel's own, where its filter has the colour), so a uniformly lit flat
+/// field stays flat and values stay proportional to light. A channel any of whose contributing
+/// samples is clipped (`u16::MAX`) is clipped, so [`crate::Frame::has_clipped`] still sees it.
+pub fn demosaic_bilinear(
+    pattern: BayerPattern,
+    width: u32,
+    height: u32,
+    mosaic: &[u16],
+) -> Vec<u16> {
+    let (w, h) = (width as usize, height as usize);
+    let mut out = vec![0u16; w * h * 3];
+    if mosaic.len() < w * h {
+        return out;
+    }
+    for y in 0..h {
+        for x in 0..w {
+            let own = pattern.channel_at(x, y);
+            for channel in 0..3 {
+                let value = if channel == own {
+                    mosaic[y * w + x]
+                } else {
+                    let (mut sum, mut count, mut clipped) = (0u32, 0u32, false);
+                    for ny in y.saturating_sub(1)..=(y + 1).min(h - 1) {
+                        for nx in x.saturating_sub(1)..=(x + 1).min(w - 1) {
+                            if pattern.channel_at(nx, ny) == channel {
+                                let v = mosaic[ny * w + nx];
+                                clipped |= v == u16::MAX;
+                                sum += v as u32;
+                                count += 1;
+                            }
+                        }
+                    }
+                    match count {
+                        _ if clipped => u16::MAX,
+                        0 => 0,
+                        n => ((sum + n / 2) / n) as u16,
+                    }
+                };
+                out[(y * w + x) * 3 + channel] = value;
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_flat_field_demosaics_flat_and_each_pattern_puts_its_colours_where_it_says() {
+        // A scene of colour (r, g, b) seen through each pattern's filters.
+        let (r, g, b) = (1000u16, 2000u16, 3000u16);
+        for pattern in [
+            BayerPattern::Rggb,
+            BayerPattern::Grbg,
+            BayerPattern::Gbrg,
+            BayerPattern::Bggr,
+        ] {
+            let (w, h) = (6usize, 4usize);
+            let mosaic: Vec<u16> = (0..w * h)
+                .map(|i| [r, g, b][pattern.channel_at(i % w, i / w)])
+                .collect();
+            let rgb = demosaic_bilinear(pattern, w as u32, h as u32, &mosaic);
+            assert_eq!(rgb.len(), w * h * 3);
+            for pixel in rgb.chunks(3) {
+                assert_eq!(pixel, [r, g, b], "{pattern:?}");
+            }
+        }
+        assert_eq!(BayerPattern::Rggb.channel_at(0, 0), 0);
+        assert_eq!(BayerPattern::Rggb.channel_at(1, 1), 2);
+        assert_eq!(BayerPattern::Bggr.channel_at(0, 0), 2);
+        assert_eq!(BayerPattern::Grbg.channel_at(1, 0), 0);
+        assert_eq!(BayerPattern::Gbrg.channel_at(0, 1), 0);
+    }
+
+    #[test]
+    fn a_clipped_sample_clips_the_channels_it_feeds() {
+        let mut mosaic = vec![100u16; 16];
+        mosaic[5] = u16::MAX; // (1, 1): blue under RGGB
+        let rgb = demosaic_bilinear(BayerPattern::Rggb, 4, 4, &mosaic);
+        assert_eq!(rgb[5 * 3 + 2], u16::MAX);
+        assert_eq!(
+            rgb[2],
+            u16::MAX,
+            "its neighbour (0, 0) interpolates blue from it"
+        );
+        assert_eq!(rgb[0], 100);
+    }
 
     /// Packs 10-bit samples the way a MIPI sensor does (`Y10P`), the reference for unpacking.
     fn pack_y10p(row: &[u16]) -> Vec<u8> {
