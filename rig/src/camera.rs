@@ -74,13 +74,21 @@ pub struct CameraIdentity {
     pub vendor: String,
     /// Model.
     pub model: String,
-    /// Serial number (the device id where the camera reports none).
+    /// Serial number (the device id where the camera reports none; the bus address for V4L2).
     pub serial: String,
+    /// The lens focus as set and read back, where the backend drives it: the intrinsics hold
+    /// for one focus only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus: Option<i64>,
 }
 
 impl std::fmt::Display for CameraIdentity {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} {} serial {}", self.vendor, self.model, self.serial)
+        write!(f, "{} {} serial {}", self.vendor, self.model, self.serial)?;
+        match self.focus {
+            Some(focus) => write!(f, " at focus {focus}"),
+            None => Ok(()),
+        }
     }
 }
 

@@ -708,6 +708,7 @@ fn configure(
                     .flatten()
             })
             .unwrap_or_default(),
+        focus: None,
     };
     // Format.
     let mut n = 0u32;

@@ -203,6 +203,8 @@ pub(crate) struct Applied {
     /// `None`: the device has no gain control (fixed gain, taken as unity).
     pub gain_raw: Option<i64>,
     pub gain: f32,
+    /// Focus (raw `focus_absolute`) as read back; `None`: the device has no focus control.
+    pub focus: Option<i64>,
 }
 
 /// Puts a device in fully manual mode: exposure, gain, white balance and focus fixed, every
@@ -247,40 +249,42 @@ pub(crate) fn apply_manual(
         WHITE_BALANCE_TEMPERATURE,
         plan.white_balance_kelvin,
     )?;
-    fix(controls, device, FOCUS_AUTO, FOCUS_ABSOLUTE, plan.focus)?;
+    let focus = fix(controls, device, FOCUS_AUTO, FOCUS_ABSOLUTE, plan.focus)?;
     Ok(Applied {
         exposure_raw,
         gain_raw,
         gain,
+        focus,
     })
 }
 
 /// Switches `auto` off (if the device has it) and sets `manual` to `value`, or to its default
 /// when no value is asked (a known value rather than whatever the automatic mode left). A value
-/// asked of a control the device lacks is refused.
+/// asked of a control the device lacks is refused. Returns the manual value read back (`None`
+/// where the device lacks the control).
 fn fix(
     controls: &mut dyn Controls,
     device: &str,
     auto: Ctrl,
     manual: Ctrl,
     value: Option<i64>,
-) -> Result<(), V4l2Error> {
+) -> Result<Option<i64>, V4l2Error> {
     if controls.query(auto.id).is_some() {
         set_verified(controls, device, auto, 0)?;
     }
     match (controls.query(manual.id), value) {
-        (Some(info), value) => {
-            set_verified(controls, device, manual, value.unwrap_or(info.default))?;
-        }
-        (None, Some(_)) => {
-            return Err(V4l2Error::ControlMissing {
-                device: device.to_string(),
-                control: manual.name,
-            });
-        }
-        (None, None) => {}
+        (Some(info), value) => Ok(Some(set_verified(
+            controls,
+            device,
+            manual,
+            value.unwrap_or(info.default),
+        )?)),
+        (None, Some(_)) => Err(V4l2Error::ControlMissing {
+            device: device.to_string(),
+            control: manual.name,
+        }),
+        (None, None) => Ok(None),
     }
-    Ok(())
 }
 
 /// The controls of an open V4L2 device, with their ranges enumerated once at open.
@@ -498,7 +502,8 @@ mod tests {
             Applied {
                 exposure_raw: 333,
                 gain_raw: Some(0),
-                gain: 1.0
+                gain: 1.0,
+                focus: Some(120),
             }
         );
         assert_eq!(fake.value(EXPOSURE_AUTO), EXPOSURE_MANUAL);

@@ -11,7 +11,8 @@
 //!   to linear 16-bit samples ([`to_linear16`]).
 //! - Puts the camera in manual mode: auto-exposure, auto-gain, auto white balance and autofocus
 //!   off; exposure (`exposure_time_absolute`, 100 µs units), gain, white balance temperature and
-//!   focus set to known values — and reads each back, refusing the camera
+//!   focus set to known values — and reads each back (the focus read back is part of the
+//!   camera's [`Camera::identity`], so a scan records it and refuses to resume at another), refusing the camera
 //!   ([`V4l2Error::ControlMismatch`]) if it reports anything else (beyond the control's step).
 //! - Streams memory-mapped buffers on a dedicated thread that keeps dequeuing, so buffers never
 //!   pile up stale in the driver; [`Camera::capture`] returns the first frame dequeued after it
@@ -49,7 +50,7 @@ mod controls;
 pub use crate::camera::GainMap;
 pub use crate::pixel::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
 
-use crate::camera::{Camera, Frame};
+use crate::camera::{Camera, CameraIdentity, Frame};
 use crate::error::HardwareError;
 use async_trait::async_trait;
 use controls::{ControlPlan, Controls, DeviceControls};
@@ -713,6 +714,7 @@ pub struct V4l2Camera {
     device: String,
     path: PathBuf,
     card: String,
+    identity: CameraIdentity,
     options: V4l2Options,
     format: StreamFormat,
     state: Mutex<State>,
@@ -723,6 +725,8 @@ pub struct V4l2Camera {
 /// What opening a device produced.
 struct Opened {
     card: String,
+    driver: String,
+    bus: String,
     controls: DeviceControls,
     applied: controls::Applied,
     format: StreamFormat,
@@ -754,6 +758,15 @@ impl V4l2Camera {
             blocking(&device, move || open_blocking(&path, &options, &plan, None)).await?
         };
         let (card, format) = (opened.card.clone(), opened.format.clone());
+        // The focus is part of the camera as calibrated: recorded with the scan, and a resume
+        // at another focus is refused.
+        let identity = CameraIdentity {
+            backend: "v4l2".into(),
+            vendor: opened.driver.clone(),
+            model: card.clone(),
+            serial: opened.bus.clone(),
+            focus: opened.applied.focus,
+        };
         install(&device, &options, &mut state, opened)?;
         tracing::info!(
             device = %device,
@@ -767,6 +780,7 @@ impl V4l2Camera {
             device,
             path,
             card,
+            identity,
             options,
             format,
             state: Mutex::new(state),
@@ -905,6 +919,8 @@ fn open_blocking(
         .map_err(io_error(&device, "allocating mmap buffers"))?;
     Ok(Opened {
         card: caps.card,
+        driver: caps.driver,
+        bus: caps.bus,
         controls: device_controls,
         applied,
         format,
@@ -1036,6 +1052,8 @@ fn install(
 ) -> Result<(), V4l2Error> {
     let Opened {
         card: _,
+        driver: _,
+        bus: _,
         controls: device_controls,
         applied,
         format,
@@ -1239,6 +1257,10 @@ impl Camera for V4l2Camera {
         state.gain = gain;
         state.gain_read = read;
         Ok(read)
+    }
+
+    fn identity(&self) -> Option<CameraIdentity> {
+        Some(self.identity.clone())
     }
 
     fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
