@@ -134,6 +134,11 @@ pub trait Camera: Send + Sync {
 }
 
 /// What a panic carried, for messages.
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
         .downcast_ref::<&str>()
@@ -144,6 +149,11 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 
 /// Locks a camera backend's shared state even when a worker thread panicked while holding it:
 /// a panic on a streaming thread must not take the camera down with it.
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     mutex
         .lock()
@@ -153,6 +163,11 @@ pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::Mute
 /// Runs a backend's blocking device work off the async runtime; a panic or failure of the
 /// worker becomes the backend's error through `worker_failed` (given "panicked: …" or
 /// "failed: …").
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) async fn run_blocking<T: Send + 'static, E: Send + 'static>(
     work: impl FnOnce() -> Result<T, E> + Send + 'static,
     worker_failed: impl FnOnce(String) -> E,
