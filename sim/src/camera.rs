@@ -10,7 +10,9 @@
 //!
 //! Both behave like real cameras where it matters to a sequencer: a frame interval, the first
 //! frames after a change of lighting still showing the previous lighting (as UVC cameras do,
-//! since frames in the pipeline were exposed before the change), and, when fault injection asks,
+//! since frames in the pipeline were exposed before the change) and dated accordingly (a frame's
+//! `timestamp` is when its exposure began, on the stream's clock, which
+//! [`rig::Camera::exposure_start`] puts on the host clock), and, when fault injection asks,
 //! time-outs.
 
 use crate::controller::SimController;
@@ -83,6 +85,9 @@ struct Stream {
     sequence: u64,
     next_frame_at: Option<Instant>,
     started: Instant,
+    /// When the state `shown` shows was last read as the current one: the latest a stale frame
+    /// (one showing it after a change) can have begun its exposure.
+    shown_seen: Instant,
     rng: StdRng,
 }
 
@@ -99,6 +104,7 @@ impl Stream {
             sequence: 0,
             next_frame_at: None,
             started: Instant::now(),
+            shown_seen: Instant::now(),
         }
     }
 
@@ -109,6 +115,8 @@ impl Stream {
             && self
                 .rng
                 .random_bool(self.behaviour.timeout_rate.clamp(0.0, 1.0));
+        let read_at = Instant::now();
+        let mut stale = false;
         let shown = match self.shown.take() {
             Some(shown) if shown != now_state => {
                 if !self.change_pending {
@@ -118,6 +126,7 @@ impl Stream {
                 }
                 if self.stale_left > 0 {
                     self.stale_left -= 1;
+                    stale = true;
                     shown
                 } else {
                     self.change_pending = false;
@@ -129,6 +138,12 @@ impl Stream {
                 now_state
             }
         };
+        // A frame showing the state read now began exposing now; a stale one began before the
+        // change, when its state was last the current one.
+        let exposure_start = if stale { self.shown_seen } else { read_at };
+        if !stale {
+            self.shown_seen = read_at;
+        }
         self.shown = Some(shown.clone());
         let deliver_at = self.behaviour.frame_interval.map(|interval| {
             let period = interval.max(Duration::from_micros(self.exposure_us as u64));
@@ -155,7 +170,7 @@ impl Stream {
             exposure_us: self.exposure_us,
             gain: self.gain,
             sequence: self.sequence,
-            timestamp: self.started.elapsed(),
+            timestamp: exposure_start.saturating_duration_since(self.started),
             timeout: self.behaviour.timeout,
         }
     }
@@ -474,6 +489,11 @@ impl Camera for VirtualCamera {
         self.controller.inspect(|c| c.config().has_trigger)
     }
 
+    /// The frame's timestamp is its exposure start since the stream began.
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        Some(lock(&self.stream).started + frame.timestamp)
+    }
+
     async fn capture_triggered(&self, timeout: Duration) -> Result<Frame, HardwareError> {
         // The exposure starts on the trigger edge, so the frame shows exactly what the strobe
         // lights: no stale frames, no frame clock to wait for.
@@ -656,5 +676,10 @@ impl<S: FrameSource> Camera for ReplayCamera<S> {
         let data = blocking(|| self.compose(&shot.shown))?;
         shot.deliver(&self.describe(), self.resolution(), data)
             .await
+    }
+
+    /// The frame's timestamp is its exposure start since the stream began.
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        Some(lock(&self.stream).started + frame.timestamp)
     }
 }

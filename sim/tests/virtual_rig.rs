@@ -89,6 +89,66 @@ async fn the_camera_shows_what_the_firmware_state_shows_after_the_stale_frames()
     let expected = sim.scene.frame(&trace, 3, 0);
     assert_eq!(lit.data, expected);
     assert!(lit.sequence > stale[1].sequence);
+    // The stale frames are dated before the LED switched, the fresh one after.
+    let start = |frame| rig.camera.exposure_start(frame).unwrap();
+    assert!(start(&stale[0]) <= start(&dark) && start(&stale[1]) <= start(&dark));
+    assert!(start(&lit) > start(&dark));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_no_discard_count_the_sequencer_files_no_stale_frame_under_an_led() {
+    use rig::sequencer::{ExposurePlan, FrameKind, ScanPlan, run_sequence};
+    // Two frames of the pipeline show the previous lighting after every switch; the sequencer
+    // must reject them by their exposure start alone.
+    let config = SimulatedRigConfig {
+        scene: small_scene(),
+        controller: fast_controller(),
+        camera: CameraBehaviour {
+            frame_interval: None,
+            stale_frames: 2,
+            ..CameraBehaviour::default()
+        },
+        ..SimulatedRigConfig::default()
+    };
+    let sim = Rig::simulated(config).await.unwrap();
+    let exposure_us = sim.scene.sensor.exposure_us;
+    let plan = ScanPlan {
+        views: vec![0.0, TAU / 4.0],
+        lights: vec![0, 3, 5, 6],
+        level: sim.rig.lights.max_level(),
+        exposure: ExposurePlan::Fixed(exposure_us),
+        dark_frames: true,
+        settle: Duration::ZERO,
+        discard_frames: 0,
+        retries: 0,
+        hardware_trigger: false,
+        hdr_brackets: Vec::new(),
+    };
+    let (tx, mut rx) = tokio::sync::mpsc::channel(64);
+    run_sequence(
+        &sim.rig,
+        &plan,
+        &Default::default(),
+        tx,
+        Arc::new(std::sync::atomic::AtomicBool::new(false)),
+        Box::new(|_, _| {}),
+    )
+    .await
+    .unwrap();
+    let mut checked = 0;
+    while let Ok(captured) = rx.try_recv() {
+        let trace = sim.scene.trace(captured.view);
+        if let FrameKind::Light(led) = captured.kind {
+            let expected = sim.scene.frame(&trace, led as usize, 0);
+            assert_eq!(
+                captured.frame.data, expected,
+                "view {} LED {led} holds another lighting's frame",
+                captured.view
+            );
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 8);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -32,6 +32,11 @@ pub(crate) const EXPOSURE_ABSOLUTE: Ctrl = Ctrl {
     id: v4l_sys::V4L2_CID_EXPOSURE_ABSOLUTE,
     name: "exposure_time_absolute",
 };
+/// `V4L2_CID_EXPOSURE`: exposure in lines of the sensor (CSI sensor drivers).
+pub(crate) const EXPOSURE_LINES: Ctrl = Ctrl {
+    id: v4l_sys::V4L2_CID_EXPOSURE,
+    name: "exposure",
+};
 pub(crate) const AUTOGAIN: Ctrl = Ctrl {
     id: v4l_sys::V4L2_CID_AUTOGAIN,
     name: "gain_automatic",
@@ -131,6 +136,63 @@ pub(crate) fn set_verified(
     Ok(read)
 }
 
+/// The exposure control a device is driven through.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum ExposureControl {
+    /// `exposure_time_absolute`, in units of 100 µs (UVC cameras).
+    Absolute,
+    /// `exposure`, in lines of the sensor, each `line_us` long (CSI sensor drivers).
+    Lines {
+        /// Duration of one line, microseconds (line length ÷ pixel rate).
+        line_us: f64,
+    },
+}
+
+impl ExposureControl {
+    /// The control written.
+    pub(crate) fn ctrl(self) -> Ctrl {
+        match self {
+            ExposureControl::Absolute => EXPOSURE_ABSOLUTE,
+            ExposureControl::Lines { .. } => EXPOSURE_LINES,
+        }
+    }
+
+    /// The raw control value of an exposure in microseconds (the nearest unit or line, at
+    /// least one line).
+    pub(crate) fn to_raw(self, exposure_us: u32) -> i64 {
+        match self {
+            ExposureControl::Absolute => exposure_to_raw(exposure_us),
+            ExposureControl::Lines { line_us } => {
+                ((exposure_us as f64 / line_us).round() as i64).max(1)
+            }
+        }
+    }
+
+    /// The exposure in microseconds of a raw control value.
+    pub(crate) fn to_us(self, raw: i64) -> u32 {
+        match self {
+            ExposureControl::Absolute => raw_to_exposure(raw),
+            ExposureControl::Lines { line_us } => {
+                (raw.max(0) as f64 * line_us).round().min(u32::MAX as f64) as u32
+            }
+        }
+    }
+}
+
+/// The exposure control of a device: `exposure_time_absolute` where it has one, else
+/// `exposure` in lines where the line time is known; `None` when neither applies.
+pub(crate) fn exposure_control(
+    controls: &dyn Controls,
+    line_time: Option<std::time::Duration>,
+) -> Option<ExposureControl> {
+    if controls.query(EXPOSURE_ABSOLUTE.id).is_some() {
+        return Some(ExposureControl::Absolute);
+    }
+    let line_us = line_time?.as_secs_f64() * 1e6;
+    (controls.query(EXPOSURE_LINES.id).is_some() && line_us > 0.0)
+        .then_some(ExposureControl::Lines { line_us })
+}
+
 /// The raw exposure control value of an exposure in microseconds (rounded to the nearest unit).
 pub(crate) fn exposure_to_raw(exposure_us: u32) -> i64 {
     ((exposure_us as i64) + (EXPOSURE_UNIT_US as i64) / 2) / EXPOSURE_UNIT_US as i64
@@ -184,8 +246,10 @@ pub(crate) fn raw_to_gain(raw: i64, map: Option<&GainMap>) -> f32 {
 /// What to apply when a device is opened.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct ControlPlan {
-    /// Raw exposure (units of 100 µs).
-    pub exposure_raw: i64,
+    /// Exposure, microseconds.
+    pub exposure_us: u32,
+    /// Duration of one sensor line, for a device that has exposure only in lines.
+    pub line_time: Option<std::time::Duration>,
     /// Gain, 1 = unity.
     pub gain: f32,
     /// How gain maps to the raw control.
@@ -199,6 +263,8 @@ pub(crate) struct ControlPlan {
 /// What the device uses after [`apply_manual`], read back.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct Applied {
+    /// The control the exposure is driven through.
+    pub exposure: ExposureControl,
     pub exposure_raw: i64,
     /// `None`: the device has no gain control (fixed gain, taken as unity).
     pub gain_raw: Option<i64>,
@@ -222,7 +288,28 @@ pub(crate) fn apply_manual(
         // Otherwise UVC cameras may stretch the frame interval on their own.
         set_verified(controls, device, EXPOSURE_AUTO_PRIORITY, 0)?;
     }
-    let exposure_raw = set_verified(controls, device, EXPOSURE_ABSOLUTE, plan.exposure_raw)?;
+    let exposure = match exposure_control(controls, plan.line_time) {
+        Some(exposure) => exposure,
+        // Name the control a line time would make usable, where the device has it.
+        None if controls.query(EXPOSURE_LINES.id).is_some() => {
+            return Err(V4l2Error::ControlMissing {
+                device: device.to_string(),
+                control: "exposure_time_absolute (it has exposure in lines: give the line time)",
+            });
+        }
+        None => {
+            return Err(V4l2Error::ControlMissing {
+                device: device.to_string(),
+                control: EXPOSURE_ABSOLUTE.name,
+            });
+        }
+    };
+    let exposure_raw = set_verified(
+        controls,
+        device,
+        exposure.ctrl(),
+        exposure.to_raw(plan.exposure_us),
+    )?;
 
     if controls.query(AUTOGAIN.id).is_some() {
         set_verified(controls, device, AUTOGAIN, 0)?;
@@ -251,6 +338,7 @@ pub(crate) fn apply_manual(
     )?;
     let focus = fix(controls, device, FOCUS_AUTO, FOCUS_ABSOLUTE, plan.focus)?;
     Ok(Applied {
+        exposure,
         exposure_raw,
         gain_raw,
         gain,
@@ -480,7 +568,8 @@ mod tests {
 
     fn plan() -> ControlPlan {
         ControlPlan {
-            exposure_raw: 333,
+            exposure_us: 33_300,
+            line_time: None,
             gain: 1.0,
             gain_map: None,
             white_balance_kelvin: None,
@@ -500,6 +589,7 @@ mod tests {
         assert_eq!(
             applied,
             Applied {
+                exposure: ExposureControl::Absolute,
                 exposure_raw: 333,
                 gain_raw: Some(0),
                 gain: 1.0,
@@ -699,6 +789,50 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    #[test]
+    fn a_sensor_with_exposure_in_lines_is_driven_in_lines_given_its_line_time() {
+        let mut fake = Fake::sensor();
+        fake.infos.remove(&EXPOSURE_ABSOLUTE.id);
+        fake.infos.insert(
+            EXPOSURE_LINES.id,
+            ControlInfo {
+                min: 1,
+                max: 4000,
+                step: 1,
+                default: 1000,
+            },
+        );
+        // Without a line time the lines cannot be chosen: refused, naming what is missing.
+        let err = apply_manual(&mut fake, DEVICE, &plan())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("exposure in lines"), "{err}");
+        // 29.6 µs lines (e.g. 3448 pixels per line at 116.5 MHz): 33.3 ms is 1125 lines.
+        let plan = ControlPlan {
+            line_time: Some(std::time::Duration::from_nanos(29_600)),
+            ..plan()
+        };
+        let applied = apply_manual(&mut fake, DEVICE, &plan).unwrap();
+        assert_eq!(fake.value(EXPOSURE_LINES), 1125);
+        assert_eq!(applied.exposure_raw, 1125);
+        assert_eq!(applied.exposure.to_us(applied.exposure_raw), 33_300);
+        assert_eq!(applied.exposure.to_raw(10), 1, "at least one line");
+        // A camera with both drives the absolute control.
+        let mut both = Fake::webcam(Behaviour::Honest);
+        both.infos.insert(
+            EXPOSURE_LINES.id,
+            ControlInfo {
+                min: 1,
+                max: 4000,
+                step: 1,
+                default: 1000,
+            },
+        );
+        let applied = apply_manual(&mut both, DEVICE, &plan).unwrap();
+        assert_eq!(applied.exposure, ExposureControl::Absolute);
+        assert_eq!(both.value(EXPOSURE_ABSOLUTE), 333);
     }
 
     #[test]

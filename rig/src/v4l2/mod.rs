@@ -31,8 +31,9 @@
 //!   deeper is offered, with a warning; such a camera needs a radiometric calibration first.
 //! - Mono only: Bayer, RGB and compressed formats (`MJPG`) are not converted, and
 //!   multi-planar-only drivers (many ISPs) are not supported.
-//! - Exposure goes through `exposure_time_absolute` (100 µs steps). Sensors that expose only
-//!   `V4L2_CID_EXPOSURE` in lines (libcamera-style subdevices) are not driven.
+//! - Exposure goes through `exposure_time_absolute` (100 µs steps), or, for sensor drivers that
+//!   have only `V4L2_CID_EXPOSURE` in lines, through that, given the line time
+//!   ([`V4l2Options::line_time`]; the driver does not tell it on the video node).
 //! - Gain units are device-specific: without a [`GainMap`] only unity gain (taken as the gain
 //!   control's minimum) is known, and other gains are refused.
 //! - `uvcvideo` answers most read-backs from its cache of the last value written, so the
@@ -94,6 +95,10 @@ pub struct V4l2Options {
     pub exposure_us: u32,
     /// Gain applied at open (1 = unity).
     pub gain: f32,
+    /// Duration of one sensor line (line length in pixels ÷ pixel rate), for a sensor driver
+    /// that has exposure only in lines (`V4L2_CID_EXPOSURE`); `None`: only
+    /// `exposure_time_absolute` is driven.
+    pub line_time: Option<Duration>,
     /// How gain maps to the raw control; `None`: only unity gain (the control's minimum).
     pub gain_map: Option<GainMap>,
     /// White balance temperature, kelvin; `None` takes the control's default (auto white
@@ -120,6 +125,7 @@ impl Default for V4l2Options {
             frame_rate: None,
             exposure_us: 10_000,
             gain: 1.0,
+            line_time: None,
             gain_map: None,
             white_balance_kelvin: None,
             focus: None,
@@ -539,6 +545,7 @@ pub fn exposure_and_gain_controls(path: &Path) -> Result<Vec<ControlRange>, V4l2
     Ok([
         controls::EXPOSURE_AUTO,
         controls::EXPOSURE_ABSOLUTE,
+        controls::EXPOSURE_LINES,
         controls::AUTOGAIN,
         controls::GAIN,
         controls::ANALOGUE_GAIN,
@@ -699,6 +706,8 @@ struct State {
     /// The thread of a torn-down session, still to be joined.
     retired: Option<JoinHandle<()>>,
     /// Raw settings, re-applied when the device is re-opened.
+    /// The control the exposure goes through (as the last open found it).
+    exposure_control: controls::ExposureControl,
     exposure_raw: i64,
     gain: f32,
     /// Read-back values, for frames.
@@ -746,6 +755,7 @@ impl V4l2Camera {
         let mut state = State {
             session: None,
             retired: None,
+            exposure_control: controls::ExposureControl::Absolute,
             exposure_raw: controls::exposure_to_raw(options.exposure_us),
             gain: options.gain,
             exposure_us: options.exposure_us,
@@ -873,7 +883,8 @@ impl V4l2Camera {
 /// The control plan for opening a device with the current settings.
 fn plan(options: &V4l2Options, state: &State) -> ControlPlan {
     ControlPlan {
-        exposure_raw: state.exposure_raw,
+        exposure_us: state.exposure_us,
+        line_time: options.line_time,
         gain: state.gain,
         gain_map: options.gain_map,
         white_balance_kelvin: options.white_balance_kelvin,
@@ -1059,8 +1070,9 @@ fn install(
         format,
         mut stream,
     } = opened;
+    state.exposure_control = applied.exposure;
     state.exposure_raw = applied.exposure_raw;
-    state.exposure_us = controls::raw_to_exposure(applied.exposure_raw);
+    state.exposure_us = applied.exposure.to_us(applied.exposure_raw);
     state.gain_read = applied.gain;
     state.sequence_offset = state.last_sequence.map_or(0, |s| s + 1);
     let timeout = capture_timeout(
@@ -1225,14 +1237,15 @@ impl Camera for V4l2Camera {
     async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
         let mut state = self.state.lock().await;
         self.ensure_open(&mut state).await?;
-        let raw = controls::exposure_to_raw(exposure_us);
+        let exposure = state.exposure_control;
+        let raw = exposure.to_raw(exposure_us);
         let read = self
             .with_controls(&state, move |c, device| {
-                controls::set_verified(c, device, controls::EXPOSURE_ABSOLUTE, raw)
+                controls::set_verified(c, device, exposure.ctrl(), raw)
             })
             .await?;
         state.exposure_raw = read;
-        state.exposure_us = controls::raw_to_exposure(read);
+        state.exposure_us = exposure.to_us(read);
         Ok(state.exposure_us)
     }
 
