@@ -282,3 +282,38 @@ async fn a_killed_camera_times_out_then_is_gone_and_a_restarted_one_is_reopened(
     let frame = camera.capture().await.unwrap();
     assert_eq!((frame.width, frame.height), camera.resolution());
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_hardware_trigger_line_is_configured_and_armed_between_software_frames() {
+    let _one = FAKE.lock().await;
+    let Some(fake) = FakeCamera::start("RIG06") else {
+        return;
+    };
+    let options = AravisOptions {
+        hardware_trigger: Some(rig::aravis::HardwareTrigger::default()),
+        ..AravisOptions::default()
+    };
+    let camera = AravisCamera::open(&fake.serial, options).await.unwrap();
+    assert!(camera.supports_trigger());
+    // A software-triggered frame (a dark frame of a strobed scan), after which the camera is
+    // armed on its line again for the next strobe.
+    camera.capture().await.unwrap();
+    assert_eq!(camera.read_string("TriggerSource").await.unwrap(), "Line0");
+    assert_eq!(
+        camera.read_string("TriggerActivation").await.unwrap(),
+        "RisingEdge"
+    );
+    assert_eq!(camera.read_string("TriggerMode").await.unwrap(), "On");
+    // Nothing pulses the fake's line: the triggered capture waits and times out, as a camera
+    // whose strobe wire is loose does (the sequencer retries it).
+    let err = camera
+        .capture_triggered(Duration::from_millis(300))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, rig::HardwareError::CameraTimeout { .. }),
+        "{err}"
+    );
+    // And it recovers for software frames afterwards.
+    camera.capture().await.unwrap();
+}

@@ -1040,6 +1040,29 @@ fn newer(id: u64, last: u64) -> bool {
     id > last
 }
 
+/// Sets the trigger source, if it is not already.
+fn set_source(
+    s: &Session<'_>,
+    state: &mut State,
+    options: &AravisOptions,
+    source: Source,
+) -> Result<(), AravisError> {
+    if state.source == source {
+        return Ok(());
+    }
+    match (source, &options.hardware_trigger) {
+        (Source::Line, Some(line)) => {
+            s.set_string("TriggerSource", &line.source)?;
+            if s.available("TriggerActivation") {
+                s.set_string("TriggerActivation", &line.activation)?;
+            }
+        }
+        _ => s.set_string("TriggerSource", "Software")?,
+    }
+    state.source = source;
+    Ok(())
+}
+
 /// Drains the stream, triggers (by software, or arms for the line) and takes the frame the
 /// trigger made.
 fn take_frame(
@@ -1052,18 +1075,7 @@ fn take_frame(
 ) -> Result<Frame, AravisError> {
     let a = s.a;
     let stream = state.handles.stream;
-    if state.source != source {
-        match (source, &options.hardware_trigger) {
-            (Source::Line, Some(line)) => {
-                s.set_string("TriggerSource", &line.source)?;
-                if s.available("TriggerActivation") {
-                    s.set_string("TriggerActivation", &line.activation)?;
-                }
-            }
-            _ => s.set_string("TriggerSource", "Software")?,
-        }
-        state.source = source;
-    }
+    set_source(s, state, options, source)?;
     // Frames already in the stream were exposed before this call: back to the stream.
     loop {
         // SAFETY: a live stream; a popped buffer is pushed back at once.
@@ -1145,6 +1157,11 @@ fn take_frame(
             continue;
         };
         let frame = frame?;
+        if source == Source::Software && options.hardware_trigger.is_some() {
+            // Armed on the line again at once, so the next strobe (which the sequencer may send
+            // while a triggered capture is still switching) is not missed.
+            set_source(s, state, options, Source::Line)?;
+        }
         state.triggered_at.push_back((frame.sequence, triggered_at));
         while state.triggered_at.len() > REMEMBERED_FRAMES {
             state.triggered_at.pop_front();
