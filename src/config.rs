@@ -10,9 +10,10 @@
 //! port = "/dev/ttyACM0"        # or: usb_serial = "A1B2C3" (survives re-plugging)
 //!
 //! [camera]
-//! device = "/dev/video0"       # V4L2 path or name, or nokhwa:INDEX|NAME
+//! device = "/dev/video0"       # V4L2 path or name, nokhwa:INDEX|NAME, or aravis:ID|SERIAL
 //! exposure_us = 10000          # applied when the camera opens
 //! gain = 1.0
+//! trigger_line = "Line0"       # GenICam (aravis:) cameras: the input wired to the strobe
 //!
 //! lights = "lights.txt"        # the LED layout file
 //! calibration = "calibration.toml"
@@ -83,12 +84,15 @@ impl ControllerConfig {
 /// The camera and the settings it opens with.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct CameraConfig {
-    /// `rig scan --camera`: V4L2 path or name, or `nokhwa:INDEX|NAME`.
+    /// `rig scan --camera`: V4L2 path or name, `nokhwa:INDEX|NAME` or `aravis:ID|SERIAL`.
     pub device: Option<String>,
     /// Exposure applied when the camera opens, microseconds.
     pub exposure_us: Option<u32>,
     /// Gain applied when the camera opens (1 = unity).
     pub gain: Option<f32>,
+    /// GenICam cameras: the trigger input (`TriggerSource`, e.g. `Line0`) wired to the
+    /// controller's strobe output, for hardware-triggered scans; `None`: software triggers.
+    pub trigger_line: Option<String>,
 }
 
 impl RigConfig {
@@ -197,6 +201,7 @@ struct CameraSection {
     device: Option<Spanned<String>>,
     exposure_us: Option<Spanned<u32>>,
     gain: Option<Spanned<f64>>,
+    trigger_line: Option<Spanned<String>>,
 }
 
 /// A parsed file with its text, so findings can be placed.
@@ -285,6 +290,7 @@ pub fn load(path: &Path) -> Result<RigConfig> {
                 device: text(&c.device),
                 exposure_us: c.exposure_us.as_ref().map(|v| *v.get_ref()),
                 gain: c.gain.as_ref().map(|v| *v.get_ref() as f32),
+                trigger_line: text(&c.trigger_line),
             })
             .unwrap_or_default(),
         lights: path_of(&schema.lights),
@@ -476,7 +482,10 @@ fn check_camera(parsed: &Parsed, section: &CameraSection, found: &mut Vec<Diagno
         let value = device.get_ref().trim();
         if value.is_empty() {
             found.push(parsed.diagnostic(device.span(), error, "`device` is empty".into()));
-        } else if value.contains('/') && !value.starts_with("nokhwa:") && !Path::new(value).exists()
+        } else if value.contains('/')
+            && !value.starts_with("nokhwa:")
+            && !value.starts_with("aravis:")
+            && !Path::new(value).exists()
         {
             found.push(parsed.diagnostic(
                 device.span(),

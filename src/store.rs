@@ -119,6 +119,40 @@ pub struct HardwareSettings {
     /// GRBL turntable port, if the turntable is a G-code one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grbl_port: Option<String>,
+    /// The camera the scan was started with (vendor, model, serial), where its backend tells;
+    /// a resume with another camera is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera_identity: Option<rig::camera::CameraIdentity>,
+}
+
+impl HardwareSettings {
+    /// Whether `camera` (its identity and frame size) is the one this scan was started with,
+    /// `(width, height)` being the scan's frame size; the error names both cameras.
+    pub fn check_same_camera(
+        &self,
+        (width, height): (u32, u32),
+        identity: Option<&rig::camera::CameraIdentity>,
+        resolution: (u32, u32),
+    ) -> Result<()> {
+        if let (Some(recorded), Some(now)) = (&self.camera_identity, identity)
+            && recorded != now
+        {
+            anyhow::bail!(
+                "this scan was started with camera {recorded} ({}), but {} is now {now}; resume it with the same camera",
+                self.camera,
+                self.camera
+            );
+        }
+        if resolution != (width, height) {
+            anyhow::bail!(
+                "this scan's frames are {width}×{height}, but camera {} now delivers {}×{}; resume it with the same camera and format",
+                self.camera,
+                resolution.0,
+                resolution.1
+            );
+        }
+        Ok(())
+    }
 }
 
 /// The capture plan beyond views and lights.
@@ -457,8 +491,29 @@ fn sync_dir(dir: &Path) -> Result<()> {
 /// 16-bit grayscale PNG, fast compression (frames are noisy; stronger compression buys little
 /// and costs the capture throughput).
 pub fn encode_png16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>> {
-    if samples.len() != (width * height) as usize {
-        bail!("{} samples for a {width}×{height} frame", samples.len());
+    encode_png16_channels(width, height, 1, samples)
+}
+
+/// 16-bit PNG of a mono (`channels` 1) or interleaved RGB (`channels` 3) frame — a colour
+/// camera's frames are stored as 16-bit RGB; [`ScanFolder::read_frame`] reads them as the mean
+/// of the channels, as DiLiGenT's RGB images are used, and [`ScanFolder::read_frame_rgb`] per
+/// channel.
+pub fn encode_png16_channels(
+    width: u32,
+    height: u32,
+    channels: u8,
+    samples: &[u16],
+) -> Result<Vec<u8>> {
+    let colour = match channels {
+        1 => image::ExtendedColorType::L16,
+        3 => image::ExtendedColorType::Rgb16,
+        n => bail!("a frame of {n} channels cannot be stored (1 or 3)"),
+    };
+    if samples.len() != (width * height) as usize * channels as usize {
+        bail!(
+            "{} samples for a {width}×{height} frame of {channels} channel(s)",
+            samples.len()
+        );
     }
     let mut bytes = Vec::with_capacity(samples.len() * 2 + 1024);
     // The encoder takes native-endian samples and writes PNG's big-endian itself.
@@ -468,7 +523,7 @@ pub fn encode_png16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>>
         image::codecs::png::CompressionType::Fast,
         image::codecs::png::FilterType::Sub,
     )
-    .write_image(&native, width, height, image::ExtendedColorType::L16)?;
+    .write_image(&native, width, height, colour)?;
     Ok(bytes)
 }
 
@@ -539,6 +594,106 @@ mod tests {
     use std::time::Duration;
 
     #[test]
+    fn a_colour_frame_is_stored_as_16_bit_rgb_and_read_per_channel_or_as_their_mean() {
+        let dir = std::env::temp_dir().join(format!("rig-store-rgb-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let plan = rig::sequencer::ScanPlan {
+            views: vec![0.0],
+            lights: vec![0],
+            level: 1,
+            exposure: rig::sequencer::ExposurePlan::Fixed(1000),
+            dark_frames: false,
+            settle: Duration::ZERO,
+            discard_frames: 0,
+            retries: 0,
+            hardware_trigger: false,
+            hdr_brackets: Vec::new(),
+        };
+        let manifest = ScanManifest::for_plan("rgb", &plan, (2, 1), SystemTime::now());
+        let calibration = CalibrationFile {
+            format_version: calibration::file::FORMAT_VERSION,
+            software: "test".into(),
+            created: rfc3339(SystemTime::now()),
+            source: "test".into(),
+            units: "mm".into(),
+            camera: calibration::file::CameraCalibration {
+                model: calibration::CameraModel::pinhole(2, 1, 1.0),
+                rms_px: None,
+            },
+            turntable: None,
+            lights: None,
+            history: Vec::new(),
+        };
+        let mut writer = ScanWriter::create(&dir, manifest, &calibration).unwrap();
+        let rgb = [300u16, 600, 900, 65_535, 0, 3];
+        let png = encode_png16_channels(2, 1, 3, &rgb).unwrap();
+        writer
+            .commit_encoded(0, FrameKind::Light(0), &png, 1000, SystemTime::now())
+            .unwrap();
+        let folder = ScanFolder::open(&dir).unwrap();
+        assert_eq!(folder.read_frame_rgb(0, FrameKind::Light(0)).unwrap(), rgb);
+        assert_eq!(
+            folder.read_frame(0, FrameKind::Light(0)).unwrap(),
+            vec![600, 21_846]
+        );
+        assert!(inspect(&dir).unwrap().problems.is_empty());
+        assert!(encode_png16_channels(2, 1, 3, &rgb[..3]).is_err());
+        assert!(encode_png16_channels(2, 1, 2, &rgb[..4]).is_err());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_resume_with_another_camera_or_frame_size_is_refused_naming_both() {
+        let identity = |serial: &str| rig::camera::CameraIdentity {
+            backend: "aravis".into(),
+            vendor: "Basler".into(),
+            model: "a2A1920".into(),
+            serial: serial.into(),
+            focus: None,
+        };
+        let settings = HardwareSettings {
+            port: "/dev/ttyACM0".into(),
+            camera: "aravis:".into(),
+            grbl_port: None,
+            camera_identity: Some(identity("4001")),
+        };
+        settings
+            .check_same_camera((640, 480), Some(&identity("4001")), (640, 480))
+            .unwrap();
+        let err = settings
+            .check_same_camera((640, 480), Some(&identity("4002")), (640, 480))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("Basler a2A1920 serial 4001")
+                && err.contains("Basler a2A1920 serial 4002"),
+            "{err}"
+        );
+        let err = settings
+            .check_same_camera((640, 480), Some(&identity("4001")), (320, 240))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("640×480") && err.contains("320×240"), "{err}");
+        // The same camera refocused is another camera for the intrinsics.
+        let focused = |focus| rig::camera::CameraIdentity {
+            focus: Some(focus),
+            ..identity("4001")
+        };
+        let settings = HardwareSettings {
+            camera_identity: Some(focused(120)),
+            ..settings
+        };
+        let err = settings
+            .check_same_camera((640, 480), Some(&focused(80)), (640, 480))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("at focus 120") && err.contains("at focus 80"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn timestamps_are_utc_calendar_dates() {
         let t = UNIX_EPOCH + Duration::from_millis(1_781_308_800_123); // 2026-06-13T00:00:00.123Z
         assert_eq!(rfc3339(t), "2026-06-13T00:00:00.123Z");
@@ -588,6 +743,26 @@ impl ScanFolder {
             );
         }
         Ok(samples)
+    }
+
+    /// Reads one committed frame as interleaved 16-bit RGB (a mono frame's value in all three
+    /// channels): per-channel photometric stereo of a colour camera's scan.
+    pub fn read_frame_rgb(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
+        let path = self.dir.join(frame_path(view, kind));
+        let image =
+            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let rgb = image.to_rgb16();
+        if rgb.dimensions() != (self.manifest.width, self.manifest.height) {
+            bail!(
+                "{} is {}×{}; the scan's frames are {}×{}",
+                path.display(),
+                rgb.width(),
+                rgb.height(),
+                self.manifest.width,
+                self.manifest.height
+            );
+        }
+        Ok(rgb.into_raw())
     }
 }
 

@@ -64,6 +64,7 @@ fn doctor_runs_without_a_rig_and_only_warns() {
     }
     for subject in [
         "rig.toml",
+        "camera backends",
         "serial ports",
         "GPU (burn wgpu)",
         "disk scans",
@@ -76,6 +77,11 @@ fn doctor_runs_without_a_rig_and_only_warns() {
     }
     // No rig.toml, so nothing names a calibration: that is a warning.
     assert!(stdout.contains("WARN  calibration"), "{stdout}");
+    // The default build has every backend (on Linux, V4L2 too).
+    assert!(
+        stdout.contains("camera backends: in this build: v4l2, nokhwa, aravis"),
+        "{stdout}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 

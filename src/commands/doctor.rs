@@ -1,6 +1,6 @@
 //! `rig doctor`: is this machine ready to scan and reconstruct? One line per check, each OK,
-//! WARN or FAIL: rig.toml, serial ports (with USB serial numbers), V4L2 cameras and their
-//! exposure/gain controls, the GPU adapter burn can use, free disk in the store root against
+//! WARN or FAIL: rig.toml, the camera backends in this build, GenICam cameras Aravis discovers,
+//! serial ports (with USB serial numbers), V4L2 cameras and their exposure/gain controls, the GPU adapter burn can use, free disk in the store root against
 //! the profile's scan size, and the calibration's age. Exits non-zero on any FAIL.
 //!
 //! A machine without a rig (CI, a workstation) gets WARNs, not failures: a missing controller
@@ -203,6 +203,49 @@ fn ports_check(config: Option<&RigConfig>) -> Check {
 }
 
 fn camera_checks(config: Option<&RigConfig>) -> Vec<Check> {
+    let mut checks = vec![Check::new(
+        "camera backends",
+        Status::Ok,
+        format!("in this build: {}", rig::camera::BACKENDS.join(", ")),
+    )];
+    #[cfg(feature = "aravis")]
+    checks.push(aravis_check());
+    #[cfg(all(target_os = "linux", feature = "v4l2"))]
+    checks.extend(v4l2_checks(config));
+    #[cfg(not(all(target_os = "linux", feature = "v4l2")))]
+    let _ = config;
+    checks
+}
+
+/// GenICam cameras Aravis discovers (GigE Vision, USB3 Vision), or why it cannot look.
+#[cfg(feature = "aravis")]
+fn aravis_check() -> Check {
+    match rig::aravis::list() {
+        Err(e) => Check::new("GenICam cameras", Status::Warn, e.to_string()),
+        Ok(devices) if devices.is_empty() => Check::new(
+            "GenICam cameras",
+            Status::Warn,
+            "Aravis finds no GigE Vision or USB3 Vision camera",
+        ),
+        Ok(devices) => Check::new(
+            "GenICam cameras",
+            Status::Ok,
+            devices
+                .iter()
+                .map(|d| {
+                    format!(
+                        "aravis:{} ({} {}, serial {}, {} {})",
+                        d.id, d.vendor, d.model, d.serial, d.protocol, d.address
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join("; "),
+        ),
+    }
+}
+
+#[cfg(all(target_os = "linux", feature = "v4l2"))]
+fn v4l2_checks(config: Option<&RigConfig>) -> Vec<Check> {
     let devices = rig::v4l2::list_devices();
     let wanted = config.and_then(|c| c.camera.device.clone());
     let capture: Vec<_> = devices

@@ -10,8 +10,8 @@
 use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::load_profile;
 use crate::store::{
-    FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings, encode_png16,
-    folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings,
+    encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -77,7 +77,9 @@ pub struct ScanArgs {
     pub port: Option<String>,
     /// Camera of a real rig. V4L2 (Linux): a device path (/dev/video0, /dev/v4l/by-id/…) or a
     /// part of its name. nokhwa (Windows, macOS; Linux too): nokhwa:INDEX or nokhwa:NAME, a part
-    /// of the name nokhwa lists. Either way exposure and gain are set manually and verified.
+    /// of the name nokhwa lists. GenICam (GigE Vision, USB3 Vision, through Aravis):
+    /// aravis:ID, aravis:SERIAL or aravis:ADDRESS, or aravis: for the first one. Either way
+    /// exposure and gain are set manually and verified.
     /// Default: rig.toml's `[camera] device`.
     #[arg(long, conflicts_with = "sim")]
     pub camera: Option<String>,
@@ -214,6 +216,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 port: port.clone(),
                 camera: camera.clone(),
                 grbl_port: args.grbl_port.clone(),
+                camera_identity: None,
             }),
             _ => None,
         },
@@ -257,6 +260,15 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
 
     let (dir, plan, writer, committed_before) = match resumed {
         Some((dir, manifest, committed)) => {
+            if let (Session::Hardware(_), Some(hardware)) = (&session, &manifest.hardware) {
+                hardware
+                    .check_same_camera(
+                        (manifest.width, manifest.height),
+                        rig.camera.identity().as_ref(),
+                        rig.camera.resolution(),
+                    )
+                    .with_context(|| format!("cannot resume {}", dir.display()))?;
+            }
             let plan = plan_from_manifest(&manifest)?;
             let writer = ScanWriter::reopen(&dir)?;
             println!(
@@ -319,7 +331,10 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 simulation.as_ref(),
                 now,
             );
-            manifest.hardware = hardware.clone();
+            manifest.hardware = hardware.clone().map(|mut hardware| {
+                hardware.camera_identity = rig.camera.identity();
+                hardware
+            });
             if let Some(config) = config.as_ref().filter(|_| hardware.is_some()) {
                 if let Some(name) = &config.rig_name {
                     manifest.rig = name.clone();
@@ -431,35 +446,82 @@ async fn connect_hardware(
     })
 }
 
-/// Opens the camera `--camera` names: `nokhwa:INDEX|NAME` through nokhwa, anything else
-/// through V4L2; with rig.toml's `[camera]` exposure and gain where it sets them.
+/// Opens the camera `--camera` names: `aravis:ID` through Aravis, `nokhwa:INDEX|NAME` through
+/// nokhwa, anything else through V4L2; with rig.toml's `[camera]` exposure and gain where it
+/// sets them. A backend not in this build (its cargo feature off) is refused by name.
 async fn open_camera(
     spec: &str,
     settings: &crate::config::CameraConfig,
 ) -> Result<Arc<dyn rig::Camera>> {
     let context = || format!("cannot use camera {spec}");
-    Ok(match rig::nokhwa_camera::NokhwaSelector::from_spec(spec) {
-        Some(selector) => {
+    // Unused in a build with neither backend below.
+    let _ = &context;
+    if spec.starts_with("aravis:") {
+        #[cfg(feature = "aravis")]
+        {
+            let mut options = rig::aravis::AravisOptions::default();
+            options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
+            options.gain = settings.gain.unwrap_or(options.gain);
+            options.hardware_trigger =
+                settings
+                    .trigger_line
+                    .as_ref()
+                    .map(|line| rig::aravis::HardwareTrigger {
+                        source: line.clone(),
+                        ..Default::default()
+                    });
+            return Ok(Arc::new(
+                rig::aravis::AravisCamera::open(spec, options)
+                    .await
+                    .with_context(context)?,
+            ));
+        }
+        #[cfg(not(feature = "aravis"))]
+        bail!("camera {spec}: this build has no Aravis backend (cargo feature `aravis`)");
+    }
+    if spec.starts_with("nokhwa:") {
+        #[cfg(feature = "nokhwa")]
+        if let Some(selector) = rig::nokhwa_camera::NokhwaSelector::from_spec(spec) {
             let mut options = rig::nokhwa_camera::NokhwaOptions::default();
             options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
             options.gain = settings.gain.unwrap_or(options.gain);
-            Arc::new(
+            return Ok(Arc::new(
                 rig::nokhwa_camera::NokhwaCamera::open(&selector, options)
                     .await
                     .with_context(context)?,
-            )
+            ));
         }
-        None => {
-            let mut options = rig::v4l2::V4l2Options::default();
-            options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
-            options.gain = settings.gain.unwrap_or(options.gain);
-            Arc::new(
-                rig::v4l2::V4l2Camera::open(spec, options)
-                    .await
-                    .with_context(context)?,
-            )
-        }
-    })
+        #[cfg(not(feature = "nokhwa"))]
+        bail!("camera {spec}: this build has no nokhwa backend (cargo feature `nokhwa`)");
+    }
+    open_v4l2(spec, settings).await
+}
+
+/// Opens a V4L2 camera (any `--camera` that names no other backend).
+#[cfg(all(target_os = "linux", feature = "v4l2"))]
+async fn open_v4l2(
+    spec: &str,
+    settings: &crate::config::CameraConfig,
+) -> Result<Arc<dyn rig::Camera>> {
+    let mut options = rig::v4l2::V4l2Options::default();
+    options.exposure_us = settings.exposure_us.unwrap_or(options.exposure_us);
+    options.gain = settings.gain.unwrap_or(options.gain);
+    Ok(Arc::new(
+        rig::v4l2::V4l2Camera::open(spec, options)
+            .await
+            .with_context(|| format!("cannot use camera {spec}"))?,
+    ))
+}
+
+/// Without the V4L2 backend, a camera that names no other backend cannot be opened.
+#[cfg(not(all(target_os = "linux", feature = "v4l2")))]
+async fn open_v4l2(
+    spec: &str,
+    _settings: &crate::config::CameraConfig,
+) -> Result<Arc<dyn rig::Camera>> {
+    bail!(
+        "camera {spec}: this build has no V4L2 backend (Linux, cargo feature `v4l2`); name a camera as aravis:ID or nokhwa:INDEX"
+    )
 }
 
 /// Fills what the command line left out of a real-rig scan from rig.toml: the controller port,
@@ -648,7 +710,14 @@ fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter
         }
         let encoded: Vec<Result<Vec<u8>>> = batch
             .par_iter()
-            .map(|c| encode_png16(c.frame.width, c.frame.height, &c.frame.data))
+            .map(|c| {
+                encode_png16_channels(
+                    c.frame.width,
+                    c.frame.height,
+                    c.frame.channels,
+                    &c.frame.data,
+                )
+            })
             .collect();
         for (captured, png) in batch.iter().zip(encoded) {
             let png = png
