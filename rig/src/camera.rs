@@ -7,7 +7,19 @@
 
 use crate::error::HardwareError;
 use async_trait::async_trait;
-use std::time::Duration;
+use serde::{Deserialize, Serialize};
+use std::time::{Duration, Instant};
+
+/// The camera backends in this build, by the name of their cargo feature: `v4l2` (Linux),
+/// `nokhwa`, `aravis`.
+pub const BACKENDS: &[&str] = &[
+    #[cfg(all(target_os = "linux", feature = "v4l2"))]
+    "v4l2",
+    #[cfg(feature = "nokhwa")]
+    "nokhwa",
+    #[cfg(feature = "aravis")]
+    "aravis",
+];
 
 /// One captured image.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +54,44 @@ impl Frame {
     }
 }
 
+/// How a gain (1 = unity) maps to the device's raw gain control:
+/// `raw = raw_at_unity + (gain − 1) × raw_per_unit`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GainMap {
+    /// Raw control value at unity gain.
+    pub raw_at_unity: i64,
+    /// Raw control steps per unit of gain.
+    pub raw_per_unit: f64,
+}
+
+/// Which physical camera a backend opened: recorded in a scan and checked when it resumes, so a
+/// scan is never continued with another camera.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct CameraIdentity {
+    /// The backend (`aravis`, `v4l2`, `nokhwa`, `sim`).
+    pub backend: String,
+    /// Vendor.
+    pub vendor: String,
+    /// Model.
+    pub model: String,
+    /// Serial number (the device id where the camera reports none; the bus address for V4L2).
+    pub serial: String,
+    /// The lens focus as set and read back, where the backend drives it: the intrinsics hold
+    /// for one focus only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus: Option<i64>,
+}
+
+impl std::fmt::Display for CameraIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {} serial {}", self.vendor, self.model, self.serial)?;
+        match self.focus {
+            Some(focus) => write!(f, " at focus {focus}"),
+            None => Ok(()),
+        }
+    }
+}
+
 /// A camera that delivers linear frames with manual exposure and gain.
 #[async_trait]
 pub trait Camera: Send + Sync {
@@ -56,6 +106,19 @@ pub trait Camera: Send + Sync {
     /// The next frame of the stream. Frames started before a change of lighting may still show
     /// the old lighting (as UVC cameras do): the sequencer discards those.
     async fn capture(&self) -> Result<Frame, HardwareError>;
+    /// Which camera this is (vendor, model, serial), where the backend can tell.
+    fn identity(&self) -> Option<CameraIdentity> {
+        None
+    }
+    /// The host-clock instant `frame`'s exposure began, or the earliest it can have begun,
+    /// where the backend can relate its frames to the host clock (frame metadata: a V4L2
+    /// buffer timestamp, the trigger a GenICam frame answered, the simulator's clock). The
+    /// sequencer rejects a frame that began before the LED it is wanted for switched on; for a
+    /// frame without it (`None`) it falls back to discarding a fixed number of frames.
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        let _ = frame;
+        None
+    }
     /// Whether [`Camera::capture_triggered`] works (a hardware trigger input is wired).
     fn supports_trigger(&self) -> bool {
         false
@@ -71,6 +134,11 @@ pub trait Camera: Send + Sync {
 }
 
 /// What a panic carried, for messages.
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
     panic
         .downcast_ref::<&str>()
@@ -81,6 +149,11 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 
 /// Locks a camera backend's shared state even when a worker thread panicked while holding it:
 /// a panic on a streaming thread must not take the camera down with it.
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     mutex
         .lock()
@@ -90,6 +163,11 @@ pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::Mute
 /// Runs a backend's blocking device work off the async runtime; a panic or failure of the
 /// worker becomes the backend's error through `worker_failed` (given "panicked: …" or
 /// "failed: …").
+// Used by the device backends only.
+#[cfg_attr(
+    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
+    allow(dead_code)
+)]
 pub(crate) async fn run_blocking<T: Send + 'static, E: Send + 'static>(
     work: impl FnOnce() -> Result<T, E> + Send + 'static,
     worker_failed: impl FnOnce(String) -> E,

@@ -11,12 +11,16 @@
 //!   to linear 16-bit samples ([`to_linear16`]).
 //! - Puts the camera in manual mode: auto-exposure, auto-gain, auto white balance and autofocus
 //!   off; exposure (`exposure_time_absolute`, 100 µs units), gain, white balance temperature and
-//!   focus set to known values — and reads each back, refusing the camera
+//!   focus set to known values — and reads each back (the focus read back is part of the
+//!   camera's [`Camera::identity`], so a scan records it and refuses to resume at another), refusing the camera
 //!   ([`V4l2Error::ControlMismatch`]) if it reports anything else (beyond the control's step).
 //! - Streams memory-mapped buffers on a dedicated thread that keeps dequeuing, so buffers never
 //!   pile up stale in the driver; [`Camera::capture`] returns the first frame dequeued after it
 //!   was called. Frames already in the camera's pipeline when the lighting changed are the
-//!   sequencer's to discard (`discard_frames`).
+//!   sequencer's to reject: where the driver stamps buffers with `CLOCK_MONOTONIC`, each frame's
+//!   earliest possible exposure start ([`Camera::exposure_start`]: the stamp at start of
+//!   exposure, or the end-of-frame stamp less the exposure and a frame interval) tells it which
+//!   began before the LED switched; other drivers fall back to `discard_frames`.
 //! - A capture that gets no frame in time fails with [`HardwareError::CameraTimeout`]; the
 //!   stream is then torn down and the device re-opened (format and controls re-applied) before
 //!   the next capture or setting, so a hung camera recovers between retries.
@@ -27,8 +31,9 @@
 //!   deeper is offered, with a warning; such a camera needs a radiometric calibration first.
 //! - Mono only: Bayer, RGB and compressed formats (`MJPG`) are not converted, and
 //!   multi-planar-only drivers (many ISPs) are not supported.
-//! - Exposure goes through `exposure_time_absolute` (100 µs steps). Sensors that expose only
-//!   `V4L2_CID_EXPOSURE` in lines (libcamera-style subdevices) are not driven.
+//! - Exposure goes through `exposure_time_absolute` (100 µs steps), or, for sensor drivers that
+//!   have only `V4L2_CID_EXPOSURE` in lines, through that, given the line time
+//!   ([`V4l2Options::line_time`]; the driver does not tell it on the video node).
 //! - Gain units are device-specific: without a [`GainMap`] only unity gain (taken as the gain
 //!   control's minimum) is known, and other gains are refused.
 //! - `uvcvideo` answers most read-backs from its cache of the last value written, so the
@@ -42,11 +47,11 @@
 //!   than unmapped under the driver (the `v4l` crate would panic).
 
 mod controls;
-mod convert;
 
-pub use convert::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
+pub use crate::camera::GainMap;
+pub use crate::pixel::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
 
-use crate::camera::{Camera, Frame};
+use crate::camera::{Camera, CameraIdentity, Frame};
 use crate::error::HardwareError;
 use async_trait::async_trait;
 use controls::{ControlPlan, Controls, DeviceControls};
@@ -76,16 +81,6 @@ const ENODEV: i32 = 19;
 /// Pause between attempts to re-open a device.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(250);
 
-/// How a gain (1 = unity) maps to the device's raw gain control:
-/// `raw = raw_at_unity + (gain − 1) × raw_per_unit`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GainMap {
-    /// Raw control value at unity gain.
-    pub raw_at_unity: i64,
-    /// Raw control steps per unit of gain.
-    pub raw_per_unit: f64,
-}
-
 /// Settings of a V4L2 camera.
 #[derive(Debug, Clone, PartialEq)]
 pub struct V4l2Options {
@@ -100,6 +95,10 @@ pub struct V4l2Options {
     pub exposure_us: u32,
     /// Gain applied at open (1 = unity).
     pub gain: f32,
+    /// Duration of one sensor line (line length in pixels ÷ pixel rate), for a sensor driver
+    /// that has exposure only in lines (`V4L2_CID_EXPOSURE`); `None`: only
+    /// `exposure_time_absolute` is driven.
+    pub line_time: Option<Duration>,
     /// How gain maps to the raw control; `None`: only unity gain (the control's minimum).
     pub gain_map: Option<GainMap>,
     /// White balance temperature, kelvin; `None` takes the control's default (auto white
@@ -126,6 +125,7 @@ impl Default for V4l2Options {
             frame_rate: None,
             exposure_us: 10_000,
             gain: 1.0,
+            line_time: None,
             gain_map: None,
             white_balance_kelvin: None,
             focus: None,
@@ -545,6 +545,7 @@ pub fn exposure_and_gain_controls(path: &Path) -> Result<Vec<ControlRange>, V4l2
     Ok([
         controls::EXPOSURE_AUTO,
         controls::EXPOSURE_ABSOLUTE,
+        controls::EXPOSURE_LINES,
         controls::AUTOGAIN,
         controls::GAIN,
         controls::ANALOGUE_GAIN,
@@ -631,6 +632,47 @@ struct Decoded {
     data: Vec<u16>,
     sequence: u32,
     timestamp: Duration,
+    /// The buffer timestamp on the host clock, where the driver stamps with `CLOCK_MONOTONIC`
+    /// (the clock of [`Instant`]), and whether it marks the start of exposure (`SOE`) rather than
+    /// the end of the frame.
+    stamped: Option<(Instant, bool)>,
+}
+
+/// Frames whose exposure starts are remembered for [`Camera::exposure_start`].
+const REMEMBERED_STARTS: usize = 16;
+
+/// A `CLOCK_MONOTONIC` time as an [`Instant`] (std's `Instant` is that clock on Linux, but has
+/// no constructor from it): now, less how long ago `at` was.
+fn monotonic_instant(at: Duration) -> Option<Instant> {
+    let mut now = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    let instant_now = Instant::now();
+    // SAFETY: a valid out-pointer to a timespec.
+    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut now) } != 0 {
+        return None;
+    }
+    let now = Duration::new(now.tv_sec as u64, now.tv_nsec as u32);
+    instant_now.checked_sub(now.checked_sub(at)?)
+}
+
+/// The earliest the exposure of a frame stamped `stamped` can have begun: the stamp itself at
+/// start of exposure; at end of frame, the stamp less the exposure and one frame interval (the
+/// longest readout), so a frame is never dated later than it began.
+fn earliest_start(
+    stamped: Option<(Instant, bool)>,
+    exposure_us: u32,
+    frame_interval: Option<Duration>,
+) -> Option<Instant> {
+    let (at, start_of_exposure) = stamped?;
+    if start_of_exposure {
+        return Some(at);
+    }
+    at.checked_sub(
+        Duration::from_micros(exposure_us as u64)
+            + frame_interval.unwrap_or(Duration::from_millis(100)),
+    )
 }
 
 /// An open device with its streaming thread.
@@ -664,6 +706,8 @@ struct State {
     /// The thread of a torn-down session, still to be joined.
     retired: Option<JoinHandle<()>>,
     /// Raw settings, re-applied when the device is re-opened.
+    /// The control the exposure goes through (as the last open found it).
+    exposure_control: controls::ExposureControl,
     exposure_raw: i64,
     gain: f32,
     /// Read-back values, for frames.
@@ -679,14 +723,19 @@ pub struct V4l2Camera {
     device: String,
     path: PathBuf,
     card: String,
+    identity: CameraIdentity,
     options: V4l2Options,
     format: StreamFormat,
     state: Mutex<State>,
+    /// Exposure starts of recent frames, by sequence (see [`earliest_start`]).
+    starts: StdMutex<std::collections::VecDeque<(u64, Instant)>>,
 }
 
 /// What opening a device produced.
 struct Opened {
     card: String,
+    driver: String,
+    bus: String,
     controls: DeviceControls,
     applied: controls::Applied,
     format: StreamFormat,
@@ -706,6 +755,7 @@ impl V4l2Camera {
         let mut state = State {
             session: None,
             retired: None,
+            exposure_control: controls::ExposureControl::Absolute,
             exposure_raw: controls::exposure_to_raw(options.exposure_us),
             gain: options.gain,
             exposure_us: options.exposure_us,
@@ -718,6 +768,15 @@ impl V4l2Camera {
             blocking(&device, move || open_blocking(&path, &options, &plan, None)).await?
         };
         let (card, format) = (opened.card.clone(), opened.format.clone());
+        // The focus is part of the camera as calibrated: recorded with the scan, and a resume
+        // at another focus is refused.
+        let identity = CameraIdentity {
+            backend: "v4l2".into(),
+            vendor: opened.driver.clone(),
+            model: card.clone(),
+            serial: opened.bus.clone(),
+            focus: opened.applied.focus,
+        };
         install(&device, &options, &mut state, opened)?;
         tracing::info!(
             device = %device,
@@ -731,9 +790,11 @@ impl V4l2Camera {
             device,
             path,
             card,
+            identity,
             options,
             format,
             state: Mutex::new(state),
+            starts: StdMutex::new(std::collections::VecDeque::new()),
         })
     }
 
@@ -822,7 +883,8 @@ impl V4l2Camera {
 /// The control plan for opening a device with the current settings.
 fn plan(options: &V4l2Options, state: &State) -> ControlPlan {
     ControlPlan {
-        exposure_raw: state.exposure_raw,
+        exposure_us: state.exposure_us,
+        line_time: options.line_time,
         gain: state.gain,
         gain_map: options.gain_map,
         white_balance_kelvin: options.white_balance_kelvin,
@@ -868,6 +930,8 @@ fn open_blocking(
         .map_err(io_error(&device, "allocating mmap buffers"))?;
     Ok(Opened {
         card: caps.card,
+        driver: caps.driver,
+        bus: caps.bus,
         controls: device_controls,
         applied,
         format,
@@ -999,13 +1063,16 @@ fn install(
 ) -> Result<(), V4l2Error> {
     let Opened {
         card: _,
+        driver: _,
+        bus: _,
         controls: device_controls,
         applied,
         format,
         mut stream,
     } = opened;
+    state.exposure_control = applied.exposure;
     state.exposure_raw = applied.exposure_raw;
-    state.exposure_us = controls::raw_to_exposure(applied.exposure_raw);
+    state.exposure_us = applied.exposure.to_us(applied.exposure_raw);
     state.gain_read = applied.gain;
     state.sequence_offset = state.last_sequence.map_or(0, |s| s + 1);
     let timeout = capture_timeout(
@@ -1108,10 +1175,19 @@ fn stream_frames(stream: &mut MmapStream<'static>, context: &StreamContext) -> R
         ) {
             Ok(data) => {
                 context.wanted.store(false, Ordering::SeqCst);
+                let timestamp: Duration = meta.timestamp.into();
+                let monotonic =
+                    meta.flags & BufferFlags::TIMESTAMP_MASK == BufferFlags::TIMESTAMP_MONOTONIC;
+                let start_of_exposure =
+                    meta.flags & BufferFlags::TSTAMP_SRC_MASK == BufferFlags::TSTAMP_SRC_SOE;
                 let decoded = Decoded {
                     data,
                     sequence: meta.sequence,
-                    timestamp: meta.timestamp.into(),
+                    timestamp,
+                    stamped: monotonic
+                        .then(|| monotonic_instant(timestamp))
+                        .flatten()
+                        .map(|at| (at, start_of_exposure)),
                 };
                 if let Err(mpsc::error::TrySendError::Closed(_)) = context.frames.try_send(decoded)
                 {
@@ -1161,14 +1237,15 @@ impl Camera for V4l2Camera {
     async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
         let mut state = self.state.lock().await;
         self.ensure_open(&mut state).await?;
-        let raw = controls::exposure_to_raw(exposure_us);
+        let exposure = state.exposure_control;
+        let raw = exposure.to_raw(exposure_us);
         let read = self
             .with_controls(&state, move |c, device| {
-                controls::set_verified(c, device, controls::EXPOSURE_ABSOLUTE, raw)
+                controls::set_verified(c, device, exposure.ctrl(), raw)
             })
             .await?;
         state.exposure_raw = read;
-        state.exposure_us = controls::raw_to_exposure(read);
+        state.exposure_us = exposure.to_us(read);
         Ok(state.exposure_us)
     }
 
@@ -1195,6 +1272,17 @@ impl Camera for V4l2Camera {
         Ok(read)
     }
 
+    fn identity(&self) -> Option<CameraIdentity> {
+        Some(self.identity.clone())
+    }
+
+    fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
+        lock(&self.starts)
+            .iter()
+            .find(|(sequence, _)| *sequence == frame.sequence)
+            .map(|&(_, at)| at)
+    }
+
     async fn capture(&self) -> Result<Frame, HardwareError> {
         let mut state = self.state.lock().await;
         self.ensure_open(&mut state).await?;
@@ -1211,6 +1299,17 @@ impl Camera for V4l2Camera {
             Ok(Some(decoded)) => {
                 let sequence = state.sequence_offset + decoded.sequence as u64;
                 state.last_sequence = Some(sequence);
+                if let Some(start) = earliest_start(
+                    decoded.stamped,
+                    state.exposure_us,
+                    self.format.frame_interval,
+                ) {
+                    let mut starts = lock(&self.starts);
+                    starts.push_back((sequence, start));
+                    while starts.len() > REMEMBERED_STARTS {
+                        starts.pop_front();
+                    }
+                }
                 Ok(Frame {
                     width: self.format.width,
                     height: self.format.height,
