@@ -573,6 +573,7 @@ async fn capture_target(
         port: capture.port.clone(),
         camera: capture.camera.clone(),
         grbl_port: capture.grbl_port.clone(),
+        grbl_assume_position_deg: None,
         calibration,
         out: Some(capture.store.clone()),
         views: None,

@@ -86,6 +86,12 @@ pub struct ScanArgs {
     /// A GRBL (G-code) turntable on this port instead of the controller's own.
     #[arg(long, conflicts_with = "sim")]
     pub grbl_port: Option<String>,
+    /// With --resume on a GRBL table without homing switches: the operator's confirmation that
+    /// the table now stands at this angle (degrees from its index mark; 0 = on the mark). Such a
+    /// table cannot know where it stands after the interruption, so without this the resume is
+    /// refused rather than offsetting every remaining view.
+    #[arg(long, allow_hyphen_values = true)]
+    pub grbl_assume_position_deg: Option<f64>,
     /// The rig's calibration.toml (copied into the scan); required with a real rig. Default:
     /// rig.toml's `calibration`.
     #[arg(long, conflicts_with = "sim")]
@@ -242,7 +248,12 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 .as_ref()
                 .map(|c| c.camera.clone())
                 .unwrap_or_default();
-            Session::Hardware(connect_hardware(hardware, &camera).await?)
+            let grbl = rig::GrblOptions {
+                resumed: resumed.is_some(),
+                assume_position_deg: args.grbl_assume_position_deg,
+                ..rig::GrblOptions::default()
+            };
+            Session::Hardware(connect_hardware(hardware, &camera, grbl).await?)
         }
         (None, None) => match (&args.port, &args.camera) {
             (Some(_), None) => bail!(
@@ -421,6 +432,7 @@ impl Session {
 async fn connect_hardware(
     hardware: &HardwareSettings,
     camera: &crate::config::CameraConfig,
+    grbl_options: rig::GrblOptions,
 ) -> Result<Rig> {
     let port: rig::PortSelector = hardware.port.parse().unwrap_or_else(|never| match never {});
     let controller = Arc::new(
@@ -432,7 +444,7 @@ async fn connect_hardware(
         Some(grbl) => {
             let selector: rig::PortSelector = grbl.parse().unwrap_or_else(|never| match never {});
             Arc::new(
-                rig::GrblTurntable::connect(selector, rig::GrblOptions::default())
+                rig::GrblTurntable::connect(selector, grbl_options)
                     .await
                     .with_context(|| format!("no GRBL turntable on {grbl}"))?,
             )
