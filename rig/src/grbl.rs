@@ -1090,7 +1090,10 @@ impl Inner {
     /// A banner this driver did not ask for means GRBL restarted (power, watchdog, DTR).
     fn note_unexpected_resets(&self) -> bool {
         let resets = self.link_state().resets;
-        let requested = self.requested_resets.swap(resets, Ordering::SeqCst);
+        // fetch_max, not swap: a soft reset counts itself before it writes 0x18, and its banner
+        // comes later; a check in between (a concurrent move's) must not wind the count back to
+        // the banners seen, or that banner would then look unrequested.
+        let requested = self.requested_resets.fetch_max(resets, Ordering::SeqCst);
         if resets > requested && self.homed.load(Ordering::SeqCst) {
             self.lose_reference(
                 "GRBL restarted (it printed its banner without a reset from this driver)".into(),
