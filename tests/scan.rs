@@ -1,7 +1,7 @@
 //! `rig scan` as an operator and a power cut meet it: a full simulated scan; a scanner killed
 //! (SIGKILL) at 20 random moments and resumed each time, ending with every frame committed
 //! exactly once and no temporary files; damaged frames found by `rig verify` and recaptured by
-//! `--resume`; Ctrl-C leaving a resumable scan.
+//! `--resume`; Ctrl-C, SIGTERM and SIGHUP each leaving a resumable scan.
 
 use mvps_rig::store::{Problem, inspect, read_journal, read_manifest};
 use std::collections::HashMap;
@@ -199,10 +199,10 @@ fn damaged_frames_are_found_by_verify_and_recaptured_by_resume() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
-#[test]
-fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
-    let root = store("sigint");
-    let child = rig()
+/// Starts a scan slow enough to interrupt (a 30 fps camera, 4 × 25 frames) and waits until it
+/// has committed a few frames; returns the process and its folder.
+fn a_scan_mid_capture(root: &Path) -> (std::process::Child, PathBuf) {
+    let mut child = rig()
         .args([
             "scan",
             "--object",
@@ -216,22 +216,32 @@ fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
             "24",
             "--out",
         ])
-        .arg(&root)
+        .arg(root)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait until frames are being committed, then interrupt.
     let folder = loop {
-        if let Some(dir) = the_scan_folder(&root)
+        if let Some(dir) = the_scan_folder(root)
             && read_journal(&dir).map(|j| j.len() >= 3).unwrap_or(false)
         {
             break dir;
         }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("the scan ended ({status}) before it was interrupted");
+        }
         std::thread::sleep(Duration::from_millis(20));
     };
+    (child, folder)
+}
+
+/// Sends `signal` (`INT`, `TERM`, `HUP`) to a scan mid-capture: it must finish the frame in
+/// flight, say how to resume, leave only missing frames, and resume to a complete scan.
+fn a_signal_leaves_a_resumable_scan(name: &str, signal: &str) {
+    let root = store(name);
+    let (child, folder) = a_scan_mid_capture(&root);
     let status = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([&format!("-{signal}"), &child.id().to_string()])
         .status()
         .unwrap();
     assert!(status.success());
@@ -239,7 +249,8 @@ fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(
         output.status.success(),
-        "{stdout}{}",
+        "SIG{signal}: {:?}\n{stdout}{}",
+        output.status,
         String::from_utf8_lossy(&output.stderr)
     );
     assert!(
@@ -263,4 +274,19 @@ fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
         .arg("default"));
     assert_complete_and_clean(&folder);
     std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn ctrl_c_finishes_the_frame_in_flight_and_leaves_a_resumable_scan() {
+    a_signal_leaves_a_resumable_scan("sigint", "INT");
+}
+
+#[test]
+fn sigterm_is_handled_like_ctrl_c_and_leaves_a_resumable_scan() {
+    a_signal_leaves_a_resumable_scan("sigterm", "TERM");
+}
+
+#[test]
+fn sighup_is_handled_like_ctrl_c_and_leaves_a_resumable_scan() {
+    a_signal_leaves_a_resumable_scan("sighup", "HUP");
 }

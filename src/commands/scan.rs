@@ -5,7 +5,8 @@
 //! Capture and persistence overlap: the sequencer hands frames to a bounded channel, and a
 //! writer thread encodes them in parallel and commits them in order. A full channel makes the
 //! sequencer wait; a frame is never dropped. Ctrl-C finishes the frame in flight, commits what
-//! was captured and leaves a resumable scan.
+//! was captured and leaves a resumable scan; so do SIGTERM (a service manager or `kill`) and
+//! SIGHUP (the terminal closed), so no stop short of SIGKILL leaves an LED lit.
 
 use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::load_profile;
@@ -24,6 +25,7 @@ use sim::synthetic::{ObjectSource, SyntheticScanConfig};
 use sim::targets::{CalibrationScene, CalibrationTarget};
 use sim::{CameraBehaviour, SimulateRig, SimulatedRig, SimulatedRigConfig};
 use std::collections::HashSet;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -172,21 +174,26 @@ pub struct ScanSummary {
 pub async fn run(args: ScanArgs) -> Result<()> {
     let summary = scan(args).await?;
     let rate = summary.committed as f64 / summary.elapsed.as_secs_f64().max(1e-9);
-    if summary.complete {
-        println!(
+    // Written, not println!: after SIGHUP the terminal may be gone, and the scan is already
+    // safe on disk, so a lost summary line is no reason to panic.
+    let mut out = std::io::stdout();
+    let _ = if summary.complete {
+        writeln!(
+            out,
             "scan complete: {} ({} frames committed in {:.1} s, {rate:.1} frames/s)",
             summary.dir.display(),
             summary.committed,
             summary.elapsed.as_secs_f64()
-        );
+        )
     } else {
-        println!(
+        writeln!(
+            out,
             "scan interrupted: {} ({} frames committed); continue with: rig scan --resume {}",
             summary.dir.display(),
             summary.committed,
             summary.dir.display()
-        );
-    }
+        )
+    };
     Ok(())
 }
 
@@ -375,11 +382,17 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
 
     let cancel = Arc::new(AtomicBool::new(false));
     let on_signal = Arc::clone(&cancel);
+    // Registered here, before the first frame, rather than inside the task: a signal between
+    // spawning and the task's first poll would otherwise take the default action (exit).
+    let stop = stop_signals()?;
     tokio::spawn(async move {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            eprintln!("interrupted: finishing the frame in flight");
-            on_signal.store(true, Ordering::SeqCst);
-        }
+        let signal = stop.await;
+        on_signal.store(true, Ordering::SeqCst);
+        // After SIGHUP the terminal may be gone: a failed write must not stop anything.
+        let _ = writeln!(
+            std::io::stderr(),
+            "interrupted ({signal}): finishing the frame in flight"
+        );
     });
 
     let progress = progress_bar(plan.frames().count() as u64);
@@ -410,6 +423,39 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
         committed,
         complete,
         elapsed: started.elapsed(),
+    })
+}
+
+/// A future that resolves, with the signal's name, at the first SIGINT (Ctrl-C), SIGTERM or
+/// SIGHUP: every polite stop ends a scan the same way, its frame in flight committed, its LEDs
+/// off and the scan resumable. Elsewhere only Ctrl-C.
+#[cfg(unix)]
+fn stop_signals() -> Result<impl std::future::Future<Output = &'static str>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let listen = |kind: SignalKind, name: &str| {
+        signal(kind).with_context(|| format!("cannot listen for {name}"))
+    };
+    let mut interrupt = listen(SignalKind::interrupt(), "SIGINT")?;
+    let mut terminate = listen(SignalKind::terminate(), "SIGTERM")?;
+    let mut hangup = listen(SignalKind::hangup(), "SIGHUP")?;
+    Ok(async move {
+        tokio::select! {
+            _ = interrupt.recv() => "SIGINT",
+            _ = terminate.recv() => "SIGTERM",
+            _ = hangup.recv() => "SIGHUP",
+        }
+    })
+}
+
+/// Ctrl-C only, where there are no Unix signals.
+#[cfg(not(unix))]
+fn stop_signals() -> Result<impl std::future::Future<Output = &'static str>> {
+    Ok(async {
+        match tokio::signal::ctrl_c().await {
+            Ok(()) => "Ctrl-C",
+            // No way to listen: never resolve, as before when ctrl_c failed.
+            Err(_) => std::future::pending().await,
+        }
     })
 }
 
