@@ -392,6 +392,10 @@ pub fn check_file(path: &Path) -> Vec<Diagnostic> {
         }
     }
     for (name, profile) in &schema.profiles {
+        // `--profile` refuses such a name, so the profile could never be used.
+        if let Err(e) = crate::store::check_name("profile", name) {
+            found.push(parsed.diagnostic(profile.span(), error, format!("{e}")));
+        }
         // Without a calibration the LED count is unknown: check everything else.
         if let Err(e) = profile.get_ref().plan(led_count.unwrap_or(u16::MAX)) {
             found.push(parsed.diagnostic(profile.span(), error, format!("profile {name:?}: {e}")));

@@ -14,6 +14,12 @@
 //! appending its journal line (view, light, exposure, SHA-256, times) and fsync of the journal.
 //! A frame on disk without a journal line is therefore not committed, and a journal line always
 //! names a complete file whose checksum it holds. Nothing overwrites a committed frame.
+//!
+//! One process at a time works on a scan folder: capture, resume and reconstruction hold
+//! [`ScanLock`] (`scan.lock`, an `flock` that dies with its holder, so a killed scan can be
+//! resumed at once). Nothing read from a folder is trusted to stay inside it: a journal line
+//! must name its own frame's file, frames must be regular files reached without symbolic links,
+//! and a torn last journal line (power lost mid-append) is cut off before anything appends.
 
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
@@ -21,7 +27,7 @@ use image::{ImageBuffer, ImageEncoder, Luma};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::fs::{File, OpenOptions};
-use std::io::Write;
+use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -58,6 +64,130 @@ pub fn scan_camera_and_turntable(
 
 /// Name of the journal.
 pub const JOURNAL: &str = "journal.jsonl";
+/// Name of the scan folder's lock file (see [`ScanLock`]).
+pub const LOCK: &str = "scan.lock";
+/// Folder of a scan where a resume keeps damaged and uncommitted frame files.
+pub const QUARANTINE: &str = "quarantine";
+/// The longest object or profile name: an object name becomes a folder name, and a name
+/// longer than a line of `rig queue list` is a mistake rather than a description.
+pub const MAX_NAME_CHARS: usize = 64;
+
+/// Checks an object or profile name (`what` says which, for the message): it names a folder
+/// of the store, so it must be one plain folder name — not empty, no path separators, no
+/// `..`, not absolute, not hidden (`.queue` is the store's own) — of letters, digits, `-`, `_`
+/// and `.`, at most [`MAX_NAME_CHARS`] characters.
+pub fn check_name(what: &str, name: &str) -> Result<()> {
+    let reason = if name.is_empty() {
+        Some("it is empty".to_string())
+    } else if name.starts_with('/') || name.starts_with('\\') || Path::new(name).is_absolute() {
+        Some("it is an absolute path".to_string())
+    } else if name.contains(['/', '\\']) {
+        Some("it contains a path separator".to_string())
+    } else if name.contains("..") {
+        Some("it contains `..`".to_string())
+    } else if name.starts_with('.') {
+        Some("it starts with `.` (a hidden folder)".to_string())
+    } else if name.chars().count() > MAX_NAME_CHARS {
+        Some(format!("it is longer than {MAX_NAME_CHARS} characters"))
+    } else {
+        name.chars()
+            .find(|c| !(c.is_alphanumeric() || matches!(c, '-' | '_' | '.')))
+            .map(|c| format!("it contains {c:?}"))
+    };
+    match reason {
+        Some(reason) => bail!(
+            "{what} name {name:?} is not allowed: {reason}; use letters, digits, `-`, `_` and `.` (not first), at most {MAX_NAME_CHARS} characters"
+        ),
+        None => Ok(()),
+    }
+}
+
+/// Exclusive use of a scan folder by this process, for as long as the value lives: capture,
+/// resume and reconstruction take it, so a second one of the same scan fails at once instead
+/// of capturing frames twice or reading half a scan. It is an `flock` on [`LOCK`], which the
+/// kernel drops when its holder dies however it dies (a SIGKILLed scan can be resumed at
+/// once; a stale lock file is no lock). The holder's pid and purpose are written into the
+/// file only for the message of the one refused.
+#[derive(Debug)]
+pub struct ScanLock {
+    dir: PathBuf,
+    _file: File,
+}
+
+impl ScanLock {
+    /// Locks the scan folder `dir` for `purpose` ("capture", "reconstruction"), or fails at
+    /// once naming the process that holds it.
+    pub fn acquire(dir: &Path, purpose: &str) -> Result<Self> {
+        if !dir.is_dir() {
+            bail!("scan folder {} does not exist", dir.display());
+        }
+        let path = dir.join(LOCK);
+        refuse_symlink(&path)?;
+        let mut file = Self::open(&path)
+            .with_context(|| format!("cannot open the scan's lock file {}", path.display()))?;
+        match file.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                let holder = match holder.split_whitespace().collect::<Vec<_>>().as_slice() {
+                    [pid, purpose @ ..] if !purpose.is_empty() => {
+                        format!("pid {pid} ({})", purpose.join(" "))
+                    }
+                    [pid] => format!("pid {pid}"),
+                    // Locked a moment ago and not yet written.
+                    _ => "another process".to_string(),
+                };
+                bail!(
+                    "scan folder {} is in use by {holder}: {} is locked; one process at a time captures, resumes or reconstructs a scan, so wait for it to end or stop it",
+                    dir.display(),
+                    path.display()
+                );
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(e).with_context(|| format!("cannot lock {}", path.display()));
+            }
+        }
+        file.set_len(0)
+            .and_then(|()| file.rewind())
+            .and_then(|()| writeln!(file, "{} {purpose}", std::process::id()))
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            _file: file,
+        })
+    }
+
+    /// Like [`ScanLock::acquire`], but a folder this process may not write to (read-only
+    /// media, another user's archive) is read without a lock: `None`. For readers that write
+    /// elsewhere; nothing can capture into such a folder either.
+    pub fn acquire_if_writable(dir: &Path, purpose: &str) -> Result<Option<Self>> {
+        if dir.is_dir()
+            && let Err(e) = Self::open(&dir.join(LOCK))
+            && matches!(
+                e.kind(),
+                std::io::ErrorKind::PermissionDenied | std::io::ErrorKind::ReadOnlyFilesystem
+            )
+        {
+            tracing::warn!(folder = %dir.display(), "cannot write the scan's lock file ({e}); reading it unlocked");
+            return Ok(None);
+        }
+        Self::acquire(dir, purpose).map(Some)
+    }
+
+    fn open(path: &Path) -> std::io::Result<File> {
+        OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+    }
+
+    /// The locked scan folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+}
 
 /// Where a scan stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -292,6 +422,8 @@ pub struct ScanWriter {
     dir: PathBuf,
     journal: File,
     manifest: ScanManifest,
+    /// Held for as long as frames may be committed.
+    _lock: ScanLock,
 }
 
 impl ScanWriter {
@@ -322,13 +454,20 @@ impl ScanWriter {
         write_manifest(&staging, &manifest)?;
         File::create(staging.join(JOURNAL))
             .with_context(|| format!("cannot create the journal in {}", staging.display()))?;
+        // Locked before the folder appears under its name, so no resume can slip in between;
+        // the flock is on the file, which the rename does not change.
+        let staged_lock = ScanLock::acquire(&staging, "capture")?;
         sync_dir(&staging)?;
         std::fs::rename(&staging, dir)
             .with_context(|| format!("cannot create scan folder {}", dir.display()))?;
         if let Some(parent) = dir.parent() {
             sync_dir(parent)?;
         }
-        Self::reopen(dir)
+        let lock = ScanLock {
+            dir: dir.to_path_buf(),
+            ..staged_lock
+        };
+        Self::reopen_locked(lock)
     }
 
     /// The scan folder.
@@ -394,9 +533,19 @@ impl ScanWriter {
         Ok(entry)
     }
 
-    /// Re-opens an interrupted scan for appending (after [`prepare_resume`]).
+    /// Re-opens an interrupted scan for appending, locking it first (fails at once if another
+    /// process holds it). A resume that has already locked the folder for [`prepare_resume`]
+    /// uses [`ScanWriter::reopen_locked`].
     pub fn reopen(dir: &Path) -> Result<Self> {
-        let manifest = read_manifest(dir)?;
+        Self::reopen_locked(ScanLock::acquire(dir, "capture")?)
+    }
+
+    /// Re-opens the locked scan folder for appending. A torn last journal line is cut off
+    /// first, so the next line starts a line of its own.
+    pub fn reopen_locked(lock: ScanLock) -> Result<Self> {
+        let dir = lock.dir().to_path_buf();
+        let manifest = read_manifest(&dir)?;
+        cut_torn_journal_tail(&lock)?;
         let journal_path = dir.join(JOURNAL);
         let journal = OpenOptions::new()
             .create(true)
@@ -404,9 +553,10 @@ impl ScanWriter {
             .open(&journal_path)
             .with_context(|| format!("cannot open journal {}", journal_path.display()))?;
         Ok(Self {
-            dir: dir.to_path_buf(),
+            dir,
             journal,
             manifest,
+            _lock: lock,
         })
     }
 
@@ -437,22 +587,81 @@ pub fn read_manifest(dir: &Path) -> Result<ScanManifest> {
         .with_context(|| format!("{} is not a valid scan manifest", path.display()))
 }
 
-/// Reads a scan's journal; a torn last line (power lost mid-append) is ignored, as its frame
-/// was never committed.
+/// Reads a scan's journal. A last line without its newline is torn (power lost mid-append)
+/// and ignored whether or not it parses: its append never completed, so its frame was never
+/// committed. Every line must name its own frame's file (`views/vNNN/…png`), so no journal can
+/// point a reader, or a resume's quarantine, outside the scan folder.
 pub fn read_journal(dir: &Path) -> Result<Vec<JournalEntry>> {
-    let path = dir.join(JOURNAL);
+    let path = journal_path(dir)?;
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
-    let lines: Vec<&str> = text.lines().collect();
-    let mut entries = Vec::with_capacity(lines.len());
-    for (n, line) in lines.iter().enumerate() {
-        match serde_json::from_str(line) {
-            Ok(entry) => entries.push(entry),
-            Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => break,
-            Err(e) => bail!("{} line {}: {e}", path.display(), n + 1),
+    let complete = match text.rfind('\n') {
+        Some(end) => &text[..end],
+        None => "",
+    };
+    let mut entries = Vec::new();
+    if complete.is_empty() {
+        return Ok(entries);
+    }
+    for (n, line) in complete.split('\n').enumerate() {
+        let entry: JournalEntry = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not a journal line", path.display(), n + 1))?;
+        let expected = frame_path(entry.view, entry.frame);
+        if !Path::new(&entry.file)
+            .components()
+            .eq(expected.components())
+        {
+            bail!(
+                "{} line {}: file {:?} is not view {}'s {} ({}); a journal line names only its own frame's file inside the scan folder",
+                path.display(),
+                n + 1,
+                entry.file,
+                entry.view,
+                frame_file_name(entry.frame),
+                expected.display()
+            );
         }
+        entries.push(entry);
     }
     Ok(entries)
+}
+
+/// The journal of the scan folder `dir`, refused if it is a symbolic link (appends would land
+/// outside the folder).
+fn journal_path(dir: &Path) -> Result<PathBuf> {
+    let path = dir.join(JOURNAL);
+    refuse_symlink(&path)?;
+    Ok(path)
+}
+
+/// Cuts a torn last journal line (no newline: power lost mid-append) back to the last complete
+/// line, so the next append does not merge into it; returns whether it cut. The torn line's
+/// frame is then uncommitted, and a resume recaptures it.
+fn cut_torn_journal_tail(lock: &ScanLock) -> Result<bool> {
+    let path = journal_path(lock.dir())?;
+    let bytes = match std::fs::read(&path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(false),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    if bytes.is_empty() || bytes.ends_with(b"\n") {
+        return Ok(false);
+    }
+    let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .and_then(|file| {
+            file.set_len(keep as u64)?;
+            file.sync_all()
+        })
+        .with_context(|| format!("cannot cut the torn last line off {}", path.display()))?;
+    tracing::warn!(
+        journal = %path.display(),
+        torn_bytes = bytes.len() - keep,
+        "cut off a torn last journal line (its append never finished); its frame will be recaptured"
+    );
+    Ok(true)
 }
 
 /// Writes `bytes` to `path` through a temporary file, fsync and rename, so `path` is either
@@ -862,8 +1071,14 @@ pub fn inspect(dir: &Path) -> Result<Inspection> {
     let mut keys: Vec<_> = latest.keys().copied().collect();
     keys.sort();
     for key in keys {
-        let entry = &latest[&key];
-        match std::fs::read(dir.join(&entry.file)) {
+        let Some(entry) = latest.get(&key) else {
+            continue;
+        };
+        let read = match frame_file_inside(dir, Path::new(&entry.file))? {
+            Some(path) => std::fs::read(path),
+            None => Err(std::io::ErrorKind::NotFound.into()),
+        };
+        match read {
             Err(_) => {
                 damaged.insert(key);
                 inspection.problems.push(Problem::FileGone {
@@ -883,14 +1098,19 @@ pub fn inspect(dir: &Path) -> Result<Inspection> {
         }
     }
     let views_dir = dir.join("views");
-    let mut view_dirs: Vec<_> = match std::fs::read_dir(&views_dir) {
-        Ok(entries) => entries
-            .filter_map(|e| e.ok())
-            .map(|e| e.path())
-            .filter(|p| p.is_dir())
-            .collect(),
-        Err(_) => Vec::new(),
-    };
+    refuse_symlink(&views_dir)?;
+    // Listed without following symbolic links: a link in views/ would make a resume read, and
+    // quarantine, files outside the scan folder.
+    let mut view_dirs = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(&views_dir) {
+        for entry in entries.filter_map(|e| e.ok()) {
+            let path = entry.path();
+            refuse_symlink(&path)?;
+            if entry.file_type().is_ok_and(|t| t.is_dir()) {
+                view_dirs.push(path);
+            }
+        }
+    }
     view_dirs.sort();
     for view_dir in view_dirs {
         let mut files: Vec<_> = std::fs::read_dir(&view_dir)
@@ -900,6 +1120,7 @@ pub fn inspect(dir: &Path) -> Result<Inspection> {
             .collect();
         files.sort();
         for path in files {
+            refuse_symlink(&path)?;
             let relative = path
                 .strip_prefix(dir)
                 .unwrap_or(&path)
@@ -936,21 +1157,28 @@ pub fn inspect(dir: &Path) -> Result<Inspection> {
 /// Readies an interrupted or damaged scan for `--resume`: temporary files are removed, and
 /// corrupt or uncommitted frame files are moved to `quarantine/` (never deleted, never
 /// overwritten), so the frames they should have been are captured again.
-pub fn prepare_resume(dir: &Path) -> Result<Inspection> {
+///
+/// A torn last journal line is cut off first (before anything appends), so the frame it
+/// described is missing and captured again. Only files inside the folder are ever moved; the
+/// lock proves no other process is capturing into it meanwhile.
+pub fn prepare_resume(lock: &ScanLock) -> Result<Inspection> {
+    let dir = lock.dir();
+    cut_torn_journal_tail(lock)?;
     let inspection = inspect(dir)?;
-    let quarantine = dir.join("quarantine");
+    let quarantine = dir.join(QUARANTINE);
+    refuse_symlink(&quarantine)?;
     let stamp = folder_timestamp(SystemTime::now());
     for problem in &inspection.problems {
         match problem {
             Problem::Temporary { file } => {
-                let path = dir.join(file);
+                let path = inside(dir, Path::new(file))?;
                 std::fs::remove_file(&path)
                     .with_context(|| format!("cannot remove {}", path.display()))?;
             }
             Problem::ChecksumMismatch { file } | Problem::Uncommitted { file } => {
                 std::fs::create_dir_all(&quarantine)
                     .with_context(|| format!("cannot create {}", quarantine.display()))?;
-                let from = dir.join(file);
+                let from = inside(dir, Path::new(file))?;
                 let to = quarantine.join(format!("{}.{stamp}", file.replace('/', "_")));
                 std::fs::rename(&from, &to).with_context(|| {
                     format!("cannot move {} to {}", from.display(), to.display())
@@ -962,4 +1190,56 @@ pub fn prepare_resume(dir: &Path) -> Result<Inspection> {
     }
     sync_dir(dir)?;
     Ok(inspection)
+}
+
+/// `dir/relative`, if `relative` is a plain relative path (no root, no `..`): the one way a
+/// file name read from a scan folder becomes a path to act on.
+fn inside(dir: &Path, relative: &Path) -> Result<PathBuf> {
+    let plain = relative.components().count() > 0
+        && relative
+            .components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)));
+    if !plain {
+        bail!(
+            "{}: {:?} is not a path inside the scan folder",
+            dir.display(),
+            relative.display()
+        );
+    }
+    Ok(dir.join(relative))
+}
+
+/// `dir/relative` if it is a regular file reached without symbolic links (so it is inside the
+/// scan folder), `None` if it does not exist; an error naming it if it is anything else.
+fn frame_file_inside(dir: &Path, relative: &Path) -> Result<Option<PathBuf>> {
+    let full = inside(dir, relative)?;
+    let mut path = dir.to_path_buf();
+    for component in relative.components() {
+        path.push(component);
+        match std::fs::symlink_metadata(&path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+            Ok(meta) if meta.file_type().is_symlink() => refuse_symlink(&path)?,
+            Ok(_) => {}
+        }
+    }
+    if !full.is_file() {
+        bail!(
+            "{} is not a regular file; a scan's frames are regular files inside its folder",
+            full.display()
+        );
+    }
+    Ok(Some(full))
+}
+
+/// Fails, naming `path`, if it is a symbolic link: a scan folder's files must be its own, not
+/// links to files elsewhere that a resume would read or move.
+fn refuse_symlink(path: &Path) -> Result<()> {
+    if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
+        bail!(
+            "{} is a symbolic link; a scan folder's files must be regular files inside it (replace the link with the file, or move it out)",
+            path.display()
+        );
+    }
+    Ok(())
 }

@@ -458,6 +458,14 @@ fn queue_add_refuses_what_rig_scan_refuses_and_queues_nothing() {
         &["add", "scan", "--object", "cup", "--sim", "--scan-dir", "x"],
     );
     assert!(!output.status.success());
+    // An object name that would put the scan outside the store.
+    let output = queue(&root, &["add", "scan", "--object", "../cup", "--sim"]);
+    assert!(!output.status.success());
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        error.contains("object name \"../cup\" is not allowed"),
+        "{error}"
+    );
     assert!(Queue::open(&root).unwrap().jobs().unwrap().is_empty());
     let _ = std::fs::remove_dir_all(&root);
 }

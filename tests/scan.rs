@@ -1,9 +1,12 @@
 //! `rig scan` as an operator and a power cut meet it: a full simulated scan; a scanner killed
 //! (SIGKILL) at 20 random moments and resumed each time, ending with every frame committed
 //! exactly once and no temporary files; damaged frames found by `rig verify` and recaptured by
-//! `--resume`; Ctrl-C, SIGTERM and SIGHUP each leaving a resumable scan.
+//! `--resume`; Ctrl-C, SIGTERM and SIGHUP each leaving a resumable scan; a torn last journal
+//! line cut off and its frame recaptured; journal lines and links that point outside the scan
+//! refused without moving anything; object names that would leave the store refused; and a
+//! second resume or reconstruction of a scan being captured refused at once, naming its pid.
 
-use mvps_rig::store::{Problem, inspect, read_journal, read_manifest};
+use mvps_rig::store::{Problem, ScanWriter, inspect, read_journal, read_manifest};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -289,4 +292,190 @@ fn sigterm_is_handled_like_ctrl_c_and_leaves_a_resumable_scan() {
 #[test]
 fn sighup_is_handled_like_ctrl_c_and_leaves_a_resumable_scan() {
     a_signal_leaves_a_resumable_scan("sighup", "HUP");
+}
+
+/// A complete small scan in a fresh store named `name`: (store root, scan folder).
+fn a_small_complete_scan(name: &str) -> (PathBuf, PathBuf) {
+    let root = store(name);
+    run(rig()
+        .args(SCAN)
+        .args(["--views", "2", "--lights", "3", "--out"])
+        .arg(&root));
+    let dir = the_scan_folder(&root).unwrap();
+    (root, dir)
+}
+
+fn failure(command: &mut Command) -> String {
+    let output = command.output().expect("run rig");
+    assert!(
+        !output.status.success(),
+        "must fail:\n{}",
+        String::from_utf8_lossy(&output.stdout)
+    );
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+#[test]
+fn a_torn_last_journal_line_is_cut_off_and_its_frame_recaptured_on_resume() {
+    // Power lost mid-append: half a line, or a whole line whose newline never made it. Either
+    // way the append never completed, so the frame is not committed and the resume appends
+    // its new line after the cut.
+    for (case, keep_of_last_line) in [("half", 0.5), ("no-newline", 1.0)] {
+        let (root, dir) = a_small_complete_scan(&format!("torn-{case}"));
+        let journal = dir.join("journal.jsonl");
+        let text = std::fs::read_to_string(&journal).unwrap();
+        let body = text.strip_suffix('\n').unwrap();
+        let last_start = body.rfind('\n').unwrap() + 1;
+        let keep = last_start + ((body.len() - last_start) as f64 * keep_of_last_line) as usize;
+        std::fs::write(&journal, &body[..keep]).unwrap();
+        let lines_before = read_journal(&dir).unwrap().len();
+        assert_eq!(
+            lines_before,
+            2 * 4 - 1,
+            "{case}: the torn line is not committed"
+        );
+
+        run(rig().arg("scan").arg("--resume").arg(&dir));
+        assert_complete_and_clean(&dir);
+        assert!(std::fs::read_to_string(&journal).unwrap().ends_with('\n'));
+        // The torn line's frame file had no journal line: kept aside, captured again.
+        assert_eq!(
+            std::fs::read_dir(dir.join("quarantine")).unwrap().count(),
+            1,
+            "{case}"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}
+
+#[test]
+fn a_journal_line_naming_a_file_outside_the_scan_is_refused_and_nothing_outside_moves() {
+    let (root, dir) = a_small_complete_scan("outside");
+    let victim = root.join("victim.png");
+    std::fs::write(&victim, b"not the scan's").unwrap();
+    let journal = dir.join("journal.jsonl");
+    let original = std::fs::read_to_string(&journal).unwrap();
+    for bad in ["../../victim.png".to_string(), victim.display().to_string()] {
+        let mut lines: Vec<String> = original.lines().map(String::from).collect();
+        lines[1] = lines[1].replace("views/v000/l000.png", &bad);
+        assert_ne!(lines[1], original.lines().nth(1).unwrap());
+        std::fs::write(&journal, lines.join("\n") + "\n").unwrap();
+        let error = failure(rig().arg("scan").arg("--resume").arg(&dir));
+        assert!(
+            error.contains("journal.jsonl line 2") && error.contains(&format!("{bad:?}")),
+            "{error}"
+        );
+        let report = failure(rig().arg("verify").arg(&dir));
+        assert!(report.contains("journal.jsonl line 2"), "{report}");
+        assert_eq!(std::fs::read(&victim).unwrap(), b"not the scan's");
+    }
+    std::fs::write(&journal, &original).unwrap();
+
+    // A view folder that is a link to another folder: its files are not the scan's.
+    let elsewhere = root.join("elsewhere");
+    std::fs::create_dir(&elsewhere).unwrap();
+    std::fs::write(elsewhere.join("l000.png"), b"someone else's").unwrap();
+    std::fs::write(elsewhere.join("l007.png"), b"someone else's").unwrap();
+    std::fs::rename(dir.join("views/v001"), root.join("v001")).unwrap();
+    std::os::unix::fs::symlink(&elsewhere, dir.join("views/v001")).unwrap();
+    let error = failure(rig().arg("scan").arg("--resume").arg(&dir));
+    assert!(
+        error.contains("views/v001") && error.contains("symbolic link"),
+        "{error}"
+    );
+    assert_eq!(
+        std::fs::read_dir(&elsewhere).unwrap().count(),
+        2,
+        "nothing outside the scan folder is moved"
+    );
+    assert!(!dir.join("quarantine").exists());
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn an_object_or_profile_name_that_would_leave_the_store_is_refused_and_nothing_is_created() {
+    let root = store("names");
+    let escaped = format!("rig-scan-escaped-{}", std::process::id());
+    let outside = std::env::temp_dir().join(&escaped);
+    for (flag, name) in [
+        ("--object", format!("../{escaped}")),
+        ("--object", outside.display().to_string()),
+        ("--object", "a/b".to_string()),
+        ("--object", "..".to_string()),
+        ("--object", String::new()),
+        ("--object", ".queue".to_string()),
+        ("--profile", "../default".to_string()),
+    ] {
+        let mut command = rig();
+        command.args([
+            "scan",
+            "--sim",
+            "--fast-sim",
+            "--views",
+            "1",
+            "--lights",
+            "1",
+        ]);
+        if flag != "--object" {
+            command.args(["--object", "vase"]);
+        }
+        command.arg("--out").arg(&root).arg(flag).arg(&name);
+        let output = command.output().unwrap();
+        let error = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{flag} {name:?}: {error}");
+        assert!(error.contains("is not allowed"), "{flag} {name:?}: {error}");
+    }
+    assert!(!outside.exists(), "nothing outside the store");
+    assert!(!root.exists(), "nothing in the store either");
+    // A plain name still scans.
+    run(rig()
+        .args(SCAN)
+        .args(["--views", "1", "--lights", "1", "--out"])
+        .arg(&root));
+    assert!(the_scan_folder(&root).is_some());
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_second_resume_or_reconstruction_of_a_scan_being_captured_fails_at_once_naming_its_pid() {
+    let root = store("lock");
+    let (mut child, folder) = a_scan_mid_capture(&root);
+    let holder = format!("pid {}", child.id());
+    for command in [
+        rig().arg("scan").arg("--resume").arg(&folder),
+        rig()
+            .arg("reconstruct")
+            .arg(&folder)
+            .args(["--device", "cpu"]),
+    ] {
+        let error = failure(command);
+        assert!(
+            error.contains("is in use by") && error.contains(&holder),
+            "{error}"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "refused while the first scan still captures, not after it"
+        );
+    }
+    // The lock dies with its holder: a killed scan resumes at once.
+    child.kill().unwrap();
+    child.wait().unwrap();
+    run(rig().arg("scan").arg("--resume").arg(&folder));
+    assert_complete_and_clean(&folder);
+    std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn a_scan_writer_holds_its_folder_until_dropped() {
+    let (root, dir) = a_small_complete_scan("writer-lock");
+    let writer = ScanWriter::reopen(&dir).unwrap();
+    let error = ScanWriter::reopen(&dir).err().unwrap().to_string();
+    assert!(
+        error.contains(&format!("pid {} (capture)", std::process::id())),
+        "{error}"
+    );
+    drop(writer);
+    ScanWriter::reopen(&dir).unwrap();
+    std::fs::remove_dir_all(&root).unwrap();
 }

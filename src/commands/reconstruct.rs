@@ -167,6 +167,9 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let compute = args.device.resolve();
     let gpu = compute == ComputeDevice::Wgpu;
     let (scan_dir, recon_dir, mesh_path) = resolve_paths(&args)?;
+    // The scan folder (a DiLiGenT-MV folder's imported copy included) is locked for the whole
+    // run, so it is not reconstructed while it is still being captured, or twice at once.
+    let _lock = crate::store::ScanLock::acquire_if_writable(&scan_dir, "reconstruction")?;
     let options = options_from_args(&args, gpu);
     let device = compute.device();
     eprintln!(

@@ -7,12 +7,15 @@
 //! sequencer wait; a frame is never dropped. Ctrl-C finishes the frame in flight, commits what
 //! was captured and leaves a resumable scan; so do SIGTERM (a service manager or `kill`) and
 //! SIGHUP (the terminal closed), so no stop short of SIGKILL leaves an LED lit.
+//!
+//! A scan holds its folder's lock ([`ScanLock`]) from before a resume looks at it until the
+//! process ends, so a second capture or resume of the same folder fails at once.
 
 use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::load_profile;
 use crate::store::{
-    FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings,
-    encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    FrameKind, HardwareSettings, ScanLock, ScanManifest, ScanWriter, SimulationSettings,
+    check_name, encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -43,11 +46,12 @@ pub const DEFAULT_SIM_LEDS: u16 = 96;
 /// Arguments of `rig scan`.
 #[derive(Debug, Args)]
 pub struct ScanArgs {
-    /// What is on the turntable; names the scan folder (STORE/OBJECT/TIMESTAMP).
-    #[arg(long, required_unless_present = "resume")]
+    /// What is on the turntable; names the scan folder (STORE/OBJECT/TIMESTAMP): letters,
+    /// digits, `-`, `_` and `.` (not first).
+    #[arg(long, required_unless_present = "resume", value_parser = parse_object_name)]
     pub object: Option<String>,
     /// Scan profile from rig.toml, or a built-in one (default, quick).
-    #[arg(long, default_value = "default")]
+    #[arg(long, default_value = "default", value_parser = parse_profile_name)]
     pub profile: String,
     /// Use the simulated rig (controller firmware on a pty, rendering camera).
     #[arg(long)]
@@ -141,6 +145,21 @@ pub fn sim_target(name: &str, rig: &sim::scene::RigGeometry) -> Result<Calibrati
     })
 }
 
+/// `--object`: a name that is one plain folder name of the store ([`check_name`]), so
+/// `--object ../x` is refused before anything is created.
+fn parse_object_name(text: &str) -> Result<String, String> {
+    check_name("object", text)
+        .map(|()| text.to_string())
+        .map_err(|e| e.to_string())
+}
+
+/// `--profile`: the same rule as object names (a profile name is recorded in scan.toml).
+fn parse_profile_name(text: &str) -> Result<String, String> {
+    check_name("profile", text)
+        .map(|()| text.to_string())
+        .map_err(|e| e.to_string())
+}
+
 pub fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
     let (w, h) = text
         .split_once(['x', 'X'])
@@ -202,16 +221,25 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let started = Instant::now();
     let config = load_found()?;
     apply_rig_toml(&mut args, config.as_ref());
+    // Callers that build ScanArgs themselves skip clap's checks; the names become folders.
+    if args.resume.is_none() {
+        if let Some(object) = &args.object {
+            check_name("object", object)?;
+        }
+        check_name("profile", &args.profile)?;
+    }
     let resumed = match &args.resume {
         Some(dir) => {
-            let inspection =
-                prepare_resume(dir).with_context(|| format!("cannot resume {}", dir.display()))?;
-            Some((dir.clone(), read_manifest(dir)?, inspection.committed))
+            let cannot_resume = || format!("cannot resume {}", dir.display());
+            // Locked before anything is inspected or moved, and held to the end of the scan.
+            let lock = ScanLock::acquire(dir, "capture").with_context(cannot_resume)?;
+            let inspection = prepare_resume(&lock).with_context(cannot_resume)?;
+            Some((dir.clone(), read_manifest(dir)?, inspection.committed, lock))
         }
         None => None,
     };
     let simulation = match &resumed {
-        Some((_, manifest, _)) => manifest.simulation.clone(),
+        Some((_, manifest, _, _)) => manifest.simulation.clone(),
         None if args.sim => Some(SimulationSettings {
             mesh: args.mesh.clone(),
             material: args.material.clone(),
@@ -223,7 +251,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
         None => None,
     };
     let hardware = match &resumed {
-        Some((_, manifest, _)) => manifest.hardware.clone(),
+        Some((_, manifest, _, _)) => manifest.hardware.clone(),
         None => match (&args.port, &args.camera) {
             (Some(port), Some(camera)) => Some(HardwareSettings {
                 port: port.clone(),
@@ -236,7 +264,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     };
     let resolution = resumed
         .as_ref()
-        .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
+        .map_or(args.resolution, |(_, m, _, _)| (m.width, m.height));
     let session = match (&simulation, &hardware) {
         (Some(simulation), _) => {
             let config = simulated_rig_config(simulation, resolution)?;
@@ -277,7 +305,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let rig = session.rig();
 
     let (dir, plan, writer, committed_before) = match resumed {
-        Some((dir, manifest, committed)) => {
+        Some((dir, manifest, committed, lock)) => {
             if let (Session::Hardware(_), Some(hardware)) = (&session, &manifest.hardware) {
                 hardware
                     .check_same_camera(
@@ -288,7 +316,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     .with_context(|| format!("cannot resume {}", dir.display()))?;
             }
             let plan = plan_from_manifest(&manifest)?;
-            let writer = ScanWriter::reopen(&dir)?;
+            let writer = ScanWriter::reopen_locked(lock)?;
             println!(
                 "resuming {} ({} frames already committed)",
                 dir.display(),

@@ -159,8 +159,10 @@ const USAGE_EXIT: i32 = 2;
 /// Words of error messages that mean the rig (or the machine) had a passing fault. They come
 /// from the drivers' typed errors (`rig::error`) and the scan command's own resume hint, which
 /// it adds to every failure during capture (a device that stopped answering mid-scan).
-const TRANSIENT_MARKS: [&str; 10] = [
+const TRANSIENT_MARKS: [&str; 11] = [
     "it can be resumed",
+    // Another process holds the scan folder's lock (store::ScanLock): it ends, then this runs.
+    "is in use by",
     "did not answer",
     "disappeared",
     "delivered no frame",
