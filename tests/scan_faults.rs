@@ -1,6 +1,7 @@
 //! Hardware faults during a scan, on the simulated rig: camera time-outs are retried, a pulled
 //! serial cable is reconnected, and a fault that persists stops the scan cleanly — resumable,
-//! with the reason.
+//! with the reason — and says whether retrying can help: a dead camera can come back, a
+//! refusal (an LED the controller does not have) never passes.
 
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
@@ -136,7 +137,9 @@ async fn a_camera_that_stays_dead_stops_the_scan_with_the_reason_and_leaves_it_r
     let plan = plan(2, 4);
     let (dir, writer) = writer("dead", &plan, &sim);
     let (outcome, committed, _) = capture_all(&sim, &plan, writer).await;
-    let error = outcome.unwrap_err().to_string();
+    let error = outcome.unwrap_err();
+    assert!(error.retry_can_help(), "a camera can come back: {error}");
+    let error = error.to_string();
     assert!(
         error.contains("view 0") && error.contains("no frame within"),
         "{error}"
@@ -149,5 +152,24 @@ async fn a_camera_that_stays_dead_stops_the_scan_with_the_reason_and_leaves_it_r
             .all(|p| matches!(p, mvps_rig::store::Problem::Missing { .. })),
         "only missing frames: {problems:?}"
     );
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refusal_stops_the_scan_saying_retrying_cannot_help() {
+    let sim = simulated(CameraBehaviour {
+        frame_interval: None,
+        ..Default::default()
+    })
+    .await;
+    let mut plan = plan(1, 2);
+    // The simulated controller has 8 LEDs: it refuses LED 200 as out of range, every time.
+    plan.lights.push(200);
+    let (dir, writer) = writer("refusal", &plan, &sim);
+    let (outcome, committed, _) = capture_all(&sim, &plan, writer).await;
+    let error = outcome.unwrap_err();
+    assert!(error.to_string().contains("out of range"), "{error}");
+    assert!(!error.retry_can_help(), "{error}");
+    assert_eq!(committed, 3, "the frames before the refusal are kept");
     std::fs::remove_dir_all(dir).unwrap();
 }

@@ -166,6 +166,48 @@ pub enum HardwareError {
     },
 }
 
+impl ControllerError {
+    /// Whether trying again later (a resume, a queue's retry) can succeed: false for a refusal
+    /// that the same request meets every time (a value out of range, not homed, a feature or
+    /// protocol the controller lacks, another controller on the port), true for what passes
+    /// (no answer, a garbled frame, an unplugged cable, a fault a re-home clears).
+    pub fn retry_can_help(&self) -> bool {
+        match self {
+            ControllerError::Refused { code, .. } => !matches!(
+                code,
+                ErrorCode::OutOfRange
+                    | ErrorCode::NotHomed
+                    | ErrorCode::UnknownMessage
+                    | ErrorCode::VersionMismatch
+                    | ErrorCode::Unsupported
+            ),
+            ControllerError::ProtocolMismatch { .. } | ControllerError::Changed { .. } => false,
+            _ => true,
+        }
+    }
+}
+
+impl HardwareError {
+    /// Whether trying again later can succeed (see [`ControllerError::retry_can_help`]): a
+    /// refusal or a missing capability cannot; a device that timed out, vanished or failed in
+    /// a way this driver does not know can. Unknown camera failures count as passing, as a
+    /// camera that stopped streaming usually streams again after reopening.
+    pub fn retry_can_help(&self) -> bool {
+        use crate::grbl::GrblError;
+        match self {
+            HardwareError::Controller(e) => e.retry_can_help(),
+            HardwareError::Grbl(
+                GrblError::NotHomed { .. }
+                | GrblError::ReferenceLost { .. }
+                | GrblError::UnsupportedVersion { .. }
+                | GrblError::Settings { .. },
+            ) => false,
+            HardwareError::Unsupported { .. } => false,
+            _ => true,
+        }
+    }
+}
+
 /// "ports that exist: …", or that there are none: the tail of every port-not-found message.
 pub(crate) fn describe_ports(available: &[String]) -> String {
     if available.is_empty() {

@@ -139,6 +139,18 @@ pub enum SequenceError {
     WriterGone,
 }
 
+impl SequenceError {
+    /// Whether resuming the sequence can succeed without changing anything first (see
+    /// [`HardwareError::retry_can_help`]). A writer that stopped is counted as passing: its
+    /// own error (a full disk, say) tells the operator what to free.
+    pub fn retry_can_help(&self) -> bool {
+        match self {
+            SequenceError::Hardware { source, .. } => source.retry_can_help(),
+            SequenceError::WriterGone => true,
+        }
+    }
+}
+
 /// Progress after each frame: (frames done, frames in the plan).
 pub type Progress = Box<dyn FnMut(usize, usize) + Send>;
 

@@ -441,7 +441,19 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     .await
     .with_context(resume_hint)?;
     progress.finish_and_clear();
-    let outcome = outcome.with_context(resume_hint)?;
+    // Only an error that can pass says "it can be resumed" (the queue retries on those words);
+    // a refusal says what to do first, so nothing retries it all night.
+    let outcome = outcome.map_err(|error| {
+        let hint = if error.retry_can_help() {
+            resume_hint()
+        } else {
+            format!(
+                "scan stopped by a refusal that retrying cannot fix; fix its cause, then continue with: rig scan --resume {}",
+                dir.display()
+            )
+        };
+        anyhow::Error::new(error).context(hint)
+    })?;
     let complete = outcome == SequenceOutcome::Complete;
     if complete {
         writer.finish()?;

@@ -990,6 +990,26 @@ mod tests {
             FailureKind::Permanent
         );
         assert_eq!(classify(Exit::Code(1), None), FailureKind::Permanent);
+        // `rig scan` words a refusal so that it is not retried (commands::scan), and a scan
+        // folder held by another process so that it is.
+        assert_eq!(
+            classify(
+                Exit::Code(1),
+                Some(
+                    "scan stopped by a refusal that retrying cannot fix; fix its cause, then continue with: rig scan --resume x: view 0, Light(200): controller on /dev/pts/3 refused SetLight: a value is out of range"
+                )
+            ),
+            FailureKind::Permanent
+        );
+        assert_eq!(
+            classify(
+                Exit::Code(1),
+                Some(
+                    "cannot resume x: scan folder x is in use by pid 42 (capture): x/scan.lock is locked"
+                )
+            ),
+            FailureKind::Transient
+        );
     }
 
     #[test]
