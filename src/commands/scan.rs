@@ -5,13 +5,17 @@
 //! Capture and persistence overlap: the sequencer hands frames to a bounded channel, and a
 //! writer thread encodes them in parallel and commits them in order. A full channel makes the
 //! sequencer wait; a frame is never dropped. Ctrl-C finishes the frame in flight, commits what
-//! was captured and leaves a resumable scan.
+//! was captured and leaves a resumable scan; so do SIGTERM (a service manager or `kill`) and
+//! SIGHUP (the terminal closed), so no stop short of SIGKILL leaves an LED lit.
+//!
+//! A scan holds its folder's lock ([`ScanLock`]) from before a resume looks at it until the
+//! process ends, so a second capture or resume of the same folder fails at once.
 
 use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::load_profile;
 use crate::store::{
-    FrameKind, HardwareSettings, ScanManifest, ScanWriter, SimulationSettings,
-    encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    FrameKind, HardwareSettings, ScanLock, ScanManifest, ScanWriter, SimulationSettings,
+    check_name, encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -24,6 +28,7 @@ use sim::synthetic::{ObjectSource, SyntheticScanConfig};
 use sim::targets::{CalibrationScene, CalibrationTarget};
 use sim::{CameraBehaviour, SimulateRig, SimulatedRig, SimulatedRigConfig};
 use std::collections::HashSet;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -41,11 +46,12 @@ pub const DEFAULT_SIM_LEDS: u16 = 96;
 /// Arguments of `rig scan`.
 #[derive(Debug, Args)]
 pub struct ScanArgs {
-    /// What is on the turntable; names the scan folder (STORE/OBJECT/TIMESTAMP).
-    #[arg(long, required_unless_present = "resume")]
+    /// What is on the turntable; names the scan folder (STORE/OBJECT/TIMESTAMP): letters,
+    /// digits, `-`, `_` and `.` (not first).
+    #[arg(long, required_unless_present = "resume", value_parser = parse_object_name)]
     pub object: Option<String>,
     /// Scan profile from rig.toml, or a built-in one (default, quick).
-    #[arg(long, default_value = "default")]
+    #[arg(long, default_value = "default", value_parser = parse_profile_name)]
     pub profile: String,
     /// Use the simulated rig (controller firmware on a pty, rendering camera).
     #[arg(long)]
@@ -139,6 +145,21 @@ pub fn sim_target(name: &str, rig: &sim::scene::RigGeometry) -> Result<Calibrati
     })
 }
 
+/// `--object`: a name that is one plain folder name of the store ([`check_name`]), so
+/// `--object ../x` is refused before anything is created.
+fn parse_object_name(text: &str) -> Result<String, String> {
+    check_name("object", text)
+        .map(|()| text.to_string())
+        .map_err(|e| e.to_string())
+}
+
+/// `--profile`: the same rule as object names (a profile name is recorded in scan.toml).
+fn parse_profile_name(text: &str) -> Result<String, String> {
+    check_name("profile", text)
+        .map(|()| text.to_string())
+        .map_err(|e| e.to_string())
+}
+
 pub fn parse_resolution(text: &str) -> Result<(u32, u32), String> {
     let (w, h) = text
         .split_once(['x', 'X'])
@@ -172,21 +193,26 @@ pub struct ScanSummary {
 pub async fn run(args: ScanArgs) -> Result<()> {
     let summary = scan(args).await?;
     let rate = summary.committed as f64 / summary.elapsed.as_secs_f64().max(1e-9);
-    if summary.complete {
-        println!(
+    // Written, not println!: after SIGHUP the terminal may be gone, and the scan is already
+    // safe on disk, so a lost summary line is no reason to panic.
+    let mut out = std::io::stdout();
+    let _ = if summary.complete {
+        writeln!(
+            out,
             "scan complete: {} ({} frames committed in {:.1} s, {rate:.1} frames/s)",
             summary.dir.display(),
             summary.committed,
             summary.elapsed.as_secs_f64()
-        );
+        )
     } else {
-        println!(
+        writeln!(
+            out,
             "scan interrupted: {} ({} frames committed); continue with: rig scan --resume {}",
             summary.dir.display(),
             summary.committed,
             summary.dir.display()
-        );
-    }
+        )
+    };
     Ok(())
 }
 
@@ -195,16 +221,25 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let started = Instant::now();
     let config = load_found()?;
     apply_rig_toml(&mut args, config.as_ref());
+    // Callers that build ScanArgs themselves skip clap's checks; the names become folders.
+    if args.resume.is_none() {
+        if let Some(object) = &args.object {
+            check_name("object", object)?;
+        }
+        check_name("profile", &args.profile)?;
+    }
     let resumed = match &args.resume {
         Some(dir) => {
-            let inspection =
-                prepare_resume(dir).with_context(|| format!("cannot resume {}", dir.display()))?;
-            Some((dir.clone(), read_manifest(dir)?, inspection.committed))
+            let cannot_resume = || format!("cannot resume {}", dir.display());
+            // Locked before anything is inspected or moved, and held to the end of the scan.
+            let lock = ScanLock::acquire(dir, "capture").with_context(cannot_resume)?;
+            let inspection = prepare_resume(&lock).with_context(cannot_resume)?;
+            Some((dir.clone(), read_manifest(dir)?, inspection.committed, lock))
         }
         None => None,
     };
     let simulation = match &resumed {
-        Some((_, manifest, _)) => manifest.simulation.clone(),
+        Some((_, manifest, _, _)) => manifest.simulation.clone(),
         None if args.sim => Some(SimulationSettings {
             mesh: args.mesh.clone(),
             material: args.material.clone(),
@@ -216,7 +251,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
         None => None,
     };
     let hardware = match &resumed {
-        Some((_, manifest, _)) => manifest.hardware.clone(),
+        Some((_, manifest, _, _)) => manifest.hardware.clone(),
         None => match (&args.port, &args.camera) {
             (Some(port), Some(camera)) => Some(HardwareSettings {
                 port: port.clone(),
@@ -229,7 +264,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     };
     let resolution = resumed
         .as_ref()
-        .map_or(args.resolution, |(_, m, _)| (m.width, m.height));
+        .map_or(args.resolution, |(_, m, _, _)| (m.width, m.height));
     let session = match (&simulation, &hardware) {
         (Some(simulation), _) => {
             let config = simulated_rig_config(simulation, resolution)?;
@@ -270,7 +305,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let rig = session.rig();
 
     let (dir, plan, writer, committed_before) = match resumed {
-        Some((dir, manifest, committed)) => {
+        Some((dir, manifest, committed, lock)) => {
             if let (Session::Hardware(_), Some(hardware)) = (&session, &manifest.hardware) {
                 hardware
                     .check_same_camera(
@@ -281,7 +316,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     .with_context(|| format!("cannot resume {}", dir.display()))?;
             }
             let plan = plan_from_manifest(&manifest)?;
-            let writer = ScanWriter::reopen(&dir)?;
+            let writer = ScanWriter::reopen_locked(lock)?;
             println!(
                 "resuming {} ({} frames already committed)",
                 dir.display(),
@@ -375,11 +410,17 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
 
     let cancel = Arc::new(AtomicBool::new(false));
     let on_signal = Arc::clone(&cancel);
+    // Registered here, before the first frame, rather than inside the task: a signal between
+    // spawning and the task's first poll would otherwise take the default action (exit).
+    let stop = stop_signals()?;
     tokio::spawn(async move {
-        if tokio::signal::ctrl_c().await.is_ok() {
-            eprintln!("interrupted: finishing the frame in flight");
-            on_signal.store(true, Ordering::SeqCst);
-        }
+        let signal = stop.await;
+        on_signal.store(true, Ordering::SeqCst);
+        // After SIGHUP the terminal may be gone: a failed write must not stop anything.
+        let _ = writeln!(
+            std::io::stderr(),
+            "interrupted ({signal}): finishing the frame in flight"
+        );
     });
 
     let progress = progress_bar(plan.frames().count() as u64);
@@ -400,7 +441,19 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     .await
     .with_context(resume_hint)?;
     progress.finish_and_clear();
-    let outcome = outcome.with_context(resume_hint)?;
+    // Only an error that can pass says "it can be resumed" (the queue retries on those words);
+    // a refusal says what to do first, so nothing retries it all night.
+    let outcome = outcome.map_err(|error| {
+        let hint = if error.retry_can_help() {
+            resume_hint()
+        } else {
+            format!(
+                "scan stopped by a refusal that retrying cannot fix; fix its cause, then continue with: rig scan --resume {}",
+                dir.display()
+            )
+        };
+        anyhow::Error::new(error).context(hint)
+    })?;
     let complete = outcome == SequenceOutcome::Complete;
     if complete {
         writer.finish()?;
@@ -410,6 +463,39 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
         committed,
         complete,
         elapsed: started.elapsed(),
+    })
+}
+
+/// A future that resolves, with the signal's name, at the first SIGINT (Ctrl-C), SIGTERM or
+/// SIGHUP: every polite stop ends a scan the same way, its frame in flight committed, its LEDs
+/// off and the scan resumable. Elsewhere only Ctrl-C.
+#[cfg(unix)]
+fn stop_signals() -> Result<impl std::future::Future<Output = &'static str>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let listen = |kind: SignalKind, name: &str| {
+        signal(kind).with_context(|| format!("cannot listen for {name}"))
+    };
+    let mut interrupt = listen(SignalKind::interrupt(), "SIGINT")?;
+    let mut terminate = listen(SignalKind::terminate(), "SIGTERM")?;
+    let mut hangup = listen(SignalKind::hangup(), "SIGHUP")?;
+    Ok(async move {
+        tokio::select! {
+            _ = interrupt.recv() => "SIGINT",
+            _ = terminate.recv() => "SIGTERM",
+            _ = hangup.recv() => "SIGHUP",
+        }
+    })
+}
+
+/// Ctrl-C only, where there are no Unix signals.
+#[cfg(not(unix))]
+fn stop_signals() -> Result<impl std::future::Future<Output = &'static str>> {
+    Ok(async {
+        match tokio::signal::ctrl_c().await {
+            Ok(()) => "Ctrl-C",
+            // No way to listen: never resolve, as before when ctrl_c failed.
+            Err(_) => std::future::pending().await,
+        }
     })
 }
 

@@ -159,8 +159,10 @@ const USAGE_EXIT: i32 = 2;
 /// Words of error messages that mean the rig (or the machine) had a passing fault. They come
 /// from the drivers' typed errors (`rig::error`) and the scan command's own resume hint, which
 /// it adds to every failure during capture (a device that stopped answering mid-scan).
-const TRANSIENT_MARKS: [&str; 10] = [
+const TRANSIENT_MARKS: [&str; 11] = [
     "it can be resumed",
+    // Another process holds the scan folder's lock (store::ScanLock): it ends, then this runs.
+    "is in use by",
     "did not answer",
     "disappeared",
     "delivered no frame",
@@ -988,6 +990,26 @@ mod tests {
             FailureKind::Permanent
         );
         assert_eq!(classify(Exit::Code(1), None), FailureKind::Permanent);
+        // `rig scan` words a refusal so that it is not retried (commands::scan), and a scan
+        // folder held by another process so that it is.
+        assert_eq!(
+            classify(
+                Exit::Code(1),
+                Some(
+                    "scan stopped by a refusal that retrying cannot fix; fix its cause, then continue with: rig scan --resume x: view 0, Light(200): controller on /dev/pts/3 refused SetLight: a value is out of range"
+                )
+            ),
+            FailureKind::Permanent
+        );
+        assert_eq!(
+            classify(
+                Exit::Code(1),
+                Some(
+                    "cannot resume x: scan folder x is in use by pid 42 (capture): x/scan.lock is locked"
+                )
+            ),
+            FailureKind::Transient
+        );
     }
 
     #[test]
