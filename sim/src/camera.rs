@@ -1,8 +1,9 @@
 //! Cameras of the simulated rig, behind `rig::Camera` like the hardware backends:
 //!
-//! - [`VirtualCamera`] renders what the simulated controller's state shows — the turntable
-//!   angle and the lit LEDs are read from the firmware state machine itself, never passed in by
-//!   the sequencer — on demand from a [`RadianceSource`] (an object scan, [`SyntheticScanSource`],
+//! - [`VirtualCamera`] renders what the controller's state shows — the turntable angle and
+//!   the lit LEDs are read from the firmware itself through a [`RigView`] (the simulated
+//!   controller's state machine, or the emulated board's output probe), never passed in by the
+//!   sequencer — on demand from a [`RadianceSource`] (an object scan, [`SyntheticScanSource`],
 //!   or a calibration target, [`crate::targets::CalibrationScene`]), with a per-LED radiance
 //!   cache.
 //! - [`ReplayCamera`] returns recorded frames of an existing dataset (DiLiGenT-MV, or anything
@@ -237,11 +238,67 @@ fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
         .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-fn illumination(controller: &SimController) -> Illumination {
-    controller.inspect(|c| Illumination {
-        position_steps: c.position_steps(),
-        leds: c.led_levels().to_vec(),
-    })
+/// What a simulated camera sees of the rig it stands on: where the turntable is and which LEDs
+/// are lit, right now. The simulated controller is one ([`SimController`] reads its firmware
+/// state machine); the emulated board's output probe is another
+/// ([`crate::emulated_board::BoardProbe`]), so the cameras image whatever really drives the
+/// rig, never what the sequencer believes it asked for.
+pub trait RigView: Send + Sync {
+    /// The controller, for messages (its port).
+    fn describe(&self) -> String;
+    /// Steps per turntable revolution (position 0 is the index).
+    fn steps_per_rev(&self) -> u32;
+    /// The LED level that means full brightness.
+    fn max_led_level(&self) -> u16;
+    /// Whether the controller drives a camera trigger line.
+    fn has_trigger(&self) -> bool;
+    /// The rig now.
+    fn now(&self) -> RigState;
+}
+
+/// The rig at one moment, as a [`RigView`] sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RigState {
+    /// Turntable position, steps from the index.
+    pub position_steps: i32,
+    /// Level of each LED as it shines (all 0 while the chain is blanked).
+    pub leds: Vec<u16>,
+    /// Whether the camera trigger line is high.
+    pub trigger_active: bool,
+}
+
+impl RigView for SimController {
+    fn describe(&self) -> String {
+        self.path().display().to_string()
+    }
+
+    fn steps_per_rev(&self) -> u32 {
+        self.inspect(|c| c.config().steps_per_rev)
+    }
+
+    fn max_led_level(&self) -> u16 {
+        self.inspect(|c| c.config().max_led_level)
+    }
+
+    fn has_trigger(&self) -> bool {
+        self.inspect(|c| c.config().has_trigger)
+    }
+
+    fn now(&self) -> RigState {
+        self.inspect(|c| RigState {
+            position_steps: c.position_steps(),
+            leds: c.led_levels().to_vec(),
+            trigger_active: c.trigger_active(),
+        })
+    }
+}
+
+fn illumination(rig: &dyn RigView) -> Illumination {
+    let state = rig.now();
+    Illumination {
+        position_steps: state.position_steps,
+        leds: state.leds,
+    }
 }
 
 /// What a [`VirtualCamera`] shows: the noise-free radiance of the scene on the rig for any
@@ -339,7 +396,7 @@ impl RadianceSource for SyntheticScanSource {
 /// A camera that renders the simulated rig as the simulated controller has it right now.
 pub struct VirtualCamera {
     source: Arc<dyn RadianceSource>,
-    controller: Arc<SimController>,
+    controller: Arc<dyn RigView>,
     stream: Mutex<Stream>,
     radiance: Mutex<RadianceCache>,
 }
@@ -360,7 +417,7 @@ impl VirtualCamera {
     /// the controller must agree.
     pub fn new(
         scan: Arc<SyntheticScan>,
-        controller: Arc<SimController>,
+        controller: Arc<dyn RigView>,
         behaviour: CameraBehaviour,
     ) -> Self {
         Self::with_source(
@@ -374,7 +431,7 @@ impl VirtualCamera {
     /// source and the controller must agree.
     pub fn with_source(
         source: Arc<dyn RadianceSource>,
-        controller: Arc<SimController>,
+        controller: Arc<dyn RigView>,
         behaviour: CameraBehaviour,
     ) -> Self {
         let exposure_us = source.sensor().exposure_us;
@@ -398,8 +455,7 @@ impl VirtualCamera {
         if let Some(r) = lock(&self.radiance).images.get(&key) {
             return r.clone();
         }
-        let steps_per_rev = self.controller.inspect(|c| c.config().steps_per_rev);
-        let angle = steps_to_angle(position_steps, steps_per_rev);
+        let angle = steps_to_angle(position_steps, self.controller.steps_per_rev());
         let radiance = match led {
             Some(led) => Some(self.source.radiance(angle, led)),
             None => self.source.ambient(angle),
@@ -422,7 +478,7 @@ impl VirtualCamera {
             Some(ambient) => ambient.as_ref().clone(),
             None => vec![0.0f32; (w * h) as usize],
         };
-        let max_level = self.controller.inspect(|c| c.config().max_led_level.max(1)) as f32;
+        let max_level = self.controller.max_led_level().max(1) as f32;
         let led_count = self.source.led_count();
         for (led, &level) in state.leds.iter().enumerate() {
             if level == 0 || led >= led_count {
@@ -454,7 +510,7 @@ impl Camera for VirtualCamera {
     fn describe(&self) -> String {
         format!(
             "simulated camera on {} showing {}",
-            self.controller.path().display(),
+            self.controller.describe(),
             self.source.describe()
         )
     }
@@ -477,7 +533,7 @@ impl Camera for VirtualCamera {
     }
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
-        let shot = lock(&self.stream).next(illumination(&self.controller));
+        let shot = lock(&self.stream).next(illumination(self.controller.as_ref()));
         let radiance = blocking(|| self.render(&shot.shown));
         let sensor = self.sensor(shot.exposure_us, shot.gain);
         let data = blocking(|| sensor.expose(&radiance, shot.sequence));
@@ -486,7 +542,7 @@ impl Camera for VirtualCamera {
     }
 
     fn supports_trigger(&self) -> bool {
-        self.controller.inspect(|c| c.config().has_trigger)
+        self.controller.has_trigger()
     }
 
     /// The frame's timestamp is its exposure start since the stream began.
@@ -501,13 +557,14 @@ impl Camera for VirtualCamera {
         // Triggers are edges: a pulse already under way when the camera arms is missed.
         let mut seen_low = false;
         let shown = loop {
-            let (active, state) = self.controller.inspect(|c| {
-                let state = Illumination {
-                    position_steps: c.position_steps(),
-                    leds: c.led_levels().to_vec(),
-                };
-                (c.trigger_active(), state)
-            });
+            let now = self.controller.now();
+            let (active, state) = (
+                now.trigger_active,
+                Illumination {
+                    position_steps: now.position_steps,
+                    leds: now.leds,
+                },
+            );
             if active && seen_low {
                 break state;
             }
@@ -521,7 +578,7 @@ impl Camera for VirtualCamera {
             tokio::time::sleep(TRIGGER_POLL).await;
         };
         // The frame is read out when the exposure (the strobe) ends.
-        while self.controller.inspect(|c| c.trigger_active()) && Instant::now() < deadline {
+        while self.controller.now().trigger_active && Instant::now() < deadline {
             tokio::time::sleep(TRIGGER_POLL).await;
         }
         let (exposure_us, gain, sequence, timestamp) = {
@@ -597,13 +654,13 @@ impl FrameSource for DiligentDataset {
 /// sum of frames when several are lit, the dark frame when none is).
 pub struct ReplayCamera<S: FrameSource> {
     source: S,
-    controller: Arc<SimController>,
+    controller: Arc<dyn RigView>,
     stream: Mutex<Stream>,
 }
 
 impl<S: FrameSource> ReplayCamera<S> {
     /// Plays `source` back on `controller`'s rig.
-    pub fn new(source: S, controller: Arc<SimController>, behaviour: CameraBehaviour) -> Self {
+    pub fn new(source: S, controller: Arc<dyn RigView>, behaviour: CameraBehaviour) -> Self {
         Self {
             source,
             controller,
@@ -612,7 +669,7 @@ impl<S: FrameSource> ReplayCamera<S> {
     }
 
     fn view_of(&self, position_steps: i32) -> usize {
-        let steps_per_rev = self.controller.inspect(|c| c.config().steps_per_rev);
+        let steps_per_rev = self.controller.steps_per_rev();
         let views = self.source.views().max(1);
         let turns = steps_to_angle(position_steps, steps_per_rev) / TAU;
         ((turns * views as f64).round() as i64).rem_euclid(views as i64) as usize
@@ -672,7 +729,7 @@ impl<S: FrameSource> Camera for ReplayCamera<S> {
     }
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
-        let shot = lock(&self.stream).next(illumination(&self.controller));
+        let shot = lock(&self.stream).next(illumination(self.controller.as_ref()));
         let data = blocking(|| self.compose(&shot.shown))?;
         shot.deliver(&self.describe(), self.resolution(), data)
             .await

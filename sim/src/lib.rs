@@ -12,6 +12,8 @@
 //! - [`camera`]: the virtual camera (renders what the simulated firmware's state shows) and
 //!   dataset replay; [`targets`]: calibration targets (chessboard, chrome and matte spheres)
 //!   with exact ground truth; [`simulated_rig`] assembles the whole simulated [`Rig`](::rig::Rig).
+//! - [`emulated_board`]: the real controller firmware cross-built and booted in QEMU, with the
+//!   output probe a virtual camera renders from.
 //! - Dataset formats: [`diligent`] (DiLiGenT-MV layout), [`npy`] (ground-truth arrays).
 //!
 //! What it is not: a mock. It speaks the wire protocol over a real tty, and the state it
@@ -22,6 +24,7 @@ pub mod camera;
 pub mod controller;
 pub mod demo;
 pub mod diligent;
+pub mod emulated_board;
 pub mod grbl;
 pub mod lights;
 pub mod material;
@@ -36,7 +39,8 @@ pub mod synthetic;
 pub mod targets;
 
 pub use camera::{
-    CameraBehaviour, FrameSource, RadianceSource, ReplayCamera, SyntheticScanSource, VirtualCamera,
+    CameraBehaviour, FrameSource, RadianceSource, ReplayCamera, RigState, RigView,
+    SyntheticScanSource, VirtualCamera,
 };
 pub use controller::{
     ExecutedRequest, FaultInjection, SimController, SimControllerConfig, SimError,

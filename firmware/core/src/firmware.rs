@@ -119,6 +119,17 @@ where
         &self.leds
     }
 
+    /// The levels the LED chain holds latched, one per LED (what it shows unless blanked).
+    pub fn latched_levels(&self) -> &[u16] {
+        let leds = self.controller.led_levels().len();
+        &self.latched[..leds]
+    }
+
+    /// Whether the camera trigger line was last driven high.
+    pub fn trigger_high(&self) -> bool {
+        self.trigger_on
+    }
+
     /// The lines (for tests and diagnostics).
     pub fn lines(&mut self) -> &mut Lines<TRIG, EN, STALL, FAULT> {
         &mut self.lines

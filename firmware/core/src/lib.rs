@@ -11,7 +11,9 @@
 //!   chain, camera trigger;
 //! - [`boot`]: the boot counter reported in `Hello`;
 //! - [`emulated`]: a step-counting turntable with an index flag, for boards without a motor
-//!   (the QEMU build) and for tests.
+//!   (the QEMU build) and for tests;
+//! - [`probe`]: the line the emulated board reports its outputs in, for the host's virtual
+//!   camera.
 //!
 //! What it is not for: clocks, pin multiplexing, UART/USB drivers and interrupt vectors —
 //! those are in the board crates (`firmware/lm3s6965`, `firmware/rp2040`).
@@ -23,6 +25,7 @@ pub mod boot;
 pub mod emulated;
 pub mod firmware;
 pub mod leds;
+pub mod probe;
 pub mod stepgen;
 
 pub use axis::{SharedStepGenerator, TimerAxis};

@@ -1,10 +1,11 @@
 //! Rig controller firmware for the LM3S6965 (Cortex-M3) as QEMU's `lm3s6965evb` models it.
 //!
-//! This is the build CI runs (`tests/firmware_qemu.rs`): QEMU puts UART0 on a pseudo-terminal
+//! This is the build CI runs (`sim/tests/firmware_qemu.rs`, `tests/firmware_scan.rs`): QEMU puts UART0 on a pseudo-terminal
 //! and the host's real serial driver talks to this firmware through it. Everything above the
 //! registers is `firmware-core`, the same code the RP2040 board runs.
 //!
-//! Real peripherals (QEMU models them): UART0 (the host link), SSI0 (the TLC5947 chain's SCLK
+//! Real peripherals (QEMU models them): UART0 (the host link), UART1 (the output probe a
+//! virtual camera renders from, [`firmware_core::probe`]), SSI0 (the TLC5947 chain's SCLK
 //! and SIN; the bits go out on QEMU's SSI bus), GPIO port B (STEP, DIR, EN, XLAT, BLANK,
 //! TRIGGER), SysTick (the step timer and the clock), the watchdog (resets the chip when the
 //! main loop stops feeding it), SYSCTL (the MAC address in USER0/USER1 is the board serial).
@@ -46,6 +47,7 @@ const INDEX_WIDTH_STEPS: u32 = 16;
 
 const SYSCTL: usize = 0x400F_E000;
 const UART0: usize = 0x4000_C000;
+const UART1: usize = 0x4000_D000;
 const SSI0: usize = 0x4000_8000;
 const GPIO_B: usize = 0x4000_5000;
 /// On the evaluation board the SSI bus also reaches an OLED display (PD0 selects between it
@@ -217,33 +219,33 @@ impl Watchdog for Wdt0 {
     }
 }
 
-/// UART0: 115 200 baud 8N1 with FIFOs (QEMU forwards bytes at once whatever the rate).
-struct Uart0;
+/// A UART at 115 200 baud 8N1 with FIFOs (QEMU forwards bytes at once whatever the rate).
+struct Uart(usize);
 
-impl Uart0 {
-    const DR: usize = UART0;
-    const FR: usize = UART0 + 0x018;
-    const IBRD: usize = UART0 + 0x024;
-    const FBRD: usize = UART0 + 0x028;
-    const LCRH: usize = UART0 + 0x02C;
-    const CTL: usize = UART0 + 0x030;
+impl Uart {
+    const DR: usize = 0x000;
+    const FR: usize = 0x018;
+    const IBRD: usize = 0x024;
+    const FBRD: usize = 0x028;
+    const LCRH: usize = 0x02C;
+    const CTL: usize = 0x030;
     const FR_RXFE: u32 = 1 << 4;
     const FR_TXFF: u32 = 1 << 5;
 
-    fn init() -> Self {
-        write_reg(Self::CTL, 0);
+    fn init(base: usize) -> Self {
+        write_reg(base + Self::CTL, 0);
         // 50 MHz / (16 × 115 200) = 27.127: IBRD 27, FBRD round(0.127 × 64) = 8.
-        write_reg(Self::IBRD, 27);
-        write_reg(Self::FBRD, 8);
-        write_reg(Self::LCRH, (0b11 << 5) | (1 << 4));
-        write_reg(Self::CTL, (1 << 9) | (1 << 8) | 1);
-        Self
+        write_reg(base + Self::IBRD, 27);
+        write_reg(base + Self::FBRD, 8);
+        write_reg(base + Self::LCRH, (0b11 << 5) | (1 << 4));
+        write_reg(base + Self::CTL, (1 << 9) | (1 << 8) | 1);
+        Self(base)
     }
 
     fn read_available(&mut self, buf: &mut [u8]) -> usize {
         let mut n = 0;
-        while n < buf.len() && read_reg(Self::FR) & Self::FR_RXFE == 0 {
-            buf[n] = read_reg(Self::DR) as u8;
+        while n < buf.len() && read_reg(self.0 + Self::FR) & Self::FR_RXFE == 0 {
+            buf[n] = read_reg(self.0 + Self::DR) as u8;
             n += 1;
         }
         n
@@ -251,11 +253,91 @@ impl Uart0 {
 
     fn write_some(&mut self, bytes: &[u8]) -> usize {
         let mut n = 0;
-        while n < bytes.len() && read_reg(Self::FR) & Self::FR_TXFF == 0 {
-            write_reg(Self::DR, bytes[n] as u32);
+        while n < bytes.len() && read_reg(self.0 + Self::FR) & Self::FR_TXFF == 0 {
+            write_reg(self.0 + Self::DR, bytes[n] as u32);
             n += 1;
         }
         n
+    }
+}
+
+/// The output probe on UART1 ([`firmware_core::probe`]): what a camera would see of this
+/// board, reported when an output changes, every [`PROBE_MOVING_US`] while the table turns
+/// and every [`PROBE_HEARTBEAT_US`] otherwise (so a camera that starts late learns the state).
+struct Probe {
+    uart: Uart,
+    table_steps: i64,
+    trigger: bool,
+    blanked: bool,
+    levels: [u16; CHIPS * firmware_core::leds::CHANNELS_PER_CHIP],
+    sent_at_us: Option<u64>,
+}
+
+const PROBE_MOVING_US: u64 = 10_000;
+const PROBE_HEARTBEAT_US: u64 = 100_000;
+const PROBE_LINE: usize =
+    firmware_core::probe::max_line_len(CHIPS * firmware_core::leds::CHANNELS_PER_CHIP);
+
+impl Probe {
+    fn new(uart: Uart) -> Self {
+        Self {
+            uart,
+            table_steps: 0,
+            trigger: false,
+            blanked: true,
+            levels: [0; CHIPS * firmware_core::leds::CHANNELS_PER_CHIP],
+            sent_at_us: None,
+        }
+    }
+
+    /// Reports the outputs if they are due. Called after each `service` and before the host's
+    /// bytes go out, so the line describing a change reaches the host no later than the reply
+    /// acknowledging it.
+    fn report(
+        &mut self,
+        now_us: u64,
+        table_steps: i64,
+        moving: bool,
+        trigger: bool,
+        blanked: bool,
+        levels: &[u16],
+    ) {
+        let since_us = self.sent_at_us.map(|at| now_us.saturating_sub(at));
+        let outputs_changed = trigger != self.trigger
+            || blanked != self.blanked
+            || levels != &self.levels[..levels.len().min(self.levels.len())];
+        let moved = table_steps != self.table_steps;
+        let due = match since_us {
+            None => true,
+            Some(since_us) => {
+                outputs_changed
+                    || (moved && (!moving || since_us >= PROBE_MOVING_US))
+                    || since_us >= PROBE_HEARTBEAT_US
+            }
+        };
+        if !due {
+            return;
+        }
+        let leds = levels.len().min(self.levels.len());
+        self.levels[..leds].copy_from_slice(&levels[..leds]);
+        self.table_steps = table_steps;
+        self.trigger = trigger;
+        self.blanked = blanked;
+        self.sent_at_us = Some(now_us);
+        let mut line = [0u8; PROBE_LINE];
+        let observation = firmware_core::probe::Observation {
+            table_steps,
+            trigger,
+            blanked,
+            levels: &self.levels[..leds],
+        };
+        let Some(len) = firmware_core::probe::encode(&observation, &mut line) else {
+            return;
+        };
+        let mut at = 0;
+        while at < len {
+            at += self.uart.write_some(&line[at..len]);
+        }
     }
 }
 
@@ -264,9 +346,9 @@ fn clock_init() {
     let rcc = read_reg(SYSCTL + 0x060);
     let rcc = (rcc & !(0xF << 23) & !(1 << 11)) | (3 << 23) | (1 << 22);
     write_reg(SYSCTL + 0x060, rcc);
-    // Clock the watchdog, UART0, SSI0 and GPIO ports B, C and D.
+    // Clock the watchdog, UART0, UART1, SSI0 and GPIO ports B, C and D.
     write_reg(SYSCTL + 0x100, read_reg(SYSCTL + 0x100) | (1 << 3));
-    write_reg(SYSCTL + 0x104, read_reg(SYSCTL + 0x104) | 1 | (1 << 4));
+    write_reg(SYSCTL + 0x104, read_reg(SYSCTL + 0x104) | 0b11 | (1 << 4));
     write_reg(SYSCTL + 0x108, read_reg(SYSCTL + 0x108) | 0b1110);
 }
 
@@ -412,7 +494,8 @@ fn main() -> ! {
         driver_fault: Inactive,
     };
     let mut firmware = Firmware::new(config, &SHARED, leds, lines, Wdt0::start());
-    let mut uart = Uart0::init();
+    let mut uart = Uart::init(UART0);
+    let mut probe = Probe::new(Uart::init(UART1));
 
     core.SYST.set_clock_source(SystClkSource::Core);
     core.SYST.set_reload(SYSCLK_HZ / TICK_HZ - 1);
@@ -427,6 +510,22 @@ fn main() -> ! {
         let n = uart.read_available(&mut received);
         let now_us = critical_section::with(|cs| TICKS.borrow(cs).get()) * US_PER_TICK;
         firmware.service(now_us, &received[..n]);
+        let (table_steps, moving) = critical_section::with(|cs| {
+            let table = TABLE.borrow_ref(cs);
+            let steps = table.as_ref().map_or(0, |t| t.mechanical_steps());
+            (
+                steps - INDEX_AT_STEPS as i64,
+                SHARED.borrow_ref(cs).is_moving(),
+            )
+        });
+        probe.report(
+            now_us,
+            table_steps,
+            moving,
+            firmware.trigger_high(),
+            firmware.leds().is_blanked(),
+            firmware.latched_levels(),
+        );
         if pending_at == pending_len {
             pending_at = 0;
             pending_len = firmware.pop_output(&mut pending);

@@ -1,13 +1,9 @@
-//! The real firmware, emulated: cross-builds `firmware/lm3s6965` (the same `firmware-core`
-//! the RP2040 board runs), boots it in QEMU's `lm3s6965evb` with UART0 on a pseudo-terminal,
-//! and runs the host's serial driver against it with the link tests the simulated controller
-//! passes in `tests/controller_link.rs`: hello, home, moves with MotionDone, lights and levels,
-//! strobe, host-silence auto-off, corrupted and dropped bytes, and a reset mid-scan.
-//!
-//! Emulated, not real: the turntable (a step counter fed by the firmware's STEP pulses, with
-//! an index flag 700 steps from power-on) and the LED chain's far end (QEMU's SSI bus takes the
-//! bits). Everything else — step generation on the timer tick, index homing, the protocol,
-//! the watchdog, the boot counter — is the firmware's own code on an emulated Cortex-M3.
+//! The real firmware, emulated (`sim::emulated_board`): cross-builds `firmware/lm3s6965` (the
+//! same `firmware-core` the RP2040 board runs), boots it in QEMU's `lm3s6965evb` with UART0
+//! on a pseudo-terminal, and runs the host's serial driver against it with the link tests the
+//! simulated controller passes in `tests/controller_link.rs`: hello, home, moves with
+//! MotionDone, lights and levels, strobe, host-silence auto-off, corrupted and dropped bytes,
+//! and a reset mid-scan. `tests/firmware_scan.rs` captures a scan through it.
 //!
 //! Skips with a message when `qemu-system-arm` (Debian package `qemu-system-arm`) or the
 //! `thumbv7m-none-eabi` Rust target (`rustup target add thumbv7m-none-eabi`) is missing.
@@ -15,16 +11,16 @@
 use firmware_protocol::{Event, FaultCode, Request, Response};
 use rig::{ControllerError, ControllerOptions, LinkEvent, SerialController};
 use serialport::{SerialPort, TTYPort};
-use std::io::{BufRead, BufReader, Read, Write};
+use sim::emulated_board::{
+    EmulatedBoard, LEDS, STEPS_PER_REV, build_lm3s6965, cross_build, has_rust_target, memory_use,
+    missing_tools,
+};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
 
-/// The emulated board's settings (firmware/lm3s6965/src/main.rs).
-const STEPS_PER_REV: u32 = 3200;
-const LEDS: u16 = 96;
 /// The LED safety timeout the test build is compiled with (30 s in a normal build).
 const SAFETY_TIMEOUT_MS: u32 = 1500;
 
@@ -34,85 +30,10 @@ static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 /// One direction of the noisy line: (noise seed, from, to).
 type Direction = (u64, Box<dyn SerialPort>, Box<dyn SerialPort>);
 
-fn firmware_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware/lm3s6965")
-}
-
-/// Why the emulated-firmware tests cannot run here, if they cannot.
-fn missing_tools() -> Option<String> {
-    if Command::new("qemu-system-arm")
-        .arg("--version")
-        .output()
-        .is_err()
-    {
-        return Some("qemu-system-arm not found (Debian: apt-get install qemu-system-arm)".into());
-    }
-    if !has_rust_target("thumbv7m-none-eabi") {
-        return Some(
-            "Rust target thumbv7m-none-eabi missing (rustup target add thumbv7m-none-eabi)".into(),
-        );
-    }
-    None
-}
-
-/// Builds the firmware once per test run (a separate target folder: the outer cargo holds the
-/// lock on its own) and prints its flash and RAM use.
+/// Builds the firmware once per test run and prints its flash and RAM use.
 fn firmware_elf() -> &'static Result<PathBuf, String> {
     static ELF: OnceLock<Result<PathBuf, String>> = OnceLock::new();
-    ELF.get_or_init(|| {
-        cross_build(
-            &firmware_dir(),
-            "thumbv7m-none-eabi",
-            "firmware-lm3s6965",
-            &[("RIG_SAFETY_TIMEOUT_MS", SAFETY_TIMEOUT_MS.to_string())],
-        )
-    })
-}
-
-/// `cargo build --release` of a board crate for `target`; prints the image's flash and RAM.
-fn cross_build(
-    crate_dir: &Path,
-    target: &str,
-    binary: &str,
-    env: &[(&str, String)],
-) -> Result<PathBuf, String> {
-    let outer = std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target"));
-    let target_dir = outer.join(format!("{binary}-cross"));
-    let started = Instant::now();
-    let status = Command::new(env!("CARGO"))
-        // From the crate's folder, so its .cargo/config.toml (linker scripts) applies.
-        .current_dir(crate_dir)
-        .args(["build", "--release", "--locked", "--target", target])
-        .env("CARGO_TARGET_DIR", &target_dir)
-        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
-        .env_remove("RUSTFLAGS")
-        .status()
-        .map_err(|e| format!("cannot run cargo: {e}"))?;
-    if !status.success() {
-        return Err(format!("cross-building {} failed", crate_dir.display()));
-    }
-    let elf = target_dir.join(target).join("release").join(binary);
-    let bytes = std::fs::read(&elf).map_err(|e| format!("{}: {e}", elf.display()))?;
-    let (flash, ram) = memory_use(&bytes).ok_or("not a 32-bit ELF")?;
-    eprintln!(
-        "{binary} ({target}, release): flash {flash} bytes, RAM {ram} bytes (static; the \
-         stack comes on top); built in {:.1} s",
-        started.elapsed().as_secs_f64()
-    );
-    Ok(elf)
-}
-
-fn has_rust_target(target: &str) -> bool {
-    let Ok(sysroot) = Command::new("rustc").args(["--print", "sysroot"]).output() else {
-        return false;
-    };
-    let sysroot = String::from_utf8_lossy(&sysroot.stdout).trim().to_string();
-    Path::new(&sysroot)
-        .join("lib/rustlib")
-        .join(target)
-        .exists()
+    ELF.get_or_init(|| build_lm3s6965(SAFETY_TIMEOUT_MS))
 }
 
 #[test]
@@ -123,7 +44,7 @@ fn the_rp2040_firmware_cross_builds_and_fits_the_pico() {
         );
         return;
     }
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware/rp2040");
+    let dir = sim::emulated_board::firmware_dir().join("rp2040");
     let elf = cross_build(&dir, "thumbv6m-none-eabi", "firmware-rp2040", &[]).unwrap();
     let (flash, ram) = memory_use(&std::fs::read(elf).unwrap()).unwrap();
     assert!(
@@ -132,137 +53,16 @@ fn the_rp2040_firmware_cross_builds_and_fits_the_pico() {
     );
 }
 
-/// Flash and RAM bytes of an ELF32 image: allocated sections in flash (below 0x2000_0000),
-/// in RAM (from it), with `.data` counted in both (its initial values live in flash).
-fn memory_use(elf: &[u8]) -> Option<(u64, u64)> {
-    let u16_at = |at: usize| Some(u16::from_le_bytes(elf.get(at..at + 2)?.try_into().ok()?));
-    let u32_at = |at: usize| Some(u32::from_le_bytes(elf.get(at..at + 4)?.try_into().ok()?));
-    if elf.get(..5)? != b"\x7fELF\x01" {
-        return None;
-    }
-    let (shoff, shentsize, shnum) = (
-        u32_at(0x20)? as usize,
-        u16_at(0x2E)? as usize,
-        u16_at(0x30)?,
-    );
-    const SHF_ALLOC: u32 = 2;
-    const SHT_NOBITS: u32 = 8;
-    let (mut flash, mut ram) = (0u64, 0u64);
-    for i in 0..shnum as usize {
-        let header = shoff + i * shentsize;
-        let (kind, flags, addr, size) = (
-            u32_at(header + 4)?,
-            u32_at(header + 8)?,
-            u32_at(header + 12)?,
-            u32_at(header + 20)? as u64,
-        );
-        if flags & SHF_ALLOC == 0 {
-            continue;
-        }
-        if addr >= 0x2000_0000 {
-            ram += size;
-            if kind != SHT_NOBITS {
-                flash += size;
-            }
-        } else {
-            flash += size;
-        }
-    }
-    Some((flash, ram))
-}
-
-/// A running emulated board.
+/// A running emulated board, by the names the tests below use.
 struct Qemu {
-    child: Child,
+    board: EmulatedBoard,
     pty: PathBuf,
-    monitor: PathBuf,
-    _dir: tempdir::Dir,
-}
-
-mod tempdir {
-    /// A scratch folder removed on drop.
-    pub struct Dir(pub std::path::PathBuf);
-    impl Drop for Dir {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_dir_all(&self.0);
-        }
-    }
 }
 
 impl Qemu {
-    fn boot(elf: &Path) -> Qemu {
-        let dir =
-            std::env::temp_dir().join(format!("rig-qemu-{}-{}", std::process::id(), rand_suffix()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let monitor = dir.join("monitor.sock");
-        let mut child = Command::new("qemu-system-arm")
-            .args([
-                "-M",
-                "lm3s6965evb",
-                "-nographic",
-                "-serial",
-                "pty",
-                "-monitor",
-            ])
-            .arg(format!("unix:{},server,nowait", monitor.display()))
-            .arg("-kernel")
-            .arg(elf)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("qemu-system-arm starts");
-        // QEMU names the pty on stdout or stderr depending on its version: read both.
-        let (tx, rx) = std::sync::mpsc::channel();
-        for stream in [
-            Box::new(child.stdout.take().unwrap()) as Box<dyn Read + Send>,
-            Box::new(child.stderr.take().unwrap()),
-        ] {
-            let tx = tx.clone();
-            std::thread::spawn(move || {
-                for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                    if let Some(at) = line.find("/dev/pts/") {
-                        let path = line[at..]
-                            .split_whitespace()
-                            .next()
-                            .unwrap_or("")
-                            .to_string();
-                        let _ = tx.send(path);
-                    }
-                }
-            });
-        }
-        let pty = rx
-            .recv_timeout(Duration::from_secs(10))
-            .expect("QEMU prints its pty");
-        Qemu {
-            child,
-            pty: PathBuf::from(pty),
-            monitor,
-            _dir: tempdir::Dir(dir),
-        }
-    }
-
-    /// A QEMU monitor command (`system_reset`).
     fn monitor(&self, command: &str) {
-        let mut socket = std::os::unix::net::UnixStream::connect(&self.monitor).unwrap();
-        socket.write_all(format!("{command}\n").as_bytes()).unwrap();
-        std::thread::sleep(Duration::from_millis(200));
+        self.board.monitor(command).unwrap();
     }
-}
-
-impl Drop for Qemu {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn rand_suffix() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
 }
 
 /// A noisy cable between the host and the emulated board: a pty pair for the host, and two
@@ -361,7 +161,9 @@ async fn board() -> Option<(tokio::sync::MutexGuard<'static, ()>, Qemu)> {
         Ok(elf) => elf,
         Err(e) => panic!("{e}"),
     };
-    Some((guard, Qemu::boot(elf)))
+    let board = EmulatedBoard::boot(elf).unwrap();
+    let pty = board.host_port().to_path_buf();
+    Some((guard, Qemu { board, pty }))
 }
 
 fn motion_done(events: &mut tokio::sync::broadcast::Receiver<LinkEvent>) -> Vec<i32> {
