@@ -127,6 +127,18 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
         "reconstruction took {:.1} s",
         started.elapsed().as_secs_f64()
     );
+    // The host↔device boundary saw every iteration's traffic: the host-built batch (at least
+    // the four finite-difference taps of every ray sample, 3 floats each) goes up, and the
+    // loss comes back at least once.
+    let transfers = result.metrics.transfers;
+    eprintln!("per iteration: {transfers:?}");
+    assert_eq!(transfers.iterations, iterations);
+    let sample_taps_bytes = (96 * 4 * 24 * 4 * 3 * 4) as f64;
+    assert!(
+        transfers.host_to_device_bytes >= sample_taps_bytes,
+        "{transfers:?}"
+    );
+    assert!(transfers.syncs >= 1.0, "{transfers:?}");
     let points = ground_truth_points(&scan, 7);
     let fitted = surface_error_mm(&result.field, &result.normalisation, &points, &device).unwrap();
     let initial = mvps_rig::recon::field::SceneField::new(*result.field.architecture(), 1, &device);

@@ -327,15 +327,14 @@ impl CnnPs {
                     lit[k] = *ok;
                 }
                 let flat: Vec<f32> = built.iter().flat_map(|(m, _)| m.iter().copied()).collect();
-                let maps = Tensor::<4>::from_data(
-                    TensorData::new(flat, [chunk.len(), 1, MAP_SIZE, MAP_SIZE]),
+                let maps = crate::recon::transfer::upload(
+                    flat,
+                    [chunk.len(), 1, MAP_SIZE, MAP_SIZE],
                     &self.device,
                 );
                 let out = self.net.forward(maps, options.mc_samples > 1);
-                let data = out.into_data();
-                let values = data
-                    .as_slice::<f32>()
-                    .map_err(|e| anyhow::anyhow!("reading the network's output: {e:?}"))?;
+                let values = crate::recon::transfer::read_values(out)
+                    .context("reading the network's output")?;
                 for (k, v) in values.chunks_exact(3).enumerate() {
                     let in_view_frame =
                         Vector3::new(cos * v[0] + sin * v[1], -sin * v[0] + cos * v[1], v[2]);

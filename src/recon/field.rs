@@ -21,10 +21,11 @@
 //! in which the object fits the unit sphere; signed distances are in normalised units
 //! (multiply by `radius` for mm). Negative inside.
 
+use super::transfer;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softplus};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr_normal::sample_normal;
@@ -375,12 +376,14 @@ impl SceneField {
         self.log_alpha_scale.val().exp() / self.beta(cap)
     }
 
-    /// α and β as numbers, β at most `cap` (for the host-side sampler and the log).
+    /// α and β as numbers, β at most `cap` (for the host-side sampler and the log), in one
+    /// readback.
     pub fn alpha_beta(&self, cap: f32) -> (f32, f32) {
-        (
-            self.alpha(cap).into_scalar::<f32>(),
-            self.beta(cap).into_scalar::<f32>(),
-        )
+        let both = Tensor::cat(vec![self.alpha(cap), self.beta(cap)], 0);
+        match transfer::read_values(both).as_deref() {
+            Ok([alpha, beta]) => (*alpha, *beta),
+            _ => (f32::NAN, f32::NAN),
+        }
     }
 
     /// f_θ's raw output `[N, 1 + feature_dim]` (signed distance, then z) at `points`
@@ -392,19 +395,13 @@ impl SceneField {
         device: &Device,
     ) -> Tensor<2> {
         let n = points.len() / 3;
-        let x = Tensor::<2>::from_data(TensorData::new(points.to_vec(), [n, 3]), device);
+        let x = transfer::upload(points.to_vec(), [n, 3], device);
         let encoded = match self.architecture.encoding {
             Encoding::Fourier { octaves } => fourier(x.clone(), octaves),
             Encoding::HashGrid(spec) => {
                 let lookup = hash_lookup(points, &spec, active_levels);
-                let indices = Tensor::<1, Int>::from_data(
-                    TensorData::new(lookup.indices, [lookup.weights.len()]),
-                    device,
-                );
-                let weights = Tensor::<2>::from_data(
-                    TensorData::new(lookup.weights, [n * spec.levels * 8, 1]),
-                    device,
-                );
+                let indices = transfer::upload_indices(lookup.indices, device);
+                let weights = transfer::upload(lookup.weights, [n * spec.levels * 8, 1], device);
                 let rows = self.hash_table.val().select(0, indices) * weights;
                 let features: Tensor<2> = rows
                     .reshape([n * spec.levels, 8, spec.features])

@@ -7,7 +7,8 @@
 //! - [`field`]: the scene module (paper MLP or hash grid, radiance, VolSDF density);
 //! - [`optimise`]: rays, sampling, rendering, the loss of eq. 6, Adam, checkpoints;
 //! - [`pipeline`]: the whole run as `rig reconstruct` does it;
-//! - [`prior_cache`]: the priors kept on disk, so a rerun does not recompute them.
+//! - [`prior_cache`]: the priors kept on disk, so a rerun does not recompute them;
+//! - [`transfer`]: the host↔device boundary, where bytes and sync points are counted.
 
 pub mod data;
 pub mod field;
@@ -15,3 +16,4 @@ pub mod mesh;
 pub mod optimise;
 pub mod pipeline;
 pub mod prior_cache;
+pub mod transfer;

@@ -12,9 +12,10 @@
 //!    stratified over the ray (one quarter) — hierarchical sampling after NeuS/VolSDF, not
 //!    VolSDF's error-bounded sampler;
 //! 3. every sample is evaluated at the four vertices of a small tetrahedron around it: their
-//!    mean is f, their differences the gradient (∇f ≈ Σₖ eₖ f(x + h eₖ) / 4h, exact to O(h²)),
-//!    so normals and the Eikonal term need only first-order backprop (burn has no double
-//!    backward); h follows the finest active hash level;
+//!    mean is f, their differences the gradient (∇f ≈ Σₖ eₖ f(x + h eₖ) / 4h, first-order
+//!    accurate: see `tetrahedral_gradient`), so normals and the Eikonal term need only
+//!    first-order backprop (burn has no double backward); h follows the finest active hash
+//!    level;
 //! 4. σ = α Φ_β(−f), w_j = T_j (1 − exp(−σ_j δ_j)), the rendered intensity Σ w_j r_ψ(z, n, v, l)
 //!    and normal Σ w_j n_j, and the loss (the Eikonal expectation over the ray samples and
 //!    uniform points in the cube)
@@ -31,6 +32,7 @@
 
 use super::data::{Normalisation, ReconView, ViewPriors, depth_point, pixel_rays};
 use super::field::{Architecture, SceneField};
+use super::transfer::{self, IterationTransfers, TransferCounts};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -150,14 +152,18 @@ pub struct LossPoint {
 }
 
 impl LossPoint {
-    fn accumulate(&mut self, other: &LossPoint) {
-        self.total += other.total;
-        self.mvs += other.mvs;
-        self.ps += other.ps;
-        self.render += other.render;
-        self.mask += other.mask;
-        self.eikonal += other.eikonal;
-        self.beta = other.beta;
+    /// A point from the loss terms in [`LossTerms`]'s order, as read back.
+    fn from_terms(values: &[f32]) -> Self {
+        let at = |i: usize| values.get(i).copied().unwrap_or(f32::NAN) as f64;
+        LossPoint {
+            total: at(LossTerms::TOTAL),
+            mvs: at(LossTerms::MVS),
+            ps: at(LossTerms::PS),
+            render: at(LossTerms::RENDER),
+            mask: at(LossTerms::MASK),
+            eikonal: at(LossTerms::EIKONAL),
+            ..LossPoint::default()
+        }
     }
 
     fn scaled(mut self, k: f64) -> Self {
@@ -169,6 +175,20 @@ impl LossPoint {
         self.eikonal *= k;
         self
     }
+}
+
+/// One step's loss terms on the device, `[COUNT]` (detached from the graph): summed over a
+/// log interval there and read back once per interval, not once per term and step.
+struct LossTerms;
+
+impl LossTerms {
+    const TOTAL: usize = 0;
+    const MVS: usize = 1;
+    const PS: usize = 2;
+    const RENDER: usize = 3;
+    const MASK: usize = 4;
+    const EIKONAL: usize = 5;
+    const COUNT: usize = 6;
 }
 
 /// What a checkpoint records beside the weights.
@@ -203,6 +223,8 @@ pub struct Fitted {
     pub state: CheckpointState,
     /// Whether the run continued a checkpoint, and from which iteration.
     pub resumed_from: Option<usize>,
+    /// Host↔device traffic per iteration of this run ([`transfer`]).
+    pub transfers: IterationTransfers,
 }
 
 /// Per-view host data for ray sampling.
@@ -365,6 +387,58 @@ const TETRAHEDRON: [[f32; 3]; 4] = [
     [-1.0, 1.0, -1.0],
     [1.0, 1.0, 1.0],
 ];
+
+/// ∇f at the points whose f was taken at the four tetrahedron vertices x + h eₖ (`taps`,
+/// `[N, 4]` in [`TETRAHEDRON`]'s order): Σₖ eₖ f(x + h eₖ) / 4h, `[N, 3]`.
+///
+/// First-order accurate, not second: Σₖ eₖ = 0 and Σₖ eₖeₖᵀ = 4I cancel f and give ∇f, but
+/// every vertex of this tetrahedron has eₓ e_y e_z = 1, so the second-order term leaves
+/// h (f_yz, f_xz, f_xy): the error is O(h), exact only where the mixed second derivatives
+/// vanish (planes, spheres' axes). The taps' mean is f to O(h²) (h²/2 Δf).
+fn tetrahedral_gradient(taps: Tensor<2>, h: f32, device: &Device) -> Tensor<2> {
+    let tetra = transfer::upload(
+        TETRAHEDRON
+            .iter()
+            .flatten()
+            .map(|v| v / (4.0 * h))
+            .collect::<Vec<f32>>(),
+        [4, 3],
+        device,
+    );
+    taps.matmul(tetra)
+}
+
+/// VolSDF's density and rendering weights along rays (`sdf`, `deltas`: `[rays, samples]`;
+/// `alpha`, `beta`: `[1]`): Φ_β(−f), the Laplace CDF, and wⱼ = Tⱼ (1 − exp(−σⱼδⱼ)) with
+/// σ = α Φ_β(−f) and Tⱼ = exp(−Σ_{k<j} σₖδₖ). Returns (Φ_β(−f), w), both `[rays, samples]`.
+fn volsdf_weights(
+    sdf: Tensor<2>,
+    deltas: Tensor<2>,
+    alpha: Tensor<1>,
+    beta: Tensor<1>,
+    device: &Device,
+) -> (Tensor<2>, Tensor<2>) {
+    let [b, s] = sdf.dims();
+    // Φ_β(−f) = ½ + sign(−f)(½ − ½ exp(−|f|/β)).
+    let e = sdf
+        .clone()
+        .abs()
+        .div(beta.reshape([1, 1]).repeat_dim(0, b).repeat_dim(1, s))
+        .neg()
+        .exp()
+        .mul_scalar(0.5);
+    let phi = sdf.neg().sign() * (e.neg().add_scalar(0.5)) + 0.5;
+    let sigma = phi.clone() * alpha.reshape([1, 1]).repeat_dim(0, b).repeat_dim(1, s);
+    let tau = sigma * deltas;
+    // Exclusive prefix sum along the ray by a strictly upper-triangular matrix.
+    let upper: Vec<f32> = (0..s * s)
+        .map(|k| if k / s < k % s { 1.0 } else { 0.0 })
+        .collect();
+    let upper = transfer::upload(upper, [s, s], device);
+    let transmittance = tau.clone().matmul(upper).neg().exp();
+    let weights = transmittance * (tau.neg().exp().neg().add_scalar(1.0));
+    (phi, weights)
+}
 
 /// One batch, assembled on the host.
 struct Batch {
@@ -672,7 +746,7 @@ impl<'a> Optimiser<'a> {
         })
     }
 
-    /// One step's loss and its parts.
+    /// One step's loss and its terms (`[LossTerms::COUNT]`, detached, on the device).
     fn loss(
         &self,
         field: &SceneField,
@@ -681,7 +755,7 @@ impl<'a> Optimiser<'a> {
         h: f32,
         beta_cap: f32,
         device: &Device,
-    ) -> (Tensor<1>, LossPoint) {
+    ) -> (Tensor<1>, Tensor<1>) {
         let (b, s) = (batch.rays, batch.samples);
         let f_dim = 1 + self.architecture.feature_dim;
         let out = field.sdf_and_features(&batch.points, active, device);
@@ -692,18 +766,7 @@ impl<'a> Optimiser<'a> {
             .clone()
             .slice([0..n_all, 0..4, 0..1])
             .reshape([n_all, 4]);
-        let tetra = Tensor::<2>::from_data(
-            TensorData::new(
-                TETRAHEDRON
-                    .iter()
-                    .flatten()
-                    .map(|v| v / (4.0 * h))
-                    .collect::<Vec<f32>>(),
-                [4, 3],
-            ),
-            device,
-        );
-        let gradient = taps.clone().matmul(tetra); // [n_all, 3]
+        let gradient = tetrahedral_gradient(taps.clone(), h, device); // [n_all, 3]
         let grad_norm = gradient
             .clone()
             .powi_scalar(2)
@@ -723,36 +786,16 @@ impl<'a> Optimiser<'a> {
         let normals = gradient.slice([0..n_ray_points, 0..3])
             / grad_norm.slice([0..n_ray_points, 0..1]).repeat_dim(1, 3);
 
-        let alpha = field.alpha(beta_cap);
-        let beta = field.beta(beta_cap);
-        // Φ_β(−f) = ½ + sign(−f)(½ − ½ exp(−|f|/β)).
-        let e = sdf
-            .clone()
-            .abs()
-            .div(
-                beta.clone()
-                    .reshape([1, 1])
-                    .repeat_dim(0, b)
-                    .repeat_dim(1, s),
-            )
-            .neg()
-            .exp()
-            .mul_scalar(0.5);
-        let phi = sdf.clone().neg().sign() * (e.neg().add_scalar(0.5)) + 0.5;
-        let sigma = phi.clone() * alpha.reshape([1, 1]).repeat_dim(0, b).repeat_dim(1, s);
-        let deltas = Tensor::<2>::from_data(TensorData::new(batch.deltas, [b, s]), device);
-        let tau = sigma * deltas;
-        // Exclusive prefix sum along the ray by a strictly upper-triangular matrix.
-        let upper: Vec<f32> = (0..s * s)
-            .map(|k| if k / s < k % s { 1.0 } else { 0.0 })
-            .collect();
-        let upper = Tensor::<2>::from_data(TensorData::new(upper, [s, s]), device);
-        let transmittance = tau.clone().matmul(upper).neg().exp();
-        let weights = transmittance * (tau.neg().exp().neg().add_scalar(1.0)); // [b, s]
+        let deltas = transfer::upload(batch.deltas, [b, s], device);
+        let (phi, weights) = volsdf_weights(
+            sdf.clone(),
+            deltas,
+            field.alpha(beta_cap),
+            field.beta(beta_cap),
+            device,
+        );
 
-        let per_ray = |values: Vec<f32>, width: usize| {
-            Tensor::<2>::from_data(TensorData::new(values, [b, width]), device)
-        };
+        let per_ray = |values: Vec<f32>, width: usize| transfer::upload(values, [b, width], device);
         let repeat_samples = |t: Tensor<2>, width: usize| -> Tensor<2> {
             t.reshape([b, 1, width])
                 .repeat_dim(1, s)
@@ -768,19 +811,19 @@ impl<'a> Optimiser<'a> {
         } else {
             0.0
         });
-        let mut point = LossPoint {
-            eikonal: scalar(&eikonal),
-            ..LossPoint::default()
-        };
+        let mut terms_out: Vec<Tensor<1>> = (0..LossTerms::COUNT)
+            .map(|_| Tensor::zeros([1], device))
+            .collect();
+        terms_out[LossTerms::EIKONAL] = eikonal.clone().detach();
         if terms.render {
             let radiance = field
                 .radiance(features, normals.clone(), views, lights)
                 .reshape([b, s]);
             let rendered: Tensor<1> = (weights.clone() * radiance).sum_dim(1).reshape([b]);
-            let target = Tensor::<1>::from_data(TensorData::new(batch.target, [b]), device);
-            let w = Tensor::<1>::from_data(TensorData::new(batch.w_render, [b]), device);
+            let target = transfer::upload(batch.target, [b], device);
+            let w = transfer::upload(batch.w_render, [b], device);
             let render = ((rendered - target).abs() * w).sum().div_scalar(inside);
-            point.render = scalar(&render);
+            terms_out[LossTerms::RENDER] = render.clone().detach();
             total = total + render;
         }
         if terms.ps {
@@ -789,7 +832,7 @@ impl<'a> Optimiser<'a> {
             .sum_dim(1)
             .reshape([b, 3]);
             let prior = per_ray(batch.ps_normal, 3);
-            let w = Tensor::<1>::from_data(TensorData::new(batch.w_ps, [b]), device);
+            let w = transfer::upload(batch.w_ps, [b], device);
             let ps_err: Tensor<1> = (normal - prior)
                 .powi_scalar(2)
                 .sum_dim(1)
@@ -797,7 +840,7 @@ impl<'a> Optimiser<'a> {
                 .sqrt()
                 .reshape([b]);
             let ps = (ps_err * w).sum().div_scalar(inside);
-            point.ps = scalar(&ps);
+            terms_out[LossTerms::PS] = ps.clone().detach();
             total = total + ps;
         }
         if terms.mask {
@@ -812,29 +855,29 @@ impl<'a> Optimiser<'a> {
             // Each ray weighs the pixels it stands for. One-sided (the paper): the mean over
             // background pixels. Two-sided: the sum over all pixels per object pixel, so the
             // silhouette feels the same pull from either side.
-            let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask.clone(), [b]), device);
+            let w = transfer::upload(batch.w_mask.clone(), [b], device);
             let outside = batch.w_mask.iter().sum::<f32>();
             let object = batch.w_mask_inside.iter().sum::<f32>();
             let mut mask = (ce * w).sum();
             if object > 0.0 {
                 let ce_in = max_phi.clamp_min(1e-6).log().neg();
-                let w = Tensor::<1>::from_data(TensorData::new(batch.w_mask_inside, [b]), device);
+                let w = transfer::upload(batch.w_mask_inside, [b], device);
                 mask = (mask + (ce_in * w).sum()).div_scalar(object);
             } else {
                 mask = mask.div_scalar(outside.max(1e-6));
             }
-            point.mask = scalar(&mask);
+            terms_out[LossTerms::MASK] = mask.clone().detach();
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
         }
         let m = batch.mvs_points.len() / 3;
         if terms.mvs && m > 0 {
             let out = field.sdf_and_features(&batch.mvs_points, active, device);
             let mvs = out.slice([0..m, 0..1]).abs().sum().div_scalar(inside);
-            point.mvs = scalar(&mvs);
+            terms_out[LossTerms::MVS] = mvs.clone().detach();
             total = total + mvs;
         }
-        point.total = scalar(&total);
-        (total, point)
+        terms_out[LossTerms::TOTAL] = total.clone().detach();
+        (total, Tensor::cat(terms_out, 0))
     }
 
     /// Runs the optimisation on `device` (its autodiff twin trains), continuing the checkpoint
@@ -887,27 +930,24 @@ impl<'a> Optimiser<'a> {
         let mut optimiser = AdamConfig::new().with_epsilon(1e-15).init();
         let started = Instant::now();
         let seconds_before = state.seconds;
-        let mut window = LossPoint::default();
+        let mut window_terms: Option<Tensor<1>> = None;
         let mut window_count = 0usize;
+        let mut transfers = TransferCounts::default();
+        let first_iteration = state.iteration;
         for iteration in state.iteration..self.options.iterations {
             let (active, h) = self.schedule(iteration);
+            let counted_before = transfer::counts();
             let t0 = Instant::now();
             let batch = self.batch(&field.valid(), device, iteration, active, h)?;
             let t1 = Instant::now();
             let beta_cap = self.beta_cap(iteration);
-            let (loss, point) = self.loss(&field, batch, active, h, beta_cap, &autodiff);
+            let (loss, terms) = self.loss(&field, batch, active, h, beta_cap, &autodiff);
             let t2 = Instant::now();
-            if !point.total.is_finite() {
-                bail!(
-                    "the loss became {} at iteration {} (lower --learning-rate?)",
-                    point.total,
-                    iteration + 1
-                );
-            }
             let gradients = GradientsParams::from_grads(loss.backward(), &field);
             let t3 = Instant::now();
             field = optimiser.step(self.learning_rate(iteration), field, gradients);
-            // Where an iteration's time goes (`RUST_LOG=mvps_rig::recon::optimise=debug`).
+            // Where an iteration's time goes (`RUST_LOG=mvps_rig::recon::optimise=debug`). On a
+            // GPU these are the times to queue the work: it runs by the next readback.
             tracing::debug!(
                 "iteration {}: batch {:.3} s, forward {:.3} s, backward {:.3} s, step {:.3} s",
                 iteration + 1,
@@ -916,41 +956,79 @@ impl<'a> Optimiser<'a> {
                 (t3 - t2).as_secs_f64(),
                 t3.elapsed().as_secs_f64()
             );
-            window.accumulate(&LossPoint {
-                beta: field.alpha_beta(beta_cap).1 as f64,
-                ..point
+            window_terms = Some(match window_terms.take() {
+                Some(sum) => sum + terms,
+                None => terms,
             });
             window_count += 1;
             let done = iteration + 1;
             if done % log_every.max(1) == 0 || done == self.options.iterations {
+                // The interval's one readback: its summed terms and β now.
+                let summed = window_terms
+                    .take()
+                    .unwrap_or_else(|| Tensor::zeros([LossTerms::COUNT], &autodiff));
+                let beta = field.beta(beta_cap).detach().reshape([1]);
+                let values = transfer::read_values(Tensor::cat(vec![summed, beta], 0))?;
+                let sums = LossPoint::from_terms(&values);
+                if !sums.total.is_finite() {
+                    bail!(
+                        "the loss became {} between iterations {} and {} (lower --learning-rate?)",
+                        sums.total,
+                        done + 1 - window_count,
+                        done
+                    );
+                }
                 let mean = LossPoint {
                     iter: done,
-                    ..window.scaled(1.0 / window_count.max(1) as f64)
+                    beta: values.get(LossTerms::COUNT).copied().unwrap_or(f32::NAN) as f64,
+                    ..sums.scaled(1.0 / window_count.max(1) as f64)
                 };
                 state.loss_curve.push(mean);
                 progress(done, &mean);
-                window = LossPoint::default();
                 window_count = 0;
             }
+            let spent = transfer::counts().since(&counted_before);
+            transfers = transfers.plus(&spent);
+            tracing::debug!(
+                "iteration {}: host→device {} B in {} uploads, device→host {} B, {} syncs",
+                iteration + 1,
+                spent.host_to_device_bytes,
+                spent.uploads,
+                spent.device_to_host_bytes,
+                spent.syncs
+            );
             state.iteration = done;
             state.seconds = seconds_before + started.elapsed().as_secs_f64();
             if done % checkpoint_every.max(1) == 0 || done == self.options.iterations {
+                // Never checkpoint a field a non-finite loss has already spoilt: check the
+                // steps since the last log point first (one readback, at checkpoints only).
+                if let Some(summed) = &window_terms {
+                    let total = transfer::read_values(summed.clone().slice([0..1]))?;
+                    if !total.first().is_some_and(|t| t.is_finite()) {
+                        bail!(
+                            "the loss became {:?} between iterations {} and {} (lower \
+                             --learning-rate?)",
+                            total.first(),
+                            done + 1 - window_count,
+                            done
+                        );
+                    }
+                }
                 save_checkpoint(checkpoint_dir, &state, &field)?;
             }
         }
         if state.iteration == 0 {
             save_checkpoint(checkpoint_dir, &state, &field)?;
         }
+        let transfers = IterationTransfers::mean(&transfers, state.iteration - first_iteration);
+        tracing::debug!("transfers per iteration: {transfers:?}");
         Ok(Fitted {
             field: field.valid(),
             state,
             resumed_from,
+            transfers,
         })
     }
-}
-
-fn scalar(t: &Tensor<1>) -> f64 {
-    t.clone().into_scalar::<f32>() as f64
 }
 
 /// Signed distances (normalised units) of `points` (`N·3`) on the inference module, in batches.
@@ -965,12 +1043,7 @@ pub fn evaluate_sdf(
     for chunk in points.chunks(BATCH * 3) {
         let n = chunk.len() / 3;
         let out = field.sdf_and_features(chunk, active, device);
-        let f: Vec<f32> = out
-            .slice([0..n, 0..1])
-            .into_data()
-            .try_to_vec::<f32>()
-            .map_err(|e| anyhow::anyhow!("reading the field's values back: {e:?}"))?;
-        values.extend(f);
+        values.extend(transfer::read_values(out.slice([0..n, 0..1]))?);
     }
     Ok(values)
 }
@@ -1044,5 +1117,123 @@ mod tests {
         assert_eq!(silhouette_band_px(96, 80), 2);
         assert_eq!(silhouette_band_px(200, 160), 3);
         assert_eq!(silhouette_band_px(612, 512), 9);
+    }
+
+    /// Taps of `f` at the tetrahedron around each of `points`.
+    fn taps_of(f: impl Fn([f64; 3]) -> f64, points: &[[f64; 3]], h: f64) -> Vec<f32> {
+        points
+            .iter()
+            .flat_map(|p| {
+                TETRAHEDRON
+                    .iter()
+                    .map(|e| f(std::array::from_fn(|a| p[a] + h * e[a] as f64)) as f32)
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
+    fn gradient_error(
+        f: &impl Fn([f64; 3]) -> f64,
+        grad: &impl Fn([f64; 3]) -> [f64; 3],
+        h: f64,
+    ) -> f64 {
+        let device = Device::flex();
+        let points = [[0.3, -0.2, 0.1], [-0.4, 0.5, 0.25], [0.1, 0.1, -0.6]];
+        let taps = transfer::upload(taps_of(f, &points, h), [points.len(), 4], &device);
+        let estimated =
+            transfer::read_values(tetrahedral_gradient(taps, h as f32, &device)).unwrap();
+        points
+            .iter()
+            .zip(estimated.chunks_exact(3))
+            .map(|(p, g)| {
+                let exact = grad(*p);
+                (0..3)
+                    .map(|a| (g[a] as f64 - exact[a]).abs())
+                    .fold(0.0, f64::max)
+            })
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn the_tetrahedral_gradient_is_exact_on_planes_and_first_order_otherwise() {
+        // A plane: exact (to float rounding) at any step.
+        let plane = |p: [f64; 3]| 0.3 * p[0] - 0.5 * p[1] + 0.8 * p[2] + 0.1;
+        let plane_grad = |_: [f64; 3]| [0.3, -0.5, 0.8];
+        assert!(gradient_error(&plane, &plane_grad, 0.05) < 1e-5);
+        // Squares have no mixed derivatives: still exact to rounding.
+        let squares = |p: [f64; 3]| p[0] * p[0] + 2.0 * p[1] * p[1] - p[2] * p[2];
+        let squares_grad = |p: [f64; 3]| [2.0 * p[0], 4.0 * p[1], -2.0 * p[2]];
+        assert!(gradient_error(&squares, &squares_grad, 0.05) < 1e-5);
+        // f = xy: the z component is off by exactly h·f_xy = h.
+        let xy = |p: [f64; 3]| p[0] * p[1];
+        let xy_grad = |p: [f64; 3]| [p[1], p[0], 0.0];
+        for h in [0.04, 0.02, 0.01] {
+            let error = gradient_error(&xy, &xy_grad, h);
+            assert!((error - h).abs() < 1e-4, "h {h}: error {error}");
+        }
+        // A smooth field with every mixed derivative: halving h halves the error (order 1).
+        let smooth = |p: [f64; 3]| (p[0] + 0.5 * p[1]).sin() * (0.7 * p[2]).cos() + p[0] * p[2];
+        let smooth_grad = |p: [f64; 3]| {
+            let (u, w) = (p[0] + 0.5 * p[1], 0.7 * p[2]);
+            [
+                u.cos() * w.cos() + p[2],
+                0.5 * u.cos() * w.cos(),
+                -0.7 * u.sin() * w.sin() + p[0],
+            ]
+        };
+        let coarse = gradient_error(&smooth, &smooth_grad, 0.04);
+        let fine = gradient_error(&smooth, &smooth_grad, 0.02);
+        let order = (coarse / fine).log2();
+        assert!(
+            (0.8..1.3).contains(&order),
+            "observed order {order:.2} ({coarse} → {fine})"
+        );
+    }
+
+    #[test]
+    fn volsdf_weights_match_the_formula_and_concentrate_at_the_surface() {
+        let device = Device::flex();
+        // One ray through a plane at t = 0.5: f(t) = 0.5 − t, 200 samples over [0, 1].
+        let samples = 200;
+        let ts: Vec<f64> = (0..samples)
+            .map(|j| (j as f64 + 0.5) / samples as f64)
+            .collect();
+        let sdf: Vec<f32> = ts.iter().map(|t| (0.5 - t) as f32).collect();
+        let delta = 1.0 / samples as f64;
+        let (alpha, beta) = (1.0 / 0.01, 0.01);
+        let (phi, weights) = volsdf_weights(
+            transfer::upload(sdf.clone(), [1, samples], &device),
+            transfer::upload(vec![delta as f32; samples], [1, samples], &device),
+            transfer::upload(vec![alpha as f32], [1], &device),
+            transfer::upload(vec![beta as f32], [1], &device),
+            &device,
+        );
+        let phi = transfer::read_values(phi).unwrap();
+        let weights = transfer::read_values(weights).unwrap();
+        // Against the formula on the host.
+        let mut optical_depth = 0.0;
+        for j in 0..samples {
+            let f = sdf[j] as f64;
+            let expected_phi = if f > 0.0 {
+                0.5 * (-f / beta).exp()
+            } else {
+                1.0 - 0.5 * (f / beta).exp()
+            };
+            let sigma_delta = alpha * expected_phi * delta;
+            let expected_w = (-optical_depth).exp() * (1.0 - (-sigma_delta).exp());
+            optical_depth += sigma_delta;
+            assert!((phi[j] as f64 - expected_phi).abs() < 1e-5, "Φ at {j}");
+            assert!((weights[j] as f64 - expected_w).abs() < 1e-5, "w at {j}");
+        }
+        // Opaque behind the surface: the weights sum to 1, centred within a few β of it.
+        let total: f64 = weights.iter().map(|&w| w as f64).sum();
+        let depth: f64 = weights
+            .iter()
+            .zip(&ts)
+            .map(|(&w, t)| w as f64 * t)
+            .sum::<f64>()
+            / total;
+        assert!((total - 1.0).abs() < 1e-3, "weights sum to {total}");
+        assert!((depth - 0.5).abs() < 3.0 * beta, "expected depth {depth}");
     }
 }

@@ -93,6 +93,10 @@ pub struct Metrics {
     pub options: OptimiseOptions,
     /// The field's frame.
     pub normalisation: Normalisation,
+    /// Host↔device traffic per iteration of the optimisation (absent in metrics written
+    /// before it was counted).
+    #[serde(default)]
+    pub transfers: crate::recon::transfer::IterationTransfers,
     /// VolSDF α and β at the end.
     pub alpha: f64,
     /// VolSDF β at the end.
@@ -255,6 +259,7 @@ pub fn reconstruct(
         evaluation: serde_json::Value::Null,
         options: options.optimise.clone(),
         normalisation: norm,
+        transfers: fitted.transfers,
         alpha: alpha as f64,
         beta: beta as f64,
     };
