@@ -90,11 +90,7 @@ async fn run_capture(
             .await
             .unwrap(),
     );
-    let camera = ReplayCamera::new(
-        MemorySource::new(width, height),
-        Arc::clone(&controller),
-        camera,
-    );
+    let camera = ReplayCamera::new(MemorySource::new(width, height), controller.clone(), camera);
     let rig = Rig {
         turntable: driver.clone(),
         lights: driver,

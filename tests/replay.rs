@@ -41,7 +41,7 @@ async fn replaying_a_scan_store_folder_returns_its_frames() {
         stale_frames: 0,
         ..CameraBehaviour::default()
     };
-    let camera = ReplayCamera::new(folder.clone(), Arc::clone(&controller), behaviour);
+    let camera = ReplayCamera::new(folder.clone(), controller.clone(), behaviour);
     driver.home().await.unwrap();
     let quarter = driver.capabilities().steps_per_rev as i32 / 4;
     driver.move_to_steps(3 * quarter).await.unwrap();

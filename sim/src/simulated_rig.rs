@@ -129,7 +129,7 @@ impl SimulatedRig {
             .unwrap_or_else(|never| match never {});
         let driver = SerialController::connect(port, config.driver).await?;
         let camera =
-            VirtualCamera::with_source(Arc::clone(&source), Arc::clone(&controller), config.camera);
+            VirtualCamera::with_source(Arc::clone(&source), controller.clone(), config.camera);
         let shared = Arc::new(driver.clone());
         let rig = Rig {
             turntable: shared.clone(),

@@ -238,7 +238,7 @@ async fn replay_returns_the_recorded_frame_of_the_current_view_and_led() {
         .unwrap();
     let camera = ReplayCamera::new(
         dataset,
-        Arc::clone(&controller),
+        controller.clone(),
         CameraBehaviour {
             frame_interval: None,
             stale_frames: 0,

@@ -37,7 +37,7 @@ use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::store::ModuleRecord;
-use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use burn::tensor::{Bytes, Device, Tensor};
 use nalgebra::{Point3, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -152,16 +152,16 @@ pub struct LossPoint {
 }
 
 impl LossPoint {
-    /// A point from the loss terms in [`LossTerms`]'s order, as read back.
+    /// A point from the loss terms in [`TermSlot`]'s order, as read back.
     fn from_terms(values: &[f32]) -> Self {
         let at = |i: usize| values.get(i).copied().unwrap_or(f32::NAN) as f64;
         LossPoint {
-            total: at(LossTerms::TOTAL),
-            mvs: at(LossTerms::MVS),
-            ps: at(LossTerms::PS),
-            render: at(LossTerms::RENDER),
-            mask: at(LossTerms::MASK),
-            eikonal: at(LossTerms::EIKONAL),
+            total: at(TermSlot::TOTAL),
+            mvs: at(TermSlot::MVS),
+            ps: at(TermSlot::PS),
+            render: at(TermSlot::RENDER),
+            mask: at(TermSlot::MASK),
+            eikonal: at(TermSlot::EIKONAL),
             ..LossPoint::default()
         }
     }
@@ -179,9 +179,9 @@ impl LossPoint {
 
 /// One step's loss terms on the device, `[COUNT]` (detached from the graph): summed over a
 /// log interval there and read back once per interval, not once per term and step.
-struct LossTerms;
+struct TermSlot;
 
-impl LossTerms {
+impl TermSlot {
     const TOTAL: usize = 0;
     const MVS: usize = 1;
     const PS: usize = 2;
@@ -746,7 +746,7 @@ impl<'a> Optimiser<'a> {
         })
     }
 
-    /// One step's loss and its terms (`[LossTerms::COUNT]`, detached, on the device).
+    /// One step's loss and its terms (`[TermSlot::COUNT]`, detached, on the device).
     fn loss(
         &self,
         field: &SceneField,
@@ -811,10 +811,10 @@ impl<'a> Optimiser<'a> {
         } else {
             0.0
         });
-        let mut terms_out: Vec<Tensor<1>> = (0..LossTerms::COUNT)
+        let mut terms_out: Vec<Tensor<1>> = (0..TermSlot::COUNT)
             .map(|_| Tensor::zeros([1], device))
             .collect();
-        terms_out[LossTerms::EIKONAL] = eikonal.clone().detach();
+        terms_out[TermSlot::EIKONAL] = eikonal.clone().detach();
         if terms.render {
             let radiance = field
                 .radiance(features, normals.clone(), views, lights)
@@ -823,7 +823,7 @@ impl<'a> Optimiser<'a> {
             let target = transfer::upload(batch.target, [b], device);
             let w = transfer::upload(batch.w_render, [b], device);
             let render = ((rendered - target).abs() * w).sum().div_scalar(inside);
-            terms_out[LossTerms::RENDER] = render.clone().detach();
+            terms_out[TermSlot::RENDER] = render.clone().detach();
             total = total + render;
         }
         if terms.ps {
@@ -840,7 +840,7 @@ impl<'a> Optimiser<'a> {
                 .sqrt()
                 .reshape([b]);
             let ps = (ps_err * w).sum().div_scalar(inside);
-            terms_out[LossTerms::PS] = ps.clone().detach();
+            terms_out[TermSlot::PS] = ps.clone().detach();
             total = total + ps;
         }
         if terms.mask {
@@ -866,17 +866,17 @@ impl<'a> Optimiser<'a> {
             } else {
                 mask = mask.div_scalar(outside.max(1e-6));
             }
-            terms_out[LossTerms::MASK] = mask.clone().detach();
+            terms_out[TermSlot::MASK] = mask.clone().detach();
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
         }
         let m = batch.mvs_points.len() / 3;
         if terms.mvs && m > 0 {
             let out = field.sdf_and_features(&batch.mvs_points, active, device);
             let mvs = out.slice([0..m, 0..1]).abs().sum().div_scalar(inside);
-            terms_out[LossTerms::MVS] = mvs.clone().detach();
+            terms_out[TermSlot::MVS] = mvs.clone().detach();
             total = total + mvs;
         }
-        terms_out[LossTerms::TOTAL] = total.clone().detach();
+        terms_out[TermSlot::TOTAL] = total.clone().detach();
         (total, Tensor::cat(terms_out, 0))
     }
 
@@ -966,7 +966,7 @@ impl<'a> Optimiser<'a> {
                 // The interval's one readback: its summed terms and β now.
                 let summed = window_terms
                     .take()
-                    .unwrap_or_else(|| Tensor::zeros([LossTerms::COUNT], &autodiff));
+                    .unwrap_or_else(|| Tensor::zeros([TermSlot::COUNT], &autodiff));
                 let beta = field.beta(beta_cap).detach().reshape([1]);
                 let values = transfer::read_values(Tensor::cat(vec![summed, beta], 0))?;
                 let sums = LossPoint::from_terms(&values);
@@ -980,7 +980,7 @@ impl<'a> Optimiser<'a> {
                 }
                 let mean = LossPoint {
                     iter: done,
-                    beta: values.get(LossTerms::COUNT).copied().unwrap_or(f32::NAN) as f64,
+                    beta: values.get(TermSlot::COUNT).copied().unwrap_or(f32::NAN) as f64,
                     ..sums.scaled(1.0 / window_count.max(1) as f64)
                 };
                 state.loss_curve.push(mean);
@@ -1211,7 +1211,7 @@ mod tests {
         let phi = transfer::read_values(phi).unwrap();
         let weights = transfer::read_values(weights).unwrap();
         // Against the formula on the host.
-        let mut optical_depth = 0.0;
+        let mut optical_depth = 0.0f64;
         for j in 0..samples {
             let f = sdf[j] as f64;
             let expected_phi = if f > 0.0 {
