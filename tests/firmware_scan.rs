@@ -19,7 +19,7 @@ use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
 use sim::{CameraBehaviour, RadianceSource, SyntheticScanSource, VirtualCamera};
 use std::collections::HashSet;
 use std::f64::consts::TAU;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
@@ -140,7 +140,7 @@ fn correlation(a: &[f64], b: &[f64]) -> f64 {
 /// Every committed frame, dark-subtracted, matches the noise-free rendering of its own view
 /// and LED better than that of any other view or LED of the plan: the camera saw the angle the
 /// firmware's steps turned the table to and the LED it latched, when the frame was filed.
-fn assert_each_frame_shows_its_view_and_led(dir: &PathBuf, scan: &Arc<SyntheticScan>) {
+fn assert_each_frame_shows_its_view_and_led(dir: &Path, scan: &Arc<SyntheticScan>) {
     let inspection = inspect(dir).unwrap();
     assert!(inspection.problems.is_empty(), "{:?}", inspection.problems);
     assert_eq!(inspection.committed.len(), VIEWS * (LIGHTS.len() + 1));

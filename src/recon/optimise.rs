@@ -1003,7 +1003,7 @@ impl<'a> Optimiser<'a> {
                 // Never checkpoint a field a non-finite loss has already spoilt: check the
                 // steps since the last log point first (one readback, at checkpoints only).
                 if let Some(summed) = &window_terms {
-                    let total = transfer::read_values(summed.clone().slice([0..1]))?;
+                    let total = transfer::read_values(summed.clone().slice(0..1))?;
                     if !total.first().is_some_and(|t| t.is_finite()) {
                         bail!(
                             "the loss became {:?} between iterations {} and {} (lower \
