@@ -652,9 +652,9 @@ struct Candidate {
 }
 
 /// A sub-pixel corner.
-struct RefinedCorner {
-    position: Point2<f64>,
-    residual_px: f64,
+pub(crate) struct RefinedCorner {
+    pub(crate) position: Point2<f64>,
+    pub(crate) residual_px: f64,
 }
 
 /// Refinement window half-size for a local corner spacing, px.
@@ -676,7 +676,11 @@ fn refine_half_window(spacing_px: f64) -> i64 {
 /// (a brightness slope adds an even part to the gradients), so each iteration first divides
 /// the image by the light slope estimated around the current corner, see [`light_slope`];
 /// at the true corner that estimate is exact, so the true corner stays the fixed point.
-fn refine_corner(image: &GrayImage, start: Point2<f64>, spacing_px: f64) -> Option<RefinedCorner> {
+pub(crate) fn refine_corner(
+    image: &GrayImage,
+    start: Point2<f64>,
+    spacing_px: f64,
+) -> Option<RefinedCorner> {
     let half_window = refine_half_window(spacing_px);
     let weight_sigma = half_window as f64 / 3.0;
     let weight_scale = 2.0 * weight_sigma * weight_sigma;

@@ -253,7 +253,18 @@ fn free_camera_parameters(options: &IntrinsicsOptions) -> Vec<usize> {
     free
 }
 
-/// Calibrates a camera from views of a planar board.
+/// One view of a planar board: the board points it shows (board frame, z = 0, mm) and their
+/// pixels, pair by pair. Views of one board may show different subsets of its points (a
+/// ChArUco board partly occluded or out of the frame).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoardView {
+    /// Board points seen, mm.
+    pub board_points: Vec<Point3<f64>>,
+    /// Their pixels (pixel centres at integers, as [`CameraModel`] has them).
+    pub image_points: Vec<Point2<f64>>,
+}
+
+/// Calibrates a camera from views of a planar board that each show the whole board.
 ///
 /// `board_points` are the board's corners (board frame, z = 0, mm); `views[i][j]` is the
 /// pixel of corner j in view i (pixel centres at integers, as [`CameraModel`] has them).
@@ -265,14 +276,36 @@ pub fn calibrate_camera(
     options: &IntrinsicsOptions,
 ) -> Result<IntrinsicsCalibration, CalibrationError> {
     check_board(board_points)?;
+    for (view, points) in views.iter().enumerate() {
+        check_view(view, points, board_points.len())?;
+    }
+    let views: Vec<BoardView> = views
+        .iter()
+        .map(|points| BoardView {
+            board_points: board_points.to_vec(),
+            image_points: points.clone(),
+        })
+        .collect();
+    calibrate_camera_from_views(&views, width, height, options)
+}
+
+/// Calibrates a camera from views of a planar board that each show their own subset of its
+/// points (see [`BoardView`]); otherwise as [`calibrate_camera`].
+pub fn calibrate_camera_from_views(
+    views: &[BoardView],
+    width: u32,
+    height: u32,
+    options: &IntrinsicsOptions,
+) -> Result<IntrinsicsCalibration, CalibrationError> {
     if views.len() < MIN_VIEWS {
         return Err(CalibrationError::TooFewViews {
             found: views.len(),
             needed: MIN_VIEWS,
         });
     }
-    for (view, points) in views.iter().enumerate() {
-        check_view(view, points, board_points.len())?;
+    for (index, view) in views.iter().enumerate() {
+        check_board(&view.board_points)?;
+        check_view(index, &view.image_points, view.board_points.len())?;
     }
     if width == 0 || height == 0 {
         return Err(CalibrationError::Degenerate(format!(
@@ -280,7 +313,7 @@ pub fn calibrate_camera(
         )));
     }
 
-    let initial = initial_calibration(board_points, views, width, height, options)?;
+    let initial = initial_calibration(views, width, height, options)?;
     let free = free_camera_parameters(options);
     let mut model = initial.model;
     let mut poses: Vec<Option<Isometry3<f64>>> = initial.poses.into_iter().map(Some).collect();
@@ -289,7 +322,7 @@ pub fn calibrate_camera(
     let mut iterations = 0;
     let mut rounds = 0;
     let solution = loop {
-        let fit = refine(board_points, views, &used, &poses, model, &free, options)?;
+        let fit = refine(views, &used, &poses, model, &free, options)?;
         iterations += fit.iterations;
         model = fit.model;
         for (slot, pose) in used.iter().zip(&fit.poses) {
@@ -322,8 +355,9 @@ pub fn calibrate_camera(
     }
     for view in 0..views.len() {
         if poses[view].is_none() {
-            per_view_rms_px[view] = estimate_board_pose(&model, board_points, &views[view])
-                .map_or(f64::NAN, |(_, rms)| rms);
+            per_view_rms_px[view] =
+                estimate_board_pose(&model, &views[view].board_points, &views[view].image_points)
+                    .map_or(f64::NAN, |(_, rms)| rms);
         }
     }
     if !options.exclude_outliers {
@@ -454,21 +488,23 @@ struct InitialCalibration {
 }
 
 fn initial_calibration(
-    board_points: &[Point3<f64>],
-    views: &[Vec<Point2<f64>>],
+    views: &[BoardView],
     width: u32,
     height: u32,
     options: &IntrinsicsOptions,
 ) -> Result<InitialCalibration, CalibrationError> {
-    let board_xy: Vec<Vector2<f64>> = board_points.iter().map(|p| p.xy().coords).collect();
     // Pixels conditioned to about [-1, 1] so Zhang's linear system is well scaled; a
     // similarity keeps a zero skew zero.
     let scale = (width as f64 + height as f64) / 2.0;
     let centre = Vector2::new(width as f64 - 1.0, height as f64 - 1.0) / 2.0;
     let mut conditioned_homographies = Vec::with_capacity(views.len());
-    for (view, points) in views.iter().enumerate() {
-        let conditioned: Vec<Vector2<f64>> =
-            points.iter().map(|p| (p.coords - centre) / scale).collect();
+    for (view, seen) in views.iter().enumerate() {
+        let board_xy: Vec<Vector2<f64>> = seen.board_points.iter().map(|p| p.xy().coords).collect();
+        let conditioned: Vec<Vector2<f64>> = seen
+            .image_points
+            .iter()
+            .map(|p| (p.coords - centre) / scale)
+            .collect();
         let h = homography(&board_xy, &conditioned).ok_or_else(|| {
             CalibrationError::Degenerate(format!(
                 "view {view}: its points do not fix a homography (collinear or repeated points)"
@@ -807,8 +843,9 @@ impl LeastSquaresProblem for PoseProblem<'_> {
 
 /// The full calibration: free camera parameters, then 6 pose parameters per used view.
 struct CalibrationProblem<'a> {
-    board_points: &'a [Point3<f64>],
-    views: Vec<&'a [Point2<f64>]>,
+    views: Vec<&'a BoardView>,
+    /// First residual row of each view (and the total at the end).
+    row_starts: Vec<usize>,
     /// Supplies the values of the camera parameters that are held fixed.
     template: CameraModel,
     /// Indices (into [`camera_values`]) of the parameters being estimated.
@@ -838,16 +875,15 @@ impl CalibrationProblem<'_> {
     }
 
     fn rows(&self, view: usize) -> std::ops::Range<usize> {
-        let length = 2 * self.board_points.len();
-        view * length..(view + 1) * length
+        self.row_starts[view]..self.row_starts[view + 1]
     }
 
     fn view_residuals(&self, parameters: &[f64], view: usize, out: &mut [f64]) -> bool {
         reprojection_residuals(
             &self.camera(parameters),
             &self.pose(parameters, view),
-            self.board_points,
-            self.views[view],
+            &self.views[view].board_points,
+            &self.views[view].image_points,
             out,
         )
     }
@@ -855,7 +891,7 @@ impl CalibrationProblem<'_> {
 
 impl LeastSquaresProblem for CalibrationProblem<'_> {
     fn residual_count(&self) -> usize {
-        2 * self.board_points.len() * self.views.len()
+        self.row_starts[self.views.len()]
     }
 
     fn residuals(&self, parameters: &DVector<f64>, residuals: &mut DVector<f64>) -> bool {
@@ -864,8 +900,8 @@ impl LeastSquaresProblem for CalibrationProblem<'_> {
             reprojection_residuals(
                 &camera,
                 &self.pose(parameters.as_slice(), view),
-                self.board_points,
-                self.views[view],
+                &self.views[view].board_points,
+                &self.views[view].image_points,
                 &mut residuals.as_mut_slice()[self.rows(view)],
             )
         })
@@ -875,12 +911,11 @@ impl LeastSquaresProblem for CalibrationProblem<'_> {
     /// residuals, so each perturbation re-projects one view rather than all of them.
     fn jacobian(&self, parameters: &DVector<f64>, jacobian: &mut DMatrix<f64>) -> bool {
         jacobian.fill(0.0);
-        let length = 2 * self.board_points.len();
-        let mut plus = vec![0.0; length];
-        let mut minus = vec![0.0; length];
         let mut shifted = parameters.as_slice().to_vec();
         for view in 0..self.views.len() {
             let rows = self.rows(view);
+            let mut plus = vec![0.0; rows.len()];
+            let mut minus = vec![0.0; rows.len()];
             let offset = self.pose_offset(view);
             for column in (0..self.free.len()).chain(offset..offset + 6) {
                 let original = shifted[column];
@@ -915,8 +950,7 @@ struct Refined {
 }
 
 fn refine(
-    board_points: &[Point3<f64>],
-    views: &[Vec<Point2<f64>>],
+    views: &[BoardView],
     used: &[usize],
     poses: &[Option<Isometry3<f64>>],
     model: CameraModel,
@@ -927,9 +961,14 @@ fn refine(
         .iter()
         .map(|&view| poses[view].unwrap_or_else(Isometry3::identity))
         .collect();
+    let mut row_starts = vec![0];
+    for &view in used {
+        let end = row_starts[row_starts.len() - 1] + 2 * views[view].board_points.len();
+        row_starts.push(end);
+    }
     let problem = CalibrationProblem {
-        board_points,
-        views: used.iter().map(|&view| views[view].as_slice()).collect(),
+        views: used.iter().map(|&view| &views[view]).collect(),
+        row_starts,
         template: model,
         free,
         reference_rotations: used_poses.iter().map(|p| p.rotation).collect(),
@@ -949,7 +988,7 @@ fn refine(
             "the initial estimate puts the board behind the camera: {e}"
         ))
     })?;
-    let corners = (board_points.len() * used.len()) as f64;
+    let corners = (problem.residual_count() / 2) as f64;
     let rms_px = (solution.cost / corners).sqrt();
     if !solution.converged() {
         return Err(CalibrationError::DidNotConverge {
@@ -961,7 +1000,7 @@ fn refine(
     let per_view_rms_px = (0..used.len())
         .map(|view| {
             let block = &solution.residuals.as_slice()[problem.rows(view)];
-            (block.iter().map(|r| r * r).sum::<f64>() / board_points.len() as f64).sqrt()
+            (block.iter().map(|r| r * r).sum::<f64>() / (block.len() / 2) as f64).sqrt()
         })
         .collect();
     let mut std_values = [0.0; CAMERA_PARAMETERS];

@@ -11,7 +11,9 @@
 //! nothing about hardware or the simulator.
 
 pub mod aruco;
+pub mod aruco_detect;
 pub mod camera;
+pub mod charuco;
 pub mod chessboard;
 pub mod file;
 pub mod image;
