@@ -61,7 +61,11 @@ const MAX_EDGE_SAMPLES: usize = 60;
 
 /// How far across an edge the intensity profile reaches, as a fraction of a cell (so it stays
 /// inside the black border and the quiet zone), and its bounds in px.
-const EDGE_REACH_CELL_FRACTION: f64 = 0.8;
+const EDGE_REACH_CELL_FRACTION: f64 = 0.6;
+
+/// The hull runs through the centres of the outermost dark pixels, about half a pixel inside
+/// the edge: profiles are centred that much further out.
+const HULL_INSET_PX: f64 = 0.5;
 const MIN_EDGE_REACH_PX: f64 = 1.5;
 const MAX_EDGE_REACH_PX: f64 = 8.0;
 
@@ -323,14 +327,14 @@ fn quadrilateral(region: &Region) -> Option<[Point2<f64>; 4]> {
         }
     }
     let diagonal = points[b] - points[a];
-    let farthest = |range: std::ops::Range<usize>| {
+    let farthest = |range: &mut dyn Iterator<Item = usize>| {
         range
             .map(|k| (k, cross(diagonal, points[k] - points[a]).abs()))
             .max_by(|x, y| x.1.total_cmp(&y.1))
             .map(|(k, _)| k)
     };
-    let c = farthest(a + 1..b)?;
-    let d = farthest(b + 1..points.len()).or_else(|| farthest(0..a))?;
+    let c = farthest(&mut (a + 1..b))?;
+    let d = farthest(&mut (b + 1..points.len()).chain(0..a))?;
     let mut quad = [points[a], points[c], points[b], points[d]];
     if signed_area(&quad) < 0.0 {
         quad.swap(1, 3);
@@ -429,11 +433,13 @@ impl Line {
 fn refine_quad(image: &GrayImage, quad: &[Point2<f64>; 4], cells: u32) -> Option<[Point2<f64>; 4]> {
     let mut lines = Vec::with_capacity(4);
     let mut cell_px = f64::INFINITY;
+    let side_length = |k: usize| (quad[(k + 1) % 4] - quad[k % 4]).norm();
     for side in 0..4 {
         let (from, to) = (quad[side], quad[(side + 1) % 4]);
-        let length = (to - from).norm();
-        cell_px = cell_px.min(length / cells as f64);
-        lines.push(edge_line(image, from, to, length / cells as f64)?);
+        // The border's thickness across this side is set by the sides that meet it.
+        let across_px = side_length(side + 1).min(side_length(side + 3)) / cells as f64;
+        cell_px = cell_px.min(across_px);
+        lines.push(edge_line(image, from, to, across_px)?);
     }
     let mut refined = [Point2::origin(); 4];
     for (k, corner) in refined.iter_mut().enumerate() {
@@ -462,7 +468,7 @@ fn edge_line(image: &GrayImage, from: Point2<f64>, to: Point2<f64>, cell_px: f64
             + (EDGE_SAMPLE_SPAN.1 - EDGE_SAMPLE_SPAN.0) * (sample as f64 + 0.5) / count as f64;
         let base = from + (to - from) * t;
         for (k, value) in profile.iter_mut().enumerate() {
-            let offset = -reach + k as f64 * EDGE_PROFILE_STEP_PX;
+            let offset = HULL_INSET_PX - reach + k as f64 * EDGE_PROFILE_STEP_PX;
             let p = base + outward * offset;
             // Three samples along the edge average the noise without blurring across it.
             *value = [-0.5, 0.0, 0.5]
@@ -472,7 +478,7 @@ fn edge_line(image: &GrayImage, from: Point2<f64>, to: Point2<f64>, cell_px: f64
                 / 3.0;
         }
         if let Some(offset) = crossing(&profile, reach) {
-            points.push(base + outward * offset);
+            points.push(base + outward * (offset + HULL_INSET_PX));
         }
     }
     fit_line(&points, count / 2)
@@ -545,7 +551,7 @@ fn fit_line_once(points: &[Point2<f64>]) -> Option<Line> {
         1
     };
     let normal: Vector2<f64> = eigen.eigenvectors.column(smallest).into_owned();
-    if !(normal.norm() > 0.5) {
+    if normal.norm() <= 0.5 || normal.iter().any(|v| !v.is_finite()) {
         return None;
     }
     Some(Line {

@@ -252,7 +252,7 @@ impl CharucoBoard {
 
     /// The marker in square (x, y): light squares counted row by row.
     fn marker_id(&self, x: u32, y: u32) -> Option<usize> {
-        if x >= self.squares_x || y >= self.squares_y || (x + y) % 2 == 0 {
+        if x >= self.squares_x || y >= self.squares_y || (x + y).is_multiple_of(2) {
             return None;
         }
         self.marker_squares
