@@ -8,8 +8,8 @@
 //! `calibration/data/aruco_dictionaries.txt` (the command is in that file's header), so a
 //! board printed from OpenCV or any tool using its dictionaries reads here with the same ids.
 //!
-//! Finding marker candidates (quadrilaterals) in an image and interpolating the ChArUco
-//! corners from them are not here yet; this module is what they build on.
+//! Finding markers in an image is [`crate::aruco_detect`]; interpolating a ChArUco board's
+//! corners from them is [`crate::charuco`]. This module is what both build on.
 
 use std::fmt;
 use std::str::FromStr;
