@@ -24,6 +24,12 @@ use sim::targets::{
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+/// The calibration crate's ChArUco test renderer (a pinhole camera's rays onto the printed
+/// board; occluders, noise), shared so both crates test against the same boards.
+#[allow(dead_code)]
+#[path = "../calibration/tests/support/charuco_render.rs"]
+mod charuco_render;
+
 fn rig(args: &[&str], dir: &Path) -> (String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_rig"))
         .args(args)
@@ -479,5 +485,225 @@ fn a_set_that_cannot_constrain_the_distortion_is_refused_with_the_reason() {
     let (_, stderr) = rig(&accepting, &dir);
     assert!(stderr.contains("written anyway"), "{stderr}");
     assert!(dir.join("calibration.toml").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A ChArUco board (7×5 squares of 30 mm, 22 mm markers of 5X5_100) through the command a
+/// user runs: views tilted every way, some running out of the image, some partly covered,
+/// calibrate a 960×720 camera with barrel distortion to within the issue's bounds, and the
+/// file's history names the board.
+#[test]
+fn intrinsics_from_partly_visible_charuco_boards_through_the_cli() {
+    use calibration::aruco::DictionaryName;
+    use calibration::charuco::CharucoBoard;
+    use charuco_render::{Look, Scene, render};
+
+    let dir = temp_dir("charuco");
+    let board = || CharucoBoard::new(7, 5, 30.0, 22.0, DictionaryName::Aruco5x5_100).unwrap();
+    let mut truth = CameraModel::pinhole(960, 720, 60f64.to_radians());
+    truth.distortion = Distortion {
+        k1: -0.08,
+        k2: 0.02,
+        ..Distortion::NONE
+    };
+    // (roll, tilt about x, tilt about y) degrees, board centre offset mm, occluded.
+    type Pose = (f64, f64, f64);
+    let views: [(Pose, (f64, f64), bool); 12] = [
+        ((0.0, 30.0, 0.0), (-90.0, -60.0), false),
+        ((10.0, -30.0, 0.0), (90.0, 60.0), true),
+        ((0.0, 0.0, 35.0), (110.0, -70.0), false),
+        ((-10.0, 0.0, -35.0), (-110.0, 70.0), true),
+        ((5.0, 25.0, 25.0), (0.0, 0.0), false),
+        ((-5.0, -25.0, 25.0), (-200.0, 0.0), false),
+        ((15.0, 20.0, -30.0), (180.0, 90.0), true),
+        ((0.0, -40.0, -10.0), (40.0, -110.0), false),
+        // Into the image's corners, cut by its border.
+        ((0.0, 20.0, 25.0), (-160.0, -110.0), false),
+        ((-20.0, -20.0, 25.0), (160.0, -110.0), true),
+        ((10.0, 25.0, -20.0), (-160.0, 110.0), false),
+        ((0.0, -20.0, -25.0), (160.0, 110.0), false),
+    ];
+    for (i, (pose, offset, occlude)) in views.into_iter().enumerate() {
+        let scene = Scene::new(truth, board(), pose, 420.0, offset);
+        // A hand over the middle of the board's image, reaching past its top edge.
+        let occluder = occlude.then(|| {
+            let s = scene.board.square_mm();
+            let outline: Vec<_> = [(0.0, 0.0), (7.0, 0.0), (7.0, 5.0), (0.0, 5.0)]
+                .iter()
+                .filter_map(|&(x, y)| scene.project(&nalgebra::Point3::new(x * s, y * s, 0.0)))
+                .collect();
+            let min = |f: fn(&nalgebra::Point2<f64>) -> f64| {
+                outline.iter().map(f).fold(f64::INFINITY, f64::min)
+            };
+            let max = |f: fn(&nalgebra::Point2<f64>) -> f64| {
+                outline.iter().map(f).fold(f64::NEG_INFINITY, f64::max)
+            };
+            let (x0, x1, y0, y1) = (min(|p| p.x), max(|p| p.x), min(|p| p.y), max(|p| p.y));
+            let (w, h) = (x1 - x0, y1 - y0);
+            (x0 + 0.4 * w, y0 - 20.0, x0 + 0.62 * w, y0 + 0.7 * h)
+        });
+        let look = Look {
+            occluder,
+            noise_sigma: 0.01,
+            seed: i as u64,
+            ..Look::default()
+        };
+        let image = render(&scene, look);
+        let pixels: Vec<u16> = image
+            .pixels
+            .iter()
+            .map(|&v| (v.clamp(0.0, 1.0) * 65535.0).round() as u16)
+            .collect();
+        image::ImageBuffer::<image::Luma<u16>, _>::from_raw(960, 720, pixels)
+            .unwrap()
+            .save(dir.join(format!("charuco_{i:02}.png")))
+            .unwrap();
+    }
+    let (stdout, _) = rig(
+        &[
+            "calibrate",
+            "intrinsics",
+            "--images",
+            "charuco_*.png",
+            "--board",
+            "charuco",
+            "--squares",
+            "7x5",
+            "--square",
+            "30",
+            "--marker",
+            "22",
+            "--dictionary",
+            "5x5_100",
+            "--json",
+        ],
+        &dir,
+    );
+    let result = json(&stdout);
+    let corners: Vec<u64> = result["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|image| image["corners"].as_u64().unwrap_or(0))
+        .collect();
+    let all = board().corner_count() as u64;
+    let partial = corners.iter().filter(|&&c| c > 0 && c < all).count();
+    let k = truth.intrinsics;
+    let value = |key: &str| result[key].as_f64().unwrap();
+    let focal_error = ((value("fx") - k.fx) / k.fx)
+        .abs()
+        .max(((value("fy") - k.fy) / k.fy).abs());
+    let principal_error = (value("cx") - k.cx).hypot(value("cy") - k.cy);
+    eprintln!(
+        "ChArUco intrinsics: corners per image {corners:?} of {all} ({partial} partial), focal \
+         error {:.4} %, principal point error {principal_error:.3} px (cx {:+.3}, cy {:+.3}; \
+         std {}), k1 {} (true {}), rms {} px",
+        focal_error * 100.0,
+        value("cx") - k.cx,
+        value("cy") - k.cy,
+        result["quality"]["principal_point_std_px"],
+        result["dist"][0],
+        truth.distortion.k1,
+        result["rms_px"]
+    );
+    assert_eq!(result["images_found"], 12, "{result}");
+    assert!(partial >= 3, "only {partial} partial views: {corners:?}");
+    assert!(focal_error < 0.002, "{result}");
+    assert!(principal_error < 1.0, "{result}");
+    assert!(value("rms_px") < 0.15, "{result}");
+    let file = CalibrationFile::load(&dir.join("calibration.toml")).unwrap();
+    assert_eq!(file.camera.model.width, 960);
+    let record = file.history.last().unwrap();
+    assert_eq!(record.section, "camera");
+    assert!(
+        record
+            .method
+            .starts_with("ChArUco 7x5 squares 30 mm, markers 22 mm 5X5_100, 12 of 12 images"),
+        "{}",
+        record.method
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A ChArUco board needs its marker size; without it the command says which flag is missing
+/// before reading any image. So with the other flags a board needs, or that belong to the
+/// other kind of board.
+#[test]
+fn a_charuco_board_without_its_marker_size_is_refused_naming_the_flag() {
+    let dir = temp_dir("charuco-no-marker");
+    let stderr = rig_failing(
+        &[
+            "calibrate",
+            "intrinsics",
+            "--images",
+            "none_*.png",
+            "--board",
+            "charuco",
+            "--squares",
+            "7x5",
+            "--square",
+            "30",
+        ],
+        &dir,
+    );
+    assert!(stderr.contains("--marker"), "{stderr}");
+    assert!(!stderr.contains("no files match"), "{stderr}");
+    assert!(!dir.join("calibration.toml").exists());
+    // The other misfits name their flag and value too.
+    let base = ["calibrate", "intrinsics", "--images", "none_*.png"];
+    for (extra, wanted) in [
+        (&["--square", "25"][..], &["--pattern"][..]),
+        (
+            &["--pattern", "9x6", "--square", "25", "--marker", "18"][..],
+            &["--marker", "--board charuco"][..],
+        ),
+        (
+            &[
+                "--board",
+                "charuco",
+                "--squares",
+                "7",
+                "--square",
+                "30",
+                "--marker",
+                "22",
+            ][..],
+            &["--squares", "'7'"][..],
+        ),
+        (
+            &[
+                "--board",
+                "charuco",
+                "--squares",
+                "7x5",
+                "--square",
+                "30",
+                "--marker",
+                "31",
+            ][..],
+            &["--marker 31", "--square 30"][..],
+        ),
+        (
+            &[
+                "--board",
+                "charuco",
+                "--squares",
+                "7x5",
+                "--square",
+                "30",
+                "--marker",
+                "22",
+                "--dictionary",
+                "7x7_9",
+            ][..],
+            &["--dictionary", "7x7_9"][..],
+        ),
+    ] {
+        let args: Vec<&str> = base.iter().chain(extra).copied().collect();
+        let stderr = rig_failing(&args, &dir);
+        for text in wanted {
+            assert!(stderr.contains(text), "{args:?}: {stderr}");
+        }
+    }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -2,20 +2,24 @@
 //! `calibration` crate as commands, each writing its section of `calibration.toml`.
 //!
 //! A calibration is built up in steps, each recorded in the file's history: the camera's
-//! intrinsics from chessboard images; then the turntable axis from a board standing on the
-//! turntable at several angles (which needs the intrinsics); then the lights from a chrome
-//! sphere at several positions (directions, and positions of near lights) and a matte sphere
-//! (intensities). The turntable and light steps read their captures from scan-store folders,
-//! so a capture is crash-proof and checksummed like any scan, and they can capture those
-//! folders themselves on the rig (`--sim` for the simulated one) before solving.
+//! intrinsics from images of a chessboard or a ChArUco board; then the turntable axis from a
+//! board standing on the turntable at several angles (which needs the intrinsics); then the
+//! lights from a chrome sphere at several positions (directions, and positions of near
+//! lights) and a matte sphere (intensities). The turntable and light steps read their captures
+//! from scan-store folders, so a capture is crash-proof and checksummed like any scan, and
+//! they can capture those folders themselves on the rig (`--sim` for the simulated one) before
+//! solving.
 
 use crate::commands::scan::{self, ScanArgs};
 use crate::store::{FrameKind, ScanFolder, SimulationSettings, rfc3339};
 use anyhow::{Context, Result, bail};
 use calibration::GrayImage;
+use calibration::aruco::DictionaryName;
+use calibration::charuco::CharucoBoard;
 use calibration::chessboard::{ChessboardPattern, detect_chessboard};
 use calibration::file::{CalibrationFile, CameraCalibration, FORMAT_VERSION};
-use calibration::intrinsics::{IntrinsicsOptions, calibrate_camera};
+use calibration::intrinsics::{BoardView, IntrinsicsOptions, calibrate_camera_from_views};
+use calibration::target::CalibrationTarget;
 use clap::{Args, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -33,7 +37,8 @@ pub struct CalibrateArgs {
 /// The calibration steps, in the order a rig is calibrated.
 #[derive(Debug, Subcommand)]
 pub enum Step {
-    /// Camera intrinsics and lens distortion from chessboard images (Zhang + Levenberg–Marquardt).
+    /// Camera intrinsics and lens distortion from images of a chessboard or a ChArUco board
+    /// (Zhang + Levenberg–Marquardt).
     #[command(after_help = INTRINSICS_EXAMPLES)]
     Intrinsics(IntrinsicsArgs),
     /// The turntable axis from a chessboard standing on the turntable at several angles.
@@ -196,27 +201,78 @@ pub enum LightModelArg {
 }
 
 const INTRINSICS_EXAMPLES: &str = "\
-Take 15–25 images of a flat chessboard filling different parts of the image, tilted up to about
-45° in different directions; keep exposure and focus fixed. The pattern counts INNER corners
-(a board of 10×7 squares has 9×6 inner corners); prefer patterns whose counts differ in parity
-(9×6), so the board's orientation is unambiguous.
+Take 15–25 images of a flat board filling different parts of the image, tilted up to about 45°
+in different directions; keep exposure and focus fixed.
+
+A chessboard (--board chessboard, the default) must be seen whole in every image it counts in.
+--pattern counts its INNER corners (a board of 10×7 squares has 9×6 inner corners); prefer
+patterns whose counts differ in parity (9×6), so the board's orientation is unambiguous.
+
+A ChArUco board (--board charuco) is a chessboard with an ArUco marker in each white square, in
+OpenCV's layout (4.6 and later, not its legacy pattern): each corner is identified by the two
+markers beside it, so an image that shows the board in part (cut by the image border, or partly
+covered) still counts, and views reaching into the image's corners are easy to take.
+--squares counts its SQUARES (columns × rows, as OpenCV's CharucoBoard does; the top-left
+square is black); --square is a square's side and --marker a marker's side, both in mm as
+measured on the print; --dictionary is the markers' ArUco dictionary (4x4_50, 5x5_100 or
+6x6_250).
 
 Examples:
   rig calibrate intrinsics --images 'board/*.png' --pattern 9x6 --square 25
-  rig calibrate intrinsics --images 'board/*.jpg' --pattern 9x6 --square 25 --json > k.json";
+  rig calibrate intrinsics --images 'board/*.jpg' --pattern 9x6 --square 25 --json > k.json
+  rig calibrate intrinsics --images 'board/*.png' --board charuco --squares 7x5 --square 30 --marker 22 --dictionary 5x5_100";
+
+/// `--board` of `rig calibrate intrinsics`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BoardKindArg {
+    /// A plain chessboard, seen whole (--pattern, --square).
+    Chessboard,
+    /// A ChArUco board, seen whole or in part (--squares, --square, --marker, --dictionary).
+    Charuco,
+}
+
+/// Parses `--squares COLSxROWS` (a ChArUco board's squares, e.g. `7x5`; `×` and `X` allowed).
+pub fn parse_squares(text: &str) -> Result<(u32, u32), String> {
+    let bad = |why: &str| format!("{text:?} is not COLUMNSxROWS squares, e.g. 7x5: {why}");
+    let (columns, rows) = text
+        .split_once(['x', 'X', '×'])
+        .ok_or_else(|| bad("no 'x' between the counts"))?;
+    let count = |part: &str| {
+        part.trim()
+            .parse::<u32>()
+            .map_err(|_| bad(&format!("{:?} is not a whole number", part.trim())))
+    };
+    let (columns, rows) = (count(columns)?, count(rows)?);
+    if columns < 2 || rows < 2 {
+        return Err(bad("a ChArUco board has at least 2 squares each way"));
+    }
+    Ok((columns, rows))
+}
 
 /// Arguments of `rig calibrate intrinsics`.
 #[derive(Debug, Args)]
 pub struct IntrinsicsArgs {
-    /// The chessboard images: a glob pattern (quote it), 8- or 16-bit PNG or JPEG.
+    /// The board images: a glob pattern (quote it), 8- or 16-bit PNG or JPEG.
     #[arg(long)]
     pub images: String,
-    /// Inner corners of the board, COLUMNSxROWS (e.g. 9x6).
+    /// The kind of board the images show.
+    #[arg(long, value_enum, default_value_t = BoardKindArg::Chessboard)]
+    pub board: BoardKindArg,
+    /// Chessboard: inner corners of the board, COLUMNSxROWS (e.g. 9x6).
     #[arg(long)]
-    pub pattern: ChessboardPattern,
-    /// Side of one square, millimetres.
+    pub pattern: Option<ChessboardPattern>,
+    /// Side of one square, millimetres (chessboard and ChArUco board).
     #[arg(long)]
     pub square: f64,
+    /// ChArUco: squares of the board, COLUMNSxROWS (e.g. 7x5; squares, not inner corners).
+    #[arg(long, value_name = "COLSxROWS", value_parser = parse_squares)]
+    pub squares: Option<(u32, u32)>,
+    /// ChArUco: side of one marker, millimetres (smaller than --square).
+    #[arg(long, value_name = "MM")]
+    pub marker: Option<f64>,
+    /// ChArUco: the markers' ArUco dictionary, 4x4_50, 5x5_100 or 6x6_250 [default: 5x5_100].
+    #[arg(long)]
+    pub dictionary: Option<DictionaryName>,
     /// The calibration file to write; an existing one keeps its other sections.
     #[arg(long, default_value = "calibration.toml")]
     pub out: PathBuf,
@@ -336,22 +392,82 @@ fn software() -> String {
     format!("mvps-rig {}", env!("CARGO_PKG_VERSION"))
 }
 
-/// What happened to one chessboard image.
+/// What happened to one board image.
 struct ImageOutcome {
     path: PathBuf,
     size: (u32, u32),
-    corners: Result<Vec<nalgebra::Point2<f64>>, String>,
+    corners: Result<BoardView, String>,
+}
+
+/// The board `rig calibrate intrinsics` was told the images show; refuses flags that belong
+/// to the other kind of board, naming them.
+pub fn intrinsics_target(args: &IntrinsicsArgs) -> Result<CalibrationTarget> {
+    let square = args.square;
+    if !(square.is_finite() && square > 0.0) {
+        bail!("--square {square} is not a square size in millimetres");
+    }
+    match args.board {
+        BoardKindArg::Chessboard => {
+            let foreign: Vec<&str> = [
+                ("--squares", args.squares.is_some()),
+                ("--marker", args.marker.is_some()),
+                ("--dictionary", args.dictionary.is_some()),
+            ]
+            .into_iter()
+            .filter_map(|(flag, given)| given.then_some(flag))
+            .collect();
+            if !foreign.is_empty() {
+                let (verb, pronoun) = match foreign.len() {
+                    1 => ("describes", "it"),
+                    _ => ("describe", "them"),
+                };
+                bail!(
+                    "{} {verb} a ChArUco board: add --board charuco, or leave {pronoun} out for a chessboard",
+                    foreign.join(", ")
+                );
+            }
+            let pattern = args.pattern.context(
+                "--board chessboard needs --pattern COLUMNSxROWS (the board's inner corners, e.g. 9x6)",
+            )?;
+            Ok(CalibrationTarget::Chessboard {
+                pattern,
+                square_mm: square,
+            })
+        }
+        BoardKindArg::Charuco => {
+            if let Some(pattern) = args.pattern {
+                bail!(
+                    "--pattern {pattern} is for chessboards; a ChArUco board takes --squares COLSxROWS (its squares, not inner corners)"
+                );
+            }
+            let (columns, rows) = args.squares.context(
+                "--board charuco needs --squares COLSxROWS (the board's squares, e.g. 7x5)",
+            )?;
+            let marker = args.marker.context(
+                "--board charuco needs --marker MM (the side of one marker, millimetres)",
+            )?;
+            if !(marker.is_finite() && marker > 0.0 && marker < square) {
+                bail!(
+                    "--marker {marker} is not a marker side in millimetres smaller than --square {square}"
+                );
+            }
+            let dictionary = args.dictionary.unwrap_or(DictionaryName::Aruco5x5_100);
+            let board = CharucoBoard::new(columns, rows, square, marker, dictionary).with_context(
+                || format!("--squares {columns}x{rows} with --dictionary {dictionary}"),
+            )?;
+            Ok(CalibrationTarget::Charuco(board))
+        }
+    }
 }
 
 fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
-    if !(args.square.is_finite() && args.square > 0.0) {
-        bail!(
-            "--square {} is not a square size in millimetres",
-            args.square
-        );
-    }
+    let target = intrinsics_target(&args)?;
+    let what = match target {
+        CalibrationTarget::Chessboard { .. } => "chessboards",
+        CalibrationTarget::Charuco(_) => "ChArUco boards",
+    };
     let paths = expand_glob(&args.images)?;
-    let bar = progress(paths.len(), "detecting chessboards");
+    let bar = progress(paths.len(), &format!("detecting {what}"));
     let outcomes: Vec<ImageOutcome> = paths
         .par_iter()
         .map(|path| {
@@ -359,9 +475,7 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
                 Ok(image) => ImageOutcome {
                     path: path.clone(),
                     size: (image.width, image.height),
-                    corners: detect_chessboard(&image, args.pattern)
-                        .map(|d| d.corners)
-                        .map_err(|e| e.to_string()),
+                    corners: target.detect(&image).map_err(|e| e.to_string()),
                 },
                 Err(e) => ImageOutcome {
                     path: path.clone(),
@@ -377,13 +491,20 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
 
     let found: Vec<&ImageOutcome> = outcomes.iter().filter(|o| o.corners.is_ok()).collect();
     let Some(first) = found.first() else {
-        bail!(
-            "no {}×{} chessboard was found in any of the {} images matching {:?}",
-            args.pattern.columns,
-            args.pattern.rows,
-            paths.len(),
-            args.images
-        );
+        match &target {
+            CalibrationTarget::Chessboard { pattern, .. } => bail!(
+                "no {}×{} chessboard was found in any of the {} images matching {:?}",
+                pattern.columns,
+                pattern.rows,
+                paths.len(),
+                args.images
+            ),
+            CalibrationTarget::Charuco(_) => bail!(
+                "no usable view of the {target} was found in any of the {} images matching {:?}",
+                paths.len(),
+                args.images
+            ),
+        }
     };
     let size = first.size;
     if let Some(odd) = found.iter().find(|o| o.size != size) {
@@ -397,7 +518,7 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
             size.1
         );
     }
-    let views: Vec<Vec<nalgebra::Point2<f64>>> = found
+    let views: Vec<BoardView> = found
         .iter()
         .map(|o| o.corners.clone().expect("filtered to found boards"))
         .collect();
@@ -408,16 +529,26 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
         exclude_outliers: !args.keep_outliers,
         ..IntrinsicsOptions::default()
     };
-    let board = args.pattern.board_points(args.square);
-    let result = calibrate_camera(&board, &views, size.0, size.1, &options)
-        .with_context(|| format!("calibrating from {} chessboard images", views.len()))?;
+    let result =
+        calibrate_camera_from_views(&views, size.0, size.1, &options).with_context(|| {
+            format!(
+                "calibrating from {} {} images",
+                views.len(),
+                match target {
+                    CalibrationTarget::Chessboard { .. } => "chessboard",
+                    CalibrationTarget::Charuco(_) => "ChArUco board",
+                }
+            )
+        })?;
     let used = views.len() - result.outlier_views.len() * usize::from(!args.keep_outliers);
     let outlier_paths: Vec<&Path> = result
         .outlier_views
         .iter()
         .map(|&i| found[i].path.as_path())
         .collect();
-    let quality = calibration::quality::assess(&result, &views);
+    let image_points: Vec<Vec<nalgebra::Point2<f64>>> =
+        views.iter().map(|v| v.image_points.clone()).collect();
+    let quality = calibration::quality::assess(&result, &image_points);
     let coverage_text = format!(
         "where the corners fell ({}×{} cells, . = none, digits on a log scale):\n{}",
         quality.coverage.columns,
@@ -446,13 +577,7 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
     file.record(
         "camera",
         &now,
-        format!(
-            "chessboard {}x{} {} mm, {used} of {} images",
-            args.pattern.columns,
-            args.pattern.rows,
-            args.square,
-            paths.len()
-        ),
+        format!("{target}, {used} of {} images", paths.len()),
         format!(
             "rms {:.3} px, corners in {:.0} % of the image, reaching {:.0} % of its half-diagonal",
             result.rms_px,
@@ -470,9 +595,10 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
             .map(|o| {
                 let index = found.iter().position(|f| f.path == o.path);
                 match (&o.corners, index) {
-                    (Ok(_), Some(i)) => serde_json::json!({
+                    (Ok(view), Some(i)) => serde_json::json!({
                         "file": o.path,
                         "found": true,
+                        "corners": view.image_points.len(),
                         "rms_px": result.per_view_rms_px[i],
                         "outlier": result.outlier_views.contains(&i),
                     }),
@@ -509,8 +635,14 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
             } else {
                 ""
             };
+            let corners = match (&target, &o.corners) {
+                (CalibrationTarget::Charuco(_), Ok(view)) => {
+                    format!(" ({} corners)", view.image_points.len())
+                }
+                _ => String::new(),
+            };
             eprintln!(
-                "{}: {:.3} px{mark}",
+                "{}: {:.3} px{corners}{mark}",
                 o.path.display(),
                 result.per_view_rms_px[i]
             );
