@@ -508,7 +508,7 @@ fn intrinsics_from_partly_visible_charuco_boards_through_the_cli() {
     };
     // (roll, tilt about x, tilt about y) degrees, board centre offset mm, occluded.
     type Pose = (f64, f64, f64);
-    let views: [(Pose, (f64, f64), bool); 12] = [
+    let views: [(Pose, (f64, f64), bool); 16] = [
         ((0.0, 30.0, 0.0), (-90.0, -60.0), false),
         ((10.0, -30.0, 0.0), (90.0, 60.0), true),
         ((0.0, 0.0, 35.0), (110.0, -70.0), false),
@@ -522,6 +522,11 @@ fn intrinsics_from_partly_visible_charuco_boards_through_the_cli() {
         ((-20.0, -20.0, 25.0), (160.0, -110.0), true),
         ((10.0, 25.0, -20.0), (-160.0, 110.0), false),
         ((0.0, -20.0, -25.0), (160.0, 110.0), false),
+        // Steeper tilts near the middle, which pin the principal point down.
+        ((0.0, 45.0, 10.0), (-40.0, 30.0), false),
+        ((-10.0, -10.0, 45.0), (30.0, 40.0), true),
+        ((5.0, -45.0, -15.0), (20.0, -30.0), false),
+        ((10.0, 10.0, -45.0), (-30.0, -40.0), false),
     ];
     for (i, (pose, offset, occlude)) in views.into_iter().enumerate() {
         let scene = Scene::new(truth, board(), pose, 420.0, offset);
@@ -606,7 +611,7 @@ fn intrinsics_from_partly_visible_charuco_boards_through_the_cli() {
         truth.distortion.k1,
         result["rms_px"]
     );
-    assert_eq!(result["images_found"], 12, "{result}");
+    assert_eq!(result["images_found"], 16, "{result}");
     assert!(partial >= 3, "only {partial} partial views: {corners:?}");
     assert!(focal_error < 0.002, "{result}");
     assert!(principal_error < 1.0, "{result}");
@@ -618,7 +623,7 @@ fn intrinsics_from_partly_visible_charuco_boards_through_the_cli() {
     assert!(
         record
             .method
-            .starts_with("ChArUco 7x5 squares 30 mm, markers 22 mm 5X5_100, 12 of 12 images"),
+            .starts_with("ChArUco 7x5 squares 30 mm, markers 22 mm 5X5_100, 16 of 16 images"),
         "{}",
         record.method
     );
