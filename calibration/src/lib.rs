@@ -11,7 +11,9 @@
 //! nothing about hardware or the simulator.
 
 pub mod aruco;
+pub mod aruco_detect;
 pub mod camera;
+pub mod charuco;
 pub mod chessboard;
 pub mod file;
 pub mod image;
@@ -20,6 +22,7 @@ pub mod lights;
 pub mod lm;
 pub mod matlab;
 pub mod quality;
+pub mod target;
 pub mod turntable;
 
 pub use camera::{CameraModel, Distortion, Intrinsics};
