@@ -1,5 +1,6 @@
-//! Pixel formats of every camera backend (V4L2 four-character codes, nokhwa's, GenICam's
-//! through [`PixelFormat`]), their order of preference, and their conversion to linear 16-bit.
+//! Pixel formats of every camera backend (V4L2 four-character codes through [`V4l2Format`],
+//! nokhwa's and GenICam's through the sample layouts of [`PixelFormat`]), their order of
+//! preference, and their conversion to linear 16-bit (Bayer demosaiced to RGB).
 //!
 //! Pure functions on byte slices: no device involved, so every format is tested here.
 //!
@@ -11,7 +12,8 @@
 
 use std::fmt;
 
-/// A pixel format this backend converts to linear 16-bit mono samples.
+/// The layout of a format's samples, which [`to_linear16`] converts to linear 16-bit: V4L2's
+/// mono formats, and the layout of the mosaic of a raw Bayer one ([`V4l2Format`], GenICam's).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum PixelFormat {
     /// `Y16 `: 16-bit mono, little-endian.
@@ -118,11 +120,117 @@ pub fn fourcc_to_string(fourcc: [u8; 4]) -> String {
         .collect()
 }
 
-/// The most preferred convertible format among those a device offers.
-pub fn choose_format(offered: &[[u8; 4]]) -> Option<PixelFormat> {
-    PixelFormat::PREFERENCE
+/// A V4L2 format this crate converts: the layout of its samples and, for raw Bayer, the colour
+/// filter. The bit depth of a 16-bit container comes from the format (`Y10 `, `BG10`: 10 bits,
+/// right-justified; `Y16 `, `BYR2`: 16), never assumed, so 10- and 12-bit data reach full scale.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct V4l2Format {
+    /// The four-character code.
+    pub fourcc: [u8; 4],
+    /// How the samples are laid out (a raw Bayer format's are those of the mono format of its
+    /// depth and packing).
+    pub layout: PixelFormat,
+    /// The colour filter, for raw Bayer formats.
+    pub bayer: Option<BayerPattern>,
+}
+
+impl V4l2Format {
+    /// Every V4L2 format converted, most preferred first: deepest first; at one depth mono
+    /// before Bayer, unpacked before packed; the 8-bit ones last, and the luma of `YUYV`
+    /// (gamma-encoded) after raw 8-bit Bayer (linear).
+    pub const PREFERENCE: [V4l2Format; 31] = {
+        use BayerPattern::{Bggr, Gbrg, Grbg, Rggb};
+        use PixelFormat::{Grey, Y10, Y10Packed, Y12, Y12Packed, Y16, Yuyv};
+        const fn f(
+            fourcc: &[u8; 4],
+            layout: PixelFormat,
+            bayer: Option<BayerPattern>,
+        ) -> V4l2Format {
+            V4l2Format {
+                fourcc: *fourcc,
+                layout,
+                bayer,
+            }
+        }
+        [
+            f(b"Y16 ", Y16, None),
+            f(b"BYR2", Y16, Some(Bggr)),
+            f(b"GB16", Y16, Some(Gbrg)),
+            f(b"GR16", Y16, Some(Grbg)),
+            f(b"RG16", Y16, Some(Rggb)),
+            f(b"Y12 ", Y12, None),
+            f(b"Y12P", Y12Packed, None),
+            f(b"BG12", Y12, Some(Bggr)),
+            f(b"GB12", Y12, Some(Gbrg)),
+            f(b"BA12", Y12, Some(Grbg)),
+            f(b"RG12", Y12, Some(Rggb)),
+            f(b"pBCC", Y12Packed, Some(Bggr)),
+            f(b"pGCC", Y12Packed, Some(Gbrg)),
+            f(b"pgCC", Y12Packed, Some(Grbg)),
+            f(b"pRCC", Y12Packed, Some(Rggb)),
+            f(b"Y10 ", Y10, None),
+            f(b"Y10P", Y10Packed, None),
+            f(b"BG10", Y10, Some(Bggr)),
+            f(b"GB10", Y10, Some(Gbrg)),
+            f(b"BA10", Y10, Some(Grbg)),
+            f(b"RG10", Y10, Some(Rggb)),
+            f(b"pBAA", Y10Packed, Some(Bggr)),
+            f(b"pGAA", Y10Packed, Some(Gbrg)),
+            f(b"pgAA", Y10Packed, Some(Grbg)),
+            f(b"pRAA", Y10Packed, Some(Rggb)),
+            f(b"GREY", Grey, None),
+            f(b"BA81", Grey, Some(Bggr)),
+            f(b"GBRG", Grey, Some(Gbrg)),
+            f(b"GRBG", Grey, Some(Grbg)),
+            f(b"RGGB", Grey, Some(Rggb)),
+            f(b"YUYV", Yuyv, None),
+        ]
+    };
+
+    /// The format of a four-character code, if it is converted.
+    pub fn from_fourcc(fourcc: [u8; 4]) -> Option<Self> {
+        Self::PREFERENCE.into_iter().find(|f| f.fourcc == fourcc)
+    }
+
+    /// Bits per sample the sensor delivers (of a 16-bit container: those it fills).
+    pub fn bits(self) -> u32 {
+        self.layout.bits()
+    }
+
+    /// Samples per pixel of the converted frame: 3 for Bayer (demosaiced), else 1.
+    pub fn channels(self) -> u8 {
+        if self.bayer.is_some() { 3 } else { 1 }
+    }
+
+    /// Whether the format is usually gamma-encoded: `GREY` and `YUYV` of UVC webcams. Raw
+    /// Bayer comes straight off the sensor, so it is linear at any depth.
+    pub fn may_be_gamma_encoded(self) -> bool {
+        self.bayer.is_none() && self.layout.may_be_gamma_encoded()
+    }
+
+    /// Converts one buffer to linear 16-bit samples, as [`to_linear_channels`] does.
+    pub fn convert(
+        self,
+        width: u32,
+        height: u32,
+        stride: usize,
+        data: &[u8],
+    ) -> Result<(u8, Vec<u16>), ConvertError> {
+        to_linear_channels(self.layout, self.bayer, width, height, stride, data)
+    }
+}
+
+impl fmt::Display for V4l2Format {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&fourcc_to_string(self.fourcc))
+    }
+}
+
+/// The most preferred convertible format among those a V4L2 device offers.
+pub fn choose_format(offered: &[[u8; 4]]) -> Option<V4l2Format> {
+    V4l2Format::PREFERENCE
         .into_iter()
-        .find(|format| offered.contains(&format.fourcc()))
+        .find(|format| offered.contains(&format.fourcc))
 }
 
 /// Why a buffer could not be converted.
@@ -184,6 +292,24 @@ pub fn to_linear16(
         convert_row(format, width as usize, row, &mut out);
     }
     Ok(out)
+}
+
+/// Converts one image to linear 16-bit samples with their channel count: mono as one channel,
+/// a raw Bayer mosaic (`bayer`) demosaiced to interleaved RGB ([`demosaic_bilinear`]). `layout`
+/// is the layout of the samples (of the mosaic, for Bayer), as for [`to_linear16`].
+pub fn to_linear_channels(
+    layout: PixelFormat,
+    bayer: Option<BayerPattern>,
+    width: u32,
+    height: u32,
+    stride: usize,
+    data: &[u8],
+) -> Result<(u8, Vec<u16>), ConvertError> {
+    let samples = to_linear16(layout, width, height, stride, data)?;
+    Ok(match bayer {
+        Some(pattern) => (3, demosaic_bilinear(pattern, width, height, &samples)),
+        None => (1, samples),
+    })
 }
 
 /// An N-bit sample as a linear 16-bit one: left-justified, the ceiling to `u16::MAX`.
@@ -543,26 +669,140 @@ mod tests {
 
     #[test]
     fn preference_order_picks_the_deepest_convertible_format() {
+        let chosen = |offered: &[[u8; 4]]| choose_format(offered).map(|f| f.to_string());
         let offered = [*b"YUYV", *b"MJPG", *b"GREY", *b"Y10P", *b"Y16 "];
-        assert_eq!(choose_format(&offered), Some(PixelFormat::Y16));
+        assert_eq!(chosen(&offered).as_deref(), Some("Y16 "));
         assert_eq!(
-            choose_format(&[*b"Y10P", *b"Y10 ", *b"GREY"]),
-            Some(PixelFormat::Y10)
+            chosen(&[*b"Y10P", *b"Y10 ", *b"GREY"]).as_deref(),
+            Some("Y10 ")
         );
         assert_eq!(
-            choose_format(&[*b"GREY", *b"Y12P", *b"Y10 "]),
-            Some(PixelFormat::Y12Packed)
+            chosen(&[*b"GREY", *b"Y12P", *b"Y10 "]).as_deref(),
+            Some("Y12P")
         );
+        assert_eq!(chosen(&[*b"YUYV", *b"GREY"]).as_deref(), Some("GREY"));
+        assert_eq!(chosen(&[*b"MJPG", *b"YUYV"]).as_deref(), Some("YUYV"));
+        // A colour sensor: raw Bayer at its depth, before 8-bit and before the YUYV luma.
         assert_eq!(
-            choose_format(&[*b"YUYV", *b"GREY"]),
-            Some(PixelFormat::Grey)
+            chosen(&[*b"YUYV", *b"BA81", *b"BG10"]).as_deref(),
+            Some("BG10")
         );
-        assert_eq!(
-            choose_format(&[*b"MJPG", *b"YUYV"]),
-            Some(PixelFormat::Yuyv)
-        );
-        assert_eq!(choose_format(&[*b"MJPG", *b"H264", *b"RGGB"]), None);
-        assert_eq!(choose_format(&[]), None);
+        assert_eq!(chosen(&[*b"YUYV", *b"RGGB"]).as_deref(), Some("RGGB"));
+        assert_eq!(chosen(&[*b"Y10 ", *b"RG12"]).as_deref(), Some("RG12"));
+        assert_eq!(chosen(&[*b"MJPG", *b"H264", *b"RGB3"]), None);
+        assert_eq!(chosen(&[]), None);
+    }
+
+    #[test]
+    fn v4l2_bayer_fourccs_name_the_patterns_of_videodev2_h() {
+        // videodev2.h: SBGGR*, SGBRG*, SGRBG*, SRGGB* (the 10-bit GRBG one is 'BA10', the
+        // 16-bit BGGR one 'BYR2').
+        let pattern = |code: &[u8; 4]| V4l2Format::from_fourcc(*code).and_then(|f| f.bayer);
+        use BayerPattern::*;
+        for (codes, expected) in [
+            (["BA81", "BG10", "pBAA", "BG12", "pBCC", "BYR2"], Bggr),
+            (["GBRG", "GB10", "pGAA", "GB12", "pGCC", "GB16"], Gbrg),
+            (["GRBG", "BA10", "pgAA", "BA12", "pgCC", "GR16"], Grbg),
+            (["RGGB", "RG10", "pRAA", "RG12", "pRCC", "RG16"], Rggb),
+        ] {
+            for code in codes {
+                let code: [u8; 4] = code.as_bytes().try_into().unwrap();
+                assert_eq!(pattern(&code), Some(expected), "{}", fourcc_to_string(code));
+            }
+        }
+        let bits: Vec<u32> = V4l2Format::PREFERENCE.iter().map(|f| f.bits()).collect();
+        assert!(bits.windows(2).all(|w| w[0] >= w[1]), "{bits:?}");
+        let mut seen = std::collections::HashSet::new();
+        for format in V4l2Format::PREFERENCE {
+            assert!(seen.insert(format.fourcc), "{format} listed twice");
+            assert_eq!(V4l2Format::from_fourcc(format.fourcc), Some(format));
+            assert_eq!(format.channels() == 3, format.bayer.is_some(), "{format}");
+        }
+    }
+
+    /// The bytes of a `width × 2` image of `format` whose every sample is `value` (at the
+    /// format's own depth), the way a driver lays them out.
+    fn flat_buffer(format: V4l2Format, width: usize, value: u16) -> Vec<u8> {
+        let row = vec![value; width];
+        let one_row = match format.layout {
+            PixelFormat::Y16 | PixelFormat::Y12 | PixelFormat::Y10 => le_words(&row),
+            PixelFormat::Y12Packed => pack_y12p(&row),
+            PixelFormat::Y10Packed => pack_y10p(&row),
+            PixelFormat::Grey => row.iter().map(|&v| v as u8).collect(),
+            PixelFormat::Yuyv => row.iter().flat_map(|&v| [v as u8, 0x80]).collect(),
+        };
+        [one_row.clone(), one_row].concat()
+    }
+
+    #[test]
+    fn every_v4l2_format_reaches_full_scale_at_the_depth_its_fourcc_says() {
+        // Right-justified 10- and 12-bit samples in 16-bit words: read as 16-bit data they
+        // would stay below 1/16 or 1/64 of full scale, so neither clipping nor auto-exposure
+        // would ever fire.
+        for format in V4l2Format::PREFERENCE {
+            let bits = format.bits();
+            // videodev2.h's naming: "16"/"BYR2", "12"/"pxCC", "10"/"pxAA", else 8 bits.
+            let has = |pair: &[u8; 2]| format.fourcc.windows(2).any(|w| w == pair);
+            let expected_bits = if has(b"16") || has(b"R2") {
+                16
+            } else if has(b"12") || has(b"CC") {
+                12
+            } else if has(b"10") || has(b"AA") {
+                10
+            } else {
+                8
+            };
+            assert_eq!(bits, expected_bits, "{format}");
+            let width = 4;
+            for (value, linear) in [
+                ((1u32 << bits) - 1, u16::MAX),
+                (1 << (bits - 1), 0x8000),
+                (1, 1 << (16 - bits)),
+                (0, 0),
+            ] {
+                let data = flat_buffer(format, width, value as u16);
+                let (channels, samples) = format.convert(width as u32, 2, 0, &data).unwrap();
+                assert_eq!(channels, format.channels(), "{format}");
+                assert_eq!(samples.len(), width * 2 * channels as usize, "{format}");
+                assert!(
+                    samples.iter().all(|&s| s == linear),
+                    "{format}: {value} of {bits} bits gave {samples:?}, not {linear}"
+                );
+                let frame = crate::Frame {
+                    width: width as u32,
+                    height: 2,
+                    channels,
+                    data: samples,
+                    exposure_us: 1000,
+                    gain: 1.0,
+                    sequence: 0,
+                    timestamp: std::time::Duration::ZERO,
+                };
+                assert_eq!(
+                    frame.has_clipped(),
+                    linear == u16::MAX,
+                    "{format} at {value}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_bayer_10_bit_mosaic_demosaics_to_its_scene_colour() {
+        // (r, g, b) at 10 bits through 'RG10' (R G / G B).
+        let (r, g, b) = (100u16, 500u16, 900u16);
+        let format = V4l2Format::from_fourcc(*b"RG10").unwrap();
+        let (w, h) = (4usize, 4usize);
+        let mosaic: Vec<u16> = (0..w * h)
+            .map(|i| [r, g, b][[[0, 1], [1, 2]][(i / w) % 2][i % w % 2]])
+            .collect();
+        let (channels, rgb) = format
+            .convert(w as u32, h as u32, 0, &le_words(&mosaic))
+            .unwrap();
+        assert_eq!(channels, 3);
+        for pixel in rgb.chunks(3) {
+            assert_eq!(pixel, [r << 6, g << 6, b << 6]);
+        }
     }
 
     #[test]

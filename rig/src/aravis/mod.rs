@@ -38,7 +38,7 @@ mod ffi;
 
 use crate::camera::{Camera, CameraIdentity, Frame, GainMap, lock_unpoisoned, run_blocking};
 use crate::error::HardwareError;
-use crate::pixel::{BayerPattern, PixelFormat, demosaic_bilinear, to_linear16};
+use crate::pixel::{BayerPattern, PixelFormat, to_linear_channels};
 use async_trait::async_trait;
 use ffi::{ArvCamera, ArvStream, c, library, text};
 use std::collections::VecDeque;
@@ -347,11 +347,7 @@ pub fn convert(
     height: u32,
     data: &[u8],
 ) -> Result<(u8, Vec<u16>), crate::pixel::ConvertError> {
-    let samples = to_linear16(format.layout, width, height, 0, data)?;
-    Ok(match format.bayer {
-        Some(pattern) => (3, demosaic_bilinear(pattern, width, height, &samples)),
-        None => (1, samples),
-    })
+    to_linear_channels(format.layout, format.bayer, width, height, 0, data)
 }
 
 /// Owned Aravis object pointers. Used only under the camera's mutex, one thread at a time.

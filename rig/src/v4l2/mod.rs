@@ -1,14 +1,16 @@
 //! A V4L2 camera behind [`Camera`]: UVC webcams and Linux sensor drivers that stream
-//! single-planar mono formats, delivering linear 16-bit frames with fully manual, verified
-//! settings.
+//! single-planar mono or raw Bayer formats, delivering linear 16-bit frames (mono, or RGB from
+//! Bayer) with fully manual, verified settings.
 //!
 //! What it does:
 //! - Opens a device by path (`/dev/video0`, or better a stable `/dev/v4l/by-id/…` link), by node
 //!   name (`video0`) or by a substring of its card name; a selector that matches nothing names
 //!   the devices that exist.
-//! - Picks the deepest format it can convert ([`PixelFormat::PREFERENCE`]: `Y16 `, `Y12 `,
-//!   `Y12P`, `Y10 `, `Y10P`, then 8-bit `GREY`, then the luma of `YUYV`) and converts every frame
-//!   to linear 16-bit samples ([`to_linear16`]).
+//! - Picks the deepest format it can convert ([`V4l2Format::PREFERENCE`]: `Y16 `, 16-bit Bayer,
+//!   `Y12 `, `Y12P`, 12-bit Bayer, `Y10 `, `Y10P`, 10-bit Bayer, then 8-bit `GREY` and Bayer,
+//!   then the luma of `YUYV`) and converts every frame to linear 16-bit samples at the depth
+//!   the format says (right-justified 10- and 12-bit data reach full scale, so clipping shows);
+//!   raw Bayer is demosaiced to RGB ([`V4l2Format::convert`]).
 //! - Puts the camera in manual mode: auto-exposure, auto-gain, auto white balance and autofocus
 //!   off; exposure (`exposure_time_absolute`, 100 µs units), gain, white balance temperature and
 //!   focus set to known values — and reads each back (the focus read back is part of the
@@ -29,8 +31,8 @@
 //! - 8-bit formats (`GREY`, `YUYV`) of UVC webcams are usually gamma-encoded: their values are
 //!   not proportional to light, which photometric stereo needs. They are used only when nothing
 //!   deeper is offered, with a warning; such a camera needs a radiometric calibration first.
-//! - Mono only: Bayer, RGB and compressed formats (`MJPG`) are not converted, and
-//!   multi-planar-only drivers (many ISPs) are not supported.
+//! - RGB and compressed formats (`MJPG`) are not converted (a UVC colour webcam gives the luma
+//!   of `YUYV`), and multi-planar-only drivers (many ISPs) are not supported.
 //! - Exposure goes through `exposure_time_absolute` (100 µs steps), or, for sensor drivers that
 //!   have only `V4L2_CID_EXPOSURE` in lines, through that, given the line time
 //!   ([`V4l2Options::line_time`]; the driver does not tell it on the video node).
@@ -49,7 +51,9 @@
 mod controls;
 
 pub use crate::camera::GainMap;
-pub use crate::pixel::{ConvertError, PixelFormat, choose_format, fourcc_to_string, to_linear16};
+pub use crate::pixel::{
+    ConvertError, PixelFormat, V4l2Format, choose_format, fourcc_to_string, to_linear16,
+};
 
 use crate::camera::{Camera, CameraIdentity, Frame};
 use crate::error::HardwareError;
@@ -174,8 +178,9 @@ pub enum V4l2Error {
     },
     /// No offered format can be converted to linear 16-bit.
     #[error(
-        "V4L2 device {device} offers no format this backend converts (offered: {}; supported: Y16, Y12, Y12P, Y10, Y10P, GREY, YUYV)",
-        offered.join(", ")
+        "V4L2 device {device} offers no format this backend converts (offered: {}; supported: {})",
+        offered.join(", "),
+        supported_formats()
     )]
     NoUsableFormat {
         /// The device path.
@@ -475,7 +480,7 @@ pub struct FormatInfo {
     /// The driver's description.
     pub description: String,
     /// The conversion this backend has for it, if any.
-    pub pixel_format: Option<PixelFormat>,
+    pub pixel_format: Option<V4l2Format>,
     /// Frame sizes (empty if the driver does not enumerate them).
     pub sizes: Vec<FrameSizeInfo>,
 }
@@ -514,7 +519,7 @@ pub fn list_formats(path: &Path) -> Result<Vec<FormatInfo>, V4l2Error> {
             FormatInfo {
                 fourcc: fourcc_to_string(desc.fourcc.repr),
                 description: desc.description,
-                pixel_format: PixelFormat::from_fourcc(desc.fourcc.repr),
+                pixel_format: V4l2Format::from_fourcc(desc.fourcc.repr),
                 sizes,
             }
         })
@@ -595,7 +600,7 @@ fn fraction_to_duration(f: Fraction) -> Option<Duration> {
 #[derive(Debug, Clone, PartialEq)]
 pub struct StreamFormat {
     /// The format and its conversion.
-    pub pixel_format: PixelFormat,
+    pub pixel_format: V4l2Format,
     /// Width, pixels.
     pub width: u32,
     /// Height, pixels.
@@ -629,6 +634,7 @@ fn capture_timeout(
 
 /// A decoded frame from the streaming thread.
 struct Decoded {
+    channels: u8,
     data: Vec<u16>,
     sequence: u32,
     timestamp: Duration,
@@ -939,6 +945,15 @@ fn open_blocking(
     })
 }
 
+/// The formats this backend converts, most preferred first, for messages.
+fn supported_formats() -> String {
+    V4l2Format::PREFERENCE
+        .iter()
+        .map(|f| f.to_string().trim_end().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// A four-character code as typed (`"Y16"` is `"Y16 "`).
 fn parse_fourcc(text: &str) -> Option<[u8; 4]> {
     let bytes = text.as_bytes();
@@ -955,12 +970,12 @@ fn pick_format(
     device: &str,
     forced: Option<&str>,
     offered: &[[u8; 4]],
-) -> Result<PixelFormat, V4l2Error> {
+) -> Result<V4l2Format, V4l2Error> {
     let offered_text = || offered.iter().map(|f| fourcc_to_string(*f)).collect();
     match forced {
         Some(text) => parse_fourcc(text)
             .filter(|code| offered.contains(code))
-            .and_then(PixelFormat::from_fourcc)
+            .and_then(V4l2Format::from_fourcc)
             .ok_or_else(|| V4l2Error::FormatUnavailable {
                 device: device.to_string(),
                 fourcc: text.to_string(),
@@ -997,7 +1012,7 @@ fn negotiate(
              photometric stereo needs linear values (calibrate the camera's response first)"
         );
     }
-    let fourcc = FourCC::new(&pixel_format.fourcc());
+    let fourcc = FourCC::new(&pixel_format.fourcc);
     let (width, height) = match (expected, options.size) {
         (Some(expected), _) => (expected.width, expected.height),
         (None, Some(size)) => size,
@@ -1166,14 +1181,13 @@ fn stream_frames(stream: &mut MmapStream<'static>, context: &StreamContext) -> R
             n => n.min(buffer.len()),
         };
         let format = &context.format;
-        match to_linear16(
-            format.pixel_format,
+        match format.pixel_format.convert(
             format.width,
             format.height,
             format.stride as usize,
             &buffer[..used],
         ) {
-            Ok(data) => {
+            Ok((channels, data)) => {
                 context.wanted.store(false, Ordering::SeqCst);
                 let timestamp: Duration = meta.timestamp.into();
                 let monotonic =
@@ -1181,6 +1195,7 @@ fn stream_frames(stream: &mut MmapStream<'static>, context: &StreamContext) -> R
                 let start_of_exposure =
                     meta.flags & BufferFlags::TSTAMP_SRC_MASK == BufferFlags::TSTAMP_SRC_SOE;
                 let decoded = Decoded {
+                    channels,
                     data,
                     sequence: meta.sequence,
                     timestamp,
@@ -1313,7 +1328,7 @@ impl Camera for V4l2Camera {
                 Ok(Frame {
                     width: self.format.width,
                     height: self.format.height,
-                    channels: 1,
+                    channels: decoded.channels,
                     data: decoded.data,
                     exposure_us: state.exposure_us,
                     gain: state.gain_read,
@@ -1554,19 +1569,22 @@ mod tests {
 
     #[test]
     fn a_forced_format_must_be_offered_and_convertible() {
-        let offered = [*b"YUYV", *b"MJPG", *b"Y10 ", *b"Y16 "];
+        let offered = [*b"YUYV", *b"MJPG", *b"Y10 ", *b"Y16 ", *b"BA10"];
+        let format = |code: &[u8; 4]| V4l2Format::from_fourcc(*code).unwrap();
         assert_eq!(
             pick_format("/dev/video0", None, &offered).unwrap(),
-            PixelFormat::Y16
+            format(b"Y16 ")
         );
         assert_eq!(
             pick_format("/dev/video0", Some("Y10"), &offered).unwrap(),
-            PixelFormat::Y10
+            format(b"Y10 ")
         );
         assert_eq!(
             pick_format("/dev/video0", Some("YUYV"), &offered).unwrap(),
-            PixelFormat::Yuyv
+            format(b"YUYV")
         );
+        let bayer = pick_format("/dev/video0", Some("BA10"), &offered).unwrap();
+        assert_eq!((bayer.bits(), bayer.channels()), (10, 3));
         for forced in ["MJPG", "GREY", "", "Y10PX"] {
             let err = pick_format("/dev/video0", Some(forced), &offered).unwrap_err();
             assert!(
@@ -1579,7 +1597,9 @@ mod tests {
         assert_eq!(
             err.to_string(),
             "V4L2 device /dev/video0 offers no format this backend converts (offered: MJPG, H264; \
-             supported: Y16, Y12, Y12P, Y10, Y10P, GREY, YUYV)"
+             supported: Y16, BYR2, GB16, GR16, RG16, Y12, Y12P, BG12, GB12, BA12, RG12, pBCC, \
+             pGCC, pgCC, pRCC, Y10, Y10P, BG10, GB10, BA10, RG10, pBAA, pGAA, pgAA, pRAA, GREY, \
+             BA81, GBRG, GRBG, RGGB, YUYV)"
         );
     }
 
