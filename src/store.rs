@@ -619,6 +619,7 @@ mod tests {
             camera: calibration::file::CameraCalibration {
                 model: calibration::CameraModel::pinhole(2, 1, 1.0),
                 rms_px: None,
+                focus: None,
             },
             turntable: None,
             lights: None,

@@ -45,6 +45,20 @@ pub enum CalibrationFileError {
         /// The command that calibrates it.
         command: &'static str,
     },
+    /// The camera is focused elsewhere than the intrinsics were calibrated at.
+    #[error(
+        "camera {camera} is at focus {now}, but the intrinsics in {path} were calibrated at focus {calibrated}; set the focus back to {calibrated} or recalibrate the intrinsics (rig calibrate intrinsics --focus {now})"
+    )]
+    FocusChanged {
+        /// The file.
+        path: PathBuf,
+        /// The camera, as the user named it.
+        camera: String,
+        /// The focus the intrinsics hold for.
+        calibrated: i64,
+        /// The camera's focus now.
+        now: i64,
+    },
     /// Written by a newer version of this software.
     #[error(
         "calibration file {path} has format version {found}; this software reads version {FORMAT_VERSION}"
@@ -159,6 +173,11 @@ pub struct CameraCalibration {
     /// RMS reprojection error, pixels, where measured.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rms_px: Option<f64>,
+    /// The lens focus the intrinsics hold for, as the camera backend reports it (V4L2's raw
+    /// `focus_absolute`), where known: refocusing moves the focal length and the distortion,
+    /// so a scan at another focus is refused ([`CalibrationFile::check_focus`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus: Option<i64>,
 }
 
 /// The whole file.
@@ -260,6 +279,28 @@ impl CalibrationFile {
         Ok(())
     }
 
+    /// Checks that `camera`, now at focus `now` (where its backend reports one), is focused
+    /// where the intrinsics were calibrated; `path` is the file, for the message. Passes when
+    /// either focus is unknown: there is nothing to compare.
+    pub fn check_focus(
+        &self,
+        path: &Path,
+        camera: &str,
+        now: Option<i64>,
+    ) -> Result<(), CalibrationFileError> {
+        match (self.camera.focus, now) {
+            (Some(calibrated), Some(now)) if calibrated != now => {
+                Err(CalibrationFileError::FocusChanged {
+                    path: path.to_path_buf(),
+                    camera: camera.to_string(),
+                    calibrated,
+                    now,
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// Appends a history record for a section this software just wrote.
     pub fn record(&mut self, section: &str, created: &str, method: String, quality: String) {
         self.history.push(SectionRecord {
@@ -315,6 +356,7 @@ mod tests {
             camera: CameraCalibration {
                 model: CameraModel::pinhole(612, 512, 0.5),
                 rms_px: Some(0.12),
+                focus: Some(140),
             },
             turntable: Some(TurntableAxis::from_camera_from_lab(&camera_from_lab)),
             lights: Some(LightCalibration {
@@ -398,6 +440,40 @@ mod tests {
                 && message.contains("[turntable]")
                 && message.contains("rig calibrate turntable"),
             "{message}"
+        );
+    }
+
+    #[test]
+    fn a_camera_focused_elsewhere_is_refused_naming_both_focus_values() {
+        let file = example();
+        let path = Path::new("lab/calibration.toml");
+        let message = file
+            .check_focus(path, "/dev/video2", Some(95))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            message.contains("lab/calibration.toml")
+                && message.contains("/dev/video2")
+                && message.contains("at focus 95")
+                && message.contains("calibrated at focus 140"),
+            "{message}"
+        );
+        file.check_focus(path, "/dev/video2", Some(140)).unwrap();
+        // A camera that reports no focus (a manual lens), or intrinsics from before focus was
+        // recorded: nothing to compare.
+        file.check_focus(path, "/dev/video2", None).unwrap();
+        let mut unknown = file.clone();
+        unknown.camera.focus = None;
+        unknown.check_focus(path, "/dev/video2", Some(95)).unwrap();
+        // Older files have no focus key and still read.
+        let text = unknown.to_toml();
+        assert!(!text.contains("focus"), "{text}");
+        assert_eq!(
+            CalibrationFile::from_toml(&text, path)
+                .unwrap()
+                .camera
+                .focus,
+            None
         );
     }
 

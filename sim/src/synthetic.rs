@@ -227,6 +227,7 @@ pub fn exact_calibration(
         camera: CameraCalibration {
             model: rig.camera,
             rms_px: Some(0.0),
+            focus: None,
         },
         turntable: Some(TurntableAxis::from_camera_from_lab(&rig.camera_from_lab)),
         lights: Some(LightCalibration {

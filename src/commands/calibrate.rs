@@ -241,6 +241,12 @@ pub struct IntrinsicsArgs {
     /// the principal point or the distortion (the reasons are printed either way).
     #[arg(long)]
     pub accept_poor_coverage: bool,
+    /// The lens focus the images were taken at, as the camera reports it (V4L2's raw
+    /// `focus_absolute`; a scan records it with the camera in its `scan.toml`). Default: the
+    /// focus recorded by the scans the images belong to, if any. Recorded beside the
+    /// intrinsics, so a scan at another focus is refused.
+    #[arg(long)]
+    pub focus: Option<i64>,
 }
 
 /// Runs `rig calibrate`.
@@ -343,6 +349,35 @@ struct ImageOutcome {
     corners: Result<Vec<nalgebra::Point2<f64>>, String>,
 }
 
+/// The camera focus recorded by the scans `images` are frames of (`<scan>/views/vNNN/*.png`,
+/// the camera identity in `<scan>/scan.toml`); `None` when no image is in a scan that recorded
+/// one. Images from scans at different focus values are refused, naming both.
+fn focus_of_scans<'a>(images: impl Iterator<Item = &'a Path>) -> Result<Option<i64>> {
+    let mut found: Option<(i64, PathBuf)> = None;
+    for image in images {
+        let Some(scan) = image.ancestors().nth(3) else {
+            continue;
+        };
+        if !scan.join(crate::store::MANIFEST).is_file() {
+            continue;
+        }
+        let focus = crate::store::read_manifest(scan)?
+            .hardware
+            .and_then(|h| h.camera_identity)
+            .and_then(|identity| identity.focus);
+        match (focus, &found) {
+            (Some(focus), Some((first, first_scan))) if focus != *first => bail!(
+                "{} was taken at focus {focus}, but {} at focus {first}: calibrate one focus at a time",
+                scan.display(),
+                first_scan.display()
+            ),
+            (Some(focus), None) => found = Some((focus, scan.to_path_buf())),
+            _ => {}
+        }
+    }
+    Ok(found.map(|(focus, _)| focus))
+}
+
 fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
     if !(args.square.is_finite() && args.square > 0.0) {
         bail!(
@@ -435,10 +470,15 @@ fn intrinsics(args: IntrinsicsArgs) -> Result<()> {
         eprintln!("warning (written anyway, --accept-poor-coverage): {refusal}");
     }
 
+    let focus = match args.focus {
+        Some(focus) => Some(focus),
+        None => focus_of_scans(found.iter().map(|o| o.path.as_path()))?,
+    };
     let now = rfc3339(SystemTime::now());
     let camera = CameraCalibration {
         model: result.model,
         rms_px: Some(result.rms_px),
+        focus,
     };
     let mut file = open_or_new(&args.out, &now, camera)?;
     let had_dependents = file.turntable.is_some() || file.lights.is_some();
@@ -1114,4 +1154,72 @@ fn median_of(values: &mut [f64]) -> f64 {
 
 fn max_of(values: &[f64]) -> f64 {
     values.iter().copied().fold(f64::NAN, f64::max)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::{HardwareSettings, ScanManifest};
+
+    /// A scan folder whose `scan.toml` records a camera at `focus`.
+    fn scan_at(root: &Path, name: &str, focus: Option<i64>) -> PathBuf {
+        let dir = root.join(name);
+        std::fs::create_dir_all(dir.join("views/v000")).unwrap();
+        let plan = rig::sequencer::ScanPlan {
+            views: vec![0.0],
+            lights: vec![0],
+            level: 100,
+            exposure: rig::sequencer::ExposurePlan::Fixed(1000),
+            dark_frames: false,
+            settle: std::time::Duration::ZERO,
+            discard_frames: 0,
+            retries: 0,
+            hardware_trigger: false,
+            hdr_brackets: Vec::new(),
+        };
+        let mut manifest = ScanManifest::for_plan(name, &plan, (4, 3), SystemTime::now());
+        manifest.hardware = Some(HardwareSettings {
+            port: "/dev/ttyACM0".into(),
+            camera: "/dev/video0".into(),
+            grbl_port: None,
+            camera_identity: Some(rig::camera::CameraIdentity {
+                backend: "v4l2".into(),
+                vendor: "Test".into(),
+                model: "Focus".into(),
+                serial: "usb-1".into(),
+                focus,
+            }),
+        });
+        let text = toml::to_string_pretty(&manifest).unwrap();
+        std::fs::write(dir.join(crate::store::MANIFEST), text).unwrap();
+        dir
+    }
+
+    #[test]
+    fn intrinsics_take_the_focus_their_board_scans_recorded_and_refuse_a_mix() {
+        let root =
+            std::env::temp_dir().join(format!("rig-intrinsics-focus-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let a = scan_at(&root, "a", Some(120));
+        let b = scan_at(&root, "b", Some(95));
+        let unfocused = scan_at(&root, "c", None);
+        let image = |scan: &Path, n: usize| scan.join(format!("views/v000/l{n:03}.png"));
+        let loose = root.join("board-01.png");
+
+        let found = focus_of_scans(
+            [image(&a, 0), image(&a, 1), loose.clone()]
+                .iter()
+                .map(|p| p.as_path()),
+        );
+        assert_eq!(found.unwrap(), Some(120));
+        let none = focus_of_scans([image(&unfocused, 0), loose].iter().map(|p| p.as_path()));
+        assert_eq!(none.unwrap(), None);
+        let mixed = focus_of_scans([image(&a, 0), image(&b, 0)].iter().map(|p| p.as_path()));
+        let message = format!("{:#}", mixed.unwrap_err());
+        assert!(
+            message.contains("at focus 95") && message.contains("at focus 120"),
+            "{message}"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 }

@@ -233,6 +233,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
         camera: CameraCalibration {
             model: camera,
             rms_px: None,
+            focus: None,
         },
         turntable: Some(turntable),
         lights: Some(LightCalibration {

@@ -272,6 +272,8 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
     let (dir, plan, writer, committed_before) = match resumed {
         Some((dir, manifest, committed)) => {
             if let (Session::Hardware(_), Some(hardware)) = (&session, &manifest.hardware) {
+                check_resume_focus(&dir, rig.camera.as_ref())
+                    .with_context(|| format!("cannot resume {}", dir.display()))?;
                 hardware
                     .check_same_camera(
                         (manifest.width, manifest.height),
@@ -364,7 +366,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     if !args.calibration_capture {
                         calibration.require_complete(path)?;
                     }
-                    calibration
+                    calibration_for_camera(calibration, path, rig.camera.as_ref())?
                 }
             };
             let writer = ScanWriter::create(&dir, manifest, &calibration)?;
@@ -534,6 +536,40 @@ async fn open_v4l2(
     bail!(
         "camera {spec}: this build has no V4L2 backend (Linux, cargo feature `v4l2`); name a camera as aravis:ID or nokhwa:INDEX"
     )
+}
+
+/// The calibration a new scan on `camera` carries (from `path`): refused when the camera is
+/// focused elsewhere than the intrinsics were calibrated at. Where the file records no focus
+/// and the camera reports one, the scan's copy records it beside the intrinsics, so a resume
+/// at another focus is refused.
+pub fn calibration_for_camera(
+    mut calibration: calibration::file::CalibrationFile,
+    path: &Path,
+    camera: &dyn rig::Camera,
+) -> Result<calibration::file::CalibrationFile> {
+    let focus = camera.identity().and_then(|identity| identity.focus);
+    calibration.check_focus(path, &camera.describe(), focus)?;
+    if calibration.camera.focus.is_none()
+        && let Some(focus) = focus
+    {
+        eprintln!(
+            "note: {} records no focus for its intrinsics; the scan records the camera's ({focus}) \
+             (rig calibrate intrinsics --focus {focus} records it in the file)",
+            path.display()
+        );
+        calibration.camera.focus = Some(focus);
+    }
+    Ok(calibration)
+}
+
+/// Refuses to resume the scan in `dir` on `camera` when the camera is focused elsewhere than
+/// the intrinsics of the scan's own `calibration.toml` were calibrated at.
+pub fn check_resume_focus(dir: &Path, camera: &dyn rig::Camera) -> Result<()> {
+    let path = dir.join(crate::store::CALIBRATION);
+    let calibration = calibration::file::CalibrationFile::load(&path)?;
+    let focus = camera.identity().and_then(|identity| identity.focus);
+    calibration.check_focus(&path, &camera.describe(), focus)?;
+    Ok(())
 }
 
 /// Fills what the command line left out of a real-rig scan from rig.toml: the controller port,
@@ -748,4 +784,146 @@ fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter
         }
     }
     Ok(committed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use calibration::file::{CalibrationFile, CameraCalibration, FORMAT_VERSION};
+    use rig::HardwareError;
+    use rig::camera::{CameraIdentity, Frame};
+    use std::future::Future;
+    use std::pin::Pin;
+
+    type Answer<'a, T> = Pin<Box<dyn Future<Output = Result<T, HardwareError>> + Send + 'a>>;
+
+    /// A V4L2-like camera behind the trait whose identity reports a focus; it is never asked
+    /// for a frame here. (Written out by hand: this crate does not depend on async-trait.)
+    struct FocusedCamera(Option<i64>);
+
+    impl rig::Camera for FocusedCamera {
+        fn describe(&self) -> String {
+            "stand-in /dev/video-test".into()
+        }
+        fn resolution(&self) -> (u32, u32) {
+            (4, 3)
+        }
+        fn set_exposure_us<'life0, 'async_trait>(
+            &'life0 self,
+            exposure_us: u32,
+        ) -> Answer<'async_trait, u32>
+        where
+            'life0: 'async_trait,
+            Self: 'async_trait,
+        {
+            Box::pin(async move { Ok(exposure_us) })
+        }
+        fn set_gain<'life0, 'async_trait>(&'life0 self, gain: f32) -> Answer<'async_trait, f32>
+        where
+            'life0: 'async_trait,
+            Self: 'async_trait,
+        {
+            Box::pin(async move { Ok(gain) })
+        }
+        fn capture<'life0, 'async_trait>(&'life0 self) -> Answer<'async_trait, Frame>
+        where
+            'life0: 'async_trait,
+            Self: 'async_trait,
+        {
+            Box::pin(async move {
+                Err(HardwareError::Unsupported {
+                    device: "stand-in".into(),
+                    capability: "frames",
+                })
+            })
+        }
+        fn identity(&self) -> Option<CameraIdentity> {
+            Some(CameraIdentity {
+                backend: "v4l2".into(),
+                vendor: "Test".into(),
+                model: "Focus".into(),
+                serial: "usb-1".into(),
+                focus: self.0,
+            })
+        }
+    }
+
+    fn intrinsics_at(focus: Option<i64>) -> CalibrationFile {
+        CalibrationFile {
+            format_version: FORMAT_VERSION,
+            software: "test".into(),
+            created: rfc3339(SystemTime::now()),
+            source: "test".into(),
+            units: "mm".into(),
+            camera: CameraCalibration {
+                model: calibration::CameraModel::pinhole(4, 3, 1.0),
+                rms_px: Some(0.1),
+                focus,
+            },
+            turntable: None,
+            lights: None,
+            history: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_scan_at_another_focus_than_the_intrinsics_is_refused_naming_both() {
+        let path = Path::new("lab/calibration.toml");
+        let err = calibration_for_camera(intrinsics_at(Some(120)), path, &FocusedCamera(Some(80)))
+            .unwrap_err();
+        let message = format!("{err:#}");
+        assert!(
+            message.contains("calibrated at focus 120")
+                && message.contains("at focus 80")
+                && message.contains("lab/calibration.toml")
+                && message.contains("/dev/video-test"),
+            "{message}"
+        );
+        let same =
+            calibration_for_camera(intrinsics_at(Some(120)), path, &FocusedCamera(Some(120)));
+        assert_eq!(same.unwrap().camera.focus, Some(120));
+        // A lens without a focus control reports none: nothing to compare.
+        calibration_for_camera(intrinsics_at(Some(120)), path, &FocusedCamera(None)).unwrap();
+    }
+
+    #[test]
+    fn a_scan_records_the_camera_focus_beside_unfocused_intrinsics_and_its_resume_checks_it() {
+        let dir = std::env::temp_dir().join(format!("rig-scan-focus-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let path = Path::new("lab/calibration.toml");
+        let carried =
+            calibration_for_camera(intrinsics_at(None), path, &FocusedCamera(Some(120))).unwrap();
+        assert_eq!(carried.camera.focus, Some(120));
+        let plan = ScanPlan {
+            views: vec![0.0],
+            lights: vec![0],
+            level: 100,
+            exposure: rig::sequencer::ExposurePlan::Fixed(1000),
+            settle: Duration::ZERO,
+            dark_frames: false,
+            discard_frames: 0,
+            retries: 0,
+            hardware_trigger: false,
+            hdr_brackets: Vec::new(),
+        };
+        let manifest = ScanManifest::for_plan("focus", &plan, (4, 3), SystemTime::now());
+        ScanWriter::create(&dir, manifest, &carried).unwrap();
+        let written = CalibrationFile::load(&dir.join(crate::store::CALIBRATION)).unwrap();
+        assert_eq!(
+            written.camera.focus,
+            Some(120),
+            "the scan's copy records the focus"
+        );
+
+        check_resume_focus(&dir, &FocusedCamera(Some(120))).unwrap();
+        let message = format!(
+            "{:#}",
+            check_resume_focus(&dir, &FocusedCamera(Some(95))).unwrap_err()
+        );
+        assert!(
+            message.contains("calibrated at focus 120") && message.contains("at focus 95"),
+            "{message}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
