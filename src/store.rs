@@ -746,6 +746,27 @@ impl ScanFolder {
         Ok(samples)
     }
 
+    /// Reads one committed frame as it was stored, with its channel count: 1 (mono) or 3
+    /// (interleaved RGB of a colour camera). Decodes the file once.
+    pub fn read_frame_channels(&self, view: usize, kind: FrameKind) -> Result<(u8, Vec<u16>)> {
+        let path = self.dir.join(frame_path(view, kind));
+        let image =
+            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let (width, height) = (image.width(), image.height());
+        if (width, height) != (self.manifest.width, self.manifest.height) {
+            bail!(
+                "{} is {width}×{height}; the scan's frames are {}×{}",
+                path.display(),
+                self.manifest.width,
+                self.manifest.height
+            );
+        }
+        Ok(match image.color().has_color() {
+            true => (3, image.into_rgb16().into_raw()),
+            false => (1, image.into_luma16().into_raw()),
+        })
+    }
+
     /// Reads one committed frame as interleaved 16-bit RGB (a mono frame's value in all three
     /// channels): per-channel photometric stereo of a colour camera's scan.
     pub fn read_frame_rgb(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {

@@ -145,8 +145,22 @@ pub struct CalibratedLight {
     /// Principal emission direction (near lights).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub axis: Option<Vector3<f64>>,
-    /// Relative intensity at the object's nominal centre.
+    /// Relative intensity at the object's nominal centre (of a colour camera: the mean over
+    /// its channels).
     pub intensity: f64,
+    /// Relative intensity per colour channel (red, green, blue), where it was measured with a
+    /// colour camera or imported (DiLiGenT's `light_intensities.txt`): each channel of a colour
+    /// frame is divided by its own, as DiLiGenT prescribes. `None`: `intensity` for every
+    /// channel.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intensity_rgb: Option<[f64; 3]>,
+}
+
+impl CalibratedLight {
+    /// The intensity each colour channel (red, green, blue) is divided by.
+    pub fn channel_intensities(&self) -> [f64; 3] {
+        self.intensity_rgb.unwrap_or([self.intensity; 3])
+    }
 }
 
 /// The light array's calibration.
@@ -368,6 +382,7 @@ mod tests {
                     position_mm: Some(Point3::new(50.0, -100.0, 20.0)),
                     axis: Some(Vector3::new(0.0, 0.0, 1.0)),
                     intensity: 1.02,
+                    intensity_rgb: Some([1.1, 1.0, 0.96]),
                 }],
             }),
             history: Vec::new(),

@@ -988,6 +988,7 @@ pub fn calibrate_lights(
                     position_mm: None,
                     axis: None,
                     intensity: 1.0,
+                    intensity_rgb: None,
                 }
             }
             LightKind::Near => {
@@ -1006,6 +1007,7 @@ pub fn calibrate_lights(
                     position_mm: Some(position),
                     axis: Some(-direction),
                     intensity: 1.0,
+                    intensity_rgb: None,
                 }
             }
         });

@@ -215,6 +215,7 @@ pub fn exact_calibration(
                 position_mm: near.then_some(led.position),
                 axis: near.then_some(led.axis),
                 intensity: led.intensity,
+                intensity_rgb: None,
             }
         })
         .collect();

@@ -249,6 +249,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
                     position_mm: None,
                     axis: None,
                     intensity: (i[0] + i[1] + i[2]) / 3.0,
+                    intensity_rgb: Some(*i),
                 })
                 .collect(),
         }),

@@ -228,18 +228,11 @@ impl PsStack {
                     dir.join("light_intensities.txt").display()
                 );
             }
-            let scale = intensity.map(|v| 1.0 / (65535.0 * v as f32));
-            images.push(
-                rgb.pixels()
-                    .map(|p| {
-                        if p.0.iter().any(|&v| v >= SATURATED) {
-                            f32::NAN
-                        } else {
-                            (0..3).map(|c| p.0[c] as f32 * scale[c]).sum::<f32>() / 3.0
-                        }
-                    })
-                    .collect(),
-            );
+            images.push(normalised_luminance(
+                rgb.as_raw(),
+                None,
+                &intensity.map(|v| v as f32),
+            ));
         }
         let lights = directions
             .iter()
@@ -298,7 +291,7 @@ impl PsStack {
         let calibration = CalibrationFile::load(&calibration_path)?;
         let lights_calibration = calibration.require_lights(&calibration_path)?;
         let dark = match manifest.dark_frames {
-            true => Some(folder.read_frame(view, FrameKind::Dark)?),
+            true => Some(folder.read_frame_channels(view, FrameKind::Dark)?),
             false => None,
         };
         let mut images = Vec::with_capacity(manifest.lights.len());
@@ -308,29 +301,29 @@ impl PsStack {
                 .lights
                 .get(led as usize)
                 .with_context(|| format!("{} has no light {led}", calibration_path.display()))?;
-            if light.intensity.is_nan() || light.intensity <= 0.0 {
+            let (channels, frame) = folder.read_frame_channels(view, FrameKind::Light(led))?;
+            // A colour frame's channels are divided by the light's own colour, as DiLiGenT's.
+            let intensity: Vec<f64> = match channels {
+                1 => vec![light.intensity],
+                _ => light.channel_intensities().to_vec(),
+            };
+            if let Some(bad) = intensity.iter().find(|&&v| v.is_nan() || v <= 0.0) {
                 bail!(
-                    "{}: light {led} has intensity {}",
-                    calibration_path.display(),
-                    light.intensity
+                    "{}: light {led} has intensity {bad}",
+                    calibration_path.display()
                 );
             }
-            let frame = folder.read_frame(view, FrameKind::Light(led))?;
-            let scale = 1.0 / (65535.0 * light.intensity as f32);
-            images.push(
-                frame
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &v)| {
-                        if v >= SATURATED {
-                            f32::NAN
-                        } else {
-                            let black = dark.as_ref().map_or(0, |d| d[i]);
-                            v.saturating_sub(black) as f32 * scale
-                        }
-                    })
-                    .collect(),
-            );
+            let black = match &dark {
+                Some((dark_channels, _)) if *dark_channels != channels => bail!(
+                    "{}: view {view}'s dark frame has {dark_channels} channel(s) but its frame of \
+                     light {led} has {channels}",
+                    dir.display()
+                ),
+                Some((_, samples)) => Some(samples.as_slice()),
+                None => None,
+            };
+            let intensity: Vec<f32> = intensity.iter().map(|&v| v as f32).collect();
+            images.push(normalised_luminance(&frame, black, &intensity));
             lights.push(light.direction.normalize().cast::<f32>());
         }
         let (width, height) = (manifest.width, manifest.height);
@@ -464,6 +457,36 @@ fn scan_view_geometry(
         }
     }
     Some(geometry)
+}
+
+/// One frame of a stack as [`PsStack::images`] holds it: per pixel, the mean over its colour
+/// channels of (sample − black) ÷ (full scale × the channel's light intensity), and NaN where
+/// any channel saturated (a clipped channel says nothing of the surface). `samples` holds
+/// `intensity.len()` interleaved channels a pixel (1 for mono, 3 for RGB); `black`, a dark
+/// frame of the same layout, is subtracted where given. DiLiGenT's RGB images and a colour
+/// camera's frames are used so; a mono frame is its one channel.
+fn normalised_luminance(samples: &[u16], black: Option<&[u16]>, intensity: &[f32]) -> Vec<f32> {
+    let channels = intensity.len().max(1);
+    let scale: Vec<f32> = intensity.iter().map(|v| 1.0 / (65535.0 * v)).collect();
+    samples
+        .chunks_exact(channels)
+        .enumerate()
+        .map(|(pixel, values)| {
+            if values.iter().any(|&v| v >= SATURATED) {
+                return f32::NAN;
+            }
+            let sum: f32 = values
+                .iter()
+                .zip(&scale)
+                .enumerate()
+                .map(|(c, (&v, &scale))| {
+                    let black = black.map_or(0, |b| b[pixel * channels + c]);
+                    v.saturating_sub(black) as f32 * scale
+                })
+                .sum();
+            sum / channels as f32
+        })
+        .collect()
 }
 
 /// Image names of a DiLiGenT folder: `filenames.txt`, else `001.png`, `002.png`, … while they exist.
@@ -655,6 +678,147 @@ fn fill_holes(mask: &[bool], width: u32, height: u32) -> Vec<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Writes a one-view scan folder: `dark` then one frame per light, `channels` interleaved
+    /// samples a pixel, with `calibration` as its calibration.toml.
+    fn write_scan(
+        dir: &Path,
+        (width, height): (u32, u32),
+        channels: u8,
+        dark: &[u16],
+        lights: &[Vec<u16>],
+        calibration: &CalibrationFile,
+    ) {
+        use crate::store::{ScanManifest, ScanWriter, encode_png16_channels};
+        let plan = rig::sequencer::ScanPlan {
+            views: vec![0.0],
+            lights: (0..lights.len() as u16).collect(),
+            level: 100,
+            exposure: rig::sequencer::ExposurePlan::Fixed(1000),
+            dark_frames: true,
+            settle: std::time::Duration::ZERO,
+            discard_frames: 0,
+            retries: 0,
+            hardware_trigger: false,
+            hdr_brackets: Vec::new(),
+        };
+        let now = std::time::SystemTime::now();
+        let manifest = ScanManifest::for_plan("colour", &plan, (width, height), now);
+        let mut writer = ScanWriter::create(dir, manifest, calibration).unwrap();
+        let frames = std::iter::once((FrameKind::Dark, dark)).chain(
+            (0u16..)
+                .map(FrameKind::Light)
+                .zip(lights.iter().map(Vec::as_slice)),
+        );
+        for (kind, samples) in frames {
+            let png = encode_png16_channels(width, height, channels, samples).unwrap();
+            writer.commit_encoded(0, kind, &png, 1000, now).unwrap();
+        }
+        writer.finish().unwrap();
+    }
+
+    #[test]
+    fn a_colour_scan_gives_the_normals_of_its_mono_equivalent() {
+        use crate::priors::photometric::{angular_error, least_squares};
+        use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
+        let config = SyntheticScanConfig {
+            views: 1,
+            lights: 12,
+            width: 96,
+            height: 80,
+            ..SyntheticScanConfig::default()
+        };
+        let size = (config.width, config.height);
+        let scan = SyntheticScan::new(&config).unwrap();
+        let trace = scan.trace(0);
+        let dark = scan.dark_frame(0);
+        let mono: Vec<Vec<u16>> = (0..config.lights)
+            .map(|led| scan.frame(&trace, led, 1 + led as u64))
+            .collect();
+        let mono_calibration = scan.calibration("2026-12-17T00:00:00Z");
+
+        // The same surface, coloured, under LEDs of unequal colours: channel c of light j is
+        // the mono frame's signal above black times albedo[c] and tint(j)[c].
+        let albedo = [0.9, 0.6, 0.3];
+        let tint = |j: usize| {
+            let t = j as f64 * 0.7;
+            [
+                0.75 + 0.25 * t.sin(),
+                0.8 + 0.2 * (1.3 * t).cos(),
+                0.6 + 0.4 * (0.5 * t).sin().abs(),
+            ]
+        };
+        let colour: Vec<Vec<u16>> = mono
+            .iter()
+            .enumerate()
+            .map(|(j, frame)| {
+                frame
+                    .iter()
+                    .zip(&dark)
+                    .flat_map(|(&m, &d)| {
+                        (0..3).map(move |c| match m >= SATURATED {
+                            true => u16::MAX,
+                            false => {
+                                let signal = m.saturating_sub(d) as f64 * albedo[c] * tint(j)[c];
+                                d + signal.round() as u16
+                            }
+                        })
+                    })
+                    .collect()
+            })
+            .collect();
+        let colour_dark: Vec<u16> = dark.iter().flat_map(|&d| [d; 3]).collect();
+        let with_intensities = |per_channel: bool| {
+            let mut calibration = mono_calibration.clone();
+            let lights = calibration.lights.as_mut().unwrap();
+            for (j, light) in lights.lights.iter_mut().enumerate() {
+                let rgb = tint(j).map(|t| light.intensity * t);
+                // What a calibration that averaged the channels would hold.
+                light.intensity = rgb.iter().sum::<f64>() / 3.0;
+                light.intensity_rgb = per_channel.then_some(rgb);
+            }
+            calibration
+        };
+
+        let root = std::env::temp_dir().join(format!("rig-colour-ps-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let normals_of = |name: &str, channels, dark: &[u16], frames: &[Vec<u16>], c: &_| {
+            let dir = root.join(name);
+            write_scan(&dir, size, channels, dark, frames, c);
+            let stack = PsStack::from_scan_view(&dir, 0).unwrap();
+            least_squares(&stack).normals
+        };
+        let mono_normals = normals_of("mono", 1, &dark, &mono, &mono_calibration);
+        let colour_normals = normals_of("rgb", 3, &colour_dark, &colour, &with_intensities(true));
+        let averaged_normals = normals_of(
+            "rgb-mean",
+            3,
+            &colour_dark,
+            &colour,
+            &with_intensities(false),
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+
+        let per_channel = angular_error(&colour_normals, &mono_normals);
+        let averaged = angular_error(&averaged_normals, &mono_normals);
+        eprintln!(
+            "colour vs mono normals over {} pixels: per-channel intensities mean {:.4}° \
+             median {:.4}°; channel-mean intensities mean {:.3}° median {:.3}°",
+            per_channel.pixels,
+            per_channel.mean_deg,
+            per_channel.median_deg,
+            averaged.mean_deg,
+            averaged.median_deg
+        );
+        assert!(per_channel.pixels > 1000, "{per_channel:?}");
+        assert!(per_channel.mean_deg < 0.2, "{per_channel:?}");
+        // The control: dividing the channels' mean by the lights' mean intensity, a coloured
+        // surface under coloured LEDs tilts the normals; the per-channel division removes it.
+        assert!(
+            averaged.mean_deg > 5.0 * per_channel.mean_deg,
+            "{averaged:?} vs {per_channel:?}"
+        );
+    }
 
     #[test]
     fn the_computed_mask_is_the_object_without_speckle_or_holes() {
