@@ -215,6 +215,7 @@ pub fn exact_calibration(
                 position_mm: near.then_some(led.position),
                 axis: near.then_some(led.axis),
                 intensity: led.intensity,
+                intensity_rgb: None,
             }
         })
         .collect();
@@ -227,6 +228,7 @@ pub fn exact_calibration(
         camera: CameraCalibration {
             model: rig.camera,
             rms_px: Some(0.0),
+            focus: None,
         },
         turntable: Some(TurntableAxis::from_camera_from_lab(&rig.camera_from_lab)),
         lights: Some(LightCalibration {

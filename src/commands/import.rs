@@ -233,6 +233,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
         camera: CameraCalibration {
             model: camera,
             rms_px: None,
+            focus: None,
         },
         turntable: Some(turntable),
         lights: Some(LightCalibration {
@@ -248,6 +249,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
                     position_mm: None,
                     axis: None,
                     intensity: (i[0] + i[1] + i[2]) / 3.0,
+                    intensity_rgb: Some(*i),
                 })
                 .collect(),
         }),
