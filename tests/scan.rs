@@ -479,3 +479,100 @@ fn a_scan_writer_holds_its_folder_until_dropped() {
     ScanWriter::reopen(&dir).unwrap();
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+/// A tmpfs of `bytes` mounted on a fresh folder for one test, unmounted (lazily, so an open
+/// file cannot keep it) when dropped.
+struct SmallDisk {
+    path: PathBuf,
+}
+
+impl SmallDisk {
+    /// `None`, saying why, where this process may not mount (not root, or in a container
+    /// without CAP_SYS_ADMIN).
+    fn mount(name: &str, bytes: u64) -> Option<Self> {
+        let path = std::env::temp_dir().join(format!("rig-disk-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&path).unwrap();
+        let mounted = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={bytes}"), "tmpfs"])
+            .arg(&path)
+            .stderr(Stdio::piped())
+            .output();
+        match mounted {
+            Ok(output) if output.status.success() => Some(Self { path }),
+            other => {
+                let _ = std::fs::remove_dir(&path);
+                eprintln!(
+                    "SKIPPED: cannot mount a {bytes}-byte tmpfs for the full-disk test ({}); run it as root",
+                    match other {
+                        Ok(output) => String::from_utf8_lossy(&output.stderr).trim().to_string(),
+                        Err(e) => e.to_string(),
+                    }
+                );
+                None
+            }
+        }
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.path).status();
+        let _ = std::fs::remove_dir(&self.path);
+    }
+}
+
+#[test]
+fn a_full_disk_mid_scan_stops_it_naming_the_file_and_the_free_space_and_a_resume_finishes_it() {
+    let Some(disk) = SmallDisk::mount("full", 1 << 20) else {
+        return;
+    };
+    let root = disk.path.join("scans");
+    std::fs::create_dir_all(&root).unwrap();
+    // Fill the disk but for room for the scan folder and a few frames (a frame of this scan
+    // takes about 12 KB), so the disk fills up mid-scan.
+    let filler = disk.path.join("filler");
+    let free = mvps_rig::store::free_bytes(&disk.path).unwrap();
+    std::fs::write(&filler, vec![0u8; (free - 80_000) as usize]).unwrap();
+
+    let output = rig()
+        .args(SCAN)
+        .args(["--views", "2", "--lights", "8", "--out"])
+        .arg(&root)
+        .output()
+        .unwrap();
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "the disk cannot hold the scan");
+    let dir = the_scan_folder(&root).expect("the scan folder was created");
+    assert!(
+        error.contains(&format!("cannot write {}", dir.join("views").display()))
+            && error.contains("the disk is full (")
+            && error.contains("free on the file system holding it")
+            && error.contains("No space left on device")
+            && error.contains("rig scan --resume"),
+        "{error}"
+    );
+    // Committed: some frames, each complete. Half-written: nothing (no temporary file, no
+    // frame without its journal line, no torn journal line).
+    let committed = read_journal(&dir).unwrap().len();
+    assert!(
+        committed > 0 && committed < 2 * 9,
+        "the disk filled up mid-scan: {committed} frames"
+    );
+    assert!(
+        std::fs::read_to_string(dir.join("journal.jsonl"))
+            .unwrap()
+            .ends_with('\n')
+    );
+    let problems = inspect(&dir).unwrap().problems;
+    assert!(
+        problems
+            .iter()
+            .all(|p| matches!(p, Problem::Missing { .. })),
+        "{problems:?}"
+    );
+    assert_eq!(problems.len(), 2 * 9 - committed);
+
+    std::fs::remove_file(&filler).unwrap();
+    run(rig().arg("scan").arg("--resume").arg(&dir));
+    assert_complete_and_clean(&dir);
+}

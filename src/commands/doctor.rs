@@ -10,10 +10,14 @@
 
 use crate::config::{self, RigConfig, Severity};
 use crate::profile::{LightSelection, ScanProfile};
+/// Free space on the file system of a path (the store measures it too, for its disk-full
+/// errors).
+pub use crate::store::free_bytes;
+use crate::store::human_bytes;
 use anyhow::{Result, bail};
 use clap::Args;
 use std::fmt;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -447,17 +451,6 @@ pub fn disk_check(root: &Path, free_bytes: Option<u64>, needed_bytes: u64) -> Ch
     }
 }
 
-fn human_bytes(bytes: u64) -> String {
-    const UNITS: [&str; 5] = ["B", "KB", "MB", "GB", "TB"];
-    let mut value = bytes as f64;
-    let mut unit = 0;
-    while value >= 1000.0 && unit + 1 < UNITS.len() {
-        value /= 1000.0;
-        unit += 1;
-    }
-    format!("{value:.1} {}", UNITS[unit])
-}
-
 fn store_disk_check(
     args: &DoctorArgs,
     store_flag: Option<&Path>,
@@ -504,44 +497,6 @@ pub fn profile_scan_bytes(profile: &ScanProfile, leds: u16, width: u32, height: 
     };
     let frames = lights + profile.dark_frame as u64;
     expected_scan_bytes(views, frames, width, height)
-}
-
-/// Free bytes for an unprivileged writer on the file system that holds `path` (or the nearest
-/// folder above it that exists: the store root may not exist yet).
-pub fn free_bytes(path: &Path) -> Option<u64> {
-    let mut probe: PathBuf = if path.as_os_str().is_empty() {
-        PathBuf::from(".")
-    } else {
-        path.to_path_buf()
-    };
-    while !probe.exists() {
-        probe = match probe.parent() {
-            Some(parent) if !parent.as_os_str().is_empty() => parent.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-    }
-    statvfs_free(&probe)
-}
-
-#[cfg(unix)]
-fn statvfs_free(path: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c_path = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
-    let mut stats = std::mem::MaybeUninit::<libc::statvfs>::uninit();
-    // SAFETY: `c_path` is a valid NUL-terminated string and `stats` is writable memory of the
-    // right type; statvfs initialises it fully when it returns 0.
-    let stats = unsafe {
-        if libc::statvfs(c_path.as_ptr(), stats.as_mut_ptr()) != 0 {
-            return None;
-        }
-        stats.assume_init()
-    };
-    Some((stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
-}
-
-#[cfg(not(unix))]
-fn statvfs_free(_: &Path) -> Option<u64> {
-    None
 }
 
 /// The verdict on the calibration file at `path` as of `now`: unreadable or incomplete files,
