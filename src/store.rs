@@ -408,6 +408,14 @@ pub struct JournalEntry {
     pub captured: String,
     /// When it was committed (RFC 3339).
     pub committed: String,
+    /// Times the frame was taken again because its lighting was disturbed during the exposure
+    /// (the disturbed takes were discarded); absent when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub retakes: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// Relative path of a frame in a scan folder.
@@ -512,6 +520,20 @@ impl ScanWriter {
         exposure_us: u32,
         captured: SystemTime,
     ) -> Result<JournalEntry> {
+        self.commit_retaken(view, kind, png, exposure_us, captured, 0)
+    }
+
+    /// [`ScanWriter::commit_encoded`] of a frame taken `retakes` more times than once (its
+    /// lighting was disturbed during those takes): the journal line records it.
+    pub fn commit_retaken(
+        &mut self,
+        view: usize,
+        kind: FrameKind,
+        png: &[u8],
+        exposure_us: u32,
+        captured: SystemTime,
+        retakes: u32,
+    ) -> Result<JournalEntry> {
         let relative = frame_path(view, kind);
         let path = self.dir.join(&relative);
         if path.exists() {
@@ -532,6 +554,7 @@ impl ScanWriter {
             sha256: hex(&Sha256::digest(png)),
             captured: rfc3339(captured),
             committed: rfc3339(SystemTime::now()),
+            retakes,
         };
         let mut line = serde_json::to_string(&entry).context("serialising a journal line")?;
         line.push('\n');

@@ -24,7 +24,9 @@
 
 use crate::error::{ControllerError, HardwareError};
 use crate::port::PortSelector;
-use crate::traits::{LightArray, Turntable, angle_to_steps, steps_to_angle, trapezoid_duration};
+use crate::traits::{
+    Disturbances, LightArray, Turntable, angle_to_steps, steps_to_angle, trapezoid_duration,
+};
 use async_trait::async_trait;
 use firmware_protocol::{
     Capabilities, ControllerMessage, ErrorCode, Event, FaultCode, FrameDecoder, FrameError,
@@ -127,9 +129,19 @@ enum Incoming {
 struct Dispatch {
     pending: StdMutex<Option<(Seq, oneshot::Sender<Incoming>)>>,
     events: broadcast::Sender<LinkEvent>,
+    /// Faults, cut-offs, restarts and lost links so far (see [`LightArray::disturbances`]).
+    /// Counted by the reader thread as the bytes arrive, so an event the controller sent
+    /// before its reply to a request is counted before that request returns.
+    disturbances: StdMutex<Disturbances>,
 }
 
 impl Dispatch {
+    fn disturbed(&self, what: String) {
+        let mut disturbances = lock(&self.disturbances);
+        disturbances.count += 1;
+        disturbances.last = Some(what);
+    }
+
     fn await_reply(&self, seq: Seq) -> oneshot::Receiver<Incoming> {
         let (tx, rx) = oneshot::channel();
         *lock(&self.pending) = Some((seq, tx));
@@ -154,6 +166,12 @@ impl Dispatch {
                 self.resolve(Incoming::Reply(response), Some(seq))
             }
             ControllerMessage::Event(event) => {
+                if let Event::Fault { code } = event {
+                    self.disturbed(match code {
+                        FaultCode::HostSilent => "the controller's safety cut-off switched the LEDs off (it heard nothing from the host for its safety timeout)".to_string(),
+                        code => format!("the controller reported a fault ({code:?}) and switched the LEDs off"),
+                    });
+                }
                 let _ = self.events.send(LinkEvent::Controller(event));
             }
             ControllerMessage::FrameError(_) => self.resolve(Incoming::Retransmit, None),
@@ -207,6 +225,7 @@ fn reader_loop(mut port: Box<dyn SerialPort>, dispatch: Arc<Dispatch>, alive: Ar
     };
     if alive.swap(false, Ordering::SeqCst) {
         tracing::warn!(error = %failure, "controller port failed");
+        dispatch.disturbed(format!("the link to the controller was lost ({failure})"));
         dispatch.resolve(Incoming::Disconnected, None);
         let _ = dispatch.events.send(LinkEvent::Disconnected);
     }
@@ -276,6 +295,7 @@ impl SerialController {
             dispatch: Arc::new(Dispatch {
                 pending: StdMutex::new(None),
                 events,
+                disturbances: StdMutex::new(Disturbances::default()),
             }),
             requests: AtomicU64::new(0),
             retransmits: AtomicU64::new(0),
@@ -657,6 +677,9 @@ impl Inner {
 
     fn note_restart(&self, port: &str, boot_count: u32) {
         self.restarts.fetch_add(1, Ordering::Relaxed);
+        self.dispatch.disturbed(format!(
+            "the controller restarted (boot {boot_count}) and lost its lights and home"
+        ));
         tracing::warn!(
             port,
             boot_count,
@@ -871,5 +894,21 @@ impl LightArray for SerialController {
     }
     fn restarts(&self) -> u64 {
         SerialController::restarts(self)
+    }
+
+    fn disturbances(&self) -> Disturbances {
+        lock(&self.inner.dispatch.disturbances).clone()
+    }
+
+    fn host_silence_limit(&self) -> Option<Duration> {
+        match self.capabilities().safety_timeout_ms {
+            0 => None,
+            ms => Some(Duration::from_millis(ms.into())),
+        }
+    }
+
+    async fn keep_alive(&self) -> Result<(), HardwareError> {
+        self.ping().await?;
+        Ok(())
     }
 }

@@ -156,6 +156,17 @@ pub enum HardwareError {
         /// What went wrong.
         message: String,
     },
+    /// Every take of a frame had its lighting disturbed (a fault, the safety cut-off, a
+    /// restart or a lost link during the exposure); none was kept.
+    #[error(
+        "{what} during each of {attempts} takes of this frame; none was kept (a disturbance at every take is no passing event: check the controller and its cable)"
+    )]
+    Disturbed {
+        /// The last disturbance.
+        what: String,
+        /// Takes tried.
+        attempts: u32,
+    },
     /// The device cannot do what was asked (e.g. strobes without a trigger line).
     #[error("{device} does not support {capability}")]
     Unsupported {

@@ -38,7 +38,7 @@ pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
 pub use error::{ControllerError, HardwareError};
 pub use grbl::{GrblError, GrblOptions, GrblTurntable};
 pub use port::{PortSelector, available_ports};
-pub use traits::{LightArray, Turntable, angle_to_steps, steps_to_angle};
+pub use traits::{Disturbances, LightArray, Turntable, angle_to_steps, steps_to_angle};
 
 use std::sync::Arc;
 

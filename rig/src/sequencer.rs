@@ -27,6 +27,15 @@ const STROBE_TIMEOUT_MARGIN: Duration = Duration::from_secs(1);
 /// Frames exposed before a change of lighting that a camera may still deliver before the first
 /// one after it; more means the camera's clock or pipeline is not what it claims.
 const MAX_STALE_FRAMES: u32 = 32;
+/// Retakes of one frame whose lighting was disturbed (a fault, the safety cut-off, a restart,
+/// a lost link during it) before the scan stops: a disturbance that comes back at every
+/// attempt is no passing event.
+pub const MAX_RETAKES: u32 = 3;
+/// The keep-alive pings during an exposure come this many times per host-silence limit of the
+/// controller (its safety cut-off), so one lost ping or a slow reply never lets it fire.
+const KEEP_ALIVE_PER_LIMIT: u32 = 4;
+/// The most often keep-alive pings come, whatever the controller's limit.
+const MIN_KEEP_ALIVE_INTERVAL: Duration = Duration::from_millis(5);
 
 /// Which frame of a view.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -109,6 +118,9 @@ pub struct CapturedFrame {
     pub frame: Frame,
     /// When it was captured.
     pub captured_at: SystemTime,
+    /// Times it was taken again because its lighting was disturbed during the exposure (the
+    /// disturbed takes were discarded, never handed over).
+    pub retakes: u32,
 }
 
 /// How a sequence ended without error.
@@ -193,30 +205,52 @@ pub async fn run_sequence(
                 rig.lights.all_off().await.map_err(at(view, kind))?;
                 return Ok(SequenceOutcome::Interrupted);
             }
+            let mut retakes = 0;
             let frame = loop {
                 let restarts = rig.lights.restarts();
+                let before = rig.lights.disturbances().count;
                 let frame = capture_one(rig, plan, kind, &mut exposure)
                     .await
                     .map_err(at(view, kind))?;
-                if rig.lights.restarts() == restarts {
+                // Counted as the controller's bytes arrive, so an event it sent before
+                // answering the LED's switch-off is counted by now.
+                let after = rig.lights.disturbances();
+                if after.count == before {
                     break frame;
                 }
-                // The controller restarted while this frame was lit: its light cannot be
-                // trusted, and the table may have lost its reference. Re-home, return, retake.
+                // Something switched the LEDs off, or may have, while this frame was exposed:
+                // its light cannot be trusted. Discard it and take it again.
+                let what = after
+                    .last
+                    .unwrap_or_else(|| "the lighting was disturbed".to_string());
+                if retakes == MAX_RETAKES {
+                    return Err(at(view, kind)(HardwareError::Disturbed {
+                        what,
+                        attempts: retakes + 1,
+                    }));
+                }
+                retakes += 1;
                 tracing::warn!(
                     view,
                     ?kind,
-                    "controller restarted during the frame; retaking it"
+                    retake = retakes,
+                    reason = %what,
+                    "the lighting was disturbed during the frame; discarded it, retaking it"
                 );
-                rig.turntable.home().await.map_err(at(view, kind))?;
-                rig.turntable.move_to(angle).await.map_err(at(view, kind))?;
-                tokio::time::sleep(plan.settle).await;
+                if rig.lights.restarts() != restarts {
+                    // The controller restarted: the table may have lost its reference too.
+                    // Re-home and return before the retake.
+                    rig.turntable.home().await.map_err(at(view, kind))?;
+                    rig.turntable.move_to(angle).await.map_err(at(view, kind))?;
+                    tokio::time::sleep(plan.settle).await;
+                }
             };
             let captured = CapturedFrame {
                 view,
                 kind,
                 frame,
                 captured_at: SystemTime::now(),
+                retakes,
             };
             frames
                 .send(captured)
@@ -329,13 +363,44 @@ async fn expose_once(
             rig.lights.set_light(led, plan.level).await?;
             // The controller acknowledged the LED: it is on by now.
             let switched_at = Instant::now();
-            let frame = capture_fresh(rig, plan, switched_at).await;
+            let frame = keeping_alive(rig, capture_fresh(rig, plan, switched_at)).await;
             rig.lights.set_light(led, 0).await?;
             frame
         }
         FrameKind::Dark => {
             rig.lights.all_off().await?;
             capture_fresh(rig, plan, Instant::now()).await
+        }
+    }
+}
+
+/// Runs `work` (a capture, during which nothing else talks to the controller) while pinging the
+/// controller often enough that its safety cut-off never takes the LED off mid-exposure,
+/// however long the exposure (or the camera's retries) last. The pings run beside the work,
+/// not instead of it. Outside an exposure nothing pings, so a host that hangs elsewhere still
+/// has its LEDs cut off.
+async fn keeping_alive<T>(
+    rig: &Rig,
+    work: impl std::future::Future<Output = Result<T, HardwareError>>,
+) -> Result<T, HardwareError> {
+    let Some(limit) = rig.lights.host_silence_limit() else {
+        return work.await;
+    };
+    let interval = (limit / KEEP_ALIVE_PER_LIMIT).max(MIN_KEEP_ALIVE_INTERVAL);
+    let mut work = std::pin::pin!(work);
+    loop {
+        tokio::select! {
+            result = &mut work => return result,
+            () = tokio::time::sleep(interval) => {}
+        }
+        let mut ping = std::pin::pin!(rig.lights.keep_alive());
+        tokio::select! {
+            result = &mut work => return result,
+            pinged = &mut ping => {
+                if let Err(error) = pinged {
+                    tracing::warn!(%error, "keep-alive ping to the controller failed");
+                }
+            }
         }
     }
 }

@@ -61,6 +61,38 @@ pub trait LightArray: Send + Sync {
     fn restarts(&self) -> u64 {
         0
     }
+    /// Events that make the lighting of a frame exposed across them untrustworthy, counted
+    /// since connecting: a fault (the controller darkens the rig), the safety cut-off, a
+    /// restart, a lost link. The sequencer compares the count before and after each frame and
+    /// retakes a frame it changed across. Lights that report no such events keep their
+    /// [`restarts`](LightArray::restarts).
+    fn disturbances(&self) -> Disturbances {
+        let count = self.restarts();
+        Disturbances {
+            count,
+            last: (count > 0).then(|| "the controller restarted".to_string()),
+        }
+    }
+    /// How long the controller keeps LEDs lit without hearing from the host before it cuts
+    /// them off (its safety timeout), if it has such a cut-off: the sequencer keeps the link
+    /// alive well within it during long exposures ([`LightArray::keep_alive`]).
+    fn host_silence_limit(&self) -> Option<Duration> {
+        None
+    }
+    /// Tells the controller the host is still there (a ping), without changing any LED.
+    async fn keep_alive(&self) -> Result<(), HardwareError> {
+        Ok(())
+    }
+}
+
+/// The lighting-disturbing events of a [`LightArray`] so far (see
+/// [`LightArray::disturbances`]).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Disturbances {
+    /// How many since connecting.
+    pub count: u64,
+    /// What the last one was, for messages.
+    pub last: Option<String>,
 }
 
 /// Radians to the nearest whole motor step.

@@ -146,8 +146,9 @@ impl Stream {
             self.shown_seen = read_at;
         }
         self.shown = Some(shown.clone());
+        let exposure = Duration::from_micros(self.exposure_us as u64);
         let deliver_at = self.behaviour.frame_interval.map(|interval| {
-            let period = interval.max(Duration::from_micros(self.exposure_us as u64));
+            let period = interval.max(exposure);
             let now = Instant::now();
             // The sensor streams continuously: the next frame is the next boundary of the
             // running clock, whenever the frame is asked for.
@@ -161,11 +162,17 @@ impl Stream {
                 None => now + period,
             };
             self.next_frame_at = Some(at + period);
-            at
+            // A frame whose exposure begins now cannot be read out before it has lasted.
+            if stale {
+                at
+            } else {
+                at.max(read_at + exposure)
+            }
         });
         self.sequence += 1;
         Shot {
             shown,
+            stale,
             deliver_at,
             timed_out,
             exposure_us: self.exposure_us,
@@ -180,6 +187,8 @@ impl Stream {
 /// One frame of the stream, decided but not yet delivered.
 struct Shot {
     shown: Illumination,
+    /// Exposed before the last change (it shows an older state, and its exposure is over).
+    stale: bool,
     deliver_at: Option<Instant>,
     timed_out: bool,
     exposure_us: u32,
@@ -393,12 +402,22 @@ impl RadianceSource for SyntheticScanSource {
     }
 }
 
+/// Something a test makes happen during an exposure (fault injection): called with the LED
+/// levels a frame's exposure began under, after it began and before it ends.
+pub type ExposureHook = Box<dyn FnMut(&[u16]) + Send>;
+
 /// A camera that renders the simulated rig as the simulated controller has it right now.
+///
+/// A frame integrates its whole exposure: the rig is looked at when the exposure begins and
+/// when it ends, and a frame whose LEDs changed meanwhile (a fault, the safety cut-off, a
+/// restart switched them off) shows the mean of both, as a real sensor would show a light
+/// that went out halfway.
 pub struct VirtualCamera {
     source: Arc<dyn RadianceSource>,
     controller: Arc<dyn RigView>,
     stream: Mutex<Stream>,
     radiance: Mutex<RadianceCache>,
+    exposure_hook: Mutex<Option<ExposureHook>>,
 }
 
 /// Per-(position, LED) radiance images, oldest evicted first; LED `None` is the ambient image
@@ -440,7 +459,14 @@ impl VirtualCamera {
             controller,
             stream: Mutex::new(Stream::new(behaviour, exposure_us)),
             radiance: Mutex::new(RadianceCache::default()),
+            exposure_hook: Mutex::new(None),
         }
+    }
+
+    /// Runs `hook` during every exposure from now on (`None`: no more), after the rig was
+    /// looked at for the exposure's start: what it changes on the rig lands mid-exposure.
+    pub fn set_exposure_hook(&self, hook: Option<ExposureHook>) {
+        *lock(&self.exposure_hook) = hook;
     }
 
     /// What the camera shows.
@@ -534,11 +560,32 @@ impl Camera for VirtualCamera {
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
         let shot = lock(&self.stream).next(illumination(self.controller.as_ref()));
-        let radiance = blocking(|| self.render(&shot.shown));
+        let (start, stale, sequence) = (shot.shown.clone(), shot.stale, shot.sequence);
+        if !stale && let Some(hook) = lock(&self.exposure_hook).as_mut() {
+            hook(&start.leds);
+        }
+        let radiance = blocking(|| self.render(&start));
         let sensor = self.sensor(shot.exposure_us, shot.gain);
-        let data = blocking(|| sensor.expose(&radiance, shot.sequence));
-        shot.deliver(&self.describe(), self.resolution(), data)
-            .await
+        let data = blocking(|| sensor.expose(&radiance, sequence));
+        let mut frame = shot
+            .deliver(&self.describe(), self.resolution(), data)
+            .await?;
+        // The exposure is over: did the LEDs stay as they were when it began?
+        let end = illumination(self.controller.as_ref());
+        if !stale && end.leds != start.leds {
+            let end = Illumination {
+                position_steps: start.position_steps,
+                ..end
+            };
+            let later = blocking(|| self.render(&end));
+            let mixed: Vec<f32> = radiance
+                .iter()
+                .zip(&later)
+                .map(|(a, b)| 0.5 * (a + b))
+                .collect();
+            frame.data = blocking(|| sensor.expose(&mixed, sequence));
+        }
+        Ok(frame)
     }
 
     fn supports_trigger(&self) -> bool {

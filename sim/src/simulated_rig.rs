@@ -66,6 +66,8 @@ pub struct SimulatedRig {
     pub source: Arc<dyn RadianceSource>,
     /// The firmware, for fault injection and its execution log.
     pub controller: Arc<SimController>,
+    /// The camera itself (also `rig.camera`), for fault injection during exposures.
+    pub camera: Arc<VirtualCamera>,
 }
 
 /// `Rig::simulated(config)`: builds the simulated rig (import this trait to call it).
@@ -128,16 +130,20 @@ impl SimulatedRig {
             .parse()
             .unwrap_or_else(|never| match never {});
         let driver = SerialController::connect(port, config.driver).await?;
-        let camera =
-            VirtualCamera::with_source(Arc::clone(&source), controller.clone(), config.camera);
+        let camera = Arc::new(VirtualCamera::with_source(
+            Arc::clone(&source),
+            controller.clone(),
+            config.camera,
+        ));
         let shared = Arc::new(driver.clone());
         let rig = Rig {
             turntable: shared.clone(),
             lights: shared,
-            camera: Arc::new(camera),
+            camera: camera.clone(),
         };
         Ok(SimulatedRig {
             rig,
+            camera,
             controller,
             driver,
             scene,

@@ -856,12 +856,13 @@ fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter
         for (captured, png) in batch.iter().zip(encoded) {
             let png = png
                 .with_context(|| format!("encoding view {} {:?}", captured.view, captured.kind))?;
-            writer.commit_encoded(
+            writer.commit_retaken(
                 captured.view,
                 captured.kind,
                 &png,
                 captured.frame.exposure_us,
                 captured.captured_at,
+                captured.retakes,
             )?;
             committed += 1;
             if let FrameKind::Light(_) = captured.kind {
