@@ -178,10 +178,11 @@ async fn a_refusal_stops_the_scan_saying_retrying_cannot_help() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// The sum of a frame's samples over the sum of the same frame rendered without noise
-/// trouble: LED `led` alone at level 3000 on view 0 (angle 0), exposed `exposure_us`.
-fn lit_share(sim: &SimulatedRig, samples: &[u16], led: usize, exposure_us: u32) -> f64 {
-    let level = 3000.0 / sim.controller.inspect(|c| c.config().max_led_level) as f32;
+/// The sum of a frame's samples over the sum of the same frame rendered as it should be: LED
+/// `led` alone at `level` on view 0 (angle 0) for the whole of `exposure_us`. About 1 for a
+/// frame lit throughout, about 0.6 for one whose LED went out halfway.
+fn lit_share(sim: &SimulatedRig, samples: &[u16], led: usize, level: u16, exposure_us: u32) -> f64 {
+    let level = level as f32 / sim.controller.inspect(|c| c.config().max_led_level) as f32;
     let radiance: Vec<f32> = sim
         .source
         .radiance(0.0, led)
@@ -298,6 +299,15 @@ async fn an_event_during_an_exposure_discards_its_frame_and_it_is_retaken_never_
             }
         }
         assert!(inspect(&dir).unwrap().problems.is_empty(), "{event:?}");
+        let samples = ScanFolder::open(&dir)
+            .unwrap()
+            .read_frame(0, FrameKind::Light(2))
+            .unwrap();
+        let share = lit_share(&sim, &samples, 2, 3000, 5_000);
+        assert!(
+            (0.97..1.03).contains(&share),
+            "{event:?}: the committed frame is lit as LED 2 lights it, not partly dark: {share}"
+        );
         let journal = read_journal(&dir).unwrap();
         let line = journal.iter().find(|e| (e.view, e.frame) == frame).unwrap();
         let expected_retakes = match event {
@@ -311,15 +321,6 @@ async fn an_event_during_an_exposure_discards_its_frame_and_it_is_retaken_never_
                 .filter(|e| (e.view, e.frame) != frame)
                 .all(|e| e.retakes == 0),
             "{event:?}: only the disturbed frame was retaken"
-        );
-        let samples = ScanFolder::open(&dir)
-            .unwrap()
-            .read_frame(0, FrameKind::Light(2))
-            .unwrap();
-        let share = lit_share(&sim, &samples, 2, 5_000);
-        assert!(
-            (0.97..1.03).contains(&share),
-            "{event:?}: the committed frame is lit as LED 2 lights it, not partly dark: {share}"
         );
         std::fs::remove_dir_all(dir).unwrap();
     }
@@ -348,9 +349,12 @@ async fn exposures_and_hdr_brackets_longer_than_the_safety_cut_off_keep_the_link
     // The LEDs go off after 150 ms without a word from the host; each exposure lasts 400 ms.
     config.controller.controller.safety_timeout_ms = 150;
     let sim = Rig::simulated(config).await.unwrap();
-    let exposure_us = 400_000;
+    // Dimmed to the brightness of a 5 ms frame at level 3000, so nothing clips and a frame
+    // whose LED went out mid-exposure shows it.
+    let (exposure_us, level) = (400_000, 40);
     let long = ScanPlan {
         exposure: ExposurePlan::Fixed(exposure_us),
+        level,
         dark_frames: false,
         lights: vec![1, 2],
         ..plan(1, 0)
@@ -365,21 +369,21 @@ async fn exposures_and_hdr_brackets_longer_than_the_safety_cut_off_keep_the_link
         let (outcome, committed, _) = capture_all(&sim, plan, writer).await;
         outcome.unwrap();
         assert_eq!(committed, plan.lights.len(), "{name}");
-        assert!(
-            read_journal(&dir).unwrap().iter().all(|e| e.retakes == 0),
-            "{name}: no cut-off, so nothing retaken"
-        );
         if name == "long-exposure" {
             let folder = ScanFolder::open(&dir).unwrap();
             for led in [1, 2] {
                 let samples = folder.read_frame(0, FrameKind::Light(led)).unwrap();
-                let share = lit_share(&sim, &samples, led as usize, exposure_us);
+                let share = lit_share(&sim, &samples, led as usize, level, exposure_us);
                 assert!(
                     (0.97..1.03).contains(&share),
                     "LED {led} lit for the whole exposure: {share}"
                 );
             }
         }
+        assert!(
+            read_journal(&dir).unwrap().iter().all(|e| e.retakes == 0),
+            "{name}: no cut-off, so nothing retaken"
+        );
         std::fs::remove_dir_all(dir).unwrap();
     }
     let pings = sim
