@@ -253,9 +253,51 @@ pub struct HardwareSettings {
     /// a resume with another camera is refused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_identity: Option<rig::camera::CameraIdentity>,
+    /// LEDs of the controller the scan was started on; a resume on a controller with another
+    /// count is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub led_count: Option<u16>,
+    /// The controller board the scan was started on, where it reports one (`board SERIAL`); a
+    /// resume on another board is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller_identity: Option<String>,
 }
 
 impl HardwareSettings {
+    /// Whether `lights` is the controller this scan was started with (its LED count and board,
+    /// where recorded) and has every LED of `planned`; the error names both values.
+    pub fn check_same_controller(
+        &self,
+        lights: &dyn rig::LightArray,
+        planned: &[u16],
+    ) -> Result<()> {
+        let now = lights.led_count();
+        if let Some(recorded) = self.led_count
+            && recorded != now
+        {
+            bail!(
+                "this scan was started on a controller with {recorded} LEDs, but the controller on {} has {now}; resume it on the same rig",
+                self.port
+            );
+        }
+        if let (Some(recorded), Some(now)) = (&self.controller_identity, lights.identity())
+            && *recorded != now
+        {
+            bail!(
+                "this scan was started on controller {recorded}, but {} is now {now}; resume it on the same rig",
+                self.port
+            );
+        }
+        if let Some(&led) = planned.iter().find(|&&led| led >= now) {
+            bail!(
+                "this scan lights LED {led}, but the controller on {} has {now} LEDs (0–{}); resume it on the same rig",
+                self.port,
+                now.saturating_sub(1)
+            );
+        }
+        Ok(())
+    }
+
     /// Whether `camera` (its identity and frame size) is the one this scan was started with,
     /// `(width, height)` being the scan's frame size; the error names both cameras.
     pub fn check_same_camera(
@@ -992,6 +1034,8 @@ mod tests {
             camera: "aravis:".into(),
             grbl_port: None,
             camera_identity: Some(identity("4001")),
+            led_count: None,
+            controller_identity: None,
         };
         settings
             .check_same_camera((640, 480), Some(&identity("4001")), (640, 480))

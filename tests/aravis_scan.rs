@@ -260,6 +260,8 @@ async fn a_resume_with_another_camera_is_refused_naming_both() {
         camera: "aravis:".into(),
         grbl_port: None,
         camera_identity: first.identity(),
+        led_count: None,
+        controller_identity: None,
     };
     let size = first.resolution();
     drop(first);

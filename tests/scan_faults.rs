@@ -8,7 +8,8 @@
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
 use mvps_rig::store::{
-    FrameKind, Problem, ScanFolder, ScanManifest, ScanWriter, inspect, read_journal,
+    FrameKind, HardwareSettings, Problem, ScanFolder, ScanManifest, ScanWriter, inspect,
+    read_journal,
 };
 use rig::Rig;
 use rig::sequencer::{ExposurePlan, ScanPlan};
@@ -394,4 +395,67 @@ async fn exposures_and_hdr_brackets_longer_than_the_safety_cut_off_keep_the_link
         .count();
     // Two plain exposures of 400 ms and brackets of 400 and 200 ms, a ping every 37.5 ms.
     assert!(pings >= 4, "the link was kept alive: {pings} pings");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resume_on_another_controller_or_one_with_other_leds_is_refused_naming_both() {
+    let sim = simulated(CameraBehaviour {
+        frame_interval: None,
+        ..Default::default()
+    })
+    .await;
+    let lights = sim.rig.lights.as_ref();
+    let board = lights
+        .identity()
+        .expect("the simulated controller reports its board");
+    let recorded = HardwareSettings {
+        port: "/dev/ttyACM0".into(),
+        camera: "/dev/video0".into(),
+        grbl_port: None,
+        camera_identity: None,
+        led_count: Some(8),
+        controller_identity: Some(board.clone()),
+    };
+    recorded.check_same_controller(lights, &[0, 7]).unwrap();
+
+    let more = HardwareSettings {
+        led_count: Some(96),
+        ..recorded.clone()
+    };
+    let error = more
+        .check_same_controller(lights, &[0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("96 LEDs") && error.contains("has 8"),
+        "{error}"
+    );
+
+    let other = HardwareSettings {
+        controller_identity: Some("board 00000000000000AB".into()),
+        ..recorded.clone()
+    };
+    let error = other
+        .check_same_controller(lights, &[0])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("board 00000000000000AB") && error.contains(&board),
+        "{error}"
+    );
+
+    // A scan recorded before the count was: its plan still has to fit the controller.
+    let unrecorded = HardwareSettings {
+        led_count: None,
+        controller_identity: None,
+        ..recorded
+    };
+    let error = unrecorded
+        .check_same_controller(lights, &[0, 95])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        error.contains("LED 95") && error.contains("has 8 LEDs (0–7)"),
+        "{error}"
+    );
 }

@@ -907,6 +907,11 @@ impl LightArray for SerialController {
         }
     }
 
+    fn identity(&self) -> Option<String> {
+        SerialController::identity(self)
+            .map(|identity| format!("board {}", String::from_utf8_lossy(&identity.serial_hex())))
+    }
+
     async fn keep_alive(&self) -> Result<(), HardwareError> {
         self.ping().await?;
         Ok(())

@@ -79,6 +79,11 @@ pub trait LightArray: Send + Sync {
     fn host_silence_limit(&self) -> Option<Duration> {
         None
     }
+    /// Which controller board this is, where it reports one (its serial number), so a scan
+    /// resumed on another board is refused.
+    fn identity(&self) -> Option<String> {
+        None
+    }
     /// Tells the controller the host is still there (a ping), without changing any LED.
     async fn keep_alive(&self) -> Result<(), HardwareError> {
         Ok(())

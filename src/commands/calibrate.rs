@@ -1321,6 +1321,8 @@ mod tests {
                 serial: "usb-1".into(),
                 focus,
             }),
+            led_count: None,
+            controller_identity: None,
         });
         let text = toml::to_string_pretty(&manifest).unwrap();
         std::fs::write(dir.join(crate::store::MANIFEST), text).unwrap();

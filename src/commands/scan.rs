@@ -258,6 +258,8 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 camera: camera.clone(),
                 grbl_port: args.grbl_port.clone(),
                 camera_identity: None,
+                led_count: None,
+                controller_identity: None,
             }),
             _ => None,
         },
@@ -315,6 +317,9 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                         rig.camera.identity().as_ref(),
                         rig.camera.resolution(),
                     )
+                    .with_context(|| format!("cannot resume {}", dir.display()))?;
+                hardware
+                    .check_same_controller(rig.lights.as_ref(), &manifest.lights)
                     .with_context(|| format!("cannot resume {}", dir.display()))?;
             }
             let plan = plan_from_manifest(&manifest)?;
@@ -381,6 +386,8 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
             );
             manifest.hardware = hardware.clone().map(|mut hardware| {
                 hardware.camera_identity = rig.camera.identity();
+                hardware.led_count = Some(rig.lights.led_count());
+                hardware.controller_identity = rig.lights.identity();
                 hardware
             });
             if let Some(config) = config.as_ref().filter(|_| hardware.is_some()) {
