@@ -410,6 +410,163 @@ impl ScanManifest {
         }
     }
 
+    /// Checks what serde cannot: numbers finite and in range, counts consistent with each
+    /// other. The error is `field = value: why`, for the caller to prefix with the file.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        fn fail<T: std::fmt::Debug>(field: &str, value: T, why: &str) -> Result<(), String> {
+            Err(format!("{field} = {value:?}: {why}"))
+        }
+        let views = &self.view_angles_deg;
+        if views.is_empty() || views.len() > MAX_VIEWS {
+            return fail(
+                "view_angles_deg",
+                views.len(),
+                &format!("a scan has 1 to {MAX_VIEWS} views"),
+            );
+        }
+        if let Some((i, angle)) = views
+            .iter()
+            .enumerate()
+            .find(|(_, a)| !(a.is_finite() && a.abs() <= 3600.0))
+        {
+            return fail(
+                &format!("view_angles_deg[{i}]"),
+                angle,
+                "not a turntable angle (finite, within ±3600°)",
+            );
+        }
+        if self.lights.len() > MAX_LIGHTS {
+            return fail(
+                "lights",
+                self.lights.len(),
+                &format!("more than {MAX_LIGHTS} lights"),
+            );
+        }
+        let mut seen = std::collections::HashSet::new();
+        if let Some(led) = self.lights.iter().find(|led| !seen.insert(**led)) {
+            return fail(
+                "lights",
+                led,
+                "listed twice; each light is one frame per view",
+            );
+        }
+        for (field, value) in [("width", self.width), ("height", self.height)] {
+            if value == 0 || value > 65_535 {
+                return fail(field, value, "a frame is 1 to 65535 pixels across");
+            }
+        }
+        if self.width as u64 * self.height as u64 > MAX_FRAME_PIXELS {
+            return fail(
+                "width × height",
+                self.width as u64 * self.height as u64,
+                &format!("more than {MAX_FRAME_PIXELS} pixels a frame"),
+            );
+        }
+        if !(self.gain.is_finite() && self.gain > 0.0) {
+            return fail("gain", self.gain, "not a positive finite gain");
+        }
+        if let Some(plan) = &self.plan {
+            if plan.level == 0 {
+                return fail("plan.level", plan.level, "an LED at level 0 is off");
+            }
+            match &plan.exposure {
+                rig::sequencer::ExposurePlan::Fixed(0) => {
+                    return fail("plan.exposure.Fixed", 0, "an exposure is at least 1 µs");
+                }
+                rig::sequencer::ExposurePlan::PerLight(list) if list.len() != self.lights.len() => {
+                    return fail(
+                        "plan.exposure.PerLight",
+                        list.len(),
+                        &format!(
+                            "one exposure per light, and there are {}",
+                            self.lights.len()
+                        ),
+                    );
+                }
+                rig::sequencer::ExposurePlan::PerLight(list) if list.contains(&0) => {
+                    return fail("plan.exposure.PerLight", 0, "an exposure is at least 1 µs");
+                }
+                rig::sequencer::ExposurePlan::Auto { start_us, min_us }
+                    if *min_us == 0 || min_us > start_us =>
+                {
+                    return fail(
+                        "plan.exposure.Auto",
+                        (start_us, min_us),
+                        "needs 1 ≤ min_us ≤ start_us",
+                    );
+                }
+                _ => {}
+            }
+            if plan.settle_ms > 3_600_000 {
+                return fail("plan.settle_ms", plan.settle_ms, "more than an hour");
+            }
+            if plan.discard_frames > 1_000 {
+                return fail("plan.discard_frames", plan.discard_frames, "more than 1000");
+            }
+            if plan.retries > 1_000 {
+                return fail("plan.retries", plan.retries, "more than 1000");
+            }
+            if plan.hdr_brackets.len() > 16 {
+                return fail(
+                    "plan.hdr_brackets",
+                    plan.hdr_brackets.len(),
+                    "more than 16 brackets",
+                );
+            }
+            if let Some(m) = plan
+                .hdr_brackets
+                .iter()
+                .find(|m| !(m.is_finite() && **m > 0.0 && **m <= 1e6))
+            {
+                return fail(
+                    "plan.hdr_brackets",
+                    m,
+                    "an exposure multiplier is finite, above 0 and at most 1e6",
+                );
+            }
+        }
+        let max_led = self.lights.iter().copied().max();
+        if let Some(simulation) = &self.simulation {
+            let leds = simulation.leds;
+            if leds == 0 || leds as usize > firmware_protocol::MAX_LEDS {
+                return fail(
+                    "simulation.leds",
+                    leds,
+                    &format!(
+                        "the simulated controller drives 1 to {} LEDs",
+                        firmware_protocol::MAX_LEDS
+                    ),
+                );
+            }
+            if let Some(led) = max_led.filter(|&led| led >= leds) {
+                return fail(
+                    "lights",
+                    led,
+                    &format!("the simulated rig has {leds} LEDs (simulation.leds)"),
+                );
+            }
+            if let Some(fps) = simulation.camera_fps
+                && !(fps.is_finite() && fps > 0.0 && fps <= 10_000.0)
+            {
+                return fail(
+                    "simulation.camera_fps",
+                    fps,
+                    "not a frame rate in (0, 10000]",
+                );
+            }
+        }
+        if let Some(leds) = self.hardware.as_ref().and_then(|h| h.led_count)
+            && let Some(led) = max_led.filter(|&led| led >= leds)
+        {
+            return fail(
+                "lights",
+                led,
+                &format!("the rig's controller has {leds} LEDs (hardware.led_count)"),
+            );
+        }
+        Ok(())
+    }
+
     /// Every frame the scan is meant to hold, in capture order.
     pub fn planned_frames(&self) -> Vec<(usize, FrameKind)> {
         let mut frames = Vec::new();
@@ -669,14 +826,28 @@ fn write_manifest(dir: &Path, manifest: &ScanManifest) -> Result<()> {
     write_atomically(&dir.join(MANIFEST), text.as_bytes())
 }
 
-/// Reads a scan's manifest.
+/// Reads a scan's manifest, validated ([`ScanManifest::validate`]): an edited or damaged
+/// `scan.toml` fails here, naming the file, the field and its value, rather than as a huge
+/// allocation, a panic or a plan that lights the wrong LEDs later on.
 pub fn read_manifest(dir: &Path) -> Result<ScanManifest> {
     let path = dir.join(MANIFEST);
+    refuse_symlink(&path)?;
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
-    toml::from_str(&text)
-        .with_context(|| format!("{} is not a valid scan manifest", path.display()))
+    let manifest: ScanManifest = toml::from_str(&text)
+        .with_context(|| format!("{} is not a valid scan manifest", path.display()))?;
+    manifest
+        .validate()
+        .map_err(|problem| anyhow::anyhow!("{}: {problem}", path.display()))?;
+    Ok(manifest)
 }
+
+/// The most views a manifest may list (a scan has 20–36; ten thousand is an edit gone wrong).
+pub const MAX_VIEWS: usize = 10_000;
+/// The most lights a manifest may list (rigs have 72–96; datasets a few hundred).
+pub const MAX_LIGHTS: usize = 4_096;
+/// The most pixels a frame may have (16384 × 16384).
+pub const MAX_FRAME_PIXELS: u64 = 1 << 28;
 
 /// Reads a scan's journal. A last line without its newline is torn (power lost mid-append)
 /// and ignored whether or not it parses: its append never completed, so its frame was never
@@ -1112,34 +1283,44 @@ impl ScanFolder {
 
     /// Reads one committed frame as 16-bit mono samples.
     pub fn read_frame(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
+        Ok(sim::diligent::to_mono16(&self.decode_frame(view, kind)?))
+    }
+
+    /// Decodes one frame file after checking the size its header claims against the scan's,
+    /// so a damaged or foreign file is refused before its pixels are allocated.
+    fn decode_frame(&self, view: usize, kind: FrameKind) -> Result<image::DynamicImage> {
         let path = self.dir.join(frame_path(view, kind));
-        let (w, h, samples) = sim::diligent::read_mono16(&path)?;
-        if (w, h) != (self.manifest.width, self.manifest.height) {
+        let (width, height) = (self.manifest.width, self.manifest.height);
+        let open = || {
+            image::ImageReader::open(&path)
+                .and_then(|reader| reader.with_guessed_format())
+                .with_context(|| format!("cannot read {}", path.display()))
+        };
+        let claimed = open()?
+            .into_dimensions()
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        if claimed != (width, height) {
             bail!(
-                "{} is {w}×{h}; the scan's frames are {}×{}",
+                "{}: its header says {}×{}; the scan's frames are {width}×{height}",
                 path.display(),
-                self.manifest.width,
-                self.manifest.height
+                claimed.0,
+                claimed.1
             );
         }
-        Ok(samples)
+        let mut reader = open()?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(width);
+        limits.max_image_height = Some(height);
+        reader.limits(limits);
+        reader
+            .decode()
+            .with_context(|| format!("cannot read {}", path.display()))
     }
 
     /// Reads one committed frame as it was stored, with its channel count: 1 (mono) or 3
     /// (interleaved RGB of a colour camera). Decodes the file once.
     pub fn read_frame_channels(&self, view: usize, kind: FrameKind) -> Result<(u8, Vec<u16>)> {
-        let path = self.dir.join(frame_path(view, kind));
-        let image =
-            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let (width, height) = (image.width(), image.height());
-        if (width, height) != (self.manifest.width, self.manifest.height) {
-            bail!(
-                "{} is {width}×{height}; the scan's frames are {}×{}",
-                path.display(),
-                self.manifest.width,
-                self.manifest.height
-            );
-        }
+        let image = self.decode_frame(view, kind)?;
         Ok(match image.color().has_color() {
             true => (3, image.into_rgb16().into_raw()),
             false => (1, image.into_luma16().into_raw()),
@@ -1149,21 +1330,7 @@ impl ScanFolder {
     /// Reads one committed frame as interleaved 16-bit RGB (a mono frame's value in all three
     /// channels): per-channel photometric stereo of a colour camera's scan.
     pub fn read_frame_rgb(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
-        let path = self.dir.join(frame_path(view, kind));
-        let image =
-            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let rgb = image.to_rgb16();
-        if rgb.dimensions() != (self.manifest.width, self.manifest.height) {
-            bail!(
-                "{} is {}×{}; the scan's frames are {}×{}",
-                path.display(),
-                rgb.width(),
-                rgb.height(),
-                self.manifest.width,
-                self.manifest.height
-            );
-        }
-        Ok(rgb.into_raw())
+        Ok(self.decode_frame(view, kind)?.to_rgb16().into_raw())
     }
 }
 

@@ -413,13 +413,18 @@ pub fn read_mono16(path: &Path) -> Result<(u32, u32, Vec<u16>), DiligentError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let rgb = image.to_rgb16();
-    let (w, h) = rgb.dimensions();
-    let mono = rgb
+    let (w, h) = (image.width(), image.height());
+    Ok((w, h, to_mono16(&image)))
+}
+
+/// An image's samples as 16-bit mono: a colour image's channels averaged (as DiLiGenT's RGB
+/// images are used), row-major.
+pub fn to_mono16(image: &image::DynamicImage) -> Vec<u16> {
+    image
+        .to_rgb16()
         .pixels()
         .map(|p| ((p.0[0] as u32 + p.0[1] as u32 + p.0[2] as u32 + 1) / 3) as u16)
-        .collect();
-    Ok((w, h, mono))
+        .collect()
 }
 
 /// Reads a text file of three numbers per line (`light_directions.txt`, `light_intensities.txt`).

@@ -97,10 +97,17 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
                 .map_err(|_| format("shape is not a list of sizes"))
         })
         .collect::<Result<_, _>>()?;
-    let count: usize = shape.iter().product();
     let data_bytes = &bytes[10 + header_len..];
-    if data_bytes.len() != count * 4 {
-        return Err(format("data length does not match the shape"));
+    // Checked against the file before anything is allocated: a header may claim any shape.
+    let claimed_bytes = shape
+        .iter()
+        .try_fold(4usize, |bytes, &n| bytes.checked_mul(n));
+    if claimed_bytes != Some(data_bytes.len()) {
+        return Err(format(&format!(
+            "shape {shape:?} needs {} bytes of data, but the file has {}",
+            claimed_bytes.map_or_else(|| "more than addressable".to_string(), |b| b.to_string()),
+            data_bytes.len()
+        )));
     }
     let data = data_bytes
         .chunks_exact(4)
