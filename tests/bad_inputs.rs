@@ -188,3 +188,71 @@ fn an_npy_header_claiming_more_than_the_file_holds_is_refused_without_overflow_o
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_and_the_value() {
+    let dir = a_scan("calibration");
+    let path = dir.join("calibration.toml");
+    let good = std::fs::read_to_string(&path).unwrap();
+    mvps_rig::store::scan_camera_and_turntable(&dir, 4, 3).unwrap();
+    let cases: [(&[&str], toml::Value, &str); 5] = [
+        (
+            &["camera", "intrinsics", "fx"],
+            toml::Value::Float(f64::NAN),
+            "camera.intrinsics.fx = NaN: not a positive finite number",
+        ),
+        (
+            &["camera", "intrinsics", "fy"],
+            toml::Value::Float(0.0),
+            "camera.intrinsics.fy = 0: not a positive finite number",
+        ),
+        (
+            &["camera", "distortion", "k1"],
+            toml::Value::Float(f64::INFINITY),
+            "camera.distortion.k1 = inf: not a finite number",
+        ),
+        (
+            &["turntable", "axis"],
+            toml::Value::Array(vec![0.0.into(), 0.0.into(), 0.0.into()]),
+            "turntable.axis = [0, 0, 0]: not a direction",
+        ),
+        (
+            &["camera", "width"],
+            toml::Value::Integer(0),
+            "camera.width = 0",
+        ),
+    ];
+    for (keys, value, expected) in cases {
+        let mut table: toml::Table = good.parse().unwrap();
+        let mut section = &mut table;
+        for key in &keys[..keys.len() - 1] {
+            section = section.get_mut(*key).unwrap().as_table_mut().unwrap();
+        }
+        section.insert(keys[keys.len() - 1].to_string(), value);
+        std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
+        let error = format!(
+            "{:#}",
+            mvps_rig::store::scan_camera_and_turntable(&dir, 4, 3).unwrap_err()
+        );
+        assert!(
+            error.contains(&path.display().to_string()) && error.contains(expected),
+            "{keys:?}: {error}"
+        );
+    }
+    // A light of intensity 0 would divide every pixel it lit by zero.
+    let mut table: toml::Table = good.parse().unwrap();
+    table["lights"]["lights"].as_array_mut().unwrap()[3]
+        .as_table_mut()
+        .unwrap()
+        .insert("intensity".into(), toml::Value::Float(0.0));
+    std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
+    let error = format!(
+        "{:#}",
+        mvps_rig::store::load_calibration(&path).unwrap_err()
+    );
+    assert!(
+        error.contains("lights.lights[3].intensity = 0: not a positive finite number"),
+        "{error}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

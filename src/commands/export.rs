@@ -9,7 +9,6 @@
 
 use crate::store::{FrameKind, ScanFolder, inspect};
 use anyhow::{Context, Result, bail};
-use calibration::file::CalibrationFile;
 use clap::{Args, ValueEnum};
 use sim::diligent::{DiligentView, write_object, write_view};
 use sim::mesh::TriangleMesh;
@@ -66,7 +65,7 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
     let folder = ScanFolder::open(dir)?;
     let manifest = folder.manifest().clone();
     let calibration_path = dir.join(crate::store::CALIBRATION);
-    let calibration = CalibrationFile::load(&calibration_path)?;
+    let calibration = crate::store::load_calibration(&calibration_path)?;
     let lights = calibration.require_lights(&calibration_path)?;
     let turntable = calibration.require_turntable(&calibration_path)?;
     let light_of = |led: u16| {
