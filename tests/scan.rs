@@ -4,7 +4,9 @@
 //! `--resume`; Ctrl-C, SIGTERM and SIGHUP each leaving a resumable scan; a torn last journal
 //! line cut off and its frame recaptured; journal lines and links that point outside the scan
 //! refused without moving anything; object names that would leave the store refused; and a
-//! second resume or reconstruction of a scan being captured refused at once, naming its pid.
+//! second resume or reconstruction of a scan being captured refused at once, naming its pid; a
+//! full disk (a small tmpfs) or a file-size limit mid-scan stopping it with nothing half-written,
+//! and its resume finishing it.
 
 use mvps_rig::store::{Problem, ScanWriter, inspect, read_journal, read_manifest};
 use std::collections::HashMap;
@@ -575,4 +577,54 @@ fn a_full_disk_mid_scan_stops_it_naming_the_file_and_the_free_space_and_a_resume
     std::fs::remove_file(&filler).unwrap();
     run(rig().arg("scan").arg("--resume").arg(&dir));
     assert_complete_and_clean(&dir);
+}
+
+#[test]
+fn a_file_size_limit_mid_scan_stops_it_naming_the_file_and_the_limit_and_a_resume_finishes_it() {
+    let root = store("fsize");
+    // The rig process may write no file larger than 9000 bytes: the journal, manifest and
+    // calibration fit, a dark frame (about 8.4 KB) fits, a lit frame (about 10 KB) does not.
+    let mut command = rig();
+    command
+        .args(SCAN)
+        .args(["--views", "2", "--lights", "8", "--out"])
+        .arg(&root);
+    // SAFETY: between fork and exec the closure only calls setrlimit and signal, both
+    // async-signal-safe, on values it owns.
+    unsafe {
+        std::os::unix::process::CommandExt::pre_exec(&mut command, || {
+            let limit = libc::rlimit {
+                rlim_cur: 9_000,
+                rlim_max: 9_000,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // Ignored, the write fails with EFBIG instead of the signal killing the process.
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let output = command.output().unwrap();
+    let error = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "no lit frame fits the limit");
+    let dir = the_scan_folder(&root).expect("the scan folder was created");
+    assert!(
+        error.contains(&format!("cannot write {}", dir.join("views").display()))
+            && error.contains("file-size limit (ulimit -f)")
+            && error.contains("File too large"),
+        "{error}"
+    );
+    let committed = read_journal(&dir).unwrap().len();
+    assert!(committed >= 1, "the dark frame fitted");
+    let problems = inspect(&dir).unwrap().problems;
+    assert!(
+        problems
+            .iter()
+            .all(|p| matches!(p, Problem::Missing { .. })),
+        "nothing half-written: {problems:?}"
+    );
+    run(rig().arg("scan").arg("--resume").arg(&dir));
+    assert_complete_and_clean(&dir);
+    std::fs::remove_dir_all(&root).unwrap();
 }
