@@ -134,13 +134,29 @@ impl ScanProfile {
 
     /// The capture plan for a rig with `led_count` LEDs.
     pub fn plan(&self, led_count: u16) -> Result<ScanPlan> {
+        let max_views = crate::store::MAX_VIEWS;
         let angles_deg: Vec<f64> = match (&self.angles_deg, self.views) {
             (Some(angles), _) => angles.clone(),
+            // Checked before anything is allocated: `views = 4000000000` is an edit gone wrong.
+            (None, Some(n)) if n as usize > max_views => {
+                bail!("the profile's `views` = {n}: a scan has 1 to {max_views} views")
+            }
             (None, Some(n)) if n > 0 => (0..n).map(|i| 360.0 * i as f64 / n as f64).collect(),
             _ => bail!("the profile needs `views` (at least 1) or `angles_deg`"),
         };
-        if angles_deg.is_empty() {
-            bail!("the profile's `angles_deg` is empty");
+        if angles_deg.is_empty() || angles_deg.len() > max_views {
+            bail!(
+                "the profile's `angles_deg` has {} angles: a scan has 1 to {max_views} views",
+                angles_deg.len()
+            );
+        }
+        if let Some(angle) = angles_deg
+            .iter()
+            .find(|a| !(a.is_finite() && a.abs() <= 3600.0))
+        {
+            bail!(
+                "the profile's `angles_deg` holds {angle}: not a turntable angle (finite, within ±3600°)"
+            );
         }
         let lights: Vec<u16> = match &self.lights {
             LightSelection::All(word) if word == "all" => (0..led_count).collect(),

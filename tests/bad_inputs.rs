@@ -256,3 +256,27 @@ fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_profile_with_an_absurd_view_count_or_angle_is_refused_before_anything_is_allocated() {
+    let dir = folder("profile");
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("rig.toml");
+    for (profile, expected) in [
+        // Four billion views used to be allocated (32 GB of angles) before anything else.
+        (
+            "views = 4000000000",
+            "the profile's `views` = 4000000000: a scan has 1 to 10000 views",
+        ),
+        (
+            "angles_deg = [0.0, nan]",
+            "the profile's `angles_deg` holds NaN: not a turntable angle",
+        ),
+    ] {
+        std::fs::write(&path, format!("[profiles.odd]\n{profile}\n")).unwrap();
+        let profile = mvps_rig::profile::load_profile("odd", Some(&path)).unwrap();
+        let error = format!("{:#}", profile.plan(8).unwrap_err());
+        assert!(error.contains(expected), "{error}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -337,7 +337,17 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 Some(config) => config.profile(&args.profile)?,
                 None => load_profile(&args.profile, None)?,
             };
-            let mut plan = profile.plan(rig.lights.led_count())?;
+            let mut plan = profile.plan(rig.lights.led_count()).with_context(|| {
+                match config
+                    .as_ref()
+                    .filter(|c| c.profiles.contains_key(&args.profile))
+                {
+                    Some(config) => {
+                        format!("{}: profile {:?}", config.path.display(), args.profile)
+                    }
+                    None => format!("profile {:?}", args.profile),
+                }
+            })?;
             if let Some(views) = args.views {
                 if views == 0 {
                     bail!("--views must be at least 1");
