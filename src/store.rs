@@ -46,7 +46,7 @@ pub fn scan_camera_and_turntable(
     height: u32,
 ) -> Result<(calibration::CameraModel, calibration::file::TurntableAxis)> {
     let calibration_path = dir.join(CALIBRATION);
-    let calibration = CalibrationFile::load(&calibration_path)?;
+    let calibration = load_calibration(&calibration_path)?;
     let turntable = *calibration.require_turntable(&calibration_path)?;
     let camera = calibration.camera.model;
     if (camera.width, camera.height) != (width, height) {
@@ -60,6 +60,101 @@ pub fn scan_camera_and_turntable(
         );
     }
     Ok((camera, turntable))
+}
+
+/// Reads a calibration file and checks what its format cannot: every number finite, sizes and
+/// focal lengths positive, directions not zero, intensities positive. One error names the
+/// file, the field and the value.
+pub fn load_calibration(path: &Path) -> Result<CalibrationFile> {
+    let file = CalibrationFile::load(path)?;
+    check_calibration(&file).map_err(|problem| anyhow::anyhow!("{}: {problem}", path.display()))?;
+    Ok(file)
+}
+
+/// The checks of [`load_calibration`]: `field = value: why`.
+pub fn check_calibration(file: &CalibrationFile) -> std::result::Result<(), String> {
+    fn finite(field: &str, value: f64) -> std::result::Result<(), String> {
+        match value.is_finite() {
+            true => Ok(()),
+            false => Err(format!("{field} = {value}: not a finite number")),
+        }
+    }
+    fn positive(field: &str, value: f64) -> std::result::Result<(), String> {
+        match value.is_finite() && value > 0.0 {
+            true => Ok(()),
+            false => Err(format!("{field} = {value}: not a positive finite number")),
+        }
+    }
+    fn direction(field: &str, v: &nalgebra::Vector3<f64>) -> std::result::Result<(), String> {
+        match v.iter().all(|c| c.is_finite()) && v.norm() > 1e-9 {
+            true => Ok(()),
+            false => Err(format!(
+                "{field} = [{}, {}, {}]: not a direction (finite, not zero)",
+                v.x, v.y, v.z
+            )),
+        }
+    }
+    let model = &file.camera.model;
+    for (field, value) in [
+        ("camera.width", model.width),
+        ("camera.height", model.height),
+    ] {
+        if value == 0 || value > 65_535 {
+            return Err(format!(
+                "{field} = {value}: an image is 1 to 65535 pixels across"
+            ));
+        }
+    }
+    let k = &model.intrinsics;
+    positive("camera.intrinsics.fx", k.fx)?;
+    positive("camera.intrinsics.fy", k.fy)?;
+    finite("camera.intrinsics.cx", k.cx)?;
+    finite("camera.intrinsics.cy", k.cy)?;
+    finite("camera.intrinsics.skew", k.skew)?;
+    let d = &model.distortion;
+    for (name, value) in [
+        ("k1", d.k1),
+        ("k2", d.k2),
+        ("p1", d.p1),
+        ("p2", d.p2),
+        ("k3", d.k3),
+    ] {
+        finite(&format!("camera.distortion.{name}"), value)?;
+    }
+    if let Some(rms) = file.camera.rms_px {
+        finite("camera.rms_px", rms)?;
+    }
+    if let Some(turntable) = &file.turntable {
+        direction("turntable.axis", &turntable.axis)?;
+        direction("turntable.zero_direction", &turntable.zero_direction)?;
+        for (i, c) in turntable.origin.iter().enumerate() {
+            finite(&format!("turntable.origin[{i}]"), *c)?;
+        }
+        finite("turntable.angle_offset_rad", turntable.angle_offset_rad)?;
+    }
+    if let Some(lights) = &file.lights {
+        if let Some(exponent) = lights.profile_exponent {
+            finite("lights.profile_exponent", exponent)?;
+        }
+        for (i, light) in lights.lights.iter().enumerate() {
+            direction(&format!("lights.lights[{i}].direction"), &light.direction)?;
+            positive(&format!("lights.lights[{i}].intensity"), light.intensity)?;
+            if let Some(rgb) = light.intensity_rgb {
+                for (c, value) in rgb.iter().enumerate() {
+                    positive(&format!("lights.lights[{i}].intensity_rgb[{c}]"), *value)?;
+                }
+            }
+            if let Some(position) = &light.position_mm {
+                for (c, value) in position.iter().enumerate() {
+                    finite(&format!("lights.lights[{i}].position_mm[{c}]"), *value)?;
+                }
+            }
+            if let Some(axis) = &light.axis {
+                direction(&format!("lights.lights[{i}].axis"), axis)?;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Name of the journal.
@@ -253,9 +348,51 @@ pub struct HardwareSettings {
     /// a resume with another camera is refused.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub camera_identity: Option<rig::camera::CameraIdentity>,
+    /// LEDs of the controller the scan was started on; a resume on a controller with another
+    /// count is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub led_count: Option<u16>,
+    /// The controller board the scan was started on, where it reports one (`board SERIAL`); a
+    /// resume on another board is refused.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller_identity: Option<String>,
 }
 
 impl HardwareSettings {
+    /// Whether `lights` is the controller this scan was started with (its LED count and board,
+    /// where recorded) and has every LED of `planned`; the error names both values.
+    pub fn check_same_controller(
+        &self,
+        lights: &dyn rig::LightArray,
+        planned: &[u16],
+    ) -> Result<()> {
+        let now = lights.led_count();
+        if let Some(recorded) = self.led_count
+            && recorded != now
+        {
+            bail!(
+                "this scan was started on a controller with {recorded} LEDs, but the controller on {} has {now}; resume it on the same rig",
+                self.port
+            );
+        }
+        if let (Some(recorded), Some(now)) = (&self.controller_identity, lights.identity())
+            && *recorded != now
+        {
+            bail!(
+                "this scan was started on controller {recorded}, but {} is now {now}; resume it on the same rig",
+                self.port
+            );
+        }
+        if let Some(&led) = planned.iter().find(|&&led| led >= now) {
+            bail!(
+                "this scan lights LED {led}, but the controller on {} has {now} LEDs (0–{}); resume it on the same rig",
+                self.port,
+                now.saturating_sub(1)
+            );
+        }
+        Ok(())
+    }
+
     /// Whether `camera` (its identity and frame size) is the one this scan was started with,
     /// `(width, height)` being the scan's frame size; the error names both cameras.
     pub fn check_same_camera(
@@ -368,6 +505,163 @@ impl ScanManifest {
         }
     }
 
+    /// Checks what serde cannot: numbers finite and in range, counts consistent with each
+    /// other. The error is `field = value: why`, for the caller to prefix with the file.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        fn fail<T: std::fmt::Debug>(field: &str, value: T, why: &str) -> Result<(), String> {
+            Err(format!("{field} = {value:?}: {why}"))
+        }
+        let views = &self.view_angles_deg;
+        if views.is_empty() || views.len() > MAX_VIEWS {
+            return fail(
+                "view_angles_deg",
+                views.len(),
+                &format!("a scan has 1 to {MAX_VIEWS} views"),
+            );
+        }
+        if let Some((i, angle)) = views
+            .iter()
+            .enumerate()
+            .find(|(_, a)| !(a.is_finite() && a.abs() <= 3600.0))
+        {
+            return fail(
+                &format!("view_angles_deg[{i}]"),
+                angle,
+                "not a turntable angle (finite, within ±3600°)",
+            );
+        }
+        if self.lights.len() > MAX_LIGHTS {
+            return fail(
+                "lights",
+                self.lights.len(),
+                &format!("more than {MAX_LIGHTS} lights"),
+            );
+        }
+        let mut seen = std::collections::HashSet::new();
+        if let Some(led) = self.lights.iter().find(|led| !seen.insert(**led)) {
+            return fail(
+                "lights",
+                led,
+                "listed twice; each light is one frame per view",
+            );
+        }
+        for (field, value) in [("width", self.width), ("height", self.height)] {
+            if value == 0 || value > 65_535 {
+                return fail(field, value, "a frame is 1 to 65535 pixels across");
+            }
+        }
+        if self.width as u64 * self.height as u64 > MAX_FRAME_PIXELS {
+            return fail(
+                "width × height",
+                self.width as u64 * self.height as u64,
+                &format!("more than {MAX_FRAME_PIXELS} pixels a frame"),
+            );
+        }
+        if !(self.gain.is_finite() && self.gain > 0.0) {
+            return fail("gain", self.gain, "not a positive finite gain");
+        }
+        if let Some(plan) = &self.plan {
+            if plan.level == 0 {
+                return fail("plan.level", plan.level, "an LED at level 0 is off");
+            }
+            match &plan.exposure {
+                rig::sequencer::ExposurePlan::Fixed(0) => {
+                    return fail("plan.exposure.Fixed", 0, "an exposure is at least 1 µs");
+                }
+                rig::sequencer::ExposurePlan::PerLight(list) if list.len() != self.lights.len() => {
+                    return fail(
+                        "plan.exposure.PerLight",
+                        list.len(),
+                        &format!(
+                            "one exposure per light, and there are {}",
+                            self.lights.len()
+                        ),
+                    );
+                }
+                rig::sequencer::ExposurePlan::PerLight(list) if list.contains(&0) => {
+                    return fail("plan.exposure.PerLight", 0, "an exposure is at least 1 µs");
+                }
+                rig::sequencer::ExposurePlan::Auto { start_us, min_us }
+                    if *min_us == 0 || min_us > start_us =>
+                {
+                    return fail(
+                        "plan.exposure.Auto",
+                        (start_us, min_us),
+                        "needs 1 ≤ min_us ≤ start_us",
+                    );
+                }
+                _ => {}
+            }
+            if plan.settle_ms > 3_600_000 {
+                return fail("plan.settle_ms", plan.settle_ms, "more than an hour");
+            }
+            if plan.discard_frames > 1_000 {
+                return fail("plan.discard_frames", plan.discard_frames, "more than 1000");
+            }
+            if plan.retries > 1_000 {
+                return fail("plan.retries", plan.retries, "more than 1000");
+            }
+            if plan.hdr_brackets.len() > 16 {
+                return fail(
+                    "plan.hdr_brackets",
+                    plan.hdr_brackets.len(),
+                    "more than 16 brackets",
+                );
+            }
+            if let Some(m) = plan
+                .hdr_brackets
+                .iter()
+                .find(|m| !(m.is_finite() && **m > 0.0 && **m <= 1e6))
+            {
+                return fail(
+                    "plan.hdr_brackets",
+                    m,
+                    "an exposure multiplier is finite, above 0 and at most 1e6",
+                );
+            }
+        }
+        let max_led = self.lights.iter().copied().max();
+        if let Some(simulation) = &self.simulation {
+            let leds = simulation.leds;
+            if leds == 0 || leds as usize > firmware_protocol::MAX_LEDS {
+                return fail(
+                    "simulation.leds",
+                    leds,
+                    &format!(
+                        "the simulated controller drives 1 to {} LEDs",
+                        firmware_protocol::MAX_LEDS
+                    ),
+                );
+            }
+            if let Some(led) = max_led.filter(|&led| led >= leds) {
+                return fail(
+                    "lights",
+                    led,
+                    &format!("the simulated rig has {leds} LEDs (simulation.leds)"),
+                );
+            }
+            if let Some(fps) = simulation.camera_fps
+                && !(fps.is_finite() && fps > 0.0 && fps <= 10_000.0)
+            {
+                return fail(
+                    "simulation.camera_fps",
+                    fps,
+                    "not a frame rate in (0, 10000]",
+                );
+            }
+        }
+        if let Some(leds) = self.hardware.as_ref().and_then(|h| h.led_count)
+            && let Some(led) = max_led.filter(|&led| led >= leds)
+        {
+            return fail(
+                "lights",
+                led,
+                &format!("the rig's controller has {leds} LEDs (hardware.led_count)"),
+            );
+        }
+        Ok(())
+    }
+
     /// Every frame the scan is meant to hold, in capture order.
     pub fn planned_frames(&self) -> Vec<(usize, FrameKind)> {
         let mut frames = Vec::new();
@@ -408,6 +702,14 @@ pub struct JournalEntry {
     pub captured: String,
     /// When it was committed (RFC 3339).
     pub committed: String,
+    /// Times the frame was taken again because its lighting was disturbed during the exposure
+    /// (the disturbed takes were discarded); absent when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub retakes: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// Relative path of a frame in a scan folder.
@@ -448,16 +750,27 @@ impl ScanWriter {
             .unwrap_or_default();
         let staging = dir.with_file_name(format!(".{name}.creating"));
         let _ = std::fs::remove_dir_all(&staging);
-        std::fs::create_dir_all(staging.join("views"))
-            .with_context(|| format!("cannot create scan folder {}", staging.display()))?;
-        write_atomically(&staging.join(CALIBRATION), calibration.to_toml().as_bytes())?;
-        write_manifest(&staging, &manifest)?;
-        File::create(staging.join(JOURNAL))
-            .with_context(|| format!("cannot create the journal in {}", staging.display()))?;
-        // Locked before the folder appears under its name, so no resume can slip in between;
-        // the flock is on the file, which the rename does not change.
-        let staged_lock = ScanLock::acquire(&staging, "capture")?;
-        sync_dir(&staging)?;
+        let staged = (|| {
+            std::fs::create_dir_all(staging.join("views"))
+                .map_err(|e| write_error(e, "create scan folder", &staging))?;
+            write_atomically(&staging.join(CALIBRATION), calibration.to_toml().as_bytes())?;
+            write_manifest(&staging, &manifest)?;
+            File::create(staging.join(JOURNAL))
+                .map_err(|e| write_error(e, "create the journal", &staging.join(JOURNAL)))?;
+            // Locked before the folder appears under its name, so no resume can slip in
+            // between; the flock is on the file, which the rename does not change.
+            let staged_lock = ScanLock::acquire(&staging, "capture")?;
+            sync_dir(&staging)?;
+            Ok::<_, anyhow::Error>(staged_lock)
+        })();
+        let staged_lock = match staged {
+            Ok(lock) => lock,
+            Err(e) => {
+                // A half-made folder (a full disk, say) is not a scan: leave nothing of it.
+                let _ = std::fs::remove_dir_all(&staging);
+                return Err(e);
+            }
+        };
         std::fs::rename(&staging, dir)
             .with_context(|| format!("cannot create scan folder {}", dir.display()))?;
         if let Some(parent) = dir.parent() {
@@ -501,6 +814,20 @@ impl ScanWriter {
         exposure_us: u32,
         captured: SystemTime,
     ) -> Result<JournalEntry> {
+        self.commit_retaken(view, kind, png, exposure_us, captured, 0)
+    }
+
+    /// [`ScanWriter::commit_encoded`] of a frame taken `retakes` more times than once (its
+    /// lighting was disturbed during those takes): the journal line records it.
+    pub fn commit_retaken(
+        &mut self,
+        view: usize,
+        kind: FrameKind,
+        png: &[u8],
+        exposure_us: u32,
+        captured: SystemTime,
+        retakes: u32,
+    ) -> Result<JournalEntry> {
         let relative = frame_path(view, kind);
         let path = self.dir.join(&relative);
         if path.exists() {
@@ -510,8 +837,7 @@ impl ScanWriter {
             );
         }
         if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("cannot create {}", parent.display()))?;
+            std::fs::create_dir_all(parent).map_err(|e| write_error(e, "create", parent))?;
         }
         write_atomically(&path, png)?;
         let entry = JournalEntry {
@@ -522,14 +848,31 @@ impl ScanWriter {
             sha256: hex(&Sha256::digest(png)),
             captured: rfc3339(captured),
             committed: rfc3339(SystemTime::now()),
+            retakes,
         };
         let mut line = serde_json::to_string(&entry).context("serialising a journal line")?;
         line.push('\n');
         let journal_path = self.dir.join(JOURNAL);
-        self.journal
+        let length_before = self
+            .journal
+            .metadata()
+            .map(|m| m.len())
+            .with_context(|| format!("cannot read journal {}", journal_path.display()))?;
+        if let Err(e) = self
+            .journal
             .write_all(line.as_bytes())
             .and_then(|()| self.journal.sync_data())
-            .with_context(|| format!("cannot append to journal {}", journal_path.display()))?;
+        {
+            // Not committed: take back the part of the line that reached the journal (a resume
+            // would cut it off as torn anyway) and the frame file no line commits, so the
+            // folder holds exactly the committed frames.
+            let _ = self
+                .journal
+                .set_len(length_before)
+                .and_then(|()| self.journal.sync_data());
+            let _ = std::fs::remove_file(&path);
+            return Err(write_error(e, "append to journal", &journal_path));
+        }
         Ok(entry)
     }
 
@@ -578,14 +921,28 @@ fn write_manifest(dir: &Path, manifest: &ScanManifest) -> Result<()> {
     write_atomically(&dir.join(MANIFEST), text.as_bytes())
 }
 
-/// Reads a scan's manifest.
+/// Reads a scan's manifest, validated ([`ScanManifest::validate`]): an edited or damaged
+/// `scan.toml` fails here, naming the file, the field and its value, rather than as a huge
+/// allocation, a panic or a plan that lights the wrong LEDs later on.
 pub fn read_manifest(dir: &Path) -> Result<ScanManifest> {
     let path = dir.join(MANIFEST);
+    refuse_symlink(&path)?;
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("cannot read {}", path.display()))?;
-    toml::from_str(&text)
-        .with_context(|| format!("{} is not a valid scan manifest", path.display()))
+    let manifest: ScanManifest = toml::from_str(&text)
+        .with_context(|| format!("{} is not a valid scan manifest", path.display()))?;
+    manifest
+        .validate()
+        .map_err(|problem| anyhow::anyhow!("{}: {problem}", path.display()))?;
+    Ok(manifest)
 }
+
+/// The most views a manifest may list (a scan has 20–36; ten thousand is an edit gone wrong).
+pub const MAX_VIEWS: usize = 10_000;
+/// The most lights a manifest may list (rigs have 72–96; datasets a few hundred).
+pub const MAX_LIGHTS: usize = 4_096;
+/// The most pixels a frame may have (16384 × 16384).
+pub const MAX_FRAME_PIXELS: u64 = 1 << 28;
 
 /// Reads a scan's journal. A last line without its newline is torn (power lost mid-append)
 /// and ignored whether or not it parses: its append never completed, so its frame was never
@@ -665,30 +1022,107 @@ fn cut_torn_journal_tail(lock: &ScanLock) -> Result<bool> {
 }
 
 /// Writes `bytes` to `path` through a temporary file, fsync and rename, so `path` is either
-/// absent or complete.
+/// absent or complete. A write that fails (a full disk, a file-size limit) removes its
+/// temporary file and names the file and, for a full disk, the free space left.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     let temporary = path.with_file_name(format!(".{name}.tmp"));
-    let mut file = File::create(&temporary)
-        .with_context(|| format!("cannot create {}", temporary.display()))?;
-    file.write_all(bytes)
-        .and_then(|()| file.sync_all())
-        .with_context(|| format!("cannot write {}", temporary.display()))?;
+    let mut file = File::create(&temporary).map_err(|e| write_error(e, "create", &temporary))?;
+    let written = file.write_all(bytes).and_then(|()| file.sync_all());
     drop(file);
-    std::fs::rename(&temporary, path).with_context(|| {
-        format!(
-            "cannot rename {} to {}",
-            temporary.display(),
-            path.display()
-        )
-    })?;
+    if let Err(e) = written {
+        // Nothing half-written stays behind; a failed removal is left for a resume's clean-up
+        // (it removes temporary files) rather than hiding the write error.
+        let _ = std::fs::remove_file(&temporary);
+        return Err(write_error(e, "write", &temporary));
+    }
+    if let Err(e) = std::fs::rename(&temporary, path) {
+        let _ = std::fs::remove_file(&temporary);
+        return Err(e).with_context(|| {
+            format!(
+                "cannot rename {} to {}",
+                temporary.display(),
+                path.display()
+            )
+        });
+    }
     if let Some(parent) = path.parent() {
         sync_dir(parent)?;
     }
     Ok(())
+}
+
+/// The error of a failed write to `path` (`action`: "write", "create", "append to"): a full
+/// disk says how much is free on the file system holding `path` (measured now), a file-size
+/// limit says which limits apply, so the operator knows what to change before resuming.
+pub fn write_error(error: std::io::Error, action: &str, path: &Path) -> anyhow::Error {
+    let hint = match error.kind() {
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
+            let free = free_bytes(path).map_or_else(|| "an unknown amount".into(), human_bytes);
+            format!(
+                "; the disk is full ({free} free on the file system holding it): free space there, then resume"
+            )
+        }
+        std::io::ErrorKind::FileTooLarge => "; the file is larger than the file system or this process's file-size limit (ulimit -f) allows".to_string(),
+        _ => String::new(),
+    };
+    anyhow::Error::new(error).context(format!("cannot {action} {}{hint}", path.display()))
+}
+
+/// Free bytes for an unprivileged writer on the file system that holds `path` (or the nearest
+/// folder above it that exists: the store root may not exist yet).
+pub fn free_bytes(path: &Path) -> Option<u64> {
+    let mut probe: PathBuf = if path.as_os_str().is_empty() {
+        PathBuf::from(".")
+    } else {
+        path.to_path_buf()
+    };
+    while !probe.exists() {
+        probe = match probe.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => parent.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+    }
+    statvfs_free(&probe)
+}
+
+#[cfg(unix)]
+fn statvfs_free(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c_path = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
+    let mut stats = std::mem::MaybeUninit::<libc::statvfs>::uninit();
+    // SAFETY: `c_path` is a valid NUL-terminated string and `stats` is writable memory of the
+    // right type; statvfs initialises it fully when it returns 0.
+    let stats = unsafe {
+        if libc::statvfs(c_path.as_ptr(), stats.as_mut_ptr()) != 0 {
+            return None;
+        }
+        stats.assume_init()
+    };
+    Some((stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
+}
+
+#[cfg(not(unix))]
+fn statvfs_free(_: &Path) -> Option<u64> {
+    None
+}
+
+/// A byte count for people: `12.3 KB`, `512 B` (decimal units, as disks are sold).
+pub fn human_bytes(bytes: u64) -> String {
+    if bytes < 1000 {
+        return format!("{bytes} B");
+    }
+    const UNITS: [&str; 5] = ["B", "KB", "MB", "GB", "TB"];
+    let mut value = bytes as f64;
+    let mut unit = 0;
+    while value >= 1000.0 && unit + 1 < UNITS.len() {
+        value /= 1000.0;
+        unit += 1;
+    }
+    format!("{value:.1} {}", UNITS[unit])
 }
 
 fn sync_dir(dir: &Path) -> Result<()> {
@@ -866,6 +1300,8 @@ mod tests {
             camera: "aravis:".into(),
             grbl_port: None,
             camera_identity: Some(identity("4001")),
+            led_count: None,
+            controller_identity: None,
         };
         settings
             .check_same_camera((640, 480), Some(&identity("4001")), (640, 480))
@@ -942,34 +1378,44 @@ impl ScanFolder {
 
     /// Reads one committed frame as 16-bit mono samples.
     pub fn read_frame(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
+        Ok(sim::diligent::to_mono16(&self.decode_frame(view, kind)?))
+    }
+
+    /// Decodes one frame file after checking the size its header claims against the scan's,
+    /// so a damaged or foreign file is refused before its pixels are allocated.
+    fn decode_frame(&self, view: usize, kind: FrameKind) -> Result<image::DynamicImage> {
         let path = self.dir.join(frame_path(view, kind));
-        let (w, h, samples) = sim::diligent::read_mono16(&path)?;
-        if (w, h) != (self.manifest.width, self.manifest.height) {
+        let (width, height) = (self.manifest.width, self.manifest.height);
+        let open = || {
+            image::ImageReader::open(&path)
+                .and_then(|reader| reader.with_guessed_format())
+                .with_context(|| format!("cannot read {}", path.display()))
+        };
+        let claimed = open()?
+            .into_dimensions()
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        if claimed != (width, height) {
             bail!(
-                "{} is {w}×{h}; the scan's frames are {}×{}",
+                "{}: its header says {}×{}; the scan's frames are {width}×{height}",
                 path.display(),
-                self.manifest.width,
-                self.manifest.height
+                claimed.0,
+                claimed.1
             );
         }
-        Ok(samples)
+        let mut reader = open()?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(width);
+        limits.max_image_height = Some(height);
+        reader.limits(limits);
+        reader
+            .decode()
+            .with_context(|| format!("cannot read {}", path.display()))
     }
 
     /// Reads one committed frame as it was stored, with its channel count: 1 (mono) or 3
     /// (interleaved RGB of a colour camera). Decodes the file once.
     pub fn read_frame_channels(&self, view: usize, kind: FrameKind) -> Result<(u8, Vec<u16>)> {
-        let path = self.dir.join(frame_path(view, kind));
-        let image =
-            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let (width, height) = (image.width(), image.height());
-        if (width, height) != (self.manifest.width, self.manifest.height) {
-            bail!(
-                "{} is {width}×{height}; the scan's frames are {}×{}",
-                path.display(),
-                self.manifest.width,
-                self.manifest.height
-            );
-        }
+        let image = self.decode_frame(view, kind)?;
         Ok(match image.color().has_color() {
             true => (3, image.into_rgb16().into_raw()),
             false => (1, image.into_luma16().into_raw()),
@@ -979,21 +1425,7 @@ impl ScanFolder {
     /// Reads one committed frame as interleaved 16-bit RGB (a mono frame's value in all three
     /// channels): per-channel photometric stereo of a colour camera's scan.
     pub fn read_frame_rgb(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
-        let path = self.dir.join(frame_path(view, kind));
-        let image =
-            image::open(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let rgb = image.to_rgb16();
-        if rgb.dimensions() != (self.manifest.width, self.manifest.height) {
-            bail!(
-                "{} is {}×{}; the scan's frames are {}×{}",
-                path.display(),
-                rgb.width(),
-                rgb.height(),
-                self.manifest.width,
-                self.manifest.height
-            );
-        }
-        Ok(rgb.into_raw())
+        Ok(self.decode_frame(view, kind)?.to_rgb16().into_raw())
     }
 }
 

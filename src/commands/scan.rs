@@ -258,6 +258,8 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 camera: camera.clone(),
                 grbl_port: args.grbl_port.clone(),
                 camera_identity: None,
+                led_count: None,
+                controller_identity: None,
             }),
             _ => None,
         },
@@ -316,6 +318,9 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                         rig.camera.resolution(),
                     )
                     .with_context(|| format!("cannot resume {}", dir.display()))?;
+                hardware
+                    .check_same_controller(rig.lights.as_ref(), &manifest.lights)
+                    .with_context(|| format!("cannot resume {}", dir.display()))?;
             }
             let plan = plan_from_manifest(&manifest)?;
             let writer = ScanWriter::reopen_locked(lock)?;
@@ -332,7 +337,17 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                 Some(config) => config.profile(&args.profile)?,
                 None => load_profile(&args.profile, None)?,
             };
-            let mut plan = profile.plan(rig.lights.led_count())?;
+            let mut plan = profile.plan(rig.lights.led_count()).with_context(|| {
+                match config
+                    .as_ref()
+                    .filter(|c| c.profiles.contains_key(&args.profile))
+                {
+                    Some(config) => {
+                        format!("{}: profile {:?}", config.path.display(), args.profile)
+                    }
+                    None => format!("profile {:?}", args.profile),
+                }
+            })?;
             if let Some(views) = args.views {
                 if views == 0 {
                     bail!("--views must be at least 1");
@@ -381,6 +396,8 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
             );
             manifest.hardware = hardware.clone().map(|mut hardware| {
                 hardware.camera_identity = rig.camera.identity();
+                hardware.led_count = Some(rig.lights.led_count());
+                hardware.controller_identity = rig.lights.identity();
                 hardware
             });
             if let Some(config) = config.as_ref().filter(|_| hardware.is_some()) {
@@ -397,7 +414,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     let path = args.calibration.as_ref().context(
                         "a real rig needs --calibration FILE (its calibration.toml, at least its camera section); every scan keeps a copy",
                     )?;
-                    let calibration = calibration::file::CalibrationFile::load(path)?;
+                    let calibration = crate::store::load_calibration(path)?;
                     if !args.calibration_capture {
                         calibration.require_complete(path)?;
                     }
@@ -652,7 +669,7 @@ pub fn calibration_for_camera(
 /// the intrinsics of the scan's own `calibration.toml` were calibrated at.
 pub fn check_resume_focus(dir: &Path, camera: &dyn rig::Camera) -> Result<()> {
     let path = dir.join(crate::store::CALIBRATION);
-    let calibration = calibration::file::CalibrationFile::load(&path)?;
+    let calibration = crate::store::load_calibration(&path)?;
     let focus = camera.identity().and_then(|identity| identity.focus);
     calibration.check_focus(&path, &camera.describe(), focus)?;
     Ok(())
@@ -856,12 +873,13 @@ fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter
         for (captured, png) in batch.iter().zip(encoded) {
             let png = png
                 .with_context(|| format!("encoding view {} {:?}", captured.view, captured.kind))?;
-            writer.commit_encoded(
+            writer.commit_retaken(
                 captured.view,
                 captured.kind,
                 &png,
                 captured.frame.exposure_us,
                 captured.captured_at,
+                captured.retakes,
             )?;
             committed += 1;
             if let FrameKind::Light(_) = captured.kind {
