@@ -832,6 +832,7 @@ mod tests {
             },
             turntable: None,
             lights: None,
+            radiometry: None,
             history: Vec::new(),
         };
         let mut writer = ScanWriter::create(&dir, manifest, &calibration).unwrap();

@@ -7,6 +7,7 @@
 //! millimetres and radians.
 
 use crate::camera::CameraModel;
+use crate::radiometry::RadiometricCalibration;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -215,6 +216,11 @@ pub struct CalibrationFile {
     /// The lights; absent until `rig calibrate lights` has run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lights: Option<LightCalibration>,
+    /// The radiometric calibration (camera response, flat-field, LED drift reference, ambient
+    /// threshold); absent until `rig calibrate response` (or `flat-field`, `drift`) has run, and
+    /// then frames are used as the linear, evenly sensitive, steady values they claim to be.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radiometry: Option<RadiometricCalibration>,
     /// How each section was made, newest last: a calibration is built up step by step
     /// (intrinsics, then turntable, then lights), so each step records itself here.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -385,6 +391,7 @@ mod tests {
                     intensity_rgb: Some([1.1, 1.0, 0.96]),
                 }],
             }),
+            radiometry: None,
             history: Vec::new(),
         }
     }

@@ -244,6 +244,7 @@ pub fn exact_calibration(
             direction_error_deg: Some(0.0),
             lights: calibrated,
         }),
+        radiometry: None,
         history: Vec::new(),
     }
 }

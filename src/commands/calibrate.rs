@@ -389,6 +389,7 @@ fn open_or_new(path: &Path, now: &str, camera: CameraCalibration) -> Result<Cali
             camera,
             turntable: None,
             lights: None,
+            radiometry: None,
             history: Vec::new(),
         })
     }

@@ -253,6 +253,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
                 })
                 .collect(),
         }),
+        radiometry: None,
         history: Vec::new(),
     };
     let plan = ScanPlan {

@@ -948,6 +948,7 @@ mod tests {
             },
             turntable: None,
             lights: None,
+            radiometry: None,
             history: Vec::new(),
         }
     }
