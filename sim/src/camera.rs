@@ -536,7 +536,7 @@ impl Camera for VirtualCamera {
         let shot = lock(&self.stream).next(illumination(self.controller.as_ref()));
         let radiance = blocking(|| self.render(&shot.shown));
         let sensor = self.sensor(shot.exposure_us, shot.gain);
-        let data = blocking(|| sensor.expose(&radiance, shot.sequence));
+        let data = blocking(|| sensor.expose_image(&radiance, self.resolution().0, shot.sequence));
         shot.deliver(&self.describe(), self.resolution(), data)
             .await
     }
@@ -594,7 +594,7 @@ impl Camera for VirtualCamera {
         };
         let radiance = blocking(|| self.render(&shown));
         let sensor = self.sensor(exposure_us, gain);
-        let data = blocking(|| sensor.expose(&radiance, sequence));
+        let data = blocking(|| sensor.expose_image(&radiance, self.resolution().0, sequence));
         let (width, height) = self.resolution();
         Ok(Frame {
             width,

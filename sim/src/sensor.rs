@@ -4,6 +4,12 @@
 //!
 //! `electrons = radiance · electrons_per_unit_us · exposure_us` (Poisson), plus Gaussian read
 //! noise; `value = black_level + gain · electrons`, rounded and clipped to 0–65535.
+//!
+//! Two departures from that ideal can be injected, so radiometric calibration has something to
+//! recover: a non-linear [`Response`] (a webcam's gamma, an sRGB curve) applied to the value
+//! above black, and lens [`vignetting`](SensorModel::vignetting) applied to the radiance of
+//! each pixel ([`SensorModel::expose_image`]). Both are off by default: the frames are linear
+//! and evenly sensitive, as DESIGN.md's frames claim to be.
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -36,6 +42,64 @@ pub struct SensorModel {
     pub seed: u64,
     /// Turn noise off entirely (for exact ground-truth comparisons).
     pub noiseless: bool,
+    /// What the camera's processing does to the value above black (linear by default).
+    #[serde(default, skip_serializing_if = "Response::is_linear")]
+    pub response: Response,
+    /// Lens vignetting: the radiance reaching a pixel is scaled by `1 / (1 + v·r²)²`, `r` the
+    /// distance from the image centre over the half-diagonal (`cos⁴`-like; 0: none). Applied
+    /// by [`SensorModel::expose_image`], which knows where each sample lies.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub vignetting: f64,
+}
+
+fn is_zero(value: &f64) -> bool {
+    *value == 0.0
+}
+
+/// A camera response: how the processing encodes the linear value above black (both as
+/// fractions of the range above black).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Response {
+    /// Linear, as a machine-vision sensor read raw.
+    #[default]
+    Linear,
+    /// `u = l^(1/gamma)`.
+    Gamma {
+        /// The exponent decoding undoes (2.2 for most webcams).
+        gamma: f64,
+    },
+    /// The sRGB transfer curve (linear toe, then a 1/2.4 power).
+    Srgb,
+}
+
+impl Response {
+    /// Whether the response is linear.
+    pub fn is_linear(&self) -> bool {
+        *self == Response::Linear
+    }
+
+    /// The encoded value of a linear one (0–1; below 0 clips to 0, as processed outputs do).
+    pub fn encode(&self, linear: f64) -> f64 {
+        let l = linear.max(0.0);
+        match *self {
+            Response::Linear => linear,
+            Response::Gamma { gamma } => l.powf(1.0 / gamma),
+            Response::Srgb if l <= 0.003_130_8 => 12.92 * l,
+            Response::Srgb => 1.055 * l.powf(1.0 / 2.4) - 0.055,
+        }
+    }
+
+    /// The linear value of an encoded one (the inverse of [`encode`](Self::encode) on 0–1).
+    pub fn decode(&self, encoded: f64) -> f64 {
+        let u = encoded.max(0.0);
+        match *self {
+            Response::Linear => encoded,
+            Response::Gamma { gamma } => u.powf(gamma),
+            Response::Srgb if u <= 0.040_45 => u / 12.92,
+            Response::Srgb => ((u + 0.055) / 1.055).powf(2.4),
+        }
+    }
 }
 
 impl Default for SensorModel {
@@ -52,6 +116,8 @@ impl Default for SensorModel {
             electrons_per_unit_us: 1.2,
             seed: 1,
             noiseless: false,
+            response: Response::Linear,
+            vignetting: 0.0,
         }
     }
 }
@@ -62,10 +128,47 @@ impl SensorModel {
         radiance.max(0.0) * self.electrons_per_unit_us * self.exposure_us as f64
     }
 
-    /// Expected output value for a radiance (noise-free, saturating).
+    /// Expected output value for a radiance (noise-free, saturating, through the response).
     pub fn expected_value(&self, radiance: f64) -> f64 {
         let electrons = self.mean_electrons(radiance).min(self.full_well_e);
-        (self.black_level + self.gain * electrons).clamp(0.0, 65535.0)
+        self.respond(self.black_level + self.gain * electrons)
+            .clamp(0.0, 65535.0)
+    }
+
+    /// A linear value (black level included) through the response.
+    fn respond(&self, value: f64) -> f64 {
+        if self.response.is_linear() {
+            return value;
+        }
+        let span = 65535.0 - self.black_level;
+        self.black_level + span * self.response.encode((value - self.black_level) / span)
+    }
+
+    /// The vignetting gain of pixel `(x, y)` of a `width × height` image (1 at the centre).
+    pub fn vignetting_gain(&self, x: f64, y: f64, width: u32, height: u32) -> f64 {
+        if self.vignetting == 0.0 {
+            return 1.0;
+        }
+        let (hw, hh) = (width as f64 / 2.0, height as f64 / 2.0);
+        let r2 = ((x + 0.5 - hw).powi(2) + (y + 0.5 - hh).powi(2)) / (hw * hw + hh * hh);
+        1.0 / (1.0 + self.vignetting * r2).powi(2)
+    }
+
+    /// Exposes one `width`-wide image: [`expose`](Self::expose) after the lens's vignetting.
+    pub fn expose_image(&self, radiance: &[f32], width: u32, frame_index: u64) -> Vec<u16> {
+        if self.vignetting == 0.0 || width == 0 {
+            return self.expose(radiance, frame_index);
+        }
+        let height = (radiance.len() / width as usize) as u32;
+        let vignetted: Vec<f32> = radiance
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| {
+                let (x, y) = ((i % width as usize) as f64, (i / width as usize) as f64);
+                r * self.vignetting_gain(x, y, width, height) as f32
+            })
+            .collect();
+        self.expose(&vignetted, frame_index)
     }
 
     /// Standard deviation of the output value for a radiance (shot + read noise).
@@ -84,7 +187,8 @@ impl SensorModel {
             / (self.electrons_per_unit_us * self.exposure_us as f64)
     }
 
-    /// Exposes one frame: `radiance` per sample → 16-bit values. `frame_index` makes the noise
+    /// Exposes one frame: `radiance` per sample → 16-bit values (no vignetting: the samples'
+    /// positions are unknown here; see [`expose_image`](Self::expose_image)). `frame_index` makes the noise
     /// of every frame different and reproducible. Runs in parallel over fixed chunks, each with
     /// its own generator, so the result does not depend on the number of threads.
     pub fn expose(&self, radiance: &[f32], frame_index: u64) -> Vec<u16> {
@@ -110,7 +214,7 @@ impl SensorModel {
         } else {
             poisson(rng, mean).min(self.full_well_e) + gaussian(rng) * self.read_noise_e
         };
-        (self.black_level + self.gain * electrons)
+        self.respond(self.black_level + self.gain * electrons)
             .round()
             .clamp(0.0, 65535.0) as u16
     }
@@ -209,6 +313,46 @@ mod tests {
         let radiance = vec![0.3f32; 1000];
         assert_eq!(sensor.expose(&radiance, 5), sensor.expose(&radiance, 5));
         assert_ne!(sensor.expose(&radiance, 5), sensor.expose(&radiance, 6));
+    }
+
+    #[test]
+    fn an_injected_response_and_vignetting_shape_the_frame_as_stated() {
+        let sensor = SensorModel {
+            noiseless: true,
+            response: Response::Gamma { gamma: 2.2 },
+            vignetting: 0.5,
+            ..SensorModel::default()
+        };
+        let linear = SensorModel {
+            noiseless: true,
+            ..SensorModel::default()
+        };
+        let (w, h) = (41u32, 31u32);
+        let frame = sensor.expose_image(&vec![0.4; (w * h) as usize], w, 0);
+        let reference = linear.expected_value(0.4);
+        let span = 65535.0 - sensor.black_level;
+        let decode = |v: u16| {
+            sensor.black_level
+                + span
+                    * sensor
+                        .response
+                        .decode((v as f64 - sensor.black_level) / span)
+        };
+        // The centre pixel decodes to the linear value; a corner to it times the vignetting.
+        let centre = decode(frame[(15 * w + 20) as usize]);
+        assert!((centre - reference).abs() < 3.0, "{centre} vs {reference}");
+        let corner = decode(frame[0]) - sensor.black_level;
+        let expected = (reference - sensor.black_level) * sensor.vignetting_gain(0.0, 0.0, w, h);
+        assert!(
+            (corner / expected - 1.0).abs() < 2e-3,
+            "{corner} vs {expected}"
+        );
+        assert!(sensor.vignetting_gain(0.0, 0.0, w, h) < 0.75);
+        for r in [Response::Srgb, Response::Gamma { gamma: 2.2 }] {
+            for l in [0.001, 0.02, 0.3, 1.0] {
+                assert!((r.decode(r.encode(l)) - l).abs() < 1e-12);
+            }
+        }
     }
 
     #[test]

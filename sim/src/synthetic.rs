@@ -176,7 +176,11 @@ impl SyntheticScan {
 
     /// A captured frame of a traced view under LED `led`; `frame_index` seeds its noise.
     pub fn frame(&self, trace: &ViewTrace, led: usize, frame_index: u64) -> Vec<u16> {
-        self.sensor.expose(&self.radiance(trace, led), frame_index)
+        self.sensor.expose_image(
+            &self.radiance(trace, led),
+            self.rig.camera.width,
+            frame_index,
+        )
     }
 
     /// A dark frame (all LEDs off).
