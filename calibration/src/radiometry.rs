@@ -81,7 +81,7 @@ pub struct ResponseCalibration {
     /// RMS relative error of the exposure ratios reproduced by the curve (by the identity when
     /// recorded as linear).
     pub ratio_rms: f64,
-    /// Exposures in the series.
+    /// Different exposures in the series (images at one exposure are averaged).
     pub exposures: usize,
     /// Ratio equations the fit used.
     pub equations: usize,
@@ -130,6 +130,10 @@ impl ResponseCalibration {
     }
 }
 
+/// The read-noise floor of the response fit's noise model, as a fraction of full-scale light:
+/// a few electrons of read noise on a well of some ten thousand.
+const NOISE_FLOOR: f64 = 1e-3;
+
 /// Evaluates knots at evenly spaced abscissae over 0–1, extending the end segments.
 fn piecewise_linear(knots: &[f64], u: f64) -> f64 {
     let segments = knots.len() - 1;
@@ -170,7 +174,9 @@ pub struct ResponseOptions {
     pub max_pixels: usize,
     /// Codes above this (fraction of the range above black) are taken as clipped.
     pub clip_above: f64,
-    /// Codes below this are too close to black to carry a ratio.
+    /// Codes below this (fraction of the range above black) are too close to black to carry a
+    /// ratio: a processed output clips the read noise there, biasing the codes upward, and an
+    /// encoded code this low stands for almost no light.
     pub floor: f64,
 }
 
@@ -182,7 +188,7 @@ impl Default for ResponseOptions {
             smoothness: 1e-3,
             max_pixels: 6000,
             clip_above: 0.985,
-            floor: 0.002,
+            floor: 0.05,
         }
     }
 }
@@ -192,7 +198,8 @@ impl Default for ResponseOptions {
 /// measured from a dark frame (lens capped or lights off), fraction of full scale.
 ///
 /// Exposures should step by a factor of about 1.5–2 and reach from the brightest pixels nearly
-/// clipping to all of them below a tenth of full scale.
+/// clipping to all of them below a tenth of full scale. Take several images at each exposure
+/// (4 or more): they are averaged, and the curve's error falls with the noise's variance.
 pub fn calibrate_response(
     series: &[ExposureImage<'_>],
     black_level: f64,
@@ -227,19 +234,49 @@ pub fn calibrate_response(
             )));
         }
     }
-    let mut order: Vec<usize> = (0..series.len()).collect();
-    order.sort_by(|&a, &b| series[a].exposure.total_cmp(&series[b].exposure));
-    for pair in order.windows(2) {
-        let (a, b) = (series[pair[0]].exposure, series[pair[1]].exposure);
+    // Images at the same exposure are averaged: the fit's bias (noise in the codes bends the
+    // curve, as errors in the variables of any regression) falls with the noise's variance.
+    let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
+    for (i, shot) in series.iter().enumerate() {
+        match groups
+            .iter_mut()
+            .find(|(t, _)| (shot.exposure / *t - 1.0).abs() < 1e-3)
+        {
+            Some((_, members)) => members.push(i),
+            None => groups.push((shot.exposure, vec![i])),
+        }
+    }
+    groups.sort_by(|a, b| a.0.total_cmp(&b.0));
+    if groups.len() < 3 {
+        return Err(input(format!(
+            "the {} images have {} different exposure(s); the series needs at least 3",
+            series.len(),
+            groups.len()
+        )));
+    }
+    for pair in groups.windows(2) {
+        let ((a, first), (b, second)) = (&pair[0], &pair[1]);
         if b / a < 1.05 {
             return Err(input(format!(
                 "images {} and {} have exposures {a} and {b}: the series needs exposures at \
-                 least 5 % apart",
-                pair[0] + 1,
-                pair[1] + 1
+                 least 5 % apart (or equal, to be averaged)",
+                first[0] + 1,
+                second[0] + 1
             )));
         }
     }
+    let averaged: Vec<(f64, Vec<f32>)> = groups
+        .iter()
+        .map(|(t, members)| {
+            let mut mean = vec![0f32; width as usize * height as usize];
+            for &m in members {
+                for (s, v) in mean.iter_mut().zip(&series[m].image.pixels) {
+                    *s += v / members.len() as f32;
+                }
+            }
+            (*t, mean)
+        })
+        .collect();
     let knots = options.knots.max(3);
     let segments = knots - 1;
     let span = 1.0 - black_level;
@@ -249,34 +286,30 @@ pub fn calibrate_response(
         .ceil() as usize)
         .max(1);
 
-    // Ratio equations g(u_a)·r − g(u_b) = 0, r = t_b / t_a, for consecutive exposures a < b;
-    // unknowns are the interior knots 1..segments−1 (knot 0 is 0, knot `segments` is 1).
-    let unknowns = segments - 1;
-    let mut normal = DMatrix::<f64>::zeros(unknowns, unknowns);
-    let mut rhs = DVector::<f64>::zeros(unknowns);
+    // Ratio equations g(u_a)·r − g(u_b) = 0, r = t_b / t_a, for exposures a < b one and two
+    // steps apart. They fix the curve's shape but not its scale, which is pinned at the best
+    // covered knot of the upper half (g there = 1, rescaled to g(1) = 1 at the end): pinning
+    // g(1) itself would let a code range the scene never reaches bend the whole curve.
     let mut rows: Vec<(f64, f64, f64)> = Vec::new();
+    let mut coverage = vec![0.0f64; knots];
     for y in (stride / 2..height as usize).step_by(stride) {
         for x in (stride / 2..width as usize).step_by(stride) {
             let i = y * width as usize + x;
-            for pair in order.windows(2) {
-                let (a, b) = (&series[pair[0]], &series[pair[1]]);
-                let ua = (a.image.pixels[i] as f64 - black_level) / span;
-                let ub = (b.image.pixels[i] as f64 - black_level) / span;
-                if ua < options.floor || ub > options.clip_above || ub <= ua {
-                    continue;
+            for step in 1..=2 {
+                for pair in averaged.windows(step + 1) {
+                    let ((ta, a), (tb, b)) = (&pair[0], &pair[step]);
+                    let ua = (a[i] as f64 - black_level) / span;
+                    let ub = (b[i] as f64 - black_level) / span;
+                    if ua < options.floor || ub > options.clip_above || ub <= ua {
+                        continue;
+                    }
+                    for u in [ua, ub] {
+                        for (knot, w) in hat_weights(segments, u) {
+                            coverage[knot] += w;
+                        }
+                    }
+                    rows.push((ua, ub, tb / ta));
                 }
-                let ratio = b.exposure / a.exposure;
-                // Shot noise grows as √signal: weigh rows toward relative accuracy.
-                let weight = 1.0 / ub.max(0.01).sqrt();
-                let mut coefficients = [(0usize, 0.0f64); 4];
-                for (slot, (knot, w)) in hat_weights(segments, ua).into_iter().enumerate() {
-                    coefficients[slot] = (knot, w * ratio * weight);
-                }
-                for (slot, (knot, w)) in hat_weights(segments, ub).into_iter().enumerate() {
-                    coefficients[2 + slot] = (knot, -w * weight);
-                }
-                accumulate(&mut normal, &mut rhs, &coefficients, 0.0, segments);
-                rows.push((ua, ub, ratio));
             }
         }
     }
@@ -287,29 +320,114 @@ pub fn calibrate_response(
             rows.len()
         )));
     }
-    // Curvature penalty, scaled to the data so its weight does not depend on the pixel count.
+    let pinned = (segments / 2..segments)
+        .max_by(|&a, &b| coverage[a].total_cmp(&coverage[b]))
+        .unwrap_or(segments - 1);
+    let fixed = [(0usize, 0.0f64), (pinned, 1.0)];
+    let column = |knot: usize| -> Option<usize> {
+        match knot {
+            0 => None,
+            k if k == pinned => None,
+            k if k < pinned => Some(k - 1),
+            k => Some(k - 2),
+        }
+    };
     let penalty = (options.smoothness * rows.len() as f64 / segments as f64).sqrt();
-    for m in 1..segments {
-        let coefficients = [
-            (m - 1, penalty),
-            (m, -2.0 * penalty),
-            (m + 1, penalty),
-            (0, 0.0),
-        ];
-        accumulate(&mut normal, &mut rhs, &coefficients, 0.0, segments);
+    let solve = |weight: &dyn Fn(f64, f64, f64) -> f64| -> Option<Vec<f64>> {
+        let unknowns = segments - 1;
+        let mut normal = DMatrix::<f64>::zeros(unknowns, unknowns);
+        let mut rhs = DVector::<f64>::zeros(unknowns);
+        let mut add_row = |coefficients: &[(usize, f64)]| {
+            let mut target = 0.0;
+            for &(knot, w) in coefficients {
+                if let Some(&(_, value)) = fixed.iter().find(|(k, _)| *k == knot) {
+                    target -= w * value;
+                }
+            }
+            for &(k1, w1) in coefficients {
+                let Some(c1) = column(k1) else { continue };
+                rhs[c1] += w1 * target;
+                for &(k2, w2) in coefficients {
+                    if let Some(c2) = column(k2) {
+                        normal[(c1, c2)] += w1 * w2;
+                    }
+                }
+            }
+        };
+        for &(ua, ub, ratio) in &rows {
+            let weight = weight(ua, ub, ratio);
+            if weight == 0.0 {
+                continue;
+            }
+            let [(a0, wa0), (a1, wa1)] = hat_weights(segments, ua);
+            let [(b0, wb0), (b1, wb1)] = hat_weights(segments, ub);
+            add_row(&[
+                (a0, wa0 * ratio * weight),
+                (a1, wa1 * ratio * weight),
+                (b0, -wb0 * weight),
+                (b1, -wb1 * weight),
+            ]);
+        }
+        // Curvature penalty, scaled to the data so its weight does not depend on the pixel
+        // count; where the scene has no codes it continues the curve linearly.
+        for m in 1..segments {
+            add_row(&[(m - 1, penalty), (m, -2.0 * penalty), (m + 1, penalty)]);
+        }
+        let solution = normal
+            .clone()
+            .cholesky()
+            .map(|c| c.solve(&rhs))
+            .or_else(|| normal.lu().solve(&rhs))?;
+        Some(
+            (0..knots)
+                .map(|k| match column(k) {
+                    Some(c) => solution[c],
+                    None => fixed.iter().find(|(f, _)| *f == k).map_or(0.0, |f| f.1),
+                })
+                .collect(),
+        )
+    };
+    let gaps =
+        || input("the exposure series does not constrain the response: its codes leave gaps");
+    // First pass: weights from the codes; second: from the light the first pass gives them
+    // (shot noise grows as √light plus a read-noise floor, and an encoded code can stand for
+    // very little light), without the rows the first pass puts beyond 4σ.
+    let first = solve(&|_, ub, _| 1.0 / ub.max(0.01).sqrt()).ok_or_else(gaps)?;
+    let sigma = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
+        let (ga, gb) = (
+            piecewise_linear(curve, ua).max(0.0),
+            piecewise_linear(curve, ub).max(0.0),
+        );
+        (ratio * ratio * (ga + NOISE_FLOOR) + gb + NOISE_FLOOR).sqrt()
+    };
+    let residual = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
+        (piecewise_linear(curve, ua) * ratio - piecewise_linear(curve, ub))
+            / sigma(curve, ua, ub, ratio)
+    };
+    let scale = {
+        let mut r: Vec<f64> = rows
+            .iter()
+            .map(|&(ua, ub, ratio)| residual(&first, ua, ub, ratio).abs())
+            .collect();
+        let mid = r.len() / 2;
+        r.select_nth_unstable_by(mid, f64::total_cmp);
+        (r[mid] * 1.4826).max(1e-12)
+    };
+    let raw = solve(
+        &|ua, ub, ratio| match residual(&first, ua, ub, ratio).abs() > 4.0 * scale {
+            true => 0.0,
+            false => 1.0 / sigma(&first, ua, ub, ratio),
+        },
+    )
+    .ok_or_else(gaps)?;
+    let top = raw[segments];
+    if !(top.is_finite() && top > 0.0) {
+        return Err(input(
+            "the fitted response does not rise to full scale: the scene or its lighting changed \
+             during the series, or the exposures are not the ones given",
+        ));
     }
-    let solution = normal
-        .clone()
-        .cholesky()
-        .map(|c| c.solve(&rhs))
-        .or_else(|| normal.lu().solve(&rhs))
-        .ok_or_else(|| {
-            input("the exposure series does not constrain the response: its codes leave gaps")
-        })?;
-    let mut inverse = Vec::with_capacity(knots);
-    inverse.push(0.0);
-    inverse.extend(solution.iter().copied());
-    inverse.push(1.0);
+    let mut inverse: Vec<f64> = raw.iter().map(|g| g / top).collect();
     if let Some(m) = (1..knots).find(|&m| inverse[m] < inverse[m - 1] - 0.01) {
         return Err(input(format!(
             "the fitted response falls between codes {:.3} and {:.3}: the scene or its lighting \
@@ -344,38 +462,9 @@ pub fn calibrate_response(
         nonlinearity,
         linear_tolerance: options.linear_tolerance,
         ratio_rms,
-        exposures: series.len(),
+        exposures: groups.len(),
         equations: rows.len(),
     })
-}
-
-/// Adds one row `Σ w·c_knot = target` to the normal equations; knot 0 is fixed at 0 and knot
-/// `segments` at 1, so their terms move to the right-hand side.
-fn accumulate(
-    normal: &mut DMatrix<f64>,
-    rhs: &mut DVector<f64>,
-    coefficients: &[(usize, f64); 4],
-    target: f64,
-    segments: usize,
-) {
-    let mut target = target;
-    for &(knot, w) in coefficients {
-        if knot == segments {
-            target -= w;
-        }
-    }
-    for &(k1, w1) in coefficients {
-        if k1 == 0 || k1 == segments || w1 == 0.0 {
-            continue;
-        }
-        rhs[k1 - 1] += w1 * target;
-        for &(k2, w2) in coefficients {
-            if k2 == 0 || k2 == segments || w2 == 0.0 {
-                continue;
-            }
-            normal[(k1 - 1, k2 - 1)] += w1 * w2;
-        }
-    }
 }
 
 /// The flat-field: the relative sensitivity of each pixel (lens vignetting, pixel-response
@@ -560,6 +649,103 @@ pub fn calibrate_flat_field(
     })
 }
 
+/// A radiometric calibration made ready for frames of one size: the inverse response as a table
+/// over the 16-bit codes and the inverse flat-field per pixel. Everything that turns raw frames
+/// into light (the priors' stacks, the lights' sphere images, the drift reference) goes through
+/// it, so they cannot disagree about what a sample means.
+#[derive(Debug, Clone)]
+pub struct FrameCorrector {
+    /// Linear signal above black per 16-bit code; `None`: `code / 65535`.
+    table: Option<Vec<f32>>,
+    /// 1 / flat-field gain per pixel; `None`: 1.
+    inverse_flat: Option<Vec<f32>>,
+}
+
+impl FrameCorrector {
+    /// No correction: a sample's light is its value over full scale.
+    pub fn identity() -> Self {
+        Self {
+            table: None,
+            inverse_flat: None,
+        }
+    }
+
+    /// The corrections `radiometry` holds for `width × height` frames; refuses a flat-field made
+    /// at another size, naming both.
+    pub fn new(
+        radiometry: Option<&RadiometricCalibration>,
+        width: u32,
+        height: u32,
+    ) -> Result<Self, RadiometryError> {
+        let Some(radiometry) = radiometry else {
+            return Ok(Self::identity());
+        };
+        let table = radiometry
+            .response
+            .as_ref()
+            .filter(|r| !r.is_linear() || r.black_level != 0.0)
+            .map(ResponseCalibration::table_u16);
+        let inverse_flat = match &radiometry.flat_field {
+            Some(flat) if (flat.width, flat.height) != (width, height) => {
+                return Err(input(format!(
+                    "the flat-field was measured on {}×{} frames; these are {width}×{height}",
+                    flat.width, flat.height
+                )));
+            }
+            Some(flat) => Some(flat.gain_map().iter().map(|g| 1.0 / g).collect()),
+            None => None,
+        };
+        Ok(Self {
+            table,
+            inverse_flat,
+        })
+    }
+
+    /// Whether it changes anything.
+    pub fn is_identity(&self) -> bool {
+        self.table.is_none() && self.inverse_flat.is_none()
+    }
+
+    /// The linear signal of one code, fraction of full scale (above the black level where the
+    /// response knows it).
+    pub fn signal(&self, code: u16) -> f32 {
+        match &self.table {
+            Some(table) => table[code as usize],
+            None => code as f32 / 65535.0,
+        }
+    }
+
+    /// The light of sample `code` at `pixel` above its dark sample `dark`: linearised,
+    /// dark-subtracted (never below 0) and flat-fielded.
+    pub fn light(&self, pixel: usize, code: u16, dark: u16) -> f32 {
+        let signal = (self.signal(code) - self.signal(dark)).max(0.0);
+        match &self.inverse_flat {
+            Some(flat) => signal * flat[pixel],
+            None => signal,
+        }
+    }
+
+    /// [`light`](Self::light) of every sample of a frame of `channels` interleaved channels a
+    /// pixel, with its dark frame (same layout) where there is one.
+    pub fn frame_light(&self, samples: &[u16], dark: Option<&[u16]>, channels: usize) -> Vec<f32> {
+        let channels = channels.max(1);
+        samples
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| self.light(i / channels, v, dark.map_or(0, |d| d[i])))
+            .collect()
+    }
+
+    /// The ambient light of a dark frame: the median over its samples of their signal above
+    /// black, where the response calibration knows the black level (`None` otherwise: a dark
+    /// frame's level is black plus ambient, and the two cannot be told apart).
+    pub fn ambient(&self, dark: &[u16]) -> Option<f64> {
+        self.table.as_ref()?;
+        let signal: Vec<f32> = dark.iter().map(|&v| self.signal(v)).collect();
+        Some(ambient_level(&signal))
+    }
+}
+
 /// The LED drift reference: a static region of the image (not on the turntable) and its level
 /// under each LED when the intensities were calibrated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -621,6 +807,23 @@ pub fn region_level(image: &[f32], width: u32, region: [u32; 4]) -> f64 {
     } else {
         sum / count as f64
     }
+}
+
+/// The black level of a dark frame (lens capped or lights off), fraction of full scale: its
+/// median, unless a quarter or more of its samples sit at its lowest value — a processed output
+/// that clips the read noise at black (webcams do), whose median would land on the encoded
+/// noise above it — then that lowest value.
+pub fn black_level_of(dark: &[f32]) -> f64 {
+    let mut values: Vec<f32> = dark.iter().copied().filter(|v| v.is_finite()).collect();
+    if values.is_empty() {
+        return 0.0;
+    }
+    let lowest = values.iter().copied().fold(f32::INFINITY, f32::min);
+    let at_lowest = values.iter().filter(|&&v| v <= lowest + 1e-7).count();
+    if at_lowest * 4 >= values.len() {
+        return lowest as f64;
+    }
+    ambient_level(&values.split_off(0))
 }
 
 /// The ambient level of a dark frame: the median of its linear signal above black (fraction of
@@ -736,6 +939,18 @@ mod tests {
         let message = calibrate_response(&same, 0.0, &ResponseOptions::default())
             .unwrap_err()
             .to_string();
+        assert!(message.contains("1 different exposure"), "{message}");
+        let close: Vec<ExposureImage> = images
+            .iter()
+            .enumerate()
+            .map(|(k, (_, image))| ExposureImage {
+                exposure: 1.0 + 0.02 * k as f64,
+                image,
+            })
+            .collect();
+        let message = calibrate_response(&close, 0.0, &ResponseOptions::default())
+            .unwrap_err()
+            .to_string();
         assert!(message.contains("images 1 and 2"), "{message}");
         // Brighter frames at shorter exposures: the light changed, not the exposure.
         let exposures: Vec<f64> = images.iter().map(|(t, _)| *t).collect();
@@ -807,5 +1022,8 @@ mod tests {
             "{message}"
         );
         assert!((ambient_level(&[0.0, 0.01, 0.02, 0.01, f32::NAN]) - 0.01).abs() < 1e-7);
+        // Noise around black: the median; noise clipped at black and encoded: the floor.
+        assert!((black_level_of(&[0.09, 0.1, 0.11, 0.1, 0.1]) - 0.1).abs() < 1e-7);
+        assert!((black_level_of(&[0.01, 0.01, 0.01, 0.05, 0.08, 0.2]) - 0.01).abs() < 1e-7);
     }
 }

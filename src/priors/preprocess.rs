@@ -15,6 +15,9 @@
 use crate::store::{FrameKind, ScanFolder};
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
+use calibration::radiometry::{
+    DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
+};
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use sim::diligent::{flip_yz, read_rows};
 use std::borrow::Cow;
@@ -277,7 +280,26 @@ impl PsStack {
     /// calibrated camera and turntable it also gets each pixel's [`PixelGeometry`]; near lights
     /// then light each pixel from their own positions, and its images are divided by its own
     /// falloff as well.
+    ///
+    /// Where the calibration has a `[radiometry]` section, every frame is first made light:
+    /// the camera's inverse response applied, the dark frame subtracted, the flat-field divided
+    /// out, and the frame divided by its LED's drift (its reference region's level over the
+    /// level recorded with the intensities). Warnings (ambient light in the dark frame, an LED
+    /// far from its calibrated output) are logged; [`PsStack::from_scan_view_with_radiometry`]
+    /// returns them with their figures.
     pub fn from_scan_view(dir: &Path, view: usize) -> Result<Self> {
+        let (stack, radiometry) = Self::from_scan_view_with_radiometry(dir, view)?;
+        for warning in &radiometry.warnings {
+            tracing::warn!("{warning}");
+        }
+        Ok(stack)
+    }
+
+    /// [`PsStack::from_scan_view`], with what the radiometric corrections measured on the view.
+    pub fn from_scan_view_with_radiometry(
+        dir: &Path,
+        view: usize,
+    ) -> Result<(Self, ViewRadiometry)> {
         let folder = ScanFolder::open(dir)?;
         let manifest = folder.manifest().clone();
         if view >= manifest.view_angles_deg.len() {
@@ -290,6 +312,15 @@ impl PsStack {
         let calibration_path = dir.join(crate::store::CALIBRATION);
         let calibration = CalibrationFile::load(&calibration_path)?;
         let lights_calibration = calibration.require_lights(&calibration_path)?;
+        let radiometry = calibration.radiometry.as_ref();
+        let corrector = FrameCorrector::new(radiometry, manifest.width, manifest.height)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", calibration_path.display()))?;
+        let drift = radiometry.and_then(|r| r.drift.as_ref());
+        if let Some(drift) = drift {
+            DriftReference::check_region(drift.region, manifest.width, manifest.height)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", calibration_path.display()))?;
+        }
+        let mut report = ViewRadiometry::default();
         let dark = match manifest.dark_frames {
             true => Some(folder.read_frame_channels(view, FrameKind::Dark)?),
             false => None,
@@ -323,7 +354,29 @@ impl PsStack {
                 None => None,
             };
             let intensity: Vec<f32> = intensity.iter().map(|&v| v as f32).collect();
-            images.push(normalised_luminance(&frame, black, &intensity));
+            let light_samples = corrector.frame_light(&frame, black, intensity.len());
+            let factor = drift.and_then(|drift| {
+                let luminance = channel_mean(&light_samples, intensity.len());
+                let level = region_level(&luminance, manifest.width, drift.region);
+                drift.factor(led as usize, level)
+            });
+            if let (Some(factor), Some(drift)) = (factor, drift)
+                && (factor - 1.0).abs() > drift.warn_above
+            {
+                report.warnings.push(format!(
+                    "{} view {view}: LED {led} gives {:.1} % of the output it had when the                      intensities were calibrated (reference region {:?}); corrected, but check                      the LED and the reference tile",
+                    dir.display(),
+                    100.0 * factor,
+                    drift.region
+                ));
+            }
+            report.drift.push(factor);
+            images.push(normalised(
+                &frame,
+                &light_samples,
+                &intensity,
+                factor.unwrap_or(1.0) as f32,
+            ));
             lights.push(light.direction.normalize().cast::<f32>());
         }
         let (width, height) = (manifest.width, manifest.height);
@@ -347,7 +400,33 @@ impl PsStack {
             geometry,
         };
         stack.validate(dir)?;
-        Ok(stack)
+        if let Some((_, dark)) = &dark
+            && let Some(ambient) = corrector.ambient(dark)
+        {
+            let mut lit: Vec<f32> = stack
+                .median_image()
+                .into_iter()
+                .zip(&stack.mask)
+                .filter_map(|(v, &m)| (m && v.is_finite()).then_some(v))
+                .collect();
+            let lit = median(&mut lit) as f64;
+            let ratio = ambient / lit;
+            let threshold = radiometry
+                .and_then(|r| r.ambient_warn_ratio)
+                .unwrap_or(DEFAULT_AMBIENT_WARN_RATIO);
+            if ratio > threshold {
+                report.warnings.push(format!(
+                    "{} view {view}: the dark frame holds ambient light of {:.3} % of full                      scale, {:.1} % of the lit signal (warning above {:.1} %): it is subtracted,                      but its noise stays and any change during the view biases the normals;                      darken the room",
+                    dir.display(),
+                    100.0 * ambient,
+                    100.0 * ratio,
+                    100.0 * threshold
+                ));
+            }
+            report.ambient = Some(ambient);
+            report.ambient_ratio = ratio.is_finite().then_some(ratio);
+        }
+        Ok((stack, report))
     }
 
     /// The view's multi-view image: per pixel, the median over the stack (saturated samples
@@ -459,33 +538,57 @@ fn scan_view_geometry(
     Some(geometry)
 }
 
-/// One frame of a stack as [`PsStack::images`] holds it: per pixel, the mean over its colour
-/// channels of (sample − black) ÷ (full scale × the channel's light intensity), and NaN where
-/// any channel saturated (a clipped channel says nothing of the surface). `samples` holds
-/// `intensity.len()` interleaved channels a pixel (1 for mono, 3 for RGB); `black`, a dark
-/// frame of the same layout, is subtracted where given. DiLiGenT's RGB images and a colour
-/// camera's frames are used so; a mono frame is its one channel.
+/// What the radiometric corrections measured on one view of a scan.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ViewRadiometry {
+    /// The dark frame's ambient light above black, fraction of full scale, where the response
+    /// calibration knows the black level.
+    pub ambient: Option<f64>,
+    /// That ambient level over the median lit signal of the object.
+    pub ambient_ratio: Option<f64>,
+    /// Per light of the stack: its drift factor (output now over output at calibration), where
+    /// the calibration has a drift reference and the LED lights it.
+    pub drift: Vec<Option<f64>>,
+    /// What deserves the user's attention, with its figure.
+    pub warnings: Vec<String>,
+}
+
+/// One frame of a DiLiGenT folder as [`PsStack::images`] holds it (no radiometric calibration:
+/// DiLiGenT's images are linear and dark-subtracted); see [`normalised`].
 fn normalised_luminance(samples: &[u16], black: Option<&[u16]>, intensity: &[f32]) -> Vec<f32> {
+    let light = FrameCorrector::identity().frame_light(samples, black, intensity.len());
+    normalised(samples, &light, intensity, 1.0)
+}
+
+/// One frame of a stack as [`PsStack::images`] holds it: per pixel, the mean over its colour
+/// channels of the sample's light (`light`: linearised, dark-subtracted, flat-fielded, fraction
+/// of full scale; [`FrameCorrector::frame_light`]) ÷ (the channel's light intensity × the LED's
+/// drift factor), and NaN where any channel of the raw `samples` saturated (a clipped channel
+/// says nothing of the surface). Both hold `intensity.len()` interleaved channels a pixel (1 for
+/// mono, 3 for RGB). DiLiGenT's RGB images and a colour camera's frames are used so; a mono
+/// frame is its one channel.
+fn normalised(samples: &[u16], light: &[f32], intensity: &[f32], drift: f32) -> Vec<f32> {
     let channels = intensity.len().max(1);
-    let scale: Vec<f32> = intensity.iter().map(|v| 1.0 / (65535.0 * v)).collect();
+    let scale: Vec<f32> = intensity.iter().map(|v| 1.0 / (v * drift)).collect();
     samples
         .chunks_exact(channels)
-        .enumerate()
-        .map(|(pixel, values)| {
+        .zip(light.chunks_exact(channels))
+        .map(|(values, light)| {
             if values.iter().any(|&v| v >= SATURATED) {
                 return f32::NAN;
             }
-            let sum: f32 = values
-                .iter()
-                .zip(&scale)
-                .enumerate()
-                .map(|(c, (&v, &scale))| {
-                    let black = black.map_or(0, |b| b[pixel * channels + c]);
-                    v.saturating_sub(black) as f32 * scale
-                })
-                .sum();
+            let sum: f32 = light.iter().zip(&scale).map(|(l, s)| l * s).sum();
             sum / channels as f32
         })
+        .collect()
+}
+
+/// Per pixel, the mean of its `channels` interleaved samples.
+fn channel_mean(samples: &[f32], channels: usize) -> Vec<f32> {
+    let channels = channels.max(1);
+    samples
+        .chunks_exact(channels)
+        .map(|c| c.iter().sum::<f32>() / channels as f32)
         .collect()
 }
 
@@ -817,6 +920,247 @@ mod tests {
         assert!(
             averaged.mean_deg > 5.0 * per_channel.mean_deg,
             "{averaged:?} vs {per_channel:?}"
+        );
+    }
+
+    /// Mean angular error (degrees) of the least-squares normals of `dir`'s view against the
+    /// renderer's normals, the stack's albedo, and what the radiometric corrections measured.
+    fn ps_of(
+        dir: &Path,
+        truth: &[[f32; 3]],
+    ) -> (f64, crate::priors::photometric::NormalMap, ViewRadiometry) {
+        use crate::priors::photometric::{angular_error, least_squares};
+        let (stack, radiometry) = PsStack::from_scan_view_with_radiometry(dir, 0).unwrap();
+        let map = least_squares(&stack);
+        (angular_error(&map.normals, truth).mean_deg, map, radiometry)
+    }
+
+    /// The median over `mask` of |a / b − 1|.
+    fn median_ratio_error(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+        let mut errors: Vec<f32> = a
+            .iter()
+            .zip(b)
+            .zip(mask)
+            .filter(|((a, b), m)| **m && a.is_finite() && b.is_finite() && **b > 0.0)
+            .map(|((a, b), _)| (a / b - 1.0).abs())
+            .collect();
+        median(&mut errors) as f64
+    }
+
+    #[test]
+    fn radiometric_calibration_on_the_simulator_recovers_the_injected_camera_and_fixes_the_normals()
+    {
+        use calibration::GrayImage;
+        use calibration::radiometry::{
+            ExposureImage, RadiometricCalibration, ResponseOptions, calibrate_flat_field,
+            calibrate_response,
+        };
+        use sim::sensor::{Response, SensorModel};
+        use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
+        let lights = 12;
+        let config = SyntheticScanConfig {
+            views: 1,
+            lights,
+            width: 96,
+            height: 80,
+            ..SyntheticScanConfig::default()
+        };
+        let (w, h) = (config.width, config.height);
+        let n = (w * h) as usize;
+        let scan = SyntheticScan::new(&config).unwrap();
+        let clean = scan.sensor;
+        // The injected camera: a webcam-like gamma 2.2 and a lens whose corners get 66 %.
+        let camera = SensorModel {
+            response: Response::Gamma { gamma: 2.2 },
+            vignetting: 0.6,
+            ..clean
+        };
+        let trace = scan.trace(0);
+        let truth = trace.ground_truth();
+        let radiance: Vec<Vec<f32>> = (0..lights).map(|j| scan.radiance(&trace, j)).collect();
+        let dark = camera.dark_frame(n, 1);
+        let black = calibration::radiometry::black_level_of(
+            &dark.iter().map(|&v| v as f32 / 65535.0).collect::<Vec<_>>(),
+        );
+
+        // 1. The response, from an exposure series of the object under one LED, four frames
+        // at each exposure.
+        let exposures = [600u32, 1000, 1600, 2600, 4200, 6800, 11_000, 18_000, 30_000];
+        let series: Vec<(f64, GrayImage)> = exposures
+            .iter()
+            .flat_map(|&exposure_us| (0..4).map(move |k| (exposure_us, k)))
+            .map(|(exposure_us, k)| {
+                let sensor = SensorModel {
+                    exposure_us,
+                    ..camera
+                };
+                let seed = exposure_us as u64 * 10 + k;
+                let frame = sensor.expose_image(&radiance[0], w, seed);
+                (exposure_us as f64, GrayImage::from_u16(w, h, &frame))
+            })
+            .collect();
+        let shots: Vec<ExposureImage> = series
+            .iter()
+            .map(|(exposure, image)| ExposureImage {
+                exposure: *exposure,
+                image,
+            })
+            .collect();
+        let response = calibrate_response(&shots, black, &ResponseOptions::default()).unwrap();
+        let response_error = (0..=200)
+            .map(|i| i as f64 / 200.0)
+            .map(|u| (response.inverse_at(u) - camera.response.decode(u)).abs())
+            .fold(0.0, f64::max);
+
+        // 2. The flat-field, from four frames of a uniform target, linearised by that response.
+        let only_response = RadiometricCalibration {
+            response: Some(response.clone()),
+            ..RadiometricCalibration::default()
+        };
+        let linearise = FrameCorrector::new(Some(&only_response), w, h).unwrap();
+        let flats: Vec<Vec<f32>> = (0..4)
+            .map(|k| {
+                let frame = camera.expose_image(&vec![0.5; n], w, 20 + k);
+                linearise.frame_light(&frame, Some(&dark), 1)
+            })
+            .collect();
+        let flat_field = calibrate_flat_field(&flats, w, h, 6).unwrap();
+        let flat_error = (0..n)
+            .map(|i| {
+                let (x, y) = ((i % w as usize) as f64, (i / w as usize) as f64);
+                (flat_field.gain(x, y) / camera.vignetting_gain(x, y, w, h) - 1.0).abs()
+            })
+            .fold(0.0, f64::max);
+
+        // 3. The drift reference: a static white tile in the image's corner, its level under
+        // each LED recorded with the intensities (LEDs at their calibrated output).
+        let region = [2u32, 2, 14, 12];
+        let with_tile = |j: usize, output: f32| -> Vec<f32> {
+            let mut r = radiance[j].clone();
+            for y in region[1]..region[3] {
+                for x in region[0]..region[2] {
+                    r[(y * w + x) as usize] = 0.25 + 0.03 * j as f32;
+                }
+            }
+            r.iter().map(|v| v * output).collect()
+        };
+        let mut radiometry = RadiometricCalibration {
+            flat_field: Some(flat_field.clone()),
+            ..only_response.clone()
+        };
+        let corrector = FrameCorrector::new(Some(&radiometry), w, h).unwrap();
+        let levels: Vec<f64> = (0..lights)
+            .map(|j| {
+                let frame = camera.expose_image(&with_tile(j, 1.0), w, 30 + j as u64);
+                region_level(&corrector.frame_light(&frame, Some(&dark), 1), w, region)
+            })
+            .collect();
+        let without_drift = radiometry.clone();
+        radiometry.drift = Some(DriftReference {
+            region,
+            levels,
+            warn_above: 0.2,
+            capture_drift: None,
+        });
+
+        // The scan: LEDs still warming up (8 % bright at first, settling) and sagging a little.
+        let output = |j: usize| (1.0 + 0.08 * (-(j as f64) / 3.0).exp() - 0.004 * j as f64) as f32;
+        let frames: Vec<Vec<u16>> = (0..lights)
+            .map(|j| camera.expose_image(&with_tile(j, output(j)), w, 40 + j as u64))
+            .collect();
+        let scan_dark = camera.dark_frame(n, 60);
+        let clean_frames: Vec<Vec<u16>> = (0..lights)
+            .map(|j| clean.expose_image(&with_tile(j, 1.0), w, 40 + j as u64))
+            .collect();
+        let clean_dark = clean.dark_frame(n, 60);
+
+        let root = std::env::temp_dir().join(format!("rig-radiometry-ps-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let exact = scan.calibration("2026-12-17T00:00:00Z");
+        let with = |radiometry: Option<&RadiometricCalibration>| CalibrationFile {
+            radiometry: radiometry.cloned(),
+            ..exact.clone()
+        };
+        let folder =
+            |name: &str, dark: &[u16], frames: &[Vec<u16>], calibration: &CalibrationFile| {
+                let dir = root.join(name);
+                write_scan(&dir, (w, h), 1, dark, frames, calibration);
+                ps_of(&dir, &truth.normals)
+            };
+        let (clean_deg, clean_map, _) = folder("clean", &clean_dark, &clean_frames, &with(None));
+        let (raw_deg, raw_map, _) = folder("raw", &scan_dark, &frames, &with(None));
+        let (full_deg, full_map, measured) =
+            folder("full", &scan_dark, &frames, &with(Some(&radiometry)));
+        let (no_drift_deg, no_drift_map, _) =
+            folder("no-drift", &scan_dark, &frames, &with(Some(&without_drift)));
+        // Against the same estimator on ideal frames: what the radiometry alone changes.
+        let versus_clean = |map: &crate::priors::photometric::NormalMap| {
+            crate::priors::photometric::angular_error(&map.normals, &clean_map.normals).mean_deg
+        };
+        let (raw_vs, full_vs, no_drift_vs) = (
+            versus_clean(&raw_map),
+            versus_clean(&full_map),
+            versus_clean(&no_drift_map),
+        );
+        let no_flat = RadiometricCalibration {
+            flat_field: None,
+            drift: radiometry.drift.clone(),
+            ..only_response.clone()
+        };
+        let (_, no_flat_map, _) = folder("no-flat", &scan_dark, &frames, &with(Some(&no_flat)));
+        std::fs::remove_dir_all(&root).unwrap();
+
+        let drift_error = measured
+            .drift
+            .iter()
+            .enumerate()
+            .map(|(j, d)| (d.unwrap() / output(j) as f64 - 1.0).abs())
+            .fold(0.0, f64::max);
+        let full_albedo_error =
+            median_ratio_error(&full_map.albedo, &clean_map.albedo, &truth.mask);
+        let no_flat_albedo_error =
+            median_ratio_error(&no_flat_map.albedo, &clean_map.albedo, &truth.mask);
+        eprintln!(
+            "response (gamma 2.2): max error {response_error:.4} of full scale, nonlinearity \
+             {:.3}; flat-field: max error {:.4} (corner gain {:.3}, residual {:.4}); drift: max \
+             error {:.4}; normals vs truth: clean {clean_deg:.3}°, uncorrected {raw_deg:.3}°, \
+             corrected {full_deg:.3}°, without drift correction {no_drift_deg:.3}°; normals vs \
+             the clean frames' normals: uncorrected {raw_vs:.3}°, corrected {full_vs:.3}°, \
+             without drift correction {no_drift_vs:.3}°; albedo vs clean: corrected {:.4}, \
+             without flat-field {:.4}",
+            response.nonlinearity,
+            flat_error,
+            flat_field.corner_gain,
+            flat_field.residual_rms,
+            drift_error,
+            full_albedo_error,
+            no_flat_albedo_error,
+        );
+        // Bounds about 1.5–2× what this test measured (response 0.009 of full scale, flat-field
+        // 1.5 %, drift 0.9 %), so noise does not flip it and a real regression does.
+        assert!(!response.is_linear(), "{response:?}");
+        assert!(
+            response_error < 0.015,
+            "response max error {response_error}"
+        );
+        assert!(flat_error < 0.025, "flat-field max error {flat_error}");
+        assert!(drift_error < 0.015, "drift max error {drift_error}");
+        assert!(measured.warnings.is_empty(), "{:?}", measured.warnings);
+        // The normals: uncorrected frames are far off, corrected ones close to what ideal frames
+        // give, and the drift correction is part of that.
+        assert!(raw_vs > 5.0 * full_vs, "{raw_vs}° vs {full_vs}°");
+        assert!(full_vs < 2.0, "{full_vs}°");
+        assert!(no_drift_vs > full_vs + 0.3, "{no_drift_vs}° vs {full_vs}°");
+        assert!(raw_deg > full_deg + 3.0, "{raw_deg}° vs {full_deg}°");
+        assert!(
+            full_deg < clean_deg + 0.5,
+            "{full_deg}° vs clean {clean_deg}°"
+        );
+        // A per-pixel gain leaves Lambertian normals alone; the flat-field shows in the albedo.
+        assert!(full_albedo_error < 0.02, "{full_albedo_error}");
+        assert!(
+            no_flat_albedo_error > 3.0 * full_albedo_error,
+            "{no_flat_albedo_error}"
         );
     }
 
