@@ -49,7 +49,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Capture a scan (views × lights + dark frames) into the scan store, or resume one.
     Scan(scan::ScanArgs),
-    /// Calibrate the rig: camera intrinsics, turntable axis, lights (writes calibration.toml).
+    /// Calibrate the rig: camera intrinsics, turntable axis, lights, camera response, flat-field,
+    /// LED drift (writes calibration.toml).
     Calibrate(calibrate::CalibrateArgs),
     /// Check a scan folder's completeness and every frame's checksum.
     Verify(verify::VerifyArgs),
@@ -96,6 +97,8 @@ Examples:
   rig calibrate intrinsics --images 'b/*.png' --pattern 9x6 --square 25
                                           camera intrinsics from chessboard images
   rig calibrate turntable --sim           turntable axis (board on the table); then lights
+  rig calibrate response --images 's/*.png' --exposures 1000,1600,... --dark d.png
+                                          camera linearity (and curve); then flat-field, drift
   rig normals DIR --method robust         photometric-stereo normals of a DiLiGenT folder
   rig hull SCAN --out hull.ply            the visual-hull baseline mesh of a scan
   rig eval --mesh M.ply --dataset SCAN    Chamfer, F-score and normal error against gt/mesh.ply

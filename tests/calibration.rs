@@ -712,3 +712,254 @@ fn a_charuco_board_without_its_marker_size_is_refused_naming_the_flag() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Writes 16-bit gray PNGs.
+fn write_png16(path: &Path, width: u32, height: u32, samples: &[u16]) {
+    image::ImageBuffer::<image::Luma<u16>, _>::from_raw(width, height, samples.to_vec())
+        .unwrap()
+        .save(path)
+        .unwrap();
+}
+
+#[test]
+fn radiometric_steps_through_the_cli_recover_an_srgb_camera_and_a_vignetting_lens() {
+    use sim::sensor::Response;
+    use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
+    let dir = temp_dir("radiometry-cli");
+    let config = SyntheticScanConfig {
+        views: 2,
+        lights: 4,
+        width: 96,
+        height: 80,
+        ..SyntheticScanConfig::default()
+    };
+    let (w, h) = (config.width, config.height);
+    let n = (w * h) as usize;
+    let scan = SyntheticScan::new(&config).unwrap();
+    let camera = SensorModel {
+        response: Response::Srgb,
+        vignetting: 0.5,
+        ..scan.sensor
+    };
+    let calibration = scan.calibration("2026-12-17T00:00:00Z");
+    calibration.save(&dir.join("calibration.toml")).unwrap();
+    let trace = scan.trace(0);
+    let radiance = scan.radiance(&trace, 0);
+    write_png16(&dir.join("dark.png"), w, h, &camera.dark_frame(n, 1));
+
+    // The exposure series: 4 frames at each of 9 exposures.
+    std::fs::create_dir_all(dir.join("series")).unwrap();
+    let exposures = [600u32, 1000, 1600, 2600, 4200, 6800, 11_000, 18_000, 30_000];
+    let mut listed = Vec::new();
+    for (e, &exposure_us) in exposures.iter().enumerate() {
+        let sensor = SensorModel {
+            exposure_us,
+            ..camera
+        };
+        for k in 0..4u64 {
+            let frame = sensor.expose_image(&radiance, w, 100 + 10 * e as u64 + k);
+            let name = format!("series/e{e}-{k}.png");
+            write_png16(&dir.join(&name), w, h, &frame);
+            listed.push(exposure_us.to_string());
+        }
+    }
+    let list = listed.join(",");
+    let message = rig_failing(
+        &[
+            "calibrate",
+            "response",
+            "--images",
+            "series/*.png",
+            "--exposures",
+            "1000,2000",
+            "--dark",
+            "dark.png",
+        ],
+        &dir,
+    );
+    assert!(
+        message.contains("36 images") && message.contains("--exposures gives 2"),
+        "{message}"
+    );
+    let (stdout, _) = rig(
+        &[
+            "calibrate",
+            "response",
+            "--images",
+            "series/*.png",
+            "--exposures",
+            &list,
+            "--dark",
+            "dark.png",
+            "--json",
+        ],
+        &dir,
+    );
+    let summary = json(&stdout);
+    assert_eq!(summary["linear"], false, "{summary}");
+    let file = CalibrationFile::load(&dir.join("calibration.toml")).unwrap();
+    let response = file.radiometry.as_ref().unwrap().response.clone().unwrap();
+    let response_error = (0..=200)
+        .map(|i| i as f64 / 200.0)
+        .map(|u| (response.inverse_at(u) - Response::Srgb.decode(u)).abs())
+        .fold(0.0, f64::max);
+
+    // The flat-field: 4 frames of a uniform target; a dark frame of another size is refused.
+    std::fs::create_dir_all(dir.join("flat")).unwrap();
+    for k in 0..4u64 {
+        let frame = camera.expose_image(&vec![0.5; n], w, 200 + k);
+        write_png16(&dir.join(format!("flat/f{k}.png")), w, h, &frame);
+    }
+    write_png16(&dir.join("small-dark.png"), 4, 4, &[256; 16]);
+    let message = rig_failing(
+        &[
+            "calibrate",
+            "flat-field",
+            "--images",
+            "flat/*.png",
+            "--dark",
+            "small-dark.png",
+        ],
+        &dir,
+    );
+    assert!(
+        message.contains("small-dark.png") && message.contains("4×4"),
+        "{message}"
+    );
+    rig(
+        &[
+            "calibrate",
+            "flat-field",
+            "--images",
+            "flat/*.png",
+            "--dark",
+            "dark.png",
+        ],
+        &dir,
+    );
+    let file = CalibrationFile::load(&dir.join("calibration.toml")).unwrap();
+    let flat = file
+        .radiometry
+        .as_ref()
+        .unwrap()
+        .flat_field
+        .clone()
+        .unwrap();
+    let flat_error = (0..n)
+        .map(|i| {
+            let (x, y) = ((i % w as usize) as f64, (i / w as usize) as f64);
+            (flat.gain(x, y) / camera.vignetting_gain(x, y, w, h) - 1.0).abs()
+        })
+        .fold(0.0, f64::max);
+
+    // The drift reference, from a two-view capture of a static tile whose LEDs dim by 3 % in
+    // the second view; a region outside the frame is refused naming it.
+    let region = [2u32, 2, 14, 12];
+    let tile = |led: usize, output: f32| -> Vec<f32> {
+        let mut r = vec![0.0f32; n];
+        for y in region[1]..region[3] {
+            for x in region[0]..region[2] {
+                r[(y * w + x) as usize] = (0.3 + 0.05 * led as f32) * output;
+            }
+        }
+        r
+    };
+    let plan = rig::sequencer::ScanPlan {
+        views: vec![0.0, 1.0],
+        lights: (0..4).collect(),
+        level: 100,
+        exposure: rig::sequencer::ExposurePlan::Fixed(10_000),
+        dark_frames: true,
+        settle: std::time::Duration::ZERO,
+        discard_frames: 0,
+        retries: 0,
+        hardware_trigger: false,
+        hdr_brackets: Vec::new(),
+    };
+    let now = std::time::SystemTime::now();
+    let manifest = mvps_rig::store::ScanManifest::for_plan("tile", &plan, (w, h), now);
+    let capture = dir.join("tile-capture");
+    let mut writer = mvps_rig::store::ScanWriter::create(&capture, manifest, &calibration).unwrap();
+    for view in 0..2 {
+        let dark = camera.dark_frame(n, 300 + view as u64);
+        let png = mvps_rig::store::encode_png16_channels(w, h, 1, &dark).unwrap();
+        writer
+            .commit_encoded(view, rig::sequencer::FrameKind::Dark, &png, 10_000, now)
+            .unwrap();
+        for led in 0..4usize {
+            let output = if view == 0 { 1.0 } else { 0.97 };
+            let frame =
+                camera.expose_image(&tile(led, output), w, 310 + 10 * view as u64 + led as u64);
+            let png = mvps_rig::store::encode_png16_channels(w, h, 1, &frame).unwrap();
+            writer
+                .commit_encoded(
+                    view,
+                    rig::sequencer::FrameKind::Light(led as u16),
+                    &png,
+                    10_000,
+                    now,
+                )
+                .unwrap();
+        }
+    }
+    writer.finish().unwrap();
+    let message = rig_failing(
+        &[
+            "calibrate",
+            "drift",
+            "--scan",
+            "tile-capture",
+            "--region",
+            "90,2,100,12",
+        ],
+        &dir,
+    );
+    assert!(
+        message.contains("90,2,100,12") && message.contains("96×80"),
+        "{message}"
+    );
+    let (stdout, _) = rig(
+        &[
+            "calibrate",
+            "drift",
+            "--scan",
+            "tile-capture",
+            "--region",
+            "2,2,14,12",
+            "--json",
+        ],
+        &dir,
+    );
+    let summary = json(&stdout);
+    let capture_drift = summary["capture_drift"].as_f64().unwrap();
+    let file = CalibrationFile::load(&dir.join("calibration.toml")).unwrap();
+    let radiometry = file.radiometry.clone().unwrap();
+    let drift = radiometry.drift.clone().unwrap();
+    assert_eq!(drift.levels.len(), 4);
+    // The recorded level of LED 3 is the tile's light, linearised and flat-fielded: its
+    // radiance times the sensor's scale, independent of the encoding.
+    let expected = camera.mean_electrons(0.45) * camera.gain / 65535.0;
+    let level_error = drift.levels[3] / expected - 1.0;
+    eprintln!(
+        "through the CLI: sRGB response max error {response_error:.4}, flat-field max error \
+         {flat_error:.4} (corner gain {:.3}), drift during the capture {capture_drift:.4} \
+         (injected 0.03), LED 3 reference level off by {:.4}",
+        flat.corner_gain, level_error
+    );
+    // Bounds about 1.5× what this test measured (sRGB 0.013 of full scale; flat-field 2.8 %,
+    // at the corners, where the response's error shows; drift 0.035 for 0.03 injected).
+    assert!(response_error < 0.02, "{response_error}");
+    assert!(flat_error < 0.04, "{flat_error}");
+    assert!((capture_drift - 0.03).abs() < 0.01, "{capture_drift}");
+    assert!(level_error.abs() < 0.02, "{level_error}");
+    let history: Vec<&str> = file.history.iter().map(|r| r.section.as_str()).collect();
+    assert_eq!(
+        history,
+        [
+            "radiometry.response",
+            "radiometry.flat_field",
+            "radiometry.drift"
+        ]
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

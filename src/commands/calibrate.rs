@@ -1,5 +1,6 @@
-//! `rig calibrate intrinsics | turntable | lights`: the calibration procedures of the
-//! `calibration` crate as commands, each writing its section of `calibration.toml`.
+//! `rig calibrate intrinsics | turntable | lights | response | flat-field | drift`: the
+//! calibration procedures of the `calibration` crate as commands, each writing its section of
+//! `calibration.toml` (the radiometric steps: [`radiometry`]).
 //!
 //! A calibration is built up in steps, each recorded in the file's history: the camera's
 //! intrinsics from images of a chessboard or a ChArUco board; then the turntable axis from a
@@ -26,6 +27,8 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
+mod radiometry;
+
 /// Arguments of `rig calibrate`.
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
@@ -47,6 +50,17 @@ pub enum Step {
     /// LED directions or positions (chrome sphere) and intensities (matte sphere).
     #[command(after_help = LIGHTS_EXAMPLES)]
     Lights(LightsArgs),
+    /// The camera's response: a linearity check from an exposure series, and the inverse
+    /// curve when the camera is not linear.
+    #[command(after_help = radiometry::RESPONSE_EXAMPLES)]
+    Response(radiometry::ResponseArgs),
+    /// The flat-field (vignetting, sensor shading) from images of a uniform target.
+    #[command(name = "flat-field", after_help = radiometry::FLAT_FIELD_EXPOSURE_EXAMPLES)]
+    FlatField(radiometry::FlatFieldArgs),
+    /// The LED drift reference: a static white tile's level under each LED, so every scan frame
+    /// is corrected by its LED's output at the time.
+    #[command(after_help = radiometry::DRIFT_EXAMPLES)]
+    Drift(radiometry::DriftArgs),
 }
 
 const TURNTABLE_EXAMPLES: &str = "\
@@ -311,6 +325,9 @@ pub async fn run(args: CalibrateArgs) -> Result<()> {
         Step::Intrinsics(args) => intrinsics(args),
         Step::Turntable(args) => turntable(args).await,
         Step::Lights(args) => lights(args).await,
+        Step::Response(args) => radiometry::response(args),
+        Step::FlatField(args) => radiometry::flat_field(args),
+        Step::Drift(args) => radiometry::drift(args),
     }
 }
 
@@ -346,7 +363,8 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
 /// The mean of a scan view's light frames (dark frame subtracted where the scan has one), as
 /// one image scaled to 0–1: the picture of a target under all the rig's lights.
 pub fn mean_view_image(folder: &ScanFolder, view: usize) -> Result<GrayImage> {
-    let images = view_light_images(folder, view)?;
+    let identity = calibration::radiometry::FrameCorrector::identity();
+    let images = view_light_images(folder, view, &identity)?;
     let manifest = folder.manifest();
     let mut sum = vec![0f32; manifest.width as usize * manifest.height as usize];
     for image in &images {
@@ -996,8 +1014,13 @@ async fn turntable(args: TurntableArgs) -> Result<()> {
     Ok(())
 }
 
-/// Every light frame of one view, dark-subtracted, scaled to 0–1.
-fn view_light_images(folder: &ScanFolder, view: usize) -> Result<Vec<GrayImage>> {
+/// Every light frame of one view as light: through `corrector` (the camera's inverse response
+/// and flat-field, where calibrated), dark-subtracted, 0–1 of full scale.
+fn view_light_images(
+    folder: &ScanFolder,
+    view: usize,
+    corrector: &calibration::radiometry::FrameCorrector,
+) -> Result<Vec<GrayImage>> {
     let manifest = folder.manifest();
     let dark = match manifest.dark_frames {
         true => Some(folder.read_frame(view, FrameKind::Dark)?),
@@ -1008,14 +1031,7 @@ fn view_light_images(folder: &ScanFolder, view: usize) -> Result<Vec<GrayImage>>
         .iter()
         .map(|&led| {
             let frame = folder.read_frame(view, FrameKind::Light(led))?;
-            let pixels = frame
-                .iter()
-                .enumerate()
-                .map(|(i, &v)| {
-                    let black = dark.as_ref().map_or(0, |d| d[i]);
-                    v.saturating_sub(black) as f32 / 65535.0
-                })
-                .collect();
+            let pixels = corrector.frame_light(&frame, dark.as_deref(), 1);
             Ok(GrayImage::new(manifest.width, manifest.height, pixels))
         })
         .collect()
@@ -1101,13 +1117,14 @@ async fn lights(args: LightsArgs) -> Result<()> {
         .matte_radius
         .or_else(|| matte_dir.as_deref().and_then(simulated_sphere_radius));
     // The camera and the nominal centre (the turntable's origin) come from the calibration.
-    let (camera, camera_source, centre) = if calibration_path.exists() {
+    let (camera, camera_source, centre, radiometry) = if calibration_path.exists() {
         let file = CalibrationFile::load(&calibration_path)?;
         let turntable = *file.require_turntable(&calibration_path)?;
         (
             file.camera,
             format!("{}", calibration_path.display()),
             turntable.origin,
+            file.radiometry,
         )
     } else {
         let truth = simulated_truth(&chrome_dir).with_context(|| {
@@ -1127,10 +1144,19 @@ async fn lights(args: LightsArgs) -> Result<()> {
             truth.camera,
             "the simulator's exact camera and turntable".into(),
             turntable.origin,
+            truth.radiometry,
         )
     };
 
     let chrome_folder = ScanFolder::open(&chrome_dir)?;
+    // The intensities are ratios of light: read the spheres through the camera's response and
+    // flat-field where they are calibrated, as the priors read the scans.
+    let corrector = calibration::radiometry::FrameCorrector::new(
+        radiometry.as_ref(),
+        chrome_folder.manifest().width,
+        chrome_folder.manifest().height,
+    )
+    .with_context(|| format!("{camera_source} against {}", chrome_dir.display()))?;
     let positions = chrome_folder.manifest().view_angles_deg.len();
     let bar = progress(
         positions + usize::from(matte_dir.is_some()),
@@ -1138,7 +1164,7 @@ async fn lights(args: LightsArgs) -> Result<()> {
     );
     let chrome = (0..positions)
         .map(|view| {
-            let images = view_light_images(&chrome_folder, view)?;
+            let images = view_light_images(&chrome_folder, view, &corrector)?;
             bar.inc(1);
             Ok(calibration::lights::ChromePosition {
                 silhouette: ambient_silhouette(&chrome_folder, view, &camera.model, chrome_radius)?,
@@ -1151,7 +1177,7 @@ async fn lights(args: LightsArgs) -> Result<()> {
             let radius_mm =
                 matte_radius.context("say the matte sphere's radius: --matte-radius MM")?;
             let folder = ScanFolder::open(dir)?;
-            let images = view_light_images(&folder, 0)?;
+            let images = view_light_images(&folder, 0, &corrector)?;
             bar.inc(1);
             Some(calibration::lights::MatteCapture {
                 silhouette: ambient_silhouette(&folder, 0, &camera.model, radius_mm)?,
