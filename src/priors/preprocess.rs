@@ -1165,6 +1165,69 @@ mod tests {
     }
 
     #[test]
+    fn ambient_light_in_the_dark_frames_is_measured_and_warned_about() {
+        use calibration::radiometry::{RadiometricCalibration, ResponseCalibration};
+        use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
+        let config = SyntheticScanConfig {
+            views: 1,
+            lights: 4,
+            width: 64,
+            height: 48,
+            ..SyntheticScanConfig::default()
+        };
+        let (w, h) = (config.width, config.height);
+        let n = (w * h) as usize;
+        let scan = SyntheticScan::new(&config).unwrap();
+        let sensor = scan.sensor;
+        let trace = scan.trace(0);
+        let mut calibration = scan.calibration("2026-12-17T00:00:00Z");
+        calibration.radiometry = Some(RadiometricCalibration {
+            response: Some(ResponseCalibration::linear(sensor.black_level / 65535.0)),
+            ..RadiometricCalibration::default()
+        });
+        let root = std::env::temp_dir().join(format!("rig-ambient-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let measure = |name: &str, ambient: f32| {
+            let frames: Vec<Vec<u16>> = (0..4)
+                .map(|j| {
+                    let radiance: Vec<f32> = scan
+                        .radiance(&trace, j)
+                        .iter()
+                        .map(|r| r + ambient)
+                        .collect();
+                    sensor.expose(&radiance, 1 + j as u64)
+                })
+                .collect();
+            let dark = sensor.expose(&vec![ambient; n], 9);
+            let dir = root.join(name);
+            write_scan(&dir, (w, h), 1, &dark, &frames, &calibration);
+            PsStack::from_scan_view_with_radiometry(&dir, 0).unwrap().1
+        };
+        let lit = measure("room-light", 0.02);
+        let dark = measure("dark-room", 0.0);
+        std::fs::remove_dir_all(&root).unwrap();
+        let expected = sensor.mean_electrons(0.02) * sensor.gain / 65535.0;
+        let measured = lit.ambient.unwrap();
+        eprintln!(
+            "ambient: measured {measured:.5} of full scale (expected {expected:.5}), {:.1} % of \
+             the lit signal; dark room {:.6}",
+            100.0 * lit.ambient_ratio.unwrap(),
+            dark.ambient.unwrap()
+        );
+        assert!(
+            (measured / expected - 1.0).abs() < 0.02,
+            "{measured} vs {expected}"
+        );
+        assert!(
+            lit.warnings.iter().any(|w| w.contains("ambient light")),
+            "{:?}",
+            lit.warnings
+        );
+        assert!(dark.ambient.unwrap().abs() < 2e-4, "{dark:?}");
+        assert!(dark.warnings.is_empty(), "{:?}", dark.warnings);
+    }
+
+    #[test]
     fn the_computed_mask_is_the_object_without_speckle_or_holes() {
         // A bright disc with a dark hole, on a dark background with isolated hot pixels.
         let (w, h) = (64u32, 48u32);
