@@ -464,7 +464,7 @@ pub(super) fn drift(args: DriftArgs) -> Result<()> {
         .lights
         .iter()
         .zip(reference)
-        .filter(|(_, level)| !(**level >= calibration::radiometry::DRIFT_MIN_LEVEL))
+        .filter(|(_, level)| level.is_nan() || **level < calibration::radiometry::DRIFT_MIN_LEVEL)
         .map(|(&led, _)| led)
         .collect();
     if dark_leds.len() == manifest.lights.len() {
