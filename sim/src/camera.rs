@@ -566,7 +566,8 @@ impl Camera for VirtualCamera {
         }
         let radiance = blocking(|| self.render(&start));
         let sensor = self.sensor(shot.exposure_us, shot.gain);
-        let data = blocking(|| sensor.expose(&radiance, sequence));
+        let width = self.resolution().0;
+        let data = blocking(|| sensor.expose_image(&radiance, width, sequence));
         let mut frame = shot
             .deliver(&self.describe(), self.resolution(), data)
             .await?;
@@ -583,7 +584,7 @@ impl Camera for VirtualCamera {
                 .zip(&later)
                 .map(|(a, b)| 0.5 * (a + b))
                 .collect();
-            frame.data = blocking(|| sensor.expose(&mixed, sequence));
+            frame.data = blocking(|| sensor.expose_image(&mixed, width, sequence));
         }
         Ok(frame)
     }
@@ -641,7 +642,7 @@ impl Camera for VirtualCamera {
         };
         let radiance = blocking(|| self.render(&shown));
         let sensor = self.sensor(exposure_us, gain);
-        let data = blocking(|| sensor.expose(&radiance, sequence));
+        let data = blocking(|| sensor.expose_image(&radiance, self.resolution().0, sequence));
         let (width, height) = self.resolution();
         Ok(Frame {
             width,

@@ -966,6 +966,7 @@ mod tests {
             },
             turntable: None,
             lights: None,
+            radiometry: None,
             history: Vec::new(),
         }
     }
