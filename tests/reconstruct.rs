@@ -127,18 +127,20 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
         "reconstruction took {:.1} s",
         started.elapsed().as_secs_f64()
     );
-    // The host↔device boundary saw every iteration's traffic: the host-built batch (at least
-    // the four finite-difference taps of every ray sample, 3 floats each) goes up, and the
-    // loss comes back at least once.
+    // The batches are drawn on the device: per iteration only the list of views and a few
+    // constants go up (the issue's bound is 64 KB; the rays' taps alone would be 442 KB), and
+    // the loss comes back once per log interval (25 iterations), plus once per checkpoint (50).
     let transfers = result.metrics.transfers;
     eprintln!("per iteration: {transfers:?}");
     assert_eq!(transfers.iterations, iterations);
-    let sample_taps_bytes = (96 * 4 * 24 * 4 * 3 * 4) as f64;
     assert!(
-        transfers.host_to_device_bytes >= sample_taps_bytes,
+        transfers.host_to_device_bytes <= 64.0 * 1024.0,
         "{transfers:?}"
     );
-    assert!(transfers.syncs >= 1.0, "{transfers:?}");
+    assert!(
+        transfers.syncs <= 1.0 / 25.0 + 1.0 / 50.0 + 1e-9 && transfers.syncs > 0.0,
+        "{transfers:?}"
+    );
     let points = ground_truth_points(&scan, 7);
     let fitted = surface_error_mm(&result.field, &result.normalisation, &points, &device).unwrap();
     let initial = mvps_rig::recon::field::SceneField::new(*result.field.architecture(), 1, &device);
@@ -160,14 +162,8 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
 /// same seed gives the same initial field and batches, so the first steps' losses agree.
 #[test]
 fn the_optimisation_runs_on_wgpu_as_on_flex() {
-    let icds = std::fs::read_dir("/usr/share/vulkan/icd.d")
-        .map(|d| d.count())
-        .unwrap_or(0);
-    if icds == 0 && !Path::new("/dev/nvidia0").exists() {
-        eprintln!(
-            "skipping: no Vulkan driver (/usr/share/vulkan/icd.d is empty; CI installs \
-             mesa-vulkan-drivers)"
-        );
+    // Skips without a Vulkan driver, or fails when MVPS_REQUIRE_VULKAN is set (CI sets it).
+    if mvps_rig::priors::cnn::wgpu_device_for_test("the optimisation on wgpu").is_none() {
         return;
     }
     let root = temp("wgpu");
@@ -197,10 +193,10 @@ fn the_optimisation_runs_on_wgpu_as_on_flex() {
         curves.push(totals);
     }
     assert_eq!(curves[0].len(), 3);
-    // The first step sees identical weights and batches: the losses agree to float rounding.
-    // Later steps agree less tightly: the backends' rounding differs in the last bits, and the
-    // host-side importance sampler, which reads the field, can then place a sample in the
-    // neighbouring interval.
+    // The first step sees identical weights and batches (the device generator draws the same
+    // numbers on both backends): the losses agree to float rounding. Later steps agree less
+    // tightly: the backends' rounding differs in the last bits, and the importance sampler,
+    // which reads the field, can then place a sample in the neighbouring interval.
     for (step, (a, b)) in curves[0].iter().zip(&curves[1]).enumerate() {
         let tolerance = if step == 0 { 1e-4 } else { 1e-2 };
         assert!(

@@ -66,6 +66,33 @@ pub enum ComputeDevice {
     Wgpu,
 }
 
+/// The environment variable that turns a missing Vulkan driver from a skipped wgpu test into a
+/// failed one (CI sets it: a wgpu test must not pass silently because the driver is missing).
+pub const REQUIRE_VULKAN_VAR: &str = "MVPS_REQUIRE_VULKAN";
+
+/// Whether this machine has a Vulkan driver wgpu can use: an installable client driver
+/// manifest (Mesa's lavapipe installs one) or an NVIDIA device node.
+pub fn vulkan_driver_present() -> bool {
+    let manifests = |dir: &str| std::fs::read_dir(dir).map_or(0, |d| d.count());
+    manifests("/usr/share/vulkan/icd.d") + manifests("/etc/vulkan/icd.d") > 0
+        || std::path::Path::new("/dev/nvidia0").exists()
+}
+
+/// The wgpu device for a test, or `None` (with the reason on stderr) where the machine has no
+/// Vulkan driver — unless [`REQUIRE_VULKAN_VAR`] is set, when the missing driver is a failure.
+pub fn wgpu_device_for_test(test: &str) -> Option<Device> {
+    if vulkan_driver_present() {
+        return Some(ComputeDevice::Wgpu.device());
+    }
+    let message = "no Vulkan driver (no manifest in /usr/share/vulkan/icd.d or \
+                   /etc/vulkan/icd.d, no /dev/nvidia0; install mesa-vulkan-drivers)";
+    if std::env::var_os(REQUIRE_VULKAN_VAR).is_some() {
+        panic!("{test}: {message}, and {REQUIRE_VULKAN_VAR} is set");
+    }
+    eprintln!("skipping {test}: {message}");
+    None
+}
+
 impl ComputeDevice {
     /// The burn device.
     pub fn device(self) -> Device {

@@ -12,10 +12,11 @@
 //!   level activation) in front of a small MLP, with the same geometric initialisation on its
 //!   position input and a zero-initialised encoding input, so it too starts as a sphere.
 //!
-//! The hash-grid lookup is split between host and device: the host computes each point's eight
-//! corner indices and trilinear weights per level (the points are ray samples the host made, and
-//! the loss never needs their gradient — normals are finite differences), the device gathers the
-//! table rows with `select` (whose backward is the scatter-add into the table) and blends them.
+//! The hash-grid lookup runs on the device with tensor ops: each point's eight corner indices
+//! and trilinear weights per level (integer arithmetic that stays inside `i32`, so every
+//! backend computes the same rows), then a `select` of the table rows (whose backward is the
+//! scatter-add into the table) and the blend. The points carry no gradient (normals are
+//! finite differences), so the weights need none either.
 //!
 //! Coordinates: the field lives in the *normalised* frame, `x_n = (x_world − centre) / radius`,
 //! in which the object fits the unit sphere; signed distances are in normalised units
@@ -25,11 +26,10 @@ use super::transfer;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softplus};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr_normal::sample_normal;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// The hash-grid encoding's settings.
@@ -329,7 +329,8 @@ impl SceneField {
             })
             .collect();
         let active = self.architecture.hash_grid().map_or(0, |spec| spec.levels);
-        let out = self.sdf_and_features(&points, active, device);
+        let points = transfer::upload(points, [count, 3], device);
+        let out = self.sdf_and_features(points, active, device);
         let offset = out
             .slice([0..count, 0..1])
             .mean()
@@ -387,21 +388,21 @@ impl SceneField {
     }
 
     /// f_θ's raw output `[N, 1 + feature_dim]` (signed distance, then z) at `points`
-    /// (normalised frame, `N·3` values), with the hash grid's first `active_levels` levels.
+    /// (normalised frame, `[N, 3]`, on `device`), with the hash grid's first `active_levels`
+    /// levels. Everything, the hash grid's corner indices and weights included, is computed on
+    /// the device: nothing crosses to the host.
     pub fn sdf_and_features(
         &self,
-        points: &[f32],
+        points: Tensor<2>,
         active_levels: usize,
         device: &Device,
     ) -> Tensor<2> {
-        let n = points.len() / 3;
-        let x = transfer::upload(points.to_vec(), [n, 3], device);
+        let n = points.dims()[0];
+        let x = points;
         let encoded = match self.architecture.encoding {
             Encoding::Fourier { octaves } => fourier(x.clone(), octaves),
             Encoding::HashGrid(spec) => {
-                let lookup = hash_lookup(points, &spec, active_levels);
-                let indices = transfer::upload_indices(lookup.indices, device);
-                let weights = transfer::upload(lookup.weights, [n * spec.levels * 8, 1], device);
+                let (indices, weights) = hash_lookup(x.clone(), &spec, active_levels, device);
                 let rows = self.hash_table.val().select(0, indices) * weights;
                 let features: Tensor<2> = rows
                     .reshape([n * spec.levels, 8, spec.features])
@@ -468,81 +469,198 @@ fn fourier(x: Tensor<2>, octaves: usize) -> Tensor<2> {
     Tensor::cat(parts, 1)
 }
 
-/// Host-side corner indices (into the stacked table) and trilinear weights, point-major, then
-/// level, then corner.
-struct HashLookup {
-    indices: Vec<i32>,
-    weights: Vec<f32>,
+/// Instant-NGP's spatial hash primes (the x axis' is 1).
+const HASH_PRIMES: [u64; 2] = [2_654_435_761, 805_459_861];
+
+/// The corner offsets of a cell, in corner order: bit 0 is x, bit 1 y, bit 2 z.
+fn corner_offset(corner: usize) -> [usize; 3] {
+    [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1]
 }
 
-/// The eight corners of every point's cell at every level. Levels at or beyond `active_levels`
-/// get weight 0 (their features read as zero), which is the coarse-to-fine activation.
-fn hash_lookup(points: &[f32], spec: &HashGridSpec, active_levels: usize) -> HashLookup {
-    let n = points.len() / 3;
-    let per_point = spec.levels * 8;
+/// `(a · prime) mod 2^bits` on the device for `0 ≤ a < 2¹⁵` and `bits ≤ 30`, without leaving
+/// `i32` (the backends disagree on overflow): with `prime mod 2^bits = lo + 2¹⁶ hi`,
+/// `a · lo < 2³¹`, and `(a · hi mod 2^(bits−16)) · 2¹⁶ < 2^bits`. The low bits of a product
+/// depend only on the factors' low bits, so this equals the host's 64-bit wrapping product
+/// reduced modulo the (power-of-two) table.
+fn hash_multiply(a: Tensor<2, Int>, prime: u64, bits: u32) -> Tensor<2, Int> {
+    let reduced = prime & ((1u64 << bits) - 1);
+    let mask = ((1u64 << bits) - 1) as i32;
+    let low = a
+        .clone()
+        .mul_scalar((reduced & 0xFFFF) as i32)
+        .bitwise_and_scalar(mask);
+    if bits <= 16 {
+        return low;
+    }
+    let high_mask = ((1u64 << (bits - 16)) - 1) as i32;
+    let high = a
+        .mul_scalar((reduced >> 16) as i32)
+        .bitwise_and_scalar(high_mask)
+        .bitwise_left_shift_scalar(16);
+    (low + high).bitwise_and_scalar(mask)
+}
+
+/// The eight corners of every point's cell at every level, on the device: corner indices into
+/// the stacked table `[N · levels · 8]` and trilinear weights `[N · levels · 8, 1]`,
+/// point-major, then level, then corner. Levels at or beyond `active_levels` get weight 0 and
+/// their level's first row (their features read as zero): the coarse-to-fine activation.
+///
+/// The same arithmetic as the host reference in the tests, op for op, so the indices agree
+/// exactly and the weights to rounding.
+fn hash_lookup(
+    points: Tensor<2>,
+    spec: &HashGridSpec,
+    active_levels: usize,
+    device: &Device,
+) -> (Tensor<1, Int>, Tensor<2>) {
+    let n = points.dims()[0];
     let table = spec.table_size();
-    let resolutions: Vec<usize> = (0..spec.levels).map(|l| spec.resolution(l)).collect();
-    let mut indices = vec![0i32; n * per_point];
-    let mut weights = vec![0f32; n * per_point];
-    indices
-        .par_chunks_mut(per_point)
-        .zip(weights.par_chunks_mut(per_point))
-        .enumerate()
-        .for_each(|(p, (idx, w))| {
-            let x = &points[3 * p..3 * p + 3];
-            for (level, &res) in resolutions.iter().enumerate() {
-                let dense = (res + 1).pow(3) <= table;
-                let mut cell = [0usize; 3];
-                let mut frac = [0f32; 3];
-                for a in 0..3 {
-                    let s =
-                        ((x[a].clamp(-1.0, 1.0) + 1.0) * 0.5 * res as f32).min(res as f32 - 1e-4);
-                    let c = s.floor().max(0.0);
-                    cell[a] = c as usize;
-                    frac[a] = s - c;
-                }
-                for corner in 0..8 {
-                    let offset = [corner & 1, (corner >> 1) & 1, (corner >> 2) & 1];
-                    let (cx, cy, cz) = (
-                        cell[0] + offset[0],
-                        cell[1] + offset[1],
-                        cell[2] + offset[2],
-                    );
-                    let row = if dense {
-                        cx + cy * (res + 1) + cz * (res + 1) * (res + 1)
-                    } else {
-                        // Instant-NGP's spatial hash.
-                        ((cx as u64)
-                            ^ (cy as u64).wrapping_mul(2_654_435_761)
-                            ^ (cz as u64).wrapping_mul(805_459_861))
-                            as usize
-                            % table
-                    };
-                    let weight: f32 = (0..3)
-                        .map(|a| {
-                            if offset[a] == 1 {
-                                frac[a]
-                            } else {
-                                1.0 - frac[a]
-                            }
-                        })
-                        .product();
-                    let k = level * 8 + corner;
-                    idx[k] = (level * table + row) as i32;
-                    w[k] = if level < active_levels { weight } else { 0.0 };
-                }
-            }
-        });
-    HashLookup { indices, weights }
+    let unit = points.clamp(-1.0, 1.0).add_scalar(1.0).mul_scalar(0.5);
+    let mut level_indices = Vec::with_capacity(spec.levels);
+    let mut level_weights = Vec::with_capacity(spec.levels);
+    for level in 0..spec.levels {
+        let first_row = (level * table) as i32;
+        if level >= active_levels {
+            level_indices.push(Tensor::<2, Int>::full([n, 8], first_row, device));
+            level_weights.push(Tensor::<2>::zeros([n, 8], device));
+            continue;
+        }
+        let res = spec.resolution(level);
+        let scaled = unit
+            .clone()
+            .mul_scalar(res as f32)
+            .clamp_max(res as f32 - 1e-4);
+        let cell = scaled.clone().floor().clamp_min(0.0);
+        let frac = scaled - cell.clone();
+        let cell = cell.int();
+        let axis = |t: &Tensor<2, Int>, a: usize| t.clone().slice([0..n, a..a + 1]);
+        let frac_axis = |a: usize| frac.clone().slice([0..n, a..a + 1]);
+        // Per axis, the two corner coordinates' contributions to the row.
+        let dense = (res + 1).pow(3) <= table;
+        let contributions: Vec<[Tensor<2, Int>; 2]> = (0..3)
+            .map(|a| {
+                std::array::from_fn(|o| {
+                    let coordinate = axis(&cell, a).add_scalar(o as i32);
+                    match (dense, a) {
+                        (true, _) => coordinate.mul_scalar(((res + 1).pow(a as u32)) as i32),
+                        (false, 0) => coordinate,
+                        (false, _) => {
+                            hash_multiply(coordinate, HASH_PRIMES[a - 1], spec.log2_table)
+                        }
+                    }
+                })
+            })
+            .collect();
+        let weights_1d: Vec<[Tensor<2>; 2]> = (0..3)
+            .map(|a| [frac_axis(a).neg().add_scalar(1.0), frac_axis(a)])
+            .collect();
+        let mut corners = Vec::with_capacity(8);
+        let mut weights = Vec::with_capacity(8);
+        for corner in 0..8 {
+            let [ox, oy, oz] = corner_offset(corner);
+            let (x, y, z) = (
+                contributions[0][ox].clone(),
+                contributions[1][oy].clone(),
+                contributions[2][oz].clone(),
+            );
+            let row = match dense {
+                true => x + y + z,
+                false => x
+                    .bitwise_xor(y)
+                    .bitwise_xor(z)
+                    .bitwise_and_scalar((table - 1) as i32),
+            };
+            corners.push(row.add_scalar(first_row));
+            weights.push(
+                weights_1d[0][ox].clone() * weights_1d[1][oy].clone() * weights_1d[2][oz].clone(),
+            );
+        }
+        level_indices.push(Tensor::cat(corners, 1));
+        level_weights.push(Tensor::cat(weights, 1));
+    }
+    let count = n * spec.levels * 8;
+    let indices = Tensor::stack::<3>(level_indices, 1).reshape([count]);
+    let weights = Tensor::stack::<3>(level_weights, 1).reshape([count, 1]);
+    (indices, weights)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rayon::prelude::*;
+
+    /// The host reference of [`hash_lookup`]: corner indices (into the stacked table) and
+    /// trilinear weights, point-major, then level, then corner.
+    struct HostLookup {
+        indices: Vec<i32>,
+        weights: Vec<f32>,
+    }
+
+    fn host_hash_lookup(points: &[f32], spec: &HashGridSpec, active_levels: usize) -> HostLookup {
+        let n = points.len() / 3;
+        let per_point = spec.levels * 8;
+        let table = spec.table_size();
+        let resolutions: Vec<usize> = (0..spec.levels).map(|l| spec.resolution(l)).collect();
+        let mut indices = vec![0i32; n * per_point];
+        let mut weights = vec![0f32; n * per_point];
+        indices
+            .par_chunks_mut(per_point)
+            .zip(weights.par_chunks_mut(per_point))
+            .enumerate()
+            .for_each(|(p, (idx, w))| {
+                let x = &points[3 * p..3 * p + 3];
+                for (level, &res) in resolutions.iter().enumerate() {
+                    let dense = (res + 1).pow(3) <= table;
+                    let mut cell = [0usize; 3];
+                    let mut frac = [0f32; 3];
+                    for a in 0..3 {
+                        let s = ((x[a].clamp(-1.0, 1.0) + 1.0) * 0.5 * res as f32)
+                            .min(res as f32 - 1e-4);
+                        let c = s.floor().max(0.0);
+                        cell[a] = c as usize;
+                        frac[a] = s - c;
+                    }
+                    for corner in 0..8 {
+                        let offset = corner_offset(corner);
+                        let (cx, cy, cz) = (
+                            cell[0] + offset[0],
+                            cell[1] + offset[1],
+                            cell[2] + offset[2],
+                        );
+                        let row = if dense {
+                            cx + cy * (res + 1) + cz * (res + 1) * (res + 1)
+                        } else {
+                            ((cx as u64)
+                                ^ (cy as u64).wrapping_mul(HASH_PRIMES[0])
+                                ^ (cz as u64).wrapping_mul(HASH_PRIMES[1]))
+                                as usize
+                                % table
+                        };
+                        let weight: f32 = (0..3)
+                            .map(|a| {
+                                if offset[a] == 1 {
+                                    frac[a]
+                                } else {
+                                    1.0 - frac[a]
+                                }
+                            })
+                            .product();
+                        let k = level * 8 + corner;
+                        idx[k] = (level * table + row) as i32;
+                        w[k] = if level < active_levels { weight } else { 0.0 };
+                    }
+                }
+            });
+        HostLookup { indices, weights }
+    }
 
     fn sdf_at(field: &SceneField, points: &[f32], device: &Device) -> Vec<f32> {
         let n = points.len() / 3;
-        let out = field.sdf_and_features(points, 99, device);
+        let out = field.sdf_and_features(
+            transfer::upload(points.to_vec(), [n, 3], device),
+            99,
+            device,
+        );
         let values: Vec<f32> = out
             .slice([0..n, 0..1])
             .into_data()
@@ -591,7 +709,7 @@ mod tests {
         };
         assert_eq!(spec.resolution(0), 4);
         assert_eq!(spec.resolution(3), 64);
-        let lookup = hash_lookup(&[0.13, -0.71, 0.5], &spec, 2);
+        let lookup = host_hash_lookup(&[0.13, -0.71, 0.5], &spec, 2);
         for level in 0..4 {
             let sum: f32 = lookup.weights[level * 8..level * 8 + 8].iter().sum();
             let want = if level < 2 { 1.0 } else { 0.0 };
@@ -611,5 +729,70 @@ mod tests {
         let field = SceneField::new(Architecture::fast(10, 64), 3, &Device::flex());
         let (alpha, beta) = field.alpha_beta(f32::INFINITY);
         assert!((beta - 0.1).abs() < 1e-4 && (alpha - 10.0).abs() < 0.02);
+    }
+
+    /// Points spread over the cube, some outside it and on its faces (where the clamps act).
+    fn spread_points(n: usize) -> Vec<f32> {
+        let mut rng = StdRng::seed_from_u64(11);
+        let mut points: Vec<f32> = (0..3 * n).map(|_| rng.random_range(-1.1f32..1.1)).collect();
+        points.extend([1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 0.0, 0.0, 0.0]);
+        points
+    }
+
+    /// The device lookup against the host reference on `device`: every active corner index
+    /// equal, every weight to float rounding.
+    fn check_device_lookup_against_host(device: &Device) {
+        // Dense coarse levels and hashed fine ones, with a table above and below 2¹⁶ rows
+        // (the two paths of `hash_multiply`).
+        for log2_table in [12, 19] {
+            let spec = HashGridSpec {
+                levels: 6,
+                features: 2,
+                log2_table,
+                base_resolution: 4,
+                max_resolution: 1024,
+                initial_levels: 2,
+            };
+            let active = 5;
+            let points = spread_points(400);
+            let n = points.len() / 3;
+            let host = host_hash_lookup(&points, &spec, active);
+            let (indices, weights) = hash_lookup(
+                transfer::upload(points.clone(), [n, 3], device),
+                &spec,
+                active,
+                device,
+            );
+            let indices = transfer::read_ints(indices).unwrap();
+            let weights = transfer::read_values(weights).unwrap();
+            assert_eq!(indices.len(), host.indices.len());
+            for (k, (&got, &want)) in indices.iter().zip(&host.indices).enumerate() {
+                let level = (k / 8) % spec.levels;
+                if level < active {
+                    assert_eq!(
+                        got, want as i64,
+                        "log2 {log2_table}: index {k} (level {level})"
+                    );
+                }
+                assert!(
+                    (weights[k] - host.weights[k]).abs() < 1e-6,
+                    "log2 {log2_table}: weight {k}: {} vs {}",
+                    weights[k],
+                    host.weights[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_device_hash_lookup_is_the_host_reference_on_flex() {
+        check_device_lookup_against_host(&Device::flex());
+    }
+
+    #[test]
+    fn the_device_hash_lookup_is_the_host_reference_on_wgpu() {
+        if let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash lookup on wgpu") {
+            check_device_lookup_against_host(&device);
+        }
     }
 }

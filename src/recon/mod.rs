@@ -11,9 +11,11 @@
 //! - [`transfer`]: the host↔device boundary, where bytes and sync points are counted.
 
 pub mod data;
+pub mod device_rng;
 pub mod field;
 pub mod mesh;
 pub mod optimise;
 pub mod pipeline;
 pub mod prior_cache;
+pub mod sampler;
 pub mod transfer;

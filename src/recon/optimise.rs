@@ -30,15 +30,16 @@
 //! ([`OptimiseOptions::mask_inside`]) because without it only the photometric terms keep the
 //! silhouettes from shrinking.
 
-use super::data::{Normalisation, ReconView, ViewPriors, depth_point, pixel_rays};
+use super::data::{Normalisation, ReconView, ViewPriors};
 use super::field::{Architecture, SceneField};
+use super::sampler::{DeviceBatch, DrawRequest, HostRayTables, RayTables};
 use super::transfer::{self, IterationTransfers, TransferCounts};
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor};
-use nalgebra::{Point3, Vector3};
+use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -227,142 +228,6 @@ pub struct Fitted {
     pub transfers: IterationTransfers,
 }
 
-/// Per-view host data for ray sampling.
-struct ViewRays {
-    /// Pixels whose ray meets the unit sphere.
-    candidates: Vec<u32>,
-    /// The candidates inside the mask.
-    inside: Vec<u32>,
-    /// The candidates outside the mask within [`silhouette_band_px`] of it.
-    band: Vec<u32>,
-    /// The remaining candidates.
-    far: Vec<u32>,
-    /// Per pixel: normalised origin and unit direction.
-    rays: Vec<([f32; 3], [f32; 3])>,
-    /// Lights in the world frame.
-    lights_world: Vec<[f32; 3]>,
-    /// PS normals in the world frame (where confident).
-    ps_world: Vec<[f32; 3]>,
-    /// MVS points, normalised frame (where confident).
-    mvs_points: Vec<[f32; 3]>,
-}
-
-fn prepare_views(
-    views: &[ReconView],
-    priors: &[ViewPriors],
-    norm: &Normalisation,
-) -> Vec<ViewRays> {
-    views
-        .iter()
-        .zip(priors)
-        .map(|(view, prior)| {
-            let world_from_camera = view.camera_from_world.inverse().rotation;
-            let rays: Vec<([f32; 3], [f32; 3])> = pixel_rays(view)
-                .into_iter()
-                .map(|(o, d)| {
-                    let o = norm.to_field(&o);
-                    (
-                        [o.x as f32, o.y as f32, o.z as f32],
-                        [d.x as f32, d.y as f32, d.z as f32],
-                    )
-                })
-                .collect();
-            let candidates = rays
-                .iter()
-                .enumerate()
-                .filter(|(_, (o, d))| sphere_interval(o, d).is_some())
-                .map(|(i, _)| i as u32)
-                .collect();
-            let rotate = |v: &Vector3<f64>| {
-                let w = world_from_camera * v;
-                [w.x as f32, w.y as f32, w.z as f32]
-            };
-            let lights_world = view
-                .stack
-                .lights
-                .iter()
-                .map(|l| rotate(&l.cast::<f64>()))
-                .collect();
-            let ps_world = prior
-                .ps_normals
-                .iter()
-                .map(|n| rotate(&Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64)))
-                .collect();
-            let mvs_points = prior
-                .depth_mm
-                .iter()
-                .enumerate()
-                .map(|(i, &d)| {
-                    if d > 0.0 {
-                        let p = norm.to_field(&depth_point(view, i, d as f64));
-                        [p.x as f32, p.y as f32, p.z as f32]
-                    } else {
-                        [0.0; 3]
-                    }
-                })
-                .collect();
-            let (width, height) = (view.stack.width as usize, view.stack.height as usize);
-            let near_mask = dilate(
-                &view.stack.mask,
-                width,
-                height,
-                silhouette_band_px(width, height),
-            );
-            let (mut inside, mut band, mut far) = (Vec::new(), Vec::new(), Vec::new());
-            for &pixel in &candidates {
-                let i = pixel as usize;
-                match (view.stack.mask[i], near_mask[i]) {
-                    (true, _) => inside.push(pixel),
-                    (false, true) => band.push(pixel),
-                    (false, false) => far.push(pixel),
-                }
-            }
-            ViewRays {
-                candidates,
-                inside,
-                band,
-                far,
-                rays,
-                lights_world,
-                ps_world,
-                mvs_points,
-            }
-        })
-        .collect()
-}
-
-/// Where a ray meets the unit sphere: (near, far), near ≥ 0.
-fn sphere_interval(o: &[f32; 3], d: &[f32; 3]) -> Option<(f32, f32)> {
-    let b = o[0] * d[0] + o[1] * d[1] + o[2] * d[2];
-    let c = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] - 1.0;
-    let disc = b * b - c;
-    if disc <= 0.0 {
-        return None;
-    }
-    let root = disc.sqrt();
-    let far = -b + root;
-    (far > 0.0).then(|| ((-b - root).max(0.0), far))
-}
-
-/// `mask` dilated by a square of half-width `radius` pixels (separably: rows, then columns).
-fn dilate(mask: &[bool], width: usize, height: usize, radius: usize) -> Vec<bool> {
-    let mut rows = vec![false; mask.len()];
-    for y in 0..height {
-        for x in 0..width {
-            let (lo, hi) = (x.saturating_sub(radius), (x + radius).min(width - 1));
-            rows[y * width + x] = (lo..=hi).any(|k| mask[y * width + k]);
-        }
-    }
-    let mut out = vec![false; mask.len()];
-    for y in 0..height {
-        let (lo, hi) = (y.saturating_sub(radius), (y + radius).min(height - 1));
-        for x in 0..width {
-            out[y * width + x] = (lo..=hi).any(|k| rows[k * width + x]);
-        }
-    }
-    out
-}
-
 /// The ceiling of β at `iteration`: from the initial β down to `final_beta`, geometrically
 /// over the first three quarters of the run; unbounded when `final_beta` is 0.
 pub fn beta_cap(options: &OptimiseOptions, architecture: &Architecture, iteration: usize) -> f32 {
@@ -375,13 +240,8 @@ pub fn beta_cap(options: &OptimiseOptions, architecture: &Architecture, iteratio
     (start * (options.final_beta / start).powf(progress)) as f32
 }
 
-fn laplace_cdf(s: f32, beta: f32) -> f32 {
-    let e = 0.5 * (-s.abs() / beta).exp();
-    if s <= 0.0 { e } else { 1.0 - e }
-}
-
 /// The tetrahedron of the finite differences.
-const TETRAHEDRON: [[f32; 3]; 4] = [
+pub(super) const TETRAHEDRON: [[f32; 3]; 4] = [
     [1.0, -1.0, -1.0],
     [-1.0, -1.0, 1.0],
     [-1.0, 1.0, -1.0],
@@ -416,7 +276,6 @@ fn volsdf_weights(
     deltas: Tensor<2>,
     alpha: Tensor<1>,
     beta: Tensor<1>,
-    device: &Device,
 ) -> (Tensor<2>, Tensor<2>) {
     let [b, s] = sdf.dims();
     // Φ_β(−f) = ½ + sign(−f)(½ − ½ exp(−|f|/β)).
@@ -430,59 +289,26 @@ fn volsdf_weights(
     let phi = sdf.neg().sign() * (e.neg().add_scalar(0.5)) + 0.5;
     let sigma = phi.clone() * alpha.reshape([1, 1]).repeat_dim(0, b).repeat_dim(1, s);
     let tau = sigma * deltas;
-    // Exclusive prefix sum along the ray by a strictly upper-triangular matrix.
-    let upper: Vec<f32> = (0..s * s)
-        .map(|k| if k / s < k % s { 1.0 } else { 0.0 })
-        .collect();
-    let upper = transfer::upload(upper, [s, s], device);
-    let transmittance = tau.clone().matmul(upper).neg().exp();
+    // The exclusive prefix sum along the ray.
+    let transmittance = (tau.clone().cumsum(1) - tau.clone()).neg().exp();
     let weights = transmittance * (tau.neg().exp().neg().add_scalar(1.0));
     (phi, weights)
 }
 
-/// One batch, assembled on the host.
-struct Batch {
-    rays: usize,
-    samples: usize,
-    /// `[rays · samples · 4 + eikonal · 4]` points × 3.
-    points: Vec<f32>,
-    eikonal_points: usize,
-    /// `[rays, samples]` interval lengths.
-    deltas: Vec<f32>,
-    /// Per ray: view direction, light direction (world), repeated per sample later.
-    view_dirs: Vec<f32>,
-    light_dirs: Vec<f32>,
-    /// Per ray weights of the terms (0 where a term does not apply).
-    w_render: Vec<f32>,
-    w_ps: Vec<f32>,
-    /// Per ray outside the mask: the pixels it stands for (0 inside, or with the term off).
-    w_mask: Vec<f32>,
-    /// Per ray inside the mask, where the two-sided mask term asks it to meet the surface: the
-    /// pixels it stands for (0 elsewhere).
-    w_mask_inside: Vec<f32>,
-    /// Per ray targets.
-    target: Vec<f32>,
-    ps_normal: Vec<f32>,
-    /// MVS points of the rays with c_mvs, normalised.
-    mvs_points: Vec<f32>,
-    inside_rays: usize,
-}
-
 /// Everything one optimisation needs.
-pub struct Optimiser<'a> {
-    views: &'a [ReconView],
-    priors: &'a [ViewPriors],
-    rays: Vec<ViewRays>,
+pub struct Optimiser {
+    /// What batches are drawn from, uploaded once per run.
+    tables: HostRayTables,
     norm: Normalisation,
     architecture: Architecture,
     options: OptimiseOptions,
 }
 
-impl<'a> Optimiser<'a> {
-    /// Prepares the per-view ray tables.
+impl Optimiser {
+    /// Prepares the ray tables of `views` and their `priors`.
     pub fn new(
-        views: &'a [ReconView],
-        priors: &'a [ViewPriors],
+        views: &[ReconView],
+        priors: &[ViewPriors],
         norm: Normalisation,
         architecture: Architecture,
         options: OptimiseOptions,
@@ -498,14 +324,9 @@ impl<'a> Optimiser<'a> {
                 options.coarse_samples
             );
         }
-        let rays = prepare_views(views, priors, &norm);
-        if rays.iter().all(|r| r.candidates.is_empty()) {
-            bail!("no pixel's ray meets the object's bounding sphere: check the calibration");
-        }
+        let tables = HostRayTables::build(views, priors, &norm, &options)?;
         Ok(Self {
-            views,
-            priors,
-            rays,
+            tables,
             norm,
             architecture,
             options,
@@ -544,213 +365,52 @@ impl<'a> Optimiser<'a> {
         peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos()))
     }
 
-    /// Draws rays, samples them against the current field and assembles the batch.
-    fn batch(
+    /// One iteration's batch, drawn on the device: the host picks only the views (and, in the
+    /// paper's single-light variant, the light).
+    fn draw(
         &self,
+        tables: &mut RayTables,
         field: &SceneField,
-        device: &Device,
         iteration: usize,
-        active: usize,
+        active_levels: usize,
         h: f32,
-    ) -> Result<Batch> {
+        beta_cap: f32,
+    ) -> DeviceBatch {
         let mut rng = StdRng::seed_from_u64(
             self.options.seed ^ (iteration as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
         );
-        let n_views = self.views.len();
-        let chosen: Vec<usize> =
-            if self.options.views_per_batch == 0 || self.options.views_per_batch >= n_views {
-                (0..n_views).collect()
+        let usable = self.tables.usable_views();
+        let views: Vec<usize> =
+            if self.options.views_per_batch == 0 || self.options.views_per_batch >= usable.len() {
+                usable.to_vec()
             } else {
-                rand::seq::index::sample(&mut rng, n_views, self.options.views_per_batch).into_vec()
+                rand::seq::index::sample(&mut rng, usable.len(), self.options.views_per_batch)
+                    .into_iter()
+                    .map(|k| usable[k])
+                    .collect()
             };
-        let single_light = self
-            .options
-            .single_light
-            .then(|| rng.random::<u32>() as usize);
-        // (view, pixel, light, near, far, pixels the draw stands for)
-        let mut picks = Vec::new();
-        for &v in &chosen {
-            let table = &self.rays[v];
-            if table.candidates.is_empty() {
-                continue;
-            }
-            let lights = self.views[v].stack.lights.len();
-            let share = self.options.inside_ray_share.clamp(0.0, 1.0);
-            for _ in 0..self.options.rays_per_view {
-                // The pool and the chance of drawing from it: the mask term weighs each ray by
-                // the pixels it stands for, so every pixel counts the same on either side of
-                // a silhouette however densely its pool is sampled.
-                let (pool, chance) = if share <= 0.0 {
-                    (&table.candidates, 1.0)
-                } else {
-                    let u = rng.random::<f64>();
-                    let band_share = (1.0 - share) * 2.0 / 3.0;
-                    let (preferred, chance) = if u < share {
-                        (&table.inside, share)
-                    } else if u < share + band_share {
-                        (&table.band, band_share)
-                    } else {
-                        (&table.far, 1.0 - share - band_share)
-                    };
-                    if preferred.is_empty() {
-                        (&table.candidates, 1.0)
-                    } else {
-                        (preferred, chance)
-                    }
-                };
-                let pixels_per_draw = (pool.len() as f64 / chance.max(1e-9)) as f32;
-                let pixel = pool[rng.random_range(0..pool.len())] as usize;
-                let light = match single_light {
-                    Some(l) => l % lights,
-                    None => rng.random_range(0..lights),
-                };
-                let (o, d) = &table.rays[pixel];
-                let (near, far) = sphere_interval(o, d).expect("candidates meet the sphere");
-                picks.push((v, pixel, light, near, far, pixels_per_draw));
-            }
-        }
-        let rays = picks.len();
-        let coarse = self.options.coarse_samples;
-        let samples = self.options.samples;
-        // Coarse pass: stratified, no gradients.
-        let mut coarse_t = Vec::with_capacity(rays * coarse);
-        let mut coarse_points = Vec::with_capacity(rays * coarse * 3);
-        for &(v, pixel, _, near, far, _) in &picks {
-            let (o, d) = &self.rays[v].rays[pixel];
-            for j in 0..coarse {
-                let t = near + (far - near) * (j as f32 + rng.random::<f32>()) / coarse as f32;
-                coarse_t.push(t);
-                coarse_points.extend((0..3).map(|a| o[a] + t * d[a]));
-            }
-        }
-        let f = evaluate_sdf(field, &coarse_points, active, device)?;
-        let (alpha, beta) = field.alpha_beta(self.beta_cap(iteration));
-        let imp = samples * 3 / 4;
-        let uniform = samples - imp;
-        let mut t_all = Vec::with_capacity(rays * samples);
-        for (r, &(_, _, _, near, far, _)) in picks.iter().enumerate() {
-            let ts = &coarse_t[r * coarse..(r + 1) * coarse];
-            let fs = &f[r * coarse..(r + 1) * coarse];
-            // Opacity of each coarse interval, with β no narrower than half the coarse
-            // spacing: a sharp density between two coarse samples must still draw the
-            // importance samples to it.
-            let wide = beta.max(0.5 * (far - near) / coarse as f32);
-            let (alpha, beta) = (alpha * beta / wide, wide);
-            let mut weights = Vec::with_capacity(coarse);
-            let mut transmittance = 1.0f32;
-            for j in 0..coarse {
-                let next = if j + 1 < coarse { ts[j + 1] } else { far };
-                let sigma = alpha * laplace_cdf(-fs[j], beta);
-                let a = 1.0 - (-(sigma * (next - ts[j]).max(0.0))).exp();
-                weights.push(transmittance * a + 1e-4);
-                transmittance *= 1.0 - a;
-            }
-            let total: f32 = weights.iter().sum();
-            let mut cdf = Vec::with_capacity(coarse + 1);
-            cdf.push(0.0f32);
-            for w in &weights {
-                cdf.push(cdf.last().unwrap() + w / total);
-            }
-            let mut ray_t = Vec::with_capacity(samples);
-            for k in 0..imp {
-                let u = (k as f32 + rng.random::<f32>()) / imp as f32;
-                let j = cdf.partition_point(|&c| c <= u).clamp(1, coarse) - 1;
-                let lo = ts[j];
-                let hi = if j + 1 < coarse { ts[j + 1] } else { far };
-                let span = (cdf[j + 1] - cdf[j]).max(1e-9);
-                ray_t.push(lo + (hi - lo) * ((u - cdf[j]) / span).clamp(0.0, 1.0));
-            }
-            for k in 0..uniform {
-                ray_t.push(near + (far - near) * (k as f32 + rng.random::<f32>()) / uniform as f32);
-            }
-            ray_t.sort_by(|a, b| a.total_cmp(b));
-            t_all.extend(ray_t);
-        }
-        let eikonal_points = if self.options.terms.eikonal {
-            self.options.eikonal_points
-        } else {
-            0
-        };
-        let mut points = Vec::with_capacity((rays * samples + eikonal_points) * 12);
-        let mut deltas = Vec::with_capacity(rays * samples);
-        let mut view_dirs = Vec::with_capacity(rays * 3);
-        let mut light_dirs = Vec::with_capacity(rays * 3);
-        let (mut w_render, mut w_ps, mut w_mask) =
-            (vec![0.0; rays], vec![0.0; rays], vec![0.0; rays]);
-        let mut w_mask_inside = vec![0.0; rays];
-        let mut target = vec![0.0; rays];
-        let mut ps_normal = vec![0.0; rays * 3];
-        let mut mvs_points = Vec::new();
-        let mut inside_rays = 0;
-        let terms = self.options.terms;
-        for (r, &(v, pixel, light, _, far, pixels_per_draw)) in picks.iter().enumerate() {
-            let (o, d) = &self.rays[v].rays[pixel];
-            let ts = &t_all[r * samples..(r + 1) * samples];
-            for j in 0..samples {
-                let next = if j + 1 < samples { ts[j + 1] } else { far };
-                deltas.push((next - ts[j]).max(1e-6));
-                for e in TETRAHEDRON {
-                    points.extend((0..3).map(|a| o[a] + ts[j] * d[a] + h * e[a]));
-                }
-            }
-            view_dirs.extend_from_slice(d);
-            light_dirs.extend_from_slice(&self.rays[v].lights_world[light]);
-            let stack = &self.views[v].stack;
-            let prior = &self.priors[v];
-            if stack.mask[pixel] {
-                inside_rays += 1;
-                let c_ps = terms.ps && prior.ps_confident[pixel];
-                let c_mvs = terms.mvs && prior.mvs_confident[pixel];
-                let value = stack.images[light][pixel];
-                if terms.render && value.is_finite() {
-                    // Binary confidences: the weight is 0 where both priors are confident.
-                    w_render[r] = if c_ps && c_mvs { 0.0 } else { 1.0 };
-                    target[r] = value;
-                }
-                if c_ps {
-                    w_ps[r] = 1.0;
-                    ps_normal[3 * r..3 * r + 3].copy_from_slice(&self.rays[v].ps_world[pixel]);
-                }
-                if c_mvs {
-                    mvs_points.extend_from_slice(&self.rays[v].mvs_points[pixel]);
-                }
-                if terms.mask && self.options.mask_inside {
-                    w_mask_inside[r] = pixels_per_draw;
-                }
-            } else if terms.mask {
-                w_mask[r] = pixels_per_draw;
-            }
-        }
-        for _ in 0..eikonal_points {
-            let c: [f32; 3] = std::array::from_fn(|_| rng.random_range(-1.0f32..1.0));
-            for e in TETRAHEDRON {
-                points.extend((0..3).map(|a| c[a] + h * e[a]));
-            }
-        }
-        Ok(Batch {
-            rays,
-            samples,
-            points,
-            eikonal_points,
-            deltas,
-            view_dirs,
-            light_dirs,
-            w_render,
-            w_ps,
-            w_mask,
-            w_mask_inside,
-            target,
-            ps_normal,
-            mvs_points,
-            inside_rays,
-        })
+        let single_light = self.options.single_light.then(|| rng.random::<u32>());
+        tables.draw(
+            field,
+            &self.options,
+            DrawRequest {
+                seed: self.options.seed,
+                iteration,
+                views: &views,
+                single_light,
+                active_levels,
+                h,
+                alpha: field.alpha(beta_cap),
+                beta: field.beta(beta_cap),
+            },
+        )
     }
 
     /// One step's loss and its terms (`[TermSlot::COUNT]`, detached, on the device).
     fn loss(
         &self,
         field: &SceneField,
-        batch: Batch,
+        batch: DeviceBatch,
         active: usize,
         h: f32,
         beta_cap: f32,
@@ -758,7 +418,7 @@ impl<'a> Optimiser<'a> {
     ) -> (Tensor<1>, Tensor<1>) {
         let (b, s) = (batch.rays, batch.samples);
         let f_dim = 1 + self.architecture.feature_dim;
-        let out = field.sdf_and_features(&batch.points, active, device);
+        let out = field.sdf_and_features(batch.points, active, device);
         let n_ray_points = b * s;
         let n_all = n_ray_points + batch.eikonal_points;
         let out: Tensor<3> = out.reshape([n_all, 4, f_dim]);
@@ -786,25 +446,22 @@ impl<'a> Optimiser<'a> {
         let normals = gradient.slice([0..n_ray_points, 0..3])
             / grad_norm.slice([0..n_ray_points, 0..1]).repeat_dim(1, 3);
 
-        let deltas = transfer::upload(batch.deltas, [b, s], device);
         let (phi, weights) = volsdf_weights(
             sdf.clone(),
-            deltas,
+            batch.deltas,
             field.alpha(beta_cap),
             field.beta(beta_cap),
-            device,
         );
 
-        let per_ray = |values: Vec<f32>, width: usize| transfer::upload(values, [b, width], device);
         let repeat_samples = |t: Tensor<2>, width: usize| -> Tensor<2> {
             t.reshape([b, 1, width])
                 .repeat_dim(1, s)
                 .reshape([b * s, width])
         };
-        let views = repeat_samples(per_ray(batch.view_dirs, 3), 3);
-        let lights = repeat_samples(per_ray(batch.light_dirs, 3), 3);
+        let views = repeat_samples(batch.view_dirs, 3);
+        let lights = repeat_samples(batch.light_dirs, 3);
         let terms = self.options.terms;
-        let inside = batch.inside_rays.max(1) as f32;
+        let inside = batch.inside_rays.clamp_min(1.0);
 
         let mut total = eikonal.clone().mul_scalar(if terms.eikonal {
             self.options.lambda_eikonal as f32
@@ -820,9 +477,9 @@ impl<'a> Optimiser<'a> {
                 .radiance(features, normals.clone(), views, lights)
                 .reshape([b, s]);
             let rendered: Tensor<1> = (weights.clone() * radiance).sum_dim(1).reshape([b]);
-            let target = transfer::upload(batch.target, [b], device);
-            let w = transfer::upload(batch.w_render, [b], device);
-            let render = ((rendered - target).abs() * w).sum().div_scalar(inside);
+            let render = ((rendered - batch.target).abs() * batch.w_render)
+                .sum()
+                .div(inside.clone());
             terms_out[TermSlot::RENDER] = render.clone().detach();
             total = total + render;
         }
@@ -831,15 +488,13 @@ impl<'a> Optimiser<'a> {
                 * normals.reshape([b, s, 3]))
             .sum_dim(1)
             .reshape([b, 3]);
-            let prior = per_ray(batch.ps_normal, 3);
-            let w = transfer::upload(batch.w_ps, [b], device);
-            let ps_err: Tensor<1> = (normal - prior)
+            let ps_err: Tensor<1> = (normal - batch.ps_normal)
                 .powi_scalar(2)
                 .sum_dim(1)
                 .add_scalar(1e-10)
                 .sqrt()
                 .reshape([b]);
-            let ps = (ps_err * w).sum().div_scalar(inside);
+            let ps = (ps_err * batch.w_ps).sum().div(inside.clone());
             terms_out[TermSlot::PS] = ps.clone().detach();
             total = total + ps;
         }
@@ -854,25 +509,23 @@ impl<'a> Optimiser<'a> {
                 .neg();
             // Each ray weighs the pixels it stands for. One-sided (the paper): the mean over
             // background pixels. Two-sided: the sum over all pixels per object pixel, so the
-            // silhouette feels the same pull from either side.
-            let w = transfer::upload(batch.w_mask.clone(), [b], device);
-            let outside = batch.w_mask.iter().sum::<f32>();
-            let object = batch.w_mask_inside.iter().sum::<f32>();
-            let mut mask = (ce * w).sum();
-            if object > 0.0 {
-                let ce_in = max_phi.clamp_min(1e-6).log().neg();
-                let w = transfer::upload(batch.w_mask_inside, [b], device);
-                mask = (mask + (ce_in * w).sum()).div_scalar(object);
-            } else {
-                mask = mask.div_scalar(outside.max(1e-6));
-            }
+            // silhouette feels the same pull from either side (the weights inside are all
+            // zero when the two-sided term is off).
+            let outside = batch.w_mask.clone().sum().clamp_min(1e-6);
+            let object = batch.w_mask_inside.clone().sum();
+            let ce_in = max_phi.clamp_min(1e-6).log().neg();
+            let summed = (ce * batch.w_mask).sum() + (ce_in * batch.w_mask_inside).sum();
+            let has_object = object.clone().greater_elem(0.0);
+            let per = outside.mask_where(has_object, object.clamp_min(1e-6));
+            let mask = summed.div(per);
             terms_out[TermSlot::MASK] = mask.clone().detach();
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
         }
-        let m = batch.mvs_points.len() / 3;
-        if terms.mvs && m > 0 {
-            let out = field.sdf_and_features(&batch.mvs_points, active, device);
-            let mvs = out.slice([0..m, 0..1]).abs().sum().div_scalar(inside);
+        if terms.mvs {
+            let out = field.sdf_and_features(batch.mvs_points, active, device);
+            let mvs = (out.slice([0..b, 0..1]).reshape([b]).abs() * batch.w_mvs)
+                .sum()
+                .div(inside);
             terms_out[TermSlot::MVS] = mvs.clone().detach();
             total = total + mvs;
         }
@@ -934,14 +587,23 @@ impl<'a> Optimiser<'a> {
         let mut window_count = 0usize;
         let mut transfers = TransferCounts::default();
         let first_iteration = state.iteration;
+        // Everything the batches are drawn from, once (counted apart from the iterations).
+        let counted_before = transfer::counts();
+        let mut tables = self.tables.upload(&self.options, device);
+        let setup = transfer::counts().since(&counted_before);
+        tracing::debug!(
+            "ray tables: {} candidate pixels, {} B uploaded once",
+            tables.candidates(),
+            setup.host_to_device_bytes
+        );
         for iteration in state.iteration..self.options.iterations {
             let (active, h) = self.schedule(iteration);
             let counted_before = transfer::counts();
             let t0 = Instant::now();
-            let batch = self.batch(&field.valid(), device, iteration, active, h)?;
-            let t1 = Instant::now();
             let beta_cap = self.beta_cap(iteration);
-            let (loss, terms) = self.loss(&field, batch, active, h, beta_cap, &autodiff);
+            let batch = self.draw(&mut tables, &field.valid(), iteration, active, h, beta_cap);
+            let t1 = Instant::now();
+            let (loss, terms) = self.loss(&field, batch.autodiff(), active, h, beta_cap, &autodiff);
             let t2 = Instant::now();
             let gradients = GradientsParams::from_grads(loss.backward(), &field);
             let t3 = Instant::now();
@@ -1042,6 +704,7 @@ pub fn evaluate_sdf(
     let mut values = Vec::with_capacity(points.len() / 3);
     for chunk in points.chunks(BATCH * 3) {
         let n = chunk.len() / 3;
+        let chunk = transfer::upload(chunk.to_vec(), [n, 3], device);
         let out = field.sdf_and_features(chunk, active, device);
         values.extend(transfer::read_values(out.slice([0..n, 0..1]))?);
     }
@@ -1096,21 +759,6 @@ pub fn to_world(norm: &Normalisation, p: [f32; 3]) -> Point3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn dilation_grows_a_pixel_into_a_square_clipped_at_the_border() {
-        let (width, height) = (7, 5);
-        let mut mask = vec![false; width * height];
-        mask[width + 1] = true; // (x 1, y 1)
-        let grown = dilate(&mask, width, height, 2);
-        for y in 0..height {
-            for x in 0..width {
-                let expected = x <= 3 && y <= 3;
-                assert_eq!(grown[y * width + x], expected, "pixel ({x}, {y})");
-            }
-        }
-        assert_eq!(dilate(&mask, width, height, 0), mask);
-    }
 
     #[test]
     fn the_silhouette_band_scales_with_the_image_and_is_never_under_two_pixels() {
@@ -1206,7 +854,6 @@ mod tests {
             transfer::upload(vec![delta as f32; samples], [1, samples], &device),
             transfer::upload(vec![alpha as f32], [1], &device),
             transfer::upload(vec![beta as f32], [1], &device),
-            &device,
         );
         let phi = transfer::read_values(phi).unwrap();
         let weights = transfer::read_values(weights).unwrap();

@@ -93,6 +93,37 @@ pub fn upload_indices(values: Vec<i32>, device: &Device) -> Tensor<1, Int> {
     Tensor::from_data(TensorData::new(values, [n]), device)
 }
 
+/// Uploads an integer tensor (row-major, `shape`; sent as 32-bit) to `device`.
+pub fn upload_ints<const D: usize>(
+    values: Vec<i32>,
+    shape: [usize; D],
+    device: &Device,
+) -> Tensor<D, Int> {
+    let bytes = (values.len() * std::mem::size_of::<i32>()) as u64;
+    count(|c| {
+        c.host_to_device_bytes += bytes;
+        c.uploads += 1;
+    });
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Reads an integer tensor's values back, row-major (one sync point).
+pub fn read_ints<const D: usize>(tensor: Tensor<D, Int>) -> anyhow::Result<Vec<i64>> {
+    let data = tensor.into_data();
+    let values: Vec<i64> = match data.clone().try_to_vec::<i64>() {
+        Ok(values) => values,
+        Err(_) => data
+            .convert::<i64>()
+            .try_to_vec::<i64>()
+            .map_err(|e| anyhow::anyhow!("reading integers back from the device: {e:?}"))?,
+    };
+    count(|c| {
+        c.device_to_host_bytes += (values.len() * std::mem::size_of::<i32>()) as u64;
+        c.syncs += 1;
+    });
+    Ok(values)
+}
+
 /// Reads a one-element tensor back (one sync point).
 pub fn read_scalar(tensor: Tensor<1>) -> f32 {
     count(|c| {
