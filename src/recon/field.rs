@@ -190,6 +190,11 @@ pub struct SceneField {
     log_beta: Param<Tensor<1>>,
     #[module(skip)]
     architecture: Architecture,
+    /// How the hash table's rows are read (see [`gather_rows`]): by `gather` on a graphics
+    /// card, by `select` on the CPU backends and software rasterizers, where `select`'s serial
+    /// backward measured faster (`benches/hash_gradient.rs`).
+    #[module(skip)]
+    rows_by_gather: bool,
 }
 
 /// Smallest β, normalised units: keeps the density finite.
@@ -308,6 +313,7 @@ impl SceneField {
                 device,
             )),
             architecture,
+            rows_by_gather: transfer::is_graphics_card(device),
         };
         field.centred_on_the_initial_sphere(device)
     }
@@ -403,7 +409,10 @@ impl SceneField {
             Encoding::Fourier { octaves } => fourier(x.clone(), octaves),
             Encoding::HashGrid(spec) => {
                 let (indices, weights) = hash_lookup(x.clone(), &spec, active_levels, device);
-                let rows = self.hash_table.val().select(0, indices) * weights;
+                let rows = match self.rows_by_gather {
+                    true => gather_rows(self.hash_table.val(), indices),
+                    false => self.hash_table.val().select(0, indices),
+                } * weights;
                 let features: Tensor<2> = rows
                     .reshape([n * spec.levels, 8, spec.features])
                     .sum_dim(1)
@@ -454,6 +463,19 @@ impl SceneField {
         let n = h.dims()[0];
         softplus(h, 1.0).reshape([n])
     }
+}
+
+/// The rows `indices` (`[M]`) of `table` (`[rows, F]`), `[M, F]`, by `gather` rather than
+/// `select`: the two agree forward, but their backward passes differ on a GPU. `select`'s is
+/// burn-cubecl's `select_assign`, one thread per feature column looping over every index
+/// (2 threads for 10⁸ indices a step); `gather`'s is a scatter-add with one thread per value
+/// and atomic adds wherever the device adds floats atomically. On a CPU the serial loop wins:
+/// 268 ms against 443 ms on flex, 585 against 1044 ms on lavapipe, for 2²⁰ lookups
+/// (`benches/hash_gradient.rs`, this project's 2-core build machine).
+pub fn gather_rows(table: Tensor<2>, indices: Tensor<1, Int>) -> Tensor<2> {
+    let m = indices.dims()[0];
+    let features = table.dims()[1];
+    table.gather(0, indices.reshape([m, 1]).expand([m, features]))
 }
 
 /// `[x, sin(2^k π x), cos(2^k π x)]` for k < `octaves`.
@@ -793,6 +815,55 @@ mod tests {
     fn the_device_hash_lookup_is_the_host_reference_on_wgpu() {
         if let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash lookup on wgpu") {
             check_device_lookup_against_host(&device);
+        }
+    }
+
+    /// `gather_rows` against `select` (the reference), values and the table's gradient, on
+    /// the autodiff twin of `device`, with repeated indices (rows several corners share).
+    fn check_gathered_rows_against_select(device: &Device) {
+        let autodiff = device.clone().autodiff();
+        let (rows, features, m) = (64, 2, 3000);
+        let mut rng = StdRng::seed_from_u64(5);
+        let values: Vec<f32> = (0..rows * features).map(|_| rng.random()).collect();
+        let indices: Vec<i32> = (0..m).map(|_| rng.random_range(0..rows as i32)).collect();
+        let upstream: Vec<f32> = (0..m * features).map(|_| rng.random()).collect();
+        let mut results = Vec::new();
+        for use_gather in [false, true] {
+            let table =
+                transfer::upload(values.clone(), [rows, features], &autodiff).require_grad();
+            let index = transfer::upload_ints(indices.clone(), [m], &autodiff);
+            let picked = match use_gather {
+                true => gather_rows(table.clone(), index),
+                false => table.clone().select(0, index),
+            };
+            let weight = transfer::upload(upstream.clone(), [m, features], &autodiff);
+            let loss = (picked.clone() * weight).sum();
+            let gradients = loss.backward();
+            let gradient = table.grad(&gradients).expect("the table has a gradient");
+            results.push((
+                transfer::read_values(picked.inner()).unwrap(),
+                transfer::read_values(gradient).unwrap(),
+            ));
+        }
+        let (reference, gathered) = (&results[0], &results[1]);
+        assert_eq!(reference.0, gathered.0, "forward");
+        for (k, (a, b)) in reference.1.iter().zip(&gathered.1).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * a.abs().max(1.0),
+                "gradient {k}: {a} vs {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn gathered_rows_match_select_forward_and_backward_on_flex() {
+        check_gathered_rows_against_select(&Device::flex());
+    }
+
+    #[test]
+    fn gathered_rows_match_select_forward_and_backward_on_wgpu() {
+        if let Some(device) = crate::priors::cnn::wgpu_device_for_test("gather on wgpu") {
+            check_gathered_rows_against_select(&device);
         }
     }
 }

@@ -12,9 +12,6 @@ use nalgebra::{Point3, Vector3};
 use sim::mesh::TriangleMesh;
 use std::path::Path;
 
-/// Points per device call while sampling the grid.
-const GRID_BATCH: usize = 65_536;
-
 /// Signed distances in mm at world points.
 fn field_mm(
     field: &SceneField,
@@ -53,7 +50,9 @@ pub fn extract(
     let centre = Point3::from(norm.centre);
     let (sphere_min, sphere_max) = (centre - Vector3::repeat(r), centre + Vector3::repeat(r));
     // Coarse pass: the box of the inside cells, padded by two coarse cells.
-    let coarse = sample_grid(sphere_min, sphere_max, 64, GRID_BATCH, |p| {
+    // Points per device call: one readback each (see `transfer::evaluation_batch`).
+    let batch = super::transfer::evaluation_batch(device);
+    let coarse = sample_grid(sphere_min, sphere_max, 64, batch, |p| {
         field_mm(field, norm, p, device)
     })?;
     let [nx, ny, nz] = coarse.dims;
@@ -80,7 +79,7 @@ pub fn extract(
     }
     let pad = Vector3::repeat(2.0 * 2.0 * r / 64.0);
     let (min, max) = ((min - pad).sup(&sphere_min), (max + pad).inf(&sphere_max));
-    let grid = sample_grid(min, max, resolution, GRID_BATCH, |p| {
+    let grid = sample_grid(min, max, resolution, batch, |p| {
         field_mm(field, norm, p, device)
     })?;
     let mesh = largest_component(&marching_cubes(&grid, 0.0));

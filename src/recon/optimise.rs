@@ -700,9 +700,9 @@ pub fn evaluate_sdf(
     active: usize,
     device: &Device,
 ) -> Result<Vec<f32>> {
-    const BATCH: usize = 65_536;
+    let batch = transfer::evaluation_batch(device);
     let mut values = Vec::with_capacity(points.len() / 3);
-    for chunk in points.chunks(BATCH * 3) {
+    for chunk in points.chunks(batch * 3) {
         let n = chunk.len() / 3;
         let chunk = transfer::upload(chunk.to_vec(), [n, 3], device);
         let out = field.sdf_and_features(chunk, active, device);

@@ -15,6 +15,25 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::cell::Cell;
 
+/// Whether `device` is a graphics card (not a CPU backend or a software rasterizer such as
+/// lavapipe): where batch sizes and kernel choices tuned for a GPU apply.
+pub fn is_graphics_card(device: &Device) -> bool {
+    device
+        .identity()
+        .is_some_and(|identity| identity.physical.is_some())
+}
+
+/// Points per evaluation batch of the inference field on `device` (mesh grids, surface
+/// errors): one readback each. A card takes 2²⁰ at once; a CPU keeps 2¹⁶, where a larger batch
+/// only costs memory.
+pub fn evaluation_batch(device: &Device) -> usize {
+    if is_graphics_card(device) {
+        1 << 20
+    } else {
+        1 << 16
+    }
+}
+
 /// Bytes and sync points counted on this thread since it started.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct TransferCounts {
