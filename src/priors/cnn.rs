@@ -317,62 +317,77 @@ impl CnnPs {
         let mut variance = vec![0.0f32; n];
         let mut confident = vec![false; n];
         self.device.seed(options.seed);
-        for chunk in pixels.chunks(options.batch.max(1)) {
-            let mut sum = vec![[0.0f64; 3]; chunk.len()];
-            let mut sum_sq = vec![[0.0f64; 3]; chunk.len()];
-            let mut lit = vec![false; chunk.len()];
-            for pass in 0..options.mc_samples {
-                // Each pass sees the lights turned about the view axis by its own angle and its
-                // normal is turned back: the passes then also average out where the map's grid
-                // happens to cut the light set.
-                let angle = match options.rotate_passes {
-                    true => std::f32::consts::TAU * pass as f32 / options.mc_samples as f32,
-                    false => 0.0,
-                };
-                let (sin, cos) = angle.sin_cos();
-                // Each pixel's lights in its own viewing frame (its ray as the axis: the
-                // network knows only orthographic views), then turned about that axis.
-                let built: Vec<(Vec<f32>, bool)> = chunk
-                    .par_iter()
-                    .map(|&i| {
-                        let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
-                        let frame = stack.view_frame(i);
-                        let lights: Vec<Vector3<f32>> = stack
-                            .lights_at(i)
-                            .iter()
-                            .map(|l| {
-                                let l = frame * l;
-                                Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z)
-                            })
-                            .collect();
-                        let mut map = vec![0.0; MAP_CELLS];
-                        let ok = observation_map(&values, &lights, &mut map);
-                        (map, ok)
+        let passes = options.mc_samples;
+        // Each pass sees the lights turned about the view axis by its own angle and its normal
+        // is turned back: the passes then also average out where the map's grid happens to cut
+        // the light set.
+        let angles: Vec<f32> = (0..passes)
+            .map(|pass| match options.rotate_passes {
+                true => std::f32::consts::TAU * pass as f32 / passes as f32,
+                false => 0.0,
+            })
+            .collect();
+        // All passes of a chunk go through the network at once: `batch` maps a forward.
+        let chunk_pixels = (options.batch / passes).max(1);
+        for chunk in pixels.chunks(chunk_pixels) {
+            let b = chunk.len();
+            let inputs = MapInputs::of(stack, chunk);
+            let lit = inputs.lit.clone();
+            let on_device = inputs.upload(&self.device);
+            let maps: Vec<Tensor<4>> = angles.iter().map(|&angle| on_device.maps(angle)).collect();
+            let out = self.net.forward(Tensor::cat(maps, 0), passes > 1);
+            // Each pass's normal turned back by its angle, then from the pixel's viewing frame
+            // into the camera's; summed over the passes on the device.
+            let frames = crate::recon::transfer::upload(
+                chunk
+                    .iter()
+                    .flat_map(|&i| {
+                        let m = stack.view_frame(i).inverse().into_inner();
+                        (0..3)
+                            .flat_map(move |r| (0..3).map(move |c| m[(r, c)]))
+                            .collect::<Vec<f32>>()
                     })
-                    .collect();
-                for (k, (_, ok)) in built.iter().enumerate() {
-                    lit[k] = *ok;
-                }
-                let flat: Vec<f32> = built.iter().flat_map(|(m, _)| m.iter().copied()).collect();
-                let maps = crate::recon::transfer::upload(
-                    flat,
-                    [chunk.len(), 1, MAP_SIZE, MAP_SIZE],
-                    &self.device,
+                    .collect(),
+                [b, 3, 3],
+                &self.device,
+            );
+            let mut sum: Option<Tensor<2>> = None;
+            let mut sum_sq: Option<Tensor<2>> = None;
+            for (pass, &angle) in angles.iter().enumerate() {
+                let (sin, cos) = angle.sin_cos();
+                let v = out.clone().slice([pass * b..(pass + 1) * b, 0..3]);
+                let component = |c: usize| v.clone().slice([0..b, c..c + 1]);
+                let in_view_frame = Tensor::cat(
+                    vec![
+                        component(0).mul_scalar(cos) + component(1).mul_scalar(sin),
+                        component(1).mul_scalar(cos) - component(0).mul_scalar(sin),
+                        component(2),
+                    ],
+                    1,
                 );
-                let out = self.net.forward(maps, options.mc_samples > 1);
-                let values = crate::recon::transfer::read_values(out)
-                    .context("reading the network's output")?;
-                for (k, v) in values.chunks_exact(3).enumerate() {
-                    let in_view_frame =
-                        Vector3::new(cos * v[0] + sin * v[1], -sin * v[0] + cos * v[1], v[2]);
-                    let turned_back = stack.view_frame(chunk[k]).inverse() * in_view_frame;
-                    for c in 0..3 {
-                        sum[k][c] += turned_back[c] as f64;
-                        sum_sq[k][c] += (turned_back[c] as f64).powi(2);
-                    }
-                }
+                let turned: Tensor<2> = (frames.clone()
+                    * in_view_frame.reshape([b, 1, 3]).expand([b, 3, 3]))
+                .sum_dim(2)
+                .reshape([b, 3]);
+                let squared = turned.clone().powi_scalar(2);
+                sum = Some(sum.map_or(turned.clone(), |s| s + turned));
+                sum_sq = Some(sum_sq.map_or(squared.clone(), |s| s + squared));
             }
-            let passes = options.mc_samples as f64;
+            let (Some(sum), Some(sum_sq)) = (sum, sum_sq) else {
+                bail!("the number of Monte-Carlo passes must be at least 1");
+            };
+            // The chunk's one readback: the sums over the passes, not every pass's output.
+            let sums = crate::recon::transfer::read_values(Tensor::cat(vec![sum, sum_sq], 1))
+                .context("reading the network's output")?;
+            let sum: Vec<[f64; 3]> = sums
+                .chunks_exact(6)
+                .map(|r| [r[0] as f64, r[1] as f64, r[2] as f64])
+                .collect();
+            let sum_sq: Vec<[f64; 3]> = sums
+                .chunks_exact(6)
+                .map(|r| [r[3] as f64, r[4] as f64, r[5] as f64])
+                .collect();
+            let passes = passes as f64;
             for (k, &i) in chunk.iter().enumerate() {
                 if !lit[k] {
                     continue;
@@ -402,6 +417,122 @@ impl CnnPs {
             variance,
             confident,
         })
+    }
+}
+
+/// A chunk of pixels' observations, prepared once for all Monte-Carlo passes: each light's
+/// value normalised as [`observation_map`] does (by the pixel's brightest; a saturated one
+/// reads 1) and its direction in the pixel's viewing frame. The maps themselves are assembled
+/// on the device, per pass ([`DeviceMapInputs::maps`]).
+struct MapInputs {
+    /// Pixels.
+    pixels: usize,
+    /// Lights per pixel.
+    lights: usize,
+    /// `[pixels · lights]`: the values as the map holds them (all zero for an unlit pixel).
+    normalised: Vec<f32>,
+    /// `[pixels · lights]`: the light directions' x and y in each pixel's viewing frame.
+    x: Vec<f32>,
+    y: Vec<f32>,
+    /// Per pixel: whether any observation is positive (or saturated).
+    lit: Vec<bool>,
+}
+
+impl MapInputs {
+    fn of(stack: &PsStack, chunk: &[usize]) -> Self {
+        let lights = stack.images.len();
+        let per_pixel: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, bool)> = chunk
+            .par_iter()
+            .map(|&i| {
+                let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
+                let brightest = values
+                    .iter()
+                    .copied()
+                    .filter(|v| v.is_finite())
+                    .fold(0.0f32, f32::max);
+                let saturated = values.iter().any(|v| v.is_nan());
+                let lit = brightest > 0.0 || saturated;
+                let normalised = values
+                    .iter()
+                    .map(|&value| match value.is_nan() {
+                        _ if !lit => 0.0,
+                        true => 1.0,
+                        false if brightest > 0.0 => (value / brightest).clamp(0.0, 1.0),
+                        false => 0.0,
+                    })
+                    .collect();
+                let frame = stack.view_frame(i);
+                let (x, y) = stack
+                    .lights_at(i)
+                    .iter()
+                    .map(|l| {
+                        let l = frame * l;
+                        (l.x, l.y)
+                    })
+                    .unzip();
+                (normalised, x, y, lit)
+            })
+            .collect();
+        let mut inputs = MapInputs {
+            pixels: chunk.len(),
+            lights,
+            normalised: Vec::with_capacity(chunk.len() * lights),
+            x: Vec::with_capacity(chunk.len() * lights),
+            y: Vec::with_capacity(chunk.len() * lights),
+            lit: Vec::with_capacity(chunk.len()),
+        };
+        for (normalised, x, y, lit) in per_pixel {
+            inputs.normalised.extend(normalised);
+            inputs.x.extend(x);
+            inputs.y.extend(y);
+            inputs.lit.push(lit);
+        }
+        inputs
+    }
+
+    fn upload(self, device: &Device) -> DeviceMapInputs {
+        let shape = [self.pixels, self.lights];
+        let up = |v: Vec<f32>| crate::recon::transfer::upload(v, shape, device);
+        DeviceMapInputs {
+            normalised: up(self.normalised),
+            x: up(self.x),
+            y: up(self.y),
+        }
+    }
+}
+
+/// [`MapInputs`] on the device.
+struct DeviceMapInputs {
+    normalised: Tensor<2>,
+    x: Tensor<2>,
+    y: Tensor<2>,
+}
+
+impl DeviceMapInputs {
+    /// The observation maps `[pixels, 1, 32, 32]` with the lights turned by `angle` about the
+    /// view axis: each light's value scattered into its cell, the brighter kept where two
+    /// share one — [`observation_map`]'s arithmetic, op for op.
+    fn maps(&self, angle: f32) -> Tensor<4> {
+        let [pixels, _] = self.normalised.dims();
+        let (sin, cos) = angle.sin_cos();
+        let turned_x = self.x.clone().mul_scalar(cos) - self.y.clone().mul_scalar(sin);
+        let turned_y = self.x.clone().mul_scalar(sin) + self.y.clone().mul_scalar(cos);
+        let cell = |c: Tensor<2>| {
+            c.add_scalar(1.0)
+                .mul_scalar(0.5 * MAP_SIZE as f32)
+                .floor()
+                .clamp(0.0, (MAP_SIZE - 1) as f32)
+                .int()
+        };
+        let index = cell(turned_y).mul_scalar(MAP_SIZE as i32) + cell(turned_x);
+        Tensor::<2>::zeros([pixels, MAP_CELLS], &self.normalised.device())
+            .scatter(
+                1,
+                index,
+                self.normalised.clone(),
+                burn::tensor::IndexingUpdateOp::Max,
+            )
+            .reshape([pixels, 1, MAP_SIZE, MAP_SIZE])
     }
 }
 
@@ -830,6 +961,79 @@ pub fn train(
 mod tests {
     use super::*;
     use crate::priors::photometric::{angular_error, least_squares};
+
+    /// Maps assembled on `device` against [`observation_map`] on the host, for pixels with
+    /// lights sharing a cell, a saturated value and a dark pixel, at several pass angles.
+    fn check_device_maps_against_host(device: &Device) {
+        let mut rng = StdRng::seed_from_u64(4);
+        let lights: Vec<Vector3<f32>> = (0..40)
+            .map(|k| {
+                // The last lights repeat earlier ones: two lights in one cell.
+                let k = if k >= 36 { k - 36 } else { k };
+                let (theta, phi) = (0.1 + 0.04 * k as f32, 0.7 * k as f32);
+                Vector3::new(
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                )
+            })
+            .collect();
+        let pixels = 5;
+        let values: Vec<Vec<f32>> = (0..pixels)
+            .map(|p| {
+                (0..lights.len())
+                    .map(|k| match (p, k) {
+                        (3, _) => 0.0,
+                        (1, 7) => f32::NAN,
+                        _ => rng.random::<f32>(),
+                    })
+                    .collect()
+            })
+            .collect();
+        let stack = PsStack {
+            width: pixels as u32,
+            height: 1,
+            images: (0..lights.len())
+                .map(|k| values.iter().map(|v| v[k]).collect())
+                .collect(),
+            lights: lights.clone(),
+            mask: vec![true; pixels],
+            geometry: None,
+        };
+        let chunk: Vec<usize> = (0..pixels).collect();
+        let inputs = MapInputs::of(&stack, &chunk);
+        assert_eq!(inputs.lit, vec![true, true, true, false, true]);
+        let on_device = inputs.upload(device);
+        for angle in [0.0f32, 1.3, 4.0] {
+            let maps = crate::recon::transfer::read_values(on_device.maps(angle)).unwrap();
+            let (sin, cos) = angle.sin_cos();
+            let turned: Vec<Vector3<f32>> = lights
+                .iter()
+                .map(|l| Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z))
+                .collect();
+            for (p, pixel_values) in values.iter().enumerate() {
+                let mut host = vec![0.0; MAP_CELLS];
+                observation_map(pixel_values, &turned, &mut host);
+                assert_eq!(
+                    &maps[p * MAP_CELLS..(p + 1) * MAP_CELLS],
+                    &host[..],
+                    "pixel {p}, angle {angle}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn observation_maps_assembled_on_flex_are_the_host_maps() {
+        check_device_maps_against_host(&Device::flex());
+    }
+
+    #[test]
+    fn observation_maps_assembled_on_wgpu_are_the_host_maps() {
+        if let Some(device) = wgpu_device_for_test("observation maps on wgpu") {
+            check_device_maps_against_host(&device);
+        }
+    }
 
     #[test]
     fn the_observation_map_puts_each_light_in_its_cell_normalised_by_the_brightest() {
