@@ -37,9 +37,17 @@ const MASK_INSIDE: f32 = 0.5;
 /// Nearest camera-frame z accepted as in front of a source camera, mm.
 const MIN_Z_MM: f32 = 1e-3;
 
-/// Largest hypothesis chunk, in pixel-hypotheses: bounds memory (≈ a dozen f32 temporaries of
-/// this size per source) at any resolution.
-const CHUNK_ELEMENTS: usize = 1 << 21;
+/// Largest hypothesis chunk on `device`, in pixel-hypotheses over all sources: bounds memory
+/// (≈ a dozen f32 temporaries of this size) at any resolution. A graphics card takes 2²⁵
+/// (about 1.6 GB of temporaries; a 612×512 view with four sources sweeps 26 hypotheses a
+/// chunk, against one at 2²¹), a CPU 2²¹, where a larger chunk only costs memory.
+fn chunk_elements(device: &Device) -> usize {
+    if crate::recon::transfer::is_graphics_card(device) {
+        1 << 25
+    } else {
+        1 << 21
+    }
+}
 
 /// Half-width of the refinement range in wide-sweep steps: the wide sweep's soft-argmax is
 /// within a step of the truth where it is confident.
@@ -260,7 +268,7 @@ impl<'a> Sweep<'a> {
     /// best hypothesis' probability per pixel.
     fn run(&self, start: Tensor<1>, step: Tensor<1>, count: usize) -> (Tensor<1>, Tensor<1>) {
         let n = self.reference.width * self.reference.height;
-        let chunk = (CHUNK_ELEMENTS / (n * self.sources.len())).clamp(1, count);
+        let chunk = (chunk_elements(self.device) / (n * self.sources.len())).clamp(1, count);
         let mut softmax = SoftmaxDepth::new();
         let (start, step) = (start.unsqueeze_dim::<2>(0), step.unsqueeze_dim::<2>(0));
         let mut first = 0;
