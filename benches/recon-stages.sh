@@ -48,10 +48,10 @@ fi
 
 for config in $configs; do
   out="$work/recon-$config"
-  rm -rf "$out"
+  rm -rf "$out" && mkdir -p "$out"
   echo "== rig reconstruct --config $config --device $device ${extra[*]:-}"
   started=$(date +%s%N)
-  "$rig" reconstruct "$scan" --out "$out" --config "$config" --device "$device" "${extra[@]}" \
+  "$rig" reconstruct "$scan" --out "$out/mesh.ply" --config "$config" --device "$device" "${extra[@]}" \
     >"$work/recon-$config.log" 2>&1 || { tail -n 20 "$work/recon-$config.log"; exit 1; }
   wall_ms=$(( ($(date +%s%N) - started) / 1000000 ))
   python3 - "$out/metrics.json" "$wall_ms" <<'EOF'

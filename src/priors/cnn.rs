@@ -107,6 +107,22 @@ impl ComputeDevice {
 /// documentation). Returns false, leaving `map` zero, when no observation is positive.
 pub fn observation_map(values: &[f32], lights: &[Vector3<f32>], map: &mut [f32]) -> bool {
     map.fill(0.0);
+    let Some(normalised) = normalised_observations(values) else {
+        return false;
+    };
+    let cell = |c: f32| (((c + 1.0) * 0.5 * MAP_SIZE as f32) as usize).min(MAP_SIZE - 1);
+    for (&value, light) in normalised.iter().zip(lights) {
+        let index = cell(light.y) * MAP_SIZE + cell(light.x);
+        // Two lights in one cell: keep the brighter, as one light's observation, not a sum.
+        map[index] = map[index].max(value);
+    }
+    true
+}
+
+/// A pixel's observations as its observation map holds them: each divided by the brightest
+/// (clamped to [0, 1]), a saturated one (NaN) as 1. `None` when no observation is positive
+/// and none saturated: the pixel is unlit.
+fn normalised_observations(values: &[f32]) -> Option<Vec<f32>> {
     let brightest = values
         .iter()
         .copied()
@@ -114,20 +130,18 @@ pub fn observation_map(values: &[f32], lights: &[Vector3<f32>], map: &mut [f32])
         .fold(0.0f32, f32::max);
     let saturated = values.iter().any(|v| v.is_nan());
     if brightest <= 0.0 && !saturated {
-        return false;
+        return None;
     }
-    let cell = |c: f32| (((c + 1.0) * 0.5 * MAP_SIZE as f32) as usize).min(MAP_SIZE - 1);
-    for (&value, light) in values.iter().zip(lights) {
-        let normalised = match value.is_nan() {
-            true => 1.0,
-            false if brightest > 0.0 => (value / brightest).clamp(0.0, 1.0),
-            false => 0.0,
-        };
-        let index = cell(light.y) * MAP_SIZE + cell(light.x);
-        // Two lights in one cell: keep the brighter, as one light's observation, not a sum.
-        map[index] = map[index].max(normalised);
-    }
-    true
+    Some(
+        values
+            .iter()
+            .map(|&value| match value.is_nan() {
+                true => 1.0,
+                false if brightest > 0.0 => (value / brightest).clamp(0.0, 1.0),
+                false => 0.0,
+            })
+            .collect(),
+    )
 }
 
 /// The network: observation map `[B, 1, 32, 32]` → unit normal `[B, 3]` (OpenCV frame).
@@ -438,29 +452,19 @@ struct MapInputs {
     lit: Vec<bool>,
 }
 
+/// One pixel's part of [`MapInputs`]: normalised values, light x, light y, lit.
+type PixelMapInputs = (Vec<f32>, Vec<f32>, Vec<f32>, bool);
+
 impl MapInputs {
     fn of(stack: &PsStack, chunk: &[usize]) -> Self {
         let lights = stack.images.len();
-        let per_pixel: Vec<(Vec<f32>, Vec<f32>, Vec<f32>, bool)> = chunk
+        let per_pixel: Vec<PixelMapInputs> = chunk
             .par_iter()
             .map(|&i| {
                 let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
-                let brightest = values
-                    .iter()
-                    .copied()
-                    .filter(|v| v.is_finite())
-                    .fold(0.0f32, f32::max);
-                let saturated = values.iter().any(|v| v.is_nan());
-                let lit = brightest > 0.0 || saturated;
-                let normalised = values
-                    .iter()
-                    .map(|&value| match value.is_nan() {
-                        _ if !lit => 0.0,
-                        true => 1.0,
-                        false if brightest > 0.0 => (value / brightest).clamp(0.0, 1.0),
-                        false => 0.0,
-                    })
-                    .collect();
+                let observed = normalised_observations(&values);
+                let lit = observed.is_some();
+                let normalised = observed.unwrap_or_else(|| vec![0.0; values.len()]);
                 let frame = stack.view_frame(i);
                 let (x, y) = stack
                     .lights_at(i)
