@@ -71,9 +71,9 @@ print(f"  per iteration {1000.0 * optimise / iterations:8.2f} ms over {iteration
 t = metrics.get("transfers", {})
 if t:
     print(
-        f"  per iteration: host→device {t['host_to_device_bytes'] / 1e6:.3f} MB in "
-        f"{t['uploads']:.1f} uploads, device→host {t['device_to_host_bytes'] / 1e3:.1f} kB, "
-        f"{t['syncs']:.1f} syncs"
+        f"  per iteration: host→device {t['host_to_device_bytes']:.0f} B in "
+        f"{t['uploads']:.1f} uploads, device→host {t['device_to_host_bytes']:.1f} B, "
+        f"{t['syncs']:.3f} syncs"
     )
 EOF
 done
