@@ -342,8 +342,14 @@ impl SceneField {
             .mean()
             .into_data()
             .try_to_vec::<f32>()
-            .map_or(0.0, |v| v[0]);
-        let last = self.sdf.last_mut().expect("f_θ has layers");
+            .ok()
+            .and_then(|v| v.first().copied())
+            .unwrap_or(0.0);
+        // An architecture without layers (only a corrupt checkpoint could name one) has no
+        // bias to shift.
+        let Some(last) = self.sdf.last_mut() else {
+            return self;
+        };
         if let Some(bias) = last.bias.take() {
             let values = bias
                 .val()
