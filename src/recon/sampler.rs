@@ -81,6 +81,7 @@ pub fn dilate(mask: &[bool], width: usize, height: usize, radius: usize) -> Vec<
 const POOLS: usize = 3;
 
 /// The host side of the tables, built once from the views and priors.
+#[derive(Default)]
 pub struct HostRayTables {
     origins: Vec<f32>,
     directions: Vec<f32>,
@@ -125,27 +126,8 @@ impl HostRayTables {
             bail!("the views have no lights");
         }
         let mut t = HostRayTables {
-            origins: Vec::new(),
-            directions: Vec::new(),
-            near: Vec::new(),
-            far: Vec::new(),
-            inside: Vec::new(),
-            ps_normals: Vec::new(),
-            ps_weight: Vec::new(),
-            mvs_points: Vec::new(),
-            mvs_weight: Vec::new(),
-            render_weight: Vec::new(),
-            intensity_row: Vec::new(),
-            intensities: Vec::new(),
-            intensity_valid: Vec::new(),
-            pool_members: Vec::new(),
-            pool_offset: Vec::new(),
-            pool_size: Vec::new(),
-            pool_pixels_per_draw: Vec::new(),
-            lights: Vec::new(),
-            light_count: Vec::new(),
             max_lights,
-            usable_views: Vec::new(),
+            ..HostRayTables::default()
         };
         let share = options.inside_ray_share.clamp(0.0, 1.0);
         let band_share = (1.0 - share) * 2.0 / 3.0;
@@ -275,29 +257,6 @@ impl HostRayTables {
     /// The views a batch may use.
     pub fn usable_views(&self) -> &[usize] {
         &self.usable_views
-    }
-
-    /// Bytes the tables take on the device.
-    pub fn device_bytes(&self) -> usize {
-        4 * (self.origins.len()
-            + self.directions.len()
-            + self.near.len()
-            + self.far.len()
-            + self.inside.len()
-            + self.ps_normals.len()
-            + self.ps_weight.len()
-            + self.mvs_points.len()
-            + self.mvs_weight.len()
-            + self.render_weight.len()
-            + self.intensity_row.len()
-            + self.intensities.len()
-            + self.intensity_valid.len()
-            + self.pool_members.len()
-            + self.pool_offset.len()
-            + self.pool_size.len()
-            + self.pool_pixels_per_draw.len()
-            + self.lights.len()
-            + self.light_count.len())
     }
 
     /// Uploads the tables to `device` (once per reconstruction).

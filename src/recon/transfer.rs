@@ -103,13 +103,8 @@ pub fn upload<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Devi
 
 /// Uploads integer indices to `device` (sent as 32-bit, what the backends' index type holds).
 pub fn upload_indices(values: Vec<i32>, device: &Device) -> Tensor<1, Int> {
-    let bytes = (values.len() * std::mem::size_of::<i32>()) as u64;
-    count(|c| {
-        c.host_to_device_bytes += bytes;
-        c.uploads += 1;
-    });
     let n = values.len();
-    Tensor::from_data(TensorData::new(values, [n]), device)
+    upload_ints(values, [n], device)
 }
 
 /// Uploads an integer tensor (row-major, `shape`; sent as 32-bit) to `device`.
