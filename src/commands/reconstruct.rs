@@ -19,7 +19,8 @@ use std::path::{Path, PathBuf};
 pub enum DeviceChoice {
     /// wgpu when the machine has a GPU device node, else the CPU (flex).
     Auto,
-    /// burn's wgpu backend.
+    /// burn's wgpu backend. The "on a GPU" defaults below apply only where wgpu finds a
+    /// graphics card; on a software driver (lavapipe) the CPU defaults apply.
     Wgpu,
     /// burn's flex backend (pure-Rust CPU).
     Cpu,
@@ -165,13 +166,19 @@ pub struct ReconstructArgs {
 /// Runs `rig reconstruct`.
 pub fn run(args: ReconstructArgs) -> Result<()> {
     let compute = args.device.resolve();
-    let gpu = compute == ComputeDevice::Wgpu;
+    let device = compute.device();
+    // Batch and grid sizes follow what the device is, not which backend drives it: wgpu on a
+    // software Vulkan driver (lavapipe) is a CPU, and the graphics-card sizes (a million
+    // points a batch, a 2²⁰-row hash level) only exhaust its memory there.
+    let card = crate::recon::transfer::is_graphics_card(&device);
+    if compute == ComputeDevice::Wgpu && !card {
+        tracing::info!("wgpu found no graphics card (a software driver): CPU-sized defaults");
+    }
     let (scan_dir, recon_dir, mesh_path) = resolve_paths(&args)?;
     // The scan folder (a DiLiGenT-MV folder's imported copy included) is locked for the whole
     // run, so it is not reconstructed while it is still being captured, or twice at once.
     let _lock = crate::store::ScanLock::acquire_if_writable(&scan_dir, "reconstruction")?;
-    let options = options_from_args(&args, gpu);
-    let device = compute.device();
+    let options = options_from_args(&args, compute, card);
     eprintln!(
         "reconstructing {} on {} ({:?} configuration, {} iterations) into {}",
         scan_dir.display(),
@@ -371,8 +378,14 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
     Ok((scan_dir, recon_dir, mesh_path))
 }
 
-/// The options, with defaults sized for the device.
-pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOptions {
+/// The options for running on `compute`, with defaults sized for a graphics card where `card`
+/// is set and for a CPU otherwise.
+pub fn options_from_args(
+    args: &ReconstructArgs,
+    compute: ComputeDevice,
+    card: bool,
+) -> ReconstructOptions {
+    let gpu = card;
     let (architecture, iterations, learning_rate) = match args.config {
         FieldConfig::Fast => (
             Architecture::fast(
@@ -391,11 +404,6 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
         render: !args.no_render_loss,
         mask: !args.no_mask_loss,
         eikonal: !args.no_eikonal,
-    };
-    let compute = if gpu {
-        ComputeDevice::Wgpu
-    } else {
-        ComputeDevice::Cpu
     };
     ReconstructOptions {
         downsample: args.downsample,
