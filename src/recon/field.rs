@@ -22,7 +22,8 @@
 //! in which the object fits the unit sphere; signed distances are in normalised units
 //! (multiply by `radius` for mm). Negative inside.
 
-use super::transfer;
+use super::{hash_kernel, transfer};
+use burn::backend::DispatchDevice;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softplus};
@@ -190,11 +191,16 @@ pub struct SceneField {
     log_beta: Param<Tensor<1>>,
     #[module(skip)]
     architecture: Architecture,
-    /// How the hash table's rows are read (see [`gather_rows`]): by `gather` on a graphics
-    /// card, by `select` on the CPU backends and software rasterizers, where `select`'s serial
-    /// backward measured faster (`benches/hash_gradient.rs`).
+    /// How the tensor-op encoding reads the hash table's rows (see [`gather_rows`]): by
+    /// `gather` on every cubecl device (wgpu, a graphics card or lavapipe alike), by `select`
+    /// on flex, where `select`'s serial backward measured faster.
     #[module(skip)]
     rows_by_gather: bool,
+    /// The hash grid's per-level table for the CubeCL kernels ([`hash_kernel`]), uploaded once;
+    /// `None` where they do not run (flex, no float atomics, no hash grid): the tensor-op
+    /// lookup then encodes.
+    #[module(skip)]
+    hash_kernel_levels: Option<Tensor<2, Int>>,
 }
 
 /// Smallest β, normalised units: keeps the density finite.
@@ -312,8 +318,15 @@ impl SceneField {
                 TensorData::new(vec![beta0], [1]),
                 device,
             )),
+            rows_by_gather: !matches!(
+                device.clone().inner().as_dispatch(),
+                DispatchDevice::Flex(_)
+            ),
+            hash_kernel_levels: architecture
+                .hash_grid()
+                .filter(|_| hash_kernel::kernels_available(device))
+                .map(|spec| hash_kernel::level_table(&spec, device)),
             architecture,
-            rows_by_gather: transfer::is_graphics_card(device),
         };
         field.centred_on_the_initial_sphere(device)
     }
@@ -409,20 +422,28 @@ impl SceneField {
         active_levels: usize,
         device: &Device,
     ) -> Tensor<2> {
-        let n = points.dims()[0];
         let x = points;
-        let encoded = match self.architecture.encoding {
-            Encoding::Fourier { octaves } => fourier(x.clone(), octaves),
-            Encoding::HashGrid(spec) => {
-                let (indices, weights) = hash_lookup(x.clone(), &spec, active_levels, device);
-                let rows = match self.rows_by_gather {
-                    true => gather_rows(self.hash_table.val(), indices),
-                    false => self.hash_table.val().select(0, indices),
-                } * weights;
-                let features: Tensor<2> = rows
-                    .reshape([n * spec.levels, 8, spec.features])
-                    .sum_dim(1)
-                    .reshape([n, spec.levels * spec.features]);
+        let encoded = match (self.architecture.encoding, &self.hash_kernel_levels) {
+            (Encoding::Fourier { octaves }, _) => fourier(x.clone(), octaves),
+            (Encoding::HashGrid(spec), Some(levels)) => {
+                let features = hash_kernel::encode(
+                    x.clone(),
+                    self.hash_table.val(),
+                    levels.clone(),
+                    &spec,
+                    active_levels,
+                );
+                Tensor::cat(vec![x.clone(), features], 1)
+            }
+            (Encoding::HashGrid(spec), None) => {
+                let features = tensor_op_encoding(
+                    x.clone(),
+                    self.hash_table.val(),
+                    &spec,
+                    active_levels,
+                    self.rows_by_gather,
+                    device,
+                );
                 Tensor::cat(vec![x.clone(), features], 1)
             }
         };
@@ -472,16 +493,43 @@ impl SceneField {
 }
 
 /// The rows `indices` (`[M]`) of `table` (`[rows, F]`), `[M, F]`, by `gather` rather than
-/// `select`: the two agree forward, but their backward passes differ on a GPU. `select`'s is
-/// burn-cubecl's `select_assign`, one thread per feature column looping over every index
-/// (2 threads for 10⁸ indices a step); `gather`'s is a scatter-add with one thread per value
-/// and atomic adds wherever the device adds floats atomically. On a CPU the serial loop wins:
-/// 268 ms against 443 ms on flex, 585 against 1044 ms on lavapipe, for 2²⁰ lookups
+/// `select`: the two agree forward, but their backward passes differ on a cubecl device.
+/// `select`'s is burn-cubecl's `select_assign`, one thread per feature column looping over
+/// every index (2 threads for 10⁸ indices a step); `gather`'s is a scatter-add with one thread
+/// per value and atomic adds wherever the device adds floats atomically.
+///
+/// On wgpu `select`'s backward is also **wrong** at the encoding's sizes: 2¹⁸ lookups into
+/// 2¹⁵ rows gave gradients off by up to 5.6 on a scale of 3 on lavapipe (burn-cubecl 0.22.1),
+/// while `gather`'s matched a host sum (the test below checks both at that size). On flex the
+/// serial loop is right and faster: 268 ms against 443 ms for 2²⁰ lookups
 /// (`benches/hash_gradient.rs`, this project's 2-core build machine).
 pub fn gather_rows(table: Tensor<2>, indices: Tensor<1, Int>) -> Tensor<2> {
     let m = indices.dims()[0];
     let features = table.dims()[1];
     table.gather(0, indices.reshape([m, 1]).expand([m, features]))
+}
+
+/// The hash encoding `[N, levels · F]` of `points` (`[N, 3]`) in tensor ops: the corner
+/// indices and weights of [`hash_lookup`], the table's rows read by `gather` (`by_gather`) or
+/// `select`, weighted and summed per level. It runs where the CubeCL kernels do not
+/// ([`hash_kernel::kernels_available`]), and is the reference the kernels are tested against.
+pub fn tensor_op_encoding(
+    points: Tensor<2>,
+    table: Tensor<2>,
+    spec: &HashGridSpec,
+    active_levels: usize,
+    by_gather: bool,
+    device: &Device,
+) -> Tensor<2> {
+    let n = points.dims()[0];
+    let (indices, weights) = hash_lookup(points, spec, active_levels, device);
+    let rows = match by_gather {
+        true => gather_rows(table, indices),
+        false => table.select(0, indices),
+    } * weights;
+    rows.reshape([n * spec.levels, 8, spec.features])
+        .sum_dim(1)
+        .reshape([n, spec.levels * spec.features])
 }
 
 /// `[x, sin(2^k π x), cos(2^k π x)]` for k < `octaves`.
@@ -826,15 +874,30 @@ mod tests {
 
     /// `gather_rows` against `select` (the reference), values and the table's gradient, on
     /// the autodiff twin of `device`, with repeated indices (rows several corners share).
-    fn check_gathered_rows_against_select(device: &Device) {
+    /// Reads table rows by `gather` (and, on flex, by `select`) at the hash encoding's scale
+    /// (2¹⁸ lookups into 2¹² rows, many repeats) and checks the rows and the table's gradient
+    /// against a host sum.
+    fn check_row_reads_against_the_host(device: &Device, by_select_too: bool) {
         let autodiff = device.clone().autodiff();
-        let (rows, features, m) = (64, 2, 3000);
+        let (rows, features, m) = (4096, 2, 1 << 18);
         let mut rng = StdRng::seed_from_u64(5);
         let values: Vec<f32> = (0..rows * features).map(|_| rng.random()).collect();
         let indices: Vec<i32> = (0..m).map(|_| rng.random_range(0..rows as i32)).collect();
         let upstream: Vec<f32> = (0..m * features).map(|_| rng.random()).collect();
-        let mut results = Vec::new();
-        for use_gather in [false, true] {
+        let mut expected_rows = Vec::with_capacity(m * features);
+        let mut expected_gradient = vec![0f64; rows * features];
+        for (k, &row) in indices.iter().enumerate() {
+            for f in 0..features {
+                expected_rows.push(values[row as usize * features + f]);
+                expected_gradient[row as usize * features + f] += upstream[k * features + f] as f64;
+            }
+        }
+        let methods: &[bool] = if by_select_too {
+            &[true, false]
+        } else {
+            &[true]
+        };
+        for &use_gather in methods {
             let table =
                 transfer::upload(values.clone(), [rows, features], &autodiff).require_grad();
             let index = transfer::upload_ints(indices.clone(), [m], &autodiff);
@@ -846,30 +909,32 @@ mod tests {
             let loss = (picked.clone() * weight).sum();
             let gradients = loss.backward();
             let gradient = table.grad(&gradients).expect("the table has a gradient");
-            results.push((
+            let method = if use_gather { "gather" } else { "select" };
+            assert_eq!(
                 transfer::read_values(picked.inner()).unwrap(),
-                transfer::read_values(gradient).unwrap(),
-            ));
-        }
-        let (reference, gathered) = (&results[0], &results[1]);
-        assert_eq!(reference.0, gathered.0, "forward");
-        for (k, (a, b)) in reference.1.iter().zip(&gathered.1).enumerate() {
-            assert!(
-                (a - b).abs() <= 1e-4 * a.abs().max(1.0),
-                "gradient {k}: {a} vs {b}"
+                expected_rows,
+                "{method}: rows"
             );
+            let gradient = transfer::read_values(gradient).unwrap();
+            for (k, (a, b)) in gradient.iter().zip(&expected_gradient).enumerate() {
+                assert!(
+                    (*a as f64 - b).abs() <= 1e-4 * b.abs().max(1.0),
+                    "{method}: gradient {k}: {a} vs the host's {b}"
+                );
+            }
         }
     }
 
     #[test]
-    fn gathered_rows_match_select_forward_and_backward_on_flex() {
-        check_gathered_rows_against_select(&Device::flex());
+    fn rows_read_by_gather_and_select_match_the_host_on_flex() {
+        check_row_reads_against_the_host(&Device::flex(), true);
     }
 
     #[test]
-    fn gathered_rows_match_select_forward_and_backward_on_wgpu() {
+    fn rows_read_by_gather_match_the_host_on_wgpu() {
+        // Only gather: select's backward is wrong on wgpu at this size (see `gather_rows`).
         if let Some(device) = crate::priors::cnn::wgpu_device_for_test("gather on wgpu") {
-            check_gathered_rows_against_select(&device);
+            check_row_reads_against_the_host(&device, false);
         }
     }
 }

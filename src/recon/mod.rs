@@ -13,6 +13,7 @@
 pub mod data;
 pub mod device_rng;
 pub mod field;
+pub mod hash_kernel;
 pub mod mesh;
 pub mod optimise;
 pub mod pipeline;
