@@ -37,8 +37,12 @@ use crate::chessboard::{apply, fit_homography, refine_corner};
 
 /// Largest distance between a marker corner and where the homography of both markers around
 /// a chessboard corner puts it, as a fraction of the marker's side in the image: farther, the
-/// two markers are not where the board has them (a false or misplaced detection).
-const MAX_PAIR_FIT_FRACTION: f64 = 0.04;
+/// two markers are not where the board has them (a false or misplaced detection, which is off
+/// by a square or more, about 1.6 marker sides on common boards). Rendered boards fit within
+/// 0.57 px (0.03 of the side); OpenCV's photographed tutorial board, with its phone lens's
+/// distortion and JPEG artefacts, within 1.21 px (0.055 of a 22 px side), so 0.04 refused one
+/// of its corners that OpenCV finds.
+const MAX_PAIR_FIT_FRACTION: f64 = 0.08;
 
 /// Floor of that distance, px: corner noise on small markers.
 const MIN_PAIR_FIT_TOLERANCE_PX: f64 = 1.0;
