@@ -191,7 +191,7 @@ pub struct QualityReport {
 /// A calibration refused for its quality, with every reason.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error(
-    "the chessboard views do not constrain the camera well enough:\n  - {}",
+    "the board views do not constrain the camera well enough:\n  - {}",
     problems.iter().map(ToString::to_string).collect::<Vec<_>>().join("\n  - ")
 )]
 pub struct QualityRefusal {
