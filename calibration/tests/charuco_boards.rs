@@ -48,6 +48,16 @@ const POSES: [(f64, f64, f64); 5] = [
     (-15.0, -50.0, 0.0),
 ];
 
+/// Poses tilted 55–60° off-axis (the angle between the board's normal and the optical axis),
+/// about x, y and between them.
+const STEEP_POSES: [(f64, f64, f64); 5] = [
+    (10.0, 55.0, 0.0),
+    (-5.0, 0.0, 58.0),
+    (0.0, 43.0, -43.0),
+    (20.0, -60.0, 0.0),
+    (-10.0, 0.0, -60.0),
+];
+
 /// What the test knows is visible in a rendered view.
 struct Truth {
     markers: HashSet<usize>,
@@ -214,52 +224,88 @@ fn occluder_over(scene: &Scene) -> (f64, f64, f64, f64) {
 
 #[test]
 fn rendered_boards_give_every_visible_corner_with_its_id_under_tilt_blur_noise_and_occlusion() {
-    type Condition = (&'static str, fn(&Scene, u64) -> Look);
-    let conditions: [Condition; 6] = [
-        ("clean", |_, _| Look::default()),
-        ("blur σ 1.5 px", |_, _| Look {
+    /// A condition: its name, its poses, whether the desk behind is cluttered, and its look.
+    type Condition = (
+        &'static str,
+        &'static [(f64, f64, f64)],
+        bool,
+        fn(&Scene, u64) -> Look,
+    );
+    let conditions: [Condition; 9] = [
+        ("clean", &POSES, false, |_, _| Look::default()),
+        ("tilt 55–60°", &STEEP_POSES, false, |_, _| {
+            Look::default()
+        }),
+        ("blur σ 1.5 px", &POSES, false, |_, _| Look {
             blur_sigma_px: 1.5,
             ..Look::default()
         }),
-        ("noise σ 0.03", |_, seed| Look {
+        ("noise σ 0.03", &POSES, false, |_, seed| Look {
             noise_sigma: 0.03,
             seed,
             ..Look::default()
         }),
-        ("blur 1.0 + noise 0.02", |_, seed| Look {
+        ("blur 1.0 + noise 0.02", &POSES, false, |_, seed| Look {
             blur_sigma_px: 1.0,
             noise_sigma: 0.02,
             seed,
             ..Look::default()
         }),
-        ("occluded", |scene, _| Look {
+        ("occluded", &POSES, false, |scene, _| Look {
             occluder: Some(occluder_over(scene)),
             ..Look::default()
         }),
-        ("occluded + blur 1.0 + noise 0.02", |scene, seed| Look {
-            blur_sigma_px: 1.0,
-            noise_sigma: 0.02,
-            occluder: Some(occluder_over(scene)),
-            seed,
+        (
+            "occluded + blur 1.0 + noise 0.02",
+            &POSES,
+            false,
+            |scene, seed| Look {
+                blur_sigma_px: 1.0,
+                noise_sigma: 0.02,
+                occluder: Some(occluder_over(scene)),
+                seed,
+            },
+        ),
+        ("clutter with decoy markers", &POSES, true, |_, _| {
+            Look::default()
         }),
+        (
+            "all: clutter, blur 1.0, noise 0.02, occluded",
+            &POSES,
+            true,
+            |scene, seed| Look {
+                blur_sigma_px: 1.0,
+                noise_sigma: 0.02,
+                occluder: Some(occluder_over(scene)),
+                seed,
+            },
+        ),
     ];
+    let other = Dictionary::predefined(DictionaryName::Aruco4x4_50).unwrap();
     let mut rows = Vec::new();
-    for (name, look) in conditions {
+    for (name, poses, clutter, look) in conditions {
         let mut tally = Tally::default();
-        for (k, &pose) in POSES.iter().enumerate() {
-            let scene = Scene::new(camera(), board(), pose, 420.0, (0.0, 0.0));
+        for (k, &pose) in poses.iter().enumerate() {
+            let mut scene = Scene::new(camera(), board(), pose, 420.0, (0.0, 0.0));
+            if clutter {
+                scene = scene.with_clutter(100 + k as u64, &other);
+            }
             let label = format!("{name}, pose {pose:?}");
             check_view(&label, &scene, look(&scene, k as u64 + 1), &mut tally);
         }
         rows.push((name, tally));
     }
     eprintln!(
-        "\n{:<34} {:>15} {:>15} {:>10} {:>10}",
-        "condition (5 poses, 0–50° tilt)", "markers f/v", "corners f/v", "mean px", "max px"
+        "\n{:<50} {:>15} {:>15} {:>10} {:>10}",
+        "condition (5 poses, 0–50° tilt unless said)",
+        "markers f/v",
+        "corners f/v",
+        "mean px",
+        "max px"
     );
     for (name, t) in &rows {
         eprintln!(
-            "{:<34} {:>15} {:>15} {:>10.3} {:>10.3}",
+            "{:<50} {:>15} {:>15} {:>10.3} {:>10.3}",
             name,
             format!("{}/{}", t.markers_found, t.markers_visible),
             format!("{}/{}", t.corners_found, t.corners_visible),
@@ -269,7 +315,7 @@ fn rendered_boards_give_every_visible_corner_with_its_id_under_tilt_blur_noise_a
     }
     // The occluder must really have hidden something, or the occlusion rows prove nothing.
     let clean = &rows[0].1;
-    let occluded = &rows[4].1;
+    let occluded = &rows[5].1;
     assert!(occluded.corners_visible < clean.corners_visible);
     assert!(occluded.corners_visible > clean.corners_visible / 3);
 }

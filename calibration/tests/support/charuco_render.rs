@@ -2,7 +2,9 @@
 //! need neither the simulator nor OpenCV: a pinhole camera's rays hit the board plane, each
 //! pixel straddling an edge is averaged over 8×8 sheared sub-samples (64 distinct x and y
 //! offsets, so the truth is not biased by a coarse sub-sample grid), then blur, an occluding
-//! rectangle and noise are applied as asked.
+//! rectangle and noise are applied as asked. The background behind the board is a flat grey or,
+//! with [`Scene::with_clutter`], a desk of random rectangles, dark squares and decoy ArUco
+//! markers (ids the board does not carry, and markers of another dictionary).
 
 use std::collections::HashMap;
 use std::f64::consts::TAU;
@@ -34,6 +36,70 @@ pub struct Scene {
     pub print: Print,
     /// Square (x, y) → marker id.
     marker_at: HashMap<(u32, u32), usize>,
+    /// What lies behind the board, image space, later patches on top.
+    background: Vec<Patch>,
+}
+
+/// One thing on the desk behind the board, an axis-aligned square or rectangle in the image.
+#[derive(Debug, Clone, Copy)]
+enum Patch {
+    Rectangle {
+        x0: f64,
+        y0: f64,
+        x1: f64,
+        y1: f64,
+        value: f32,
+    },
+    /// An ArUco marker of `n × n` bits (plus its black border), `size` px wide, light margin
+    /// of one cell around it.
+    Marker {
+        x0: f64,
+        y0: f64,
+        size: f64,
+        bits: u64,
+        n: u32,
+    },
+}
+
+impl Patch {
+    fn value_at(&self, x: f64, y: f64) -> Option<f32> {
+        match *self {
+            Patch::Rectangle {
+                x0,
+                y0,
+                x1,
+                y1,
+                value,
+            } => (x >= x0 && x < x1 && y >= y0 && y < y1).then_some(value),
+            Patch::Marker {
+                x0,
+                y0,
+                size,
+                bits,
+                n,
+            } => {
+                let cells = n + 2;
+                let cell = size / cells as f64;
+                let (u, v) = (x - x0, y - y0);
+                if u < -cell || v < -cell || u >= size + cell || v >= size + cell {
+                    return None;
+                }
+                if u < 0.0 || v < 0.0 || u >= size || v >= size {
+                    return Some(LIGHT);
+                }
+                let (column, row) = ((u / cell) as u32, (v / cell) as u32);
+                if column == 0 || row == 0 || column >= cells - 1 || row >= cells - 1 {
+                    return Some(DARK);
+                }
+                let index = (row - 1) * n + column - 1;
+                Some(if (bits >> (n * n - 1 - index)) & 1 == 1 {
+                    LIGHT
+                } else {
+                    DARK
+                })
+            }
+        }
+    }
 }
 
 /// How the view is degraded.
@@ -78,49 +144,113 @@ impl Scene {
             ),
             print: Print::Charuco,
             marker_at,
+            background: Vec::new(),
         }
+    }
+
+    /// The scene with a cluttered desk behind the board: 60 grey rectangles, 6 dark squares of
+    /// about the board's square size in the image, 6 decoy markers of the board's dictionary
+    /// with ids the board does not carry and 4 markers of `other` (another dictionary).
+    pub fn with_clutter(mut self, seed: u64, other: &calibration::aruco::Dictionary) -> Self {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let (width, height) = (self.camera.width as f64, self.camera.height as f64);
+        let square_px = self.camera.intrinsics.fx * self.board.square_mm()
+            / self.camera_from_board.translation.vector.z;
+        for _ in 0..60 {
+            let (w, h) = (rng.random_range(8.0..120.0), rng.random_range(8.0..120.0));
+            let (x0, y0) = (rng.random_range(-w..width), rng.random_range(-h..height));
+            self.background.push(Patch::Rectangle {
+                x0,
+                y0,
+                x1: x0 + w,
+                y1: y0 + h,
+                value: rng.random_range(0.05..0.95),
+            });
+        }
+        for _ in 0..6 {
+            let side = square_px * rng.random_range(0.8..1.2);
+            let (x0, y0) = (rng.random_range(0.0..width), rng.random_range(0.0..height));
+            self.background.push(Patch::Rectangle {
+                x0,
+                y0,
+                x1: x0 + side,
+                y1: y0 + side,
+                value: DARK,
+            });
+        }
+        let own = self.board.dictionary().clone();
+        let mut decoys = Vec::new();
+        for _ in 0..6 {
+            decoys.push((
+                &own,
+                rng.random_range(self.board.marker_count()..own.markers.len()),
+            ));
+        }
+        for _ in 0..4 {
+            decoys.push((other, rng.random_range(0..other.markers.len())));
+        }
+        for (dictionary, id) in decoys {
+            let size = square_px * rng.random_range(0.6..1.0);
+            self.background.push(Patch::Marker {
+                x0: rng.random_range(0.0..width - size),
+                y0: rng.random_range(0.0..height - size),
+                size,
+                bits: dictionary.markers[id],
+                n: dictionary.marker_size,
+            });
+        }
+        self
+    }
+
+    /// What the desk shows at image position `pixel` behind the board.
+    fn background_at(&self, pixel: Point2<f64>) -> f32 {
+        self.background
+            .iter()
+            .rev()
+            .find_map(|patch| patch.value_at(pixel.x, pixel.y))
+            .unwrap_or(BACKGROUND)
     }
 
     pub fn project(&self, point: &Point3<f64>) -> Option<Point2<f64>> {
         self.camera.project(&(self.camera_from_board * point))
     }
 
-    /// The board's reflectance at board point (x, y), mm; a light margin of one square, then
-    /// background.
-    fn board_value(&self, x: f64, y: f64) -> f32 {
+    /// The board's reflectance at board point (x, y), mm, with a light margin of one square;
+    /// `None` beyond it (the background shows).
+    fn board_value(&self, x: f64, y: f64) -> Option<f32> {
         let s = self.board.square_mm();
         let (sx, sy) = self.board.squares();
         let (i, j) = ((x / s).floor(), (y / s).floor());
         if i < 0.0 || j < 0.0 || i >= sx as f64 || j >= sy as f64 {
             let beyond = (-x).max(x - sx as f64 * s).max(-y).max(y - sy as f64 * s);
-            return if beyond < s { LIGHT } else { BACKGROUND };
+            return (beyond < s).then_some(LIGHT);
         }
         let (i, j) = (i as u32, j as u32);
         if (i + j) % 2 == 0 {
-            return DARK;
+            return Some(DARK);
         }
         let Some(&id) = self.marker_at.get(&(i, j)) else {
-            return LIGHT;
+            return Some(LIGHT);
         };
         if self.print == Print::PlainChessboard {
-            return LIGHT;
+            return Some(LIGHT);
         }
         let m = self.board.marker_mm();
         let quiet = (s - m) / 2.0;
         let (u, v) = (x - i as f64 * s - quiet, y - j as f64 * s - quiet);
         if u < 0.0 || v < 0.0 || u >= m || v >= m {
-            return LIGHT;
+            return Some(LIGHT);
         }
         let dictionary = self.board.dictionary();
         let n = dictionary.marker_size;
         let cells = n + 2;
         let (column, row) = ((u / m * cells as f64) as u32, (v / m * cells as f64) as u32);
         if column == 0 || row == 0 || column >= cells - 1 || row >= cells - 1 {
-            return DARK;
+            return Some(DARK);
         }
         let index = (row - 1) * n + column - 1;
         let bit = (dictionary.markers[id] >> (n * n - 1 - index)) & 1;
-        if bit == 1 { LIGHT } else { DARK }
+        Some(if bit == 1 { LIGHT } else { DARK })
     }
 
     /// What the pixel position sees.
@@ -130,16 +260,17 @@ impl Scene {
         let origin = self.camera_from_board.translation.vector;
         let denominator = normal.dot(&ray);
         if denominator.abs() < 1e-12 {
-            return BACKGROUND;
+            return self.background_at(pixel);
         }
         let distance = normal.dot(&origin) / denominator;
         if distance <= 0.0 {
-            return BACKGROUND;
+            return self.background_at(pixel);
         }
         let on_board = self
             .camera_from_board
             .inverse_transform_point(&Point3::from(ray * distance));
         self.board_value(on_board.x, on_board.y)
+            .unwrap_or_else(|| self.background_at(pixel))
     }
 }
 
