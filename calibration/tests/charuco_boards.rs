@@ -282,6 +282,7 @@ fn rendered_boards_give_every_visible_corner_with_its_id_under_tilt_blur_noise_a
         ),
     ];
     let other = Dictionary::predefined(DictionaryName::Aruco4x4_50).unwrap();
+    let mut decoys_seen = 0;
     let mut rows = Vec::new();
     for (name, poses, clutter, look) in conditions {
         let mut tally = Tally::default();
@@ -291,7 +292,17 @@ fn rendered_boards_give_every_visible_corner_with_its_id_under_tilt_blur_noise_a
                 scene = scene.with_clutter(100 + k as u64, &other);
             }
             let label = format!("{name}, pose {pose:?}");
-            check_view(&label, &scene, look(&scene, k as u64 + 1), &mut tally);
+            let look = look(&scene, k as u64 + 1);
+            check_view(&label, &scene, look, &mut tally);
+            if clutter {
+                // The decoys are there to be seen: the marker detector finds some of them, and
+                // check_view has shown none reached the board's detection.
+                let image = render(&scene, look);
+                decoys_seen += detect_markers(&image, scene.board.dictionary())
+                    .iter()
+                    .filter(|m| m.id >= scene.board.marker_count())
+                    .count();
+            }
         }
         rows.push((name, tally));
     }
@@ -318,6 +329,8 @@ fn rendered_boards_give_every_visible_corner_with_its_id_under_tilt_blur_noise_a
     let occluded = &rows[5].1;
     assert!(occluded.corners_visible < clean.corners_visible);
     assert!(occluded.corners_visible > clean.corners_visible / 3);
+    eprintln!("decoy markers of the board's dictionary seen in the clutter: {decoys_seen}");
+    assert!(decoys_seen > 0, "the clutter rows had no decoy to resist");
 }
 
 #[test]

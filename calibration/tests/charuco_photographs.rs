@@ -228,7 +228,8 @@ fn views(names: &[&str]) -> Vec<BoardView> {
         .collect()
 }
 
-/// Four views of one board, all tilted about the same 21–25°, constrain the camera poorly:
+/// Four views of one board, the paper turned on the desk under a phone held the same way (the
+/// board normals within 3.9° of each other in the camera frame), constrain the camera poorly:
 /// OpenCV's own fit gives fx 457 ± 16 px and cy 276 ± 11 px, and holding k3 at 0 moves fx to
 /// 326 px for 0.001 px more RMS. Intrinsics from them cannot be compared to the 0.5 %
 /// and 1.5 px (the chessboard photographs in `real_photographs.rs` are where that is shown).
