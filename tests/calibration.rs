@@ -488,6 +488,50 @@ fn a_set_that_cannot_constrain_the_distortion_is_refused_with_the_reason() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A photographed ChArUco board through the command a user runs, with the board given on the
+/// command line: OpenCV's tutorial photographs (calibration/tests/data/opencv-charuco, 5×7
+/// squares of 40 mm, 20 mm markers of 6X6_250, tilted 21–25°) give every corner of every
+/// view, and since the paper was only turned on the desk between them, the command refuses
+/// the set naming the principal point, shows where the corners fell and writes nothing.
+#[test]
+fn a_photographed_charuco_board_is_found_and_its_too_similar_views_refused_through_the_cli() {
+    let dir = temp_dir("charuco-photographs");
+    let photographs =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("calibration/tests/data/opencv-charuco");
+    let images = photographs.join("img_0*.jpg");
+    let mut args = vec![
+        "calibrate",
+        "intrinsics",
+        "--images",
+        images.to_str().unwrap(),
+        "--board",
+        "charuco",
+        "--squares",
+        "5x7",
+        "--square",
+        "40",
+        "--marker",
+        "20",
+        "--dictionary",
+        "6x6_250",
+    ];
+    let stderr = rig_failing(&args, &dir);
+    assert!(
+        stderr.contains("the principal point is not constrained"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("where the corners fell"), "{stderr}");
+    assert!(!dir.join("calibration.toml").exists(), "{stderr}");
+    args.extend(["--accept-poor-coverage", "--json"]);
+    let (stdout, _) = rig(&args, &dir);
+    let result = json(&stdout);
+    assert_eq!(result["images_found"], 4, "{result}");
+    for image in result["images"].as_array().unwrap() {
+        assert_eq!(image["corners"], 24, "{image}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A ChArUco board (7×5 squares of 30 mm, 22 mm markers of 5X5_100) through the command a
 /// user runs: views tilted every way, some running out of the image, some partly covered,
 /// calibrate a 960×720 camera with barrel distortion to within the bounds, and the
