@@ -47,12 +47,24 @@ impl DeviceChoice {
 Examples:
   rig reconstruct scans/cup/20261213-101500                 mesh into scans/cup/…/recon/
   rig reconstruct scans/cup/20261213-101500 --config paper  the paper's MLP (needs a GPU)
-  rig reconstruct scans/cup/… --no-render-loss --no-mask-loss   an ablation (paper, Table 3)
+  rig reconstruct scans/cup/… --paper                     every setting of the paper
+  rig reconstruct scans/cup/… --paper --no-render-loss --no-mask-loss   an ablation (Table 3)
   rig reconstruct /data/DiLiGenT-MV/mvpmsData/bearPNG --out bear/mesh.ply
 An interrupted run continues from recon/checkpoint.* when started again with the same
 settings (--restart ignores it). On a CPU the defaults are sized for a reduced scan
 (12 views × 24 lights, ~200×160) in about ten minutes; a GPU gets the full batch.")]
 pub struct ReconstructArgs {
+    /// Every setting of the paper (sections 3–4) at once: the 8×256 MLP (`--config paper`),
+    /// learning rate 1e-4, 1024 rays from every view per batch, one random light per
+    /// iteration, the one-sided mask term with λ_m 0.1, rays drawn uniformly over each image,
+    /// β as learned, 100 MC-dropout passes without test-time rotation, and MVS on the
+    /// per-pixel median image. Flags that would change one of these are refused beside it;
+    /// the ablation flags (`--no-*-loss`, `--no-uncertainty`) combine with it.
+    #[arg(long, conflicts_with_all = [
+        "config", "learning_rate", "rays", "views_per_batch", "single_light",
+        "mask_outside_only", "lambda_mask", "mc_samples", "inside_ray_share", "final_beta",
+    ])]
+    pub paper: bool,
     /// A scan-store folder, or a DiLiGenT-MV object folder (Calib_Results.mat, view_01/ …).
     pub dir: PathBuf,
     /// The mesh to write (binary PLY; an OBJ is written beside it). Default: DIR/recon/mesh.ply
@@ -180,10 +192,11 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     let _lock = crate::store::ScanLock::acquire_if_writable(&scan_dir, "reconstruction")?;
     let options = options_from_args(&args, compute, card);
     eprintln!(
-        "reconstructing {} on {} ({:?} configuration, {} iterations) into {}",
+        "reconstructing {} on {} ({:?} configuration{}, {} iterations) into {}",
         scan_dir.display(),
         options.device_name,
-        args.config,
+        options.config,
+        if args.paper { ", the paper's settings" } else { "" },
         options.optimise.iterations,
         recon_dir.display()
     );
@@ -386,7 +399,13 @@ pub fn options_from_args(
     card: bool,
 ) -> ReconstructOptions {
     let gpu = card;
-    let (architecture, iterations, learning_rate) = match args.config {
+    let paper = args.paper;
+    let config = if paper {
+        FieldConfig::Paper
+    } else {
+        args.config
+    };
+    let (architecture, iterations, learning_rate) = match config {
         FieldConfig::Fast => (
             Architecture::fast(
                 args.hash_table_log2.unwrap_or(if gpu { 19 } else { 16 }),
@@ -396,7 +415,11 @@ pub fn options_from_args(
             if gpu { 3000 } else { 800 },
             5e-3,
         ),
-        FieldConfig::Paper => (Architecture::paper(), 10_000, 5e-4),
+        FieldConfig::Paper => (
+            Architecture::paper(),
+            10_000,
+            if paper { 1e-4 } else { 5e-4 },
+        ),
     };
     let terms = LossTerms {
         mvs: !args.no_mvs_loss,
@@ -408,35 +431,38 @@ pub fn options_from_args(
     ReconstructOptions {
         downsample: args.downsample,
         architecture,
-        config: args.config,
+        config,
         optimise: OptimiseOptions {
             iterations: args.iters.unwrap_or(iterations),
-            rays_per_view: args.rays.unwrap_or(if gpu { 1024 } else { 64 }),
+            rays_per_view: args.rays.unwrap_or(if gpu || paper { 1024 } else { 64 }),
             // The paper draws each batch from one view (VolSDF's one image per step); the
             // hash grid trains faster on rays from a few views at once.
-            views_per_batch: args.views_per_batch.unwrap_or(match args.config {
-                FieldConfig::Paper => 1,
-                FieldConfig::Fast => 4,
+            // The paper preset: 1024 rays from every view.
+            views_per_batch: args.views_per_batch.unwrap_or(match (paper, config) {
+                (true, _) => 0,
+                (false, FieldConfig::Paper) => 1,
+                (false, FieldConfig::Fast) => 4,
             }),
             samples: args.samples.unwrap_or(if gpu { 64 } else { 24 }),
             coarse_samples: if gpu { 64 } else { 48 },
             eikonal_points: if gpu { 8192 } else { 512 },
             learning_rate: args.learning_rate.unwrap_or(learning_rate),
-            lambda_mask: args.lambda_mask,
+            lambda_mask: if paper { 0.1 } else { args.lambda_mask },
             lambda_eikonal: args.lambda_eikonal,
             terms,
-            single_light: args.single_light,
+            single_light: args.single_light || paper,
             fd_step: 2e-3,
             seed: args.seed,
-            final_beta: args.final_beta,
-            inside_ray_share: args.inside_ray_share,
-            mask_inside: !args.mask_outside_only,
+            final_beta: if paper { 0.0 } else { args.final_beta },
+            inside_ray_share: if paper { 0.0 } else { args.inside_ray_share },
+            mask_inside: !(args.mask_outside_only || paper),
         },
         priors: PriorOptions {
             ps: args.ps,
             cnn: CnnOptions {
-                mc_samples: args.mc_samples,
+                mc_samples: if paper { 100 } else { args.mc_samples },
                 tau: args.tau_ps,
+                rotate_passes: !paper,
                 ..CnnOptions::default()
             },
             compute,
@@ -444,7 +470,11 @@ pub fn options_from_args(
                 tau: args.tau_mvs,
                 ..MvsOptions::default()
             },
-            mvs_image: MvsImage::Albedo,
+            mvs_image: if paper {
+                MvsImage::Median
+            } else {
+                MvsImage::Albedo
+            },
             skip_mvs: args.no_mvs_loss,
             skip_ps: args.no_ps_loss,
         },
@@ -456,5 +486,67 @@ pub fn options_from_args(
             ComputeDevice::Wgpu => "wgpu".into(),
             ComputeDevice::Cpu => "cpu (flex)".into(),
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cli::{Cli, Command};
+    use clap::Parser;
+
+    fn parse(extra: &[&str]) -> Result<ReconstructArgs, clap::Error> {
+        let mut argv = vec!["rig", "reconstruct", "scan"];
+        argv.extend_from_slice(extra);
+        match Cli::try_parse_from(argv)?.command {
+            Command::Reconstruct(args) => Ok(args),
+            other => panic!("parsed as {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_paper_preset_sets_every_setting_of_the_paper() {
+        let args = parse(&["--paper"]).unwrap();
+        for card in [false, true] {
+            let options = options_from_args(&args, ComputeDevice::Cpu, card);
+            assert_eq!(options.config, FieldConfig::Paper);
+            assert_eq!(options.architecture, Architecture::paper());
+            let optimise = &options.optimise;
+            assert_eq!(optimise.learning_rate, 1e-4);
+            assert_eq!(optimise.rays_per_view, 1024);
+            assert_eq!(optimise.views_per_batch, 0, "every view in each batch");
+            assert!(optimise.single_light);
+            assert!(!optimise.mask_inside, "the one-sided mask term");
+            assert_eq!(optimise.lambda_mask, 0.1);
+            assert_eq!(optimise.inside_ray_share, 0.0, "rays uniform over the image");
+            assert_eq!(optimise.final_beta, 0.0, "β as learned");
+            assert_eq!(options.priors.cnn.mc_samples, 100);
+            assert!(!options.priors.cnn.rotate_passes);
+            assert_eq!(options.priors.mvs_image, MvsImage::Median);
+        }
+        // The ablations combine with it; a flag that would change one of its settings does not.
+        let ablation = parse(&["--paper", "--no-render-loss", "--no-mask-loss"]).unwrap();
+        let options = options_from_args(&ablation, ComputeDevice::Cpu, false);
+        assert!(!options.optimise.terms.render && !options.optimise.terms.mask);
+        for conflicting in [
+            &["--paper", "--mc-samples", "10"][..],
+            &["--paper", "--config", "fast"],
+            &["--paper", "--lambda-mask", "0.5"],
+            &["--paper", "--rays", "64"],
+        ] {
+            let error = parse(conflicting).unwrap_err();
+            assert_eq!(error.kind(), clap::error::ErrorKind::ArgumentConflict);
+        }
+    }
+
+    #[test]
+    fn without_the_preset_the_defaults_stay_this_projects() {
+        let options = options_from_args(&parse(&[]).unwrap(), ComputeDevice::Cpu, false);
+        assert_eq!(options.config, FieldConfig::Fast);
+        assert_eq!(options.optimise.rays_per_view, 64);
+        assert_eq!(options.optimise.views_per_batch, 4);
+        assert!(options.optimise.mask_inside);
+        assert_eq!(options.priors.mvs_image, MvsImage::Albedo);
+        assert!(options.priors.cnn.rotate_passes);
     }
 }
