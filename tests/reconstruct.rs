@@ -88,6 +88,7 @@ fn options(iterations: usize) -> ReconstructOptions {
             mvs_image: MvsImage::Albedo,
             skip_mvs: false,
             skip_ps: false,
+            use_uncertainty: true,
         },
         mesh_resolution: 64,
         resume: true,

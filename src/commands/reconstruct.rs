@@ -135,6 +135,11 @@ pub struct ReconstructArgs {
     /// Turn the Eikonal term off.
     #[arg(long)]
     pub no_eikonal: bool,
+    /// The paper's "without uncertainty" ablation (Table 3): every estimated normal and every
+    /// geometrically consistent depth counts as confident, whatever its variance (τ_ps) or
+    /// probability (τ_mvs).
+    #[arg(long)]
+    pub no_uncertainty: bool,
     /// λ_m, the mask term's weight (the paper's is 0.1, for its one-sided term).
     #[arg(long, default_value_t = 0.5)]
     pub lambda_mask: f64,
@@ -196,7 +201,11 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         scan_dir.display(),
         options.device_name,
         options.config,
-        if args.paper { ", the paper's settings" } else { "" },
+        if args.paper {
+            ", the paper's settings"
+        } else {
+            ""
+        },
         options.optimise.iterations,
         recon_dir.display()
     );
@@ -477,6 +486,7 @@ pub fn options_from_args(
             },
             skip_mvs: args.no_mvs_loss,
             skip_ps: args.no_ps_loss,
+            use_uncertainty: !args.no_uncertainty,
         },
         mesh_resolution: args.resolution.unwrap_or(if gpu { 512 } else { 192 }),
         resume: !args.restart,
@@ -518,7 +528,10 @@ mod tests {
             assert!(optimise.single_light);
             assert!(!optimise.mask_inside, "the one-sided mask term");
             assert_eq!(optimise.lambda_mask, 0.1);
-            assert_eq!(optimise.inside_ray_share, 0.0, "rays uniform over the image");
+            assert_eq!(
+                optimise.inside_ray_share, 0.0,
+                "rays uniform over the image"
+            );
             assert_eq!(optimise.final_beta, 0.0, "β as learned");
             assert_eq!(options.priors.cnn.mc_samples, 100);
             assert!(!options.priors.cnn.rotate_passes);
@@ -528,6 +541,13 @@ mod tests {
         let ablation = parse(&["--paper", "--no-render-loss", "--no-mask-loss"]).unwrap();
         let options = options_from_args(&ablation, ComputeDevice::Cpu, false);
         assert!(!options.optimise.terms.render && !options.optimise.terms.mask);
+        assert!(options.priors.use_uncertainty);
+        let without = parse(&["--paper", "--no-uncertainty"]).unwrap();
+        assert!(
+            !options_from_args(&without, ComputeDevice::Cpu, false)
+                .priors
+                .use_uncertainty
+        );
         for conflicting in [
             &["--paper", "--mc-samples", "10"][..],
             &["--paper", "--config", "fast"],

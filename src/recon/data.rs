@@ -101,6 +101,10 @@ pub struct PriorOptions {
     pub skip_mvs: bool,
     /// Skip photometric stereo (no PS term): every c_ps is 0.
     pub skip_ps: bool,
+    /// Weigh the priors by their uncertainty (the method). Off, every estimated normal and
+    /// every geometrically consistent depth counts as confident whatever its variance or
+    /// probability: the paper's "without uncertainty" ablation (Table 3).
+    pub use_uncertainty: bool,
 }
 
 /// Both priors of every view and the seconds each took.
@@ -146,9 +150,12 @@ pub fn compute_priors(
             match &cnn {
                 Some(cnn) => {
                     let estimate = cnn.estimate(&view.stack, &options.cnn)?;
+                    prior.ps_confident = match options.use_uncertainty {
+                        true => estimate.confident,
+                        false => estimate.map.normals.iter().map(|n| n[2] != 0.0).collect(),
+                    };
                     prior.ps_normals = estimate.map.normals;
                     prior.ps_variance = estimate.variance;
-                    prior.ps_confident = estimate.confident;
                 }
                 None => {
                     let map = match options.ps {
@@ -174,7 +181,9 @@ pub fn compute_priors(
                     .iter()
                     .zip(consistent)
                     .zip(&map.depth_mm)
-                    .map(|((&c, &ok), &d)| ok && d > 0.0 && c >= options.mvs.tau)
+                    .map(|((&c, &ok), &d)| {
+                        ok && d > 0.0 && (c >= options.mvs.tau || !options.use_uncertainty)
+                    })
                     .collect();
                 prior.depth_mm = map.depth_mm.clone();
                 prior.mvs_confidence = map.confidence.clone();

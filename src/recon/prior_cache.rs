@@ -225,6 +225,7 @@ mod tests {
             mvs_image: crate::priors::mvs::MvsImage::Albedo,
             skip_mvs: false,
             skip_ps: false,
+            use_uncertainty: true,
         };
         let key = cache_key(&views, &options, 1);
         let stored = vec![priors(12), priors(12)];
