@@ -285,11 +285,41 @@ mod kernels {
     }
 }
 
-/// Launch geometry for one unit per (point, level).
-fn launch_geometry(tensor: &CubeTensor, units: usize) -> (CubeCount, CubeDim) {
-    let cube_dim = CubeDim::new(&tensor.client, units);
-    let cube_count = calculate_cube_count_elemwise(&tensor.client, units, cube_dim);
-    (cube_count, cube_dim)
+/// What both kernels launch with: the points and the level table made contiguous, one unit
+/// per (point, level), and the float and integer element types.
+struct PerPointAndLevel {
+    points: CubeTensor,
+    levels: CubeTensor,
+    point_count: usize,
+    level_count: usize,
+    cube_count: CubeCount,
+    cube_dim: CubeDim,
+    element_types: [ElemType; 2],
+}
+
+impl PerPointAndLevel {
+    fn new(points: CubeTensor, levels: CubeTensor) -> Self {
+        let points = into_contiguous(points);
+        let levels = into_contiguous(levels);
+        let point_count = points.meta.shape()[0];
+        let level_count = levels.meta.shape()[0];
+        let units = point_count * level_count;
+        let cube_dim = CubeDim::new(&points.client, units);
+        let cube_count = calculate_cube_count_elemwise(&points.client, units, cube_dim);
+        let element_types = [
+            burn::backend::cubecl::dtype_to_storage_type(points.dtype),
+            burn::backend::cubecl::dtype_to_storage_type(levels.dtype),
+        ];
+        Self {
+            points,
+            levels,
+            point_count,
+            level_count,
+            cube_count,
+            cube_dim,
+            element_types,
+        }
+    }
 }
 
 impl HashGridOps for CubeBackend {
@@ -300,34 +330,26 @@ impl HashGridOps for CubeBackend {
         log2_table: u32,
         active_levels: u32,
     ) -> FloatTensor<Self> {
-        let points = into_contiguous(points);
+        let launch = PerPointAndLevel::new(points, levels);
         let table = into_contiguous(table);
-        let levels = into_contiguous(levels);
-        let point_count = points.meta.shape()[0];
-        let level_count = levels.meta.shape()[0];
         let channels = table.meta.shape()[1];
-        let (float_dtype, int_dtype) = (points.dtype, levels.dtype);
         let output = empty_device_contiguous_dtype(
-            points.client.clone(),
-            points.device.clone(),
-            [point_count, level_count * channels].into(),
-            float_dtype,
+            launch.points.client.clone(),
+            launch.points.device.clone(),
+            [launch.point_count, launch.level_count * channels].into(),
+            launch.points.dtype,
         );
-        let (cube_count, cube_dim) = launch_geometry(&points, point_count * level_count);
         kernels::hash_encode_kernel::launch(
-            &points.client.clone(),
-            cube_count,
-            cube_dim,
-            points.into_tensor_arg(),
+            &launch.points.client.clone(),
+            launch.cube_count,
+            launch.cube_dim,
+            launch.points.into_tensor_arg(),
             table.into_tensor_arg(),
-            levels.into_tensor_arg(),
+            launch.levels.into_tensor_arg(),
             output.clone().into_tensor_arg(),
             log2_table,
             active_levels,
-            [
-                burn::backend::cubecl::dtype_to_storage_type(float_dtype),
-                burn::backend::cubecl::dtype_to_storage_type(int_dtype),
-            ],
+            launch.element_types,
         );
         output
     }
@@ -340,34 +362,26 @@ impl HashGridOps for CubeBackend {
         active_levels: u32,
         table_rows: usize,
     ) -> FloatTensor<Self> {
-        let points = into_contiguous(points);
+        let launch = PerPointAndLevel::new(points, levels);
         let output_grad = into_contiguous(output_grad);
-        let levels = into_contiguous(levels);
-        let point_count = points.meta.shape()[0];
-        let level_count = levels.meta.shape()[0];
-        let channels = output_grad.meta.shape()[1] / level_count.max(1);
-        let (float_dtype, int_dtype) = (output_grad.dtype, levels.dtype);
+        let channels = output_grad.meta.shape()[1] / launch.level_count.max(1);
         let table_grad = zeros_client(
-            points.client.clone(),
-            points.device.clone(),
+            launch.points.client.clone(),
+            launch.points.device.clone(),
             [table_rows, channels].into(),
-            float_dtype,
+            output_grad.dtype,
         );
-        let (cube_count, cube_dim) = launch_geometry(&points, point_count * level_count);
         kernels::hash_table_grad_kernel::launch(
-            &points.client.clone(),
-            cube_count,
-            cube_dim,
-            points.into_tensor_arg(),
+            &launch.points.client.clone(),
+            launch.cube_count,
+            launch.cube_dim,
+            launch.points.into_tensor_arg(),
             output_grad.into_tensor_arg(),
-            levels.into_tensor_arg(),
+            launch.levels.into_tensor_arg(),
             table_grad.clone().into_tensor_arg(),
             log2_table,
             active_levels,
-            [
-                burn::backend::cubecl::dtype_to_storage_type(float_dtype),
-                burn::backend::cubecl::dtype_to_storage_type(int_dtype),
-            ],
+            launch.element_types,
         );
         table_grad
     }
