@@ -19,11 +19,11 @@
 
 use crate::mesh::MaskedView;
 use anyhow::{Result, bail};
+use formats::bvh::{MeshBvh, Ray};
+use formats::mesh::TriangleMesh;
 use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;
 use serde_json::{Map, Value, json};
-use sim::bvh::{MeshBvh, Ray};
-use sim::mesh::TriangleMesh;
 
 /// The thresholds every evaluation reports besides the requested one, mm (DESIGN.md).
 pub const STANDARD_TAUS_MM: [f64; 3] = [0.5, 1.0, 2.0];

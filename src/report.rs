@@ -473,7 +473,7 @@ fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -
             confidence_image(&dir.join("mvs_confidence.png")).and_then(|im| data_uri(&shrink(im))),
             "MVS confidence",
         ));
-        let depth = sim::npy::read_f32(&dir.join("depth.npy"))
+        let depth = formats::npy::read_f32(&dir.join("depth.npy"))
             .ok()
             .and_then(|(shape, data)| match shape.as_slice() {
                 [h, w] => depth_image(*w as u32, *h as u32, &data),
@@ -499,7 +499,7 @@ fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -
 /// from the turntable angle `azimuth_deg`, with the simulator's ray tracer. The mesh is
 /// centred and scaled to fill the frame.
 pub fn render_mesh_view(
-    mesh: &sim::mesh::TriangleMesh,
+    mesh: &formats::mesh::TriangleMesh,
     azimuth_deg: f64,
     (width, height): (u32, u32),
 ) -> Option<GrayImage> {
@@ -531,7 +531,7 @@ pub fn render_mesh_view(
 fn mesh_section(recon: &Path) -> String {
     let mut html = String::from("<h2>Mesh</h2>\n");
     let path = recon.join("mesh.ply");
-    let mesh = match sim::mesh::TriangleMesh::load(&path) {
+    let mesh = match formats::mesh::TriangleMesh::load(&path) {
         Ok(mesh) => mesh,
         Err(e) => {
             html.push_str(&not_available(&format!("recon/mesh.ply ({e})")));

@@ -23,7 +23,7 @@
 
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
-use image::{ImageBuffer, ImageEncoder, Luma};
+use formats::png16::encode_png16;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::fs::{File, OpenOptions};
@@ -1131,58 +1131,6 @@ fn sync_dir(dir: &Path) -> Result<()> {
         .with_context(|| format!("cannot sync folder {}", dir.display()))
 }
 
-/// 16-bit grayscale PNG, fast compression (frames are noisy; stronger compression buys little
-/// and costs the capture throughput).
-pub fn encode_png16(width: u32, height: u32, samples: &[u16]) -> Result<Vec<u8>> {
-    encode_png16_channels(width, height, 1, samples)
-}
-
-/// 16-bit PNG of a mono (`channels` 1) or interleaved RGB (`channels` 3) frame — a colour
-/// camera's frames are stored as 16-bit RGB; [`ScanFolder::read_frame`] reads them as the mean
-/// of the channels, as DiLiGenT's RGB images are used, and [`ScanFolder::read_frame_rgb`] per
-/// channel.
-pub fn encode_png16_channels(
-    width: u32,
-    height: u32,
-    channels: u8,
-    samples: &[u16],
-) -> Result<Vec<u8>> {
-    let colour = match channels {
-        1 => image::ExtendedColorType::L16,
-        3 => image::ExtendedColorType::Rgb16,
-        n => bail!("a frame of {n} channels cannot be stored (1 or 3)"),
-    };
-    if samples.len() != (width * height) as usize * channels as usize {
-        bail!(
-            "{} samples for a {width}×{height} frame of {channels} channel(s)",
-            samples.len()
-        );
-    }
-    let mut bytes = Vec::with_capacity(samples.len() * 2 + 1024);
-    // The encoder takes native-endian samples and writes PNG's big-endian itself.
-    let native: Vec<u8> = samples.iter().flat_map(|s| s.to_ne_bytes()).collect();
-    image::codecs::png::PngEncoder::new_with_quality(
-        &mut bytes,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    )
-    .write_image(&native, width, height, colour)?;
-    Ok(bytes)
-}
-
-/// Writes an 8-bit mask PNG (255 inside).
-pub fn write_mask_png(path: &Path, width: u32, height: u32, mask: &[bool]) -> Result<()> {
-    let image: ImageBuffer<Luma<u8>, Vec<u8>> = ImageBuffer::from_raw(
-        width,
-        height,
-        mask.iter().map(|&m| if m { 255 } else { 0 }).collect(),
-    )
-    .context("mask size does not match the image")?;
-    image
-        .save(path)
-        .with_context(|| format!("cannot write {}", path.display()))
-}
-
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -1234,6 +1182,7 @@ fn civil_date(unix_seconds: u64) -> (String, u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use formats::png16::encode_png16_channels;
     use std::time::Duration;
 
     #[test]
@@ -1379,7 +1328,7 @@ impl ScanFolder {
 
     /// Reads one committed frame as 16-bit mono samples.
     pub fn read_frame(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
-        Ok(sim::diligent::to_mono16(&self.decode_frame(view, kind)?))
+        Ok(formats::png16::to_mono16(&self.decode_frame(view, kind)?))
     }
 
     /// Decodes one frame file after checking the size its header claims against the scan's,

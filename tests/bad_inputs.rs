@@ -1,9 +1,7 @@
 //! Files the program reads, damaged or edited: each bad value gives one error naming the file,
 //! the field and the value, never a panic or an allocation of what a header claims.
 
-use mvps_rig::store::{
-    FrameKind, ScanFolder, ScanManifest, ScanWriter, encode_png16, read_manifest,
-};
+use mvps_rig::store::{FrameKind, ScanFolder, ScanManifest, ScanWriter, read_manifest};
 use rig::sequencer::{ExposurePlan, ScanPlan};
 use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
@@ -129,7 +127,7 @@ fn crc32(bytes: &[u8]) -> u32 {
 fn a_frame_whose_header_claims_another_size_is_refused_before_it_is_decoded() {
     let dir = a_scan("png");
     // A valid 4×3 PNG whose header is made to claim 60000×50000 (6 GB of samples).
-    let mut png = encode_png16(4, 3, &[1000; 12]).unwrap();
+    let mut png = formats::png16::encode_png16(4, 3, &[1000; 12]).unwrap();
     assert_eq!(&png[12..16], b"IHDR");
     png[16..20].copy_from_slice(&60_000u32.to_be_bytes());
     png[20..24].copy_from_slice(&50_000u32.to_be_bytes());
@@ -160,8 +158,8 @@ fn an_npy_header_claiming_more_than_the_file_holds_is_refused_without_overflow_o
     let dir = folder("npy");
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("depth.npy");
-    sim::npy::write_f32(&path, &[2, 3], &[0.0; 6]).unwrap();
-    assert_eq!(sim::npy::read_f32(&path).unwrap().0, vec![2, 3]);
+    formats::npy::write_f32(&path, &[2, 3], &[0.0; 6]).unwrap();
+    assert_eq!(formats::npy::read_f32(&path).unwrap().0, vec![2, 3]);
     for (shape, expected) in [
         // The product overflows 64 bits: it used to panic (overflow) before comparing.
         (
@@ -180,7 +178,7 @@ fn an_npy_header_claiming_more_than_the_file_holds_is_refused_without_overflow_o
         bytes.extend_from_slice(header.as_bytes());
         bytes.extend_from_slice(&[0u8; 24]);
         std::fs::write(&path, &bytes).unwrap();
-        let error = sim::npy::read_f32(&path).unwrap_err().to_string();
+        let error = formats::npy::read_f32(&path).unwrap_err().to_string();
         assert!(
             error.contains(&path.display().to_string()) && error.contains(expected),
             "{error}"

@@ -882,7 +882,7 @@ fn radiometric_steps_through_the_cli_recover_an_srgb_camera_and_a_vignetting_len
     let mut writer = mvps_rig::store::ScanWriter::create(&capture, manifest, &calibration).unwrap();
     for view in 0..2 {
         let dark = camera.dark_frame(n, 300 + view as u64);
-        let png = mvps_rig::store::encode_png16_channels(w, h, 1, &dark).unwrap();
+        let png = formats::png16::encode_png16_channels(w, h, 1, &dark).unwrap();
         writer
             .commit_encoded(view, rig::sequencer::FrameKind::Dark, &png, 10_000, now)
             .unwrap();
@@ -890,7 +890,7 @@ fn radiometric_steps_through_the_cli_recover_an_srgb_camera_and_a_vignetting_len
             let output = if view == 0 { 1.0 } else { 0.97 };
             let frame =
                 camera.expose_image(&tile(led, output), w, 310 + 10 * view as u64 + led as u64);
-            let png = mvps_rig::store::encode_png16_channels(w, h, 1, &frame).unwrap();
+            let png = formats::png16::encode_png16_channels(w, h, 1, &frame).unwrap();
             writer
                 .commit_encoded(
                     view,

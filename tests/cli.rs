@@ -150,7 +150,7 @@ fn sim_render_writes_the_diligent_mv_layout() {
         out.to_str().unwrap(),
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
-    let dataset = sim::diligent::DiligentDataset::open(&out).unwrap();
+    let dataset = formats::diligent::DiligentDataset::open(&out).unwrap();
     assert_eq!(dataset.views(), 3);
     let view = dataset.view(2).unwrap();
     assert_eq!((view.width, view.height, view.images.len()), (40, 32, 5));
@@ -222,8 +222,8 @@ fn exporting_a_rendered_scan_gives_the_same_dataset_as_rendering_diligent_mv_dir
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let (a, b) = (
-        sim::diligent::DiligentDataset::open(&direct).unwrap(),
-        sim::diligent::DiligentDataset::open(&exported).unwrap(),
+        formats::diligent::DiligentDataset::open(&direct).unwrap(),
+        formats::diligent::DiligentDataset::open(&exported).unwrap(),
     );
     assert_eq!(a.intrinsics, b.intrinsics);
     for view in 0..2 {
@@ -311,7 +311,7 @@ fn importing_diligent_mv_recovers_the_turntable_and_keeps_every_frame() {
         imported.to_str().unwrap(),
     ]);
     assert!(run.status.success(), "{}", text(&run.stderr));
-    let dataset = sim::diligent::DiligentDataset::open(&source).unwrap();
+    let dataset = formats::diligent::DiligentDataset::open(&source).unwrap();
     let manifest = mvps_rig::store::read_manifest(&imported).unwrap();
     let calibration =
         calibration::file::CalibrationFile::load(&imported.join("calibration.toml")).unwrap();
@@ -323,8 +323,8 @@ fn importing_diligent_mv_recovers_the_turntable_and_keeps_every_frame() {
         );
     }
     // The imported mesh, posed by the fitted turntable, lands where the dataset's poses put it.
-    let original = sim::mesh::TriangleMesh::load(&source.join("mesh_Gt.ply")).unwrap();
-    let moved = sim::mesh::TriangleMesh::load(&imported.join("gt/mesh.ply")).unwrap();
+    let original = formats::mesh::TriangleMesh::load(&source.join("mesh_Gt.ply")).unwrap();
+    let moved = formats::mesh::TriangleMesh::load(&imported.join("gt/mesh.ply")).unwrap();
     for (view, (rotation, translation)) in dataset.poses.iter().enumerate() {
         let pose = calibration
             .turntable

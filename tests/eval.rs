@@ -3,19 +3,19 @@
 //! switching from 0 to 1 as τ passes d.
 
 use calibration::camera::CameraModel;
+use formats::mesh::TriangleMesh;
 use mvps_rig::eval::{EvalOptions, SurfaceIndex, evaluate};
 use mvps_rig::mesh::MaskedView;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
-use sim::mesh::TriangleMesh;
 
 /// Icosphere subdivisions: 20·4⁵ triangles, whose chords sit within 0.003 mm of a 20 mm sphere,
 /// far below the tolerances asserted here.
 const SUBDIVISIONS: usize = 5;
 
-/// A geodesic sphere of `radius` mm centred on the origin (the simulator's unit icosphere,
+/// A geodesic sphere of `radius` mm centred on the origin (the formats crate's unit icosphere,
 /// scaled), wound outward.
 fn icosphere(radius: f64, subdivisions: usize) -> TriangleMesh {
-    let unit = sim::demo::icosphere(subdivisions as u32);
+    let unit = formats::mesh::icosphere(subdivisions as u32);
     TriangleMesh {
         positions: unit.positions.iter().map(|p| p * radius).collect(),
         triangles: unit.triangles,

@@ -2,12 +2,12 @@
 //! right topology, area and volume; stray blobs dropped; and the visual-hull baseline of a small
 //! simulated scan, evaluated against the scan's ground-truth mesh from the command line.
 
+use formats::mesh::TriangleMesh;
 use mvps_rig::mesh::{
     MeshSummary, ScalarGrid, euler_characteristic, is_watertight, largest_component,
     marching_cubes, sample_grid,
 };
 use nalgebra::Point3;
-use sim::mesh::TriangleMesh;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 use std::process::Command;

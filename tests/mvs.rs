@@ -47,7 +47,7 @@ fn textured_scan() -> &'static Path {
 }
 
 fn ground_truth_depth(scan: &Path, view: usize) -> Vec<f32> {
-    let (_, depth) = sim::npy::read_f32(
+    let (_, depth) = formats::npy::read_f32(
         &scan
             .join("gt")
             .join(format!("v{view:03}"))
@@ -215,7 +215,7 @@ fn rig_mvs_writes_depth_confidence_and_a_point_cloud() {
         stdout.contains("depth error on confident pixels"),
         "{stdout}"
     );
-    let (shape, depth) = sim::npy::read_f32(&out.join("depth_v000.npy")).unwrap();
+    let (shape, depth) = formats::npy::read_f32(&out.join("depth_v000.npy")).unwrap();
     assert_eq!(shape, vec![64, 80]);
     assert!(depth.iter().any(|&d| d > 0.0));
     let confidence = image::open(out.join("confidence_v011.png")).unwrap();

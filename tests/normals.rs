@@ -133,7 +133,7 @@ fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder(
         "--views 1 --lights 48 --width 128 --height 96 --material glossy --light-model distant",
     );
     let stack = PsStack::from_scan_view(&scan, 0).unwrap();
-    let (_, truth) = sim::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
     let calibration =
         calibration::file::CalibrationFile::load(&scan.join("calibration.toml")).unwrap();
     let camera = calibration.camera.model;
@@ -193,7 +193,7 @@ fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
         .as_ref()
         .expect("a scan view knows its camera");
     assert_eq!(geometry.light_positions.len(), stack.lights.len());
-    let (_, truth) = sim::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
     let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
     let options = RobustOptions::default();
     let per_pixel = angular_error(&robust(&stack, &options).normals, &truth);

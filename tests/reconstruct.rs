@@ -44,7 +44,7 @@ fn ground_truth_points(dir: &Path, stride: usize) -> Vec<Point3<f64>> {
     let mut points = Vec::new();
     for (v, view) in views.iter().enumerate() {
         let path = dir.join("gt").join(format!("v{v:03}")).join("depth.npy");
-        let (_, depth) = sim::npy::read_f32(&path).unwrap();
+        let (_, depth) = formats::npy::read_f32(&path).unwrap();
         for (i, &d) in depth.iter().enumerate().step_by(stride) {
             if d > 0.0 && d.is_finite() {
                 points.push(depth_point(view, i, d as f64));
@@ -296,7 +296,7 @@ fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
     for stage in ["load", "ps_prior", "mvs_prior", "optimise", "mesh"] {
         assert!(stages.contains(&stage), "{stages:?}");
     }
-    let mesh = sim::mesh::TriangleMesh::load(&scan.join("recon").join("mesh.ply")).unwrap();
+    let mesh = formats::mesh::TriangleMesh::load(&scan.join("recon").join("mesh.ply")).unwrap();
     assert!(mvps_rig::mesh::is_watertight(&mesh));
     // Against the simulator's ground truth, by rig eval's protocol (written by the command).
     let chamfer = metrics["evaluation"]["chamfer_mm"].as_f64().unwrap();

@@ -3,8 +3,8 @@
 //! page is self-contained, every piece is in it, and headless Chromium renders it with every
 //! image decoded. A half-finished reconstruction still gets a report that says what is missing.
 
+use formats::png16::encode_png16;
 use mvps_rig::priors::output::write_normal_png;
-use mvps_rig::store::encode_png16;
 use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -94,7 +94,7 @@ fn write_recon(scan_dir: &Path) {
             })
             .collect();
         gray16(&dir.join("mvs_confidence.png"), w, h, &mvs);
-        sim::npy::write_f32(
+        formats::npy::write_f32(
             &dir.join("depth.npy"),
             &[h as usize, w as usize],
             &truth.depth_mm,
@@ -180,7 +180,7 @@ fn the_report_holds_every_piece_and_chromium_decodes_every_image() {
     assert!(!html.contains("not available"), "something is missing");
     assert!(html.contains("every frame is committed"));
     // The mesh facts come from the mesh itself.
-    let mesh = sim::mesh::TriangleMesh::load(&scan_dir.join("recon/mesh.ply")).unwrap();
+    let mesh = formats::mesh::TriangleMesh::load(&scan_dir.join("recon/mesh.ply")).unwrap();
     assert!(html.contains(&format!(
         "{} vertices, {} triangles",
         mesh.positions.len(),

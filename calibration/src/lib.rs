@@ -20,7 +20,6 @@ pub mod image;
 pub mod intrinsics;
 pub mod lights;
 pub mod lm;
-pub mod matlab;
 pub mod quality;
 pub mod radiometry;
 pub mod target;

@@ -2766,11 +2766,6 @@ mod tests {
                 .collect()
         }
 
-        /// DiLiGenT's frame (x right, y up, z toward the camera) to OpenCV's.
-        fn flip_yz(v: &[f64]) -> Vector3<f64> {
-            Vector3::new(v[0], -v[1], -v[2])
-        }
-
         /// The three channels of each light image, 16-bit scaled to 0–1.
         fn channels(dir: &Path) -> [Vec<GrayImage>; 3] {
             let names = std::fs::read_to_string(dir.join("filenames.txt")).unwrap();
@@ -2805,27 +2800,24 @@ mod tests {
             let loaded = started.elapsed();
             let (width, height) = (images[0][0].width, images[0][0].height);
             let mask = mask(&dir);
-            let arrays = crate::matlab::read_mat_file(&dir.join("Normal_gt.mat")).unwrap();
-            let normal_gt = crate::matlab::find(&arrays, "Normal_gt").unwrap();
-            assert_eq!(normal_gt.dims, [height as usize, width as usize, 3]);
-            let plane = (width * height) as usize;
-            let normals: Vec<Vector3<f64>> = (0..plane)
-                .map(|i| {
-                    let (row, col) = (i / width as usize, i % width as usize);
-                    let at = row + height as usize * col;
-                    let n = [0, 1, 2].map(|c| normal_gt.data[at + c * plane]);
-                    if mask.pixels[i] > 0.5 {
-                        flip_yz(&n)
-                    } else {
-                        Vector3::zeros()
-                    }
+            // Both come in the OpenCV camera frame: the formats crate converts at its boundary.
+            let normal_gt =
+                formats::diligent::read_normals(&dir.join("Normal_gt.mat"), width, height).unwrap();
+            let normals: Vec<Vector3<f64>> = normal_gt
+                .iter()
+                .enumerate()
+                .map(|(i, n)| match mask.pixels[i] > 0.5 {
+                    true => Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64),
+                    false => Vector3::zeros(),
                 })
                 .collect();
             let surface = LitSurface::from_normal_map(width, height, &normals);
-            let directions: Vec<Unit<Vector3<f64>>> = table(&dir.join("light_directions.txt"))
-                .iter()
-                .map(|d| Unit::new_normalize(flip_yz(d)))
-                .collect();
+            let directions: Vec<Unit<Vector3<f64>>> =
+                formats::diligent::read_light_directions(&dir.join("light_directions.txt"))
+                    .unwrap()
+                    .into_iter()
+                    .map(Unit::new_normalize)
+                    .collect();
             let published = table(&dir.join("light_intensities.txt"));
             assert_eq!(directions.len(), images[0].len());
             let geometry = LightGeometry::Distant { directions };

@@ -1,5 +1,5 @@
-//! Bounding-volume hierarchy over a triangle mesh, for the ray tracer's visibility queries:
-//! closest hit for camera and bounce rays, any hit for shadow rays towards the LEDs.
+//! Bounding-volume hierarchy over a triangle mesh, for ray queries (the renderer, the
+//! evaluation): closest hit for camera and bounce rays, any hit for shadow rays towards the LEDs.
 //!
 //! Built once per scene with binned SAH and then only read, so one [`MeshBvh`] is shared by
 //! every rayon worker. Nodes live in one flat array, siblings side by side; traversal is
@@ -582,9 +582,9 @@ mod tests {
         mesh
     }
 
-    /// The demo module's icosphere, scaled to `radius`.
+    /// The unit icosphere, scaled to `radius`.
     fn icosphere(radius: f64, levels: usize) -> TriangleMesh {
-        crate::demo::icosphere(levels as u32).transformed(
+        crate::mesh::icosphere(levels as u32).transformed(
             radius,
             &nalgebra::Rotation3::identity(),
             &Vector3::zeros(),

@@ -19,8 +19,9 @@
 //! module converts to and from the OpenCV camera frame used everywhere else (negate y and z),
 //! here and nowhere else.
 
+use crate::matlab::{MatArray, MatError, find, read_mat_file, write_mat_file};
 use crate::mesh::{MeshError, TriangleMesh};
-use calibration::matlab::{MatArray, MatError, find, read_mat_file, write_mat_file};
+use crate::png16::{PngError, read_mono16};
 use image::{ImageBuffer, Luma, Rgb};
 use nalgebra::{Matrix3, Vector3};
 use std::path::{Path, PathBuf};
@@ -57,6 +58,9 @@ pub enum DiligentError {
     /// The mesh failed.
     #[error(transparent)]
     Mesh(#[from] MeshError),
+    /// A 16-bit PNG failed.
+    #[error(transparent)]
+    Png(#[from] PngError),
     /// Contents are not what the layout requires.
     #[error("{path}: {message}")]
     Invalid {
@@ -68,7 +72,8 @@ pub enum DiligentError {
 }
 
 /// Converts a vector between the OpenCV camera frame and DiLiGenT's (the map is its own inverse).
-pub fn flip_yz(v: &Vector3<f64>) -> Vector3<f64> {
+/// Private: every reader and writer of this module converts, so no caller has to.
+fn flip_yz(v: &Vector3<f64>) -> Vector3<f64> {
     Vector3::new(v.x, -v.y, -v.z)
 }
 
@@ -335,7 +340,7 @@ impl DiligentDataset {
                 &format!("no light {} (the view has {})", light + 1, names.len()),
             )
         })?;
-        read_mono16(&dir.join(name))
+        Ok(read_mono16(&dir.join(name))?)
     }
 
     /// Everything of one view.
@@ -349,10 +354,7 @@ impl DiligentDataset {
             (width, height) = (w, h);
             images.push(samples);
         }
-        let light_directions = read_rows(&dir.join("light_directions.txt"))?
-            .into_iter()
-            .map(|r| flip_yz(&Vector3::new(r[0], r[1], r[2])))
-            .collect();
+        let light_directions = read_light_directions(&dir.join("light_directions.txt"))?;
         let light_intensities = read_rows(&dir.join("light_intensities.txt"))?;
         let mask_path = dir.join("mask.png");
         let mask_image = image::open(&mask_path).map_err(|source| DiligentError::Image {
@@ -407,24 +409,13 @@ pub fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]
         .collect())
 }
 
-/// Reads a 16-bit PNG (gray or RGB) as mono samples.
-pub fn read_mono16(path: &Path) -> Result<(u32, u32, Vec<u16>), DiligentError> {
-    let image = image::open(path).map_err(|source| DiligentError::Image {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let (w, h) = (image.width(), image.height());
-    Ok((w, h, to_mono16(&image)))
-}
-
-/// An image's samples as 16-bit mono: a colour image's channels averaged (as DiLiGenT's RGB
-/// images are used), row-major.
-pub fn to_mono16(image: &image::DynamicImage) -> Vec<u16> {
-    image
-        .to_rgb16()
-        .pixels()
-        .map(|p| ((p.0[0] as u32 + p.0[1] as u32 + p.0[2] as u32 + 1) / 3) as u16)
-        .collect()
+/// Reads `light_directions.txt` (DiLiGenT frame: y up, z toward the camera) as directions in
+/// the OpenCV camera frame, as written (not normalised).
+pub fn read_light_directions(path: &Path) -> Result<Vec<Vector3<f64>>, DiligentError> {
+    Ok(read_rows(path)?
+        .into_iter()
+        .map(|r| flip_yz(&Vector3::new(r[0], r[1], r[2])))
+        .collect())
 }
 
 /// Reads a text file of three numbers per line (`light_directions.txt`, `light_intensities.txt`).

@@ -1,10 +1,12 @@
-//! Triangle meshes for the simulated rig: loading scanned objects (OBJ, PLY in ASCII and both
-//! binary byte orders), normalising them into the rig's working volume, normals, area and volume,
-//! and export (binary PLY, OBJ) so rendered scenes can be inspected in ordinary tools.
+//! Triangle meshes (the simulator's scenes, reconstructed and ground-truth surfaces): loading
+//! scanned objects (OBJ, PLY in ASCII and both binary byte orders), normalising them into the
+//! rig's working volume, normals, area and volume, a unit icosphere, and export (binary PLY,
+//! OBJ) so meshes can be inspected in ordinary tools.
 //!
 //! Lengths are millimetres. Polygons are fan-triangulated on load, so every consumer (the BVH,
 //! the renderer) sees triangles only. Errors name the file at fault and, for text, the line.
 
+use std::collections::HashMap;
 use std::fmt::Write as _;
 use std::fs;
 use std::io::{BufWriter, Write as _};
@@ -966,6 +968,74 @@ mod ply {
     }
 }
 
+/// Unit icosphere with `subdivisions` levels of 4-to-1 triangle splitting, outward-facing.
+pub fn icosphere(subdivisions: u32) -> TriangleMesh {
+    let t = (1.0 + 5f64.sqrt()) / 2.0;
+    let mut positions: Vec<Point3<f64>> = [
+        (-1.0, t, 0.0),
+        (1.0, t, 0.0),
+        (-1.0, -t, 0.0),
+        (1.0, -t, 0.0),
+        (0.0, -1.0, t),
+        (0.0, 1.0, t),
+        (0.0, -1.0, -t),
+        (0.0, 1.0, -t),
+        (t, 0.0, -1.0),
+        (t, 0.0, 1.0),
+        (-t, 0.0, -1.0),
+        (-t, 0.0, 1.0),
+    ]
+    .iter()
+    .map(|&(x, y, z)| Point3::from(Vector3::new(x, y, z).normalize()))
+    .collect();
+    let mut triangles: Vec<[u32; 3]> = vec![
+        [0, 11, 5],
+        [0, 5, 1],
+        [0, 1, 7],
+        [0, 7, 10],
+        [0, 10, 11],
+        [1, 5, 9],
+        [5, 11, 4],
+        [11, 10, 2],
+        [10, 7, 6],
+        [7, 1, 8],
+        [3, 9, 4],
+        [3, 4, 2],
+        [3, 2, 6],
+        [3, 6, 8],
+        [3, 8, 9],
+        [4, 9, 5],
+        [2, 4, 11],
+        [6, 2, 10],
+        [8, 6, 7],
+        [9, 8, 1],
+    ];
+    for _ in 0..subdivisions {
+        let mut midpoints: HashMap<(u32, u32), u32> = HashMap::new();
+        let mut midpoint = |a: u32, b: u32, positions: &mut Vec<Point3<f64>>| {
+            let key = (a.min(b), a.max(b));
+            *midpoints.entry(key).or_insert_with(|| {
+                let m = (positions[a as usize].coords + positions[b as usize].coords).normalize();
+                positions.push(Point3::from(m));
+                (positions.len() - 1) as u32
+            })
+        };
+        let mut finer = Vec::with_capacity(triangles.len() * 4);
+        for [a, b, c] in triangles {
+            let ab = midpoint(a, b, &mut positions);
+            let bc = midpoint(b, c, &mut positions);
+            let ca = midpoint(c, a, &mut positions);
+            finer.extend([[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]);
+        }
+        triangles = finer;
+    }
+    // The index table above winds counter-clockwise seen from outside, and so does every split.
+    TriangleMesh {
+        positions,
+        triangles,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1011,6 +1081,16 @@ f 4 1 5 8
     /// A scratch path unique to this process and test.
     fn scratch(name: &str) -> PathBuf {
         std::env::temp_dir().join(format!("sim-mesh-test-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn the_icosphere_is_closed_outward_and_close_to_the_unit_sphere() {
+        let sphere = icosphere(3);
+        assert_eq!(sphere.triangles.len(), 20 * 64);
+        let volume = sphere.volume();
+        let exact = 4.0 / 3.0 * std::f64::consts::PI;
+        assert!(volume > 0.0, "faces must point outward");
+        assert!((volume / exact - 1.0).abs() < 0.02, "{volume}");
     }
 
     #[test]

@@ -17,12 +17,12 @@
 //! time-outs.
 
 use crate::controller::SimController;
-use crate::diligent::{DiligentDataset, DiligentError};
 use crate::render::ViewTrace;
 use crate::sensor::SensorModel;
 use crate::synthetic::SyntheticScan;
 use async_trait::async_trait;
 use calibration::CameraModel;
+use formats::diligent::{DiligentDataset, DiligentError};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rig::{Camera, Frame, HardwareError, steps_to_angle};

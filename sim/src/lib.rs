@@ -4,7 +4,7 @@
 //! - [`controller`]: the real controller state machine of `firmware-protocol`, driven in real
 //!   time behind a pseudo-terminal, with fault injection (corrupted and dropped bytes, slow
 //!   replies, stalls, unplugging). The host driver talks to it exactly as to the hardware.
-//! - The renderer: [`mesh`] loading, a [`bvh`], [`material`]s (Lambertian, GGX isotropic and
+//! - The renderer: meshes and their BVH (from the `formats` crate), [`material`]s (Lambertian, GGX isotropic and
 //!   anisotropic, mixtures), [`lights`] (distant or near LEDs), the [`sensor`] model, and
 //!   [`render`] (primary rays, shading, shadows, one bounce), with [`scene`] geometry and the
 //!   procedural [`demo`] object; [`synthetic`] puts them together into a scan with exact
@@ -14,22 +14,19 @@
 //!   with exact ground truth; [`simulated_rig`] assembles the whole simulated [`Rig`](::rig::Rig).
 //! - [`emulated_board`]: the real controller firmware cross-built and booted in QEMU, with the
 //!   output probe a virtual camera renders from.
-//! - Dataset formats: [`diligent`] (DiLiGenT-MV layout), [`npy`] (ground-truth arrays).
+//! - The file formats it reads and writes (meshes, the DiLiGenT-MV layout, NPY ground truth)
+//!   live in the `formats` crate, shared with the reconstruction.
 //!
 //! What it is not: a mock. It speaks the wire protocol over a real tty, and the state it
 //! exposes (turntable position, lit LEDs) is the firmware state machine's own.
 
-pub mod bvh;
 pub mod camera;
 pub mod controller;
 pub mod demo;
-pub mod diligent;
 pub mod emulated_board;
 pub mod grbl;
 pub mod lights;
 pub mod material;
-pub mod mesh;
-pub mod npy;
 mod pty;
 pub mod render;
 pub mod scene;

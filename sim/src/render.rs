@@ -9,11 +9,11 @@
 //! Output is radiance in photometric-stereo units (see [`crate::material`]): a Lambertian
 //! surface of albedo ρ under a distant light of intensity I renders `I·ρ·max(n·l, 0)`.
 
-use crate::bvh::{MeshBvh, Ray};
 use crate::lights::LightRig;
 use crate::material::{Material, ShadingFrame};
-use crate::mesh::TriangleMesh;
 use crate::scene::RigGeometry;
+use formats::bvh::{MeshBvh, Ray};
+use formats::mesh::TriangleMesh;
 use nalgebra::{Isometry3, Point2, Point3, Unit, Vector3};
 use rayon::prelude::*;
 
@@ -155,7 +155,7 @@ fn surface_sample(
     scene: &Scene,
     camera_from_world: &Isometry3<f64>,
     ray: &Ray,
-    hit: crate::bvh::Hit,
+    hit: formats::bvh::Hit,
 ) -> SurfaceSample {
     let mesh = scene.bvh.mesh();
     let [a, b, c] = mesh.triangles[hit.triangle as usize].map(|i| i as usize);

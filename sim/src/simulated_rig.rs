@@ -6,9 +6,9 @@
 
 use crate::camera::{CameraBehaviour, RadianceSource, SyntheticScanSource, VirtualCamera};
 use crate::controller::{SimController, SimControllerConfig, SimError};
-use crate::mesh::MeshError;
 use crate::synthetic::{SyntheticScan, SyntheticScanConfig};
 use async_trait::async_trait;
+use formats::mesh::MeshError;
 use rig::{ControllerError, ControllerOptions, Rig, SerialController};
 use std::sync::Arc;
 

@@ -5,7 +5,6 @@
 use crate::demo::demo_object;
 use crate::lights::{LightModel, LightRig};
 use crate::material::Material;
-use crate::mesh::{MeshError, TriangleMesh};
 use crate::render::{Scene, ShadeOptions, ViewTrace, shade, trace_view};
 use crate::scene::RigGeometry;
 use crate::sensor::SensorModel;
@@ -13,6 +12,7 @@ use calibration::file::{
     CalibratedLight, CalibrationFile, CameraCalibration, FORMAT_VERSION, LightCalibration,
     LightKind, TurntableAxis,
 };
+use formats::mesh::{MeshError, TriangleMesh};
 use nalgebra::Point3;
 use std::f64::consts::TAU;
 use std::path::PathBuf;

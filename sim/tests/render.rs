@@ -3,12 +3,12 @@
 //! inverse-square law of a near light, determinism, and the DiLiGenT-MV export read back.
 
 use calibration::CameraModel;
+use formats::diligent::{DiligentDataset, DiligentView, write_object, write_view};
+use formats::mesh::TriangleMesh;
+use formats::mesh::icosphere;
 use nalgebra::{Isometry3, Point2, Point3, Vector3};
-use sim::demo::icosphere;
-use sim::diligent::{DiligentDataset, DiligentView, write_object, write_view};
 use sim::lights::{Led, LightModel, LightRig};
 use sim::material::{Albedo, Material};
-use sim::mesh::TriangleMesh;
 use sim::render::{Scene, ShadeOptions, shade, trace_view};
 use sim::scene::{RigGeometry, look_at};
 use sim::sensor::SensorModel;

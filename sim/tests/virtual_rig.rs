@@ -3,8 +3,8 @@
 //! frames after a light change), time-outs on request, and replay of a recorded dataset.
 
 use firmware_protocol::ControllerConfig;
+use formats::diligent::{DiligentDataset, DiligentView, write_object, write_view};
 use rig::{Camera, HardwareError, Rig};
-use sim::diligent::{DiligentDataset, DiligentView, write_object, write_view};
 use sim::lights::LightModel;
 use sim::render::ShadeOptions;
 use sim::sensor::SensorModel;
@@ -226,7 +226,7 @@ async fn replay_returns_the_recorded_frame_of_the_current_view_and_led() {
         &root,
         &nalgebra::Matrix3::identity(),
         &poses,
-        Some(&sim::demo::icosphere(0)),
+        Some(&formats::mesh::icosphere(0)),
     )
     .unwrap();
     let dataset = DiligentDataset::open(&root).unwrap();

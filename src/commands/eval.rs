@@ -7,7 +7,7 @@ use crate::mesh::views::{ground_truth_mesh_path, load_masked_views};
 use crate::store::write_atomically;
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use sim::mesh::TriangleMesh;
+use formats::mesh::TriangleMesh;
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -10,8 +10,8 @@
 use crate::store::{FrameKind, ScanFolder, inspect};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use sim::diligent::{DiligentView, write_object, write_view};
-use sim::mesh::TriangleMesh;
+use formats::diligent::{DiligentView, write_object, write_view};
+use formats::mesh::TriangleMesh;
 use std::path::{Path, PathBuf};
 
 /// A pixel belongs to the object when some light raises it above this share of the brightest
@@ -105,7 +105,7 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
             .collect::<Result<_>>()?;
         let gt = dir.join("gt").join(format!("v{view:03}"));
         let mask = match gt.join("mask.png").exists() {
-            true => sim::diligent::read_mono16(&gt.join("mask.png"))?
+            true => formats::png16::read_mono16(&gt.join("mask.png"))?
                 .2
                 .iter()
                 .map(|&m| m > 0)
@@ -114,7 +114,7 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
         };
         let normals = match gt.join("normal.npy").exists() {
             true => {
-                let (shape, data) = sim::npy::read_f32(&gt.join("normal.npy"))?;
+                let (shape, data) = formats::npy::read_f32(&gt.join("normal.npy"))?;
                 if shape != [h, w, 3] {
                     bail!(
                         "{} has shape {shape:?}, frames are {h}×{w}",

@@ -9,7 +9,7 @@
 //! view's angle is the rotation angle of `M_i` about that axis. The mesh is moved into the
 //! turntable frame; the fit's residual is reported and recorded in the calibration.
 
-use crate::store::{FrameKind, ScanManifest, ScanWriter, rfc3339, write_mask_png};
+use crate::store::{FrameKind, ScanManifest, ScanWriter, rfc3339};
 use anyhow::{Context, Result, bail};
 use calibration::CameraModel;
 use calibration::file::{
@@ -17,10 +17,11 @@ use calibration::file::{
     LightKind, TurntableAxis,
 };
 use clap::Args;
+use formats::diligent::DiligentDataset;
+use formats::mesh::TriangleMesh;
+use formats::png16::write_mask_png;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
 use rig::sequencer::{ExposurePlan, ScanPlan};
-use sim::diligent::DiligentDataset;
-use sim::mesh::TriangleMesh;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
@@ -312,7 +313,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
         )?;
         if let Some(normals) = &data.normals {
             let flat: Vec<f32> = normals.iter().flatten().copied().collect();
-            sim::npy::write_f32(
+            formats::npy::write_f32(
                 &view_gt.join("normal.npy"),
                 &[data.height as usize, data.width as usize, 3],
                 &flat,

@@ -105,7 +105,7 @@ pub fn run(args: MvsArgs) -> Result<()> {
         let seconds = result.sweep_seconds[v].unwrap_or(f64::NAN);
         sweep_total_s += seconds;
         swept += 1;
-        sim::npy::write_f32(
+        formats::npy::write_f32(
             &args.out.join(format!("depth_v{v:03}.npy")),
             &[map.height as usize, map.width as usize],
             &map.depth_mm,
@@ -168,7 +168,7 @@ fn ground_truth_depth(
     if !path.exists() {
         return Ok(None);
     }
-    let (shape, depth) = sim::npy::read_f32(&path)?;
+    let (shape, depth) = formats::npy::read_f32(&path)?;
     let k = downsample.max(1) as usize;
     let (w, h) = (width as usize, height as usize);
     if shape.len() != 2 || shape[0] < h * k || shape[1] < w * k {

@@ -233,7 +233,7 @@ fn write_variance_png(
 /// Ground-truth normals (OpenCV frame) from a `.mat` (DiLiGenT) or `.npy` (scan store).
 fn read_truth(path: &std::path::Path, width: u32, height: u32) -> Result<Vec<[f32; 3]>> {
     if path.extension().is_some_and(|e| e == "npy") {
-        let (shape, data) = sim::npy::read_f32(path)?;
+        let (shape, data) = formats::npy::read_f32(path)?;
         if shape != [height as usize, width as usize, 3] {
             bail!(
                 "{} has shape {shape:?}; the images are {height}×{width}×3",
@@ -242,7 +242,7 @@ fn read_truth(path: &std::path::Path, width: u32, height: u32) -> Result<Vec<[f3
         }
         Ok(data.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect())
     } else {
-        sim::diligent::read_normals(path, width, height)
+        formats::diligent::read_normals(path, width, height)
             .with_context(|| format!("reading ground truth {}", path.display()))
     }
 }

@@ -234,7 +234,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     match crate::commands::import::read_dataset_frame(&scan_dir)? {
         Some(world_from_dataset) => {
             let dataset_from_world = world_from_dataset.inverse();
-            let in_dataset_frame = sim::mesh::TriangleMesh {
+            let in_dataset_frame = formats::mesh::TriangleMesh {
                 positions: mesh
                     .positions
                     .iter()
@@ -284,14 +284,14 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
 /// itself is done and written.
 fn evaluate_against_ground_truth(
     scan_dir: &Path,
-    reconstructed: &sim::mesh::TriangleMesh,
+    reconstructed: &formats::mesh::TriangleMesh,
 ) -> Option<serde_json::Value> {
     let evaluate = || -> Result<Option<serde_json::Value>> {
         let Some(gt_path) = crate::mesh::views::ground_truth_mesh_path(scan_dir)? else {
             return Ok(None);
         };
         let started = std::time::Instant::now();
-        let ground_truth = sim::mesh::TriangleMesh::load(&gt_path)?;
+        let ground_truth = formats::mesh::TriangleMesh::load(&gt_path)?;
         let views = crate::mesh::load_masked_views(scan_dir)?;
         let options = crate::eval::EvalOptions::default();
         let evaluation = crate::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;

@@ -2,14 +2,13 @@
 //! store's layout (what `rig scan` produces) or DiLiGenT-MV's (what the published benchmark and
 //! its tools read).
 
-use crate::store::{
-    FrameKind, ScanManifest, ScanState, ScanWriter, encode_png16, rfc3339, write_mask_png,
-};
+use crate::store::{FrameKind, ScanManifest, ScanState, ScanWriter, rfc3339};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
+use formats::diligent::{DiligentView, write_object, write_view};
+use formats::png16::{encode_png16, write_mask_png};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use sim::diligent::{DiligentView, write_object, write_view};
 use sim::lights::LightModel;
 use sim::material::Material;
 use sim::render::{GroundTruth, ShadeOptions};
@@ -231,7 +230,7 @@ fn write_scan_store(
         writer.commit_frame(view, FrameKind::Dark, w, h, &dark, SystemTime::now())?;
         progress.inc(1);
         // Render and encode a batch of lights in parallel, commit them in order.
-        let encoded: Vec<Result<Vec<u8>>> = (0..config.lights)
+        let encoded: Vec<Result<Vec<u8>, formats::png16::PngError>> = (0..config.lights)
             .into_par_iter()
             .map(|led| {
                 encode_png16(
@@ -261,8 +260,8 @@ fn write_ground_truth(dir: &Path, gt: &GroundTruth) -> Result<()> {
     let (w, h) = (gt.width as usize, gt.height as usize);
     write_mask_png(&dir.join("mask.png"), gt.width, gt.height, &gt.mask)?;
     let normals: Vec<f32> = gt.normals.iter().flatten().copied().collect();
-    sim::npy::write_f32(&dir.join("normal.npy"), &[h, w, 3], &normals)?;
-    sim::npy::write_f32(&dir.join("depth.npy"), &[h, w], &gt.depth_mm)?;
+    formats::npy::write_f32(&dir.join("normal.npy"), &[h, w, 3], &normals)?;
+    formats::npy::write_f32(&dir.join("depth.npy"), &[h, w], &gt.depth_mm)?;
     Ok(())
 }
 

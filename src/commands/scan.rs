@@ -15,7 +15,7 @@ use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::load_profile;
 use crate::store::{
     FrameKind, HardwareSettings, ScanLock, ScanManifest, ScanWriter, SimulationSettings,
-    check_name, encode_png16_channels, folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    check_name, folder_timestamp, prepare_resume, read_manifest, rfc3339,
 };
 use anyhow::{Context, Result, bail};
 use clap::Args;
@@ -859,10 +859,10 @@ fn persist_frames(mut rx: mpsc::Receiver<CapturedFrame>, writer: &mut ScanWriter
                 Err(_) => break,
             }
         }
-        let encoded: Vec<Result<Vec<u8>>> = batch
+        let encoded: Vec<Result<Vec<u8>, formats::png16::PngError>> = batch
             .par_iter()
             .map(|c| {
-                encode_png16_channels(
+                formats::png16::encode_png16_channels(
                     c.frame.width,
                     c.frame.height,
                     c.frame.channels,

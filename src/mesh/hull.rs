@@ -17,9 +17,9 @@ use super::marching_cubes::{ScalarGrid, largest_component, marching_cubes};
 use super::views::MaskedView;
 use crate::priors::mvs::MvsView;
 use anyhow::{Result, bail};
+use formats::mesh::TriangleMesh;
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
-use sim::mesh::TriangleMesh;
 
 /// Cells along the longest axis of the coarse pass that finds the object's box.
 const COARSE_RESOLUTION: usize = 48;

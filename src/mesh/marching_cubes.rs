@@ -17,10 +17,10 @@
 //! the result is always watertight.
 
 use anyhow::{Result, bail};
+use formats::mesh::TriangleMesh;
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 use serde::Serialize;
-use sim::mesh::TriangleMesh;
 
 /// A scalar field sampled on a regular grid.
 #[derive(Debug, Clone, PartialEq)]

@@ -11,7 +11,7 @@
 //!
 //! Conventions: millimetres, world frame = the turntable frame of `calibration.toml` (or a
 //! DiLiGenT-MV dataset's own frame), signed fields negative inside, triangles counter-clockwise
-//! seen from outside (as [`sim::mesh::TriangleMesh`]).
+//! seen from outside (as [`formats::mesh::TriangleMesh`]).
 
 pub mod hull;
 pub mod marching_cubes;

@@ -15,8 +15,8 @@ use crate::priors::preprocess::PsStack;
 use crate::store::{MANIFEST, read_manifest};
 use anyhow::{Context, Result, bail};
 use calibration::camera::CameraModel;
+use formats::diligent::DiligentDataset;
 use nalgebra::{Isometry3, Matrix3, Point2, Point3, Rotation3, UnitQuaternion, Vector3};
-use sim::diligent::DiligentDataset;
 use std::path::{Path, PathBuf};
 
 /// One calibrated view's silhouette.
@@ -129,7 +129,7 @@ fn load_scan_store(dir: &Path) -> Result<Vec<MaskedView>> {
         .map(|(view, angle_deg)| {
             let mask_path = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
             let mask = if mask_path.exists() {
-                let (w, h, samples) = sim::diligent::read_mono16(&mask_path)?;
+                let (w, h, samples) = formats::png16::read_mono16(&mask_path)?;
                 if (w, h) != (camera.width, camera.height) {
                     bail!(
                         "{} is {w}×{h}, the scan's images are {}×{}",

@@ -1241,7 +1241,7 @@ mod tests {
         let Some(cnn) = committed() else { return };
         let mut stack = PsStack::from_diligent_folder(dir).expect("the ball loads");
         let truth =
-            sim::diligent::read_normals(&dir.join("Normal_gt.mat"), stack.width, stack.height)
+            formats::diligent::read_normals(&dir.join("Normal_gt.mat"), stack.width, stack.height)
                 .expect("the ball's ground truth loads");
         // Every other pixel in x and y keeps this test to seconds in a debug build.
         let width = stack.width as usize;

@@ -37,7 +37,7 @@ pub fn write_normal_png(path: &Path, width: u32, height: u32, normals: &[[f32; 3
 /// Writes `normals` as an H×W×3 `.npy` in DiLiGenT's frame.
 pub fn write_normal_npy(path: &Path, width: u32, height: u32, normals: &[[f32; 3]]) -> Result<()> {
     let data: Vec<f32> = normals.iter().flat_map(to_diligent).collect();
-    sim::npy::write_f32(path, &[height as usize, width as usize, 3], &data)
+    formats::npy::write_f32(path, &[height as usize, width as usize, 3], &data)
         .with_context(|| format!("writing {}", path.display()))
 }
 

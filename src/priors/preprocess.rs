@@ -18,8 +18,8 @@ use calibration::file::CalibrationFile;
 use calibration::radiometry::{
     DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
 };
+use formats::diligent::{read_light_directions, read_rows};
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
-use sim::diligent::{flip_yz, read_rows};
 use std::borrow::Cow;
 use std::collections::VecDeque;
 use std::path::Path;
@@ -197,7 +197,7 @@ impl PsStack {
     /// computed from the images when absent).
     pub fn from_diligent_folder(dir: &Path) -> Result<Self> {
         let names = image_names(dir)?;
-        let directions = read_rows(&dir.join("light_directions.txt"))?;
+        let directions = read_light_directions(&dir.join("light_directions.txt"))?;
         let intensities = read_rows(&dir.join("light_intensities.txt"))?;
         if directions.len() != names.len() || intensities.len() != names.len() {
             bail!(
@@ -239,11 +239,7 @@ impl PsStack {
         }
         let lights = directions
             .iter()
-            .map(|d| {
-                flip_yz(&Vector3::new(d[0], d[1], d[2]))
-                    .normalize()
-                    .cast::<f32>()
-            })
+            .map(|d| d.normalize().cast::<f32>())
             .collect();
         let mask_path = dir.join("mask.png");
         let mask = if mask_path.exists() {
@@ -383,7 +379,7 @@ impl PsStack {
         let geometry = scan_view_geometry(dir, &manifest, lights_calibration, &mut images);
         let gt_mask = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
         let mask = if gt_mask.exists() {
-            sim::diligent::read_mono16(&gt_mask)?
+            formats::png16::read_mono16(&gt_mask)?
                 .2
                 .iter()
                 .map(|&m| m > 0)
@@ -792,7 +788,8 @@ mod tests {
         lights: &[Vec<u16>],
         calibration: &CalibrationFile,
     ) {
-        use crate::store::{ScanManifest, ScanWriter, encode_png16_channels};
+        use crate::store::{ScanManifest, ScanWriter};
+        use formats::png16::encode_png16_channels;
         let plan = rig::sequencer::ScanPlan {
             views: vec![0.0],
             lights: (0..lights.len() as u16).collect(),

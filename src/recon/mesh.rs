@@ -8,8 +8,8 @@ use super::optimise::evaluate_sdf;
 use crate::mesh::{MeshSummary, largest_component, marching_cubes, sample_grid};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
+use formats::mesh::TriangleMesh;
 use nalgebra::{Point3, Vector3};
-use sim::mesh::TriangleMesh;
 use std::path::Path;
 
 /// Signed distances in mm at world points.

@@ -304,7 +304,7 @@ fn write_prior_maps(
             })
             .collect();
         write_unit_png(&dir.join("ps_confidence.png"), w, h, &ps_confidence)?;
-        sim::npy::write_f32(
+        formats::npy::write_f32(
             &dir.join("depth.npy"),
             &[h as usize, w as usize],
             &prior.depth_mm,
