@@ -7,6 +7,10 @@ use crate::commands::{
 };
 use crate::commands::{config, doctor, eval, hull, report};
 use clap::{Parser, Subcommand, ValueEnum};
+use reconstruction::priors::cnn::ComputeDevice;
+use reconstruction::priors::mvs::{MvsDevice, MvsImage};
+use reconstruction::recon::data::PsPrior;
+use reconstruction::recon::pipeline::FieldConfig;
 use std::path::PathBuf;
 
 /// Capture-and-reconstruct rig controller for multi-view photometric stereo.
@@ -116,3 +120,105 @@ Examples:
   rig queue add reconstruct DIR           queue a reconstruction of a scan folder
   rig queue run                           work through the queue (captures and reconstructions overlap)
   rig queue list                          every job's state, attempts, age and latest message";
+
+// The reconstruction's choices as the command line spells them. The reconstruction crate knows
+// nothing of clap: the commands take these and convert them into its typed options.
+
+/// Where the CNN runs (`--device` of `rig normals` and `rig train-ps`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ComputeDeviceArg {
+    /// burn's pure-Rust CPU backend (flex); faster than wgpu on a software Vulkan driver.
+    Cpu,
+    /// burn's wgpu backend on the default adapter (a real GPU).
+    Wgpu,
+}
+
+impl From<ComputeDeviceArg> for ComputeDevice {
+    fn from(arg: ComputeDeviceArg) -> Self {
+        match arg {
+            ComputeDeviceArg::Cpu => ComputeDevice::Cpu,
+            ComputeDeviceArg::Wgpu => ComputeDevice::Wgpu,
+        }
+    }
+}
+
+/// Which per-view image the MVS sweep matches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MvsImageArg {
+    /// The per-pixel median over the view's stack (the paper's multi-view image).
+    Median,
+    /// The least-squares photometric-stereo albedo: the shading, which moves with the view
+    /// because the lights turn with the camera, divided out, so only the surface's texture is
+    /// matched (needs at least three lights).
+    Albedo,
+}
+
+impl From<MvsImageArg> for MvsImage {
+    fn from(arg: MvsImageArg) -> Self {
+        match arg {
+            MvsImageArg::Median => MvsImage::Median,
+            MvsImageArg::Albedo => MvsImage::Albedo,
+        }
+    }
+}
+
+/// Where the MVS sweep's tensors live.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MvsDeviceArg {
+    /// wgpu when the machine has a GPU device node, else the CPU.
+    Auto,
+    /// burn's wgpu backend (Vulkan/Metal/DX12; on a machine without a GPU, a software adapter).
+    Wgpu,
+    /// burn's flex backend: pure-Rust CPU.
+    Cpu,
+}
+
+impl From<MvsDeviceArg> for MvsDevice {
+    fn from(arg: MvsDeviceArg) -> Self {
+        match arg {
+            MvsDeviceArg::Auto => MvsDevice::Auto,
+            MvsDeviceArg::Wgpu => MvsDevice::Wgpu,
+            MvsDeviceArg::Cpu => MvsDevice::Cpu,
+        }
+    }
+}
+
+/// Which photometric-stereo method gives the reconstruction's normal prior.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PsPriorArg {
+    /// The CNN with MC dropout: confident where its variance is under τ_ps (the paper).
+    Cnn,
+    /// Robust least squares (shadows and highlights rejected); every estimated pixel counts as
+    /// confident, since it has no uncertainty of its own.
+    Robust,
+    /// Plain least squares (Woodham); every estimated pixel counts as confident.
+    LeastSquares,
+}
+
+impl From<PsPriorArg> for PsPrior {
+    fn from(arg: PsPriorArg) -> Self {
+        match arg {
+            PsPriorArg::Cnn => PsPrior::Cnn,
+            PsPriorArg::Robust => PsPrior::Robust,
+            PsPriorArg::LeastSquares => PsPrior::LeastSquares,
+        }
+    }
+}
+
+/// Which field architecture the reconstruction fits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FieldConfigArg {
+    /// The paper's: 8×256 MLP with Fourier features, 4×256 radiance MLP.
+    Paper,
+    /// Multi-resolution hash grid with small MLPs.
+    Fast,
+}
+
+impl From<FieldConfigArg> for FieldConfig {
+    fn from(arg: FieldConfigArg) -> Self {
+        match arg {
+            FieldConfigArg::Paper => FieldConfig::Paper,
+            FieldConfigArg::Fast => FieldConfig::Fast,
+        }
+    }
+}

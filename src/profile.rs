@@ -134,7 +134,7 @@ impl ScanProfile {
 
     /// The capture plan for a rig with `led_count` LEDs.
     pub fn plan(&self, led_count: u16) -> Result<ScanPlan> {
-        let max_views = crate::store::MAX_VIEWS;
+        let max_views = reconstruction::scan::MAX_VIEWS;
         let angles_deg: Vec<f64> = match (&self.angles_deg, self.views) {
             (Some(angles), _) => angles.clone(),
             // Checked before anything is allocated: `views = 4000000000` is an edit gone wrong.

@@ -13,12 +13,13 @@
 //! count into `<html data-images-decoded="N/M">` and the footer, so a headless browser (the
 //! tests, CI) can tell the page rendered with its images.
 
-use crate::priors::output::read_normal_png;
-use crate::priors::preprocess::median;
-use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest, write_atomically};
+use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest};
 use anyhow::Result;
 use image::{GrayImage, ImageBuffer, RgbImage};
 use nalgebra::Point3;
+use reconstruction::files::write_atomically;
+use reconstruction::priors::output::read_normal_png;
+use reconstruction::priors::preprocess::median;
 use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -748,7 +749,7 @@ fn flatten(value: Option<&Value>) -> Vec<Vec<String>> {
 
 fn calibration_section(scan_dir: &Path) -> String {
     let mut html = String::from("<h2>Calibration</h2>\n");
-    let path = scan_dir.join(crate::store::CALIBRATION);
+    let path = scan_dir.join(reconstruction::scan::CALIBRATION);
     let file = match calibration::file::CalibrationFile::load(&path) {
         Ok(file) => file,
         Err(e) => {

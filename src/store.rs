@@ -24,138 +24,14 @@
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
 use formats::png16::encode_png16;
+use reconstruction::files::{sync_dir, write_atomically, write_error};
+use reconstruction::scan::{self, CALIBRATION, Frame, MANIFEST, ScanLayout, refuse_symlink};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::fs::{File, OpenOptions};
 use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
-
-/// Name of the manifest.
-pub const MANIFEST: &str = "scan.toml";
-/// Name of the calibration copy.
-pub const CALIBRATION: &str = "calibration.toml";
-
-/// A scan folder's calibrated camera and turntable axis (from its `calibration.toml`), checked
-/// against the size of the scan's images (`width`×`height`): everything that turns a view's
-/// angle into a pose. Fails, naming the file, when the turntable section is missing or the
-/// camera was calibrated at another size.
-pub fn scan_camera_and_turntable(
-    dir: &Path,
-    width: u32,
-    height: u32,
-) -> Result<(calibration::CameraModel, calibration::file::TurntableAxis)> {
-    let calibration_path = dir.join(CALIBRATION);
-    let calibration = load_calibration(&calibration_path)?;
-    let turntable = *calibration.require_turntable(&calibration_path)?;
-    let camera = calibration.camera.model;
-    if (camera.width, camera.height) != (width, height) {
-        bail!(
-            "{}: the camera is calibrated at {}×{} but the scan's images are {}×{}",
-            calibration_path.display(),
-            camera.width,
-            camera.height,
-            width,
-            height
-        );
-    }
-    Ok((camera, turntable))
-}
-
-/// Reads a calibration file and checks what its format cannot: every number finite, sizes and
-/// focal lengths positive, directions not zero, intensities positive. One error names the
-/// file, the field and the value.
-pub fn load_calibration(path: &Path) -> Result<CalibrationFile> {
-    let file = CalibrationFile::load(path)?;
-    check_calibration(&file).map_err(|problem| anyhow::anyhow!("{}: {problem}", path.display()))?;
-    Ok(file)
-}
-
-/// The checks of [`load_calibration`]: `field = value: why`.
-pub fn check_calibration(file: &CalibrationFile) -> std::result::Result<(), String> {
-    fn finite(field: &str, value: f64) -> std::result::Result<(), String> {
-        match value.is_finite() {
-            true => Ok(()),
-            false => Err(format!("{field} = {value}: not a finite number")),
-        }
-    }
-    fn positive(field: &str, value: f64) -> std::result::Result<(), String> {
-        match value.is_finite() && value > 0.0 {
-            true => Ok(()),
-            false => Err(format!("{field} = {value}: not a positive finite number")),
-        }
-    }
-    fn direction(field: &str, v: &nalgebra::Vector3<f64>) -> std::result::Result<(), String> {
-        match v.iter().all(|c| c.is_finite()) && v.norm() > 1e-9 {
-            true => Ok(()),
-            false => Err(format!(
-                "{field} = [{}, {}, {}]: not a direction (finite, not zero)",
-                v.x, v.y, v.z
-            )),
-        }
-    }
-    let model = &file.camera.model;
-    for (field, value) in [
-        ("camera.width", model.width),
-        ("camera.height", model.height),
-    ] {
-        if value == 0 || value > 65_535 {
-            return Err(format!(
-                "{field} = {value}: an image is 1 to 65535 pixels across"
-            ));
-        }
-    }
-    let k = &model.intrinsics;
-    positive("camera.intrinsics.fx", k.fx)?;
-    positive("camera.intrinsics.fy", k.fy)?;
-    finite("camera.intrinsics.cx", k.cx)?;
-    finite("camera.intrinsics.cy", k.cy)?;
-    finite("camera.intrinsics.skew", k.skew)?;
-    let d = &model.distortion;
-    for (name, value) in [
-        ("k1", d.k1),
-        ("k2", d.k2),
-        ("p1", d.p1),
-        ("p2", d.p2),
-        ("k3", d.k3),
-    ] {
-        finite(&format!("camera.distortion.{name}"), value)?;
-    }
-    if let Some(rms) = file.camera.rms_px {
-        finite("camera.rms_px", rms)?;
-    }
-    if let Some(turntable) = &file.turntable {
-        direction("turntable.axis", &turntable.axis)?;
-        direction("turntable.zero_direction", &turntable.zero_direction)?;
-        for (i, c) in turntable.origin.iter().enumerate() {
-            finite(&format!("turntable.origin[{i}]"), *c)?;
-        }
-        finite("turntable.angle_offset_rad", turntable.angle_offset_rad)?;
-    }
-    if let Some(lights) = &file.lights {
-        if let Some(exponent) = lights.profile_exponent {
-            finite("lights.profile_exponent", exponent)?;
-        }
-        for (i, light) in lights.lights.iter().enumerate() {
-            direction(&format!("lights.lights[{i}].direction"), &light.direction)?;
-            positive(&format!("lights.lights[{i}].intensity"), light.intensity)?;
-            if let Some(rgb) = light.intensity_rgb {
-                for (c, value) in rgb.iter().enumerate() {
-                    positive(&format!("lights.lights[{i}].intensity_rgb[{c}]"), *value)?;
-                }
-            }
-            if let Some(position) = &light.position_mm {
-                for (c, value) in position.iter().enumerate() {
-                    finite(&format!("lights.lights[{i}].position_mm[{c}]"), *value)?;
-                }
-            }
-            if let Some(axis) = &light.axis {
-                direction(&format!("lights.lights[{i}].axis"), axis)?;
-            }
-        }
-    }
-    Ok(())
-}
 
 /// Name of the journal.
 pub const JOURNAL: &str = "journal.jsonl";
@@ -505,58 +381,25 @@ impl ScanManifest {
         }
     }
 
-    /// Checks what serde cannot: numbers finite and in range, counts consistent with each
+    /// The frame layout the reconstruction reads (the fields of [`ScanLayout`]).
+    pub fn layout(&self) -> ScanLayout {
+        ScanLayout {
+            view_angles_deg: self.view_angles_deg.clone(),
+            lights: self.lights.clone(),
+            dark_frames: self.dark_frames,
+            width: self.width,
+            height: self.height,
+        }
+    }
+
+    /// Checks what serde cannot: the layout's checks ([`ScanLayout::validate`]), then the
+    /// capture settings: numbers finite and in range, counts consistent with each
     /// other. The error is `field = value: why`, for the caller to prefix with the file.
     pub fn validate(&self) -> std::result::Result<(), String> {
         fn fail<T: std::fmt::Debug>(field: &str, value: T, why: &str) -> Result<(), String> {
             Err(format!("{field} = {value:?}: {why}"))
         }
-        let views = &self.view_angles_deg;
-        if views.is_empty() || views.len() > MAX_VIEWS {
-            return fail(
-                "view_angles_deg",
-                views.len(),
-                &format!("a scan has 1 to {MAX_VIEWS} views"),
-            );
-        }
-        if let Some((i, angle)) = views
-            .iter()
-            .enumerate()
-            .find(|(_, a)| !(a.is_finite() && a.abs() <= 3600.0))
-        {
-            return fail(
-                &format!("view_angles_deg[{i}]"),
-                angle,
-                "not a turntable angle (finite, within ±3600°)",
-            );
-        }
-        if self.lights.len() > MAX_LIGHTS {
-            return fail(
-                "lights",
-                self.lights.len(),
-                &format!("more than {MAX_LIGHTS} lights"),
-            );
-        }
-        let mut seen = std::collections::HashSet::new();
-        if let Some(led) = self.lights.iter().find(|led| !seen.insert(**led)) {
-            return fail(
-                "lights",
-                led,
-                "listed twice; each light is one frame per view",
-            );
-        }
-        for (field, value) in [("width", self.width), ("height", self.height)] {
-            if value == 0 || value > 65_535 {
-                return fail(field, value, "a frame is 1 to 65535 pixels across");
-            }
-        }
-        if self.width as u64 * self.height as u64 > MAX_FRAME_PIXELS {
-            return fail(
-                "width × height",
-                self.width as u64 * self.height as u64,
-                &format!("more than {MAX_FRAME_PIXELS} pixels a frame"),
-            );
-        }
+        self.layout().validate()?;
         if !(self.gain.is_finite() && self.gain > 0.0) {
             return fail("gain", self.gain, "not a positive finite gain");
         }
@@ -677,12 +520,17 @@ impl ScanManifest {
 
 pub use rig::sequencer::FrameKind;
 
+/// The reconstruction's name for a captured frame.
+pub fn frame_of(kind: FrameKind) -> Frame {
+    match kind {
+        FrameKind::Dark => Frame::Dark,
+        FrameKind::Light(led) => Frame::Light(led),
+    }
+}
+
 /// File name of a frame within its view folder.
 pub fn frame_file_name(kind: FrameKind) -> String {
-    match kind {
-        FrameKind::Dark => "dark.png".into(),
-        FrameKind::Light(led) => format!("l{led:03}.png"),
-    }
+    scan::frame_file_name(frame_of(kind))
 }
 
 /// One line of `journal.jsonl`.
@@ -714,9 +562,7 @@ fn is_zero(n: &u32) -> bool {
 
 /// Relative path of a frame in a scan folder.
 pub fn frame_path(view: usize, kind: FrameKind) -> PathBuf {
-    PathBuf::from("views")
-        .join(format!("v{view:03}"))
-        .join(frame_file_name(kind))
+    scan::frame_path(view, frame_of(kind))
 }
 
 /// A scan folder open for writing.
@@ -937,13 +783,6 @@ pub fn read_manifest(dir: &Path) -> Result<ScanManifest> {
     Ok(manifest)
 }
 
-/// The most views a manifest may list (a scan has 20–36; ten thousand is an edit gone wrong).
-pub const MAX_VIEWS: usize = 10_000;
-/// The most lights a manifest may list (rigs have 72–96; datasets a few hundred).
-pub const MAX_LIGHTS: usize = 4_096;
-/// The most pixels a frame may have (16384 × 16384).
-pub const MAX_FRAME_PIXELS: u64 = 1 << 28;
-
 /// Reads a scan's journal. A last line without its newline is torn (power lost mid-append)
 /// and ignored whether or not it parses: its append never completed, so its frame was never
 /// committed. Every line must name its own frame's file (`views/vNNN/…png`), so no journal can
@@ -1019,116 +858,6 @@ fn cut_torn_journal_tail(lock: &ScanLock) -> Result<bool> {
         "cut off a torn last journal line (its append never finished); its frame will be recaptured"
     );
     Ok(true)
-}
-
-/// Writes `bytes` to `path` through a temporary file, fsync and rename, so `path` is either
-/// absent or complete. A write that fails (a full disk, a file-size limit) removes its
-/// temporary file and names the file and, for a full disk, the free space left.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let temporary = path.with_file_name(format!(".{name}.tmp"));
-    let mut file = File::create(&temporary).map_err(|e| write_error(e, "create", &temporary))?;
-    let written = file.write_all(bytes).and_then(|()| file.sync_all());
-    drop(file);
-    if let Err(e) = written {
-        // Nothing half-written stays behind; a failed removal is left for a resume's clean-up
-        // (it removes temporary files) rather than hiding the write error.
-        let _ = std::fs::remove_file(&temporary);
-        return Err(write_error(e, "write", &temporary));
-    }
-    if let Err(e) = std::fs::rename(&temporary, path) {
-        let _ = std::fs::remove_file(&temporary);
-        return Err(e).with_context(|| {
-            format!(
-                "cannot rename {} to {}",
-                temporary.display(),
-                path.display()
-            )
-        });
-    }
-    if let Some(parent) = path.parent() {
-        sync_dir(parent)?;
-    }
-    Ok(())
-}
-
-/// The error of a failed write to `path` (`action`: "write", "create", "append to"): a full
-/// disk says how much is free on the file system holding `path` (measured now), a file-size
-/// limit says which limits apply, so the operator knows what to change before resuming.
-pub fn write_error(error: std::io::Error, action: &str, path: &Path) -> anyhow::Error {
-    let hint = match error.kind() {
-        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => {
-            let free = free_bytes(path).map_or_else(|| "an unknown amount".into(), human_bytes);
-            format!(
-                "; the disk is full ({free} free on the file system holding it): free space there, then resume"
-            )
-        }
-        std::io::ErrorKind::FileTooLarge => "; the file is larger than the file system or this process's file-size limit (ulimit -f) allows".to_string(),
-        _ => String::new(),
-    };
-    anyhow::Error::new(error).context(format!("cannot {action} {}{hint}", path.display()))
-}
-
-/// Free bytes for an unprivileged writer on the file system that holds `path` (or the nearest
-/// folder above it that exists: the store root may not exist yet).
-pub fn free_bytes(path: &Path) -> Option<u64> {
-    let mut probe: PathBuf = if path.as_os_str().is_empty() {
-        PathBuf::from(".")
-    } else {
-        path.to_path_buf()
-    };
-    while !probe.exists() {
-        probe = match probe.parent() {
-            Some(parent) if !parent.as_os_str().is_empty() => parent.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
-    }
-    statvfs_free(&probe)
-}
-
-#[cfg(unix)]
-fn statvfs_free(path: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c_path = std::ffi::CString::new(path.as_os_str().as_bytes()).ok()?;
-    let mut stats = std::mem::MaybeUninit::<libc::statvfs>::uninit();
-    // SAFETY: `c_path` is a valid NUL-terminated string and `stats` is writable memory of the
-    // right type; statvfs initialises it fully when it returns 0.
-    let stats = unsafe {
-        if libc::statvfs(c_path.as_ptr(), stats.as_mut_ptr()) != 0 {
-            return None;
-        }
-        stats.assume_init()
-    };
-    Some((stats.f_bavail as u64).saturating_mul(stats.f_frsize as u64))
-}
-
-#[cfg(not(unix))]
-fn statvfs_free(_: &Path) -> Option<u64> {
-    None
-}
-
-/// A byte count for people: `12.3 KB`, `512 B` (decimal units, as disks are sold).
-pub fn human_bytes(bytes: u64) -> String {
-    if bytes < 1000 {
-        return format!("{bytes} B");
-    }
-    const UNITS: [&str; 5] = ["B", "KB", "MB", "GB", "TB"];
-    let mut value = bytes as f64;
-    let mut unit = 0;
-    while value >= 1000.0 && unit + 1 < UNITS.len() {
-        value /= 1000.0;
-        unit += 1;
-    }
-    format!("{value:.1} {}", UNITS[unit])
-}
-
-fn sync_dir(dir: &Path) -> Result<()> {
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .with_context(|| format!("cannot sync folder {}", dir.display()))
 }
 
 fn hex(bytes: &[u8]) -> String {
@@ -1305,20 +1034,19 @@ mod tests {
 }
 
 /// A scan folder opened for reading its committed frames (e.g. to replay it through a
-/// simulated camera).
+/// simulated camera), with its whole manifest.
 #[derive(Debug, Clone)]
 pub struct ScanFolder {
-    dir: PathBuf,
     manifest: ScanManifest,
+    frames: scan::ScanFolder,
 }
 
 impl ScanFolder {
     /// Opens a scan folder by its manifest.
     pub fn open(dir: &Path) -> Result<Self> {
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            manifest: read_manifest(dir)?,
-        })
+        let manifest = read_manifest(dir)?;
+        let frames = scan::ScanFolder::with_layout(dir, manifest.layout());
+        Ok(Self { manifest, frames })
     }
 
     /// The manifest.
@@ -1328,60 +1056,24 @@ impl ScanFolder {
 
     /// Reads one committed frame as 16-bit mono samples.
     pub fn read_frame(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
-        Ok(formats::png16::to_mono16(&self.decode_frame(view, kind)?))
-    }
-
-    /// Decodes one frame file after checking the size its header claims against the scan's,
-    /// so a damaged or foreign file is refused before its pixels are allocated.
-    fn decode_frame(&self, view: usize, kind: FrameKind) -> Result<image::DynamicImage> {
-        let path = self.dir.join(frame_path(view, kind));
-        let (width, height) = (self.manifest.width, self.manifest.height);
-        let open = || {
-            image::ImageReader::open(&path)
-                .and_then(|reader| reader.with_guessed_format())
-                .with_context(|| format!("cannot read {}", path.display()))
-        };
-        let claimed = open()?
-            .into_dimensions()
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        if claimed != (width, height) {
-            bail!(
-                "{}: its header says {}×{}; the scan's frames are {width}×{height}",
-                path.display(),
-                claimed.0,
-                claimed.1
-            );
-        }
-        let mut reader = open()?;
-        let mut limits = image::Limits::default();
-        limits.max_image_width = Some(width);
-        limits.max_image_height = Some(height);
-        reader.limits(limits);
-        reader
-            .decode()
-            .with_context(|| format!("cannot read {}", path.display()))
+        self.frames.read_frame(view, frame_of(kind))
     }
 
     /// Reads one committed frame as it was stored, with its channel count: 1 (mono) or 3
-    /// (interleaved RGB of a colour camera). Decodes the file once.
+    /// (interleaved RGB of a colour camera).
     pub fn read_frame_channels(&self, view: usize, kind: FrameKind) -> Result<(u8, Vec<u16>)> {
-        let image = self.decode_frame(view, kind)?;
-        Ok(match image.color().has_color() {
-            true => (3, image.into_rgb16().into_raw()),
-            false => (1, image.into_luma16().into_raw()),
-        })
+        self.frames.read_frame_channels(view, frame_of(kind))
     }
 
-    /// Reads one committed frame as interleaved 16-bit RGB (a mono frame's value in all three
-    /// channels): per-channel photometric stereo of a colour camera's scan.
+    /// Reads one committed frame as interleaved 16-bit RGB.
     pub fn read_frame_rgb(&self, view: usize, kind: FrameKind) -> Result<Vec<u16>> {
-        Ok(self.decode_frame(view, kind)?.to_rgb16().into_raw())
+        self.frames.read_frame_rgb(view, frame_of(kind))
     }
 }
 
 impl sim::FrameSource for ScanFolder {
     fn describe(&self) -> String {
-        format!("scan {}", self.dir.display())
+        format!("scan {}", self.frames.dir().display())
     }
 
     fn views(&self) -> usize {
@@ -1634,16 +1326,4 @@ fn frame_file_inside(dir: &Path, relative: &Path) -> Result<Option<PathBuf>> {
         );
     }
     Ok(Some(full))
-}
-
-/// Fails, naming `path`, if it is a symbolic link: a scan folder's files must be its own, not
-/// links to files elsewhere that a resume would read or move.
-fn refuse_symlink(path: &Path) -> Result<()> {
-    if std::fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink()) {
-        bail!(
-            "{} is a symbolic link; a scan folder's files must be regular files inside it (replace the link with the file, or move it out)",
-            path.display()
-        );
-    }
-    Ok(())
 }

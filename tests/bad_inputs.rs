@@ -192,7 +192,7 @@ fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_
     let dir = a_scan("calibration");
     let path = dir.join("calibration.toml");
     let good = std::fs::read_to_string(&path).unwrap();
-    mvps_rig::store::scan_camera_and_turntable(&dir, 4, 3).unwrap();
+    reconstruction::scan::scan_camera_and_turntable(&dir, 4, 3).unwrap();
     let cases: [(&[&str], toml::Value, &str); 5] = [
         (
             &["camera", "intrinsics", "fx"],
@@ -230,7 +230,7 @@ fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_
         std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
         let error = format!(
             "{:#}",
-            mvps_rig::store::scan_camera_and_turntable(&dir, 4, 3).unwrap_err()
+            reconstruction::scan::scan_camera_and_turntable(&dir, 4, 3).unwrap_err()
         );
         assert!(
             error.contains(&path.display().to_string()) && error.contains(expected),
@@ -246,7 +246,7 @@ fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     let error = format!(
         "{:#}",
-        mvps_rig::store::load_calibration(&path).unwrap_err()
+        reconstruction::scan::load_calibration(&path).unwrap_err()
     );
     assert!(
         error.contains("lights.lights[3].intensity = 0: not a positive finite number"),

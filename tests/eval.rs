@@ -4,9 +4,9 @@
 
 use calibration::camera::CameraModel;
 use formats::mesh::TriangleMesh;
-use mvps_rig::eval::{EvalOptions, SurfaceIndex, evaluate};
-use mvps_rig::mesh::MaskedView;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use reconstruction::eval::{EvalOptions, SurfaceIndex, evaluate};
+use reconstruction::mesh::MaskedView;
 
 /// Icosphere subdivisions: 20·4⁵ triangles, whose chords sit within 0.003 mm of a 20 mm sphere,
 /// far below the tolerances asserted here.

@@ -3,11 +3,11 @@
 //! simulated scan, evaluated against the scan's ground-truth mesh from the command line.
 
 use formats::mesh::TriangleMesh;
-use mvps_rig::mesh::{
+use nalgebra::Point3;
+use reconstruction::mesh::{
     MeshSummary, ScalarGrid, euler_characteristic, is_watertight, largest_component,
     marching_cubes, sample_grid,
 };
-use nalgebra::Point3;
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -4,7 +4,7 @@
 //! `rig mvs` writing its files.
 
 use burn::tensor::Device;
-use mvps_rig::priors::mvs::{
+use reconstruction::priors::mvs::{
     MvsImage, MvsOptions, MvsView, depth_error, load_scan_views, reconstruct, select_sources,
 };
 use std::path::{Path, PathBuf};

@@ -115,9 +115,9 @@ fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
 /// mirror direction near the view direction on the glossy material) than on the rest.
 #[test]
 fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder() {
-    use mvps_rig::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
-    use mvps_rig::priors::preprocess::PsStack;
     use nalgebra::{Point2, Vector3};
+    use reconstruction::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
+    use reconstruction::priors::preprocess::PsStack;
     let weights = committed_weights_path();
     if !weights.exists() {
         eprintln!(
@@ -179,8 +179,8 @@ fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder(
 /// before), whose error is a systematic outward tilt of a few degrees.
 #[test]
 fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
-    use mvps_rig::priors::photometric::{RobustOptions, angular_error, robust};
-    use mvps_rig::priors::preprocess::PsStack;
+    use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
+    use reconstruction::priors::preprocess::PsStack;
     let dir = temp_dir("near");
     let scan = dir.join("scan");
     render_scan(

@@ -2,13 +2,15 @@
 //! lies on the ground-truth surface (mean |f| at ground-truth surface points, mm), much closer
 //! than the initial sphere does.
 
-use mvps_rig::priors::cnn::{CnnOptions, ComputeDevice};
-use mvps_rig::priors::mvs::{MvsImage, MvsOptions};
-use mvps_rig::recon::data::{PriorOptions, PsPrior, depth_point, load_scan};
-use mvps_rig::recon::field::Architecture;
-use mvps_rig::recon::optimise::{LossTerms, OptimiseOptions};
-use mvps_rig::recon::pipeline::{FieldConfig, ReconstructOptions, reconstruct, surface_error_mm};
 use nalgebra::Point3;
+use reconstruction::priors::cnn::{CnnOptions, ComputeDevice};
+use reconstruction::priors::mvs::{MvsImage, MvsOptions};
+use reconstruction::recon::data::{PriorOptions, PsPrior, depth_point, load_scan};
+use reconstruction::recon::field::Architecture;
+use reconstruction::recon::optimise::{LossTerms, OptimiseOptions};
+use reconstruction::recon::pipeline::{
+    FieldConfig, ReconstructOptions, reconstruct, surface_error_mm,
+};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -143,7 +145,8 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
     );
     let points = ground_truth_points(&scan, 7);
     let fitted = surface_error_mm(&result.field, &result.normalisation, &points, &device).unwrap();
-    let initial = mvps_rig::recon::field::SceneField::new(*result.field.architecture(), 1, &device);
+    let initial =
+        reconstruction::recon::field::SceneField::new(*result.field.architecture(), 1, &device);
     let before = surface_error_mm(&initial, &result.normalisation, &points, &device).unwrap();
     eprintln!(
         "mean |f| at {} ground-truth surface points: {fitted:.3} mm (initial sphere {before:.3} mm; \
@@ -163,7 +166,7 @@ fn the_fitted_field_passes_through_the_ground_truth_surface() {
 #[test]
 fn the_optimisation_runs_on_wgpu_as_on_flex() {
     // Skips without a Vulkan driver, or fails when MVPS_REQUIRE_VULKAN is set (CI sets it).
-    if mvps_rig::priors::cnn::wgpu_device_for_test("the optimisation on wgpu").is_none() {
+    if reconstruction::priors::cnn::wgpu_device_for_test("the optimisation on wgpu").is_none() {
         return;
     }
     let root = temp("wgpu");
@@ -297,7 +300,7 @@ fn rig_reconstruct_resumes_after_a_kill_and_writes_a_watertight_mesh() {
         assert!(stages.contains(&stage), "{stages:?}");
     }
     let mesh = formats::mesh::TriangleMesh::load(&scan.join("recon").join("mesh.ply")).unwrap();
-    assert!(mvps_rig::mesh::is_watertight(&mesh));
+    assert!(reconstruction::mesh::is_watertight(&mesh));
     // Against the simulator's ground truth, by rig eval's protocol (written by the command).
     let chamfer = metrics["evaluation"]["chamfer_mm"].as_f64().unwrap();
     let fscore = metrics["evaluation"]["fscore"]["1"].as_f64().unwrap();

@@ -4,7 +4,7 @@
 //! image decoded. A half-finished reconstruction still gets a report that says what is missing.
 
 use formats::png16::encode_png16;
-use mvps_rig::priors::output::write_normal_png;
+use reconstruction::priors::output::write_normal_png;
 use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
 use std::path::{Path, PathBuf};
 use std::process::Command;

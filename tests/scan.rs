@@ -533,7 +533,7 @@ fn a_full_disk_mid_scan_stops_it_naming_the_file_and_the_free_space_and_a_resume
     // Fill the disk but for room for the scan folder and a few frames (a frame of this scan
     // takes about 12 KB), so the disk fills up mid-scan.
     let filler = disk.path.join("filler");
-    let free = mvps_rig::store::free_bytes(&disk.path).unwrap();
+    let free = reconstruction::files::free_bytes(&disk.path).unwrap();
     std::fs::write(&filler, vec![0u8; (free - 80_000) as usize]).unwrap();
 
     let output = rig()

@@ -277,7 +277,7 @@ impl TriangleMesh {
         // Writing to a String cannot fail.
         let _ = write!(
             header,
-            "ply\nformat binary_little_endian 1.0\ncomment written by sim::mesh\n\
+            "ply\nformat binary_little_endian 1.0\ncomment written by formats::mesh\n\
              element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
              element face {}\nproperty list uchar int vertex_indices\nend_header\n",
             self.positions.len(),
@@ -313,7 +313,7 @@ impl TriangleMesh {
         let file = fs::File::create(path).map_err(io_error(path))?;
         let mut out = BufWriter::new(file);
         let write_all = |out: &mut BufWriter<fs::File>| -> std::io::Result<()> {
-            writeln!(out, "# written by sim::mesh")?;
+            writeln!(out, "# written by formats::mesh")?;
             for p in &self.positions {
                 writeln!(out, "v {} {} {}", p.x, p.y, p.z)?;
             }

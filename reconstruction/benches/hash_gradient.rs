@@ -9,9 +9,9 @@
 //! Prints the mean forward+backward time of each; asserts nothing.
 
 use burn::tensor::{Device, Tensor};
-use mvps_rig::priors::cnn::{ComputeDevice, vulkan_driver_present};
-use mvps_rig::recon::field::gather_rows;
-use mvps_rig::recon::transfer;
+use reconstruction::priors::cnn::{ComputeDevice, vulkan_driver_present};
+use reconstruction::recon::field::gather_rows;
+use reconstruction::recon::transfer;
 use std::time::Instant;
 
 const ROWS: usize = 14 << 16;

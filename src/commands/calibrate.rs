@@ -494,7 +494,7 @@ fn focus_of_scans<'a>(images: impl Iterator<Item = &'a Path>) -> Result<Option<i
         let Some(scan) = image.ancestors().nth(3) else {
             continue;
         };
-        if !scan.join(crate::store::MANIFEST).is_file() {
+        if !scan.join(reconstruction::scan::MANIFEST).is_file() {
             continue;
         }
         let focus = crate::store::read_manifest(scan)?
@@ -819,7 +819,7 @@ fn camera_for(path: &Path, capture_dir: Option<&Path>) -> Result<(CameraCalibrat
             path.display()
         );
     }
-    let truth = CalibrationFile::load(&dir.join(crate::store::CALIBRATION))?;
+    let truth = CalibrationFile::load(&dir.join(reconstruction::scan::CALIBRATION))?;
     eprintln!(
         "note: {} does not exist; using the simulator's exact camera (run rig calibrate intrinsics for a measured one)",
         path.display()
@@ -831,7 +831,7 @@ fn camera_for(path: &Path, capture_dir: Option<&Path>) -> Result<(CameraCalibrat
 fn simulated_truth(dir: &Path) -> Option<CalibrationFile> {
     let manifest = crate::store::read_manifest(dir).ok()?;
     manifest.simulation.as_ref()?;
-    CalibrationFile::load(&dir.join(crate::store::CALIBRATION)).ok()
+    CalibrationFile::load(&dir.join(reconstruction::scan::CALIBRATION)).ok()
 }
 
 /// Updates (or creates) `out` with one section and its history record.
@@ -1352,7 +1352,7 @@ mod tests {
             controller_identity: None,
         });
         let text = toml::to_string_pretty(&manifest).unwrap();
-        std::fs::write(dir.join(crate::store::MANIFEST), text).unwrap();
+        std::fs::write(dir.join(reconstruction::scan::MANIFEST), text).unwrap();
         dir
     }
 

@@ -10,12 +10,12 @@
 
 use crate::config::{self, RigConfig, Severity};
 use crate::profile::{LightSelection, ScanProfile};
-/// Free space on the file system of a path (the store measures it too, for its disk-full
-/// errors).
-pub use crate::store::free_bytes;
-use crate::store::human_bytes;
 use anyhow::{Result, bail};
 use clap::Args;
+/// Free space on the file system of a path (the store measures it too, for its disk-full
+/// errors).
+pub use reconstruction::files::free_bytes;
+use reconstruction::files::human_bytes;
 use std::fmt;
 use std::path::Path;
 use std::sync::mpsc;

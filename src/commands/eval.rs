@@ -1,13 +1,13 @@
 //! `rig eval --mesh REC --dataset DIR`: a reconstructed mesh against the ground truth by the
 //! evaluation protocol (Chamfer, F-score at τ and at 0.5/1/2 mm, normal error; see
-//! [`crate::eval`]). The JSON goes to stdout (and `--json OUT`), a human summary to stderr.
+//! [`reconstruction::eval`]). The JSON goes to stdout (and `--json OUT`), a human summary to stderr.
 
-use crate::eval::{EvalOptions, STANDARD_TAUS_MM, evaluate};
-use crate::mesh::views::{ground_truth_mesh_path, load_masked_views};
-use crate::store::write_atomically;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use formats::mesh::TriangleMesh;
+use reconstruction::eval::{EvalOptions, STANDARD_TAUS_MM, evaluate};
+use reconstruction::files::write_atomically;
+use reconstruction::mesh::views::{ground_truth_mesh_path, load_masked_views};
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -1,12 +1,12 @@
 //! `rig hull DIR --out hull.ply`: the visual-hull baseline of a scan (or DiLiGenT-MV object):
 //! carved from the silhouettes and poses, its surface on the silhouette boundaries, meshed
-//! watertight (see [`crate::mesh::hull`]). Written as binary PLY in the dataset's world frame
+//! watertight (see [`reconstruction::mesh::hull`]). Written as binary PLY in the dataset's world frame
 //! (and OBJ with `--obj`), ready for `rig eval`.
 
-use crate::mesh::views::load_masked_views;
-use crate::mesh::{MeshSummary, visual_hull_from_silhouettes};
 use anyhow::{Context, Result};
 use clap::Args;
+use reconstruction::mesh::views::load_masked_views;
+use reconstruction::mesh::{MeshSummary, visual_hull_from_silhouettes};
 use std::path::PathBuf;
 use std::time::Instant;
 

@@ -4,11 +4,12 @@
 //! mm). Prints the time per view and the confident share; with the scan's ground truth at hand
 //! (simulated scans) it prints the depth error on the confident pixels.
 
-use crate::priors::mvs::{
-    MvsDevice, MvsImage, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
-};
+use crate::cli::{MvsDeviceArg, MvsImageArg};
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use reconstruction::priors::mvs::{
+    MvsDevice, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
+};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -47,12 +48,12 @@ pub struct MvsArgs {
     #[arg(long, default_value_t = MvsOptions::default().tau)]
     pub tau: f32,
     /// Where the tensors run: auto (a GPU when the machine has one), wgpu, cpu (flex).
-    #[arg(long, value_enum, default_value_t = MvsDevice::Auto)]
-    pub device: MvsDevice,
+    #[arg(long, value_enum, default_value_t = MvsDeviceArg::Auto)]
+    pub device: MvsDeviceArg,
     /// The image matched across views: the photometric albedo (shading divided out; matches
     /// better on the simulator's textured object) or the stack's median (the paper's).
-    #[arg(long, value_enum, default_value_t = MvsImage::Albedo)]
-    pub image: MvsImage,
+    #[arg(long, value_enum, default_value_t = MvsImageArg::Albedo)]
+    pub image: MvsImageArg,
     /// Shrink the images by this integer factor first.
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
@@ -60,11 +61,11 @@ pub struct MvsArgs {
 
 /// Runs `rig mvs`.
 pub fn run(args: MvsArgs) -> Result<()> {
-    if !args.dir.join(crate::store::MANIFEST).exists() {
+    if !args.dir.join(reconstruction::scan::MANIFEST).exists() {
         bail!(
             "{} is not a scan-store folder (no {})",
             args.dir.display(),
-            crate::store::MANIFEST
+            reconstruction::scan::MANIFEST
         );
     }
     let options = MvsOptions {
@@ -78,9 +79,9 @@ pub fn run(args: MvsArgs) -> Result<()> {
     };
     options.validate()?;
     let loading = Instant::now();
-    let views = load_scan_views(&args.dir, args.downsample, args.image)?;
+    let views = load_scan_views(&args.dir, args.downsample, args.image.into())?;
     let loaded_s = loading.elapsed().as_secs_f64();
-    let device = args.device.device();
+    let device = MvsDevice::from(args.device).device();
     let started = Instant::now();
     let result = reconstruct(&device, &views, &args.views, &options)?;
     let total_s = started.elapsed().as_secs_f64();
@@ -111,7 +112,7 @@ pub fn run(args: MvsArgs) -> Result<()> {
             &map.depth_mm,
         )
         .with_context(|| format!("writing the depth of view {v}"))?;
-        crate::priors::output::write_unit_png(
+        reconstruction::priors::output::write_unit_png(
             &args.out.join(format!("confidence_v{v:03}.png")),
             map.width,
             map.height,

@@ -4,14 +4,15 @@
 //! (`--method cnn`) also writes its per-pixel uncertainty (`--variance`) and prints the share of
 //! confident pixels.
 
-use crate::priors::cnn::{
-    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, committed_weights_path,
-};
-use crate::priors::output::{write_normal_npy, write_normal_png};
-use crate::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
-use crate::priors::preprocess::PsStack;
+use crate::cli::ComputeDeviceArg;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
+use reconstruction::priors::cnn::{
+    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, committed_weights_path,
+};
+use reconstruction::priors::output::{write_normal_npy, write_normal_png};
+use reconstruction::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
+use reconstruction::priors::preprocess::PsStack;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -78,8 +79,8 @@ pub struct NormalsArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// With --method cnn: where the network runs, cpu (burn's flex) or wgpu.
-    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
-    pub device: ComputeDevice,
+    #[arg(long, value_enum, default_value_t = ComputeDeviceArg::Cpu)]
+    pub device: ComputeDeviceArg,
     /// With --method cnn: seed of the dropout masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -92,7 +93,7 @@ pub struct NormalsArgs {
 /// Runs `rig normals`.
 pub fn run(args: NormalsArgs) -> Result<()> {
     let started = Instant::now();
-    let is_scan = args.dir.join(crate::store::MANIFEST).exists();
+    let is_scan = args.dir.join(reconstruction::scan::MANIFEST).exists();
     let stack = if is_scan {
         PsStack::from_scan_view(&args.dir, args.view)?
     } else {
@@ -109,7 +110,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
     let cnn = match args.method {
         Method::Cnn => {
             let weights = args.weights.clone().unwrap_or_else(committed_weights_path);
-            Some(CnnPs::load(&weights, args.device)?)
+            Some(CnnPs::load(&weights, ComputeDevice::from(args.device))?)
         }
         _ => None,
     };
@@ -227,7 +228,7 @@ fn write_variance_png(
             image::ImageFormat::Png,
         )
         .with_context(|| format!("encoding the variance map {}", path.display()))?;
-    crate::store::write_atomically(path, &bytes)
+    reconstruction::files::write_atomically(path, &bytes)
 }
 
 /// Ground-truth normals (OpenCV frame) from a `.mat` (DiLiGenT) or `.npy` (scan store).

@@ -2,15 +2,18 @@
 //! folder — priors, neural SDF, mesh — with progress, resumable checkpoints and
 //! `recon/metrics.json` (timings per stage, loss curve) beside the mesh.
 
-use crate::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
-use crate::priors::mvs::{MvsImage, MvsOptions};
-use crate::recon::data::{PriorOptions, PsPrior};
-use crate::recon::field::Architecture;
-use crate::recon::optimise::{LossTerms, OptimiseOptions};
-use crate::recon::pipeline::{FieldConfig, ReconstructOptions, reconstruct, write_metrics};
+use crate::cli::{FieldConfigArg, PsPriorArg};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use reconstruction::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
+use reconstruction::priors::mvs::{MvsImage, MvsOptions};
+use reconstruction::recon::data::{PriorOptions, PsPrior};
+use reconstruction::recon::field::Architecture;
+use reconstruction::recon::optimise::{LossTerms, OptimiseOptions};
+use reconstruction::recon::pipeline::{
+    FieldConfig, ReconstructOptions, reconstruct, write_metrics,
+};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
@@ -62,8 +65,8 @@ pub struct ReconstructArgs {
     #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
     pub device: DeviceChoice,
     /// Field architecture: fast (hash grid) or paper (8×256 MLP).
-    #[arg(long, value_enum, default_value_t = FieldConfig::Fast)]
-    pub config: FieldConfig,
+    #[arg(long, value_enum, default_value_t = FieldConfigArg::Fast)]
+    pub config: FieldConfigArg,
     /// Optimisation steps [default: fast 800 on a CPU, 3000 on a GPU; paper 10000].
     #[arg(long)]
     pub iters: Option<usize>,
@@ -96,8 +99,8 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
     /// Normal prior.
-    #[arg(long, value_enum, default_value_t = PsPrior::Cnn)]
-    pub ps: PsPrior,
+    #[arg(long, value_enum, default_value_t = PsPriorArg::Cnn)]
+    pub ps: PsPriorArg,
     /// MC-dropout passes of the CNN prior.
     #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
@@ -176,7 +179,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         "reconstructing {} on {} ({:?} configuration, {} iterations) into {}",
         scan_dir.display(),
         options.device_name,
-        args.config,
+        FieldConfig::from(args.config),
         options.optimise.iterations,
         recon_dir.display()
     );
@@ -223,7 +226,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     }
     let mut metrics = reconstruction.metrics.clone();
     let started = std::time::Instant::now();
-    let mesh = crate::recon::mesh::extract(
+    let mesh = reconstruction::recon::mesh::extract(
         &reconstruction.field,
         &reconstruction.normalisation,
         options.mesh_resolution,
@@ -242,15 +245,17 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
                     .collect(),
                 triangles: mesh.triangles.clone(),
             };
-            crate::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
+            reconstruction::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
         }
-        None => crate::recon::mesh::write(&mesh, &mesh_path)?,
+        None => reconstruction::recon::mesh::write(&mesh, &mesh_path)?,
     }
-    metrics.stages.push(crate::recon::pipeline::StageTime {
-        name: "mesh".into(),
-        seconds: started.elapsed().as_secs_f64(),
-    });
-    metrics.mesh = crate::recon::mesh::summary(&mesh);
+    metrics
+        .stages
+        .push(reconstruction::recon::pipeline::StageTime {
+            name: "mesh".into(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+    metrics.mesh = reconstruction::recon::mesh::summary(&mesh);
     if let Some(evaluation) = evaluate_against_ground_truth(&scan_dir, &mesh) {
         metrics.evaluation = evaluation;
     }
@@ -287,14 +292,15 @@ fn evaluate_against_ground_truth(
     reconstructed: &formats::mesh::TriangleMesh,
 ) -> Option<serde_json::Value> {
     let evaluate = || -> Result<Option<serde_json::Value>> {
-        let Some(gt_path) = crate::mesh::views::ground_truth_mesh_path(scan_dir)? else {
+        let Some(gt_path) = reconstruction::mesh::views::ground_truth_mesh_path(scan_dir)? else {
             return Ok(None);
         };
         let started = std::time::Instant::now();
         let ground_truth = formats::mesh::TriangleMesh::load(&gt_path)?;
-        let views = crate::mesh::load_masked_views(scan_dir)?;
-        let options = crate::eval::EvalOptions::default();
-        let evaluation = crate::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;
+        let views = reconstruction::mesh::load_masked_views(scan_dir)?;
+        let options = reconstruction::eval::EvalOptions::default();
+        let evaluation =
+            reconstruction::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;
         let mut json = evaluation.to_json();
         if let Some(object) = json.as_object_mut() {
             object.insert("ground_truth".into(), gt_path.display().to_string().into());
@@ -325,14 +331,14 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
     if !args.dir.is_dir() {
         bail!("{} is not a folder", args.dir.display());
     }
-    let is_scan = args.dir.join(crate::store::MANIFEST).exists();
+    let is_scan = args.dir.join(reconstruction::scan::MANIFEST).exists();
     let is_diligent_mv = args.dir.join("Calib_Results.mat").exists();
     if !is_scan && !is_diligent_mv {
         bail!(
             "{} is neither a scan-store folder (no {}) nor a DiLiGenT-MV object folder (no \
              Calib_Results.mat)",
             args.dir.display(),
-            crate::store::MANIFEST
+            reconstruction::scan::MANIFEST
         );
     }
     let recon_dir = match &args.out {
@@ -357,7 +363,7 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
         args.dir.clone()
     } else {
         let scan = recon_dir.join("scan");
-        if !scan.join(crate::store::MANIFEST).exists() {
+        if !scan.join(reconstruction::scan::MANIFEST).exists() {
             eprintln!(
                 "importing the DiLiGenT-MV folder {} into {}",
                 args.dir.display(),
@@ -373,7 +379,7 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
 
 /// The options, with defaults sized for the device.
 pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOptions {
-    let (architecture, iterations, learning_rate) = match args.config {
+    let (architecture, iterations, learning_rate) = match FieldConfig::from(args.config) {
         FieldConfig::Fast => (
             Architecture::fast(
                 args.hash_table_log2.unwrap_or(if gpu { 19 } else { 16 }),
@@ -400,16 +406,18 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
     ReconstructOptions {
         downsample: args.downsample,
         architecture,
-        config: args.config,
+        config: FieldConfig::from(args.config),
         optimise: OptimiseOptions {
             iterations: args.iters.unwrap_or(iterations),
             rays_per_view: args.rays.unwrap_or(if gpu { 1024 } else { 64 }),
             // The paper draws each batch from one view (VolSDF's one image per step); the
             // hash grid trains faster on rays from a few views at once.
-            views_per_batch: args.views_per_batch.unwrap_or(match args.config {
-                FieldConfig::Paper => 1,
-                FieldConfig::Fast => 4,
-            }),
+            views_per_batch: args
+                .views_per_batch
+                .unwrap_or(match FieldConfig::from(args.config) {
+                    FieldConfig::Paper => 1,
+                    FieldConfig::Fast => 4,
+                }),
             samples: args.samples.unwrap_or(if gpu { 64 } else { 24 }),
             coarse_samples: if gpu { 64 } else { 48 },
             eikonal_points: if gpu { 8192 } else { 512 },
@@ -425,7 +433,7 @@ pub fn options_from_args(args: &ReconstructArgs, gpu: bool) -> ReconstructOption
             mask_inside: !args.mask_outside_only,
         },
         priors: PriorOptions {
-            ps: args.ps,
+            ps: PsPrior::from(args.ps),
             cnn: CnnOptions {
                 mc_samples: args.mc_samples,
                 tau: args.tau_ps,

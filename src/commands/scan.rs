@@ -414,7 +414,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     let path = args.calibration.as_ref().context(
                         "a real rig needs --calibration FILE (its calibration.toml, at least its camera section); every scan keeps a copy",
                     )?;
-                    let calibration = crate::store::load_calibration(path)?;
+                    let calibration = reconstruction::scan::load_calibration(path)?;
                     if !args.calibration_capture {
                         calibration.require_complete(path)?;
                     }
@@ -668,8 +668,8 @@ pub fn calibration_for_camera(
 /// Refuses to resume the scan in `dir` on `camera` when the camera is focused elsewhere than
 /// the intrinsics of the scan's own `calibration.toml` were calibrated at.
 pub fn check_resume_focus(dir: &Path, camera: &dyn rig::Camera) -> Result<()> {
-    let path = dir.join(crate::store::CALIBRATION);
-    let calibration = crate::store::load_calibration(&path)?;
+    let path = dir.join(reconstruction::scan::CALIBRATION);
+    let calibration = reconstruction::scan::load_calibration(&path)?;
     let focus = camera.identity().and_then(|identity| identity.focus);
     calibration.check_focus(&path, &camera.describe(), focus)?;
     Ok(())
@@ -1013,7 +1013,7 @@ mod tests {
         };
         let manifest = ScanManifest::for_plan("focus", &plan, (4, 3), SystemTime::now());
         ScanWriter::create(&dir, manifest, &carried).unwrap();
-        let written = CalibrationFile::load(&dir.join(crate::store::CALIBRATION)).unwrap();
+        let written = CalibrationFile::load(&dir.join(reconstruction::scan::CALIBRATION)).unwrap();
         assert_eq!(
             written.camera.focus,
             Some(120),

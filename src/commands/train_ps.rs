@@ -3,9 +3,11 @@
 //! `.txt` that records the command, seed, steps, training time and final figures, so the
 //! committed weights can be reproduced.
 
-use crate::priors::cnn::{ComputeDevice, TrainConfig, TrainProgress, train};
+use crate::cli::ComputeDeviceArg;
+use crate::training::Synthesizer;
 use anyhow::{Result, bail};
 use clap::Args;
+use reconstruction::priors::cnn::{ComputeDevice, TrainConfig, TrainProgress, train};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -24,7 +26,7 @@ Example (the committed models/cnn-ps.bin):
   (1178 s on 2 shared CPU cores; models/cnn-ps.txt records the run)")]
 pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
-    #[arg(long, default_value = crate::priors::cnn::COMMITTED_WEIGHTS)]
+    #[arg(long, default_value = reconstruction::priors::cnn::COMMITTED_WEIGHTS)]
     pub out: PathBuf,
     /// Seed of the initialisation and of the synthetic data.
     #[arg(long, default_value_t = 1)]
@@ -42,8 +44,8 @@ pub struct TrainPsArgs {
     #[arg(long, default_value_t = 1e-5)]
     pub weight_decay: f32,
     /// Where to train: cpu (burn's flex backend) or wgpu.
-    #[arg(long, value_enum, default_value_t = ComputeDevice::Cpu)]
-    pub device: ComputeDevice,
+    #[arg(long, value_enum, default_value_t = ComputeDeviceArg::Cpu)]
+    pub device: ComputeDeviceArg,
     /// Print progress and save a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     pub report_every: usize,
@@ -69,31 +71,37 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
         args.batch,
         args.learning_rate,
         args.weight_decay,
-        match args.device {
+        match ComputeDevice::from(args.device) {
             ComputeDevice::Cpu => "cpu",
             ComputeDevice::Wgpu => "wgpu",
         }
     );
     println!("{command}");
     let started = Instant::now();
-    let device = args.device.device();
+    let device = ComputeDevice::from(args.device).device();
     let mut last: Option<TrainProgress> = None;
-    train(&config, &device, args.report_every, |progress, net| {
-        let remaining = (args.steps - progress.step) as f64 / progress.steps_per_s.max(1e-9);
-        println!(
-            "step {:>6}/{}  loss {:.5}  validation {:.2}°  {:.2} steps/s  ETA {:.0} s",
-            progress.step,
-            args.steps,
-            progress.loss,
-            progress.validation_deg,
-            progress.steps_per_s,
-            remaining
-        );
-        net.save(&args.out)?;
-        write_sidecar(&args, &command, progress, started.elapsed().as_secs_f64())?;
-        last = Some(*progress);
-        Ok(())
-    })?;
+    train(
+        &config,
+        &device,
+        Synthesizer::new,
+        args.report_every,
+        |progress, net| {
+            let remaining = (args.steps - progress.step) as f64 / progress.steps_per_s.max(1e-9);
+            println!(
+                "step {:>6}/{}  loss {:.5}  validation {:.2}°  {:.2} steps/s  ETA {:.0} s",
+                progress.step,
+                args.steps,
+                progress.loss,
+                progress.validation_deg,
+                progress.steps_per_s,
+                remaining
+            );
+            net.save(&args.out)?;
+            write_sidecar(&args, &command, progress, started.elapsed().as_secs_f64())?;
+            last = Some(*progress);
+            Ok(())
+        },
+    )?;
     if let Some(progress) = last {
         println!(
             "trained in {:.0} s; final loss {:.5}, validation {:.2}°; wrote {}",
@@ -123,5 +131,5 @@ fn write_sidecar(
         progress.loss,
         progress.validation_deg,
     );
-    crate::store::write_atomically(&args.out.with_extension("txt"), text.as_bytes())
+    reconstruction::files::write_atomically(&args.out.with_extension("txt"), text.as_bytes())
 }

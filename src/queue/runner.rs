@@ -779,7 +779,7 @@ impl<'a> Worker<'a> {
 /// A folder already complete needs no process at all.
 fn scan_attempt(job: &Job, folder: &Path) -> (Vec<OsString>, Option<Verdict>) {
     let resume = || -> Vec<OsString> { vec!["scan".into(), "--resume".into(), folder.into()] };
-    if folder.join(crate::store::MANIFEST).is_file() {
+    if folder.join(reconstruction::scan::MANIFEST).is_file() {
         let verdict = scan_complete(folder)
             .then(|| Verdict::Done(format!("already complete: {}", folder.display())));
         return (resume(), verdict);

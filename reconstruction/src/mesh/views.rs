@@ -12,7 +12,7 @@
 
 use crate::priors::mvs::MvsView;
 use crate::priors::preprocess::PsStack;
-use crate::store::{MANIFEST, read_manifest};
+use crate::scan::{MANIFEST, ScanLayout};
 use anyhow::{Context, Result, bail};
 use calibration::camera::CameraModel;
 use formats::diligent::DiligentDataset;
@@ -119,9 +119,9 @@ pub fn load_masked_views(dir: &Path) -> Result<Vec<MaskedView>> {
 }
 
 fn load_scan_store(dir: &Path) -> Result<Vec<MaskedView>> {
-    let manifest = read_manifest(dir)?;
+    let manifest = ScanLayout::read(dir)?;
     let (camera, turntable) =
-        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
+        crate::scan::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     manifest
         .view_angles_deg
         .iter()

@@ -26,7 +26,7 @@ pub mod hull;
 pub mod sweep;
 
 use crate::priors::preprocess::PsStack;
-use crate::store::ScanFolder;
+use crate::scan::ScanFolder;
 use anyhow::{Result, bail};
 use burn::tensor::{Device, DeviceKind};
 use calibration::camera::CameraModel;
@@ -115,7 +115,7 @@ pub fn downsampled_camera(camera: &CameraModel, factor: u32) -> CameraModel {
 }
 
 /// Which per-view image the sweep matches.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MvsImage {
     /// The per-pixel median over the view's stack (the paper's multi-view image).
     Median,
@@ -132,9 +132,9 @@ pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<V
         bail!("the downsampling factor must be at least 1");
     }
     let folder = ScanFolder::open(dir)?;
-    let manifest = folder.manifest().clone();
+    let manifest = folder.layout().clone();
     let (camera, turntable) =
-        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
+        crate::scan::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     let camera = downsampled_camera(&camera, downsample);
     manifest
         .view_angles_deg
@@ -162,7 +162,7 @@ pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<V
 }
 
 /// Where the sweep's tensors live.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum MvsDevice {
     /// wgpu when the machine has a GPU device node, else the CPU.
     Auto,

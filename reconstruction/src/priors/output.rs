@@ -2,7 +2,7 @@
 //! normal in DiLiGenT's frame — x right, y up, z toward the camera — stored as (n+1)/2·65535,
 //! zero outside the mask) and `.npy` arrays (H×W×3 `f32`, the same frame).
 
-use crate::store::write_atomically;
+use crate::files::write_atomically;
 use anyhow::{Context, Result};
 use image::{ImageBuffer, Rgb};
 use std::path::Path;

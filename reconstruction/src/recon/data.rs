@@ -9,7 +9,7 @@ use crate::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_pat
 use crate::priors::mvs::{self, MvsImage, MvsOptions, MvsView, downsampled_camera};
 use crate::priors::photometric::{RobustOptions, least_squares, robust};
 use crate::priors::preprocess::PsStack;
-use crate::store::ScanFolder;
+use crate::scan::ScanFolder;
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use calibration::camera::CameraModel;
@@ -33,9 +33,9 @@ pub fn load_scan(dir: &Path, downsample: u32) -> Result<Vec<ReconView>> {
         bail!("--downsample must be at least 1");
     }
     let folder = ScanFolder::open(dir)?;
-    let manifest = folder.manifest().clone();
+    let manifest = folder.layout().clone();
     let (camera, turntable) =
-        crate::store::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
+        crate::scan::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
     let camera = downsampled_camera(&camera, downsample);
     manifest
         .view_angles_deg
@@ -55,7 +55,7 @@ pub fn load_scan(dir: &Path, downsample: u32) -> Result<Vec<ReconView>> {
 }
 
 /// Which photometric-stereo method gives the normal prior.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PsPrior {
     /// The CNN with MC dropout: confident where its variance is under τ_ps (the paper).

@@ -95,7 +95,7 @@ pub fn write(mesh: &TriangleMesh, path: &Path) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    crate::store::write_atomically(path, &mesh.to_ply_binary())?;
+    crate::files::write_atomically(path, &mesh.to_ply_binary())?;
     let obj = path.with_extension("obj");
     mesh.write_obj(&obj)
         .with_context(|| format!("writing {}", obj.display()))

@@ -608,7 +608,7 @@ impl Optimiser {
             let gradients = GradientsParams::from_grads(loss.backward(), &field);
             let t3 = Instant::now();
             field = optimiser.step(self.learning_rate(iteration), field, gradients);
-            // Where an iteration's time goes (`RUST_LOG=mvps_rig::recon::optimise=debug`). On a
+            // Where an iteration's time goes (`RUST_LOG=reconstruction::recon::optimise=debug`). On a
             // GPU these are the times to queue the work: it runs by the next readback.
             tracing::debug!(
                 "iteration {}: batch {:.3} s, forward {:.3} s, backward {:.3} s, step {:.3} s",
@@ -720,8 +720,8 @@ fn save_checkpoint(dir: &Path, state: &CheckpointState, field: &SceneField) -> R
         .map_err(|e| anyhow::anyhow!("serialising the field: {e:?}"))?;
     // Weights first, then the state that points at them: a crash between the two leaves the
     // old state, which a resume reads with weights one checkpoint newer — harmless.
-    crate::store::write_atomically(&dir.join(CHECKPOINT_WEIGHTS), &bytes)?;
-    crate::store::write_atomically(
+    crate::files::write_atomically(&dir.join(CHECKPOINT_WEIGHTS), &bytes)?;
+    crate::files::write_atomically(
         &dir.join(CHECKPOINT_STATE),
         serde_json::to_string_pretty(state)?.as_bytes(),
     )

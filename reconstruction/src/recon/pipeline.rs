@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Which field architecture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum FieldConfig {
     /// The paper's: 8×256 MLP with Fourier features, 4×256 radiance MLP.
@@ -276,7 +276,7 @@ pub fn reconstruct(
 
 /// Writes `metrics.json` atomically.
 pub fn write_metrics(path: &Path, metrics: &Metrics) -> Result<()> {
-    crate::store::write_atomically(path, serde_json::to_string_pretty(metrics)?.as_bytes())
+    crate::files::write_atomically(path, serde_json::to_string_pretty(metrics)?.as_bytes())
 }
 
 /// `priors/vNNN/{normals.png, ps_confidence.png, depth.npy, mvs_confidence.png}`.

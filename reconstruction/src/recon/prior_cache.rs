@@ -98,7 +98,7 @@ pub fn save(path: &Path, key: &str, priors: &[ViewPriors]) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    crate::store::write_atomically(path, &bytes)
+    crate::files::write_atomically(path, &bytes)
 }
 
 /// The priors stored under `key` for views of these sizes, or `None` when the file is absent,

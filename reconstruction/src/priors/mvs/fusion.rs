@@ -6,7 +6,7 @@
 //! when the round trip lands within a pixel and the depths within a relative tolerance.
 
 use super::{DepthMap, MvsOptions, MvsView};
-use crate::store::write_atomically;
+use crate::files::write_atomically;
 use anyhow::{Result, bail};
 use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;

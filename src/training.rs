@@ -1,0 +1,489 @@
+//! Synthetic training data for the CNN-PS prior (`rig train-ps`): pixels drawn from random
+//! normals, light sets (DiLiGenT-like caps and grids, the rig's dome) and the simulator's
+//! analytic BRDFs ([`Material`], so rendering and training share one reflectance code), with
+//! cast shadows, inter-reflection, sensor noise and saturation, turned into observation maps.
+//!
+//! It lives in the application, not in the reconstruction crate, because it needs the
+//! simulator; the reconstruction trains from any [`TrainingSource`].
+
+use nalgebra::{Point3, Unit, Vector3};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use reconstruction::priors::cnn::{MAP_CELLS, TrainingSource, observation_map};
+use sim::lights::LightRig;
+use sim::material::{Albedo, Material, ShadingFrame, Specular};
+
+/// One synthetic training pixel.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Unit directions toward the lights, camera frame.
+    pub lights: Vec<Vector3<f32>>,
+    /// Observations (light-intensity normalised; NaN where saturated).
+    pub values: Vec<f32>,
+    /// The true unit normal, camera frame.
+    pub normal: Vector3<f32>,
+    /// Whether some lights were cast-shadowed or the BRDF has a specular lobe: the hard cases.
+    pub hard: bool,
+}
+
+/// What kind of surface a [`Synthesizer`] draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SurfaceKind {
+    /// Any of the mixture below, with shadows, inter-reflection, noise and saturation.
+    Any,
+    /// Lambertian, no cast shadow, no inter-reflection, little noise: the easy case.
+    PlainLambertian,
+}
+
+/// Seeded source of synthetic observation pixels (see the module documentation).
+#[derive(Debug)]
+pub struct Synthesizer {
+    rng: StdRng,
+    dome_sizes: Vec<usize>,
+}
+
+impl Synthesizer {
+    /// A generator whose output depends only on `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            rng: StdRng::seed_from_u64(seed),
+            dome_sizes: vec![48, 72, 96],
+        }
+    }
+
+    /// A light set: DiLiGenT-like (72–96 lights within 35–60° of the view axis, random on a
+    /// spherical cap or on a planar grid) or the rig's dome, turned by a random angle about the
+    /// view axis (the rotation augmentation).
+    pub fn light_set(&mut self) -> Vec<Vector3<f64>> {
+        let rng = &mut self.rng;
+        let max_polar = rng.random_range(35.0f64..60.0).to_radians();
+        let lights: Vec<Vector3<f64>> = match rng.random_range(0..3) {
+            0 => {
+                let count = rng.random_range(72..=96);
+                (0..count)
+                    .map(|_| {
+                        let cos = rng.random_range(max_polar.cos()..1.0);
+                        let sin = (1.0 - cos * cos).sqrt();
+                        let phi = rng.random_range(0.0..std::f64::consts::TAU);
+                        Vector3::new(sin * phi.cos(), sin * phi.sin(), -cos)
+                    })
+                    .collect()
+            }
+            1 => {
+                // A planar LED board in front of the object, as DiLiGenT's 8×12 array.
+                let rows = rng.random_range(6..=10);
+                let cols = rng.random_range(8..=12);
+                let half_extent = max_polar.tan() / 2f64.sqrt();
+                let jitter = 0.15 * 2.0 * half_extent / rows.max(cols) as f64;
+                let mut set = Vec::with_capacity(rows * cols);
+                for r in 0..rows {
+                    for c in 0..cols {
+                        let x = -half_extent + 2.0 * half_extent * c as f64 / (cols - 1) as f64;
+                        let y = -half_extent + 2.0 * half_extent * r as f64 / (rows - 1) as f64;
+                        let (jx, jy) = (
+                            rng.random_range(-jitter..=jitter),
+                            rng.random_range(-jitter..=jitter),
+                        );
+                        set.push(Vector3::new(x + jx, y + jy, -1.0).normalize());
+                    }
+                }
+                set
+            }
+            _ => {
+                let count = self.dome_sizes[rng.random_range(0..self.dome_sizes.len())];
+                let rig = LightRig::dome(count, 500.0, 450.0, max_polar.to_degrees());
+                (0..count)
+                    .map(|led| rig.direction(led).into_inner())
+                    .collect()
+            }
+        };
+        let angle = self.rng.random_range(0.0..std::f64::consts::TAU);
+        let (s, c) = angle.sin_cos();
+        lights
+            .into_iter()
+            .map(|l| Vector3::new(c * l.x - s * l.y, s * l.x + c * l.y, l.z))
+            .collect()
+    }
+
+    /// A normal facing the camera, uniform on the hemisphere up to 85° from the view axis
+    /// (which favours oblique normals over a sphere image's own distribution).
+    fn normal(&mut self) -> Vector3<f64> {
+        let cos = self.rng.random_range(85f64.to_radians().cos()..1.0);
+        let sin = (1.0 - cos * cos).sqrt();
+        let phi = self.rng.random_range(0.0..std::f64::consts::TAU);
+        Vector3::new(sin * phi.cos(), sin * phi.sin(), -cos)
+    }
+
+    fn log_uniform(&mut self, low: f64, high: f64) -> f64 {
+        (self.rng.random_range(low.ln()..high.ln())).exp()
+    }
+
+    /// A random BRDF: Lambertian, isotropic or anisotropic GGX dielectric, metal-like, or a
+    /// mixture of two of these; and whether it has a specular lobe.
+    fn material(&mut self, allow_mix: bool) -> Material {
+        let choice = self.rng.random_range(0..if allow_mix { 100 } else { 85 });
+        let albedo = Albedo::Constant(self.rng.random_range(0.1..1.0));
+        match choice {
+            0..25 => Material::Lambertian { albedo },
+            25..55 => {
+                let alpha = self.log_uniform(0.03, 0.5);
+                Material::Microfacet {
+                    albedo: Albedo::Constant(self.rng.random_range(0.05..0.9)),
+                    specular: Specular {
+                        alpha_t: alpha,
+                        alpha_b: alpha,
+                        ior: self.rng.random_range(1.3..2.0),
+                        weight: self.rng.random_range(0.3..2.0),
+                    },
+                }
+            }
+            55..70 => Material::Microfacet {
+                albedo: Albedo::Constant(self.rng.random_range(0.05..0.8)),
+                specular: Specular {
+                    alpha_t: self.log_uniform(0.03, 0.5),
+                    alpha_b: self.log_uniform(0.03, 0.5),
+                    ior: self.rng.random_range(1.3..2.2),
+                    weight: self.rng.random_range(0.3..2.0),
+                },
+            },
+            70..85 => {
+                // A metal: little diffuse light, a strong Fresnel reflectance (f0 0.25–0.8).
+                let alpha = self.log_uniform(0.05, 0.5);
+                Material::Microfacet {
+                    albedo: Albedo::Constant(self.rng.random_range(0.0..0.15)),
+                    specular: Specular {
+                        alpha_t: alpha,
+                        alpha_b: alpha * self.rng.random_range(0.5..2.0),
+                        ior: self.rng.random_range(3.0..15.0),
+                        weight: self.rng.random_range(0.5..1.5),
+                    },
+                }
+            }
+            _ => Material::Mix {
+                a: Box::new(self.material(false)),
+                b: Box::new(self.material(false)),
+                weight: Albedo::Constant(self.rng.random_range(0.0..1.0)),
+            },
+        }
+    }
+
+    fn gaussian(&mut self) -> f64 {
+        // Box–Muller.
+        let u: f64 = self.rng.random_range(f64::EPSILON..1.0);
+        let v: f64 = self.rng.random_range(0.0..std::f64::consts::TAU);
+        (-2.0 * u.ln()).sqrt() * v.cos()
+    }
+
+    /// One pixel under `lights`.
+    pub fn sample(&mut self, lights: &[Vector3<f64>], kind: SurfaceKind) -> Sample {
+        loop {
+            if let Some(sample) = self.try_sample(lights, kind) {
+                return sample;
+            }
+        }
+    }
+
+    fn try_sample(&mut self, lights: &[Vector3<f64>], kind: SurfaceKind) -> Option<Sample> {
+        let normal = self.normal();
+        let any = kind == SurfaceKind::Any;
+        let material = match any {
+            true => self.material(true),
+            false => Material::Lambertian {
+                albedo: Albedo::Constant(self.rng.random_range(0.2..1.0)),
+            },
+        };
+        let has_lobe = !matches!(material, Material::Lambertian { .. });
+        let helper = if normal.x.abs() < 0.9 {
+            Vector3::x()
+        } else {
+            Vector3::y()
+        };
+        let tangent = normal.cross(&helper).normalize();
+        let phi = self.rng.random_range(0.0..std::f64::consts::TAU);
+        let tangent = (tangent * phi.cos() + normal.cross(&tangent) * phi.sin()).normalize();
+        let frame = ShadingFrame {
+            object_point: Point3::origin(),
+            normal: Unit::new_normalize(normal),
+            tangent: Unit::new_normalize(tangent),
+        };
+        let to_viewer = Vector3::new(0.0, 0.0, -1.0);
+        // Cast shadows: cones of directions blocked by other parts of the object.
+        let mut occluders: Vec<(Vector3<f64>, f64)> = Vec::new();
+        if any && self.rng.random_bool(0.4) {
+            for _ in 0..self.rng.random_range(1..=3) {
+                let centre = lights[self.rng.random_range(0..lights.len())];
+                let half_angle = self.rng.random_range(5f64..30.0).to_radians();
+                occluders.push((centre, half_angle.cos()));
+            }
+        }
+        let calibration_error = if any {
+            self.rng.random_range(0.0..0.03)
+        } else {
+            0.005
+        };
+        let ambient = match any && self.rng.random_bool(0.5) {
+            true => material.albedo(&Point3::origin()) * self.rng.random_range(0.0..0.05),
+            false => 0.0,
+        };
+        let mut values = Vec::with_capacity(lights.len());
+        let mut shadowed_any = false;
+        for l in lights {
+            let shading = normal.dot(l);
+            let mut value = if shading > 0.0 {
+                material.reflectance(&frame, l, &to_viewer) * shading
+            } else {
+                0.0
+            };
+            if occluders.iter().any(|(c, cos)| c.dot(l) > *cos) {
+                if shading > 0.0 {
+                    shadowed_any = true;
+                }
+                // The shadowed point still sees light bounced off the occluder.
+                value *= self.rng.random_range(0.0..0.15);
+            }
+            value = value * (1.0 + calibration_error * self.gaussian()) + ambient;
+            values.push(value.max(0.0));
+        }
+        let brightest = values.iter().copied().fold(0.0, f64::max);
+        if values
+            .iter()
+            .filter(|&&v| v > 1e-3 * brightest.max(1e-9))
+            .count()
+            < 3
+        {
+            return None;
+        }
+        let noise = match any {
+            true => self.log_uniform(1e-3, 0.02),
+            false => 1e-3,
+        } * brightest;
+        let saturation = match any && self.rng.random_bool(0.25) {
+            true => self.rng.random_range(0.5..1.0) * brightest,
+            false => f64::INFINITY,
+        };
+        let mut observed = Vec::with_capacity(values.len());
+        for v in values {
+            let noisy = (v + noise * self.gaussian()).max(0.0);
+            observed.push(if noisy >= saturation {
+                f32::NAN
+            } else {
+                noisy as f32
+            });
+        }
+        Some(Sample {
+            lights: lights.iter().map(|l| l.cast::<f32>()).collect(),
+            values: observed,
+            normal: normal.cast::<f32>(),
+            hard: shadowed_any || has_lobe,
+        })
+    }
+
+    /// A batch of `size` maps (flattened `[size, 1, 32, 32]`) and normals (flattened
+    /// `[size, 3]`), a new light set every 16 pixels.
+    pub fn batch(&mut self, size: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut maps = vec![0.0f32; size * MAP_CELLS];
+        let mut normals = Vec::with_capacity(size * 3);
+        let mut lights = self.light_set();
+        for (k, map) in maps.chunks_exact_mut(MAP_CELLS).enumerate() {
+            if k % 16 == 15 {
+                lights = self.light_set();
+            }
+            let sample = self.sample(&lights, SurfaceKind::Any);
+            observation_map(&sample.values, &sample.lights, map);
+            normals.extend_from_slice(sample.normal.as_slice());
+        }
+        (maps, normals)
+    }
+}
+
+impl TrainingSource for Synthesizer {
+    fn batch(&mut self, pixels: usize) -> (Vec<f32>, Vec<f32>) {
+        Synthesizer::batch(self, pixels)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Tensor, TensorData};
+    use reconstruction::priors::cnn::{
+        CnnOptions, CnnPs, CnnPsNet, ComputeDevice, MAP_SIZE, TrainConfig, committed_weights_path,
+        train,
+    };
+    use reconstruction::priors::preprocess::PsStack;
+
+    #[test]
+    fn synthetic_pixels_follow_the_lambertian_model_when_plain() {
+        let mut synthesizer = Synthesizer::new(3);
+        let lights = synthesizer.light_set();
+        assert!((48..=120).contains(&lights.len()));
+        assert!(
+            lights
+                .iter()
+                .all(|l| l.z < 0.0 && (l.norm() - 1.0).abs() < 1e-9)
+        );
+        for _ in 0..20 {
+            let sample = synthesizer.sample(&lights, SurfaceKind::PlainLambertian);
+            assert!(sample.normal.z < 0.0 && !sample.hard);
+            // ρ·max(n·l, 0) with 0.5 % calibration error and 0.1 % noise: the ratio of two lit
+            // observations follows the ratio of their shadings.
+            let lit: Vec<(f32, f32)> = sample
+                .values
+                .iter()
+                .zip(&sample.lights)
+                .map(|(&v, l)| (v, sample.normal.dot(l)))
+                .filter(|&(_, s)| s > 0.3)
+                .collect();
+            if lit.len() >= 2 {
+                let albedo: Vec<f32> = lit.iter().map(|(v, s)| v / s).collect();
+                let spread = albedo.iter().cloned().fold(f32::MIN, f32::max)
+                    - albedo.iter().cloned().fold(f32::MAX, f32::min);
+                assert!(
+                    spread < 0.1 * albedo[0],
+                    "albedo spread {spread} of {albedo:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_few_training_steps_reduce_the_validation_error() {
+        let config = TrainConfig {
+            steps: 40,
+            batch: 64,
+            seed: 5,
+            learning_rate: 2e-3,
+            weight_decay: 1e-5,
+        };
+        let mut errors = Vec::new();
+        train(
+            &config,
+            &Device::flex(),
+            Synthesizer::new,
+            1,
+            |progress, _| {
+                assert!(progress.loss.is_finite());
+                errors.push(progress.validation_deg);
+                Ok(())
+            },
+        )
+        .expect("training runs");
+        let (first, last) = (errors[0], *errors.last().unwrap());
+        eprintln!("validation error after 1 step {first:.1}°, after 40 steps {last:.1}°");
+        assert!(last < 0.8 * first, "{first:.1}° → {last:.1}°");
+    }
+
+    #[test]
+    fn saved_weights_load_back_to_identical_outputs() {
+        let device = Device::flex();
+        device.seed(11);
+        let net = CnnPsNet::new(&device);
+        let bytes = net.to_bytes().expect("serialises");
+        let other = CnnPsNet::new(&device);
+        let loaded = CnnPsNet::from_bytes(bytes, &device, "test buffer").expect("loads");
+        let (maps, _) = Synthesizer::new(2).batch(32);
+        let input = || {
+            Tensor::<4>::from_data(
+                TensorData::new(maps.clone(), [32, 1, MAP_SIZE, MAP_SIZE]),
+                &device,
+            )
+        };
+        let out = |n: &CnnPsNet| {
+            n.forward(input(), false)
+                .into_data()
+                .as_slice::<f32>()
+                .unwrap()
+                .to_vec()
+        };
+        assert_eq!(out(&net), out(&loaded));
+        assert_ne!(out(&net), out(&other), "a fresh network must differ");
+        let error = CnnPsNet::from_bytes(vec![1, 2, 3], &device, "junk.bin").unwrap_err();
+        assert!(error.to_string().contains("junk.bin"), "{error}");
+    }
+
+    fn committed() -> Option<CnnPs> {
+        let path = committed_weights_path();
+        if !path.exists() {
+            eprintln!("skipped: no committed weights at {}", path.display());
+            return None;
+        }
+        Some(CnnPs::load(&path, ComputeDevice::Cpu).expect("the committed weights load"))
+    }
+
+    /// A sphere (orthographic, radius 20 pixels) under a DiLiGenT-like grid of lights: the left
+    /// half Lambertian and unshadowed, the right half glossy, and below the equator lights from
+    /// the right blocked (a cast shadow). Returns the stack and, per pixel, whether it is hard.
+    fn sphere_stack() -> (PsStack, Vec<bool>) {
+        let size = 44u32;
+        let mut lights = Vec::new();
+        for r in 0..8 {
+            for c in 0..12 {
+                let (x, y) = (-0.7 + 1.4 * c as f64 / 11.0, -0.5 + 1.0 * r as f64 / 7.0);
+                lights.push(Vector3::new(x, y, -1.0).normalize());
+            }
+        }
+        let diffuse = Material::preset("diffuse").unwrap();
+        let glossy = Material::preset("glossy").unwrap();
+        let mut images = vec![vec![0.0f32; (size * size) as usize]; lights.len()];
+        let (mut mask, mut hard) = (vec![false; images[0].len()], vec![false; images[0].len()]);
+        for py in 0..size {
+            for px in 0..size {
+                let (x, y) = ((px as f64 - 21.5) / 20.0, (py as f64 - 21.5) / 20.0);
+                let r2 = x * x + y * y;
+                if r2 > 0.95 {
+                    continue;
+                }
+                let i = (py * size + px) as usize;
+                let normal = Vector3::new(x, y, -(1.0 - r2).sqrt());
+                let frame = ShadingFrame {
+                    object_point: Point3::origin(),
+                    normal: Unit::new_normalize(normal),
+                    tangent: Unit::new_normalize(normal.cross(&Vector3::y())),
+                };
+                let shadowed = y > 0.15;
+                let material = if x > 0.0 { &glossy } else { &diffuse };
+                mask[i] = true;
+                hard[i] = x > 0.0 || shadowed;
+                for (k, l) in lights.iter().enumerate() {
+                    let blocked = shadowed && l.x > 0.2;
+                    let value = match blocked {
+                        true => 0.0,
+                        false => {
+                            material.reflectance(&frame, l, &Vector3::new(0.0, 0.0, -1.0))
+                                * normal.dot(l).max(0.0)
+                        }
+                    };
+                    images[k][i] = value as f32;
+                }
+            }
+        }
+        let stack = PsStack {
+            width: size,
+            height: size,
+            images,
+            lights: lights.iter().map(|l| l.cast::<f32>()).collect(),
+            mask,
+            geometry: None,
+        };
+        (stack, hard)
+    }
+
+    #[test]
+    fn the_committed_model_is_less_certain_on_shadows_and_highlights() {
+        let Some(cnn) = committed() else { return };
+        let (stack, hard) = sphere_stack();
+        let result = cnn
+            .estimate(&stack, &CnnOptions::default())
+            .expect("inference runs");
+        let mean_variance = |want_hard: bool| {
+            let values: Vec<f32> = (0..hard.len())
+                .filter(|&i| stack.mask[i] && hard[i] == want_hard)
+                .map(|i| result.variance[i])
+                .collect();
+            values.iter().sum::<f32>() / values.len() as f32
+        };
+        let (plain, difficult) = (mean_variance(false), mean_variance(true));
+        eprintln!("mean L1 variance: plain Lambertian {plain:.5}, shadowed/glossy {difficult:.5}");
+        assert!(difficult > plain, "plain {plain} vs hard {difficult}");
+    }
+}
