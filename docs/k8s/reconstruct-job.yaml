@@ -1,6 +1,8 @@
 # Reconstruct many scan folders as one Kubernetes Indexed Job: pod i runs `rig reconstruct` on
 # line i+1 of /scans/scans.txt, on a PersistentVolumeClaim that holds the scans, the list, the
-# rig binary and the task script (docs/cluster.md has the steps).
+# rig binary and the task script (docs/cluster.md has the steps). The binary is the
+# reconstruction-only build, `cargo build --release --locked --no-default-features` (no camera
+# backends, so it needs the Rust toolchain and nothing else to build).
 #
 #   kubectl apply -f docs/k8s/reconstruct-job.yaml
 #   kubectl get pods -l job-name=rig-reconstruct

@@ -14,7 +14,9 @@
 #                          starting with # are skipped (they still take an array index, so line
 #                          numbers stay array indices); relative folders are relative to the
 #                          list file's folder
-#   RIG_BIN                the rig binary (default: rig on PATH)
+#   RIG_BIN                the rig binary (default: rig on PATH); a reconstruction-only build
+#                          is enough: `cargo build --release --locked --no-default-features`
+#                          (no camera backends; needs the Rust toolchain only, see docs/cluster.md)
 #   RIG_RECONSTRUCT_ARGS   extra arguments for rig reconstruct (e.g. "--device wgpu")
 #
 # A folder whose reconstruction already finished (recon/mesh.ply and recon/metrics.json) is
