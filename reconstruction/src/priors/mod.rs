@@ -6,7 +6,8 @@
 //!   mask and its multi-view image.
 //! - [`photometric`]: calibrated photometric stereo (least squares and a robust variant).
 //! - [`cnn`]: the learned prior (CNN-PS on observation maps) with Monte-Carlo-dropout
-//!   uncertainty, and its training on synthetic data.
+//!   uncertainty, and its training (from any source of training pixels; the application
+//!   synthesises them).
 //! - [`mvs`]: multi-view stereo depth and confidence per view, fused into a point cloud.
 //! - [`output`]: normal maps as DiLiGenT-style 16-bit PNG and `.npy`.
 
