@@ -13,12 +13,13 @@
 //! count into `<html data-images-decoded="N/M">` and the footer, so a headless browser (the
 //! tests, CI) can tell the page rendered with its images.
 
-use crate::priors::output::read_normal_png;
-use crate::priors::preprocess::median;
-use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest, write_atomically};
+use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest};
 use anyhow::Result;
 use image::{GrayImage, ImageBuffer, RgbImage};
 use nalgebra::Point3;
+use reconstruction::files::write_atomically;
+use reconstruction::priors::output::read_normal_png;
+use reconstruction::priors::preprocess::median;
 use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -473,7 +474,7 @@ fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -
             confidence_image(&dir.join("mvs_confidence.png")).and_then(|im| data_uri(&shrink(im))),
             "MVS confidence",
         ));
-        let depth = sim::npy::read_f32(&dir.join("depth.npy"))
+        let depth = formats::npy::read_f32(&dir.join("depth.npy"))
             .ok()
             .and_then(|(shape, data)| match shape.as_slice() {
                 [h, w] => depth_image(*w as u32, *h as u32, &data),
@@ -499,7 +500,7 @@ fn priors_section(recon: &Path, manifest: Option<&crate::store::ScanManifest>) -
 /// from the turntable angle `azimuth_deg`, with the simulator's ray tracer. The mesh is
 /// centred and scaled to fill the frame.
 pub fn render_mesh_view(
-    mesh: &sim::mesh::TriangleMesh,
+    mesh: &formats::mesh::TriangleMesh,
     azimuth_deg: f64,
     (width, height): (u32, u32),
 ) -> Option<GrayImage> {
@@ -531,7 +532,7 @@ pub fn render_mesh_view(
 fn mesh_section(recon: &Path) -> String {
     let mut html = String::from("<h2>Mesh</h2>\n");
     let path = recon.join("mesh.ply");
-    let mesh = match sim::mesh::TriangleMesh::load(&path) {
+    let mesh = match formats::mesh::TriangleMesh::load(&path) {
         Ok(mesh) => mesh,
         Err(e) => {
             html.push_str(&not_available(&format!("recon/mesh.ply ({e})")));
@@ -748,7 +749,7 @@ fn flatten(value: Option<&Value>) -> Vec<Vec<String>> {
 
 fn calibration_section(scan_dir: &Path) -> String {
     let mut html = String::from("<h2>Calibration</h2>\n");
-    let path = scan_dir.join(crate::store::CALIBRATION);
+    let path = scan_dir.join(reconstruction::scan::CALIBRATION);
     let file = match calibration::file::CalibrationFile::load(&path) {
         Ok(file) => file,
         Err(e) => {

@@ -4,11 +4,12 @@
 //! mm). Prints the time per view and the confident share; with the scan's ground truth at hand
 //! (simulated scans) it prints the depth error on the confident pixels.
 
-use crate::priors::mvs::{
-    MvsDevice, MvsImage, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
-};
+use crate::cli::{MvsDeviceArg, MvsImageArg};
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use reconstruction::priors::mvs::{
+    MvsDevice, MvsOptions, depth_error, fusion::write_ply, load_scan_views, reconstruct,
+};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -47,12 +48,12 @@ pub struct MvsArgs {
     #[arg(long, default_value_t = MvsOptions::default().tau)]
     pub tau: f32,
     /// Where the tensors run: auto (a GPU when the machine has one), wgpu, cpu (flex).
-    #[arg(long, value_enum, default_value_t = MvsDevice::Auto)]
-    pub device: MvsDevice,
+    #[arg(long, value_enum, default_value_t = MvsDeviceArg::Auto)]
+    pub device: MvsDeviceArg,
     /// The image matched across views: the photometric albedo (shading divided out; matches
     /// better on the simulator's textured object) or the stack's median (the paper's).
-    #[arg(long, value_enum, default_value_t = MvsImage::Albedo)]
-    pub image: MvsImage,
+    #[arg(long, value_enum, default_value_t = MvsImageArg::Albedo)]
+    pub image: MvsImageArg,
     /// Shrink the images by this integer factor first.
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
@@ -60,11 +61,11 @@ pub struct MvsArgs {
 
 /// Runs `rig mvs`.
 pub fn run(args: MvsArgs) -> Result<()> {
-    if !args.dir.join(crate::store::MANIFEST).exists() {
+    if !args.dir.join(reconstruction::scan::MANIFEST).exists() {
         bail!(
             "{} is not a scan-store folder (no {})",
             args.dir.display(),
-            crate::store::MANIFEST
+            reconstruction::scan::MANIFEST
         );
     }
     let options = MvsOptions {
@@ -78,9 +79,9 @@ pub fn run(args: MvsArgs) -> Result<()> {
     };
     options.validate()?;
     let loading = Instant::now();
-    let views = load_scan_views(&args.dir, args.downsample, args.image)?;
+    let views = load_scan_views(&args.dir, args.downsample, args.image.into())?;
     let loaded_s = loading.elapsed().as_secs_f64();
-    let device = args.device.device();
+    let device = MvsDevice::from(args.device).device();
     let started = Instant::now();
     let result = reconstruct(&device, &views, &args.views, &options)?;
     let total_s = started.elapsed().as_secs_f64();
@@ -105,13 +106,13 @@ pub fn run(args: MvsArgs) -> Result<()> {
         let seconds = result.sweep_seconds[v].unwrap_or(f64::NAN);
         sweep_total_s += seconds;
         swept += 1;
-        sim::npy::write_f32(
+        formats::npy::write_f32(
             &args.out.join(format!("depth_v{v:03}.npy")),
             &[map.height as usize, map.width as usize],
             &map.depth_mm,
         )
         .with_context(|| format!("writing the depth of view {v}"))?;
-        crate::priors::output::write_unit_png(
+        reconstruction::priors::output::write_unit_png(
             &args.out.join(format!("confidence_v{v:03}.png")),
             map.width,
             map.height,
@@ -168,7 +169,7 @@ fn ground_truth_depth(
     if !path.exists() {
         return Ok(None);
     }
-    let (shape, depth) = sim::npy::read_f32(&path)?;
+    let (shape, depth) = formats::npy::read_f32(&path)?;
     let k = downsample.max(1) as usize;
     let (w, h) = (width as usize, height as usize);
     if shape.len() != 2 || shape[0] < h * k || shape[1] < w * k {

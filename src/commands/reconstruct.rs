@@ -2,15 +2,18 @@
 //! folder — priors, neural SDF, mesh — with progress, resumable checkpoints and
 //! `recon/metrics.json` (timings per stage, loss curve) beside the mesh.
 
-use crate::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
-use crate::priors::mvs::{MvsImage, MvsOptions};
-use crate::recon::data::{PriorOptions, PsPrior};
-use crate::recon::field::Architecture;
-use crate::recon::optimise::{LossTerms, OptimiseOptions};
-use crate::recon::pipeline::{FieldConfig, ReconstructOptions, reconstruct, write_metrics};
+use crate::cli::{FieldConfigArg, PsPriorArg};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use reconstruction::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
+use reconstruction::priors::mvs::{MvsImage, MvsOptions};
+use reconstruction::recon::data::{PriorOptions, PsPrior};
+use reconstruction::recon::field::Architecture;
+use reconstruction::recon::optimise::{LossTerms, OptimiseOptions};
+use reconstruction::recon::pipeline::{
+    FieldConfig, ReconstructOptions, reconstruct, write_metrics,
+};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
@@ -75,8 +78,8 @@ pub struct ReconstructArgs {
     #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
     pub device: DeviceChoice,
     /// Field architecture: fast (hash grid) or paper (8×256 MLP).
-    #[arg(long, value_enum, default_value_t = FieldConfig::Fast)]
-    pub config: FieldConfig,
+    #[arg(long, value_enum, default_value_t = FieldConfigArg::Fast)]
+    pub config: FieldConfigArg,
     /// Optimisation steps [default: fast 800 on a CPU, 3000 on a GPU; paper 10000].
     #[arg(long)]
     pub iters: Option<usize>,
@@ -109,8 +112,8 @@ pub struct ReconstructArgs {
     #[arg(long, default_value_t = 1)]
     pub downsample: u32,
     /// Normal prior.
-    #[arg(long, value_enum, default_value_t = PsPrior::Cnn)]
-    pub ps: PsPrior,
+    #[arg(long, value_enum, default_value_t = PsPriorArg::Cnn)]
+    pub ps: PsPriorArg,
     /// MC-dropout passes of the CNN prior.
     #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
@@ -187,7 +190,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     // Batch and grid sizes follow what the device is, not which backend drives it: wgpu on a
     // software Vulkan driver (lavapipe) is a CPU, and the graphics-card sizes (a million
     // points a batch, a 2²⁰-row hash level) only exhaust its memory there.
-    let card = crate::recon::transfer::is_graphics_card(&device);
+    let card = reconstruction::recon::transfer::is_graphics_card(&device);
     if compute == ComputeDevice::Wgpu && !card {
         tracing::info!("wgpu found no graphics card (a software driver): CPU-sized defaults");
     }
@@ -252,7 +255,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     }
     let mut metrics = reconstruction.metrics.clone();
     let started = std::time::Instant::now();
-    let mesh = crate::recon::mesh::extract(
+    let mesh = reconstruction::recon::mesh::extract(
         &reconstruction.field,
         &reconstruction.normalisation,
         options.mesh_resolution,
@@ -263,7 +266,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     match crate::commands::import::read_dataset_frame(&scan_dir)? {
         Some(world_from_dataset) => {
             let dataset_from_world = world_from_dataset.inverse();
-            let in_dataset_frame = sim::mesh::TriangleMesh {
+            let in_dataset_frame = formats::mesh::TriangleMesh {
                 positions: mesh
                     .positions
                     .iter()
@@ -271,15 +274,17 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
                     .collect(),
                 triangles: mesh.triangles.clone(),
             };
-            crate::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
+            reconstruction::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
         }
-        None => crate::recon::mesh::write(&mesh, &mesh_path)?,
+        None => reconstruction::recon::mesh::write(&mesh, &mesh_path)?,
     }
-    metrics.stages.push(crate::recon::pipeline::StageTime {
-        name: "mesh".into(),
-        seconds: started.elapsed().as_secs_f64(),
-    });
-    metrics.mesh = crate::recon::mesh::summary(&mesh);
+    metrics
+        .stages
+        .push(reconstruction::recon::pipeline::StageTime {
+            name: "mesh".into(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+    metrics.mesh = reconstruction::recon::mesh::summary(&mesh);
     if let Some(evaluation) = evaluate_against_ground_truth(&scan_dir, &mesh) {
         metrics.evaluation = evaluation;
     }
@@ -313,17 +318,18 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
 /// itself is done and written.
 fn evaluate_against_ground_truth(
     scan_dir: &Path,
-    reconstructed: &sim::mesh::TriangleMesh,
+    reconstructed: &formats::mesh::TriangleMesh,
 ) -> Option<serde_json::Value> {
     let evaluate = || -> Result<Option<serde_json::Value>> {
-        let Some(gt_path) = crate::mesh::views::ground_truth_mesh_path(scan_dir)? else {
+        let Some(gt_path) = reconstruction::mesh::views::ground_truth_mesh_path(scan_dir)? else {
             return Ok(None);
         };
         let started = std::time::Instant::now();
-        let ground_truth = sim::mesh::TriangleMesh::load(&gt_path)?;
-        let views = crate::mesh::load_masked_views(scan_dir)?;
-        let options = crate::eval::EvalOptions::default();
-        let evaluation = crate::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;
+        let ground_truth = formats::mesh::TriangleMesh::load(&gt_path)?;
+        let views = reconstruction::mesh::load_masked_views(scan_dir)?;
+        let options = reconstruction::eval::EvalOptions::default();
+        let evaluation =
+            reconstruction::eval::evaluate(reconstructed, &ground_truth, &views, &options)?;
         let mut json = evaluation.to_json();
         if let Some(object) = json.as_object_mut() {
             object.insert("ground_truth".into(), gt_path.display().to_string().into());
@@ -354,14 +360,14 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
     if !args.dir.is_dir() {
         bail!("{} is not a folder", args.dir.display());
     }
-    let is_scan = args.dir.join(crate::store::MANIFEST).exists();
+    let is_scan = args.dir.join(reconstruction::scan::MANIFEST).exists();
     let is_diligent_mv = args.dir.join("Calib_Results.mat").exists();
     if !is_scan && !is_diligent_mv {
         bail!(
             "{} is neither a scan-store folder (no {}) nor a DiLiGenT-MV object folder (no \
              Calib_Results.mat)",
             args.dir.display(),
-            crate::store::MANIFEST
+            reconstruction::scan::MANIFEST
         );
     }
     let recon_dir = match &args.out {
@@ -386,7 +392,7 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
         args.dir.clone()
     } else {
         let scan = recon_dir.join("scan");
-        if !scan.join(crate::store::MANIFEST).exists() {
+        if !scan.join(reconstruction::scan::MANIFEST).exists() {
             eprintln!(
                 "importing the DiLiGenT-MV folder {} into {}",
                 args.dir.display(),
@@ -412,7 +418,7 @@ pub fn options_from_args(
     let config = if paper {
         FieldConfig::Paper
     } else {
-        args.config
+        FieldConfig::from(args.config)
     };
     let (architecture, iterations, learning_rate) = match config {
         FieldConfig::Fast => (
@@ -467,7 +473,7 @@ pub fn options_from_args(
             mask_inside: !(args.mask_outside_only || paper),
         },
         priors: PriorOptions {
-            ps: args.ps,
+            ps: PsPrior::from(args.ps),
             cnn: CnnOptions {
                 mc_samples: if paper { 100 } else { args.mc_samples },
                 tau: args.tau_ps,

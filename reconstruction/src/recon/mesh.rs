@@ -8,8 +8,8 @@ use super::optimise::evaluate_sdf;
 use crate::mesh::{MeshSummary, largest_component, marching_cubes, sample_grid};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
+use formats::mesh::TriangleMesh;
 use nalgebra::{Point3, Vector3};
-use sim::mesh::TriangleMesh;
 use std::path::Path;
 
 /// Signed distances in mm at world points.
@@ -95,7 +95,7 @@ pub fn write(mesh: &TriangleMesh, path: &Path) -> Result<()> {
         std::fs::create_dir_all(parent)
             .with_context(|| format!("cannot create {}", parent.display()))?;
     }
-    crate::store::write_atomically(path, &mesh.to_ply_binary())?;
+    crate::files::write_atomically(path, &mesh.to_ply_binary())?;
     let obj = path.with_extension("obj");
     mesh.write_obj(&obj)
         .with_context(|| format!("writing {}", obj.display()))

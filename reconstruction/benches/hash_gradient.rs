@@ -14,10 +14,10 @@
 //! Prints the mean forward+backward time of each; asserts nothing.
 
 use burn::tensor::{Device, Tensor};
-use mvps_rig::priors::cnn::{ComputeDevice, vulkan_driver_present};
-use mvps_rig::recon::field::{Architecture, HashGridSpec, gather_rows, tensor_op_encoding};
-use mvps_rig::recon::hash_kernel;
-use mvps_rig::recon::transfer;
+use reconstruction::priors::cnn::{ComputeDevice, vulkan_driver_present};
+use reconstruction::recon::field::{Architecture, HashGridSpec, gather_rows, tensor_op_encoding};
+use reconstruction::recon::hash_kernel;
+use reconstruction::recon::transfer;
 use std::time::Instant;
 
 const ROWS: usize = 14 << 16;
