@@ -53,6 +53,31 @@ pub struct CameraBehaviour {
     pub timeout: Duration,
     /// Seed of the fault generator.
     pub seed: u64,
+    /// LED warm-up and drift (fault injection): every LED's output scaled by a factor that
+    /// moves with the number of lit frames taken; `None`: steady LEDs.
+    pub led_drift: Option<LedDrift>,
+}
+
+/// LEDs whose output drifts as they are used: after `n` lit frames every LED gives
+/// `1 + start·e^(−n/frames) + end·(1 − e^(−n/frames))` of its calibrated output, so the scan
+/// begins `start` off (a warm-up overshoot, `+0.08`) and settles `end` off (a sag, `−0.04`),
+/// with time constant `frames`. Common to the LEDs, as a driver's temperature is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LedDrift {
+    /// Relative output error at the first lit frame.
+    pub start: f64,
+    /// Relative output error it settles to.
+    pub end: f64,
+    /// Lit frames over which it moves (time constant).
+    pub frames: f64,
+}
+
+impl LedDrift {
+    /// The output factor at the `n`-th lit frame (from 0).
+    pub fn factor(&self, n: u64) -> f64 {
+        let decay = (-(n as f64) / self.frames.max(1e-9)).exp();
+        1.0 + self.start * decay + self.end * (1.0 - decay)
+    }
 }
 
 impl Default for CameraBehaviour {
@@ -64,6 +89,7 @@ impl Default for CameraBehaviour {
             timeout_rate: 0.0,
             timeout: Duration::from_millis(500),
             seed: 1,
+            led_drift: None,
         }
     }
 }
@@ -394,7 +420,9 @@ impl RadianceSource for SyntheticScanSource {
     }
 
     fn ambient(&self, _angle_rad: f64) -> Option<Vec<f32>> {
-        None
+        let camera = &self.scan.rig.camera;
+        (self.scan.ambient > 0.0)
+            .then(|| vec![self.scan.ambient; (camera.width * camera.height) as usize])
     }
 
     fn describe(&self) -> String {
@@ -418,6 +446,9 @@ pub struct VirtualCamera {
     stream: Mutex<Stream>,
     radiance: Mutex<RadianceCache>,
     exposure_hook: Mutex<Option<ExposureHook>>,
+    /// The LED drift injected and the lit frames taken so far.
+    led_drift: Option<LedDrift>,
+    lit_frames: Mutex<u64>,
 }
 
 /// Per-(position, LED) radiance images, oldest evicted first; LED `None` is the ambient image
@@ -457,9 +488,11 @@ impl VirtualCamera {
         Self {
             source,
             controller,
+            led_drift: behaviour.led_drift,
             stream: Mutex::new(Stream::new(behaviour, exposure_us)),
             radiance: Mutex::new(RadianceCache::default()),
             exposure_hook: Mutex::new(None),
+            lit_frames: Mutex::new(0),
         }
     }
 
@@ -498,7 +531,21 @@ impl VirtualCamera {
         radiance
     }
 
-    fn render(&self, state: &Illumination) -> Vec<f32> {
+    /// The LEDs' output factor for a frame under `leds` (the injected drift), counting the
+    /// frame as a lit one where `counts` (a fresh frame, not a stale one).
+    fn led_output(&self, leds: &[u16], counts: bool) -> f32 {
+        let Some(drift) = self.led_drift else {
+            return 1.0;
+        };
+        let mut lit = lock(&self.lit_frames);
+        let factor = drift.factor(*lit) as f32;
+        if counts && leds.iter().any(|&level| level > 0) {
+            *lit += 1;
+        }
+        factor
+    }
+
+    fn render(&self, state: &Illumination, output: f32) -> Vec<f32> {
         let (w, h) = self.resolution();
         let mut total = match self.cached_radiance(state.position_steps, None) {
             Some(ambient) => ambient.as_ref().clone(),
@@ -510,7 +557,7 @@ impl VirtualCamera {
             if level == 0 || led >= led_count {
                 continue;
             }
-            let scale = level as f32 / max_level;
+            let scale = output * level as f32 / max_level;
             if let Some(radiance) = self.cached_radiance(state.position_steps, Some(led)) {
                 for (t, r) in total.iter_mut().zip(radiance.iter()) {
                     *t += scale * r;
@@ -564,7 +611,8 @@ impl Camera for VirtualCamera {
         if !stale && let Some(hook) = lock(&self.exposure_hook).as_mut() {
             hook(&start.leds);
         }
-        let radiance = blocking(|| self.render(&start));
+        let output = self.led_output(&start.leds, !stale);
+        let radiance = blocking(|| self.render(&start, output));
         let sensor = self.sensor(shot.exposure_us, shot.gain);
         let width = self.resolution().0;
         let data = blocking(|| sensor.expose_image(&radiance, width, sequence));
@@ -578,7 +626,7 @@ impl Camera for VirtualCamera {
                 position_steps: start.position_steps,
                 ..end
             };
-            let later = blocking(|| self.render(&end));
+            let later = blocking(|| self.render(&end, output));
             let mixed: Vec<f32> = radiance
                 .iter()
                 .zip(&later)
@@ -640,7 +688,8 @@ impl Camera for VirtualCamera {
                 stream.started.elapsed(),
             )
         };
-        let radiance = blocking(|| self.render(&shown));
+        let output = self.led_output(&shown.leds, true);
+        let radiance = blocking(|| self.render(&shown, output));
         let sensor = self.sensor(exposure_us, gain);
         let data = blocking(|| sensor.expose_image(&radiance, self.resolution().0, sequence));
         let (width, height) = self.resolution();

@@ -39,7 +39,7 @@ pub mod synthetic;
 pub mod targets;
 
 pub use camera::{
-    CameraBehaviour, FrameSource, RadianceSource, ReplayCamera, RigState, RigView,
+    CameraBehaviour, FrameSource, LedDrift, RadianceSource, ReplayCamera, RigState, RigView,
     SyntheticScanSource, VirtualCamera,
 };
 pub use controller::{

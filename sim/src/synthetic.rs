@@ -57,6 +57,9 @@ pub struct SyntheticScanConfig {
     pub sensor: SensorModel,
     /// Shadows and inter-reflection.
     pub shading: ShadeOptions,
+    /// Room light (fault injection): radiance, photometric-stereo units, on every pixel
+    /// whatever the LEDs do, so the dark frames show it; 0: a dark room.
+    pub ambient: f32,
 }
 
 impl Default for SyntheticScanConfig {
@@ -81,6 +84,7 @@ impl Default for SyntheticScanConfig {
             },
             sensor: SensorModel::default(),
             shading: ShadeOptions::default(),
+            ambient: 0.0,
         }
     }
 }
@@ -125,6 +129,8 @@ pub struct SyntheticScan {
     pub views: usize,
     /// Shading switches.
     pub shading: ShadeOptions,
+    /// Room light on every pixel whatever the LEDs do (what the virtual camera adds).
+    pub ambient: f32,
     /// Where the configuration came from, for the calibration file.
     source: String,
 }
@@ -155,6 +161,7 @@ impl SyntheticScan {
             sensor: config.sensor,
             views: config.views.max(1),
             shading: config.shading,
+            ambient: config.ambient.max(0.0),
             source,
         })
     }
@@ -191,9 +198,20 @@ impl SyntheticScan {
         )
     }
 
-    /// The exact calibration of this simulated rig.
+    /// The exact calibration of this simulated rig; for a linear sensor it includes the
+    /// camera's response (linear, with the sensor's black level), so the dark frames' ambient
+    /// light can be told from black.
     pub fn calibration(&self, created: &str) -> CalibrationFile {
-        exact_calibration(&self.rig, &self.lights, &self.source, created)
+        let mut file = exact_calibration(&self.rig, &self.lights, &self.source, created);
+        if self.sensor.response.is_linear() {
+            file.radiometry = Some(calibration::radiometry::RadiometricCalibration {
+                response: Some(calibration::radiometry::ResponseCalibration::linear(
+                    self.sensor.black_level / 65535.0,
+                )),
+                ..Default::default()
+            });
+        }
+        file
     }
 
     /// The object as rendered, world frame, mm.
