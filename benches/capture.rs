@@ -187,6 +187,7 @@ async fn main() {
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let zero_latency = CameraBehaviour {
         frame_interval: None,
@@ -229,6 +230,7 @@ async fn main() {
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     // Each frame costs the discarded frames plus itself; each view after the first a move; every
     // view a settle.

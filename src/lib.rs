@@ -15,4 +15,5 @@ pub mod profile;
 pub mod queue;
 pub mod recon;
 pub mod report;
+pub mod scan_radiometry;
 pub mod store;

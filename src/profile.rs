@@ -14,6 +14,8 @@
 //! retries = 3
 //! hardware_trigger = true   # strobe + camera trigger where both support it
 //! hdr_brackets = [1.0, 0.25] # optional: exposures merged into one linear frame per light
+//! reference_led = "first"    # LED lit again before and after each view's lights (its drift);
+//!                            # an LED index, "first" (the default: the first light) or "off"
 //! ```
 //!
 //! `rig.toml` is looked up in the working directory, then in `$XDG_CONFIG_HOME/rig/` (or
@@ -79,6 +81,44 @@ pub struct ScanProfile {
     /// HDR bracketing: exposure multipliers merged into each light frame, e.g. [1.0, 0.25].
     #[serde(default)]
     pub hdr_brackets: Option<Vec<f64>>,
+    /// The LED lit again before and after every view's lights, whose frames measure the LEDs'
+    /// drift through the scan: an index, `"first"` (the first of `lights`) or `"off"`.
+    #[serde(default)]
+    pub reference_led: ReferenceLed,
+}
+
+/// A profile's `reference_led`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ReferenceLed {
+    /// This LED.
+    Led(u16),
+    /// `"first"` or `"off"`.
+    Word(String),
+}
+
+impl Default for ReferenceLed {
+    fn default() -> Self {
+        ReferenceLed::Word("first".into())
+    }
+}
+
+impl ReferenceLed {
+    /// The LED it names for a plan lighting `lights` on a rig of `led_count` LEDs.
+    pub fn resolve(&self, lights: &[u16], led_count: u16) -> Result<Option<u16>> {
+        match self {
+            ReferenceLed::Word(word) if word == "off" => Ok(None),
+            ReferenceLed::Word(word) if word == "first" => Ok(lights.first().copied()),
+            ReferenceLed::Word(word) => {
+                bail!("`reference_led` is an LED index, \"first\" or \"off\", not {word:?}")
+            }
+            ReferenceLed::Led(led) if *led >= led_count => bail!(
+                "`reference_led` = {led}, but the rig has LEDs 0–{}",
+                led_count.saturating_sub(1)
+            ),
+            ReferenceLed::Led(led) => Ok(Some(*led)),
+        }
+    }
 }
 
 fn all_lights() -> LightSelection {
@@ -120,6 +160,7 @@ impl ScanProfile {
             retries: default_retries(),
             hardware_trigger: true,
             hdr_brackets: None,
+            reference_led: ReferenceLed::default(),
         };
         match name {
             "default" => Some(base),
@@ -194,6 +235,7 @@ impl ScanProfile {
             },
             (None, false) => ExposurePlan::Fixed(self.exposure_us),
         };
+        let reference_led = self.reference_led.resolve(&lights, led_count)?;
         Ok(ScanPlan {
             views: angles_deg.iter().map(|d| d.to_radians()).collect(),
             lights,
@@ -205,6 +247,7 @@ impl ScanProfile {
             retries: self.retries,
             hardware_trigger: self.hardware_trigger,
             hdr_brackets: self.hdr_brackets.clone().unwrap_or_default(),
+            reference_led,
         })
     }
 }
@@ -268,7 +311,24 @@ mod tests {
         assert!((plan.views[1] - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         assert_eq!(plan.lights, vec![5, 1, 7]);
         assert_eq!(plan.exposure, ExposurePlan::PerLight(vec![100, 200, 300]));
-        assert_eq!(plan.frames().count(), 3 * 4);
+        // Per view: the dark frame, the reference LED (the first light) before and after the
+        // three lights.
+        assert_eq!(plan.reference_led, Some(5));
+        assert_eq!(plan.frames().count(), 3 * (1 + 2 + 3));
+        std::fs::write(
+            &path,
+            "[profiles.off]\nviews = 2\nreference_led = \"off\"\n[profiles.led]\nviews = 2\nreference_led = 9\n[profiles.bad]\nviews = 2\nreference_led = 99\n",
+        )
+        .unwrap();
+        let plan = |name| load_profile(name, Some(&path)).unwrap().plan(12);
+        assert_eq!(plan("off").unwrap().reference_led, None);
+        assert_eq!(plan("off").unwrap().frames().count(), 2 * 13);
+        assert_eq!(plan("led").unwrap().reference_led, Some(9));
+        let error = plan("bad").unwrap_err().to_string();
+        assert!(
+            error.contains("reference_led") && error.contains("99"),
+            "{error}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -332,6 +332,14 @@ pub struct ScanManifest {
     /// For scans on a real rig: the devices, so a resumed scan reconnects to them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hardware: Option<HardwareSettings>,
+    /// The LED lit again before and after every view's lights (frames `ref-before.png` and
+    /// `ref-after.png`), which measure the LEDs' drift; absent: no reference frames.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reference_led: Option<u16>,
+    /// What the scan's own frames measured of its light (LED drift, ambient light), written
+    /// when the scan completes; see [`calibration::scan_radiometry`] for why it lives here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radiometry: Option<calibration::scan_radiometry::ScanRadiometry>,
 }
 
 /// The devices of a scan on a real rig.
@@ -461,6 +469,12 @@ pub struct SimulationSettings {
     /// `matte-sphere`), for calibration captures.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target: Option<String>,
+    /// Room light injected (radiance on every pixel, photometric-stereo units).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ambient: Option<f32>,
+    /// LED drift injected: `[start, end, frames]`, see `sim::LedDrift`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub led_drift: Option<[f64; 3]>,
 }
 
 impl ScanManifest {
@@ -502,6 +516,8 @@ impl ScanManifest {
             }),
             simulation: None,
             hardware: None,
+            reference_led: plan.reference_led,
+            radiometry: None,
         }
     }
 
@@ -621,6 +637,23 @@ impl ScanManifest {
             }
         }
         let max_led = self.lights.iter().copied().max();
+        let leds = self
+            .simulation
+            .as_ref()
+            .map(|s| (s.leds, "simulation.leds"))
+            .or_else(|| {
+                let hardware = self.hardware.as_ref()?;
+                Some((hardware.led_count?, "hardware.led_count"))
+            });
+        if let (Some(led), Some((leds, field))) = (self.reference_led, leds)
+            && led >= leds
+        {
+            return fail(
+                "reference_led",
+                led,
+                &format!("the rig has {leds} LEDs ({field})"),
+            );
+        }
         if let Some(simulation) = &self.simulation {
             let leds = simulation.leds;
             if leds == 0 || leds as usize > firmware_protocol::MAX_LEDS {
@@ -664,24 +697,28 @@ impl ScanManifest {
 
     /// Every frame the scan is meant to hold, in capture order.
     pub fn planned_frames(&self) -> Vec<(usize, FrameKind)> {
-        let mut frames = Vec::new();
-        for view in 0..self.view_angles_deg.len() {
-            if self.dark_frames {
-                frames.push((view, FrameKind::Dark));
-            }
-            frames.extend(self.lights.iter().map(|&led| (view, FrameKind::Light(led))));
-        }
-        frames
+        (0..self.view_angles_deg.len())
+            .flat_map(|view| {
+                rig::sequencer::view_frames(
+                    self.dark_frames,
+                    self.reference_led,
+                    &self.lights,
+                    view,
+                )
+            })
+            .collect()
     }
 }
 
-pub use rig::sequencer::FrameKind;
+pub use rig::sequencer::{FrameKind, ReferenceAt};
 
 /// File name of a frame within its view folder.
 pub fn frame_file_name(kind: FrameKind) -> String {
     match kind {
         FrameKind::Dark => "dark.png".into(),
         FrameKind::Light(led) => format!("l{led:03}.png"),
+        FrameKind::Reference(ReferenceAt::BeforeLights) => "ref-before.png".into(),
+        FrameKind::Reference(ReferenceAt::AfterLights) => "ref-after.png".into(),
     }
 }
 
@@ -908,9 +945,23 @@ impl ScanWriter {
         &self.manifest
     }
 
-    /// Marks the scan complete.
+    /// Marks the scan complete, with what its frames measured of its light
+    /// ([`crate::scan_radiometry::measure`]); a scan whose radiometry cannot be measured still
+    /// completes, its warning logged.
     pub fn finish(mut self) -> Result<PathBuf> {
         self.manifest.state = ScanState::Complete;
+        match crate::scan_radiometry::measure(&self.dir) {
+            Ok(radiometry) => {
+                for warning in &radiometry.warnings {
+                    tracing::warn!("{warning}");
+                }
+                self.manifest.radiometry = Some(radiometry).filter(|r| *r != Default::default());
+            }
+            Err(error) => tracing::warn!(
+                "{}: could not measure the scan's LED drift and ambient light: {error:#}",
+                self.dir.display()
+            ),
+        }
         write_manifest(&self.dir, &self.manifest)?;
         Ok(self.dir)
     }
@@ -1251,6 +1302,7 @@ mod tests {
             retries: 0,
             hardware_trigger: false,
             hdr_brackets: Vec::new(),
+            reference_led: None,
         };
         let manifest = ScanManifest::for_plan("rgb", &plan, (2, 1), SystemTime::now());
         let calibration = CalibrationFile {

@@ -85,6 +85,7 @@ fn plan(views: usize, lights: u16) -> ScanPlan {
         retries: 1,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     }
 }
 

@@ -28,6 +28,7 @@ fn a_scan(name: &str) -> PathBuf {
         retries: 3,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let mut manifest = ScanManifest::for_plan(name, &plan, (4, 3), SystemTime::now());
     manifest.simulation = Some(mvps_rig::store::SimulationSettings {
@@ -37,6 +38,8 @@ fn a_scan(name: &str) -> PathBuf {
         camera_fps: None,
         leds: 8,
         target: None,
+        ambient: None,
+        led_drift: None,
     });
     let calibration = sim::synthetic::SyntheticScan::new(&sim::synthetic::SyntheticScanConfig {
         views: 2,

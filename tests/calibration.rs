@@ -919,6 +919,7 @@ fn radiometric_steps_through_the_cli_recover_an_srgb_camera_and_a_vignetting_len
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let now = std::time::SystemTime::now();
     let manifest = mvps_rig::store::ScanManifest::for_plan("tile", &plan, (w, h), now);
@@ -1006,4 +1007,221 @@ fn radiometric_steps_through_the_cli_recover_an_srgb_camera_and_a_vignetting_len
         ]
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Scans the simulated demo object into `root/<name>` (4 views × 12 LEDs at 96×80) with
+/// `extra` arguments; the scan folder.
+fn sim_scan(root: &Path, name: &str, extra: &[&str]) -> PathBuf {
+    let mut args = vec![
+        "scan",
+        "--object",
+        name,
+        "--sim",
+        "--fast-sim",
+        "--resolution",
+        "96x80",
+        "--views",
+        "4",
+        "--lights",
+        "12",
+        "--out",
+    ];
+    let out = root.to_string_lossy().into_owned();
+    args.push(&out);
+    args.extend_from_slice(extra);
+    rig(&args, root);
+    let folders: Vec<PathBuf> = std::fs::read_dir(root.join(name))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(folders.len(), 1, "{folders:?}");
+    folders[0].clone()
+}
+
+/// The median over `mask` of |a / b − 1|.
+fn median_ratio_error(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
+    let mut errors: Vec<f64> = a
+        .iter()
+        .zip(b)
+        .zip(mask)
+        .filter(|((a, b), m)| **m && a.is_finite() && **b > 0.0)
+        .map(|((a, b), _)| (*a as f64 / *b as f64 - 1.0).abs())
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    errors[errors.len() / 2]
+}
+
+/// The repeated reference LED on the simulator: LEDs injected 8 % bright at the first lit
+/// frame and settling to 4 % dim. The scan records the drift curve from its reference frames,
+/// it follows the injected output at every light frame, and the priors' correction brings the
+/// normals and albedo back to those of a scan of steady LEDs; and room light injected into the
+/// simulator is what the scan records from its dark frames, warned about.
+#[test]
+fn the_reference_led_recovers_the_injected_drift_and_the_dark_frames_the_ambient_light() {
+    use mvps_rig::priors::photometric::{angular_error, least_squares};
+    use mvps_rig::priors::preprocess::PsStack;
+    use mvps_rig::store::{FrameKind, read_journal, read_manifest};
+    let root = std::env::temp_dir().join(format!("rig-led-drift-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let injected = sim::LedDrift {
+        start: 0.08,
+        end: -0.04,
+        frames: 30.0,
+    };
+    let steady = sim_scan(&root, "steady", &[]);
+    let drifting = sim_scan(&root, "drifting", &["--sim-led-drift", "0.08,-0.04,30"]);
+    let manifest = read_manifest(&drifting).unwrap();
+    assert_eq!(
+        manifest.reference_led,
+        Some(0),
+        "the first light by default"
+    );
+    let curve = manifest
+        .radiometry
+        .as_ref()
+        .and_then(|r| r.led_drift.clone())
+        .expect("the scan records its drift curve");
+    assert_eq!(curve.points.len(), 2 * 4);
+
+    // The truth: the k-th lit frame the virtual camera took had output factor(k), and the
+    // curve is relative to the first (the first reference frame).
+    let mut lit = 0u64;
+    let mut recovery_error = 0.0f64;
+    for (order, entry) in read_journal(&drifting).unwrap().iter().enumerate() {
+        if entry.frame == FrameKind::Dark {
+            continue;
+        }
+        let truth = injected.factor(lit) / injected.factor(0);
+        lit += 1;
+        if let FrameKind::Light(_) = entry.frame {
+            recovery_error =
+                recovery_error.max((curve.factor_at(order as f64) / truth - 1.0).abs());
+        }
+    }
+    let injected_range = injected.factor(lit - 1) / injected.factor(0) - 1.0;
+
+    // Normals and albedo of every view against the steady scan's, with the correction and
+    // without it (the record taken out of scan.toml).
+    let maps = |dir: &Path| -> Vec<(mvps_rig::priors::photometric::NormalMap, Vec<bool>)> {
+        (0..4)
+            .map(|view| {
+                let stack = PsStack::from_scan_view(dir, view).unwrap();
+                (least_squares(&stack), stack.mask)
+            })
+            .collect()
+    };
+    let reference = maps(&steady);
+    let corrected = maps(&drifting);
+    let mut stripped = manifest.clone();
+    stripped.radiometry = None;
+    std::fs::write(
+        drifting.join("scan.toml"),
+        toml::to_string_pretty(&stripped).unwrap(),
+    )
+    .unwrap();
+    let uncorrected = maps(&drifting);
+    // The curve is relative to the scan's start (the LEDs 8 % bright then), so the corrected
+    // albedo is the start's: 8 % high in absolute terms. What the correction fixes is the
+    // albedo's consistency across lights and views, compared here after one scale for the
+    // whole scan (the median ratio over every view).
+    let errors = |maps: &[(mvps_rig::priors::photometric::NormalMap, Vec<bool>)]| {
+        let mut ratios: Vec<f64> = Vec::new();
+        for ((map, _), (truth, mask)) in maps.iter().zip(&reference) {
+            for ((a, b), m) in map.albedo.iter().zip(&truth.albedo).zip(mask) {
+                if *m && a.is_finite() && *b > 0.0 {
+                    ratios.push(*a as f64 / *b as f64);
+                }
+            }
+        }
+        ratios.sort_by(f64::total_cmp);
+        let scale = ratios[ratios.len() / 2] as f32;
+        let (mut normal, mut albedo, mut raw_albedo) = (0.0, 0.0, 0.0);
+        for ((map, _), (truth, mask)) in maps.iter().zip(&reference) {
+            normal += angular_error(&map.normals, &truth.normals).mean_deg / 4.0;
+            let scaled: Vec<f32> = map.albedo.iter().map(|a| a / scale).collect();
+            albedo += median_ratio_error(&scaled, &truth.albedo, mask) / 4.0;
+            raw_albedo += median_ratio_error(&map.albedo, &truth.albedo, mask) / 4.0;
+        }
+        (normal, albedo, raw_albedo, scale)
+    };
+    let (corrected_deg, corrected_albedo, corrected_raw, corrected_scale) = errors(&corrected);
+    let (uncorrected_deg, uncorrected_albedo, uncorrected_raw, uncorrected_scale) =
+        errors(&uncorrected);
+
+    // Room light: 0.02 radiance units on every pixel.
+    let ambient_scan = sim_scan(
+        &root,
+        "ambient",
+        &["--sim-ambient", "0.02", "--no-reference-led"],
+    );
+    let ambient_manifest = read_manifest(&ambient_scan).unwrap();
+    assert_eq!(ambient_manifest.reference_led, None);
+    let ambient = ambient_manifest
+        .radiometry
+        .as_ref()
+        .and_then(|r| r.ambient.clone())
+        .expect("the scan records its ambient light");
+    let dark_ambient = read_manifest(&steady)
+        .unwrap()
+        .radiometry
+        .and_then(|r| r.ambient)
+        .expect("and a dark room's");
+    // What 0.02 radiance units read on the simulated sensor, fraction of full scale.
+    let sensor = sim::synthetic::SyntheticScanConfig::default().sensor;
+    let expected = sensor.expected_value(0.02) / 65535.0 - sensor.black_level / 65535.0;
+    let ambient_error = (ambient.mean / expected - 1.0).abs();
+    let warned = ambient_manifest
+        .radiometry
+        .as_ref()
+        .is_some_and(|r| r.warnings.iter().any(|w| w.contains("ambient light")));
+    std::fs::remove_dir_all(&root).unwrap();
+
+    eprintln!(
+        "LED drift injected +8 % → −4 % (τ 30 lit frames; {:+.2} % over the scan relative to \
+         its start): curve max drift {:.4}, end drift {:+.4}, step noise {:.5}, end error \
+         {:.5}; recovered at every light frame within {:.4}; normals vs the steady scan: \
+         corrected {corrected_deg:.3}°, uncorrected {uncorrected_deg:.3}°; albedo (median \
+         relative error after one scale for the scan): corrected {corrected_albedo:.4} (scale \
+         {corrected_scale:.4}), uncorrected {uncorrected_albedo:.4} (scale \
+         {uncorrected_scale:.4}); without the scale: corrected {corrected_raw:.4}, uncorrected \
+         {uncorrected_raw:.4}; \
+         ambient: expected {expected:.5} of full scale, recorded mean {:.5} (spread {:.6}, \
+         max ratio to the lit signal {:?}), error {ambient_error:.4}; dark room {:.6}",
+        100.0 * injected_range,
+        curve.max_drift,
+        curve.end_drift,
+        curve.noise,
+        curve.end_error,
+        recovery_error,
+        ambient.mean,
+        ambient.spread,
+        ambient.max_ratio,
+        dark_ambient.mean,
+    );
+    assert!(
+        recovery_error < 0.01,
+        "drift recovered within {recovery_error}"
+    );
+    assert!(
+        (curve.end_drift - injected_range).abs() < 0.01,
+        "{curve:?} vs {injected_range}"
+    );
+    // Bounds about 2× what this test measured (drift 0.54 %, albedo 0.28 % against 2.4 %
+    // uncorrected; normals 0.94° against 1.02°, the rest being the two scans' own noise).
+    assert!(
+        corrected_albedo < 0.006 && corrected_albedo < 0.25 * uncorrected_albedo,
+        "{corrected_albedo} vs {uncorrected_albedo}"
+    );
+    assert!(
+        corrected_deg + 0.04 < uncorrected_deg,
+        "{corrected_deg}° vs {uncorrected_deg}°"
+    );
+    assert!(ambient_error < 0.05, "ambient {ambient:?} vs {expected}");
+    assert!(ambient.spread < 0.1 * ambient.mean, "{ambient:?}");
+    assert!(
+        dark_ambient.mean.abs() < 0.05 * expected,
+        "{dark_ambient:?}"
+    );
+    assert!(warned, "{:?}", ambient_manifest.radiometry);
 }

@@ -42,6 +42,7 @@ fn plan(hardware_trigger: bool) -> ScanPlan {
         retries: 2,
         hardware_trigger,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     }
 }
 

@@ -49,6 +49,7 @@ async fn bracketed_exposures_merge_into_an_unclipped_linear_frame() {
         retries: 0,
         hardware_trigger: true,
         hdr_brackets: vec![1.0, 0.25],
+        reference_led: None,
     };
     let dir = std::env::temp_dir().join(format!("rig-hdr-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

@@ -93,7 +93,9 @@ fn a_full_simulated_scan_is_complete_and_verified() {
         .arg(&root));
     let dir = the_scan_folder(&root).expect("a scan folder");
     assert_complete_and_clean(&dir);
-    assert_eq!(read_journal(&dir).unwrap().len(), 4 * (8 + 1));
+    // Per view: the dark frame, the 8 lights, and the reference LED before and after them.
+    assert_eq!(read_journal(&dir).unwrap().len(), 4 * (1 + 8 + 2));
+    assert!(dir.join("views/v003/ref-after.png").exists());
     assert!(
         dir.join("calibration.toml").exists(),
         "every scan carries its calibration"

@@ -34,6 +34,7 @@ fn plan(views: usize, lights: u16) -> ScanPlan {
         retries: 3,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     }
 }
 
@@ -363,6 +364,7 @@ async fn exposures_and_hdr_brackets_longer_than_the_safety_cut_off_keep_the_link
     let hdr = ScanPlan {
         lights: vec![3],
         hdr_brackets: vec![1.0, 0.5],
+        reference_led: None,
         ..long.clone()
     };
     for (name, plan) in [("long-exposure", &long), ("hdr", &hdr)] {

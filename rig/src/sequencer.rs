@@ -45,6 +45,33 @@ pub enum FrameKind {
     Dark,
     /// One LED lit.
     Light(u16),
+    /// The scan's reference LED ([`ScanPlan::reference_led`]) lit again, before or after the
+    /// view's lights: repeated through the scan, these frames measure the LEDs' warm-up and
+    /// drift. The two of one view see the object in the same pose, so their ratio is the drift
+    /// across the view's lights, whatever the object looks like.
+    Reference(ReferenceAt),
+}
+
+/// When in its view a [`FrameKind::Reference`] frame is taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReferenceAt {
+    /// After the dark frame, before the first light.
+    BeforeLights,
+    /// After the last light.
+    AfterLights,
+}
+
+impl FrameKind {
+    /// The LED a frame of this kind lights in a plan whose reference LED is `reference_led`
+    /// (`None`: a dark frame, or a reference frame of a plan without a reference LED).
+    pub fn lit_led(self, reference_led: Option<u16>) -> Option<u16> {
+        match self {
+            FrameKind::Dark => None,
+            FrameKind::Light(led) => Some(led),
+            FrameKind::Reference(_) => reference_led,
+        }
+    }
 }
 
 /// How exposure is chosen.
@@ -91,20 +118,34 @@ pub struct ScanPlan {
     /// HDR bracketing: exposure multipliers of the frames merged into each light frame (e.g.
     /// `[1.0, 0.25]`); empty or one entry for plain frames.
     pub hdr_brackets: Vec<f64>,
+    /// The LED lit again before and after every view's lights ([`FrameKind::Reference`]), to
+    /// measure the LEDs' drift through the scan; `None`: no reference frames.
+    pub reference_led: Option<u16>,
 }
 
 impl ScanPlan {
-    /// Every frame of the plan, in capture order.
+    /// Every frame of the plan, in capture order: per view the dark frame, the reference LED
+    /// before the lights, the lights, the reference LED after them.
     pub fn frames(&self) -> impl Iterator<Item = (usize, FrameKind)> + '_ {
         (0..self.views.len()).flat_map(move |view| {
-            let dark = self.dark_frames.then_some((view, FrameKind::Dark));
-            dark.into_iter().chain(
-                self.lights
-                    .iter()
-                    .map(move |&led| (view, FrameKind::Light(led))),
-            )
+            view_frames(self.dark_frames, self.reference_led, &self.lights, view)
         })
     }
+}
+
+/// The frames of one view in capture order (see [`ScanPlan::frames`]).
+pub fn view_frames(
+    dark_frames: bool,
+    reference_led: Option<u16>,
+    lights: &[u16],
+    view: usize,
+) -> impl Iterator<Item = (usize, FrameKind)> + '_ {
+    let dark = dark_frames.then_some((view, FrameKind::Dark));
+    let reference = |at| reference_led.map(|_| (view, FrameKind::Reference(at)));
+    dark.into_iter()
+        .chain(reference(ReferenceAt::BeforeLights))
+        .chain(lights.iter().map(move |&led| (view, FrameKind::Light(led))))
+        .chain(reference(ReferenceAt::AfterLights))
 }
 
 /// One captured frame on its way to the store.
@@ -320,15 +361,16 @@ async fn capture_one(
     kind: FrameKind,
     exposure: &mut ViewExposure<'_>,
 ) -> Result<Frame, HardwareError> {
-    let light_index = match kind {
-        FrameKind::Dark => None,
-        FrameKind::Light(led) => plan.lights.iter().position(|&l| l == led),
-    };
+    // A reference frame has the exposure of its LED's light frames (the longest where it
+    // is not one of them).
+    let light_index = kind
+        .lit_led(plan.reference_led)
+        .and_then(|led| plan.lights.iter().position(|&l| l == led));
     // A dark frame needs the exposure of the frames it corrects.
     let mut exposure_us = exposure.for_light(light_index);
     loop {
         let frame = match kind {
-            FrameKind::Light(_) if plan.hdr_brackets.len() > 1 => {
+            FrameKind::Light(_) | FrameKind::Reference(_) if plan.hdr_brackets.len() > 1 => {
                 capture_hdr(rig, plan, kind, exposure_us).await?
             }
             _ => {
@@ -357,9 +399,9 @@ async fn expose_once(
 ) -> Result<Frame, HardwareError> {
     let triggered =
         plan.hardware_trigger && rig.lights.supports_strobe() && rig.camera.supports_trigger();
-    match kind {
-        FrameKind::Light(led) if triggered => capture_strobed(rig, plan, led, exposure_us).await,
-        FrameKind::Light(led) => {
+    match kind.lit_led(plan.reference_led) {
+        Some(led) if triggered => capture_strobed(rig, plan, led, exposure_us).await,
+        Some(led) => {
             rig.lights.set_light(led, plan.level).await?;
             // The controller acknowledged the LED: it is on by now.
             let switched_at = Instant::now();
@@ -367,7 +409,7 @@ async fn expose_once(
             rig.lights.set_light(led, 0).await?;
             frame
         }
-        FrameKind::Dark => {
+        None => {
             rig.lights.all_off().await?;
             capture_fresh(rig, plan, Instant::now()).await
         }
@@ -701,7 +743,11 @@ mod tests {
         }
     }
 
-    async fn scan_with(dated: bool, discard_frames: u32) -> Vec<(FrameKind, u16)> {
+    async fn scan_with(
+        dated: bool,
+        discard_frames: u32,
+        reference_led: Option<u16>,
+    ) -> Vec<(FrameKind, u16)> {
         let now = Instant::now();
         let lighting = Arc::new(Mutex::new(Lighting {
             lit: None,
@@ -736,6 +782,7 @@ mod tests {
             retries: 0,
             hardware_trigger: false,
             hdr_brackets: Vec::new(),
+            reference_led,
         };
         let (tx, mut rx) = mpsc::channel(64);
         let outcome = run_sequence(
@@ -760,12 +807,13 @@ mod tests {
     async fn a_frame_exposed_before_the_led_switched_is_not_stored_under_that_led() {
         // No fixed discard count: the camera's exposure starts alone reject the two frames
         // still in its pipeline after each switch.
-        let frames = scan_with(true, 0).await;
+        let frames = scan_with(true, 0, None).await;
         assert_eq!(frames.len(), 8);
         for (kind, shown) in frames {
             let expected = match kind {
                 FrameKind::Dark => 0,
                 FrameKind::Light(led) => led + 1,
+                FrameKind::Reference(_) => unreachable!("the plan has no reference LED"),
             };
             assert_eq!(
                 shown, expected,
@@ -778,18 +826,40 @@ mod tests {
     async fn an_undated_camera_needs_the_discard_count_and_without_it_files_stale_frames() {
         // The same camera without metadata: discarding nothing files the previous lighting
         // under the LED (what the metadata check prevents), discarding its pipeline does not.
-        let frames = scan_with(false, 0).await;
+        let frames = scan_with(false, 0, None).await;
         assert!(
             frames
                 .iter()
                 .any(|&(kind, shown)| kind == FrameKind::Light(3) && shown != 4),
             "{frames:?}"
         );
-        let frames = scan_with(false, 2).await;
+        let frames = scan_with(false, 2, None).await;
         for (kind, shown) in frames {
             if let FrameKind::Light(led) = kind {
                 assert_eq!(shown, led + 1);
             }
+        }
+    }
+
+    #[tokio::test]
+    async fn a_reference_led_is_lit_before_and_after_every_views_lights() {
+        let frames = scan_with(true, 0, Some(3)).await;
+        let kinds: Vec<FrameKind> = frames.iter().map(|&(kind, _)| kind).collect();
+        let view = [
+            FrameKind::Dark,
+            FrameKind::Reference(ReferenceAt::BeforeLights),
+            FrameKind::Light(0),
+            FrameKind::Light(3),
+            FrameKind::Light(5),
+            FrameKind::Reference(ReferenceAt::AfterLights),
+        ];
+        assert_eq!(kinds, [view, view].concat());
+        for (kind, shown) in frames {
+            let expected = kind.lit_led(Some(3)).map_or(0, |led| led + 1);
+            assert_eq!(
+                shown, expected,
+                "{kind:?} stored a frame lit by another LED"
+            );
         }
     }
 }

@@ -121,6 +121,7 @@ async fn scan(restart_after: Option<usize>) -> (BTreeMap<(usize, String), Vec<u1
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let (tx, mut rx) = tokio::sync::mpsc::channel(128);
     let controller = Arc::clone(&sim.controller);
@@ -145,6 +146,7 @@ async fn scan(restart_after: Option<usize>) -> (BTreeMap<(usize, String), Vec<u1
         let kind = match frame.kind {
             FrameKind::Dark => "dark".to_string(),
             FrameKind::Light(led) => format!("l{led:03}"),
+            FrameKind::Reference(at) => format!("{at:?}"),
         };
         assert!(
             frames

@@ -123,6 +123,7 @@ async fn with_no_discard_count_the_sequencer_files_no_stale_frame_under_an_led()
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let (tx, mut rx) = tokio::sync::mpsc::channel(64);
     run_sequence(
@@ -292,5 +293,66 @@ async fn a_triggered_capture_images_exactly_what_the_strobe_lights() {
     {
         Err(HardwareError::CameraTimeout { .. }) => {}
         other => panic!("expected a time-out, got {other:?}"),
+    }
+}
+
+/// The radiometric fault injections: LED drift scales each lit frame by the factor of the
+/// number of lit frames taken before it (stale frames do not count), and room light shows in
+/// a frame with every LED off.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn injected_led_drift_follows_the_lit_frames_and_ambient_light_shows_in_the_dark() {
+    let drift = sim::LedDrift {
+        start: 0.08,
+        end: -0.04,
+        frames: 3.0,
+    };
+    assert!((drift.factor(0) - 1.08).abs() < 1e-12);
+    assert!((drift.factor(1000) - 0.96).abs() < 1e-9);
+    let config = SimulatedRigConfig {
+        scene: SyntheticScanConfig {
+            ambient: 0.05,
+            ..small_scene()
+        },
+        controller: fast_controller(),
+        camera: CameraBehaviour {
+            frame_interval: None,
+            stale_frames: 0,
+            led_drift: Some(drift),
+            ..CameraBehaviour::default()
+        },
+        ..SimulatedRigConfig::default()
+    };
+    let sim = Rig::simulated(config).await.unwrap();
+    let rig = &sim.rig;
+    rig.turntable.home().await.unwrap();
+    let dark = rig.camera.capture().await.unwrap();
+    let sensor = sim.scene.sensor;
+    let mean = |data: &[u16]| data.iter().map(|&v| v as f64).sum::<f64>() / data.len() as f64;
+    assert!(
+        (mean(&dark.data) - sensor.expected_value(0.05)).abs() < 0.5,
+        "the dark frame shows the room light: {} vs {}",
+        mean(&dark.data),
+        sensor.expected_value(0.05)
+    );
+    rig.lights
+        .set_light(3, rig.lights.max_level())
+        .await
+        .unwrap();
+    let trace = sim.scene.trace(0);
+    let radiance = sim.scene.radiance(&trace, 3);
+    for k in 0..4 {
+        let frame = rig.camera.capture().await.unwrap();
+        let expected: Vec<f32> = radiance
+            .iter()
+            .map(|r| drift.factor(k) as f32 * r + 0.05)
+            .collect();
+        let expected = sensor.expose_image(&expected, 64, frame.sequence);
+        let worst = frame
+            .data
+            .iter()
+            .zip(&expected)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max();
+        assert!(worst <= Some(1), "lit frame {k}: off by {worst:?}");
     }
 }

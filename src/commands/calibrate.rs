@@ -770,6 +770,10 @@ async fn capture_target(
         views: None,
         angles: Some(angles_deg),
         lights,
+        reference_led: None,
+        no_reference_led: true,
+        sim_ambient: None,
+        sim_led_drift: None,
         resume: None,
         scan_dir: None,
         calibration_capture: true,
@@ -794,6 +798,8 @@ fn sim_scene(resolution: (u32, u32), leds: u16) -> Result<sim::synthetic::Synthe
         camera_fps: None,
         leds,
         target: None,
+        ambient: None,
+        led_drift: None,
     };
     Ok(scan::simulated_rig_config(&settings, resolution)?.scene)
 }
@@ -1335,6 +1341,7 @@ mod tests {
             retries: 0,
             hardware_trigger: false,
             hdr_brackets: Vec::new(),
+            reference_led: None,
         };
         let mut manifest = ScanManifest::for_plan(name, &plan, (4, 3), SystemTime::now());
         manifest.hardware = Some(HardwareSettings {

@@ -267,6 +267,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let object = src
         .file_name()

@@ -214,6 +214,8 @@ fn write_scan_store(
         plan: None,
         simulation: None,
         hardware: None,
+        reference_led: None,
+        radiometry: None,
     };
     let calibration = scan.calibration(&rfc3339(now));
     let mut writer = ScanWriter::create(&args.out, manifest, &calibration)?;

@@ -115,6 +115,28 @@ pub struct ScanArgs {
     /// Override the profile's lights: the first N LEDs.
     #[arg(long)]
     pub lights: Option<u16>,
+    /// Override the profile's reference LED: this LED is lit again before and after every
+    /// view's lights (frames ref-before.png, ref-after.png), which measures the LEDs' warm-up
+    /// and drift through the scan for the priors to correct. Default: the profile's
+    /// `reference_led` (the first light).
+    #[arg(long, conflicts_with_all = ["resume", "no_reference_led"])]
+    pub reference_led: Option<u16>,
+    /// No reference frames (the LEDs' drift is then not measured by the scan).
+    #[arg(long, conflicts_with = "resume")]
+    pub no_reference_led: bool,
+    /// With --sim: room light, radiance on every pixel whatever the LEDs do (fault injection;
+    /// the dark frames show it). In photometric-stereo units: 0.7 is a lit white surface.
+    #[arg(long, requires = "sim")]
+    pub sim_ambient: Option<f32>,
+    /// With --sim: LED warm-up and drift, START,END,FRAMES: every LED's output starts START
+    /// off (0.08 = 8 % bright) and settles to END off (-0.04) over FRAMES lit frames.
+    #[arg(
+        long,
+        requires = "sim",
+        value_delimiter = ',',
+        allow_hyphen_values = true
+    )]
+    pub sim_led_drift: Option<Vec<f64>>,
     /// Continue the interrupted scan in this folder.
     #[arg(long, conflicts_with_all = ["object", "views", "angles", "lights"])]
     pub resume: Option<PathBuf>,
@@ -247,6 +269,21 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
             camera_fps: args.camera_fps,
             leds: args.lights.unwrap_or(DEFAULT_SIM_LEDS),
             target: args.target.clone(),
+            ambient: args.sim_ambient,
+            led_drift: match args.sim_led_drift.as_deref() {
+                None => None,
+                Some(&[start, end, frames])
+                    if [start, end].iter().all(|v| v.is_finite() && v.abs() < 1.0)
+                        && frames.is_finite()
+                        && frames > 0.0 =>
+                {
+                    Some([start, end, frames])
+                }
+                Some(other) => bail!(
+                    "--sim-led-drift {other:?}: give START,END,FRAMES, START and END relative \
+                     output errors between -1 and 1, FRAMES a positive count"
+                ),
+            },
         }),
         None => None,
     };
@@ -364,6 +401,10 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
             }
             if let Some(n) = args.lights {
                 plan.lights = (0..n).collect();
+                // "The first light" follows the lights; an explicit LED stays.
+                if profile.reference_led == crate::profile::ReferenceLed::default() {
+                    plan.reference_led = plan.lights.first().copied();
+                }
                 if let rig::sequencer::ExposurePlan::PerLight(list) = &plan.exposure
                     && list.len() != plan.lights.len()
                 {
@@ -372,6 +413,19 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                         list.len()
                     );
                 }
+            }
+            if let Some(led) = args.reference_led {
+                if led >= rig.lights.led_count() {
+                    bail!(
+                        "--reference-led {led}: the rig has LEDs 0–{}",
+                        rig.lights.led_count().saturating_sub(1)
+                    );
+                }
+                plan.reference_led = Some(led);
+            }
+            // Calibration captures solve from their light frames alone.
+            if args.no_reference_led || args.calibration_capture {
+                plan.reference_led = None;
             }
             let object = args.object.clone().context("--object names the scan")?;
             let now = SystemTime::now();
@@ -722,17 +776,21 @@ pub fn simulated_rig_config(
             lights: simulation.leds as usize,
             width,
             height,
+            ambient: simulation.ambient.unwrap_or(0.0),
             ..SyntheticScanConfig::default()
         },
         ..SimulatedRigConfig::default()
     };
+    config.camera.led_drift = simulation
+        .led_drift
+        .map(|[start, end, frames]| sim::LedDrift { start, end, frames });
     if simulation.fast {
         let firmware = &mut config.controller.controller;
         firmware.max_speed_steps_per_s = 400_000;
         firmware.accel_steps_per_s2 = 4_000_000;
         config.camera = CameraBehaviour {
             frame_interval: None,
-            ..CameraBehaviour::default()
+            ..config.camera
         };
     }
     if let Some(fps) = simulation.camera_fps {
@@ -782,6 +840,7 @@ fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
         retries: settings.retries,
         hardware_trigger: settings.hardware_trigger,
         hdr_brackets: settings.hdr_brackets,
+        reference_led: manifest.reference_led,
     })
 }
 
@@ -1010,6 +1069,7 @@ mod tests {
             retries: 0,
             hardware_trigger: false,
             hdr_brackets: Vec::new(),
+            reference_led: None,
         };
         let manifest = ScanManifest::for_plan("focus", &plan, (4, 3), SystemTime::now());
         ScanWriter::create(&dir, manifest, &carried).unwrap();

@@ -284,7 +284,8 @@ impl PsStack {
     /// Where the calibration has a `[radiometry]` section, every frame is first made light:
     /// the camera's inverse response applied, the dark frame subtracted, the flat-field divided
     /// out, and the frame divided by its LED's drift (its reference region's level over the
-    /// level recorded with the intensities). Warnings (ambient light in the dark frame, an LED
+    /// level recorded with the intensities; without such a region, the scan's own drift curve
+    /// from its repeated reference LED at the frame's capture order). Warnings (ambient light in the dark frame, an LED
     /// far from its calibrated output) are logged; [`PsStack::from_scan_view_with_radiometry`]
     /// returns them with their figures.
     pub fn from_scan_view(dir: &Path, view: usize) -> Result<Self> {
@@ -320,6 +321,12 @@ impl PsStack {
             DriftReference::check_region(drift.region, manifest.width, manifest.height)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", calibration_path.display()))?;
         }
+        // Without a tile that measures every frame's own drift, the scan's repeated reference
+        // LED: its drift curve at each frame's capture order.
+        let scan_drift = match drift {
+            Some(_) => None,
+            None => crate::scan_radiometry::FrameDrift::of_scan(dir, &manifest)?,
+        };
         let mut report = ViewRadiometry::default();
         let dark = match manifest.dark_frames {
             true => Some(folder.read_frame_channels(view, FrameKind::Dark)?),
@@ -355,11 +362,16 @@ impl PsStack {
             };
             let intensity: Vec<f32> = intensity.iter().map(|&v| v as f32).collect();
             let light_samples = corrector.frame_light(&frame, black, intensity.len());
-            let factor = drift.and_then(|drift| {
-                let luminance = channel_mean(&light_samples, intensity.len());
-                let level = region_level(&luminance, manifest.width, drift.region);
-                drift.factor(led as usize, level)
-            });
+            let factor = drift
+                .and_then(|drift| {
+                    let luminance = channel_mean(&light_samples, intensity.len());
+                    let level = region_level(&luminance, manifest.width, drift.region);
+                    drift.factor(led as usize, level)
+                })
+                .or_else(|| {
+                    let scan_drift = scan_drift.as_ref()?;
+                    scan_drift.factor(view, FrameKind::Light(led))
+                });
             if let (Some(factor), Some(drift)) = (factor, drift)
                 && (factor - 1.0).abs() > drift.warn_above
             {
@@ -546,8 +558,9 @@ pub struct ViewRadiometry {
     pub ambient: Option<f64>,
     /// That ambient level over the median lit signal of the object.
     pub ambient_ratio: Option<f64>,
-    /// Per light of the stack: its drift factor (output now over output at calibration), where
-    /// the calibration has a drift reference and the LED lights it.
+    /// Per light of the stack: its drift factor (output now over output at calibration, where
+    /// the calibration has a drift reference and the LED lights it; else over output at the
+    /// scan's start, where the scan recorded a reference-LED drift curve).
     pub drift: Vec<Option<f64>>,
     /// What deserves the user's attention, with its figure.
     pub warnings: Vec<String>,
@@ -804,6 +817,7 @@ mod tests {
             retries: 0,
             hardware_trigger: false,
             hdr_brackets: Vec::new(),
+            reference_led: None,
         };
         let now = std::time::SystemTime::now();
         let manifest = ScanManifest::for_plan("colour", &plan, (width, height), now);
