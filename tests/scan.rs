@@ -333,9 +333,10 @@ fn a_torn_last_journal_line_is_cut_off_and_its_frame_recaptured_on_resume() {
         let keep = last_start + ((body.len() - last_start) as f64 * keep_of_last_line) as usize;
         std::fs::write(&journal, &body[..keep]).unwrap();
         let lines_before = read_journal(&dir).unwrap().len();
+        // Per view: dark, reference before, 3 lights, reference after.
         assert_eq!(
             lines_before,
-            2 * 4 - 1,
+            2 * 6 - 1,
             "{case}: the torn line is not committed"
         );
 
@@ -361,7 +362,7 @@ fn a_journal_line_naming_a_file_outside_the_scan_is_refused_and_nothing_outside_
     let original = std::fs::read_to_string(&journal).unwrap();
     for bad in ["../../victim.png".to_string(), victim.display().to_string()] {
         let mut lines: Vec<String> = original.lines().map(String::from).collect();
-        lines[1] = lines[1].replace("views/v000/l000.png", &bad);
+        lines[1] = lines[1].replace("views/v000/ref-before.png", &bad);
         assert_ne!(lines[1], original.lines().nth(1).unwrap());
         std::fs::write(&journal, lines.join("\n") + "\n").unwrap();
         let error = failure(rig().arg("scan").arg("--resume").arg(&dir));
@@ -559,7 +560,7 @@ fn a_full_disk_mid_scan_stops_it_naming_the_file_and_the_free_space_and_a_resume
     // frame without its journal line, no torn journal line).
     let committed = read_journal(&dir).unwrap().len();
     assert!(
-        committed > 0 && committed < 2 * 9,
+        committed > 0 && committed < 2 * 11,
         "the disk filled up mid-scan: {committed} frames"
     );
     assert!(
@@ -574,7 +575,8 @@ fn a_full_disk_mid_scan_stops_it_naming_the_file_and_the_free_space_and_a_resume
             .all(|p| matches!(p, Problem::Missing { .. })),
         "{problems:?}"
     );
-    assert_eq!(problems.len(), 2 * 9 - committed);
+    // Per view: dark, reference before and after, 8 lights.
+    assert_eq!(problems.len(), 2 * 11 - committed);
 
     std::fs::remove_file(&filler).unwrap();
     run(rig().arg("scan").arg("--resume").arg(&dir));
@@ -629,4 +631,51 @@ fn a_file_size_limit_mid_scan_stops_it_naming_the_file_and_the_limit_and_a_resum
     run(rig().arg("scan").arg("--resume").arg(&dir));
     assert_complete_and_clean(&dir);
     std::fs::remove_dir_all(&root).unwrap();
+}
+
+#[test]
+fn the_reference_led_is_chosen_on_the_command_line_and_one_the_rig_lacks_is_refused() {
+    let root = store("reference-led");
+    run(rig()
+        .args(SCAN)
+        .args([
+            "--views",
+            "1",
+            "--lights",
+            "4",
+            "--reference-led",
+            "2",
+            "--out",
+        ])
+        .arg(&root));
+    let dir = the_scan_folder(&root).unwrap();
+    assert_complete_and_clean(&dir);
+    let manifest = read_manifest(&dir).unwrap();
+    assert_eq!(manifest.reference_led, Some(2));
+    let curve = manifest.radiometry.and_then(|r| r.led_drift).unwrap();
+    assert_eq!(curve.led, 2);
+    // Steady simulated LEDs: no drift beyond the noise.
+    assert!(curve.max_drift < 0.01, "{curve:?}");
+    std::fs::remove_dir_all(&root).unwrap();
+
+    let root = store("reference-led-bad");
+    let error = failure(
+        rig()
+            .args(SCAN)
+            .args([
+                "--views",
+                "1",
+                "--lights",
+                "4",
+                "--reference-led",
+                "9",
+                "--out",
+            ])
+            .arg(&root),
+    );
+    assert!(
+        error.contains("--reference-led 9") && error.contains("0–3"),
+        "{error}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
 }
