@@ -6,7 +6,10 @@
 //!
 //! Capture order is a frame's line in the journal (the latest line of a frame that was taken
 //! again): exact and monotonic, where wall clocks are neither; a scan's frames come at a
-//! steady pace, so within it order stands for time.
+//! steady pace, so within it order stands for time. Where a scan was interrupted inside a view
+//! (a crash, a power cut) and resumed, the LEDs cooled during the outage: the view's two
+//! reference frames still give its net drift, but the straight line between them is then only
+//! an approximation of what happened, which the curve's error figures do not show.
 
 use crate::store::{
     CALIBRATION, FrameKind, JournalEntry, ReferenceAt, ScanFolder, ScanManifest, read_journal,

@@ -285,9 +285,9 @@ impl PsStack {
     /// the camera's inverse response applied, the dark frame subtracted, the flat-field divided
     /// out, and the frame divided by its LED's drift (its reference region's level over the
     /// level recorded with the intensities; without such a region, the scan's own drift curve
-    /// from its repeated reference LED at the frame's capture order). Warnings (ambient light in the dark frame, an LED
-    /// far from its calibrated output) are logged; [`PsStack::from_scan_view_with_radiometry`]
-    /// returns them with their figures.
+    /// from its repeated reference LED at the frame's capture order). Warnings (ambient light
+    /// in the dark frame, an LED far from its calibrated output) are logged;
+    /// [`PsStack::from_scan_view_with_radiometry`] returns them with their figures.
     pub fn from_scan_view(dir: &Path, view: usize) -> Result<Self> {
         let (stack, radiometry) = Self::from_scan_view_with_radiometry(dir, view)?;
         for warning in &radiometry.warnings {
