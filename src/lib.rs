@@ -14,5 +14,6 @@ pub mod config;
 pub mod profile;
 pub mod queue;
 pub mod report;
+pub mod scan_radiometry;
 pub mod store;
 pub mod training;

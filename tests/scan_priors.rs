@@ -31,6 +31,7 @@ fn write_scan(
         retries: 0,
         hardware_trigger: false,
         hdr_brackets: Vec::new(),
+        reference_led: None,
     };
     let now = std::time::SystemTime::now();
     let manifest = ScanManifest::for_plan("colour", &plan, (width, height), now);

@@ -22,6 +22,7 @@ pub mod lights;
 pub mod lm;
 pub mod quality;
 pub mod radiometry;
+pub mod scan_radiometry;
 pub mod target;
 pub mod turntable;
 

@@ -11,6 +11,7 @@
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
 use serde::Deserialize;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 /// Name of the manifest.
@@ -31,6 +32,10 @@ pub enum Frame {
     Dark,
     /// The frame lit by one LED.
     Light(u16),
+    /// The scan's reference LED lit again before the view's lights (its drift record).
+    ReferenceBeforeLights,
+    /// The scan's reference LED lit again after the view's lights.
+    ReferenceAfterLights,
 }
 
 /// File name of a frame within its view folder.
@@ -38,6 +43,8 @@ pub fn frame_file_name(frame: Frame) -> String {
     match frame {
         Frame::Dark => "dark.png".into(),
         Frame::Light(led) => format!("l{led:03}.png"),
+        Frame::ReferenceBeforeLights => "ref-before.png".into(),
+        Frame::ReferenceAfterLights => "ref-after.png".into(),
     }
 }
 
@@ -62,6 +69,11 @@ pub struct ScanLayout {
     pub width: u32,
     /// Frame height, pixels.
     pub height: u32,
+    /// The scan's own radiometry record (its LEDs' drift curve from the repeated reference
+    /// LED, its ambient light), written when the capture completed; absent before that and
+    /// in scans from before reference frames.
+    #[serde(default)]
+    pub radiometry: Option<calibration::scan_radiometry::ScanRadiometry>,
 }
 
 impl ScanLayout {
@@ -356,4 +368,73 @@ pub fn refuse_symlink(path: &Path) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The journal's file name in a scan folder.
+pub const JOURNAL: &str = "journal.jsonl";
+
+/// Each committed frame's capture order: the index of its line in `dir`'s journal (the
+/// latest line where a frame was taken again). Exact and monotonic where wall clocks are
+/// neither, so it is what a scan's drift curve is indexed by. Reads only each line's `view`
+/// and `frame`; the capture side's store is the journal's full reader and writer. A line that
+/// does not parse (a torn tail after a power cut) ends the read, as it ends the store's.
+pub fn frame_capture_orders(dir: &Path) -> Result<HashMap<(usize, Frame), usize>> {
+    let path = dir.join(JOURNAL);
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cannot read {}", path.display()))?;
+    let mut orders = HashMap::new();
+    for (order, line) in text.lines().enumerate() {
+        let Ok(entry) = serde_json::from_str::<serde_json::Value>(line) else {
+            break;
+        };
+        let view = entry.get("view").and_then(serde_json::Value::as_u64);
+        let frame = entry.get("frame").and_then(frame_from_journal);
+        if let (Some(view), Some(frame)) = (view, frame) {
+            orders.insert((view as usize, frame), order);
+        }
+    }
+    Ok(orders)
+}
+
+/// A journal line's `frame`, as the store writes it: `"dark"`, `{"light": N}` or
+/// `{"reference": "before-lights" | "after-lights"}`.
+fn frame_from_journal(value: &serde_json::Value) -> Option<Frame> {
+    if value.as_str() == Some("dark") {
+        return Some(Frame::Dark);
+    }
+    if let Some(led) = value.get("light").and_then(serde_json::Value::as_u64) {
+        return u16::try_from(led).ok().map(Frame::Light);
+    }
+    match value.get("reference").and_then(serde_json::Value::as_str) {
+        Some("before-lights") => Some(Frame::ReferenceBeforeLights),
+        Some("after-lights") => Some(Frame::ReferenceAfterLights),
+        _ => None,
+    }
+}
+
+/// A scan's recorded LED drift curve with each committed frame's capture order: what the
+/// photometric-stereo stack divides a frame by.
+pub struct FrameDrift {
+    curve: calibration::scan_radiometry::LedDriftCurve,
+    orders: HashMap<(usize, Frame), usize>,
+}
+
+impl FrameDrift {
+    /// The drift of the scan in `dir` (layout `layout`); `None` where the scan recorded no
+    /// drift curve (no reference LED, or captured before reference frames existed).
+    pub fn of_scan(dir: &Path, layout: &ScanLayout) -> Result<Option<Self>> {
+        let Some(curve) = layout.radiometry.as_ref().and_then(|r| r.led_drift.clone()) else {
+            return Ok(None);
+        };
+        Ok(Some(Self {
+            curve,
+            orders: frame_capture_orders(dir)?,
+        }))
+    }
+
+    /// The LEDs' output when `frame` of `view` was captured, relative to the scan's start.
+    pub fn factor(&self, view: usize, frame: Frame) -> Option<f64> {
+        let order = *self.orders.get(&(view, frame))?;
+        Some(self.curve.factor_at(order as f64))
+    }
 }
