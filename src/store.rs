@@ -963,6 +963,47 @@ fn civil_date(unix_seconds: u64) -> (String, u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The reconstruction reads each frame's capture order from the journal with a reader of
+    /// its own (it has no access to the store): it must read what this store writes, for every
+    /// frame kind, in line order.
+    #[test]
+    fn the_reconstruction_reads_the_capture_order_of_every_frame_kind_the_store_writes() {
+        let dir = std::env::temp_dir().join(format!("rig-journal-orders-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let kinds = [
+            FrameKind::Dark,
+            FrameKind::Reference(ReferenceAt::BeforeLights),
+            FrameKind::Light(0),
+            FrameKind::Light(17),
+            FrameKind::Reference(ReferenceAt::AfterLights),
+        ];
+        let lines: Vec<String> = kinds
+            .iter()
+            .map(|&frame| {
+                serde_json::to_string(&JournalEntry {
+                    view: 2,
+                    frame,
+                    file: frame_file_name(frame),
+                    exposure_us: 1000,
+                    sha256: String::new(),
+                    captured: String::new(),
+                    committed: String::new(),
+                    retakes: 0,
+                })
+                .unwrap()
+            })
+            .collect();
+        // A torn last line, as a power cut mid-append leaves it, is not a frame.
+        let text = format!("{}\n{{\"view\": 2, \"fra", lines.join("\n"));
+        std::fs::write(dir.join(JOURNAL), text).unwrap();
+        let orders = reconstruction::scan::frame_capture_orders(&dir).unwrap();
+        assert_eq!(orders.len(), kinds.len());
+        for (order, &kind) in kinds.iter().enumerate() {
+            assert_eq!(orders.get(&(2, frame_of(kind))), Some(&order), "{kind:?}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
     use formats::png16::encode_png16_channels;
     use std::time::Duration;
 

@@ -9,8 +9,8 @@
 //! against the CubeCL kernels of `recon::hash_kernel` (what wgpu runs), with the bytes the
 //! tensor-op path materialises per point.
 //!
-//! Run: `cargo bench --bench hash_gradient` (or, without a release build,
-//! `cargo test --bench hash_gradient`). Flex always; wgpu where a Vulkan driver exists.
+//! Run: `cargo bench -p reconstruction --bench hash_gradient` (or, without a release build,
+//! `cargo test -p reconstruction --bench hash_gradient`). Flex always; wgpu where a Vulkan driver exists.
 //! Prints the mean forward+backward time of each; asserts nothing.
 
 use burn::tensor::{Device, Tensor};

@@ -502,7 +502,7 @@ impl SceneField {
 /// 2¹⁵ rows gave gradients off by up to 5.6 on a scale of 3 on lavapipe (burn-cubecl 0.22.1),
 /// while `gather`'s matched a host sum (the test below checks both at that size). On flex the
 /// serial loop is right and faster: 268 ms against 443 ms for 2²⁰ lookups
-/// (`benches/hash_gradient.rs`, this project's 2-core build machine).
+/// (`reconstruction/benches/hash_gradient.rs`, this project's 2-core build machine).
 pub fn gather_rows(table: Tensor<2>, indices: Tensor<1, Int>) -> Tensor<2> {
     let m = indices.dims()[0];
     let features = table.dims()[1];
