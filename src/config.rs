@@ -29,7 +29,7 @@
 //! `~/.config/rig/rig.toml`).
 
 use crate::profile::ScanProfile;
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::fmt;
@@ -270,6 +270,23 @@ fn parse(path: &Path) -> std::result::Result<Parsed, Diagnostic> {
 pub fn load(path: &Path) -> Result<RigConfig> {
     let parsed = parse(path).map_err(|d| anyhow::anyhow!("{d}"))?;
     let schema = &parsed.schema;
+    // The values `load` hands on are checked as `rig config check` checks them, so a NaN gain
+    // or a zero exposure fails here, naming file:line:col, not at the camera. (Files it names
+    // and profiles are checked where they are used.)
+    let mut found = Vec::new();
+    if let Some(controller) = &schema.controller {
+        check_controller(&parsed, controller, &mut found);
+    }
+    if let Some(camera) = &schema.camera {
+        check_camera(&parsed, camera, &mut found);
+    }
+    if let Some(first) = found
+        .into_iter()
+        .filter(|d| d.severity == Severity::Error)
+        .min_by_key(|d| (d.line, d.column))
+    {
+        bail!("{first}");
+    }
     let text = |s: &Option<Spanned<String>>| s.as_ref().map(|v| v.get_ref().clone());
     let path_of = |s: &Option<Spanned<String>>| s.as_ref().map(|v| parsed.resolve(v.get_ref()));
     Ok(RigConfig {
@@ -552,6 +569,31 @@ mod tests {
             PathBuf::from(DEFAULT_STORE)
         );
         assert_eq!(resolve_store_root(None, None), PathBuf::from("scans"));
+    }
+
+    #[test]
+    fn loading_refuses_a_bad_camera_or_controller_value_naming_file_line_and_value() {
+        let dir = std::env::temp_dir().join(format!("config-load-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("rig.toml");
+        for (text, expected) in [
+            ("[camera]\ngain = nan\n", ":2:8: error: `gain = NaN`"),
+            ("[camera]\nexposure_us = 0\n", ":2:15: error: `exposure_us`"),
+            (
+                "[controller]\nport = \"\"\n",
+                ":2:8: error: `port` is empty",
+            ),
+        ] {
+            std::fs::write(&path, text).unwrap();
+            let message = load(&path).unwrap_err().to_string();
+            assert!(
+                message.contains("rig.toml") && message.contains(expected),
+                "{text:?}: {message}"
+            );
+        }
+        std::fs::write(&path, "[camera]\ngain = 2.0\nexposure_us = 500\n").unwrap();
+        assert_eq!(load(&path).unwrap().camera.gain, Some(2.0));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

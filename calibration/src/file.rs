@@ -267,7 +267,90 @@ impl CalibrationFile {
                 file.units
             )));
         }
+        file.validate().map_err(invalid)?;
         Ok(file)
+    }
+
+    /// Checks what the format cannot: every number finite, sizes and focal lengths positive,
+    /// directions not zero, intensities positive, counts bounded and consistent with each other
+    /// and with the camera's image size. Every read ([`from_toml`](Self::from_toml)) runs it,
+    /// so an edited or damaged file fails as one error, `field = value: why`, wherever it is
+    /// read, never later as a NaN pose, a panic or a huge allocation.
+    pub fn validate(&self) -> Result<(), String> {
+        let model = &self.camera.model;
+        let (width, height) = (model.width, model.height);
+        for (field, value) in [("camera.width", width), ("camera.height", height)] {
+            if value == 0 || value > 65_535 {
+                return Err(format!(
+                    "{field} = {value}: an image is 1 to 65535 pixels across"
+                ));
+            }
+        }
+        let k = &model.intrinsics;
+        positive("camera.intrinsics.fx", k.fx)?;
+        positive("camera.intrinsics.fy", k.fy)?;
+        finite("camera.intrinsics.cx", k.cx)?;
+        finite("camera.intrinsics.cy", k.cy)?;
+        finite("camera.intrinsics.skew", k.skew)?;
+        let d = &model.distortion;
+        for (name, value) in [
+            ("k1", d.k1),
+            ("k2", d.k2),
+            ("p1", d.p1),
+            ("p2", d.p2),
+            ("k3", d.k3),
+        ] {
+            finite(&format!("camera.distortion.{name}"), value)?;
+        }
+        if let Some(rms) = self.camera.rms_px {
+            finite("camera.rms_px", rms)?;
+        }
+        if let Some(turntable) = &self.turntable {
+            direction("turntable.axis", &turntable.axis)?;
+            direction("turntable.zero_direction", &turntable.zero_direction)?;
+            for (i, c) in turntable.origin.iter().enumerate() {
+                finite(&format!("turntable.origin[{i}]"), *c)?;
+            }
+            finite("turntable.angle_offset_rad", turntable.angle_offset_rad)?;
+            if let Some(rms) = turntable.rms_deg {
+                finite("turntable.rms_deg", rms)?;
+            }
+        }
+        if let Some(lights) = &self.lights {
+            if lights.lights.len() > MAX_LIGHTS {
+                return Err(format!(
+                    "lights.lights = {} entries: more than {MAX_LIGHTS} LEDs",
+                    lights.lights.len()
+                ));
+            }
+            if let Some(exponent) = lights.profile_exponent {
+                finite("lights.profile_exponent", exponent)?;
+            }
+            if let Some(error) = lights.direction_error_deg {
+                finite("lights.direction_error_deg", error)?;
+            }
+            for (i, light) in lights.lights.iter().enumerate() {
+                direction(&format!("lights.lights[{i}].direction"), &light.direction)?;
+                positive(&format!("lights.lights[{i}].intensity"), light.intensity)?;
+                if let Some(rgb) = light.intensity_rgb {
+                    for (c, value) in rgb.iter().enumerate() {
+                        positive(&format!("lights.lights[{i}].intensity_rgb[{c}]"), *value)?;
+                    }
+                }
+                if let Some(position) = &light.position_mm {
+                    for (c, value) in position.iter().enumerate() {
+                        finite(&format!("lights.lights[{i}].position_mm[{c}]"), *value)?;
+                    }
+                }
+                if let Some(axis) = &light.axis {
+                    direction(&format!("lights.lights[{i}].axis"), axis)?;
+                }
+            }
+        }
+        if let Some(radiometry) = &self.radiometry {
+            validate_radiometry(radiometry, width, height)?;
+        }
+        Ok(())
     }
 
     /// The turntable section, or an error naming the file and the command that makes it.
@@ -357,6 +440,119 @@ impl CalibrationFile {
     }
 }
 
+/// The most LEDs a light calibration may list: far above any rig (72–96), low enough that a
+/// damaged count cannot ask for gigabytes.
+pub const MAX_LIGHTS: usize = 4_096;
+
+fn finite(field: &str, value: f64) -> Result<(), String> {
+    match value.is_finite() {
+        true => Ok(()),
+        false => Err(format!("{field} = {value}: not a finite number")),
+    }
+}
+
+fn positive(field: &str, value: f64) -> Result<(), String> {
+    match value.is_finite() && value > 0.0 {
+        true => Ok(()),
+        false => Err(format!("{field} = {value}: not a positive finite number")),
+    }
+}
+
+fn direction(field: &str, v: &Vector3<f64>) -> Result<(), String> {
+    match v.iter().all(|c| c.is_finite()) && v.norm() > 1e-9 {
+        true => Ok(()),
+        false => Err(format!(
+            "{field} = [{}, {}, {}]: not a direction (finite, not zero)",
+            v.x, v.y, v.z
+        )),
+    }
+}
+
+/// The `[radiometry]` checks of [`CalibrationFile::validate`], against the camera's
+/// `width`×`height`.
+fn validate_radiometry(
+    radiometry: &RadiometricCalibration,
+    width: u32,
+    height: u32,
+) -> Result<(), String> {
+    if let Some(ratio) = radiometry.ambient_warn_ratio {
+        finite("radiometry.ambient_warn_ratio", ratio)?;
+    }
+    if let Some(response) = &radiometry.response {
+        let black = response.black_level;
+        if !(black.is_finite() && (0.0..1.0).contains(&black)) {
+            return Err(format!(
+                "radiometry.response.black_level = {black}: not a fraction of full scale in 0–1"
+            ));
+        }
+        if response.inverse.len() > 65_536 {
+            return Err(format!(
+                "radiometry.response.inverse = {} knots: more than 65536",
+                response.inverse.len()
+            ));
+        }
+        for (i, value) in response.inverse.iter().enumerate() {
+            finite(&format!("radiometry.response.inverse[{i}]"), *value)?;
+        }
+        for (field, value) in [
+            ("nonlinearity", response.nonlinearity),
+            ("linear_tolerance", response.linear_tolerance),
+            ("ratio_rms", response.ratio_rms),
+        ] {
+            finite(&format!("radiometry.response.{field}"), value)?;
+        }
+    }
+    if let Some(flat) = &radiometry.flat_field {
+        if (flat.width, flat.height) != (width, height) {
+            return Err(format!(
+                "radiometry.flat_field is {}×{}, the camera {width}×{height}",
+                flat.width, flat.height
+            ));
+        }
+        if !(2..=8).contains(&flat.degree) {
+            return Err(format!(
+                "radiometry.flat_field.degree = {}: outside 2–8",
+                flat.degree
+            ));
+        }
+        let terms = crate::radiometry::monomials(flat.degree).len();
+        if flat.coefficients.len() != terms {
+            return Err(format!(
+                "radiometry.flat_field.coefficients = {} values: degree {} has {terms} terms",
+                flat.coefficients.len(),
+                flat.degree
+            ));
+        }
+        for (i, value) in flat.coefficients.iter().enumerate() {
+            finite(&format!("radiometry.flat_field.coefficients[{i}]"), *value)?;
+        }
+        finite("radiometry.flat_field.residual_rms", flat.residual_rms)?;
+        finite("radiometry.flat_field.corner_gain", flat.corner_gain)?;
+    }
+    if let Some(drift) = &radiometry.drift {
+        crate::radiometry::DriftReference::check_region(drift.region, width, height)
+            .map_err(|e| format!("radiometry.drift.region: {e}"))?;
+        if drift.levels.len() > MAX_LIGHTS {
+            return Err(format!(
+                "radiometry.drift.levels = {} values: more than {MAX_LIGHTS} LEDs",
+                drift.levels.len()
+            ));
+        }
+        for (i, value) in drift.levels.iter().enumerate() {
+            if !(value.is_finite() && *value >= 0.0) {
+                return Err(format!(
+                    "radiometry.drift.levels[{i}] = {value}: not a level (finite, not negative)"
+                ));
+            }
+        }
+        finite("radiometry.drift.warn_above", drift.warn_above)?;
+        if let Some(capture) = drift.capture_drift {
+            finite("radiometry.drift.capture_drift", capture)?;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -409,6 +605,126 @@ mod tests {
             file.turntable.unwrap().camera_from_world(0.3),
         );
         assert!((a.to_homogeneous() - b.to_homogeneous()).norm() < 1e-12);
+    }
+
+    #[test]
+    fn every_read_refuses_a_bad_value_naming_the_file_the_field_and_the_value() {
+        use crate::radiometry::{DriftReference, FlatField, ResponseCalibration};
+        let path = Path::new("/scans/x/calibration.toml");
+        let mut good = example();
+        good.radiometry = Some(RadiometricCalibration {
+            response: Some(ResponseCalibration::linear(0.01)),
+            flat_field: Some(FlatField {
+                width: 612,
+                height: 512,
+                degree: 2,
+                coefficients: vec![0.0; 6],
+                residual_rms: 0.001,
+                corner_gain: 0.8,
+                images: 4,
+            }),
+            drift: Some(DriftReference {
+                region: [0, 0, 10, 10],
+                levels: vec![0.5],
+                warn_above: 0.02,
+                capture_drift: None,
+            }),
+            ambient_warn_ratio: None,
+        });
+        CalibrationFile::from_toml(&good.to_toml(), path).unwrap();
+        type Edit = fn(&mut CalibrationFile);
+        let cases: [(Edit, &str); 9] = [
+            (
+                |f| f.camera.model.intrinsics.fx = 0.0,
+                "camera.intrinsics.fx = 0",
+            ),
+            (|f| f.camera.model.width = 0, "camera.width = 0"),
+            (
+                |f| f.turntable.as_mut().unwrap().axis = Vector3::zeros(),
+                "turntable.axis = [0, 0, 0]",
+            ),
+            (
+                |f| f.lights.as_mut().unwrap().lights[0].intensity = -1.0,
+                "lights.lights[0].intensity = -1",
+            ),
+            (
+                |f| {
+                    f.radiometry
+                        .as_mut()
+                        .unwrap()
+                        .response
+                        .as_mut()
+                        .unwrap()
+                        .black_level = 1.5
+                },
+                "radiometry.response.black_level = 1.5",
+            ),
+            (
+                |f| {
+                    f.radiometry
+                        .as_mut()
+                        .unwrap()
+                        .flat_field
+                        .as_mut()
+                        .unwrap()
+                        .width = 100
+                },
+                "radiometry.flat_field is 100×512, the camera 612×512",
+            ),
+            (
+                |f| {
+                    let flat = f.radiometry.as_mut().unwrap().flat_field.as_mut().unwrap();
+                    flat.coefficients.pop();
+                },
+                "radiometry.flat_field.coefficients = 5 values: degree 2 has 6 terms",
+            ),
+            (
+                |f| {
+                    f.radiometry
+                        .as_mut()
+                        .unwrap()
+                        .drift
+                        .as_mut()
+                        .unwrap()
+                        .region = [0, 0, 700, 10]
+                },
+                "radiometry.drift.region",
+            ),
+            (
+                |f| {
+                    f.radiometry
+                        .as_mut()
+                        .unwrap()
+                        .drift
+                        .as_mut()
+                        .unwrap()
+                        .levels[0] = -0.5
+                },
+                "radiometry.drift.levels[0] = -0.5",
+            ),
+        ];
+        for (edit, expected) in cases {
+            let mut file = good.clone();
+            edit(&mut file);
+            let message = CalibrationFile::from_toml(&file.to_toml(), path)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                message.contains("/scans/x/calibration.toml") && message.contains(expected),
+                "{expected}: {message}"
+            );
+        }
+        // NaN is not valid TOML from the serialiser's side, so write it as an edit would.
+        let text = good
+            .to_toml()
+            .replace("angle_offset_rad = ", "angle_offset_rad = nan #");
+        let message = CalibrationFile::from_toml(&text, path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            message.contains("turntable.angle_offset_rad = NaN"),
+            "{message}"
+        );
     }
 
     #[test]

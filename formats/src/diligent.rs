@@ -267,7 +267,9 @@ pub struct DiligentDataset {
 }
 
 impl DiligentDataset {
-    /// Reads `Calib_Results.mat` and counts the view folders.
+    /// Reads `Calib_Results.mat` and counts the view folders. Every matrix must be finite and
+    /// each `Rc_i` a rotation, so a damaged file fails here, naming the variable, rather than as
+    /// poses that put the cameras anywhere.
     pub fn open(root: &Path) -> Result<Self, DiligentError> {
         let calib_path = root.join("Calib_Results.mat");
         let arrays = read_mat_file(&calib_path).map_err(|source| DiligentError::Mat {
@@ -287,10 +289,26 @@ impl DiligentDataset {
                     &format!("{name} is {:?}, expected {rows}×{cols}", m.shape()),
                 ));
             }
+            if let Some(bad) = m.iter().find(|v| !v.is_finite()) {
+                return Err(invalid(
+                    &calib_path,
+                    &format!("{name} holds {bad}: not a finite number"),
+                ));
+            }
             Ok(m)
         };
         let k = matrix("KK", 3, 3)?;
         let intrinsics = Matrix3::from_iterator(k.iter().cloned());
+        if !(intrinsics[(0, 0)] > 0.0 && intrinsics[(1, 1)] > 0.0) {
+            return Err(invalid(
+                &calib_path,
+                &format!(
+                    "KK has focal lengths {} and {}: not positive",
+                    intrinsics[(0, 0)],
+                    intrinsics[(1, 1)]
+                ),
+            ));
+        }
         let mut poses = Vec::new();
         for view in 1.. {
             if find(&arrays, &format!("Rc_{view}")).is_none() {
@@ -298,10 +316,18 @@ impl DiligentDataset {
             }
             let r = matrix(&format!("Rc_{view}"), 3, 3)?;
             let t = matrix(&format!("Tc_{view}"), 3, 1)?;
-            poses.push((
-                Matrix3::from_iterator(r.iter().cloned()),
-                Vector3::from_iterator(t.iter().cloned()),
-            ));
+            let rotation = Matrix3::from_iterator(r.iter().cloned());
+            let off_orthonormal = (rotation.transpose() * rotation - Matrix3::identity()).amax();
+            if off_orthonormal > 1e-3 || rotation.determinant() < 0.0 {
+                return Err(invalid(
+                    &calib_path,
+                    &format!(
+                        "Rc_{view} is not a rotation (RᵀR differs from I by {off_orthonormal:.3e}, det {:.4})",
+                        rotation.determinant()
+                    ),
+                ));
+            }
+            poses.push((rotation, Vector3::from_iterator(t.iter().cloned())));
         }
         if poses.is_empty() {
             return Err(invalid(&calib_path, "no Rc_1/Tc_1: no views"));
@@ -318,16 +344,9 @@ impl DiligentDataset {
         self.poses.len()
     }
 
-    /// Image file names of a view, in light order.
+    /// Image file names of a view, in light order ([`read_image_names`]).
     pub fn image_names(&self, view: usize) -> Result<Vec<String>, DiligentError> {
-        let path = view_dir(&self.root, view).join("filenames.txt");
-        let text = std::fs::read_to_string(&path).map_err(io("read", &path))?;
-        Ok(text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .map(String::from)
-            .collect())
+        read_image_names(&view_dir(&self.root, view))
     }
 
     /// One image as mono samples (the mean of the channels of an RGB file) with its size.
@@ -343,24 +362,64 @@ impl DiligentDataset {
         Ok(read_mono16(&dir.join(name))?)
     }
 
-    /// Everything of one view.
+    /// Everything of one view, checked for consistency: as many images, light directions and
+    /// intensities as each other, every image and the mask of one size.
     pub fn view(&self, view: usize) -> Result<DiligentView, DiligentError> {
         let dir = view_dir(&self.root, view);
-        let lights = self.image_names(view)?.len();
-        let mut images = Vec::with_capacity(lights);
+        let &(rotation, translation) = self.poses.get(view).ok_or_else(|| {
+            invalid(
+                &self.root,
+                &format!(
+                    "no view {} (Calib_Results.mat has {})",
+                    view + 1,
+                    self.poses.len()
+                ),
+            )
+        })?;
+        let names = self.image_names(view)?;
+        let light_directions = read_light_directions(&dir.join("light_directions.txt"))?;
+        let light_intensities = read_light_intensities(&dir.join("light_intensities.txt"))?;
+        if light_directions.len() != names.len() || light_intensities.len() != names.len() {
+            return Err(invalid(
+                &dir,
+                &format!(
+                    "{} images, {} light directions, {} light intensities; they must match",
+                    names.len(),
+                    light_directions.len(),
+                    light_intensities.len()
+                ),
+            ));
+        }
+        let mut images = Vec::with_capacity(names.len());
         let (mut width, mut height) = (0, 0);
-        for light in 0..lights {
-            let (w, h, samples) = self.image(view, light)?;
-            (width, height) = (w, h);
+        for name in &names {
+            let path = dir.join(name);
+            let (w, h, samples) = read_mono16(&path)?;
+            if images.is_empty() {
+                (width, height) = (w, h);
+            } else if (w, h) != (width, height) {
+                return Err(invalid(
+                    &path,
+                    &format!("the image is {w}×{h}, the first one {width}×{height}"),
+                ));
+            }
             images.push(samples);
         }
-        let light_directions = read_light_directions(&dir.join("light_directions.txt"))?;
-        let light_intensities = read_rows(&dir.join("light_intensities.txt"))?;
         let mask_path = dir.join("mask.png");
         let mask_image = image::open(&mask_path).map_err(|source| DiligentError::Image {
             path: mask_path.clone(),
             source,
         })?;
+        if mask_image.width() != width || mask_image.height() != height {
+            return Err(invalid(
+                &mask_path,
+                &format!(
+                    "the mask is {}×{}, the images {width}×{height}",
+                    mask_image.width(),
+                    mask_image.height()
+                ),
+            ));
+        }
         let mask: Vec<bool> = mask_image.to_luma8().pixels().map(|p| p.0[0] > 0).collect();
         let normal_path = dir.join("Normal_gt.mat");
         let normals = if normal_path.exists() {
@@ -368,7 +427,6 @@ impl DiligentDataset {
         } else {
             None
         };
-        let (rotation, translation) = self.poses[view];
         Ok(DiligentView {
             width,
             height,
@@ -383,7 +441,56 @@ impl DiligentDataset {
     }
 }
 
-/// Reads `Normal_gt` (H×W×3, DiLiGenT frame) as camera-frame normals, row-major.
+/// The image names of a DiLiGenT object or view folder, in light order: `filenames.txt` (one
+/// per line) or, without it, `001.png`, `002.png`, … while they exist. Each name must be a
+/// plain file name in the folder (no separator, no `..`), so the list cannot send a reader
+/// elsewhere.
+pub fn read_image_names(dir: &Path) -> Result<Vec<String>, DiligentError> {
+    let list = dir.join("filenames.txt");
+    if !list.exists() {
+        let names: Vec<String> = (1..)
+            .map(|i| format!("{i:03}.png"))
+            .take_while(|name| dir.join(name).exists())
+            .collect();
+        if names.is_empty() {
+            return Err(invalid(
+                dir,
+                "neither filenames.txt nor 001.png: not a DiLiGenT object folder",
+            ));
+        }
+        return Ok(names);
+    }
+    let text = std::fs::read_to_string(&list).map_err(io("read", &list))?;
+    let mut names = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let name = line.trim();
+        if name.is_empty() {
+            continue;
+        }
+        let mut components = Path::new(name).components();
+        let plain = matches!(
+            (components.next(), components.next()),
+            (Some(std::path::Component::Normal(_)), None)
+        );
+        if !plain {
+            return Err(invalid(
+                &list,
+                &format!(
+                    "line {}: {name:?} is not a file name in the folder (no separators or ..)",
+                    n + 1
+                ),
+            ));
+        }
+        names.push(name.to_string());
+    }
+    if names.is_empty() {
+        return Err(invalid(&list, "lists no images"));
+    }
+    Ok(names)
+}
+
+/// Reads `Normal_gt` (H×W×3, DiLiGenT frame) as camera-frame normals, row-major. Every value
+/// must be finite (the background holds zeros, not NaN).
 pub fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]>, DiligentError> {
     let arrays = read_mat_file(path).map_err(|source| DiligentError::Mat {
         path: path.to_path_buf(),
@@ -392,15 +499,22 @@ pub fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]
     let normal =
         find(&arrays, "Normal_gt").ok_or_else(|| invalid(path, "no variable Normal_gt"))?;
     let (hu, wu) = (height as usize, width as usize);
-    if normal.dims != [hu, wu, 3] {
+    if normal.dims != [hu, wu, 3] || normal.data.len() != hu * wu * 3 {
         return Err(invalid(
             path,
             &format!("Normal_gt is {:?}, the images {hu}×{wu}", normal.dims),
         ));
     }
+    if let Some(bad) = normal.data.iter().find(|v| !v.is_finite()) {
+        return Err(invalid(
+            path,
+            &format!("Normal_gt holds {bad}: not a finite number"),
+        ));
+    }
     Ok((0..hu * wu)
         .map(|i| {
             let (row, col) = (i / wu, i % wu);
+            // In range: the length was checked against H·W·3 above.
             let n = flip_yz(&Vector3::from_fn(|k, _| {
                 normal.data[row + hu * (col + wu * k)]
             }));
@@ -410,34 +524,73 @@ pub fn read_normals(path: &Path, width: u32, height: u32) -> Result<Vec<[f32; 3]
 }
 
 /// Reads `light_directions.txt` (DiLiGenT frame: y up, z toward the camera) as directions in
-/// the OpenCV camera frame, as written (not normalised).
+/// the OpenCV camera frame, as written (not normalised). A zero row is refused: it is no
+/// direction.
 pub fn read_light_directions(path: &Path) -> Result<Vec<Vector3<f64>>, DiligentError> {
-    Ok(read_rows(path)?
+    let rows = read_rows(path)?;
+    if let Some(n) = rows.iter().position(|r| r.iter().all(|&v| v == 0.0)) {
+        return Err(invalid(
+            path,
+            &format!("light {} has direction 0 0 0: not a direction", n + 1),
+        ));
+    }
+    Ok(rows
         .into_iter()
         .map(|r| flip_yz(&Vector3::new(r[0], r[1], r[2])))
         .collect())
 }
 
-/// Reads a text file of three numbers per line (`light_directions.txt`, `light_intensities.txt`).
+/// Reads `light_intensities.txt`: per light, RGB intensities that must all be positive (an
+/// image is divided by them).
+pub fn read_light_intensities(path: &Path) -> Result<Vec<[f64; 3]>, DiligentError> {
+    let rows = read_rows(path)?;
+    for (n, row) in rows.iter().enumerate() {
+        if let Some(bad) = row.iter().find(|&&v| v <= 0.0) {
+            return Err(invalid(
+                path,
+                &format!("light {} has intensity {bad}: not positive", n + 1),
+            ));
+        }
+    }
+    Ok(rows)
+}
+
+/// Reads a text file of three numbers per line (`light_directions.txt`,
+/// `light_intensities.txt`); blank lines are skipped.
 pub fn read_rows(path: &Path) -> Result<Vec<[f64; 3]>, DiligentError> {
     let text = std::fs::read_to_string(path).map_err(io("read", path))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(n, line)| {
-            let values: Vec<f64> = line
-                .split_whitespace()
-                .filter_map(|v| v.parse().ok())
-                .collect();
-            match values.as_slice() {
-                [a, b, c] => Ok([*a, *b, *c]),
-                _ => Err(invalid(
-                    path,
-                    &format!("line {} is not three numbers: {line:?}", n + 1),
-                )),
-            }
-        })
-        .collect()
+    parse_rows(&text, path)
+}
+
+/// Parses the text of [`read_rows`]; `path` names the file in errors. Every value must be a
+/// finite number, three to a line.
+pub fn parse_rows(text: &str, path: &Path) -> Result<Vec<[f64; 3]>, DiligentError> {
+    let mut rows = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let bad_line = || {
+            invalid(
+                path,
+                &format!("line {} is not three finite numbers: {line:?}", n + 1),
+            )
+        };
+        let mut row = [0.0; 3];
+        let mut tokens = line.split_whitespace();
+        for value in &mut row {
+            *value = tokens
+                .next()
+                .and_then(|token| token.parse::<f64>().ok())
+                .filter(|v| v.is_finite())
+                .ok_or_else(bad_line)?;
+        }
+        if tokens.next().is_some() {
+            return Err(bad_line());
+        }
+        rows.push(row);
+    }
+    Ok(rows)
 }
 
 fn write_text(path: &Path, text: &str) -> Result<(), DiligentError> {
@@ -448,5 +601,141 @@ fn invalid(path: &Path, message: &str) -> DiligentError {
     DiligentError::Invalid {
         path: path.to_path_buf(),
         message: message.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scratch(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("diligent-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn rows_are_three_finite_numbers_and_errors_name_the_line_and_value() {
+        let path = Path::new("light_directions.txt");
+        assert_eq!(
+            parse_rows("0 0 1\n\n 0.5 -0.5 0.7 \n", path).unwrap(),
+            vec![[0.0, 0.0, 1.0], [0.5, -0.5, 0.7]]
+        );
+        for (text, line) in [
+            ("0 0 1\n0 nan 1\n", "line 2"),
+            ("inf 0 1\n", "line 1"),
+            ("0 0\n", "line 1"),
+            ("0 0 1 4\n", "line 1"),
+            // A stray word used to be dropped, leaving three numbers.
+            ("0 x 0 1\n", "line 1"),
+        ] {
+            let error = parse_rows(text, path).unwrap_err().to_string();
+            assert!(
+                error.contains("light_directions.txt") && error.contains(line),
+                "{text:?}: {error}"
+            );
+        }
+    }
+
+    #[test]
+    fn zero_directions_non_positive_intensities_and_foreign_names_are_refused() {
+        let dir = scratch("values");
+        let directions = dir.join("light_directions.txt");
+        std::fs::write(&directions, "0 0 1\n0 0 0\n").unwrap();
+        let error = read_light_directions(&directions).unwrap_err().to_string();
+        assert!(error.contains("light 2 has direction 0 0 0"), "{error}");
+        let intensities = dir.join("light_intensities.txt");
+        std::fs::write(&intensities, "1 1 1\n1 0 1\n").unwrap();
+        let error = read_light_intensities(&intensities)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("light 2 has intensity 0"), "{error}");
+        for name in ["../001.png", "/etc/passwd", "sub/001.png", ".."] {
+            std::fs::write(dir.join("filenames.txt"), format!("001.png\n{name}\n")).unwrap();
+            let error = read_image_names(&dir).unwrap_err().to_string();
+            assert!(
+                error.contains("filenames.txt") && error.contains("line 2"),
+                "{name}: {error}"
+            );
+        }
+        std::fs::write(dir.join("filenames.txt"), "001.png\n 002.png \n\n").unwrap();
+        assert_eq!(read_image_names(&dir).unwrap(), ["001.png", "002.png"]);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn one_view_object(name: &str) -> (PathBuf, DiligentView) {
+        let root = scratch(name);
+        let (width, height) = (3, 2);
+        let view = DiligentView {
+            width,
+            height,
+            images: vec![vec![100; 6], vec![200; 6]],
+            light_directions: vec![Vector3::new(0.0, 0.0, -1.0), Vector3::new(0.6, 0.0, -0.8)],
+            light_intensities: vec![[1.0; 3], [2.0; 3]],
+            mask: vec![true; 6],
+            normals: Some(vec![[0.0, 0.0, -1.0]; 6]),
+            rotation: Matrix3::identity(),
+            translation: Vector3::new(0.0, 0.0, 500.0),
+        };
+        write_view(&root, 0, &view).unwrap();
+        let calibration = [
+            MatArray::from_matrix("KK", &nalgebra::DMatrix::identity(3, 3)),
+            MatArray::from_matrix("Rc_1", &nalgebra::DMatrix::identity(3, 3)),
+            MatArray::from_matrix(
+                "Tc_1",
+                &nalgebra::DMatrix::from_column_slice(3, 1, &[0.0, 0.0, 500.0]),
+            ),
+        ];
+        write_mat_file(&root.join("Calib_Results.mat"), &calibration).unwrap();
+        (root, view)
+    }
+
+    #[test]
+    fn a_view_reads_back_and_inconsistent_views_are_refused() {
+        let (root, written) = one_view_object("consistency");
+        let dataset = DiligentDataset::open(&root).unwrap();
+        let read = dataset.view(0).unwrap();
+        assert_eq!(read.images, written.images);
+        assert_eq!(read.light_directions.len(), 2);
+        assert!(
+            dataset
+                .view(1)
+                .unwrap_err()
+                .to_string()
+                .contains("no view 2 (Calib_Results.mat has 1)")
+        );
+        let view = root.join("view_01");
+        std::fs::write(view.join("light_intensities.txt"), "1 1 1\n").unwrap();
+        let error = dataset.view(0).unwrap_err().to_string();
+        assert!(
+            error.contains("2 images, 2 light directions, 1 light intensities"),
+            "{error}"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn calibration_matrices_must_be_finite_and_rotations() {
+        let (root, _) = one_view_object("matrices");
+        let path = root.join("Calib_Results.mat");
+        let with = |name: &str, values: &[f64]| {
+            let mut arrays = crate::matlab::read_mat_file(&path).unwrap();
+            let array = arrays.iter_mut().find(|a| a.name == name).unwrap();
+            array.data = values.to_vec();
+            write_mat_file(&path, &arrays).unwrap();
+        };
+        with("Tc_1", &[0.0, f64::NAN, 500.0]);
+        let error = DiligentDataset::open(&root).unwrap_err().to_string();
+        assert!(error.contains("Tc_1 holds NaN"), "{error}");
+        with("Tc_1", &[0.0, 0.0, 500.0]);
+        with("Rc_1", &[2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        let error = DiligentDataset::open(&root).unwrap_err().to_string();
+        assert!(error.contains("Rc_1 is not a rotation"), "{error}");
+        with("Rc_1", &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        with("KK", &[0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]);
+        let error = DiligentDataset::open(&root).unwrap_err().to_string();
+        assert!(error.contains("KK has focal lengths 0"), "{error}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

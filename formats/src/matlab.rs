@@ -477,6 +477,9 @@ impl<'a> Region<'a> {
     }
 }
 
+/// The most a deflate stream expands: 258 bytes from about 2 bits, rounded up.
+const MAX_DEFLATE_RATIO: u64 = 1032;
+
 /// The variable in a miCOMPRESSED element: a zlib stream holding one miMATRIX element.
 fn parse_compressed(element: &Element) -> Result<Option<MatArray>, MatError> {
     let offset = element.offset;
@@ -491,6 +494,18 @@ fn parse_compressed(element: &Element) -> Result<Option<MatArray>, MatError> {
     // Inflate only as much as the inner tag declares, so a corrupt stream cannot grow the
     // buffer past what it claims; a short stream then fails as truncated below.
     let declared = u64::from(endian.u32(array(inner.get(4..).unwrap_or_default())));
+    // Deflate expands at most 1032:1, so a declared size beyond that is corrupt: refused before
+    // inflating, so a small damaged file cannot claim gigabytes.
+    let inflatable = (element.data.bytes.len() as u64).saturating_mul(MAX_DEFLATE_RATIO);
+    if declared > inflatable {
+        return Err(MatError::Malformed {
+            offset,
+            reason: format!(
+                "compressed element of {} bytes declares {declared} bytes inside; deflate cannot expand past {inflatable}",
+                element.data.bytes.len()
+            ),
+        });
+    }
     (&mut decoder)
         .take(declared)
         .read_to_end(&mut inner)
@@ -1137,6 +1152,12 @@ mod tests {
         let file = [f.header(), f.compressed(&f.doubles(&[1.0]))].concat();
         let e = read_mat(&file).unwrap_err();
         assert!(matches!(e, MatError::InCompressed { .. }), "{e}");
+        // An inner tag that claims 4 GB from a few dozen compressed bytes.
+        let mut claim = f.double_matrix("x", &[1, 1], &[1.0]);
+        claim[4..8].copy_from_slice(&f.u32(u32::MAX));
+        let file = [f.header(), f.compressed(&claim)].concat();
+        let e = read_mat(&file).unwrap_err();
+        assert!(e.to_string().contains("deflate cannot expand past"), "{e}");
     }
 
     #[test]

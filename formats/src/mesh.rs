@@ -183,9 +183,19 @@ impl TriangleMesh {
                         let token = tokens.next().ok_or_else(|| {
                             parse_error(source, line, "vertex needs three coordinates")
                         })?;
-                        *c = token.parse().map_err(|_| {
-                            parse_error(source, line, format!("bad vertex coordinate `{token}`"))
-                        })?;
+                        *c = token
+                            .parse::<f64>()
+                            .ok()
+                            .filter(|v| v.is_finite())
+                            .ok_or_else(|| {
+                                parse_error(
+                                    source,
+                                    line,
+                                    format!(
+                                        "bad vertex coordinate `{token}` (not a finite number)"
+                                    ),
+                                )
+                            })?;
                     }
                     mesh.positions.push(Point3::from(coordinate));
                 }
@@ -898,7 +908,14 @@ mod ply {
                         for (i, property) in element.properties.iter().enumerate() {
                             match (property, slots.iter().position(|&s| s == i)) {
                                 (Property::Scalar { ty, .. }, Some(axis)) => {
-                                    coordinate[axis] = body.scalar(*ty)?.as_f64();
+                                    let value = body.scalar(*ty)?.as_f64();
+                                    if !value.is_finite() {
+                                        return Err(body.error(format!(
+                                            "vertex {} has coordinate {value}: not a finite number",
+                                            mesh.positions.len() + 1
+                                        )));
+                                    }
+                                    coordinate[axis] = value;
                                 }
                                 _ => skip_property(body, property)?,
                             }
@@ -942,6 +959,9 @@ mod ply {
                         }
                     }
                 }
+                // An element without properties holds no data however many it counts:
+                // nothing to skip (and no loop of 2^64 empty steps on a hostile header).
+                _ if element.properties.is_empty() => {}
                 _ => {
                     for _ in 0..element.count {
                         for property in &element.properties {
@@ -1190,6 +1210,9 @@ f 1/1/1 2/1/1 3/1/1 4/1/1 5/1/1   # a pentagon
     fn obj_errors() {
         let path = src("e.obj");
         let parse = |text| TriangleMesh::parse_obj(text, &path).unwrap_err();
+        let error = parse("v 0 0 0\nv 1 inf 0\nv 0 1 0\nf 1 2 3\n");
+        assert!(matches!(error, MeshError::Parse { line: 2, .. }), "{error}");
+        assert!(error.to_string().contains("`inf` (not a finite number)"));
         assert!(matches!(
             parse("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n"),
             MeshError::IndexOutOfRange {
@@ -1425,6 +1448,22 @@ f 1/1/1 2/1/1 3/1/1 4/1/1 5/1/1   # a pentagon
         let ascii = |body: &str| {
             TriangleMesh::parse_ply(format!("{header}{body}").as_bytes(), &path).unwrap_err()
         };
+        let error = ascii("0 0 0\n1 0 0\n0 nan 0\n3 0 1 2\n");
+        assert!(
+            error.to_string().contains("vertex 3 has coordinate NaN"),
+            "{error}"
+        );
+        // An element of no properties counting 2^64 - 1 items: skipped at once, not looped.
+        let empty_element = format!(
+            "ply\nformat ascii 1.0\nelement junk 18446744073709551615\n{}",
+            header.trim_start_matches("ply\nformat ascii 1.0\n")
+        );
+        let mesh = TriangleMesh::parse_ply(
+            format!("{empty_element}0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n").as_bytes(),
+            &path,
+        )
+        .unwrap();
+        assert_eq!(mesh.triangles.len(), 1);
         let error = ascii("0 0 0\n1 0 0\n0 x 0\n3 0 1 2\n");
         assert!(
             matches!(error, MeshError::Parse { line: 12, .. }),

@@ -65,14 +65,23 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
         path: path.to_path_buf(),
         source,
     })?;
+    parse_f32(&bytes, path)
+}
+
+/// Parses the bytes of an `.npy` file of `<f4` values in C order; `path` names it in errors.
+/// The shape the header claims is checked against the bytes before anything is allocated.
+pub fn parse_f32(bytes: &[u8], path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
     let format = |reason: &str| NpyError::Format {
         path: path.to_path_buf(),
         reason: reason.to_string(),
     };
-    if bytes.len() < 10 || &bytes[..6] != MAGIC {
+    let (Some(magic), Some(&[low, high])) = (bytes.get(..6), bytes.get(8..10)) else {
+        return Err(format("missing the NUMPY magic"));
+    };
+    if magic != MAGIC {
         return Err(format("missing the NUMPY magic"));
     }
-    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header_len = u16::from_le_bytes([low, high]) as usize;
     let header = bytes
         .get(10..10 + header_len)
         .ok_or_else(|| format("truncated header"))?;
@@ -84,11 +93,12 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
         .find("'shape': (")
         .ok_or_else(|| format("no shape"))?
         + "'shape': (".len();
-    let shape_end = header[shape_start..]
-        .find(')')
-        .ok_or_else(|| format("unterminated shape"))?
-        + shape_start;
-    let shape: Vec<usize> = header[shape_start..shape_end]
+    let shape_text = header
+        .get(shape_start..)
+        .and_then(|rest| rest.split_once(')'))
+        .map(|(shape, _)| shape)
+        .ok_or_else(|| format("unterminated shape"))?;
+    let shape: Vec<usize> = shape_text
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
@@ -97,7 +107,8 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
                 .map_err(|_| format("shape is not a list of sizes"))
         })
         .collect::<Result<_, _>>()?;
-    let data_bytes = &bytes[10 + header_len..];
+    // In range: the header's slice above ended there.
+    let data_bytes = bytes.get(10 + header_len..).unwrap_or_default();
     // Checked against the file before anything is allocated: a header may claim any shape.
     let claimed_bytes = shape
         .iter()
@@ -111,7 +122,7 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
     }
     let data = data_bytes
         .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .map(|c| f32::from_le_bytes(<[u8; 4]>::try_from(c).unwrap_or_default()))
         .collect();
     Ok((shape, data))
 }

@@ -33,6 +33,41 @@ pub fn read_mono16(path: &Path) -> Result<(u32, u32, Vec<u16>), PngError> {
     Ok((w, h, to_mono16(&image)))
 }
 
+/// Decodes an image file's bytes (`path` names it in errors) after checking the size its header
+/// claims against the `width`×`height` the caller expects, so a damaged or foreign file is
+/// refused before its pixels are allocated; the decoder is then held to that size too.
+pub fn decode_sized(
+    bytes: &[u8],
+    path: &Path,
+    width: u32,
+    height: u32,
+) -> Result<image::DynamicImage, PngError> {
+    let image_error = |source| PngError::Image {
+        path: path.to_path_buf(),
+        source,
+    };
+    let reader = || {
+        image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| image_error(image::ImageError::IoError(e)))
+    };
+    let claimed = reader()?.into_dimensions().map_err(image_error)?;
+    if claimed != (width, height) {
+        return Err(PngError::Invalid(format!(
+            "{}: its header says {}×{}; the expected size is {width}×{height}",
+            path.display(),
+            claimed.0,
+            claimed.1
+        )));
+    }
+    let mut reader = reader()?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(width);
+    limits.max_image_height = Some(height);
+    reader.limits(limits);
+    reader.decode().map_err(image_error)
+}
+
 /// An image's samples as 16-bit mono: a colour image's channels averaged (as DiLiGenT's RGB
 /// images are used), row-major.
 pub fn to_mono16(image: &image::DynamicImage) -> Vec<u16> {

@@ -20,8 +20,9 @@ pub const MANIFEST: &str = "scan.toml";
 pub const CALIBRATION: &str = "calibration.toml";
 /// The most views a manifest may list (a scan has 20–36; ten thousand is an edit gone wrong).
 pub const MAX_VIEWS: usize = 10_000;
-/// The most lights a manifest may list (rigs have 72–96; datasets a few hundred).
-pub const MAX_LIGHTS: usize = 4_096;
+/// The most lights a manifest may list (rigs have 72–96; datasets a few hundred): the bound its
+/// calibration file is held to as well.
+pub const MAX_LIGHTS: usize = calibration::file::MAX_LIGHTS;
 /// The most pixels a frame may have (16384 × 16384).
 pub const MAX_FRAME_PIXELS: u64 = 1 << 28;
 
@@ -193,31 +194,14 @@ impl ScanFolder {
     /// so a damaged or foreign file is refused before its pixels are allocated.
     fn decode_frame(&self, view: usize, frame: Frame) -> Result<image::DynamicImage> {
         let path = self.dir.join(frame_path(view, frame));
-        let (width, height) = (self.layout.width, self.layout.height);
-        let open = || {
-            image::ImageReader::open(&path)
-                .and_then(|reader| reader.with_guessed_format())
-                .with_context(|| format!("cannot read {}", path.display()))
-        };
-        let claimed = open()?
-            .into_dimensions()
-            .with_context(|| format!("cannot read {}", path.display()))?;
-        if claimed != (width, height) {
-            bail!(
-                "{}: its header says {}×{}; the scan's frames are {width}×{height}",
-                path.display(),
-                claimed.0,
-                claimed.1
-            );
-        }
-        let mut reader = open()?;
-        let mut limits = image::Limits::default();
-        limits.max_image_width = Some(width);
-        limits.max_image_height = Some(height);
-        reader.limits(limits);
-        reader
-            .decode()
-            .with_context(|| format!("cannot read {}", path.display()))
+        let bytes =
+            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        Ok(formats::png16::decode_sized(
+            &bytes,
+            &path,
+            self.layout.width,
+            self.layout.height,
+        )?)
     }
 
     /// Reads one committed frame as it was stored, with its channel count: 1 (mono) or 3
@@ -263,99 +247,10 @@ pub fn scan_camera_and_turntable(
     Ok((camera, turntable))
 }
 
-/// Reads a calibration file and checks what its format cannot: every number finite, sizes and
-/// focal lengths positive, directions not zero, intensities positive. One error names the
-/// file, the field and the value.
+/// Reads a calibration file, validated ([`CalibrationFile::validate`]: every read of the file
+/// checks its values), as an `anyhow` error naming the file, the field and the value.
 pub fn load_calibration(path: &Path) -> Result<CalibrationFile> {
-    let file = CalibrationFile::load(path)?;
-    check_calibration(&file).map_err(|problem| anyhow::anyhow!("{}: {problem}", path.display()))?;
-    Ok(file)
-}
-
-/// The checks of [`load_calibration`]: `field = value: why`.
-pub fn check_calibration(file: &CalibrationFile) -> std::result::Result<(), String> {
-    fn finite(field: &str, value: f64) -> std::result::Result<(), String> {
-        match value.is_finite() {
-            true => Ok(()),
-            false => Err(format!("{field} = {value}: not a finite number")),
-        }
-    }
-    fn positive(field: &str, value: f64) -> std::result::Result<(), String> {
-        match value.is_finite() && value > 0.0 {
-            true => Ok(()),
-            false => Err(format!("{field} = {value}: not a positive finite number")),
-        }
-    }
-    fn direction(field: &str, v: &nalgebra::Vector3<f64>) -> std::result::Result<(), String> {
-        match v.iter().all(|c| c.is_finite()) && v.norm() > 1e-9 {
-            true => Ok(()),
-            false => Err(format!(
-                "{field} = [{}, {}, {}]: not a direction (finite, not zero)",
-                v.x, v.y, v.z
-            )),
-        }
-    }
-    let model = &file.camera.model;
-    for (field, value) in [
-        ("camera.width", model.width),
-        ("camera.height", model.height),
-    ] {
-        if value == 0 || value > 65_535 {
-            return Err(format!(
-                "{field} = {value}: an image is 1 to 65535 pixels across"
-            ));
-        }
-    }
-    let k = &model.intrinsics;
-    positive("camera.intrinsics.fx", k.fx)?;
-    positive("camera.intrinsics.fy", k.fy)?;
-    finite("camera.intrinsics.cx", k.cx)?;
-    finite("camera.intrinsics.cy", k.cy)?;
-    finite("camera.intrinsics.skew", k.skew)?;
-    let d = &model.distortion;
-    for (name, value) in [
-        ("k1", d.k1),
-        ("k2", d.k2),
-        ("p1", d.p1),
-        ("p2", d.p2),
-        ("k3", d.k3),
-    ] {
-        finite(&format!("camera.distortion.{name}"), value)?;
-    }
-    if let Some(rms) = file.camera.rms_px {
-        finite("camera.rms_px", rms)?;
-    }
-    if let Some(turntable) = &file.turntable {
-        direction("turntable.axis", &turntable.axis)?;
-        direction("turntable.zero_direction", &turntable.zero_direction)?;
-        for (i, c) in turntable.origin.iter().enumerate() {
-            finite(&format!("turntable.origin[{i}]"), *c)?;
-        }
-        finite("turntable.angle_offset_rad", turntable.angle_offset_rad)?;
-    }
-    if let Some(lights) = &file.lights {
-        if let Some(exponent) = lights.profile_exponent {
-            finite("lights.profile_exponent", exponent)?;
-        }
-        for (i, light) in lights.lights.iter().enumerate() {
-            direction(&format!("lights.lights[{i}].direction"), &light.direction)?;
-            positive(&format!("lights.lights[{i}].intensity"), light.intensity)?;
-            if let Some(rgb) = light.intensity_rgb {
-                for (c, value) in rgb.iter().enumerate() {
-                    positive(&format!("lights.lights[{i}].intensity_rgb[{c}]"), *value)?;
-                }
-            }
-            if let Some(position) = &light.position_mm {
-                for (c, value) in position.iter().enumerate() {
-                    finite(&format!("lights.lights[{i}].position_mm[{c}]"), *value)?;
-                }
-            }
-            if let Some(axis) = &light.axis {
-                direction(&format!("lights.lights[{i}].axis"), axis)?;
-            }
-        }
-    }
-    Ok(())
+    Ok(CalibrationFile::load(path)?)
 }
 
 /// Fails, naming `path`, if it is a symbolic link: a scan folder's files must be its own, not

@@ -18,7 +18,7 @@ use calibration::file::CalibrationFile;
 use calibration::radiometry::{
     DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
 };
-use formats::diligent::{read_light_directions, read_rows};
+use formats::diligent::{read_image_names, read_light_directions, read_light_intensities};
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use std::borrow::Cow;
 use std::collections::VecDeque;
@@ -196,9 +196,9 @@ impl PsStack {
     /// (RGB per light; each image channel is divided by its value) and `mask.png` (optional:
     /// computed from the images when absent).
     pub fn from_diligent_folder(dir: &Path) -> Result<Self> {
-        let names = image_names(dir)?;
+        let names = read_image_names(dir)?;
         let directions = read_light_directions(&dir.join("light_directions.txt"))?;
-        let intensities = read_rows(&dir.join("light_intensities.txt"))?;
+        let intensities = read_light_intensities(&dir.join("light_intensities.txt"))?;
         if directions.len() != names.len() || intensities.len() != names.len() {
             bail!(
                 "{}: {} images, {} light directions, {} light intensities; they must match",
@@ -223,12 +223,6 @@ impl PsStack {
                     path.display(),
                     rgb.width(),
                     rgb.height()
-                );
-            }
-            if let Some(bad) = intensity.iter().find(|&&v| v.is_nan() || v <= 0.0) {
-                bail!(
-                    "{}: light intensity {bad} of {name} is not positive",
-                    dir.join("light_intensities.txt").display()
                 );
             }
             images.push(normalised_luminance(
@@ -599,32 +593,6 @@ fn channel_mean(samples: &[f32], channels: usize) -> Vec<f32> {
         .chunks_exact(channels)
         .map(|c| c.iter().sum::<f32>() / channels as f32)
         .collect()
-}
-
-/// Image names of a DiLiGenT folder: `filenames.txt`, else `001.png`, `002.png`, … while they exist.
-fn image_names(dir: &Path) -> Result<Vec<String>> {
-    let list = dir.join("filenames.txt");
-    if list.exists() {
-        let text = std::fs::read_to_string(&list)
-            .with_context(|| format!("cannot read {}", list.display()))?;
-        return Ok(text
-            .lines()
-            .map(str::trim)
-            .filter(|l| !l.is_empty())
-            .map(String::from)
-            .collect());
-    }
-    let names: Vec<String> = (1..)
-        .map(|i| format!("{i:03}.png"))
-        .take_while(|name| dir.join(name).exists())
-        .collect();
-    if names.is_empty() {
-        bail!(
-            "{} has neither filenames.txt nor 001.png: not a DiLiGenT object folder",
-            dir.display()
-        );
-    }
-    Ok(names)
 }
 
 /// Median of finite values (reorders them); NaN when there are none.
