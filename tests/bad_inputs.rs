@@ -149,7 +149,7 @@ fn a_frame_whose_header_claims_another_size_is_refused_before_it_is_decoded() {
         let error = format!("{error:#}");
         assert!(
             error.contains(&frame.display().to_string())
-                && error.contains("its header says 60000×50000; the scan's frames are 4×3"),
+                && error.contains("its header says 60000×50000; the expected size is 4×3"),
             "{error}"
         );
     }
@@ -280,4 +280,59 @@ fn a_profile_with_an_absurd_view_count_or_angle_is_refused_before_anything_is_al
         assert!(error.contains(expected), "{error}");
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+// The fuzz targets' functions (`fuzz/src/`), included so that CI replays on the stable
+// toolchain every seed and every input a fuzzer once broke a reader with. Including the files
+// keeps one copy of what each target does; the fuzz crate itself needs nightly and libFuzzer.
+#[path = "../fuzz/src/app.rs"]
+mod fuzz_app;
+#[path = "../fuzz/src/readers.rs"]
+mod fuzz_readers;
+
+#[test]
+fn every_fuzz_seed_and_regression_replays_through_its_reader_without_a_panic() {
+    let fuzz = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+    let scratch = folder("fuzz-replay");
+    std::fs::create_dir_all(&scratch).unwrap();
+    let rig_toml = scratch.join("rig.toml");
+    type Reader<'a> = Box<dyn Fn(&[u8]) + 'a>;
+    let targets: [(&str, Reader); 8] = [
+        ("frame_decoder", Box::new(fuzz_readers::frame_decoder)),
+        ("mat", Box::new(fuzz_readers::mat)),
+        ("mesh", Box::new(fuzz_readers::mesh)),
+        ("image", Box::new(fuzz_readers::image)),
+        ("diligent_text", Box::new(fuzz_readers::diligent_text)),
+        ("calibration_toml", Box::new(fuzz_readers::calibration_toml)),
+        (
+            "scan_store",
+            Box::new(|data: &[u8]| fuzz_app::scan_store(data, &scratch)),
+        ),
+        (
+            "rig_toml",
+            Box::new(|data: &[u8]| fuzz_app::rig_toml(data, &rig_toml)),
+        ),
+    ];
+    for (target, read) in &targets {
+        let mut replayed = 0;
+        for kind in ["seeds", "regressions"] {
+            let Ok(entries) = std::fs::read_dir(fuzz.join(kind).join(target)) else {
+                continue;
+            };
+            for entry in entries {
+                let path = entry.unwrap().path();
+                let data = std::fs::read(&path).unwrap();
+                let outcome =
+                    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read(&data)));
+                assert!(outcome.is_ok(), "{} panics {target}", path.display());
+                replayed += 1;
+            }
+        }
+        assert!(
+            replayed > 0,
+            "no seeds for the fuzz target {target} in {}",
+            fuzz.display()
+        );
+    }
+    std::fs::remove_dir_all(&scratch).unwrap();
 }
