@@ -51,8 +51,7 @@ async fn bracketed_exposures_merge_into_an_unclipped_linear_frame() {
         hdr_brackets: vec![1.0, 0.25],
         reference_led: None,
     };
-    let dir = std::env::temp_dir().join(format!("rig-hdr-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch("hdr");
     let manifest = ScanManifest::for_plan("hdr", &plan, (64, 48), std::time::SystemTime::now());
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     let (outcome, committed, _) = capture(

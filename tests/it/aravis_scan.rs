@@ -5,8 +5,6 @@
 //! to completion once the camera is back; and a resume with another camera refused, naming
 //! both. Skips, naming the package, when the fake camera or libaravis is absent.
 
-#![cfg(feature = "aravis")]
-
 use indicatif::ProgressBar;
 use mvps_rig::commands::scan::capture;
 use mvps_rig::store::{HardwareSettings, Problem, ScanManifest, ScanWriter, inspect};
@@ -137,8 +135,7 @@ fn writer(
     sim: &SimulatedRig,
     size: (u32, u32),
 ) -> (PathBuf, ScanWriter) {
-    let dir = std::env::temp_dir().join(format!("rig-aravis-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("aravis-{name}"));
     let manifest = ScanManifest::for_plan(name, plan, size, std::time::SystemTime::now());
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     (dir, writer)
@@ -299,7 +296,7 @@ async fn rig_doctor_lists_the_fake_camera() {
     };
     let dir = std::env::temp_dir().join(format!("rig-aravis-doctor-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_rig"))
+    let out = crate::support::rig()
         .args(["doctor", "--no-gpu"])
         .current_dir(&dir)
         .env("XDG_CONFIG_HOME", dir.join("no-user-config"))

@@ -12,11 +12,8 @@ use reconstruction::recon::pipeline::{
     FieldConfig, ReconstructOptions, reconstruct, surface_error_mm,
 };
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn rig() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_rig"))
-}
+use crate::support::rig;
 
 fn render_scan(dir: &Path, views: usize, lights: usize, width: u32, height: u32) {
     let status = rig()
@@ -101,8 +98,7 @@ fn options(iterations: usize) -> ReconstructOptions {
 }
 
 fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-recon-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("recon-{name}"));
     dir
 }
 

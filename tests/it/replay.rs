@@ -4,14 +4,13 @@
 use mvps_rig::store::{FrameKind, ScanFolder};
 use rig::{Camera, ControllerOptions, SerialController};
 use sim::{CameraBehaviour, ReplayCamera, SimController, SimControllerConfig};
-use std::process::Command;
+
 use std::sync::Arc;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replaying_a_scan_store_folder_returns_its_frames() {
-    let out = std::env::temp_dir().join(format!("rig-replay-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    let status = Command::new(env!("CARGO_BIN_EXE_rig"))
+    let out = crate::support::scratch("replay");
+    let status = crate::support::rig()
         .args([
             "sim", "render", "--views", "4", "--lights", "3", "--width", "48", "--height", "40",
             "--out",

@@ -2,13 +2,9 @@
 //! absent) and on a simulated scan view, through the command an operator runs.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 fn rig(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_rig"))
-        .args(args)
-        .output()
-        .expect("run rig");
+    let out = crate::support::rig().args(args).output().expect("run rig");
     (
         out.status.success(),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -27,8 +23,7 @@ fn mean_error(stdout: &str) -> f64 {
 }
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-normals-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("normals-{name}"));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }

@@ -14,14 +14,13 @@ const LIGHTS: usize = 4;
 const SIZE: (u32, u32) = (80, 64);
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-report-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("report-{name}"));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
 
 fn rig(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_rig"))
+    crate::support::rig()
         .args(args)
         .env("RUST_LOG", "error")
         .output()

@@ -56,8 +56,7 @@ async fn simulated(camera: CameraBehaviour) -> SimulatedRig {
 }
 
 fn writer(name: &str, plan: &ScanPlan, sim: &SimulatedRig) -> (PathBuf, ScanWriter) {
-    let dir = std::env::temp_dir().join(format!("rig-faults-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("faults-{name}"));
     let manifest = ScanManifest::for_plan(name, plan, (48, 40), std::time::SystemTime::now());
     let writer = ScanWriter::create(&dir, manifest, &sim.scene.calibration("test")).unwrap();
     (dir, writer)

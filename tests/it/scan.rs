@@ -24,15 +24,10 @@ const SCAN: &[&str] = &[
     "96x72",
 ];
 
-fn rig() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_rig"));
-    command.env("RUST_LOG", "error");
-    command
-}
+use crate::support::quiet_rig as rig;
 
 fn store(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-scan-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("scan-{name}"));
     dir
 }
 

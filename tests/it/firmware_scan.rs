@@ -91,8 +91,7 @@ async fn scan_through_the_emulated_board(
         camera: Arc::new(camera),
     };
 
-    let dir = std::env::temp_dir().join(format!("rig-fw-scan-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("fw-scan-{name}"));
     let (width, height) = (scene().width, scene().height);
     let manifest =
         ScanManifest::for_plan(name, plan, (width, height), std::time::SystemTime::now());

@@ -7,15 +7,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-config-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("config-{name}"));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
 
 /// `rig` run in `cwd`, with a user config folder that has no rig.toml.
 fn rig_in(cwd: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rig"))
+    crate::support::rig()
         .args(args)
         .current_dir(cwd)
         .env("XDG_CONFIG_HOME", cwd.join("no-user-config"))

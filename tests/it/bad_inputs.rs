@@ -7,8 +7,7 @@ use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
 fn folder(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-bad-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("bad-{name}"));
     dir
 }
 
@@ -285,16 +284,15 @@ fn a_profile_with_an_absurd_view_count_or_angle_is_refused_before_anything_is_al
 // The fuzz targets' functions (`fuzz/src/`), included so that CI replays on the stable
 // toolchain every seed and every input a fuzzer once broke a reader with. Including the files
 // keeps one copy of what each target does; the fuzz crate itself needs nightly and libFuzzer.
-#[path = "../fuzz/src/app.rs"]
+#[path = "../../fuzz/src/app.rs"]
 mod fuzz_app;
-#[path = "../fuzz/src/readers.rs"]
+#[path = "../../fuzz/src/readers.rs"]
 mod fuzz_readers;
 
 #[test]
 fn every_fuzz_seed_and_regression_replays_through_its_reader_without_a_panic() {
     let fuzz = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
-    let scratch = folder("fuzz-replay");
-    std::fs::create_dir_all(&scratch).unwrap();
+    let scratch = fuzz_app::scratch_dir("replay");
     let rig_toml = scratch.join("rig.toml");
     type Reader<'a> = Box<dyn Fn(&[u8]) + 'a>;
     let targets: [(&str, Reader); 8] = [

@@ -150,7 +150,7 @@ fn surface_distance_is_to_the_surface_not_to_its_vertices() {
 }
 
 fn run_rig(args: &[&std::ffi::OsStr]) -> String {
-    let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig"))
+    let output = crate::support::rig()
         .env("RUST_LOG", "error")
         .args(args)
         .output()
@@ -166,8 +166,7 @@ fn run_rig(args: &[&std::ffi::OsStr]) -> String {
 
 #[test]
 fn rig_eval_scores_a_diligent_mv_folder_against_its_own_mesh() {
-    let root = std::env::temp_dir().join(format!("rig-eval-dmv-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("eval-dmv");
     let object = root.join("demoPNG");
     let os = |s: &'static str| std::ffi::OsStr::new(s);
     run_rig(&[

@@ -9,20 +9,19 @@ use mvps_rig::commands::doctor::{
 use mvps_rig::profile::ScanProfile;
 use sim::synthetic::{SyntheticScan, SyntheticScanConfig};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::time::{Duration, SystemTime};
 
 const DAY: Duration = Duration::from_secs(86_400);
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-doctor-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("doctor-{name}"));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
 
 fn doctor_in(cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rig"))
+    crate::support::rig()
         .arg("doctor")
         .current_dir(cwd)
         .env("XDG_CONFIG_HOME", cwd.join("no-user-config"))

@@ -8,25 +8,20 @@ use reconstruction::priors::mvs::{
     MvsImage, MvsOptions, MvsView, depth_error, load_scan_views, reconstruct, select_sources,
 };
 use std::path::{Path, PathBuf};
-use std::process::Command;
+
 use std::sync::OnceLock;
 
 const VIEWS: &str = "12";
 const WIDTH: &str = "160";
 const HEIGHT: &str = "128";
 
-fn rig() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_rig"));
-    command.env("RUST_LOG", "error");
-    command
-}
+use crate::support::quiet_rig as rig;
 
 /// One simulated textured scan shared by the tests (rendering is the slow part).
 fn textured_scan() -> &'static Path {
     static SCAN: OnceLock<PathBuf> = OnceLock::new();
     SCAN.get_or_init(|| {
-        let root = std::env::temp_dir().join(format!("rig-mvs-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
+        let root = crate::support::scratch("mvs");
         let output = rig()
             .args(["sim", "render", "--mesh", "demo", "--material", "textured"])
             .args([
@@ -186,8 +181,7 @@ fn sources_are_the_nearest_views_around_the_turntable() {
 #[test]
 fn rig_mvs_writes_depth_confidence_and_a_point_cloud() {
     let scan = textured_scan();
-    let out = std::env::temp_dir().join(format!("rig-mvs-out-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = crate::support::scratch("mvs-out");
     let output = rig()
         .arg("mvs")
         .arg(scan)

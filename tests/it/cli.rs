@@ -1,13 +1,10 @@
 //! The `rig` binary as an operator meets it: help that lists what it can do, errors that name
 //! the device at fault, and the simulated rig's scan sequence from the command line.
 
-use std::process::{Command, Output};
+use std::process::Output;
 
 fn rig(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_rig"))
-        .args(args)
-        .output()
-        .expect("run rig")
+    crate::support::rig().args(args).output().expect("run rig")
 }
 
 fn text(bytes: &[u8]) -> String {
@@ -66,8 +63,7 @@ fn bad_fault_rates_are_refused_with_the_flag_named() {
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("cli-{name}"));
     dir
 }
 

@@ -22,16 +22,15 @@ use sim::targets::{
     render_sphere_through_lens,
 };
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 /// The calibration crate's ChArUco test renderer (a pinhole camera's rays onto the printed
 /// board; occluders, noise), shared so both crates test against the same boards.
 #[allow(dead_code)]
-#[path = "../calibration/tests/support/charuco_render.rs"]
+#[path = "../../calibration/tests/support/charuco_render.rs"]
 mod charuco_render;
 
 fn rig(args: &[&str], dir: &Path) -> (String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_rig"))
+    let out = crate::support::rig()
         .args(args)
         .current_dir(dir)
         .output()
@@ -49,7 +48,7 @@ fn rig(args: &[&str], dir: &Path) -> (String, String) {
 
 /// Runs `rig` expecting it to fail; its stderr.
 fn rig_failing(args: &[&str], dir: &Path) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_rig"))
+    let out = crate::support::rig()
         .args(args)
         .current_dir(dir)
         .output()
@@ -59,8 +58,7 @@ fn rig_failing(args: &[&str], dir: &Path) -> String {
 }
 
 fn temp_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-calibration-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("calibration-{name}"));
     std::fs::create_dir_all(&dir).unwrap();
     dir
 }
@@ -1061,8 +1059,7 @@ fn the_reference_led_recovers_the_injected_drift_and_the_dark_frames_the_ambient
     use mvps_rig::store::{FrameKind, read_journal, read_manifest};
     use reconstruction::priors::photometric::{angular_error, least_squares};
     use reconstruction::priors::preprocess::PsStack;
-    let root = std::env::temp_dir().join(format!("rig-led-drift-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("led-drift");
     std::fs::create_dir_all(&root).unwrap();
     let injected = sim::LedDrift {
         start: 0.08,

@@ -143,7 +143,7 @@ fn largest_component_drops_a_second_blob() {
     assert!(kept.positions.len() < both.positions.len());
 }
 
-/// A benchmark, not a test: `cargo test -p mvps-rig --test mesh -- --ignored --nocapture`.
+/// A benchmark, not a test: `cargo test -p mvps-rig --test it mesh:: -- --ignored --nocapture`.
 #[test]
 #[ignore = "benchmark: meshes a 256³ grid and prints the time"]
 fn benchmark_meshing_a_256_cubed_grid() {
@@ -172,11 +172,7 @@ fn benchmark_meshing_a_256_cubed_grid() {
     assert!(watertight);
 }
 
-fn rig() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_rig"));
-    command.env("RUST_LOG", "error");
-    command
-}
+use crate::support::quiet_rig as rig;
 
 fn run_ok(command: &mut Command) -> String {
     let output = command.output().expect("run rig");
@@ -203,8 +199,7 @@ fn rig_hull_of_a_simulated_scan_is_watertight_and_close_to_the_ground_truth() {
         eprintln!("skipping: ../shared/data/meshes/spot.obj not found");
         return;
     };
-    let root = std::env::temp_dir().join(format!("rig-hull-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("hull");
     let scan = root.join("scan");
     run_ok(
         rig()

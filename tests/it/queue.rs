@@ -42,15 +42,10 @@ const RECONSTRUCT_ARGS: &[&str] = &[
 /// blocking CI (not a timing assertion: a healthy run takes seconds).
 const RUN_DEADLINE: Duration = Duration::from_secs(300);
 
-fn rig() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_rig"));
-    command.env("RUST_LOG", "error");
-    command
-}
+use crate::support::quiet_rig as rig;
 
 fn store(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-queue-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::support::scratch(&format!("queue-{name}"));
     dir
 }
 

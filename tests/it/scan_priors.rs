@@ -111,8 +111,7 @@ fn a_colour_scan_gives_the_normals_of_its_mono_equivalent() {
         calibration
     };
 
-    let root = std::env::temp_dir().join(format!("rig-colour-ps-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("colour-ps");
     let normals_of = |name: &str, channels, dark: &[u16], frames: &[Vec<u16>], c: &_| {
         let dir = root.join(name);
         write_scan(&dir, size, channels, dark, frames, c);
@@ -305,8 +304,7 @@ fn radiometric_calibration_on_the_simulator_recovers_the_injected_camera_and_fix
         .collect();
     let clean_dark = clean.dark_frame(n, 60);
 
-    let root = std::env::temp_dir().join(format!("rig-radiometry-ps-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("radiometry-ps");
     let exact = scan.calibration("2026-12-17T00:00:00Z");
     let with = |radiometry: Option<&RadiometricCalibration>| CalibrationFile {
         radiometry: radiometry.cloned(),
@@ -415,8 +413,7 @@ fn ambient_light_in_the_dark_frames_is_measured_and_warned_about() {
         response: Some(ResponseCalibration::linear(sensor.black_level / 65535.0)),
         ..RadiometricCalibration::default()
     });
-    let root = std::env::temp_dir().join(format!("rig-ambient-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
+    let root = crate::support::scratch("ambient");
     let measure = |name: &str, ambient: f32| {
         let frames: Vec<Vec<u16>> = (0..4)
             .map(|j| {

@@ -1,0 +1,24 @@
+//! What several test modules share: the `rig` binary under test and scratch folders.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+/// The `rig` binary this build made, with the environment of the test.
+pub fn rig() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_rig"))
+}
+
+/// [`rig`] logging errors only, for tests that read its output and not its log.
+pub fn quiet_rig() -> Command {
+    let mut command = rig();
+    command.env("RUST_LOG", "error");
+    command
+}
+
+/// A scratch path `rig-NAME-PID` in the temp directory, emptied (removed if it exists; not
+/// created). The pid keeps concurrent runs of the suite apart; the name keeps tests apart.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("rig-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
