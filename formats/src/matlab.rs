@@ -363,6 +363,7 @@ fn read_header(bytes: &[u8]) -> Result<(Endian, Option<usize>), MatError> {
     if header.starts_with(b"MATLAB 7.3") {
         return Err(MatError::Hdf5);
     }
+    // Fixed offsets inside `header`, which is exactly HEADER_LEN (128) bytes long.
     let endian = match &header[126..128] {
         b"IM" => Endian::Little,
         b"MI" => Endian::Big,

@@ -346,6 +346,8 @@ impl TriangleMesh {
             .fold((*first, *first), |(lo, hi), p| (lo.inf(p), hi.sup(p)))
     }
 
+    // Indexing by vertex index: every reader refuses an index out of range (`IndexCheck`),
+    // and the meshers emit only their own vertices.
     fn corners(&self, triangle: usize) -> [Point3<f64>; 3] {
         self.triangles[triangle].map(|i| self.positions[i as usize])
     }
@@ -875,6 +877,7 @@ mod ply {
                     "face element has no list property `vertex_indices`",
                 )
             })?;
+        // `slot` was found among these properties just above.
         if let Property::List { item, .. } = element.properties[slot]
             && !item.is_integer()
         {

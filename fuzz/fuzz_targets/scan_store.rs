@@ -4,14 +4,9 @@
 use std::path::PathBuf;
 use std::sync::OnceLock;
 
-/// A scratch scan folder of this process.
-fn folder() -> &'static PathBuf {
-    static FOLDER: OnceLock<PathBuf> = OnceLock::new();
-    FOLDER.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("mvps-fuzz-scan-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("a scratch folder in the temp directory");
-        dir
-    })
-}
+static FOLDER: OnceLock<PathBuf> = OnceLock::new();
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| mvps_fuzz::app::scan_store(data, folder()));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    let folder = FOLDER.get_or_init(|| mvps_fuzz::app::scratch_dir("scan"));
+    mvps_fuzz::app::scan_store(data, folder)
+});

@@ -1,7 +1,16 @@
 //! The fuzz functions that read through the app crate (feature `app` of the fuzz crate; see
 //! `lib.rs`). The readers take folders and paths, so the bytes go through a real file.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// A scratch folder of this process for the target `name` (made on first use, in the temp
+/// directory): where a target writes the files it hands the readers.
+pub fn scratch_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("mvps-fuzz-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)
+        .unwrap_or_else(|e| panic!("cannot make the scratch folder {}: {e}", dir.display()));
+    dir
+}
 
 /// A scan folder's `journal.jsonl` (even first byte) or `scan.toml` (odd), written into `dir`,
 /// through both readers of each: the store's (resume, verify) and the reconstruction's

@@ -288,6 +288,7 @@ pub fn to_linear16(
     }
     let mut out = Vec::with_capacity(width as usize * height as usize);
     for y in 0..height as usize {
+        // In range: `data` holds `needed` bytes, checked above, and the last row ends there.
         let row = &data[y * stride..y * stride + row_bytes];
         convert_row(format, width as usize, row, &mut out);
     }
@@ -323,6 +324,9 @@ fn scale(value: u16, bits: u32) -> u16 {
     }
 }
 
+/// Converts one row of `width` pixels. `row` holds exactly [`PixelFormat::min_row_bytes`], so
+/// the packed formats' groups index within it: a last group of `n` pixels has `n + 1` bytes
+/// (Y10 packed) or 2 bytes for a lone pixel (Y12 packed).
 fn convert_row(format: PixelFormat, width: usize, row: &[u8], out: &mut Vec<u16>) {
     let bits = format.bits();
     match format {
