@@ -295,6 +295,82 @@ fn volsdf_weights(
     (phi, weights)
 }
 
+/// The Eikonal term: the mean of (|∇f| − 1)² over the points whose gradient norms `grad_norm`
+/// (`[points, 1]`) are given.
+fn eikonal_term(grad_norm: Tensor<2>) -> Tensor<1> {
+    grad_norm.sub_scalar(1.0).powi_scalar(2).mean()
+}
+
+/// The rendering term: Σ over rays of w · |Σⱼ wⱼ rⱼ − I| (the rendered intensity against the
+/// measured one, each ray weighted by `w_render`: its uncertainty weight, 0 where the term does
+/// not apply) per ray inside the mask (`inside`, `[1]`). `weights`, `radiance`:
+/// `[rays, samples]`; `target`, `w_render`: `[rays]`.
+fn rendering_term(
+    weights: Tensor<2>,
+    radiance: Tensor<2>,
+    target: Tensor<1>,
+    w_render: Tensor<1>,
+    inside: Tensor<1>,
+) -> Tensor<1> {
+    let [b, _] = weights.dims();
+    let rendered: Tensor<1> = (weights * radiance).sum_dim(1).reshape([b]);
+    ((rendered - target).abs() * w_render).sum().div(inside)
+}
+
+/// The PS-normal term: Σ over rays of w · |Σⱼ wⱼ nⱼ − n_ps| (the rendered normal against the
+/// prior's) per ray inside the mask. `weights`: `[rays, samples]`; `normals`:
+/// `[rays · samples, 3]`; `ps_normal`: `[rays, 3]`; `w_ps`: `[rays]`.
+fn ps_term(
+    weights: Tensor<2>,
+    normals: Tensor<2>,
+    ps_normal: Tensor<2>,
+    w_ps: Tensor<1>,
+    inside: Tensor<1>,
+) -> Tensor<1> {
+    let [b, s] = weights.dims();
+    let normal: Tensor<2> = (weights.reshape([b, s, 1]).repeat_dim(2, 3)
+        * normals.reshape([b, s, 3]))
+    .sum_dim(1)
+    .reshape([b, 3]);
+    let error: Tensor<1> = (normal - ps_normal)
+        .powi_scalar(2)
+        .sum_dim(1)
+        .add_scalar(1e-10)
+        .sqrt()
+        .reshape([b]);
+    (error * w_ps).sum().div(inside)
+}
+
+/// The mask term: the cross-entropy of each ray's largest Φ_β(−f) (`phi`, `[rays, samples]`)
+/// against its label. One-sided (the paper): the mean of −log(1 − max Φ) over background
+/// pixels, each ray weighing the pixels it stands for (`w_mask`). Two-sided (`w_mask_inside`
+/// not all zero): −log(max Φ) over object pixels is added and the sum is taken per object
+/// pixel, so the silhouette feels the same pull from either side.
+fn mask_term(phi: Tensor<2>, w_mask: Tensor<1>, w_mask_inside: Tensor<1>) -> Tensor<1> {
+    let [b, _] = phi.dims();
+    let max_phi: Tensor<1> = phi.max_dim(1).reshape([b]);
+    let ce_out = max_phi
+        .clone()
+        .neg()
+        .add_scalar(1.0)
+        .clamp_min(1e-6)
+        .log()
+        .neg();
+    let ce_in = max_phi.clamp_min(1e-6).log().neg();
+    let outside = w_mask.clone().sum().clamp_min(1e-6);
+    let object = w_mask_inside.clone().sum();
+    let summed = (ce_out * w_mask).sum() + (ce_in * w_mask_inside).sum();
+    let has_object = object.clone().greater_elem(0.0);
+    let per = outside.mask_where(has_object, object.clamp_min(1e-6));
+    summed.div(per)
+}
+
+/// The MVS term: Σ over rays of w · |f(p_mvs)| per ray inside the mask; `sdf_at_points`,
+/// `w_mvs`: `[rays]`.
+fn mvs_term(sdf_at_points: Tensor<1>, w_mvs: Tensor<1>, inside: Tensor<1>) -> Tensor<1> {
+    (sdf_at_points.abs() * w_mvs).sum().div(inside)
+}
+
 /// Everything one optimisation needs.
 pub struct Optimiser {
     /// What batches are drawn from, uploaded once per run.
@@ -433,7 +509,7 @@ impl Optimiser {
             .sum_dim(1)
             .add_scalar(1e-12)
             .sqrt();
-        let eikonal = (grad_norm.clone().sub_scalar(1.0)).powi_scalar(2).mean();
+        let eikonal = eikonal_term(grad_norm.clone());
 
         let sdf: Tensor<2> = taps
             .slice([0..n_ray_points, 0..4])
@@ -476,56 +552,35 @@ impl Optimiser {
             let radiance = field
                 .radiance(features, normals.clone(), views, lights)
                 .reshape([b, s]);
-            let rendered: Tensor<1> = (weights.clone() * radiance).sum_dim(1).reshape([b]);
-            let render = ((rendered - batch.target).abs() * batch.w_render)
-                .sum()
-                .div(inside.clone());
+            let render = rendering_term(
+                weights.clone(),
+                radiance,
+                batch.target,
+                batch.w_render,
+                inside.clone(),
+            );
             terms_out[TermSlot::RENDER] = render.clone().detach();
             total = total + render;
         }
         if terms.ps {
-            let normal: Tensor<2> = (weights.clone().reshape([b, s, 1]).repeat_dim(2, 3)
-                * normals.reshape([b, s, 3]))
-            .sum_dim(1)
-            .reshape([b, 3]);
-            let ps_err: Tensor<1> = (normal - batch.ps_normal)
-                .powi_scalar(2)
-                .sum_dim(1)
-                .add_scalar(1e-10)
-                .sqrt()
-                .reshape([b]);
-            let ps = (ps_err * batch.w_ps).sum().div(inside.clone());
+            let ps = ps_term(
+                weights.clone(),
+                normals,
+                batch.ps_normal,
+                batch.w_ps,
+                inside.clone(),
+            );
             terms_out[TermSlot::PS] = ps.clone().detach();
             total = total + ps;
         }
         if terms.mask {
-            let max_phi: Tensor<1> = phi.max_dim(1).reshape([b]);
-            let ce = max_phi
-                .clone()
-                .neg()
-                .add_scalar(1.0)
-                .clamp_min(1e-6)
-                .log()
-                .neg();
-            // Each ray weighs the pixels it stands for. One-sided (the paper): the mean over
-            // background pixels. Two-sided: the sum over all pixels per object pixel, so the
-            // silhouette feels the same pull from either side (the weights inside are all
-            // zero when the two-sided term is off).
-            let outside = batch.w_mask.clone().sum().clamp_min(1e-6);
-            let object = batch.w_mask_inside.clone().sum();
-            let ce_in = max_phi.clamp_min(1e-6).log().neg();
-            let summed = (ce * batch.w_mask).sum() + (ce_in * batch.w_mask_inside).sum();
-            let has_object = object.clone().greater_elem(0.0);
-            let per = outside.mask_where(has_object, object.clamp_min(1e-6));
-            let mask = summed.div(per);
+            let mask = mask_term(phi, batch.w_mask, batch.w_mask_inside);
             terms_out[TermSlot::MASK] = mask.clone().detach();
             total = total + mask.mul_scalar(self.options.lambda_mask as f32);
         }
         if terms.mvs {
             let out = field.sdf_and_features(batch.mvs_points, active, device);
-            let mvs = (out.slice([0..b, 0..1]).reshape([b]).abs() * batch.w_mvs)
-                .sum()
-                .div(inside);
+            let mvs = mvs_term(out.slice([0..b, 0..1]).reshape([b]), batch.w_mvs, inside);
             terms_out[TermSlot::MVS] = mvs.clone().detach();
             total = total + mvs;
         }
@@ -835,6 +890,114 @@ mod tests {
         assert!(
             (0.8..1.3).contains(&order),
             "observed order {order:.2} ({coarse} → {fine})"
+        );
+    }
+
+    /// `values` as a `[rows, cols]` tensor on flex.
+    fn tensor2(values: &[f32], rows: usize, cols: usize) -> Tensor<2> {
+        transfer::upload(values.to_vec(), [rows, cols], &Device::flex())
+    }
+
+    fn tensor1(values: &[f32]) -> Tensor<1> {
+        transfer::upload(values.to_vec(), [values.len()], &Device::flex())
+    }
+
+    fn scalar(t: Tensor<1>) -> f64 {
+        transfer::read_values(t).unwrap()[0] as f64
+    }
+
+    fn assert_near(got: f64, expected: f64, what: &str) {
+        assert!(
+            (got - expected).abs() <= 1e-5 * expected.abs().max(1.0),
+            "{what}: {got} against {expected}"
+        );
+    }
+
+    #[test]
+    fn the_eikonal_term_is_the_mean_squared_departure_of_the_gradient_norm_from_one() {
+        let term = eikonal_term(tensor2(&[1.0, 2.0, 0.5, 1.0], 4, 1));
+        assert_near(scalar(term), (0.0 + 1.0 + 0.25 + 0.0) / 4.0, "eikonal");
+    }
+
+    #[test]
+    fn the_rendering_and_mvs_terms_are_weighted_absolute_errors_per_inside_ray() {
+        // Two rays of three samples.
+        let weights = [0.1f32, 0.7, 0.2, 0.0, 0.5, 0.5];
+        let radiance = [0.3f32, 0.6, 0.9, 1.0, 0.2, 0.4];
+        let (target, w, inside) = ([0.5f32, 0.1], [1.0f32, 0.5], 2.0f32);
+        let rendered = [
+            0.1 * 0.3 + 0.7 * 0.6 + 0.2 * 0.9,
+            0.0 * 1.0 + 0.5 * 0.2 + 0.5 * 0.4,
+        ];
+        let expected = (w[0] * (rendered[0] - target[0]).abs()
+            + w[1] * (rendered[1] - target[1]).abs())
+            / inside;
+        let term = rendering_term(
+            tensor2(&weights, 2, 3),
+            tensor2(&radiance, 2, 3),
+            tensor1(&target),
+            tensor1(&w),
+            tensor1(&[inside]),
+        );
+        assert_near(scalar(term), expected as f64, "rendering");
+        // A ray of weight 0 (outside the term) does not count, whatever its error.
+        let term = mvs_term(
+            tensor1(&[-0.2, 0.05, 3.0]),
+            tensor1(&[1.0, 2.0, 0.0]),
+            tensor1(&[2.0]),
+        );
+        assert_near(scalar(term), (0.2 + 2.0 * 0.05) / 2.0, "mvs");
+    }
+
+    #[test]
+    fn the_ps_term_compares_the_weight_averaged_normal_with_the_prior() {
+        // One ray of two samples whose normals average to (0.6, 0, 0.8) with weights ½, ½.
+        let weights = [0.5, 0.5];
+        let normals = [0.6, 0.0, 0.8, 0.6, 0.0, 0.8];
+        let prior = [0.0, 0.0, 1.0];
+        let expected = ((0.6f64).powi(2) + (0.8f64 - 1.0).powi(2)).sqrt() * 0.7 / 1.0;
+        let term = ps_term(
+            tensor2(&weights, 1, 2),
+            tensor2(&normals, 2, 3),
+            tensor2(&prior, 1, 3),
+            tensor1(&[0.7]),
+            tensor1(&[1.0]),
+        );
+        assert_near(scalar(term), expected, "ps");
+        // The prior's own normal costs nothing.
+        let term = ps_term(
+            tensor2(&weights, 1, 2),
+            tensor2(&normals, 2, 3),
+            tensor2(&[0.6, 0.0, 0.8], 1, 3),
+            tensor1(&[0.7]),
+            tensor1(&[1.0]),
+        );
+        assert!(scalar(term) < 1e-4);
+    }
+
+    #[test]
+    fn the_mask_term_is_one_sided_by_default_and_two_sided_with_inside_weights() {
+        // Ray 0 in the background reaches Φ 0.2; ray 1 on the object reaches Φ 0.9.
+        let phi = [0.1, 0.2, 0.05, 0.9, 0.4, 0.3];
+        let out_ce = -(1.0f64 - 0.2).ln();
+        let in_ce = -(0.9f64).ln();
+        // One-sided: only the background ray, per background pixel (it stands for 3).
+        let one_sided = mask_term(
+            tensor2(&phi, 2, 3),
+            tensor1(&[3.0, 0.0]),
+            tensor1(&[0.0, 0.0]),
+        );
+        assert_near(scalar(one_sided), out_ce, "one-sided mask");
+        // Two-sided: both rays, per object pixel (ray 1 stands for 2).
+        let two_sided = mask_term(
+            tensor2(&phi, 2, 3),
+            tensor1(&[3.0, 0.0]),
+            tensor1(&[0.0, 2.0]),
+        );
+        assert_near(
+            scalar(two_sided),
+            (3.0 * out_ce + 2.0 * in_ce) / 2.0,
+            "two-sided mask",
         );
     }
 
