@@ -25,8 +25,6 @@ pub mod fusion;
 pub mod hull;
 pub mod sweep;
 
-use crate::priors::preprocess::PsStack;
-use crate::scan::ScanFolder;
 use anyhow::{Result, bail};
 use burn::tensor::{Device, DeviceKind};
 use calibration::camera::CameraModel;
@@ -128,20 +126,10 @@ pub enum MvsImage {
 /// Every view of a scan-store folder: its multi-view image (`image`) and mask (shrunk by
 /// `downsample`), the calibrated camera and its turntable pose.
 pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<Vec<MvsView>> {
-    if downsample == 0 {
-        bail!("the downsampling factor must be at least 1");
-    }
-    let folder = ScanFolder::open(dir)?;
-    let manifest = folder.layout().clone();
-    let (camera, turntable) =
-        crate::scan::scan_camera_and_turntable(dir, manifest.width, manifest.height)?;
-    let camera = downsampled_camera(&camera, downsample);
-    manifest
-        .view_angles_deg
-        .iter()
-        .enumerate()
-        .map(|(view, angle_deg)| {
-            let stack = PsStack::from_scan_view(dir, view)?.downsample(downsample);
+    crate::recon::data::load_scan(dir, downsample)?
+        .into_iter()
+        .map(|view| {
+            let stack = view.stack;
             let pixels = match image {
                 MvsImage::Median => stack.median_image(),
                 MvsImage::Albedo if stack.lights.len() < 3 => bail!(
@@ -151,12 +139,7 @@ pub fn load_scan_views(dir: &Path, downsample: u32, image: MvsImage) -> Result<V
                 ),
                 MvsImage::Albedo => crate::priors::photometric::least_squares(&stack).albedo,
             };
-            MvsView::new(
-                camera,
-                turntable.camera_from_world(angle_deg.to_radians()),
-                pixels,
-                stack.mask,
-            )
+            MvsView::new(view.camera, view.camera_from_world, pixels, stack.mask)
         })
         .collect()
 }
