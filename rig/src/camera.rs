@@ -147,18 +147,7 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".to_string())
 }
 
-/// Locks a camera backend's shared state even when a worker thread panicked while holding it:
-/// a panic on a streaming thread must not take the camera down with it.
-// Used by the device backends only.
-#[cfg_attr(
-    not(any(feature = "v4l2", feature = "nokhwa", feature = "aravis")),
-    allow(dead_code)
-)]
-pub(crate) fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+pub(crate) use crate::lock_unpoisoned;
 
 /// Runs a backend's blocking device work off the async runtime; a panic or failure of the
 /// worker becomes the backend's error through `worker_failed` (given "panicked: …" or

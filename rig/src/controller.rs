@@ -179,12 +179,8 @@ impl Dispatch {
     }
 }
 
-fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    // A panic in the reader thread must not take the driver down with it.
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+// A panic in the reader thread must not take the driver down with it.
+use crate::lock_unpoisoned as lock;
 
 /// An open port with its reader thread.
 struct Link {

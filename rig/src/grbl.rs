@@ -723,11 +723,7 @@ impl Shared {
     }
 }
 
-fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+use crate::lock_unpoisoned as lock;
 
 /// Splits the byte stream into lines at `\n`, dropping `\r`; pieces are joined across reads.
 #[derive(Default)]

@@ -1596,9 +1596,7 @@ fn close_quietly<T>(camera: T) {
     }
 }
 
-fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    crate::camera::lock_unpoisoned(mutex)
-}
+use crate::lock_unpoisoned as lock;
 
 /// Runs blocking nokhwa work off the async runtime.
 async fn blocking<T: Send + 'static>(

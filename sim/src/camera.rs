@@ -28,7 +28,7 @@ use rand::{Rng, SeedableRng};
 use rig::{Camera, Frame, HardwareError, steps_to_angle};
 use std::collections::{HashMap, VecDeque};
 use std::f64::consts::TAU;
-use std::sync::{Arc, Mutex, MutexGuard};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// How often a camera waiting for its trigger looks at the trigger line: well under any strobe.
@@ -267,11 +267,7 @@ fn blocking<R>(work: impl FnOnce() -> R) -> R {
     }
 }
 
-fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
+use rig::lock_unpoisoned as lock;
 
 /// What a simulated camera sees of the rig it stands on: where the turntable is and which LEDs
 /// are lit, right now. The simulated controller is one ([`SimController`] reads its firmware

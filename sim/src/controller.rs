@@ -149,9 +149,7 @@ struct Shared {
 
 impl Shared {
     fn state(&self) -> MutexGuard<'_, SimState> {
-        self.state
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
+        rig::lock_unpoisoned(&self.state)
     }
 }
 

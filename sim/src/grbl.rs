@@ -964,9 +964,7 @@ struct Shared {
 
 impl Shared {
     fn machine(&self) -> MutexGuard<'_, Machine> {
-        self.machine
-            .lock()
-            .unwrap_or_else(|poisoned| poisoned.into_inner())
+        rig::lock_unpoisoned(&self.machine)
     }
 }
 
@@ -1033,11 +1031,8 @@ impl FakeGrbl {
     /// progress finishes); with it, the board restarts as at power-up when plugged back, and
     /// its banner goes to nobody.
     pub fn pull_cable(&self, duration: Duration, power_lost: bool) {
-        *self
-            .shared
-            .unplug_until
-            .lock()
-            .unwrap_or_else(|p| p.into_inner()) = Some((Instant::now() + duration, power_lost));
+        *rig::lock_unpoisoned(&self.shared.unplug_until) =
+            Some((Instant::now() + duration, power_lost));
     }
 
     /// Restarts the board as at power-up with the port open (a brown-out, a watchdog): the
@@ -1077,10 +1072,7 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: Arc<PtyLink>) {
     let mut plug = Some(plug);
     let mut input = [0u8; 256];
     while !shared.stop.load(Ordering::SeqCst) {
-        let unplug = *shared
-            .unplug_until
-            .lock()
-            .unwrap_or_else(|p| p.into_inner());
+        let unplug = *rig::lock_unpoisoned(&shared.unplug_until);
         match unplug {
             Some((until, _)) if Instant::now() < until && plug.take().is_some() => link.unplug(),
             // Still out.
@@ -1093,10 +1085,7 @@ fn firmware_loop(shared: Arc<Shared>, plug: Plug, link: Arc<PtyLink>) {
                     Ok(fresh) => plug = Some(fresh),
                     Err(e) => tracing::warn!(error = %e, "fake GRBL cannot re-plug"),
                 }
-                *shared
-                    .unplug_until
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner()) = None;
+                *rig::lock_unpoisoned(&shared.unplug_until) = None;
             }
             None => {}
         }

@@ -1385,9 +1385,7 @@ fn io_error<'a>(device: &'a str, operation: &'static str) -> impl Fn(io::Error) 
     }
 }
 
-fn lock<T>(mutex: &StdMutex<T>) -> std::sync::MutexGuard<'_, T> {
-    crate::camera::lock_unpoisoned(mutex)
-}
+use crate::lock_unpoisoned as lock;
 
 /// Runs blocking device work off the async runtime.
 async fn blocking<T: Send + 'static>(
