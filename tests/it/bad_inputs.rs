@@ -7,8 +7,7 @@ use std::path::PathBuf;
 use std::time::{Duration, SystemTime};
 
 fn folder(name: &str) -> PathBuf {
-    let dir = crate::support::scratch(&format!("bad-{name}"));
-    dir
+    crate::support::scratch(&format!("bad-{name}"))
 }
 
 /// A real scan folder of 2 views × 2 lights of 4×3 frames, nothing committed.

@@ -63,8 +63,7 @@ fn bad_fault_rates_are_refused_with_the_flag_named() {
 }
 
 fn temp_dir(name: &str) -> std::path::PathBuf {
-    let dir = crate::support::scratch(&format!("cli-{name}"));
-    dir
+    crate::support::scratch(&format!("cli-{name}"))
 }
 
 #[test]

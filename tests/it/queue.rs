@@ -45,8 +45,7 @@ const RUN_DEADLINE: Duration = Duration::from_secs(300);
 use crate::support::quiet_rig as rig;
 
 fn store(name: &str) -> PathBuf {
-    let dir = crate::support::scratch(&format!("queue-{name}"));
-    dir
+    crate::support::scratch(&format!("queue-{name}"))
 }
 
 fn queue(root: &Path, args: &[&str]) -> Output {

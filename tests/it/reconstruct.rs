@@ -98,8 +98,7 @@ fn options(iterations: usize) -> ReconstructOptions {
 }
 
 fn temp(name: &str) -> PathBuf {
-    let dir = crate::support::scratch(&format!("recon-{name}"));
-    dir
+    crate::support::scratch(&format!("recon-{name}"))
 }
 
 #[test]

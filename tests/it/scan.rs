@@ -27,8 +27,7 @@ const SCAN: &[&str] = &[
 use crate::support::quiet_rig as rig;
 
 fn store(name: &str) -> PathBuf {
-    let dir = crate::support::scratch(&format!("scan-{name}"));
-    dir
+    crate::support::scratch(&format!("scan-{name}"))
 }
 
 fn the_scan_folder(root: &Path) -> Option<PathBuf> {
