@@ -20,6 +20,7 @@ mod eval;
 mod firmware_scan;
 mod grbl;
 mod hdr;
+mod layout;
 mod mesh;
 mod mvs;
 mod normals;
