@@ -147,8 +147,6 @@ pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "unknown panic".to_string())
 }
 
-pub(crate) use crate::lock_unpoisoned;
-
 /// Runs a backend's blocking device work off the async runtime; a panic or failure of the
 /// worker becomes the backend's error through `worker_failed` (given "panicked: …" or
 /// "failed: …").

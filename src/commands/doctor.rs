@@ -207,6 +207,12 @@ fn ports_check(config: Option<&RigConfig>) -> Check {
 }
 
 fn camera_checks(config: Option<&RigConfig>) -> Vec<Check> {
+    // Each backend of the build adds its checks; a build without them (the cluster build) has
+    // nothing to add.
+    #[cfg_attr(
+        not(any(feature = "aravis", all(target_os = "linux", feature = "v4l2"))),
+        allow(unused_mut)
+    )]
     let mut checks = vec![Check::new(
         "camera backends",
         Status::Ok,

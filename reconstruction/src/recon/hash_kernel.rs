@@ -153,7 +153,7 @@ mod kernels {
         let out_stride = output.stride(1);
         let out_base = point * output.stride(0) + level * channels * out_stride;
         for c in 0..channels {
-            output[out_base + c * out_stride] = F::new(0.0);
+            output[out_base + c * out_stride] = F::new(0.0_f32);
         }
         if level as u32 >= active_levels {
             terminate!();
@@ -254,9 +254,10 @@ mod kernels {
     /// One axis' cell index and fractional position at a level of `res` cells.
     #[cube]
     fn axis_cell<F: Float>(coordinate: F, res: F) -> (u32, F) {
-        let unit = (F::clamp(coordinate, F::new(-1.0), F::new(1.0)) + F::new(1.0)) * F::new(0.5);
-        let scaled = F::min(unit * res, res - F::new(1e-4));
-        let cell = F::max(F::floor(scaled), F::new(0.0));
+        let unit = (F::clamp(coordinate, F::new(-1.0_f32), F::new(1.0_f32)) + F::new(1.0_f32))
+            * F::new(0.5_f32);
+        let scaled = F::min(unit * res, res - F::new(1e-4_f32));
+        let cell = F::max(F::floor(scaled), F::new(0.0_f32));
         (u32::cast_from(cell), scaled - cell)
     }
 
@@ -278,9 +279,9 @@ mod kernels {
         let hashed = (x ^ (y * PRIME_Y) ^ (z * PRIME_Z)) & ((1u32 << log2_table) - 1);
         let dense_row = x + y * side + z * side * side;
         let row = select(cell.dense == 1, dense_row, hashed);
-        let wx = select(ox == 1, cell.frac_x, F::new(1.0) - cell.frac_x);
-        let wy = select(oy == 1, cell.frac_y, F::new(1.0) - cell.frac_y);
-        let wz = select(oz == 1, cell.frac_z, F::new(1.0) - cell.frac_z);
+        let wx = select(ox == 1, cell.frac_x, F::new(1.0_f32) - cell.frac_x);
+        let wy = select(oy == 1, cell.frac_y, F::new(1.0_f32) - cell.frac_y);
+        let wz = select(oz == 1, cell.frac_z, F::new(1.0_f32) - cell.frac_z);
         (cell.first_row + row, wx * wy * wz)
     }
 }

@@ -36,8 +36,9 @@
 
 mod ffi;
 
-use crate::camera::{Camera, CameraIdentity, Frame, GainMap, lock_unpoisoned, run_blocking};
+use crate::camera::{Camera, CameraIdentity, Frame, GainMap, run_blocking};
 use crate::error::HardwareError;
+use crate::lock_unpoisoned;
 use crate::pixel::{BayerPattern, PixelFormat, to_linear_channels};
 use async_trait::async_trait;
 use ffi::{ArvCamera, ArvStream, c, library, text};
