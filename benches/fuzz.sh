@@ -6,7 +6,7 @@
 #   benches/fuzz.sh [SECONDS_PER_TARGET=600] [PARALLEL=2] [TARGET ...]
 #
 # Needs the nightly toolchain and cargo-fuzz (`cargo install cargo-fuzz`). The first build of
-# the app targets (scan_store, rig_toml) compiles burn instrumented: about half an hour on two
+# the app targets (scan_store, rig_toml) compiles burn instrumented: 71 min here on two busy
 # cores. Findings land in fuzz/artifacts/TARGET/; the grown corpus in fuzz/corpus/TARGET/
 # (both ignored by git).
 set -euo pipefail
