@@ -310,6 +310,15 @@ mod tests {
         CnnOptions, CnnPs, CnnPsNet, ComputeDevice, MAP_SIZE, TrainConfig, committed_weights_path,
         train,
     };
+
+    /// Held by every test here that seeds the flex device and then draws from it (training,
+    /// weight initialisation, MC dropout): the device's generator is one per process, so two
+    /// such tests running side by side would reseed each other's draws and the outcomes would
+    /// depend on the schedule.
+    fn flex_generator() -> std::sync::MutexGuard<'static, ()> {
+        static GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        rig::lock_unpoisoned(&GENERATOR)
+    }
     use reconstruction::priors::preprocess::PsStack;
 
     #[test]
@@ -348,6 +357,7 @@ mod tests {
 
     #[test]
     fn a_few_training_steps_reduce_the_validation_error() {
+        let _generator = flex_generator();
         let config = TrainConfig {
             steps: 40,
             batch: 64,
@@ -375,6 +385,7 @@ mod tests {
 
     #[test]
     fn saved_weights_load_back_to_identical_outputs() {
+        let _generator = flex_generator();
         let device = Device::flex();
         device.seed(11);
         let net = CnnPsNet::new(&device);
@@ -470,6 +481,7 @@ mod tests {
 
     #[test]
     fn the_committed_model_is_less_certain_on_shadows_and_highlights() {
+        let _generator = flex_generator();
         let Some(cnn) = committed() else { return };
         let (stack, hard) = sphere_stack();
         let result = cnn
