@@ -377,19 +377,7 @@ impl DiligentDataset {
             )
         })?;
         let names = self.image_names(view)?;
-        let light_directions = read_light_directions(&dir.join("light_directions.txt"))?;
-        let light_intensities = read_light_intensities(&dir.join("light_intensities.txt"))?;
-        if light_directions.len() != names.len() || light_intensities.len() != names.len() {
-            return Err(invalid(
-                &dir,
-                &format!(
-                    "{} images, {} light directions, {} light intensities; they must match",
-                    names.len(),
-                    light_directions.len(),
-                    light_intensities.len()
-                ),
-            ));
-        }
+        let (light_directions, light_intensities) = read_lights(&dir, names.len())?;
         let mut images = Vec::with_capacity(names.len());
         let (mut width, mut height) = (0, 0);
         for name in &names {
@@ -487,6 +475,28 @@ pub fn read_image_names(dir: &Path) -> Result<Vec<String>, DiligentError> {
         return Err(invalid(&list, "lists no images"));
     }
     Ok(names)
+}
+
+/// Per light of a folder: its direction (OpenCV camera frame) and its RGB intensity.
+pub type Lights = (Vec<Vector3<f64>>, Vec<[f64; 3]>);
+
+/// The light directions ([`read_light_directions`]) and intensities
+/// ([`read_light_intensities`]) of the object or view folder `dir`, which has `images` images:
+/// one of each per image, or an error naming all three counts.
+pub fn read_lights(dir: &Path, images: usize) -> Result<Lights, DiligentError> {
+    let directions = read_light_directions(&dir.join("light_directions.txt"))?;
+    let intensities = read_light_intensities(&dir.join("light_intensities.txt"))?;
+    if directions.len() != images || intensities.len() != images {
+        return Err(invalid(
+            dir,
+            &format!(
+                "{images} images, {} light directions, {} light intensities; they must match",
+                directions.len(),
+                intensities.len()
+            ),
+        ));
+    }
+    Ok((directions, intensities))
 }
 
 /// Reads `Normal_gt` (H×W×3, DiLiGenT frame) as camera-frame normals, row-major. Every value

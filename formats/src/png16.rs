@@ -33,11 +33,12 @@ pub fn read_mono16(path: &Path) -> Result<(u32, u32, Vec<u16>), PngError> {
     Ok((w, h, to_mono16(&image)))
 }
 
-/// Decodes an image file's bytes (`path` names it in errors) after checking the size its header
-/// claims against the `width`×`height` the caller expects, so a damaged or foreign file is
-/// refused before its pixels are allocated; the decoder is then held to that size too.
-pub fn decode_sized(
-    bytes: &[u8],
+/// Decodes an image from `source` (`path` names it in errors) after checking the size its
+/// header claims against the `width`×`height` the caller expects, so a damaged or foreign file
+/// is refused after reading its header only, before its pixels are allocated; the decoder is
+/// then held to that size too. `source` is rewound between the two reads.
+pub fn decode_sized<R: std::io::BufRead + std::io::Seek>(
+    mut source: R,
     path: &Path,
     width: u32,
     height: u32,
@@ -46,12 +47,12 @@ pub fn decode_sized(
         path: path.to_path_buf(),
         source,
     };
-    let reader = || {
-        image::ImageReader::new(std::io::Cursor::new(bytes))
-            .with_guessed_format()
-            .map_err(|e| image_error(image::ImageError::IoError(e)))
-    };
-    let claimed = reader()?.into_dimensions().map_err(image_error)?;
+    let io_error = |e| image_error(image::ImageError::IoError(e));
+    let claimed = image::ImageReader::new(&mut source)
+        .with_guessed_format()
+        .map_err(io_error)?
+        .into_dimensions()
+        .map_err(image_error)?;
     if claimed != (width, height) {
         return Err(PngError::Invalid(format!(
             "{}: its header says {}×{}; the expected size is {width}×{height}",
@@ -60,7 +61,10 @@ pub fn decode_sized(
             claimed.1
         )));
     }
-    let mut reader = reader()?;
+    source.rewind().map_err(io_error)?;
+    let mut reader = image::ImageReader::new(source)
+        .with_guessed_format()
+        .map_err(io_error)?;
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(width);
     limits.max_image_height = Some(height);

@@ -71,9 +71,12 @@ pub fn image(data: &[u8]) {
                 return;
             };
             let (width, height) = (u32::from(*width) + 1, u32::from(*height) + 1);
-            if let Ok(image) =
-                formats::png16::decode_sized(bytes, Path::new("fuzz.png"), width, height)
-            {
+            if let Ok(image) = formats::png16::decode_sized(
+                std::io::Cursor::new(bytes),
+                Path::new("fuzz.png"),
+                width,
+                height,
+            ) {
                 assert_eq!((image.width(), image.height()), (width, height));
                 let _ = formats::png16::to_mono16(&image);
             }

@@ -194,10 +194,10 @@ impl ScanFolder {
     /// so a damaged or foreign file is refused before its pixels are allocated.
     fn decode_frame(&self, view: usize, frame: Frame) -> Result<image::DynamicImage> {
         let path = self.dir.join(frame_path(view, frame));
-        let bytes =
-            std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let file = std::fs::File::open(&path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
         Ok(formats::png16::decode_sized(
-            &bytes,
+            std::io::BufReader::new(file),
             &path,
             self.layout.width,
             self.layout.height,
@@ -231,7 +231,7 @@ pub fn scan_camera_and_turntable(
     height: u32,
 ) -> Result<(calibration::CameraModel, calibration::file::TurntableAxis)> {
     let calibration_path = dir.join(CALIBRATION);
-    let calibration = load_calibration(&calibration_path)?;
+    let calibration = CalibrationFile::load(&calibration_path)?;
     let turntable = *calibration.require_turntable(&calibration_path)?;
     let camera = calibration.camera.model;
     if (camera.width, camera.height) != (width, height) {
@@ -245,12 +245,6 @@ pub fn scan_camera_and_turntable(
         );
     }
     Ok((camera, turntable))
-}
-
-/// Reads a calibration file, validated ([`CalibrationFile::validate`]: every read of the file
-/// checks its values), as an `anyhow` error naming the file, the field and the value.
-pub fn load_calibration(path: &Path) -> Result<CalibrationFile> {
-    Ok(CalibrationFile::load(path)?)
 }
 
 /// Fails, naming `path`, if it is a symbolic link: a scan folder's files must be its own, not

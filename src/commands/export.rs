@@ -65,7 +65,7 @@ pub fn export_diligent_mv(dir: &Path, out: &Path) -> Result<usize> {
     let folder = ScanFolder::open(dir)?;
     let manifest = folder.manifest().clone();
     let calibration_path = dir.join(reconstruction::scan::CALIBRATION);
-    let calibration = reconstruction::scan::load_calibration(&calibration_path)?;
+    let calibration = calibration::file::CalibrationFile::load(&calibration_path)?;
     let lights = calibration.require_lights(&calibration_path)?;
     let turntable = calibration.require_turntable(&calibration_path)?;
     let light_of = |led: u16| {

@@ -468,7 +468,7 @@ pub async fn scan(mut args: ScanArgs) -> Result<ScanSummary> {
                     let path = args.calibration.as_ref().context(
                         "a real rig needs --calibration FILE (its calibration.toml, at least its camera section); every scan keeps a copy",
                     )?;
-                    let calibration = reconstruction::scan::load_calibration(path)?;
+                    let calibration = calibration::file::CalibrationFile::load(path)?;
                     if !args.calibration_capture {
                         calibration.require_complete(path)?;
                     }
@@ -723,7 +723,7 @@ pub fn calibration_for_camera(
 /// the intrinsics of the scan's own `calibration.toml` were calibrated at.
 pub fn check_resume_focus(dir: &Path, camera: &dyn rig::Camera) -> Result<()> {
     let path = dir.join(reconstruction::scan::CALIBRATION);
-    let calibration = reconstruction::scan::load_calibration(&path)?;
+    let calibration = calibration::file::CalibrationFile::load(&path)?;
     let focus = camera.identity().and_then(|identity| identity.focus);
     calibration.check_focus(&path, &camera.describe(), focus)?;
     Ok(())

@@ -247,7 +247,7 @@ fn a_bad_value_in_a_scans_calibration_toml_is_refused_naming_the_file_the_field_
     std::fs::write(&path, toml::to_string(&table).unwrap()).unwrap();
     let error = format!(
         "{:#}",
-        reconstruction::scan::load_calibration(&path).unwrap_err()
+        calibration::file::CalibrationFile::load(&path).unwrap_err()
     );
     assert!(
         error.contains("lights.lights[3].intensity = 0: not a positive finite number"),

@@ -2,7 +2,8 @@
 //! without its camera backends) needs the Rust toolchain only: nothing in it runs bindgen
 //! (libclang) or links a camera SDK.
 
-use std::process::Command;
+#[path = "../../reconstruction/tests/support/cargo_tree.rs"]
+mod cargo_tree;
 
 /// Crates the cluster build must not contain, and why.
 const FORBIDDEN: &[(&str, &str)] = &[
@@ -17,41 +18,18 @@ const FORBIDDEN: &[(&str, &str)] = &[
 
 #[test]
 fn the_cluster_build_without_camera_backends_needs_no_libclang_or_camera_crate() {
-    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let output = Command::new(cargo)
-        .args([
-            "tree",
+    let names = cargo_tree::tree_names(
+        &[
             "--package",
             "mvps-rig",
             "--no-default-features",
             "--edges",
             "normal,build",
-            "--prefix",
-            "none",
-            "--offline",
-        ])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("cargo tree runs");
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    assert!(
-        output.status.success(),
-        "cargo tree failed: {}",
-        String::from_utf8_lossy(&output.stderr)
+        ],
+        env!("CARGO_MANIFEST_DIR"),
+        &["mvps-rig", "reconstruction"],
     );
-    let names: std::collections::BTreeSet<&str> = stdout
-        .lines()
-        .filter_map(|line| line.split_whitespace().next())
-        .collect();
-    assert!(
-        names.contains("mvps-rig") && names.contains("reconstruction"),
-        "unexpected cargo tree output:\n{stdout}"
-    );
-    let found: Vec<String> = FORBIDDEN
-        .iter()
-        .filter(|(name, _)| names.contains(name))
-        .map(|(name, why)| format!("{name} ({why})"))
-        .collect();
+    let found = cargo_tree::forbidden_in(&names, FORBIDDEN);
     assert!(
         found.is_empty(),
         "the cluster build contains {}; see `cargo tree -p mvps-rig --no-default-features -i NAME`",

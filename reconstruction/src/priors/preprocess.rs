@@ -18,7 +18,7 @@ use calibration::file::CalibrationFile;
 use calibration::radiometry::{
     DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
 };
-use formats::diligent::{read_image_names, read_light_directions, read_light_intensities};
+use formats::diligent::{read_image_names, read_lights};
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use std::borrow::Cow;
 use std::collections::VecDeque;
@@ -197,17 +197,7 @@ impl PsStack {
     /// computed from the images when absent).
     pub fn from_diligent_folder(dir: &Path) -> Result<Self> {
         let names = read_image_names(dir)?;
-        let directions = read_light_directions(&dir.join("light_directions.txt"))?;
-        let intensities = read_light_intensities(&dir.join("light_intensities.txt"))?;
-        if directions.len() != names.len() || intensities.len() != names.len() {
-            bail!(
-                "{}: {} images, {} light directions, {} light intensities; they must match",
-                dir.display(),
-                names.len(),
-                directions.len(),
-                intensities.len()
-            );
-        }
+        let (directions, intensities) = read_lights(dir, names.len())?;
         let mut images = Vec::with_capacity(names.len());
         let (mut width, mut height) = (0, 0);
         for (name, intensity) in names.iter().zip(&intensities) {
