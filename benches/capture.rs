@@ -10,7 +10,7 @@
 
 use firmware_protocol::ControllerConfig;
 use indicatif::ProgressBar;
-use mvps_rig::commands::scan::capture;
+use mvps_rig::scan::capture;
 use mvps_rig::store::{ScanManifest, ScanWriter};
 use rig::sequencer::{ExposurePlan, ScanPlan};
 use rig::{ControllerOptions, Rig, SerialController};

@@ -11,7 +11,7 @@
 //! they can capture those folders themselves on the rig (`--sim` for the simulated one) before
 //! solving.
 
-use crate::commands::scan::{self, ScanArgs};
+use crate::scan::{self, HardwareRequest, RigRequest, ScanRequest, SimulatedRigRequest, run_scan};
 use crate::store::{FrameKind, ScanFolder, SimulationSettings, rfc3339};
 use anyhow::{Context, Result, bail};
 use calibration::GrayImage;
@@ -751,34 +751,28 @@ async fn capture_target(
     lights: Option<u16>,
     calibration: Option<PathBuf>,
 ) -> Result<PathBuf> {
-    let args = ScanArgs {
-        object: Some(object.to_string()),
-        profile: "default".into(),
-        sim: capture.sim,
-        mesh: "demo".into(),
-        material: "diffuse".into(),
-        resolution: capture.resolution,
-        target: capture.sim.then(|| target.to_string()),
-        fast_sim: capture.sim,
-        camera_fps: None,
-        port: capture.port.clone(),
-        camera: capture.camera.clone(),
-        grbl_port: capture.grbl_port.clone(),
-        grbl_assume_position_deg: None,
-        calibration,
-        out: Some(capture.store.clone()),
-        views: None,
-        angles: Some(angles_deg),
-        lights,
-        reference_led: None,
-        no_reference_led: true,
-        sim_ambient: None,
-        sim_led_drift: None,
-        resume: None,
-        scan_dir: None,
-        calibration_capture: true,
+    let rig = if capture.sim {
+        RigRequest::Simulated(SimulatedRigRequest {
+            resolution: capture.resolution,
+            target: Some(target.to_string()),
+            fast: true,
+            ..SimulatedRigRequest::default()
+        })
+    } else {
+        RigRequest::Hardware(HardwareRequest {
+            port: capture.port.clone(),
+            camera: capture.camera.clone(),
+            grbl_port: capture.grbl_port.clone(),
+            calibration,
+        })
     };
-    let summary = scan::scan(args).await?;
+    let mut request = ScanRequest::new(object, rig);
+    request.store = Some(capture.store.clone());
+    request.plan.angles_deg = Some(angles_deg);
+    request.plan.lights = lights;
+    request.plan.no_reference_led = true;
+    request.calibration_capture = true;
+    let summary = run_scan(request).await?;
     if !summary.complete {
         bail!(
             "the capture was interrupted; finish it with `rig scan --resume {}` and solve from it",

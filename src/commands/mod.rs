@@ -1,5 +1,10 @@
-//! One module per subcommand: its clap arguments and its `run`.
+//! One module per subcommand: its clap arguments, their conversion into the library's types,
+//! and its `run` (`rig sim render`'s is [`render`], for its size); [`args`] holds argument
+//! types several commands share. A command never calls another command: what two need lives
+//! in the library beneath (`crate::scan`, `crate::diligent_import`, …), and
+//! `tests/it/layout.rs` checks that.
 
+pub mod args;
 pub mod calibrate;
 pub mod config;
 pub mod controller;

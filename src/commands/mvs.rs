@@ -4,7 +4,7 @@
 //! mm). Prints the time per view and the confident share; with the scan's ground truth at hand
 //! (simulated scans) it prints the depth error on the confident pixels.
 
-use crate::cli::{MvsDeviceArg, MvsImageArg};
+use super::args::{MvsDeviceArg, MvsImageArg};
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use reconstruction::priors::mvs::{

@@ -4,7 +4,7 @@
 //! (`--method cnn`) also writes its per-pixel uncertainty (`--variance`) and prints the share of
 //! confident pixels.
 
-use crate::cli::ComputeDeviceArg;
+use super::args::ComputeDeviceArg;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use reconstruction::priors::cnn::{

@@ -1,12 +1,15 @@
 //! `rig queue`: the overnight job queue of a store. `add scan` (every option of `rig scan`),
 //! `add reconstruct DIR`, `list`, `cancel ID` and `run`; the queue itself is
-//! [`crate::queue`].
+//! [`crate::queue`]. A scan job is stored as the [`ScanRequest`] its arguments make; the
+//! runner's child process for it is the hidden `rig queue exec-scan REQUEST`.
 
-use crate::commands::scan::ScanArgs;
+use super::args::ScanArgs;
 use crate::queue::runner::{self, RunOptions};
 use crate::queue::{CancelOutcome, Job, JobKind, JobState, Queue, ScanJobOptions, absolute, now};
+use crate::scan::{ScanRequest, run_scan};
 use anyhow::{Context, Result, bail};
-use clap::{Args, CommandFactory, Subcommand};
+use clap::{Args, Subcommand};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -32,6 +35,16 @@ pub enum QueueCommand {
     Cancel(CancelArgs),
     /// Work through the queue: captures one at a time, reconstructions meanwhile.
     Run(RunArgs),
+    /// Run one scan request (JSON): the runner's child process for a scan attempt.
+    #[command(name = runner::EXEC_SCAN, hide = true)]
+    ExecScan(ExecScanArgs),
+}
+
+/// Arguments of the hidden `rig queue exec-scan`.
+#[derive(Debug, Args)]
+pub struct ExecScanArgs {
+    /// The scan request, as the queue stores it (JSON).
+    pub request: String,
 }
 
 /// The kinds of job `rig queue add` queues.
@@ -121,6 +134,7 @@ enum Command {
     List(ListArgs),
     Cancel(CancelArgs),
     Run(RunArgs),
+    ExecScan(ExecScanArgs),
 }
 
 /// Runs `rig queue`.
@@ -135,6 +149,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
         QueueCommand::List(list) => Command::List(list),
         QueueCommand::Cancel(cancel) => Command::Cancel(cancel),
         QueueCommand::Run(run) => Command::Run(run),
+        QueueCommand::ExecScan(exec) => Command::ExecScan(exec),
     };
     match command {
         Command::Add(AddCommand::Scan(scan)) => {
@@ -143,31 +158,26 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
                     "--scan-dir is for the queue to choose; a scan job goes to --out/OBJECT/TIMESTAMP"
                 );
             }
-            let mut scan_args = scan_args_from_command_line()?;
-            if !scan_args
-                .iter()
-                .any(|a| a == "--out" || a.starts_with("--out="))
-            {
-                scan_args.push(format!("--out={}", store.display()));
-            }
+            let mut request = scan.scan.into_request()?;
+            request.store.get_or_insert_with(|| store.clone());
             let options = ScanJobOptions {
                 no_reconstruct: scan.no_reconstruct,
                 reconstruct_args: scan.reconstruct_args,
             };
-            let mut queue = Queue::open(&store)?;
-            let id = queue.add_scan(&scan_args, &cwd, &options)?;
-            println!("queued job {id}: rig scan {}", scan_args.join(" "));
+            let mut queue = open_queue(&store)?;
+            let id = queue.add_scan(&request, &cwd, &options)?;
+            println!("queued job {id}: {}", describe_scan(&request));
             Ok(())
         }
         Command::Add(AddCommand::Reconstruct(reconstruct)) => {
-            let mut queue = Queue::open(&store)?;
+            let mut queue = open_queue(&store)?;
             let id =
                 queue.add_reconstruct(&reconstruct.dir, &reconstruct.reconstruct_args, &cwd)?;
             println!("queued job {id}: rig reconstruct {}", queue.job(id)?.target);
             Ok(())
         }
         Command::List(list) => {
-            let queue = Queue::open(&store)?;
+            let queue = open_queue(&store)?;
             if list.json {
                 println!("{}", serde_json::to_string_pretty(&list_json(&queue)?)?);
             } else {
@@ -176,7 +186,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             Ok(())
         }
         Command::Cancel(cancel) => {
-            let mut queue = Queue::open(&store)?;
+            let mut queue = open_queue(&store)?;
             match queue.cancel(cancel.id)? {
                 CancelOutcome::Cancelled => println!("job {} cancelled", cancel.id),
                 CancelOutcome::Requested => println!(
@@ -199,6 +209,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
                     stop.store(true, Ordering::SeqCst);
                 }
             });
+            drop(open_queue(&store)?);
             let runner_store = store.clone();
             let summary = tokio::task::spawn_blocking(move || runner::run(&runner_store, &options))
                 .await
@@ -214,53 +225,76 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             );
             Ok(())
         }
+        Command::ExecScan(exec) => {
+            let request: ScanRequest = serde_json::from_str(&exec.request)
+                .context("the scan request given to `rig queue exec-scan` is not readable")?;
+            let summary = run_scan(request).await?;
+            // Not println!: the runner may be gone with its end of the log (see `rig scan`).
+            let _ = writeln!(std::io::stdout(), "{}", summary.outcome_line());
+            Ok(())
+        }
     }
 }
 
-/// The `rig scan` arguments of this `rig queue add scan` command line, rebuilt from what clap
-/// parsed (so their order, `=` forms and the queue's own options do not matter): every scan
-/// option the operator gave, as `--name` or `--name=VALUE`.
-fn scan_args_from_command_line() -> Result<Vec<String>> {
-    let matches = crate::cli::Cli::command()
-        .try_get_matches_from(std::env::args_os())
-        .context("re-reading the command line")?;
-    let scan = matches
-        .subcommand_matches("queue")
-        .and_then(|m| m.subcommand_matches("add"))
-        .and_then(|m| m.subcommand_matches("scan"))
-        .context("this is not a `rig queue add scan` command line")?;
-    Ok(scan_args_from_matches(scan))
-}
-
-/// The `rig scan` arguments held in `matches` (of a command that flattens [`ScanArgs`]).
-pub fn scan_args_from_matches(matches: &clap::ArgMatches) -> Vec<String> {
-    let definition = <ScanArgs as Args>::augment_args(clap::Command::new("scan"));
-    let mut argv = Vec::new();
-    for arg in definition.get_arguments() {
-        let id = arg.get_id().as_str();
-        if matches.value_source(id) != Some(clap::parser::ValueSource::CommandLine) {
-            continue;
-        }
-        let Some(long) = arg.get_long() else { continue };
-        if matches!(arg.get_action(), clap::ArgAction::SetTrue) {
-            argv.push(format!("--{long}"));
-            continue;
-        }
-        let Ok(Some(occurrences)) = matches.try_get_raw_occurrences(id) else {
-            continue;
-        };
-        let delimiter = arg
-            .get_value_delimiter()
-            .map(String::from)
-            .unwrap_or_default();
-        for values in occurrences {
-            let values: Vec<String> = values
-                .map(|value| value.to_string_lossy().into_owned())
-                .collect();
-            argv.push(format!("--{long}={}", values.join(&delimiter)));
+/// Opens the store's queue, converting the scan jobs an older rig queued as `rig scan`
+/// argument lists into requests (this layer knows that command line; the queue does not).
+/// A list that no longer parses is left as it is, with a warning, and that job fails when
+/// it is claimed, naming why.
+fn open_queue(store: &Path) -> Result<Queue> {
+    let mut queue = Queue::open(store)?;
+    for (id, argv) in queue.legacy_scan_jobs()? {
+        match legacy_scan_request(&argv) {
+            Ok(request) => queue.convert_legacy_scan_job(id, &request)?,
+            Err(error) => eprintln!("warning: job {id}: {error:#}"),
         }
     }
-    argv
+    Ok(queue)
+}
+
+/// `rig scan`'s arguments alone: a stored argument list parsed exactly as `rig scan` parses it.
+#[derive(Debug, clap::Parser)]
+#[command(name = "rig scan")]
+struct ScanLine {
+    #[command(flatten)]
+    scan: ScanArgs,
+}
+
+/// The request a version-1 job's `rig scan` argument list makes.
+fn legacy_scan_request(argv: &[String]) -> Result<ScanRequest> {
+    use clap::Parser;
+    let words = std::iter::once("rig scan".to_string()).chain(argv.iter().cloned());
+    match ScanLine::try_parse_from(words) {
+        Ok(line) => line.scan.into_request(),
+        Err(e) => bail!(
+            "`rig scan {}` is not a valid scan: {}",
+            argv.join(" "),
+            e.render().to_string().trim()
+        ),
+    }
+}
+
+/// One line naming what a scan job captures, for the operator.
+fn describe_scan(request: &ScanRequest) -> String {
+    let what = match (&request.resume, &request.object) {
+        (Some(dir), _) => format!("resume {}", dir.display()),
+        (None, object) => format!("scan {}", object.as_deref().unwrap_or("?")),
+    };
+    let rig = match &request.rig {
+        crate::scan::RigRequest::Simulated(sim) => format!(
+            "on the simulated rig ({}, {}, {}x{})",
+            sim.mesh, sim.material, sim.resolution.0, sim.resolution.1
+        ),
+        crate::scan::RigRequest::Hardware(devices) => match (&devices.port, &devices.camera) {
+            (Some(port), Some(camera)) => format!("on the rig at {port} with camera {camera}"),
+            _ => "on the rig rig.toml names".to_string(),
+        },
+    };
+    match &request.store {
+        Some(store) if request.resume.is_none() => {
+            format!("{what} {rig} into {}", store.display())
+        }
+        _ => format!("{what} {rig}"),
+    }
 }
 
 /// `rig queue list --json`: the store, whether a runner is at work, every job with its
@@ -411,70 +445,55 @@ mod tests {
     use clap::Parser;
 
     #[test]
-    fn scan_arguments_are_rebuilt_whatever_their_order_and_form() {
-        let cli = crate::cli::Cli::command();
-        let matches = cli
-            .try_get_matches_from([
-                "rig",
-                "queue",
-                "--store",
-                "/s",
-                "add",
-                "scan",
-                "--sim",
-                "--no-reconstruct",
-                "--object=cup",
-                "--angles",
-                "-90,0,90",
-                "--reconstruct-arg=--iters",
-                "--lights",
-                "4",
-                "--fast-sim",
-            ])
-            .unwrap();
-        let scan = matches
-            .subcommand_matches("queue")
-            .and_then(|m| m.subcommand_matches("add"))
-            .and_then(|m| m.subcommand_matches("scan"))
-            .unwrap();
-        let mut argv = scan_args_from_matches(scan);
-        argv.sort();
-        assert_eq!(
-            argv,
-            [
-                "--angles=-90,0,90",
-                "--fast-sim",
-                "--lights=4",
-                "--object=cup",
-                "--sim"
-            ]
-        );
-        // And they replay as the same scan.
-        let args = crate::queue::parse_scan_args(&argv).unwrap();
-        assert_eq!(args.angles, Some(vec![-90.0, 0.0, 90.0]));
-        assert_eq!(args.lights, Some(4));
+    fn queue_add_scan_makes_the_request_rig_scan_would_and_a_legacy_list_replays_as_it() {
         let parsed = crate::cli::Cli::try_parse_from([
             "rig",
             "queue",
             "add",
             "scan",
-            "--object",
-            "cup",
-            "--reconstruct-arg",
-            "--iters",
+            "--sim",
+            "--no-reconstruct",
+            "--object=cup",
+            "--angles",
+            "-90,0,90",
+            "--reconstruct-arg=--iters",
+            "--lights",
+            "4",
+            "--fast-sim",
         ])
         .unwrap();
         let crate::cli::Command::Queue(QueueArgs {
             command: QueueCommand::Add(add),
-            ..
         }) = parsed.command
         else {
             panic!("parsed as {:?}", parsed.command);
         };
-        match *add {
-            AddCommand::Scan(scan) => assert_eq!(scan.reconstruct_args, ["--iters"]),
-            other => panic!("parsed as {other:?}"),
-        }
+        let AddCommand::Scan(scan) = *add else {
+            panic!("not a scan job");
+        };
+        assert_eq!(scan.reconstruct_args, ["--iters"]);
+        assert!(scan.no_reconstruct);
+        let request = scan.scan.into_request().unwrap();
+        assert_eq!(request.object.as_deref(), Some("cup"));
+        assert_eq!(request.plan.angles_deg, Some(vec![-90.0, 0.0, 90.0]));
+        assert_eq!(request.plan.lights, Some(4));
+        assert!(request.simulated().is_some_and(|sim| sim.fast));
+
+        // What a version-1 queue stored for the same job replays as the same request.
+        let legacy = [
+            "--angles=-90,0,90",
+            "--fast-sim",
+            "--lights=4",
+            "--object=cup",
+            "--sim",
+        ]
+        .map(String::from);
+        assert_eq!(legacy_scan_request(&legacy).unwrap(), request);
+        let error = legacy_scan_request(&["--object".into(), "cup".into(), "--mesh=x".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("--sim"), "{error}");
+        assert!(describe_scan(&request).starts_with("scan cup on the simulated rig"));
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! folder — priors, neural SDF, mesh — with progress, resumable checkpoints and
 //! `recon/metrics.json` (timings per stage, loss curve) beside the mesh.
 
-use crate::cli::{FieldConfigArg, PsPriorArg};
+use super::args::{FieldConfigArg, PsPriorArg};
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -263,7 +263,7 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
     )?;
     // A DiLiGenT-MV object's mesh goes back into the dataset's own frame, where its users
     // (and its mesh_Gt.ply) work; a scan's stays in the calibration's world frame.
-    match crate::commands::import::read_dataset_frame(&scan_dir)? {
+    match crate::diligent_import::read_dataset_frame(&scan_dir)? {
         Some(world_from_dataset) => {
             let dataset_from_world = world_from_dataset.inverse();
             let in_dataset_frame = formats::mesh::TriangleMesh {
@@ -398,7 +398,7 @@ fn resolve_paths(args: &ReconstructArgs) -> Result<(PathBuf, PathBuf, PathBuf)> 
                 args.dir.display(),
                 scan.display()
             );
-            crate::commands::import::import_diligent_mv(&args.dir, &scan)
+            crate::diligent_import::import_diligent_mv(&args.dir, &scan)
                 .with_context(|| format!("importing {}", args.dir.display()))?;
         }
         scan

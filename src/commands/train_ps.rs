@@ -3,7 +3,7 @@
 //! `.txt` that records the command, seed, steps, training time and final figures, so the
 //! committed weights can be reproduced.
 
-use crate::cli::ComputeDeviceArg;
+use super::args::ComputeDeviceArg;
 use crate::training::Synthesizer;
 use anyhow::{Result, bail};
 use clap::Args;

@@ -8,8 +8,10 @@
 //!   logs/<ID>.log    stdout and stderr of every attempt of job ID, with a status line each
 //! ```
 //!
-//! A job runs as a child process of the same binary (`rig scan …`, `rig reconstruct DIR`), so a
-//! crashing job never takes the queue down. The database is the truth about each job: a scan's
+//! A scan job is stored as its [`ScanRequest`] (JSON), checked when it is added; a
+//! reconstruction as its folder and the extra arguments of `rig reconstruct`. A job runs as a
+//! child process of the same binary (`rig queue exec-scan REQUEST`, `rig reconstruct DIR`),
+//! so a crashing job never takes the queue down. The database is the truth about each job: a scan's
 //! folder is chosen and recorded *before* its process starts (`rig scan --scan-dir`), so after a
 //! crash or power loss the runner knows every folder and resumes it (`rig scan --resume`)
 //! instead of starting a second scan; a finished job is never started again. This module is the
@@ -20,6 +22,7 @@
 
 pub mod runner;
 
+use crate::scan::ScanRequest;
 use anyhow::{Context, Result, bail};
 use rusqlite::{Connection, OptionalExtension, TransactionBehavior, params};
 use serde::Serialize;
@@ -35,7 +38,10 @@ pub const LOCK_FILE: &str = "run.lock";
 /// The per-job log folder inside [`QUEUE_DIR`].
 pub const LOG_DIR: &str = "logs";
 /// Schema version in `PRAGMA user_version`; a newer database is refused, not misread.
-const SCHEMA_VERSION: i64 = 1;
+/// Version 2 stores a scan job's [`ScanRequest`] as a JSON object in `args`; version 1 stored
+/// `rig scan`'s argument list there ([`Queue::legacy_scan_jobs`] finds those rows, and the
+/// command layer, which knows that command line, converts them).
+const SCHEMA_VERSION: i64 = 2;
 /// How long a statement waits for another connection's write (the runner's workers, `queue
 /// add` from another terminal) before giving up; writes are tiny, so this is generous.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(30);
@@ -181,9 +187,13 @@ pub struct Job {
     pub state: JobState,
     /// A scan's object name, or the folder a reconstruction works on.
     pub target: String,
-    /// A scan's `rig scan` arguments (without `scan`), or a reconstruction's extra arguments.
+    /// A scan: what to capture. `None` for a reconstruction, and for a scan queued by a rig
+    /// older than this one until it is converted ([`Queue::legacy_scan_jobs`]).
+    pub scan: Option<ScanRequest>,
+    /// A reconstruction's extra arguments of `rig reconstruct` (empty for a scan).
     pub args: Vec<String>,
-    /// The working folder the job was added from; relative paths in `args` are relative to it.
+    /// The working folder the job was added from; its attempts run there, so relative paths
+    /// in its request or arguments are relative to it.
     pub cwd: PathBuf,
     /// The scan folder: for a scan, chosen before its first attempt starts; for a
     /// reconstruction, the folder it reconstructs.
@@ -322,16 +332,16 @@ impl Queue {
         self.root.join(QUEUE_DIR)
     }
 
-    /// Adds a scan job: `scan_args` are `rig scan`'s arguments (without `scan`), checked
-    /// exactly as `rig scan` checks them; relative paths in them are relative to `cwd`.
+    /// Adds a scan job; the request is checked as `rig scan` checks it, so a job that could
+    /// never run is refused now, not at night. Relative paths in it are relative to `cwd`.
     pub fn add_scan(
         &mut self,
-        scan_args: &[String],
+        request: &ScanRequest,
         cwd: &Path,
         options: &ScanJobOptions,
     ) -> Result<i64> {
-        let parsed = parse_scan_args(scan_args)?;
-        let (target, folder) = match (&parsed.resume, &parsed.object) {
+        request.validate()?;
+        let (target, folder) = match (&request.resume, &request.object) {
             (Some(dir), _) => {
                 let folder = cwd.join(dir);
                 let object = crate::store::read_manifest(&folder)
@@ -350,7 +360,7 @@ impl Queue {
              VALUES ('scan', 'queued', ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?7, 'waiting for the rig')",
             params![
                 target,
-                serde_json::to_string(scan_args)?,
+                serde_json::to_string(request)?,
                 path_text(cwd)?,
                 folder.as_deref().map(path_text).transpose()?,
                 !options.no_reconstruct,
@@ -373,6 +383,42 @@ impl Queue {
         let id = insert_reconstruct(&tx, &self.root, &folder, extra, cwd, None)?;
         tx.commit()?;
         Ok(id)
+    }
+
+    /// The scan jobs queued by a rig older than this one, whose `args` are still `rig scan`'s
+    /// argument list (schema version 1): id and list. [`Queue::convert_legacy_scan_job`]
+    /// replaces each with its request; until then such a job has no [`Job::scan`].
+    pub fn legacy_scan_jobs(&self) -> Result<Vec<(i64, Vec<String>)>> {
+        let mut statement = self
+            .conn
+            .prepare("SELECT id, args FROM jobs WHERE kind = 'scan' ORDER BY id")?;
+        let rows = statement.query_map([], |row| {
+            Ok((row.get::<_, i64>(0)?, row.get::<_, String>(1)?))
+        })?;
+        let mut legacy = Vec::new();
+        for row in rows {
+            let (id, args) = row?;
+            if is_legacy_argument_list(&args) {
+                let list = serde_json::from_str(&args).with_context(|| {
+                    format!("job {id}: its arguments in the queue database are not a JSON list")
+                })?;
+                legacy.push((id, list));
+            }
+        }
+        Ok(legacy)
+    }
+
+    /// Stores `request` as legacy scan job `id`'s request, in place of its argument list.
+    pub fn convert_legacy_scan_job(&mut self, id: i64, request: &ScanRequest) -> Result<()> {
+        request.validate()?;
+        let changed = self.conn.execute(
+            "UPDATE jobs SET args = ?2 WHERE id = ?1 AND kind = 'scan' AND ltrim(args) LIKE '[%'",
+            params![id, serde_json::to_string(request)?],
+        )?;
+        if changed != 1 {
+            bail!("job {id} is not a scan job queued by an older rig");
+        }
+        Ok(())
     }
 
     /// Every job, oldest first.
@@ -572,6 +618,7 @@ fn read_job_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<RawJob> {
 impl RawJob {
     fn into_job(self) -> Result<Job> {
         let id = self.id;
+        let kind = JobKind::parse(&self.kind)?;
         let list = |text: &str, what: &str| -> Result<Vec<String>> {
             serde_json::from_str(text).with_context(|| {
                 format!("job {id}: its {what} in the queue database are not a JSON list")
@@ -579,10 +626,20 @@ impl RawJob {
         };
         Ok(Job {
             id,
-            kind: JobKind::parse(&self.kind)?,
+            kind,
             state: JobState::parse(&self.state)?,
             target: self.target,
-            args: list(&self.args, "arguments")?,
+            scan: match kind {
+                JobKind::Scan if is_legacy_argument_list(&self.args) => None,
+                JobKind::Scan => Some(serde_json::from_str(&self.args).with_context(|| {
+                    format!("job {id}: its scan request in the queue database is not readable")
+                })?),
+                JobKind::Reconstruct => None,
+            },
+            args: match kind {
+                JobKind::Scan => Vec::new(),
+                JobKind::Reconstruct => list(&self.args, "arguments")?,
+            },
             cwd: PathBuf::from(self.cwd),
             folder: self.folder.map(PathBuf::from),
             reconstruct_after: self.reconstruct_after,
@@ -603,25 +660,9 @@ impl RawJob {
     }
 }
 
-/// Parses `rig scan` arguments exactly as `rig scan` does.
-pub fn parse_scan_args(scan_args: &[String]) -> Result<crate::commands::scan::ScanArgs> {
-    use clap::Parser;
-    let argv = ["rig", "scan"]
-        .into_iter()
-        .map(String::from)
-        .chain(scan_args.iter().cloned());
-    match crate::cli::Cli::try_parse_from(argv) {
-        Ok(crate::cli::Cli {
-            command: crate::cli::Command::Scan(args),
-            ..
-        }) => Ok(args),
-        Ok(_) => bail!("`rig scan {}` is not a scan", scan_args.join(" ")),
-        Err(e) => bail!(
-            "`rig scan {}` is not a valid scan: {}",
-            scan_args.join(" "),
-            e.render().to_string().trim()
-        ),
-    }
+/// Whether a scan job's stored `args` are a version-1 argument list rather than a request.
+fn is_legacy_argument_list(args: &str) -> bool {
+    args.trim_start().starts_with('[')
 }
 
 fn insert_reconstruct(
@@ -702,12 +743,22 @@ mod tests {
         text.split_whitespace().map(String::from).collect()
     }
 
+    fn simulated_scan(object: &str) -> ScanRequest {
+        let mut request = ScanRequest::new(
+            object,
+            crate::scan::RigRequest::Simulated(crate::scan::SimulatedRigRequest::default()),
+        );
+        request.plan.views = Some(3);
+        request.plan.lights = Some(4);
+        request
+    }
+
     #[test]
-    fn a_scan_job_keeps_its_arguments_and_a_bad_one_is_refused_as_rig_scan_would() {
+    fn a_scan_job_keeps_its_request_and_a_bad_one_is_refused_as_rig_scan_would() {
         let root = store("add");
         let mut queue = Queue::open(&root).unwrap();
         let cwd = std::env::temp_dir();
-        let scan = args("--object cup --sim --views 3 --lights 4");
+        let scan = simulated_scan("cup");
         let id = queue
             .add_scan(&scan, &cwd, &ScanJobOptions::default())
             .unwrap();
@@ -715,33 +766,64 @@ mod tests {
         assert_eq!(job.kind, JobKind::Scan);
         assert_eq!(job.state, JobState::Queued);
         assert_eq!(job.target, "cup");
-        assert_eq!(job.args, scan);
+        assert_eq!(job.scan.as_ref(), Some(&scan));
+        assert!(job.args.is_empty());
         assert!(job.reconstruct_after);
         assert_eq!(
             job.folder, None,
             "a new scan's folder is chosen when it starts"
         );
 
-        // --mesh needs --sim: clap's own rule for `rig scan`.
         let error = queue
-            .add_scan(
-                &args("--object cup --mesh x.obj"),
-                &cwd,
-                &ScanJobOptions::default(),
-            )
+            .add_scan(&simulated_scan("../cup"), &cwd, &ScanJobOptions::default())
             .unwrap_err()
             .to_string();
-        assert!(error.contains("--sim"), "{error}");
+        assert!(error.contains("object"), "{error}");
+        let mut no_views = simulated_scan("cup");
+        no_views.plan.views = Some(0);
         let error = queue
-            .add_scan(&args("--views 3"), &cwd, &ScanJobOptions::default())
+            .add_scan(&no_views, &cwd, &ScanJobOptions::default())
             .unwrap_err()
             .to_string();
-        assert!(error.contains("--object"), "{error}");
+        assert!(error.contains("--views"), "{error}");
         assert_eq!(
             queue.jobs().unwrap().len(),
             1,
             "refused jobs are not queued"
         );
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_scan_job_of_an_older_rig_is_found_and_converted_in_place() {
+        let root = store("legacy");
+        let mut queue = Queue::open(&root).unwrap();
+        let cwd = std::env::temp_dir();
+        let id = queue
+            .add_scan(&simulated_scan("cup"), &cwd, &ScanJobOptions::default())
+            .unwrap();
+        // What a version-1 rig stored: the argument list of `rig scan`.
+        queue
+            .conn
+            .execute(
+                "UPDATE jobs SET args = ?2 WHERE id = ?1",
+                params![id, r#"["--object","cup","--sim"]"#],
+            )
+            .unwrap();
+        assert_eq!(queue.job(id).unwrap().scan, None);
+        assert_eq!(
+            queue.legacy_scan_jobs().unwrap(),
+            vec![(id, args("--object cup --sim"))]
+        );
+        let request = simulated_scan("cup");
+        queue.convert_legacy_scan_job(id, &request).unwrap();
+        assert_eq!(queue.job(id).unwrap().scan, Some(request.clone()));
+        assert!(queue.legacy_scan_jobs().unwrap().is_empty());
+        let error = queue
+            .convert_legacy_scan_job(id, &request)
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("older rig"), "{error}");
         let _ = std::fs::remove_dir_all(&root);
     }
 

@@ -12,6 +12,7 @@
 //! limit; an interruption does not.
 
 use super::{Job, JobKind, JobState, Queue, absolute, insert_reconstruct, now, read_tail};
+use crate::scan::ScanRequest;
 use crate::store::{ScanState, folder_timestamp, read_manifest};
 use anyhow::{Context, Result, bail};
 use rusqlite::{OptionalExtension, TransactionBehavior, params};
@@ -484,7 +485,7 @@ impl<'a> Worker<'a> {
                         folder
                     }
                 };
-                scan_attempt(&job, &folder)
+                scan_attempt(&job, &folder, job.attempts + 1)?
             }
             JobKind::Reconstruct => {
                 let folder = job
@@ -775,35 +776,62 @@ impl<'a> Worker<'a> {
     }
 }
 
-/// The command of a scan attempt: resume the folder if it exists, else start the scan into it.
-/// A folder already complete needs no process at all.
-fn scan_attempt(job: &Job, folder: &Path) -> (Vec<OsString>, Option<Verdict>) {
-    let resume = || -> Vec<OsString> { vec!["scan".into(), "--resume".into(), folder.into()] };
-    if folder.join(reconstruction::scan::MANIFEST).is_file() {
-        let verdict = scan_complete(folder)
-            .then(|| Verdict::Done(format!("already complete: {}", folder.display())));
-        return (resume(), verdict);
-    }
-    let resumes_a_given_folder = job
-        .args
-        .iter()
-        .any(|a| a == "--resume" || a.starts_with("--resume="));
-    if resumes_a_given_folder {
+/// The command of a scan attempt: resume the folder if it exists, else start the scan into it
+/// (`rig queue exec-scan REQUEST`). A folder already complete needs no process at all.
+fn scan_attempt(
+    job: &Job,
+    folder: &Path,
+    attempt: u32,
+) -> Result<(Vec<OsString>, Option<Verdict>)> {
+    let queued = job.scan.as_ref().with_context(|| {
+        format!(
+            "job {} was queued by an older rig and not converted; `rig queue list` converts it",
+            job.id
+        )
+    })?;
+    let mut request = if folder.join(reconstruction::scan::MANIFEST).is_file() {
+        ScanRequest::resume(folder)
+    } else if queued.resume.is_some() {
         let reason = format!(
             "scan folder {} does not exist (or has no scan.toml); nothing to resume",
             folder.display()
         );
-        return (
-            resume(),
+        let command = exec_scan_command_line(&ScanRequest::resume(folder))?;
+        return Ok((
+            command,
             Some(Verdict::Failed(FailureKind::Permanent, reason)),
-        );
+        ));
+    } else {
+        ScanRequest {
+            scan_dir: Some(folder.to_path_buf()),
+            ..queued.clone()
+        }
+    };
+    if request.resume.is_some() {
+        if scan_complete(folder) {
+            let verdict = Verdict::Done(format!("already complete: {}", folder.display()));
+            return Ok((exec_scan_command_line(&request)?, Some(verdict)));
+        }
+        // The operator's word on where a GRBL table stands holds for the first attempt only:
+        // a failed attempt may have turned the table since.
+        if attempt == 1 {
+            request.grbl_assume_position_deg = queued.grbl_assume_position_deg;
+        }
     }
-    let mut command: Vec<OsString> = vec!["scan".into()];
-    command.extend(job.args.iter().map(OsString::from));
-    command.push("--scan-dir".into());
-    command.push(folder.into());
-    (command, None)
+    Ok((exec_scan_command_line(&request)?, None))
 }
+
+/// `rig queue exec-scan REQUEST`: the child process that runs one scan request (as JSON).
+pub fn exec_scan_command_line(request: &ScanRequest) -> Result<Vec<OsString>> {
+    Ok(vec![
+        "queue".into(),
+        EXEC_SCAN.into(),
+        serde_json::to_string(request)?.into(),
+    ])
+}
+
+/// The hidden `rig queue` subcommand the runner starts a scan attempt with.
+pub const EXEC_SCAN: &str = "exec-scan";
 
 fn scan_complete(folder: &Path) -> bool {
     read_manifest(folder).is_ok_and(|manifest| manifest.state == ScanState::Complete)
@@ -828,15 +856,23 @@ fn reconstruct_inputs_problem(folder: &Path) -> Option<String> {
 /// A new scan's folder, `OUT/OBJECT/TIMESTAMP` as `rig scan` names it, unused on disk (its
 /// staging folder included) and by any other job.
 fn new_scan_folder(tx: &rusqlite::Transaction<'_>, job: &Job) -> Result<PathBuf> {
-    let args =
-        super::parse_scan_args(&job.args).with_context(|| format!("job {}'s arguments", job.id))?;
-    let object = args.object.context("a scan job without --object")?;
-    // `rig queue add scan` records the store root as --out when the job names none.
-    let out = args
-        .out
-        .context("a scan job without --out (queued by an older rig?)")?;
+    let request = job.scan.as_ref().with_context(|| {
+        format!(
+            "job {} was queued by an older rig and not converted; `rig queue list` converts it",
+            job.id
+        )
+    })?;
+    let object = request
+        .object
+        .as_deref()
+        .context("a scan job without an object")?;
+    // `rig queue add scan` records the store root when the job names none.
+    let out = request
+        .store
+        .as_ref()
+        .context("a scan job without a store root (queued by an older rig?)")?;
     let out = absolute(&job.cwd.join(out))?;
-    let base = out.join(&object).join(folder_timestamp(SystemTime::now()));
+    let base = out.join(object).join(folder_timestamp(SystemTime::now()));
     let mut candidate = base.clone();
     let mut n = 2;
     loop {
@@ -990,7 +1026,7 @@ mod tests {
             FailureKind::Permanent
         );
         assert_eq!(classify(Exit::Code(1), None), FailureKind::Permanent);
-        // `rig scan` words a refusal so that it is not retried (commands::scan), and a scan
+        // `rig scan` words a refusal so that it is not retried (crate::scan::run), and a scan
         // folder held by another process so that it is.
         assert_eq!(
             classify(

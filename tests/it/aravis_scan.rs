@@ -6,7 +6,7 @@
 //! both. Skips, naming the package, when the fake camera or libaravis is absent.
 
 use indicatif::ProgressBar;
-use mvps_rig::commands::scan::capture;
+use mvps_rig::scan::capture;
 use mvps_rig::store::{HardwareSettings, Problem, ScanManifest, ScanWriter, inspect};
 use rig::aravis::{AravisCamera, AravisOptions, list};
 use rig::sequencer::{ExposurePlan, ScanPlan};

@@ -10,7 +10,7 @@
 //! `thumbv7m-none-eabi` Rust target is missing.
 
 use indicatif::ProgressBar;
-use mvps_rig::commands::scan::capture;
+use mvps_rig::scan::capture;
 use mvps_rig::store::{ScanFolder, ScanManifest, ScanWriter, inspect};
 use rig::sequencer::{ExposurePlan, FrameKind, ScanPlan};
 use rig::{ControllerOptions, Rig, SerialController};

@@ -2,7 +2,7 @@
 //! quarter of it, merges into one linear frame that does not clip and matches the radiance.
 
 use indicatif::ProgressBar;
-use mvps_rig::commands::scan::capture;
+use mvps_rig::scan::capture;
 use mvps_rig::store::{FrameKind, ScanFolder, ScanManifest, ScanWriter, read_journal};
 use rig::Rig;
 use rig::sequencer::{ExposurePlan, ScanPlan};

@@ -342,10 +342,14 @@ fn killing_queue_run_mid_scan_and_starting_it_again_completes_every_job_exactly_
     assert_eq!(attempts.len(), 2, "{attempts:#?}");
     assert_eq!(attempts[0].outcome.as_deref(), Some("interrupted"));
     assert_eq!(attempts[1].outcome.as_deref(), Some("done"));
-    assert!(
-        attempts[1].command.contains(&"--resume".to_string()),
-        "{attempts:#?}"
-    );
+    // The second attempt continues the folder: `rig queue exec-scan REQUEST`, a resume.
+    let request: mvps_rig::scan::ScanRequest = attempts[1]
+        .command
+        .last()
+        .and_then(|json| serde_json::from_str(json).ok())
+        .unwrap_or_else(|| panic!("no scan request in {attempts:#?}"));
+    assert_eq!(attempts[1].command[..2], ["queue", "exec-scan"]);
+    assert_eq!(request.resume, killed.folder, "{attempts:#?}");
     assert_eq!(jobs[1].failures, 0, "an interruption is no failure");
     for job in [&jobs[0], &jobs[2]] {
         assert_eq!(queue.attempts(job.id).unwrap().len(), 1, "{job:#?}");

@@ -6,7 +6,7 @@
 //! longer than the controller's safety cut-off keep the link alive.
 
 use indicatif::ProgressBar;
-use mvps_rig::commands::scan::capture;
+use mvps_rig::scan::capture;
 use mvps_rig::store::{
     FrameKind, HardwareSettings, Problem, ScanFolder, ScanManifest, ScanWriter, inspect,
     read_journal,

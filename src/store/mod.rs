@@ -21,6 +21,8 @@
 //! must name its own frame's file, frames must be regular files reached without symbolic links,
 //! and a torn last journal line (power lost mid-append) is cut off before anything appends.
 
+pub mod radiometry;
+
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
 use formats::png16::encode_png16;
@@ -793,11 +795,11 @@ impl ScanWriter {
     }
 
     /// Marks the scan complete, with what its frames measured of its light
-    /// ([`crate::scan_radiometry::measure`]); a scan whose radiometry cannot be measured still
+    /// ([`radiometry::measure`]); a scan whose radiometry cannot be measured still
     /// completes, its warning logged.
     pub fn finish(mut self) -> Result<PathBuf> {
         self.manifest.state = ScanState::Complete;
-        match crate::scan_radiometry::measure(&self.dir) {
+        match radiometry::measure(&self.dir) {
             Ok(radiometry) => {
                 for warning in &radiometry.warnings {
                     tracing::warn!("{warning}");

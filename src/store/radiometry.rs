@@ -11,7 +11,7 @@
 //! reference frames still give its net drift, but the straight line between them is then only
 //! an approximation of what happened, which the curve's error figures do not show.
 
-use crate::store::{FrameKind, JournalEntry, ReferenceAt, ScanFolder, read_journal};
+use super::{FrameKind, JournalEntry, ReferenceAt, ScanFolder, read_journal};
 use anyhow::{Context, Result};
 use calibration::file::CalibrationFile;
 use calibration::radiometry::{DEFAULT_AMBIENT_WARN_RATIO, FrameCorrector};
