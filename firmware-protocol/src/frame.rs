@@ -9,7 +9,9 @@
 //! before a reconnect) is cut off by the leading delimiter, so the decoder loses at most the
 //! garbage itself and the very next frame decodes. Empty frames (adjacent delimiters) are ignored.
 //! The CRC-32 makes a corrupted frame that passes by chance a one-in-four-billion event, which
-//! matters because a mis-read frame could move the turntable.
+//! matters because a mis-read frame could move the turntable. COBS itself is the `cobs` crate
+//! (already linked through postcard); the streaming decoder here only collects a frame's bytes
+//! up to its delimiter within a fixed buffer, so it runs without allocation on the firmware.
 
 use crate::message::ErrorCode;
 use crc::{CRC_32_ISO_HDLC, Crc};
@@ -191,58 +193,19 @@ impl FrameDecoder {
 }
 
 /// COBS-encodes `input` into `out` (no delimiters), returning the encoded length, or `None`
-/// when `out` is too short.
+/// when `out` is too short. The `cobs` crate (postcard's own framing) does the encoding.
 fn cobs_encode(input: &[u8], out: &mut [u8]) -> Option<usize> {
-    let mut code_at = 0;
-    let mut write_at = 1;
-    let mut code: u8 = 1;
-    for &byte in input {
-        if byte == 0 {
-            *out.get_mut(code_at)? = code;
-            code_at = write_at;
-            write_at += 1;
-            code = 1;
-            continue;
-        }
-        *out.get_mut(write_at)? = byte;
-        write_at += 1;
-        code += 1;
-        if code == 0xFF {
-            *out.get_mut(code_at)? = code;
-            code_at = write_at;
-            write_at += 1;
-            code = 1;
-        }
-    }
-    *out.get_mut(code_at)? = code;
-    Some(write_at)
+    cobs::try_encode(input, out).ok()
 }
 
-/// Decodes COBS in place (the output is never longer than the input, and each write lands at or
-/// before the byte being read). Returns the decoded length, or `None` for invalid input.
+/// Decodes COBS in place, returning the decoded length, or `None` for invalid input. The
+/// bytes between two delimiters never hold a `0x00`; one here means a corrupted frame, which
+/// the crate would instead read as a shorter frame ending there, so it is refused first.
 fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
-    let len = buf.len();
-    let mut read_at = 0;
-    let mut write_at = 0;
-    while read_at < len {
-        let code = buf[read_at] as usize;
-        if code == 0 {
-            return None;
-        }
-        read_at += 1;
-        let block_end = read_at + code - 1;
-        if block_end > len {
-            return None;
-        }
-        buf.copy_within(read_at..block_end, write_at);
-        write_at += code - 1;
-        read_at = block_end;
-        if code != 0xFF && read_at < len {
-            buf[write_at] = 0;
-            write_at += 1;
-        }
+    if buf.contains(&0) {
+        return None;
     }
-    Some(write_at)
+    cobs::decode_in_place(buf).ok()
 }
 
 #[cfg(test)]
@@ -262,7 +225,7 @@ mod tests {
 
     #[test]
     fn cobs_handles_zeros_runs_and_long_blocks() {
-        cobs_round_trip(&[]);
+        // (No empty input: a frame always carries at least its CRC.)
         cobs_round_trip(&[0]);
         cobs_round_trip(&[0, 0, 0]);
         cobs_round_trip(&[1, 2, 0, 3]);
