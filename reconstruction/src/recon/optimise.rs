@@ -601,45 +601,14 @@ impl Optimiser {
         mut progress: impl FnMut(usize, &LossPoint),
     ) -> Result<Fitted> {
         let autodiff = device.clone().autodiff();
-        let mut state = CheckpointState {
-            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
-            iteration: 0,
-            architecture: self.architecture,
-            options: self.options.clone(),
-            normalisation: self.norm,
-            loss_curve: Vec::new(),
-            seconds: 0.0,
-        };
-        let mut field = SceneField::new(self.architecture, self.options.seed, &autodiff);
-        let mut resumed_from = None;
-        if resume && let Some((saved, weights)) = load_checkpoint(checkpoint_dir)? {
-            if saved.architecture == self.architecture
-                && saved.options == self.options
-                && saved.normalisation == self.norm
-            {
-                let record =
-                    ModuleRecord::from_bytes(Bytes::from_bytes_vec(weights)).map_err(|e| {
-                        anyhow::anyhow!("the checkpoint's weights are unreadable: {e:?}")
-                    })?;
-                field = field.try_load_record(record).map_err(|e| {
-                    anyhow::anyhow!("the checkpoint does not fit this architecture: {e:?}")
-                })?;
-                resumed_from = Some(saved.iteration);
-                state = saved;
-            } else {
-                tracing::warn!(
-                    "the checkpoint in {} was made with other settings; starting afresh",
-                    checkpoint_dir.display()
-                );
-            }
-        }
+        let (mut state, mut field, resumed_from) =
+            self.start_or_resume(checkpoint_dir, resume, &autodiff)?;
         // Adam's moments are not checkpointed: a resumed run restarts them (a short warm-up
         // of the step size), which costs a few iterations, not the run.
         let mut optimiser = AdamConfig::new().with_epsilon(1e-15).init();
         let started = Instant::now();
         let seconds_before = state.seconds;
-        let mut window_terms: Option<Tensor<1>> = None;
-        let mut window_count = 0usize;
+        let mut window = LossWindow::default();
         let mut transfers = TransferCounts::default();
         let first_iteration = state.iteration;
         // Everything the batches are drawn from, once (counted apart from the iterations).
@@ -673,36 +642,13 @@ impl Optimiser {
                 (t3 - t2).as_secs_f64(),
                 t3.elapsed().as_secs_f64()
             );
-            window_terms = Some(match window_terms.take() {
-                Some(sum) => sum + terms,
-                None => terms,
-            });
-            window_count += 1;
+            window.add(terms);
             let done = iteration + 1;
             if done % log_every.max(1) == 0 || done == self.options.iterations {
-                // The interval's one readback: its summed terms and β now.
-                let summed = window_terms
-                    .take()
-                    .unwrap_or_else(|| Tensor::zeros([TermSlot::COUNT], &autodiff));
                 let beta = field.beta(beta_cap).detach().reshape([1]);
-                let values = transfer::read_values(Tensor::cat(vec![summed, beta], 0))?;
-                let sums = LossPoint::from_terms(&values);
-                if !sums.total.is_finite() {
-                    bail!(
-                        "the loss became {} between iterations {} and {} (lower --learning-rate?)",
-                        sums.total,
-                        done + 1 - window_count,
-                        done
-                    );
-                }
-                let mean = LossPoint {
-                    iter: done,
-                    beta: values.get(TermSlot::COUNT).copied().unwrap_or(f32::NAN) as f64,
-                    ..sums.scaled(1.0 / window_count.max(1) as f64)
-                };
+                let mean = window.mean_and_restart(beta, done, &autodiff)?;
                 state.loss_curve.push(mean);
                 progress(done, &mean);
-                window_count = 0;
             }
             let spent = transfer::counts().since(&counted_before);
             transfers = transfers.plus(&spent);
@@ -717,20 +663,8 @@ impl Optimiser {
             state.iteration = done;
             state.seconds = seconds_before + started.elapsed().as_secs_f64();
             if done % checkpoint_every.max(1) == 0 || done == self.options.iterations {
-                // Never checkpoint a field a non-finite loss has already spoilt: check the
-                // steps since the last log point first (one readback, at checkpoints only).
-                if let Some(summed) = &window_terms {
-                    let total = transfer::read_values(summed.clone().slice(0..1))?;
-                    if !total.first().is_some_and(|t| t.is_finite()) {
-                        bail!(
-                            "the loss became {:?} between iterations {} and {} (lower \
-                             --learning-rate?)",
-                            total.first(),
-                            done + 1 - window_count,
-                            done
-                        );
-                    }
-                }
+                // Never checkpoint a field a non-finite loss has already spoilt.
+                window.check_finite(done)?;
                 save_checkpoint(checkpoint_dir, &state, &field)?;
             }
         }
@@ -745,6 +679,119 @@ impl Optimiser {
             resumed_from,
             transfers,
         })
+    }
+
+    /// The state and field to start from: the checkpoint in `checkpoint_dir` when `resume`
+    /// is set and it was made with these settings (its iteration, then, as `resumed_from`),
+    /// else a fresh field.
+    fn start_or_resume(
+        &self,
+        checkpoint_dir: &Path,
+        resume: bool,
+        autodiff: &Device,
+    ) -> Result<(CheckpointState, SceneField, Option<usize>)> {
+        let mut state = CheckpointState {
+            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+            iteration: 0,
+            architecture: self.architecture,
+            options: self.options.clone(),
+            normalisation: self.norm,
+            loss_curve: Vec::new(),
+            seconds: 0.0,
+        };
+        let mut field = SceneField::new(self.architecture, self.options.seed, autodiff);
+        let mut resumed_from = None;
+        if resume && let Some((saved, weights)) = load_checkpoint(checkpoint_dir)? {
+            if saved.architecture == self.architecture
+                && saved.options == self.options
+                && saved.normalisation == self.norm
+            {
+                let record =
+                    ModuleRecord::from_bytes(Bytes::from_bytes_vec(weights)).map_err(|e| {
+                        anyhow::anyhow!("the checkpoint's weights are unreadable: {e:?}")
+                    })?;
+                field = field.try_load_record(record).map_err(|e| {
+                    anyhow::anyhow!("the checkpoint does not fit this architecture: {e:?}")
+                })?;
+                resumed_from = Some(saved.iteration);
+                state = saved;
+            } else {
+                tracing::warn!(
+                    "the checkpoint in {} was made with other settings; starting afresh",
+                    checkpoint_dir.display()
+                );
+            }
+        }
+        Ok((state, field, resumed_from))
+    }
+}
+
+/// The loss terms summed since the last log point, on the device: read back once per log
+/// interval (the iteration's only sync), and checked before a checkpoint is written.
+#[derive(Default)]
+struct LossWindow {
+    terms: Option<Tensor<1>>,
+    count: usize,
+}
+
+impl LossWindow {
+    /// Adds one iteration's terms (`TermSlot::COUNT` values).
+    fn add(&mut self, terms: Tensor<1>) {
+        self.terms = Some(match self.terms.take() {
+            Some(sum) => sum + terms,
+            None => terms,
+        });
+        self.count += 1;
+    }
+
+    /// The interval's mean terms with `beta` (a 1-element tensor), read back in one transfer,
+    /// ending at iteration `done`; then starts the next interval. A non-finite loss is an
+    /// error naming the interval.
+    fn mean_and_restart(
+        &mut self,
+        beta: Tensor<1>,
+        done: usize,
+        device: &Device,
+    ) -> Result<LossPoint> {
+        let summed = self
+            .terms
+            .take()
+            .unwrap_or_else(|| Tensor::zeros([TermSlot::COUNT], device));
+        let values = transfer::read_values(Tensor::cat(vec![summed, beta], 0))?;
+        let sums = LossPoint::from_terms(&values);
+        if !sums.total.is_finite() {
+            bail!(
+                "the loss became {} between iterations {} and {} (lower --learning-rate?)",
+                sums.total,
+                done + 1 - self.count,
+                done
+            );
+        }
+        let mean = LossPoint {
+            iter: done,
+            beta: values.get(TermSlot::COUNT).copied().unwrap_or(f32::NAN) as f64,
+            ..sums.scaled(1.0 / self.count.max(1) as f64)
+        };
+        self.count = 0;
+        Ok(mean)
+    }
+
+    /// Refuses (naming the interval) when the loss since the last log point is not finite:
+    /// one readback, at checkpoints only, so a spoilt field is never saved.
+    fn check_finite(&self, done: usize) -> Result<()> {
+        let Some(summed) = &self.terms else {
+            return Ok(());
+        };
+        let total = transfer::read_values(summed.clone().slice(0..1))?;
+        if !total.first().is_some_and(|t| t.is_finite()) {
+            bail!(
+                "the loss became {:?} between iterations {} and {} (lower --learning-rate?)",
+                total.first(),
+                done + 1 - self.count,
+                done
+            );
+        }
+        Ok(())
     }
 }
 

@@ -130,15 +130,15 @@ pub fn reconstruct(
     std::fs::create_dir_all(recon_dir)
         .with_context(|| format!("cannot create {}", recon_dir.display()))?;
     let mut stages = Vec::new();
-    let mut stage = |name: &str, started: Instant| {
+    let stage = |stages: &mut Vec<StageTime>, name: &str, seconds: f64| {
         stages.push(StageTime {
             name: name.to_string(),
-            seconds: started.elapsed().as_secs_f64(),
+            seconds,
         })
     };
     let started = Instant::now();
     let views = load_scan(scan_dir, options.downsample)?;
-    stage("load", started);
+    stage(&mut stages, "load", started.elapsed().as_secs_f64());
     say(&format!(
         "{} views × {} lights at {}×{}",
         views.len(),
@@ -146,65 +146,19 @@ pub fn reconstruct(
         views[0].camera.width,
         views[0].camera.height
     ));
-    let cache_path = recon_dir.join("priors").join("cache.bin");
-    let cache_key = prior_cache::cache_key(&views, &options.priors, options.downsample);
-    let (priors, priors_reused) = match prior_cache::load(&cache_path, &cache_key, &views) {
-        Some(cached) => {
-            say(&format!(
-                "priors: reusing {} (same images and settings)",
-                cache_path.display()
-            ));
-            let priors = Priors {
-                views: cached,
-                ps_seconds: 0.0,
-                mvs_seconds: 0.0,
-            };
-            (priors, true)
-        }
-        None => {
-            let priors = compute_priors(&views, &options.priors, device, &mut say)?;
-            // The cache only saves time: a failure to write it is reported, not fatal.
-            if let Err(error) = prior_cache::save(&cache_path, &cache_key, &priors.views) {
-                say(&format!("warning: the priors were not cached: {error:#}"));
-            }
-            (priors, false)
-        }
-    };
-    stages.push(StageTime {
-        name: "ps_prior".into(),
-        seconds: priors.ps_seconds,
-    });
-    stages.push(StageTime {
-        name: "mvs_prior".into(),
-        seconds: priors.mvs_seconds,
-    });
+    let (priors, priors_reused) =
+        cached_or_computed_priors(&views, options, recon_dir, device, &mut say)?;
+    stage(&mut stages, "ps_prior", priors.ps_seconds);
+    stage(&mut stages, "mvs_prior", priors.mvs_seconds);
     let started = Instant::now();
     write_prior_maps(recon_dir, &views, &priors.views)?;
     let norm = normalisation_from_hull(&views, 64)?;
-    let mut stage = |name: &str, started: Instant| {
-        stages.push(StageTime {
-            name: name.to_string(),
-            seconds: started.elapsed().as_secs_f64(),
-        })
-    };
-    stage("write_priors_and_hull", started);
-    let share = |flags: Vec<&Vec<bool>>, masks: Vec<&Vec<bool>>| {
-        let (mut yes, mut total) = (0usize, 0usize);
-        for (f, m) in flags.iter().zip(&masks) {
-            yes += f.iter().zip(m.iter()).filter(|(f, m)| **f && **m).count();
-            total += m.iter().filter(|m| **m).count();
-        }
-        yes as f64 / total.max(1) as f64
-    };
-    let masks: Vec<&Vec<bool>> = views.iter().map(|v| &v.stack.mask).collect();
-    let priors_summary = serde_json::json!({
-        "ps_method": options.priors.ps,
-        "ps_confident_share": share(priors.views.iter().map(|p| &p.ps_confident).collect(), masks.clone()),
-        "mvs_confident_share": share(priors.views.iter().map(|p| &p.mvs_confident).collect(), masks),
-        "ps_seconds": priors.ps_seconds,
-        "mvs_seconds": priors.mvs_seconds,
-        "reused_from_cache": priors_reused,
-    });
+    stage(
+        &mut stages,
+        "write_priors_and_hull",
+        started.elapsed().as_secs_f64(),
+    );
+    let priors_summary = priors_summary(&views, &priors, &options.priors, priors_reused);
     say(&format!(
         "priors: {:.0} % of object pixels with a confident normal, {:.0} % with a confident depth",
         priors_summary["ps_confident_share"].as_f64().unwrap_or(0.0) * 100.0,
@@ -229,7 +183,7 @@ pub fn reconstruct(
         options.resume,
         &mut progress,
     )?;
-    stage("optimise", started);
+    stage(&mut stages, "optimise", started.elapsed().as_secs_f64());
     if let Some(from) = fitted.resumed_from {
         say(&format!("continued the checkpoint at iteration {from}"));
     }
@@ -238,31 +192,7 @@ pub fn reconstruct(
         &options.architecture,
         options.optimise.iterations,
     );
-    let (alpha, beta) = fitted.field.alpha_beta(cap);
-    let metrics = Metrics {
-        software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
-        config: options.config,
-        device: options.device_name.clone(),
-        iterations: fitted.state.iteration,
-        resumed_from: fitted.resumed_from,
-        input: serde_json::json!({
-            "views": views.len(),
-            "lights": views[0].stack.lights.len(),
-            "width": views[0].camera.width,
-            "height": views[0].camera.height,
-            "downsample": options.downsample,
-        }),
-        stages,
-        loss_curve: fitted.state.loss_curve.clone(),
-        priors: priors_summary,
-        mesh: serde_json::Value::Null,
-        evaluation: serde_json::Value::Null,
-        options: options.optimise.clone(),
-        normalisation: norm,
-        transfers: fitted.transfers,
-        alpha: alpha as f64,
-        beta: beta as f64,
-    };
+    let metrics = Metrics::of_fit(&views, options, &fitted, norm, cap, stages, priors_summary);
     let metrics_path = recon_dir.join("metrics.json");
     write_metrics(&metrics_path, &metrics)?;
     Ok(Reconstruction {
@@ -272,6 +202,108 @@ pub fn reconstruct(
         metrics,
         metrics_path,
     })
+}
+
+/// The priors of `views`: reused from `recon_dir`'s cache when the images and settings are
+/// the same, else computed (and cached; a cache that cannot be written only costs time).
+/// Returns them and whether they were reused.
+fn cached_or_computed_priors(
+    views: &[ReconView],
+    options: &ReconstructOptions,
+    recon_dir: &Path,
+    device: &Device,
+    say: &mut impl FnMut(&str),
+) -> Result<(Priors, bool)> {
+    let cache_path = recon_dir.join("priors").join("cache.bin");
+    let cache_key = prior_cache::cache_key(views, &options.priors, options.downsample);
+    Ok(match prior_cache::load(&cache_path, &cache_key, views) {
+        Some(cached) => {
+            say(&format!(
+                "priors: reusing {} (same images and settings)",
+                cache_path.display()
+            ));
+            let priors = Priors {
+                views: cached,
+                ps_seconds: 0.0,
+                mvs_seconds: 0.0,
+            };
+            (priors, true)
+        }
+        None => {
+            let priors = compute_priors(views, &options.priors, device, &mut *say)?;
+            // The cache only saves time: a failure to write it is reported, not fatal.
+            if let Err(error) = prior_cache::save(&cache_path, &cache_key, &priors.views) {
+                say(&format!("warning: the priors were not cached: {error:#}"));
+            }
+            (priors, false)
+        }
+    })
+}
+
+/// `metrics.json`'s `priors`: the method, the share of object pixels with a confident normal
+/// and with a confident depth, the stage times and whether they came from the cache.
+fn priors_summary(
+    views: &[ReconView],
+    priors: &Priors,
+    settings: &PriorOptions,
+    reused: bool,
+) -> serde_json::Value {
+    let share = |flags: Vec<&Vec<bool>>, masks: Vec<&Vec<bool>>| {
+        let (mut yes, mut total) = (0usize, 0usize);
+        for (f, m) in flags.iter().zip(&masks) {
+            yes += f.iter().zip(m.iter()).filter(|(f, m)| **f && **m).count();
+            total += m.iter().filter(|m| **m).count();
+        }
+        yes as f64 / total.max(1) as f64
+    };
+    let masks: Vec<&Vec<bool>> = views.iter().map(|v| &v.stack.mask).collect();
+    serde_json::json!({
+        "ps_method": settings.ps,
+        "ps_confident_share": share(priors.views.iter().map(|p| &p.ps_confident).collect(), masks.clone()),
+        "mvs_confident_share": share(priors.views.iter().map(|p| &p.mvs_confident).collect(), masks),
+        "ps_seconds": priors.ps_seconds,
+        "mvs_seconds": priors.mvs_seconds,
+        "reused_from_cache": reused,
+    })
+}
+
+impl Metrics {
+    /// The metrics of a finished fit (no mesh or evaluation yet).
+    fn of_fit(
+        views: &[ReconView],
+        options: &ReconstructOptions,
+        fitted: &crate::recon::optimise::Fitted,
+        norm: Normalisation,
+        cap: f32,
+        stages: Vec<StageTime>,
+        priors_summary: serde_json::Value,
+    ) -> Self {
+        let (alpha, beta) = fitted.field.alpha_beta(cap);
+        Metrics {
+            software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
+            config: options.config,
+            device: options.device_name.clone(),
+            iterations: fitted.state.iteration,
+            resumed_from: fitted.resumed_from,
+            input: serde_json::json!({
+                "views": views.len(),
+                "lights": views[0].stack.lights.len(),
+                "width": views[0].camera.width,
+                "height": views[0].camera.height,
+                "downsample": options.downsample,
+            }),
+            stages,
+            loss_curve: fitted.state.loss_curve.clone(),
+            priors: priors_summary,
+            mesh: serde_json::Value::Null,
+            evaluation: serde_json::Value::Null,
+            options: options.optimise.clone(),
+            normalisation: norm,
+            transfers: fitted.transfers,
+            alpha: alpha as f64,
+            beta: beta as f64,
+        }
+    }
 }
 
 /// Writes `metrics.json` atomically.

@@ -440,17 +440,66 @@ impl RayTables {
     }
 
     /// The batch of one iteration, drawn on the device; `field` is the inference module on the
-    /// tables' device.
+    /// tables' device. In steps: the pixels and lights, the coarse pass, the importance
+    /// samples, the finite-difference taps, the per-ray weights of the loss terms.
     pub fn draw(
         &mut self,
         field: &SceneField,
         options: &OptimiseOptions,
         request: DrawRequest<'_>,
     ) -> DeviceBatch {
+        let drawn = self.draw_rays(options.rays_per_view, &request);
+        let rays = drawn.rays;
+        let origins = pick_rows(&self.origins, &drawn.candidate);
+        let directions = pick_rows(&self.directions, &drawn.candidate);
+        let near = pick(&self.near, &drawn.candidate);
+        let far = pick(&self.far, &drawn.candidate);
+        let coarse_f =
+            self.coarse_sdf(field, options, &request, &origins, &directions, &near, &far);
+        let samples = options.samples;
+        let strata_jitter = self
+            .rng
+            .uniform(request.key(Stream::Importance), [rays, samples]);
+        let sample_strata = self
+            .rng
+            .indices(samples)
+            .float()
+            .reshape([1, samples])
+            .expand([rays, samples]);
+        let u = (sample_strata + strata_jitter).div_scalar(samples as f32);
+        let t = importance_samples(
+            near.clone(),
+            far.clone(),
+            coarse_f,
+            request.alpha.clone(),
+            request.beta.clone(),
+            u,
+        );
+        let next = Tensor::cat(
+            vec![
+                t.clone().slice([0..rays, 1..samples]),
+                far.reshape([rays, 1]),
+            ],
+            1,
+        );
+        let deltas = (next - t.clone()).clamp_min(1e-6);
+        let sample_points = along_rays(&origins, &directions, t);
+        let (points, eikonal_points) = self.tap_points(sample_points, options, &request);
+        self.weighted_batch(
+            options,
+            drawn,
+            samples,
+            eikonal_points,
+            points,
+            deltas,
+            directions,
+        )
+    }
+
+    /// The pixels of the batch (`per_view` from each of the request's views: a pool by its
+    /// share, then a pixel in it) and the light each ray is lit by.
+    fn draw_rays(&mut self, per_view: usize, request: &DrawRequest<'_>) -> DrawnRays {
         let device = self.device.clone();
-        let key =
-            |stream: Stream| StreamKey::new(request.seed, request.iteration as u64, stream as u64);
-        let per_view = options.rays_per_view;
         let k = request.views.len();
         let rays = k * per_view;
         let views = transfer::upload_ints(
@@ -462,9 +511,7 @@ impl RayTables {
             .reshape([k, 1])
             .repeat_dim(1, per_view)
             .reshape([rays]);
-
-        // The draw: pool, pixel in the pool, light.
-        let u = self.rng.uniform(key(Stream::Draw), [rays, 3]);
+        let u = self.rng.uniform(request.key(Stream::Draw), [rays, 3]);
         let column = |c: usize| u.clone().slice([0..rays, c..c + 1]).reshape([rays]);
         let u_pool = column(0);
         let pool = u_pool.clone().greater_equal_elem(self.thresholds[0]).int()
@@ -489,15 +536,33 @@ impl RayTables {
             }
         };
         let light_index = ray_view.mul_scalar(self.max_lights as i32) + light.clone();
+        DrawnRays {
+            rays,
+            slot,
+            candidate,
+            light,
+            light_index,
+        }
+    }
 
-        let origins = pick_rows(&self.origins, &candidate);
-        let directions = pick_rows(&self.directions, &candidate);
-        let near = pick(&self.near, &candidate);
-        let far = pick(&self.far, &candidate);
-
-        // Coarse pass: stratified, no gradients.
+    /// The coarse pass: stratified depths along every ray, their signed distances (`[rays,
+    /// coarse]`), without gradients; the importance samples follow from them.
+    #[allow(clippy::too_many_arguments)]
+    fn coarse_sdf(
+        &mut self,
+        field: &SceneField,
+        options: &OptimiseOptions,
+        request: &DrawRequest<'_>,
+        origins: &Tensor<2>,
+        directions: &Tensor<2>,
+        near: &Tensor<1>,
+        far: &Tensor<1>,
+    ) -> Tensor<2> {
+        let rays = near.dims()[0];
         let coarse = options.coarse_samples;
-        let jitter = self.rng.uniform(key(Stream::Coarse), [rays, coarse]);
+        let jitter = self
+            .rng
+            .uniform(request.key(Stream::Coarse), [rays, coarse]);
         let strata = self
             .rng
             .indices(coarse)
@@ -506,41 +571,22 @@ impl RayTables {
             .expand([rays, coarse]);
         let span = far.clone() - near.clone();
         let coarse_t = near.clone().reshape([rays, 1]).expand([rays, coarse])
-            + (strata + jitter) * span.clone().div_scalar(coarse as f32).reshape([rays, 1]);
-        let coarse_points = along_rays(&origins, &directions, coarse_t);
-        let coarse_f: Tensor<2> = field
-            .sdf_and_features(coarse_points, request.active_levels, &device)
+            + (strata + jitter) * span.div_scalar(coarse as f32).reshape([rays, 1]);
+        let coarse_points = along_rays(origins, directions, coarse_t);
+        field
+            .sdf_and_features(coarse_points, request.active_levels, &self.device)
             .slice([0..rays * coarse, 0..1])
-            .reshape([rays, coarse]);
+            .reshape([rays, coarse])
+    }
 
-        let samples = options.samples;
-        let strata_jitter = self.rng.uniform(key(Stream::Importance), [rays, samples]);
-        let sample_strata = self
-            .rng
-            .indices(samples)
-            .float()
-            .reshape([1, samples])
-            .expand([rays, samples]);
-        let u = (sample_strata + strata_jitter).div_scalar(samples as f32);
-        let t = importance_samples(
-            near.clone(),
-            far.clone(),
-            coarse_f,
-            request.alpha,
-            request.beta,
-            u,
-        );
-        let next = Tensor::cat(
-            vec![
-                t.clone().slice([0..rays, 1..samples]),
-                far.clone().reshape([rays, 1]),
-            ],
-            1,
-        );
-        let deltas = (next - t.clone()).clamp_min(1e-6);
-
-        // The four taps of every sample, then of every free Eikonal point.
-        let sample_points = along_rays(&origins, &directions, t);
+    /// The four finite-difference taps of every sample, then of every free Eikonal point
+    /// (uniform in the cube); returns them and the number of Eikonal points.
+    fn tap_points(
+        &mut self,
+        sample_points: Tensor<2>,
+        options: &OptimiseOptions,
+        request: &DrawRequest<'_>,
+    ) -> (Tensor<2>, usize) {
         let taps = |centres: Tensor<2>| -> Tensor<2> {
             let n = centres.dims()[0];
             (centres.reshape([n, 1, 3]).expand([n, 4, 3])
@@ -560,13 +606,33 @@ impl RayTables {
         if eikonal_points > 0 {
             let free = self
                 .rng
-                .uniform(key(Stream::Eikonal), [eikonal_points, 3])
+                .uniform(request.key(Stream::Eikonal), [eikonal_points, 3])
                 .mul_scalar(2.0)
                 .sub_scalar(1.0);
             points.push(taps(free));
         }
-        let points = Tensor::cat(points, 0);
+        (Tensor::cat(points, 0), eikonal_points)
+    }
 
+    /// The batch with every ray's targets and the weights of its loss terms.
+    #[allow(clippy::too_many_arguments)]
+    fn weighted_batch(
+        &self,
+        options: &OptimiseOptions,
+        drawn: DrawnRays,
+        samples: usize,
+        eikonal_points: usize,
+        points: Tensor<2>,
+        deltas: Tensor<2>,
+        directions: Tensor<2>,
+    ) -> DeviceBatch {
+        let DrawnRays {
+            rays,
+            slot,
+            candidate,
+            light,
+            light_index,
+        } = drawn;
         // Per-ray weights of the loss terms.
         let terms: LossTerms = options.terms;
         let inside = pick(&self.inside, &candidate);
@@ -603,6 +669,26 @@ impl RayTables {
             w_mask_inside: (inside.clone() * pixels_per_draw).mul_scalar(mask_inside_on),
             inside_rays: inside.sum(),
         }
+    }
+}
+
+/// The rays of one draw: which candidate pixel each is, its pool slot and its light.
+struct DrawnRays {
+    rays: usize,
+    /// View × pool of every ray.
+    slot: Tensor<1, Int>,
+    /// Its pixel, an index into the candidate tables.
+    candidate: Tensor<1, Int>,
+    /// Its light, within its view.
+    light: Tensor<1, Int>,
+    /// View × light, an index into the light tables.
+    light_index: Tensor<1, Int>,
+}
+
+impl DrawRequest<'_> {
+    /// The key of this iteration's random stream `stream`.
+    fn key(&self, stream: Stream) -> StreamKey {
+        StreamKey::new(self.seed, self.iteration as u64, stream as u64)
     }
 }
 
