@@ -30,6 +30,7 @@ use nalgebra::{Matrix2, Point2, Vector2};
 
 use crate::GrayImage;
 use crate::aruco::{BORDER_CELLS, Dictionary, read_marker};
+use crate::stats::upper_median;
 
 /// Smallest marker side the detector looks for, px: below, a 6×6 marker's cells are under
 /// 1.5 px and cannot be read reliably anyway.
@@ -516,11 +517,7 @@ fn fit_line(points: &[Point2<f64>], min_points: usize) -> Option<Line> {
         .iter()
         .map(|p| (first.normal.dot(&p.coords) - first.offset).abs())
         .collect();
-    let limit = {
-        let mut sorted = distances.clone();
-        sorted.sort_by(f64::total_cmp);
-        (3.0 * sorted[sorted.len() / 2]).max(EDGE_OUTLIER_PX)
-    };
+    let limit = (3.0 * upper_median(distances.clone())).max(EDGE_OUTLIER_PX);
     let kept: Vec<Point2<f64>> = points
         .iter()
         .zip(distances.drain(..))

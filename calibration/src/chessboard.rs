@@ -70,6 +70,7 @@ use nalgebra::{Matrix3, Point2, Point3, SMatrix, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::GrayImage;
+use crate::stats::upper_median;
 
 /// Fewest inner corners along either side of a pattern: below three, a side has no interior
 /// corner and the grid's spacing cannot be checked.
@@ -1478,9 +1479,8 @@ fn orient(
             contrasts.push(expected_sign * (anti_diagonal - diagonal));
         }
     }
-    let mut magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
-    magnitudes.sort_by(f64::total_cmp);
-    let undecided_below = PARITY_UNDECIDED_FRACTION * magnitudes[magnitudes.len() / 2];
+    let magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
+    let undecided_below = PARITY_UNDECIDED_FRACTION * upper_median(magnitudes);
     let agree = contrasts.iter().filter(|&&v| v > undecided_below).count();
     let disagree = contrasts.iter().filter(|&&v| v < -undecided_below).count();
     if 2 * (agree + disagree) < contrasts.len() {

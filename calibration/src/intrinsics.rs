@@ -18,6 +18,7 @@
 
 use crate::camera::{CameraModel, Distortion, Intrinsics};
 use crate::lm::{self, LeastSquaresProblem, LmOptions, difference_step};
+use crate::stats::upper_median;
 use nalgebra::{
     DMatrix, DVector, Isometry3, Matrix3, Point2, Point3, Rotation3, Translation3, UnitQuaternion,
     Vector2, Vector3,
@@ -469,9 +470,7 @@ pub(crate) fn check_view(
 
 /// Views whose RMS is above `factor` × the median of `rms` and the absolute floor.
 fn flag_outliers(views: &[usize], rms: &[f64], factor: f64) -> Vec<usize> {
-    let mut sorted = rms.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[sorted.len() / 2];
+    let median = upper_median(rms.to_vec());
     let threshold = (factor * median).max(OUTLIER_FLOOR_PX);
     views
         .iter()

@@ -23,6 +23,7 @@ pub mod lm;
 pub mod quality;
 pub mod radiometry;
 pub mod scan_radiometry;
+pub mod stats;
 pub mod target;
 pub mod turntable;
 

@@ -25,6 +25,7 @@
 //! Values here are fractions of full scale (0–1) unless said otherwise; images are row-major.
 
 use crate::image::GrayImage;
+use crate::stats::upper_median_f32;
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
@@ -829,17 +830,12 @@ pub fn black_level_of(dark: &[f32]) -> f64 {
 /// The ambient level of a dark frame: the median of its linear signal above black (fraction of
 /// full scale), which an ambient-free frame holds at 0 ± read noise.
 pub fn ambient_level(dark_signal: &[f32]) -> f64 {
-    let mut values: Vec<f32> = dark_signal
+    let values: Vec<f32> = dark_signal
         .iter()
         .copied()
         .filter(|v| v.is_finite())
         .collect();
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    let mid = values.len() / 2;
-    let (_, m, _) = values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    *m as f64
+    upper_median_f32(values) as f64
 }
 
 #[cfg(test)]
