@@ -2,6 +2,9 @@
 //! row-major, with the pixel-centre convention of [`crate::camera`] (pixel (0, 0) covers
 //! −0.5..0.5 in both axes). Loading files is the caller's business (the CLI decodes PNG/JPEG),
 //! so this crate stays free of image codecs.
+//!
+//! Also the home of the image operations more than one procedure needs: Otsu's two classes
+//! (sphere silhouettes).
 
 /// A single-channel linear image.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,6 +65,79 @@ impl GrayImage {
         let bottom = self.get(x0, y0 + 1) * (1.0 - fx) + self.get(x0 + 1, y0 + 1) * fx;
         top * (1.0 - fy) + bottom * fy
     }
+}
+
+/// Otsu's two classes of an image.
+pub(crate) struct OtsuClasses {
+    pub(crate) threshold: f64,
+    pub(crate) background_mean: f64,
+    pub(crate) foreground_mean: f64,
+    /// Pooled within-class standard deviation (never zero, so ratios stay finite).
+    pub(crate) within_sigma: f64,
+    /// Standard deviation of the dark class: the background's noise and clutter.
+    pub(crate) background_sigma: f64,
+}
+
+/// Bins of the Otsu histogram: finer gains nothing for a threshold that is refined per edge.
+const OTSU_BINS: usize = 256;
+
+/// Otsu's threshold over a histogram spanning the image's range; `None` for a uniform image.
+pub(crate) fn otsu(image: &GrayImage) -> Option<OtsuClasses> {
+    let (low, high) = image
+        .pixels
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    if high <= low {
+        return None;
+    }
+    let (low, high) = (low as f64, high as f64);
+    let bin_width = (high - low) / OTSU_BINS as f64;
+    let mut counts = [0.0f64; OTSU_BINS];
+    let mut sums = [0.0f64; OTSU_BINS];
+    let mut squares = [0.0f64; OTSU_BINS];
+    for &v in image.pixels.iter().filter(|v| v.is_finite()) {
+        let v = v as f64;
+        let bin = (((v - low) / bin_width) as usize).min(OTSU_BINS - 1);
+        counts[bin] += 1.0;
+        sums[bin] += v;
+        squares[bin] += v * v;
+    }
+    let total: f64 = counts.iter().sum();
+    let total_sum: f64 = sums.iter().sum();
+    let total_squares: f64 = squares.iter().sum();
+    let (mut count0, mut sum0, mut squares0) = (0.0, 0.0, 0.0);
+    let mut best: Option<(f64, OtsuClasses)> = None;
+    for bin in 0..OTSU_BINS - 1 {
+        count0 += counts[bin];
+        sum0 += sums[bin];
+        squares0 += squares[bin];
+        let count1 = total - count0;
+        if count0 == 0.0 || count1 == 0.0 {
+            continue;
+        }
+        let (mean0, mean1) = (sum0 / count0, (total_sum - sum0) / count1);
+        let between = count0 * count1 * (mean1 - mean0).powi(2);
+        if best.as_ref().is_none_or(|(b, _)| between > *b) {
+            let within = (squares0 - count0 * mean0 * mean0)
+                + (total_squares - squares0 - count1 * mean1 * mean1);
+            let within_sigma = (within.max(0.0) / total).sqrt().max(1e-12 * (high - low));
+            let background_sigma = ((squares0 - count0 * mean0 * mean0).max(0.0) / count0).sqrt();
+            best = Some((
+                between,
+                OtsuClasses {
+                    threshold: low + bin_width * (bin + 1) as f64,
+                    background_mean: mean0,
+                    foreground_mean: mean1,
+                    within_sigma,
+                    background_sigma,
+                },
+            ));
+        }
+    }
+    best.map(|(_, classes)| classes)
 }
 
 #[cfg(test)]
