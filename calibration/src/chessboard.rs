@@ -70,6 +70,7 @@ use nalgebra::{Matrix3, Point2, Point3, SMatrix, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::GrayImage;
+use crate::image::gaussian_blur;
 use crate::stats::upper_median;
 
 /// Fewest inner corners along either side of a pattern: below three, a side has no interior
@@ -416,42 +417,6 @@ pub fn detect_chessboard(
             }
         }
     })
-}
-
-/// Separable Gaussian blur with the border clamped.
-fn gaussian_blur(image: &GrayImage, sigma_px: f64) -> GrayImage {
-    let radius = (3.0 * sigma_px).ceil() as isize;
-    let mut kernel: Vec<f32> = (-radius..=radius)
-        .map(|k| (-((k * k) as f64) / (2.0 * sigma_px * sigma_px)).exp() as f32)
-        .collect();
-    let total: f32 = kernel.iter().sum();
-    kernel.iter_mut().for_each(|k| *k /= total);
-
-    let (width, height) = (image.width as usize, image.height as usize);
-    let clamp = |value: isize, len: usize| value.clamp(0, len as isize - 1) as usize;
-    let mut horizontal = vec![0.0f32; width * height];
-    for y in 0..height {
-        let row = &image.pixels[y * width..(y + 1) * width];
-        for x in 0..width {
-            horizontal[y * width + x] = kernel
-                .iter()
-                .enumerate()
-                .map(|(k, weight)| weight * row[clamp(x as isize + k as isize - radius, width)])
-                .sum();
-        }
-    }
-    let mut blurred = vec![0.0f32; width * height];
-    for y in 0..height {
-        for (k, weight) in kernel.iter().enumerate() {
-            let source = clamp(y as isize + k as isize - radius, height);
-            let source_row = &horizontal[source * width..(source + 1) * width];
-            let target_row = &mut blurred[y * width..(y + 1) * width];
-            for (target, value) in target_row.iter_mut().zip(source_row) {
-                *target += weight * value;
-            }
-        }
-    }
-    GrayImage::new(image.width, image.height, blurred)
 }
 
 /// `√(−det H)` where the Hessian's determinant is negative (a saddle), else 0.

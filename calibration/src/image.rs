@@ -4,7 +4,7 @@
 //! so this crate stays free of image codecs.
 //!
 //! Also the home of the image operations more than one procedure needs: Otsu's two classes
-//! (sphere silhouettes).
+//! (sphere silhouettes) and a separable Gaussian blur (corner detection, test renders).
 
 /// A single-channel linear image.
 #[derive(Debug, Clone, PartialEq)]
@@ -65,6 +65,43 @@ impl GrayImage {
         let bottom = self.get(x0, y0 + 1) * (1.0 - fx) + self.get(x0 + 1, y0 + 1) * fx;
         top * (1.0 - fy) + bottom * fy
     }
+}
+
+/// Separable Gaussian blur of `sigma_px` (kernel to 3σ, normalised in `f32`) with the border
+/// clamped.
+pub fn gaussian_blur(image: &GrayImage, sigma_px: f64) -> GrayImage {
+    let radius = (3.0 * sigma_px).ceil() as isize;
+    let mut kernel: Vec<f32> = (-radius..=radius)
+        .map(|k| (-((k * k) as f64) / (2.0 * sigma_px * sigma_px)).exp() as f32)
+        .collect();
+    let total: f32 = kernel.iter().sum();
+    kernel.iter_mut().for_each(|k| *k /= total);
+
+    let (width, height) = (image.width as usize, image.height as usize);
+    let clamp = |value: isize, len: usize| value.clamp(0, len as isize - 1) as usize;
+    let mut horizontal = vec![0.0f32; width * height];
+    for y in 0..height {
+        let row = &image.pixels[y * width..(y + 1) * width];
+        for x in 0..width {
+            horizontal[y * width + x] = kernel
+                .iter()
+                .enumerate()
+                .map(|(k, weight)| weight * row[clamp(x as isize + k as isize - radius, width)])
+                .sum();
+        }
+    }
+    let mut blurred = vec![0.0f32; width * height];
+    for y in 0..height {
+        for (k, weight) in kernel.iter().enumerate() {
+            let source = clamp(y as isize + k as isize - radius, height);
+            let source_row = &horizontal[source * width..(source + 1) * width];
+            let target_row = &mut blurred[y * width..(y + 1) * width];
+            for (target, value) in target_row.iter_mut().zip(source_row) {
+                *target += weight * value;
+            }
+        }
+    }
+    GrayImage::new(image.width, image.height, blurred)
 }
 
 /// Otsu's two classes of an image.

@@ -10,6 +10,7 @@ use std::collections::HashMap;
 use std::f64::consts::TAU;
 
 use calibration::charuco::CharucoBoard;
+use calibration::image::gaussian_blur;
 use calibration::{CameraModel, GrayImage};
 use nalgebra::{Isometry3, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
@@ -342,38 +343,4 @@ pub fn gaussian(rng: &mut StdRng) -> f32 {
     let u1: f64 = rng.random::<f64>().max(1e-12);
     let u2: f64 = rng.random::<f64>();
     ((-2.0 * u1.ln()).sqrt() * (TAU * u2).cos()) as f32
-}
-
-/// Separable Gaussian blur, border clamped.
-pub fn gaussian_blur(image: &GrayImage, sigma_px: f64) -> GrayImage {
-    let radius = (3.0 * sigma_px).ceil() as isize;
-    let mut kernel: Vec<f32> = (-radius..=radius)
-        .map(|k| (-((k * k) as f64) / (2.0 * sigma_px * sigma_px)).exp() as f32)
-        .collect();
-    let total: f32 = kernel.iter().sum();
-    kernel.iter_mut().for_each(|k| *k /= total);
-    let (width, height) = (image.width as isize, image.height as isize);
-    let pass = |source: &[f32], horizontal: bool| -> Vec<f32> {
-        let mut out = vec![0.0f32; source.len()];
-        for y in 0..height {
-            for x in 0..width {
-                out[(y * width + x) as usize] = kernel
-                    .iter()
-                    .enumerate()
-                    .map(|(k, w)| {
-                        let d = k as isize - radius;
-                        let (sx, sy) = if horizontal {
-                            ((x + d).clamp(0, width - 1), y)
-                        } else {
-                            (x, (y + d).clamp(0, height - 1))
-                        };
-                        w * source[(sy * width + sx) as usize]
-                    })
-                    .sum();
-            }
-        }
-        out
-    };
-    let blurred = pass(&pass(&image.pixels, true), false);
-    GrayImage::new(image.width, image.height, blurred)
 }
