@@ -18,7 +18,7 @@ use nalgebra::Point2;
 use thiserror::Error;
 
 use crate::GrayImage;
-use crate::chessboard::{apply, fit_homography};
+use crate::geometry::{apply, view_homography};
 
 /// The exported dictionaries (see the module documentation).
 const DICTIONARY_DATA: &str = include_str!("../data/aruco_dictionaries.txt");
@@ -252,7 +252,7 @@ pub fn read_marker(
         Point2::new(span, span),
         Point2::new(0.0, span),
     ];
-    let map = fit_homography(&square, corners)?;
+    let map = view_homography(&square, corners)?;
     let mut values = Vec::with_capacity((cells * cells) as usize);
     for row in 0..cells {
         for column in 0..cells {
@@ -437,7 +437,7 @@ mod tests {
                     Point2::new(cells, cells),
                     Point2::new(0.0, cells),
                 ];
-                let map = fit_homography(&square, &quad).unwrap();
+                let map = view_homography(&square, &quad).unwrap();
                 let mut image = GrayImage::new(180, 160, vec![0.8; 180 * 160]);
                 draw_marker(&mut image, &dictionary, id, &map);
                 for value in &mut image.pixels {

@@ -33,7 +33,8 @@ use thiserror::Error;
 use crate::GrayImage;
 use crate::aruco::{ArucoError, BORDER_CELLS, Dictionary, DictionaryName};
 use crate::aruco_detect::{DetectedMarker, detect_markers};
-use crate::chessboard::{apply, fit_homography, refine_corner};
+use crate::chessboard::refine_corner;
+use crate::geometry::{apply, view_homography};
 
 /// Largest distance between a marker corner and where the homography of both markers around
 /// a chessboard corner puts it, as a fraction of the marker's side in the image: farther, the
@@ -349,7 +350,7 @@ fn interpolate_corner(
         in_image.extend(marker.corners);
         marker_side_px = marker_side_px.min(marker.shortest_side_px());
     }
-    let map = fit_homography(&on_board, &in_image)?;
+    let map = view_homography(&on_board, &in_image)?;
     let tolerance = (MAX_PAIR_FIT_FRACTION * marker_side_px).max(MIN_PAIR_FIT_TOLERANCE_PX);
     for (b, i) in on_board.iter().zip(&in_image) {
         if (apply(&map, *b)? - i).norm() > tolerance {

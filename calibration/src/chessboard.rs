@@ -66,10 +66,11 @@ use std::f64::consts::{PI, TAU};
 use std::fmt;
 use std::str::FromStr;
 
-use nalgebra::{Matrix3, Point2, Point3, SMatrix, Vector2, Vector3};
+use nalgebra::{Matrix3, Point2, Point3, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::GrayImage;
+use crate::geometry::{apply, view_homography};
 use crate::image::gaussian_blur;
 use crate::stats::upper_median;
 
@@ -1241,7 +1242,7 @@ impl<'a> GridDetector<'a> {
         // Four points fit a homography exactly, noise and all: with so few, an affine map
         // predicts better.
         let map = (grid_points.len() >= 5)
-            .then(|| fit_homography(&grid_points, &image_points))
+            .then(|| view_homography(&grid_points, &image_points))
             .flatten()
             .or_else(|| fit_affine(&grid_points, &image_points))?;
         let at = |i: f64, j: f64| apply(&map, Point2::new(i, j));
@@ -1271,7 +1272,7 @@ impl<'a> GridDetector<'a> {
                 )
             })
             .unzip();
-        let Some(map) = fit_homography(&cells, &positions) else {
+        let Some(map) = view_homography(&cells, &positions) else {
             return false;
         };
         let margin = CANDIDATE_BORDER_PX as f64;
@@ -1489,74 +1490,6 @@ fn orient(
     } else {
         orientation
     })
-}
-
-/// Applies a projective map to a point; `None` at or beyond the line at infinity.
-pub(crate) fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
-    let mapped = map * Vector3::new(point.x, point.y, 1.0);
-    (mapped.z.abs() > 1e-12).then(|| Point2::new(mapped.x / mapped.z, mapped.y / mapped.z))
-}
-
-/// Smallest ratio of the DLT system's second-smallest to largest eigenvalue: below, the
-/// points are nearly collinear and the homography is not determined.
-const HOMOGRAPHY_MIN_CONDITION: f64 = 1e-9;
-
-/// Least-squares homography (normalised DLT) from `from` to `to`; `None` with fewer than
-/// four points or a degenerate configuration. (The ArUco reader maps a marker's four corners
-/// with it; grid prediction asks for five or more, see [`GridDetector::predict`].)
-pub(crate) fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    if from.len() < 4 || from.len() != to.len() {
-        return None;
-    }
-    let count = to.len() as f64;
-    let centroid = to.iter().map(|p| p.coords).sum::<Vector2<f64>>() / count;
-    let mean_distance = to.iter().map(|p| (p.coords - centroid).norm()).sum::<f64>() / count;
-    if mean_distance <= 0.0 {
-        return None;
-    }
-    let scale = std::f64::consts::SQRT_2 / mean_distance;
-    let mut normal = SMatrix::<f64, 9, 9>::zeros();
-    for (g, p) in from.iter().zip(to) {
-        let (x, y) = (g.x, g.y);
-        let u = (p.x - centroid.x) * scale;
-        let v = (p.y - centroid.y) * scale;
-        let rows = [
-            [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u],
-            [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v],
-        ];
-        for row in rows {
-            let row = SMatrix::<f64, 9, 1>::from_column_slice(&row);
-            normal += row * row.transpose();
-        }
-    }
-    let eigen = normal.symmetric_eigen();
-    let mut order: Vec<usize> = (0..9).collect();
-    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
-    let largest = eigen.eigenvalues[order[8]];
-    if eigen.eigenvalues[order[1]] < HOMOGRAPHY_MIN_CONDITION * largest {
-        return None;
-    }
-    let h = eigen.eigenvectors.column(order[0]);
-    let normalised = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
-    let denormalise = Matrix3::new(
-        1.0 / scale,
-        0.0,
-        centroid.x,
-        0.0,
-        1.0 / scale,
-        centroid.y,
-        0.0,
-        0.0,
-        1.0,
-    );
-    let map = denormalise * normalised;
-    // All fitted points must lie on one side of the line at infinity, as a real view's do.
-    let sides: Vec<f64> = from
-        .iter()
-        .map(|g| (map * Vector3::new(g.x, g.y, 1.0)).z)
-        .collect();
-    let consistent = sides.iter().all(|&w| w > 0.0) || sides.iter().all(|&w| w < 0.0);
-    consistent.then_some(map)
 }
 
 /// Least-squares affine map from `from` to `to`; `None` with fewer than three points or when

@@ -17,6 +17,7 @@
 //! targets.
 
 use crate::camera::{CameraModel, Distortion, Intrinsics};
+use crate::geometry::{homography, smallest_singular_vector};
 use crate::lm::{self, LeastSquaresProblem, LmOptions, difference_step};
 use crate::stats::upper_median;
 use nalgebra::{
@@ -387,12 +388,12 @@ pub fn estimate_board_pose(
 ) -> Result<(Isometry3<f64>, f64), CalibrationError> {
     check_board(board_points)?;
     check_view(0, image_points, board_points.len())?;
-    let board_xy: Vec<Vector2<f64>> = board_points.iter().map(|p| p.xy().coords).collect();
-    let normalised: Vec<Vector2<f64>> = image_points
+    let board_xy: Vec<Point2<f64>> = board_points.iter().map(|p| p.xy()).collect();
+    let normalised: Vec<Point2<f64>> = image_points
         .iter()
         .map(|pixel| {
             let ray = model.ray(pixel);
-            Vector2::new(ray.x / ray.z, ray.y / ray.z)
+            Point2::new(ray.x / ray.z, ray.y / ray.z)
         })
         .collect();
     let homography = homography(&board_xy, &normalised).ok_or_else(|| {
@@ -498,11 +499,11 @@ fn initial_calibration(
     let centre = Vector2::new(width as f64 - 1.0, height as f64 - 1.0) / 2.0;
     let mut conditioned_homographies = Vec::with_capacity(views.len());
     for (view, seen) in views.iter().enumerate() {
-        let board_xy: Vec<Vector2<f64>> = seen.board_points.iter().map(|p| p.xy().coords).collect();
-        let conditioned: Vec<Vector2<f64>> = seen
+        let board_xy: Vec<Point2<f64>> = seen.board_points.iter().map(|p| p.xy()).collect();
+        let conditioned: Vec<Point2<f64>> = seen
             .image_points
             .iter()
-            .map(|p| (p.coords - centre) / scale)
+            .map(|p| Point2::from((p.coords - centre) / scale))
             .collect();
         let h = homography(&board_xy, &conditioned).ok_or_else(|| {
             CalibrationError::Degenerate(format!(
@@ -563,114 +564,9 @@ fn check_normal_spread(poses: &[Isometry3<f64>]) -> Result<(), CalibrationError>
     Ok(())
 }
 
-/// Similarity that moves points' centroid to 0 and their mean distance to √2 (Hartley).
-fn normalising_transform(points: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    let n = points.len() as f64;
-    let centroid = points.iter().sum::<Vector2<f64>>() / n;
-    let mean_distance = points.iter().map(|p| (p - centroid).norm()).sum::<f64>() / n;
-    if !(mean_distance.is_finite() && mean_distance > 0.0) {
-        return None;
-    }
-    let s = std::f64::consts::SQRT_2 / mean_distance;
-    Some(Matrix3::new(
-        s,
-        0.0,
-        -s * centroid.x,
-        0.0,
-        s,
-        -s * centroid.y,
-        0.0,
-        0.0,
-        1.0,
-    ))
-}
-
-/// Homography `dst ~ H·src` by the normalised DLT; `None` for point sets that do not fix one.
-pub(crate) fn homography(src: &[Vector2<f64>], dst: &[Vector2<f64>]) -> Option<Matrix3<f64>> {
-    let t_src = normalising_transform(src)?;
-    let t_dst = normalising_transform(dst)?;
-    let mut a = DMatrix::zeros(2 * src.len(), 9);
-    for (i, (s, d)) in src.iter().zip(dst).enumerate() {
-        let s = t_src * s.push(1.0);
-        let d = t_dst * d.push(1.0);
-        let (x, y) = (s.x / s.z, s.y / s.z);
-        let (u, v) = (d.x / d.z, d.y / d.z);
-        let row = 2 * i;
-        for (j, value) in [-x, -y, -1.0, 0.0, 0.0, 0.0, u * x, u * y, u]
-            .into_iter()
-            .enumerate()
-        {
-            a[(row, j)] = value;
-        }
-        for (j, value) in [0.0, 0.0, 0.0, -x, -y, -1.0, v * x, v * y, v]
-            .into_iter()
-            .enumerate()
-        {
-            a[(row + 1, j)] = value;
-        }
-    }
-    let h = smallest_singular_vector(&a, HOMOGRAPHY_RANK_TOLERANCE)?;
-    let normalised = Matrix3::from_row_slice(h.as_slice());
-    let t_dst_inverse = t_dst.try_inverse()?;
-    let homography = t_dst_inverse * normalised * t_src;
-    homography
-        .iter()
-        .all(|v| v.is_finite())
-        .then_some(homography)
-}
-
-/// A second null direction below this (relative to the largest singular value) means the
-/// points fix no unique homography (all collinear, say).
-const HOMOGRAPHY_RANK_TOLERANCE: f64 = 1e-10;
-
 /// A second null direction of Zhang's system below this (relative) means the views repeat
 /// each other's constraints: parallel boards.
 const ZHANG_RANK_TOLERANCE: f64 = 1e-10;
-
-/// The right singular vector of the smallest singular value, or `None` if the second smallest
-/// is also below `tolerance` × the largest (a null space of more than one dimension).
-fn smallest_singular_vector(a: &DMatrix<f64>, tolerance: f64) -> Option<DVector<f64>> {
-    let n = a.ncols();
-    if a.nrows() < n - 1 {
-        return None;
-    }
-    let svd = a.clone().svd(false, true);
-    let v_t = svd.v_t?;
-    let values = &svd.singular_values;
-    if values.len() < n {
-        // Fewer equations than unknowns: the missing singular values are zero, so the smallest
-        // of those computed is the second-smallest overall.
-        let smallest = values.min();
-        return (smallest >= tolerance * values.max()).then(|| null_vector(&v_t))?;
-    }
-    let mut order: Vec<usize> = (0..n).collect();
-    order.sort_by(|&i, &j| values[i].total_cmp(&values[j]));
-    let largest = values[order[n - 1]];
-    if !(largest.is_finite() && largest > 0.0) || values[order[1]] < tolerance * largest {
-        return None;
-    }
-    Some(v_t.row(order[0]).transpose())
-}
-
-/// The unit vector orthogonal to every row of a (n−1) × n `v_t`: the missing null direction.
-fn null_vector(v_t: &DMatrix<f64>) -> Option<DVector<f64>> {
-    let n = v_t.ncols();
-    let mut projector = DMatrix::<f64>::identity(n, n);
-    for row in v_t.row_iter() {
-        let r = row.transpose();
-        projector -= &r * r.transpose();
-    }
-    // Any column of the projector onto the null space is along the null vector; take the largest.
-    let best = (0..n).max_by(|&i, &j| {
-        projector
-            .column(i)
-            .norm()
-            .total_cmp(&projector.column(j).norm())
-    })?;
-    let column = projector.column(best).into_owned();
-    let norm = column.norm();
-    (norm > 0.0).then(|| column / norm)
-}
 
 /// Zhang's `v_ij` row for homography columns i and j (0-based).
 fn zhang_row(h: &Matrix3<f64>, i: usize, j: usize) -> [f64; 6] {

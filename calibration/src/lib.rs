@@ -16,6 +16,7 @@ pub mod camera;
 pub mod charuco;
 pub mod chessboard;
 pub mod file;
+pub mod geometry;
 pub mod image;
 pub mod intrinsics;
 pub mod lights;
