@@ -2191,154 +2191,111 @@ mod tests {
     /// Scenes per stress condition.
     const STRESS_SCENES: usize = 12;
 
-    /// The rendered stress test: random poses under each degradation, with the detection rate
-    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
-    /// bounds are what each condition must keep).
-    #[test]
-    fn stress_detection_rate_and_corner_error_per_condition() {
+    /// A condition on a one-square margin without a frame or clutter.
+    fn uncluttered(name: &'static str, tilt_deg: (f64, f64), look: Look) -> Condition {
+        Condition {
+            name,
+            tilt_deg,
+            look,
+            clutter: false,
+            border: (1.0, 0.0),
+        }
+    }
+
+    /// A condition among clutter, on a thin margin inside a frame.
+    fn cluttered(name: &'static str, tilt_deg: (f64, f64), look: Look) -> Condition {
+        Condition {
+            name,
+            tilt_deg,
+            look,
+            clutter: true,
+            border: (0.3, 0.3),
+        }
+    }
+
+    /// The stress conditions: (condition, least detection rate, largest RMS corner error px).
+    fn stress_conditions() -> [(Condition, f64, f64); 10] {
         let plain = Look {
             light_ratio: 1.0,
             ..Look::default()
         };
-        // (condition, least detection rate, largest RMS corner error px)
-        let conditions = [
+        let blurred = |blur_sigma_px| Look {
+            blur_sigma_px,
+            ..plain
+        };
+        let noisy = |noise_sigma| Look {
+            noise_sigma,
+            ..plain
+        };
+        [
+            (uncluttered("tilt 0-30°", (0.0, 30.0), plain), 1.0, 0.05),
+            (uncluttered("tilt 30-50°", (30.0, 50.0), plain), 1.0, 0.05),
+            (uncluttered("tilt 50-60°", (50.0, 60.0), plain), 0.9, 0.08),
             (
-                Condition {
-                    name: "tilt 0-30°",
-                    tilt_deg: (0.0, 30.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                1.0,
-                0.05,
-            ),
-            (
-                Condition {
-                    name: "tilt 30-50°",
-                    tilt_deg: (30.0, 50.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                1.0,
-                0.05,
-            ),
-            (
-                Condition {
-                    name: "tilt 50-60°",
-                    tilt_deg: (50.0, 60.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                0.9,
-                0.08,
-            ),
-            (
-                Condition {
-                    name: "blur σ 1.5 px",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        blur_sigma_px: 1.5,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("blur σ 1.5 px", (0.0, 40.0), blurred(1.5)),
                 1.0,
                 0.08,
             ),
             (
-                Condition {
-                    name: "blur σ 2.5 px",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        blur_sigma_px: 2.5,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("blur σ 2.5 px", (0.0, 40.0), blurred(2.5)),
                 0.9,
                 0.15,
             ),
             (
-                Condition {
-                    name: "noise σ 0.03",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        noise_sigma: 0.03,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("noise σ 0.03", (0.0, 40.0), noisy(0.03)),
                 1.0,
                 0.1,
             ),
             (
-                Condition {
-                    name: "noise σ 0.06",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        noise_sigma: 0.06,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("noise σ 0.06", (0.0, 40.0), noisy(0.06)),
                 0.9,
                 0.2,
             ),
             (
-                Condition {
-                    name: "light 4:1",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
+                uncluttered(
+                    "light 4:1",
+                    (0.0, 40.0),
+                    Look {
                         light_ratio: 4.0,
                         ..plain
                     },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                ),
                 1.0,
                 0.08,
             ),
             (
-                Condition {
-                    name: "clutter, thin margin, frame",
-                    tilt_deg: (0.0, 40.0),
-                    look: plain,
-                    clutter: true,
-                    border: (0.3, 0.3),
-                },
+                cluttered("clutter, thin margin, frame", (0.0, 40.0), plain),
                 1.0,
                 0.06,
             ),
             (
-                Condition {
-                    name: "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
-                    tilt_deg: (0.0, 45.0),
-                    look: Look {
+                cluttered(
+                    "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
+                    (0.0, 45.0),
+                    Look {
                         blur_sigma_px: 1.0,
                         noise_sigma: 0.02,
                         light_ratio: 3.0,
                         ..plain
                     },
-                    clutter: true,
-                    border: (0.3, 0.3),
-                },
+                ),
                 0.9,
                 0.15,
             ),
-        ];
+        ]
+    }
+
+    /// The rendered stress test: random poses under each degradation, with the detection rate
+    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
+    /// bounds are what each condition must keep).
+    #[test]
+    fn stress_detection_rate_and_corner_error_per_condition() {
         let mut failures = Vec::new();
         eprintln!(
             "{:<58} {:>8} {:>6} {:>9} {:>9}",
             "condition", "found", "wrong", "RMS px", "max px"
         );
-        for (seed, (condition, least_rate, largest_rms)) in conditions.iter().enumerate() {
+        for (seed, (condition, least_rate, largest_rms)) in stress_conditions().iter().enumerate() {
             let tally = run_condition(condition, STRESS_SCENES, seed as u64 + 1);
             eprintln!(
                 "{:<58} {:>3}/{:<4} {:>6} {:>9.4} {:>9.4}",

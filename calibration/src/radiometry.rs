@@ -25,7 +25,7 @@
 //! Values here are fractions of full scale (0–1) unless said otherwise; images are row-major.
 
 use crate::image::GrayImage;
-use crate::stats::upper_median_f32;
+use crate::stats::{upper_median, upper_median_f32};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
@@ -206,6 +206,50 @@ pub fn calibrate_response(
     black_level: f64,
     options: &ResponseOptions,
 ) -> Result<ResponseCalibration, RadiometryError> {
+    let (width, height) = check_series(series, black_level)?;
+    let groups = exposure_groups(series)?;
+    let averaged = average_groups(series, &groups, width, height);
+    let knots = options.knots.max(3);
+    let segments = knots - 1;
+    let (rows, coverage) =
+        ratio_equations(&averaged, width, height, black_level, options, segments);
+    if rows.len() < 4 * knots {
+        return Err(input(format!(
+            "the series gives only {} usable sample pairs (pixels neither black nor clipped in \
+             two consecutive exposures); image a scene with more mid-tones, or add exposures",
+            rows.len()
+        )));
+    }
+    let system = RatioSystem::new(&rows, &coverage, segments, options.smoothness);
+    let raw = system.robust_fit()?;
+    let inverse = normalised_inverse(&raw, segments)?;
+    let nonlinearity = inverse
+        .iter()
+        .enumerate()
+        .map(|(m, &g)| (g - m as f64 / segments as f64).abs())
+        .fold(0.0, f64::max);
+    let linear = nonlinearity < options.linear_tolerance;
+    let ratio_rms = ratio_rms(&rows, |u: f64| match linear {
+        true => u,
+        false => piecewise_linear(&inverse, u),
+    });
+    Ok(ResponseCalibration {
+        black_level,
+        inverse: if linear { Vec::new() } else { inverse },
+        nonlinearity,
+        linear_tolerance: options.linear_tolerance,
+        ratio_rms,
+        exposures: groups.len(),
+        equations: rows.len(),
+    })
+}
+
+/// The image size of a series, once it has three or more images of one size with positive
+/// exposures and the black level is plausible.
+fn check_series(
+    series: &[ExposureImage<'_>],
+    black_level: f64,
+) -> Result<(u32, u32), RadiometryError> {
     if series.len() < 3 {
         return Err(input(format!(
             "an exposure series needs at least 3 images at different exposures, got {}",
@@ -235,8 +279,14 @@ pub fn calibrate_response(
             )));
         }
     }
-    // Images at the same exposure are averaged: the fit's bias (noise in the codes bends the
-    // curve, as errors in the variables of any regression) falls with the noise's variance.
+    Ok((width, height))
+}
+
+/// The series' images grouped by exposure (equal within 0.1 %), in rising exposure: three or
+/// more groups, each at least 5 % above the one before.
+fn exposure_groups(
+    series: &[ExposureImage<'_>],
+) -> Result<Vec<(f64, Vec<usize>)>, RadiometryError> {
     let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
     for (i, shot) in series.iter().enumerate() {
         match groups
@@ -266,7 +316,19 @@ pub fn calibrate_response(
             )));
         }
     }
-    let averaged: Vec<(f64, Vec<f32>)> = groups
+    Ok(groups)
+}
+
+/// The mean image of each exposure group. Images at the same exposure are averaged: the fit's
+/// bias (noise in the codes bends the curve, as errors in the variables of any regression) falls
+/// with the noise's variance.
+fn average_groups(
+    series: &[ExposureImage<'_>],
+    groups: &[(f64, Vec<usize>)],
+    width: u32,
+    height: u32,
+) -> Vec<(f64, Vec<f32>)> {
+    groups
         .iter()
         .map(|(t, members)| {
             let mut mean = vec![0f32; width as usize * height as usize];
@@ -277,22 +339,32 @@ pub fn calibrate_response(
             }
             (*t, mean)
         })
-        .collect();
-    let knots = options.knots.max(3);
-    let segments = knots - 1;
+        .collect()
+}
+
+/// One ratio equation g(u_a)·r − g(u_b) = 0: the codes (fraction of the range above black) of
+/// one pixel at exposures a < b, and r = t_b / t_a.
+type RatioRow = (f64, f64, f64);
+
+/// The ratio equations of pixels on an even grid (about `options.max_pixels` of them) for
+/// exposures one and two steps apart, leaving out codes below the floor or above the clip, with
+/// the coverage of each knot (the hat weights of the codes that reach it).
+fn ratio_equations(
+    averaged: &[(f64, Vec<f32>)],
+    width: u32,
+    height: u32,
+    black_level: f64,
+    options: &ResponseOptions,
+    segments: usize,
+) -> (Vec<RatioRow>, Vec<f64>) {
     let span = 1.0 - black_level;
     let pixels = width as usize * height as usize;
     let stride = ((pixels as f64 / options.max_pixels.max(1) as f64)
         .sqrt()
         .ceil() as usize)
         .max(1);
-
-    // Ratio equations g(u_a)·r − g(u_b) = 0, r = t_b / t_a, for exposures a < b one and two
-    // steps apart. They fix the curve's shape but not its scale, which is pinned at the best
-    // covered knot of the upper half (g there = 1, rescaled to g(1) = 1 at the end): pinning
-    // g(1) itself would let a code range the scene never reaches bend the whole curve.
-    let mut rows: Vec<(f64, f64, f64)> = Vec::new();
-    let mut coverage = vec![0.0f64; knots];
+    let mut rows: Vec<RatioRow> = Vec::new();
+    let mut coverage = vec![0.0f64; segments + 1];
     for y in (stride / 2..height as usize).step_by(stride) {
         for x in (stride / 2..width as usize).step_by(stride) {
             let i = y * width as usize + x;
@@ -314,27 +386,92 @@ pub fn calibrate_response(
             }
         }
     }
-    if rows.len() < 4 * knots {
-        return Err(input(format!(
-            "the series gives only {} usable sample pairs (pixels neither black nor clipped in \
-             two consecutive exposures); image a scene with more mid-tones, or add exposures",
-            rows.len()
-        )));
+    (rows, coverage)
+}
+
+/// The ratio equations as a linear least-squares problem in the curve's knot values. They fix
+/// the curve's shape but not its scale, which is pinned at the best covered knot of the upper
+/// half (g there = 1, rescaled to g(1) = 1 at the end): pinning g(1) itself would let a code
+/// range the scene never reaches bend the whole curve. g(0) is pinned at 0.
+struct RatioSystem<'a> {
+    rows: &'a [RatioRow],
+    segments: usize,
+    /// The knot whose value is pinned at 1.
+    pinned: usize,
+    /// √weight of the curvature penalty, scaled to the data so its weight does not depend on
+    /// the pixel count.
+    penalty: f64,
+}
+
+impl<'a> RatioSystem<'a> {
+    fn new(rows: &'a [RatioRow], coverage: &[f64], segments: usize, smoothness: f64) -> Self {
+        let pinned = (segments / 2..segments)
+            .max_by(|&a, &b| coverage[a].total_cmp(&coverage[b]))
+            .unwrap_or(segments - 1);
+        Self {
+            rows,
+            segments,
+            pinned,
+            penalty: (smoothness * rows.len() as f64 / segments as f64).sqrt(),
+        }
     }
-    let pinned = (segments / 2..segments)
-        .max_by(|&a, &b| coverage[a].total_cmp(&coverage[b]))
-        .unwrap_or(segments - 1);
-    let fixed = [(0usize, 0.0f64), (pinned, 1.0)];
-    let column = |knot: usize| -> Option<usize> {
+
+    /// The pinned knots and their values.
+    fn fixed(&self) -> [(usize, f64); 2] {
+        [(0, 0.0), (self.pinned, 1.0)]
+    }
+
+    /// The unknown's column of a knot; `None` for the pinned ones.
+    fn column(&self, knot: usize) -> Option<usize> {
         match knot {
             0 => None,
-            k if k == pinned => None,
-            k if k < pinned => Some(k - 1),
+            k if k == self.pinned => None,
+            k if k < self.pinned => Some(k - 1),
             k => Some(k - 2),
         }
-    };
-    let penalty = (options.smoothness * rows.len() as f64 / segments as f64).sqrt();
-    let solve = |weight: &dyn Fn(f64, f64, f64) -> f64| -> Option<Vec<f64>> {
+    }
+
+    /// Two passes. First, weights from the codes; second, from the light the first pass gives
+    /// them (shot noise grows as √light plus a read-noise floor, and an encoded code can stand
+    /// for very little light), without the rows the first pass puts beyond 4σ.
+    fn robust_fit(&self) -> Result<Vec<f64>, RadiometryError> {
+        let gaps =
+            || input("the exposure series does not constrain the response: its codes leave gaps");
+        let first = self
+            .solve(&|_, ub, _| 1.0 / ub.max(0.01).sqrt())
+            .ok_or_else(gaps)?;
+        let sigma = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
+            let (ga, gb) = (
+                piecewise_linear(curve, ua).max(0.0),
+                piecewise_linear(curve, ub).max(0.0),
+            );
+            (ratio * ratio * (ga + NOISE_FLOOR) + gb + NOISE_FLOOR).sqrt()
+        };
+        let residual = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
+            (piecewise_linear(curve, ua) * ratio - piecewise_linear(curve, ub))
+                / sigma(curve, ua, ub, ratio)
+        };
+        let absolute: Vec<f64> = self
+            .rows
+            .iter()
+            .map(|&(ua, ub, ratio)| residual(&first, ua, ub, ratio).abs())
+            .collect();
+        let scale = (upper_median(absolute) * 1.4826).max(1e-12);
+        self.solve(
+            &|ua, ub, ratio| match residual(&first, ua, ub, ratio).abs() > 4.0 * scale {
+                true => 0.0,
+                false => 1.0 / sigma(&first, ua, ub, ratio),
+            },
+        )
+        .ok_or_else(gaps)
+    }
+
+    /// The knot values minimising the weighted ratio equations plus the curvature penalty
+    /// (which, where the scene has no codes, continues the curve linearly); `None` when the
+    /// equations leave the curve undetermined.
+    fn solve(&self, weight: &dyn Fn(f64, f64, f64) -> f64) -> Option<Vec<f64>> {
+        let segments = self.segments;
+        let fixed = self.fixed();
         let unknowns = segments - 1;
         let mut normal = DMatrix::<f64>::zeros(unknowns, unknowns);
         let mut rhs = DVector::<f64>::zeros(unknowns);
@@ -346,16 +483,16 @@ pub fn calibrate_response(
                 }
             }
             for &(k1, w1) in coefficients {
-                let Some(c1) = column(k1) else { continue };
+                let Some(c1) = self.column(k1) else { continue };
                 rhs[c1] += w1 * target;
                 for &(k2, w2) in coefficients {
-                    if let Some(c2) = column(k2) {
+                    if let Some(c2) = self.column(k2) {
                         normal[(c1, c2)] += w1 * w2;
                     }
                 }
             }
         };
-        for &(ua, ub, ratio) in &rows {
+        for &(ua, ub, ratio) in self.rows {
             let weight = weight(ua, ub, ratio);
             if weight == 0.0 {
                 continue;
@@ -369,8 +506,7 @@ pub fn calibrate_response(
                 (b1, -wb1 * weight),
             ]);
         }
-        // Curvature penalty, scaled to the data so its weight does not depend on the pixel
-        // count; where the scene has no codes it continues the curve linearly.
+        let penalty = self.penalty;
         for m in 1..segments {
             add_row(&[(m - 1, penalty), (m, -2.0 * penalty), (m + 1, penalty)]);
         }
@@ -380,47 +516,19 @@ pub fn calibrate_response(
             .map(|c| c.solve(&rhs))
             .or_else(|| normal.lu().solve(&rhs))?;
         Some(
-            (0..knots)
-                .map(|k| match column(k) {
+            (0..=segments)
+                .map(|k| match self.column(k) {
                     Some(c) => solution[c],
                     None => fixed.iter().find(|(f, _)| *f == k).map_or(0.0, |f| f.1),
                 })
                 .collect(),
         )
-    };
-    let gaps =
-        || input("the exposure series does not constrain the response: its codes leave gaps");
-    // First pass: weights from the codes; second: from the light the first pass gives them
-    // (shot noise grows as √light plus a read-noise floor, and an encoded code can stand for
-    // very little light), without the rows the first pass puts beyond 4σ.
-    let first = solve(&|_, ub, _| 1.0 / ub.max(0.01).sqrt()).ok_or_else(gaps)?;
-    let sigma = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
-        let (ga, gb) = (
-            piecewise_linear(curve, ua).max(0.0),
-            piecewise_linear(curve, ub).max(0.0),
-        );
-        (ratio * ratio * (ga + NOISE_FLOOR) + gb + NOISE_FLOOR).sqrt()
-    };
-    let residual = |curve: &[f64], ua: f64, ub: f64, ratio: f64| {
-        (piecewise_linear(curve, ua) * ratio - piecewise_linear(curve, ub))
-            / sigma(curve, ua, ub, ratio)
-    };
-    let scale = {
-        let mut r: Vec<f64> = rows
-            .iter()
-            .map(|&(ua, ub, ratio)| residual(&first, ua, ub, ratio).abs())
-            .collect();
-        let mid = r.len() / 2;
-        r.select_nth_unstable_by(mid, f64::total_cmp);
-        (r[mid] * 1.4826).max(1e-12)
-    };
-    let raw = solve(
-        &|ua, ub, ratio| match residual(&first, ua, ub, ratio).abs() > 4.0 * scale {
-            true => 0.0,
-            false => 1.0 / sigma(&first, ua, ub, ratio),
-        },
-    )
-    .ok_or_else(gaps)?;
+    }
+}
+
+/// The fitted knot values scaled to g(1) = 1 and made non-decreasing (a dip of up to 0.01 is
+/// noise); an error where the curve does not rise or falls by more.
+fn normalised_inverse(raw: &[f64], segments: usize) -> Result<Vec<f64>, RadiometryError> {
     let top = raw[segments];
     if !(top.is_finite() && top > 0.0) {
         return Err(input(
@@ -429,7 +537,7 @@ pub fn calibrate_response(
         ));
     }
     let mut inverse: Vec<f64> = raw.iter().map(|g| g / top).collect();
-    if let Some(m) = (1..knots).find(|&m| inverse[m] < inverse[m - 1] - 0.01) {
+    if let Some(m) = (1..=segments).find(|&m| inverse[m] < inverse[m - 1] - 0.01) {
         return Err(input(format!(
             "the fitted response falls between codes {:.3} and {:.3}: the scene or its lighting \
              changed during the series, or the exposures are not the ones given",
@@ -437,35 +545,21 @@ pub fn calibrate_response(
             m as f64 / segments as f64
         )));
     }
-    for m in 1..knots {
+    for m in 1..=segments {
         inverse[m] = inverse[m].max(inverse[m - 1]);
     }
-    let nonlinearity = inverse
-        .iter()
-        .enumerate()
-        .map(|(m, &g)| (g - m as f64 / segments as f64).abs())
-        .fold(0.0, f64::max);
-    let linear = nonlinearity < options.linear_tolerance;
-    let curve = |u: f64| match linear {
-        true => u,
-        false => piecewise_linear(&inverse, u),
-    };
+    Ok(inverse)
+}
+
+/// RMS relative error of the ratio equations under `curve`, over the rows whose brighter code
+/// is above 0.02 (below, the ratio is noise).
+fn ratio_rms(rows: &[RatioRow], curve: impl Fn(f64) -> f64) -> f64 {
     let ratio_errors: Vec<f64> = rows
         .iter()
         .filter(|(_, ub, _)| *ub > 0.02)
         .map(|&(ua, ub, ratio)| curve(ua) * ratio / curve(ub) - 1.0)
         .collect();
-    let ratio_rms =
-        (ratio_errors.iter().map(|e| e * e).sum::<f64>() / ratio_errors.len().max(1) as f64).sqrt();
-    Ok(ResponseCalibration {
-        black_level,
-        inverse: if linear { Vec::new() } else { inverse },
-        nonlinearity,
-        linear_tolerance: options.linear_tolerance,
-        ratio_rms,
-        exposures: groups.len(),
-        equations: rows.len(),
-    })
+    (ratio_errors.iter().map(|e| e * e).sum::<f64>() / ratio_errors.len().max(1) as f64).sqrt()
 }
 
 /// The flat-field: the relative sensitivity of each pixel (lens vignetting, pixel-response

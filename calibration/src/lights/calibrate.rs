@@ -105,124 +105,32 @@ pub fn calibrate_lights(
     model: &CameraModel,
 ) -> Result<LightCalibrationReport, LightCalibrationError> {
     let light_count = check_capture_set(input)?;
+    let (chrome_spheres, mut observations) = observe_chrome(input, model, light_count)?;
     let needed = match input.kind {
         LightKind::Distant => 1,
         LightKind::Near => 2,
     };
-    let mut chrome_spheres = Vec::with_capacity(input.chrome.len());
-    let mut rays: Vec<Vec<Ray>> = vec![Vec::new(); light_count];
-    // Per light: (chrome position, highlight pixel), for the reprojection refinement.
-    let mut highlights: Vec<Vec<(usize, Point2<f64>)>> = vec![Vec::new(); light_count];
-    let mut residuals: Vec<LightResidual> = (0..light_count)
-        .map(|_| LightResidual {
-            highlight_positions: Vec::new(),
-            missing_positions: Vec::new(),
-            direction_spread_deg: None,
-            triangulation_rms_mm: None,
-            reprojection_rms_px: None,
-        })
-        .collect();
-    for (position, capture) in input.chrome.iter().enumerate() {
-        let silhouette_image = CaptureImage::ChromeSilhouette { position };
-        let sphere = silhouette_of(
-            capture.silhouette.as_ref(),
-            &capture.light_images,
-            model,
-            input.chrome_radius_mm,
-        )
-        .map_err(|e| e.in_image(silhouette_image))?;
-        let disc = Disc::new(model, &sphere, RIM_MARGIN_PX);
-        for (light, image) in capture.light_images.iter().enumerate() {
-            match highlight_in_disc(image, &disc) {
-                Ok(pixel) => {
-                    rays[light].push(reflected_ray(model, &sphere, &pixel));
-                    highlights[light].push((position, pixel));
-                    residuals[light].highlight_positions.push(position);
-                }
-                Err(LightCalibrationError::NoHighlight { .. }) => {
-                    residuals[light].missing_positions.push(position);
-                }
-                Err(e) => return Err(e.in_image(CaptureImage::ChromeLight { position, light })),
-            }
-        }
-        chrome_spheres.push(sphere);
-    }
     let mut lights = Vec::with_capacity(light_count);
-    for (light, ((light_rays, residual), light_highlights)) in
-        rays.iter().zip(&mut residuals).zip(&highlights).enumerate()
-    {
-        if light_rays.len() < needed {
+    for (light, observed) in observations.iter_mut().enumerate() {
+        if observed.rays.len() < needed {
             return Err(LightCalibrationError::HighlightMissing {
                 light,
-                missing: residual.missing_positions.clone(),
+                missing: observed.residual.missing_positions.clone(),
                 needed,
             });
         }
         lights.push(match input.kind {
-            LightKind::Distant => {
-                let sum: Vector3<f64> = light_rays.iter().map(|(_, d)| d.into_inner()).sum();
-                let direction = Unit::new_normalize(sum);
-                if light_rays.len() > 1 {
-                    residual.direction_spread_deg = light_rays
-                        .iter()
-                        .map(|(_, d)| d.angle(&direction).to_degrees())
-                        .reduce(f64::max);
-                }
-                CalibratedLight {
-                    direction: direction.into_inner(),
-                    position_mm: None,
-                    axis: None,
-                    intensity: 1.0,
-                    intensity_rgb: None,
-                }
-            }
-            LightKind::Near => {
-                let (start, rms) = triangulate(light_rays).map_err(|e| e.for_light(light))?;
-                residual.triangulation_rms_mm = Some(rms);
-                let observed: Vec<(SphereFit, Point2<f64>)> = light_highlights
-                    .iter()
-                    .map(|&(position, pixel)| (chrome_spheres[position], pixel))
-                    .collect();
-                let (position, reprojection) =
-                    refine_near_light(model, &observed, &start).map_err(|e| e.for_light(light))?;
-                residual.reprojection_rms_px = Some(reprojection);
-                let direction = (position - input.object_centre_mm).normalize();
-                CalibratedLight {
-                    direction,
-                    position_mm: Some(position),
-                    axis: Some(-direction),
-                    intensity: 1.0,
-                    intensity_rgb: None,
-                }
-            }
+            LightKind::Distant => distant_light(observed),
+            LightKind::Near => near_light(observed, &chrome_spheres, input, model)
+                .map_err(|e| e.for_light(light))?,
         });
     }
     let matte_sphere = match &input.matte {
-        Some(matte) => {
-            let sphere = silhouette_of(
-                matte.silhouette.as_ref(),
-                &matte.light_images,
-                model,
-                matte.radius_mm,
-            )
-            .map_err(|e| e.in_image(CaptureImage::MatteSilhouette))?;
-            let surface = LitSurface::from_sphere(model, &sphere);
-            let geometry = geometry_of(&lights, input);
-            let intensities = relative_intensities(
-                &matte.light_images,
-                &surface,
-                &geometry,
-                input.saturation_level,
-            )
-            .map_err(|e| e.in_image(CaptureImage::MatteImages))?;
-            for (light, intensity) in lights.iter_mut().zip(intensities) {
-                light.intensity = intensity;
-            }
-            Some(sphere)
-        }
+        Some(matte) => Some(measure_intensities(matte, &mut lights, input, model)?),
         None => None,
     };
-    let spreads: Vec<f64> = residuals
+    let per_light: Vec<LightResidual> = observations.into_iter().map(|o| o.residual).collect();
+    let spreads: Vec<f64> = per_light
         .iter()
         .filter_map(|r| r.direction_spread_deg)
         .collect();
@@ -237,8 +145,146 @@ pub fn calibrate_lights(
         chrome_spheres,
         intensities_measured: matte_sphere.is_some(),
         matte_sphere,
-        per_light: residuals,
+        per_light,
     })
+}
+
+/// What the chrome positions show of one light.
+struct LightObservations {
+    /// The reflected ray of each highlight.
+    rays: Vec<Ray>,
+    /// (chrome position, highlight pixel) of each highlight, for the reprojection refinement.
+    highlights: Vec<(usize, Point2<f64>)>,
+    /// The quality figures so far (positions with and without a highlight).
+    residual: LightResidual,
+}
+
+/// The chrome sphere at every position, and per light the highlights it shows there. A light
+/// without a highlight at a position is noted, not an error.
+fn observe_chrome(
+    input: &LightCaptureSet,
+    model: &CameraModel,
+    light_count: usize,
+) -> Result<(Vec<SphereFit>, Vec<LightObservations>), LightCalibrationError> {
+    let mut chrome_spheres = Vec::with_capacity(input.chrome.len());
+    let mut observations: Vec<LightObservations> = (0..light_count)
+        .map(|_| LightObservations {
+            rays: Vec::new(),
+            highlights: Vec::new(),
+            residual: LightResidual {
+                highlight_positions: Vec::new(),
+                missing_positions: Vec::new(),
+                direction_spread_deg: None,
+                triangulation_rms_mm: None,
+                reprojection_rms_px: None,
+            },
+        })
+        .collect();
+    for (position, capture) in input.chrome.iter().enumerate() {
+        let silhouette_image = CaptureImage::ChromeSilhouette { position };
+        let sphere = silhouette_of(
+            capture.silhouette.as_ref(),
+            &capture.light_images,
+            model,
+            input.chrome_radius_mm,
+        )
+        .map_err(|e| e.in_image(silhouette_image))?;
+        let disc = Disc::new(model, &sphere, RIM_MARGIN_PX);
+        for (light, image) in capture.light_images.iter().enumerate() {
+            let observed = &mut observations[light];
+            match highlight_in_disc(image, &disc) {
+                Ok(pixel) => {
+                    observed.rays.push(reflected_ray(model, &sphere, &pixel));
+                    observed.highlights.push((position, pixel));
+                    observed.residual.highlight_positions.push(position);
+                }
+                Err(LightCalibrationError::NoHighlight { .. }) => {
+                    observed.residual.missing_positions.push(position);
+                }
+                Err(e) => return Err(e.in_image(CaptureImage::ChromeLight { position, light })),
+            }
+        }
+        chrome_spheres.push(sphere);
+    }
+    Ok((chrome_spheres, observations))
+}
+
+/// A distant light: the mean of its reflected directions, with their spread where there are
+/// two or more.
+fn distant_light(observed: &mut LightObservations) -> CalibratedLight {
+    let rays = &observed.rays;
+    let sum: Vector3<f64> = rays.iter().map(|(_, d)| d.into_inner()).sum();
+    let direction = Unit::new_normalize(sum);
+    if rays.len() > 1 {
+        observed.residual.direction_spread_deg = rays
+            .iter()
+            .map(|(_, d)| d.angle(&direction).to_degrees())
+            .reduce(f64::max);
+    }
+    CalibratedLight {
+        direction: direction.into_inner(),
+        position_mm: None,
+        axis: None,
+        intensity: 1.0,
+        intensity_rgb: None,
+    }
+}
+
+/// A near light: the closest point of its reflected rays, refined by the highlights'
+/// reprojection error; pointing at the nominal object centre.
+fn near_light(
+    observed: &mut LightObservations,
+    chrome_spheres: &[SphereFit],
+    input: &LightCaptureSet,
+    model: &CameraModel,
+) -> Result<CalibratedLight, LightCalibrationError> {
+    let (start, rms) = triangulate(&observed.rays)?;
+    observed.residual.triangulation_rms_mm = Some(rms);
+    let highlights: Vec<(SphereFit, Point2<f64>)> = observed
+        .highlights
+        .iter()
+        .map(|&(position, pixel)| (chrome_spheres[position], pixel))
+        .collect();
+    let (position, reprojection) = refine_near_light(model, &highlights, &start)?;
+    observed.residual.reprojection_rms_px = Some(reprojection);
+    let direction = (position - input.object_centre_mm).normalize();
+    Ok(CalibratedLight {
+        direction,
+        position_mm: Some(position),
+        axis: Some(-direction),
+        intensity: 1.0,
+        intensity_rgb: None,
+    })
+}
+
+/// Sets each light's intensity from the matte sphere under the calibrated geometry; returns
+/// the located matte sphere.
+fn measure_intensities(
+    matte: &MatteCapture,
+    lights: &mut [CalibratedLight],
+    input: &LightCaptureSet,
+    model: &CameraModel,
+) -> Result<SphereFit, LightCalibrationError> {
+    let sphere = silhouette_of(
+        matte.silhouette.as_ref(),
+        &matte.light_images,
+        model,
+        matte.radius_mm,
+    )
+    .map_err(|e| e.in_image(CaptureImage::MatteSilhouette))?;
+    let surface = LitSurface::from_sphere(model, &sphere);
+    let geometry = geometry_of(lights, input);
+    let intensities = relative_intensities(
+        &matte.light_images,
+        &surface,
+        &geometry,
+        input.saturation_level,
+    )
+    .map_err(|e| e.in_image(CaptureImage::MatteImages))?;
+    for (light, intensity) in lights.iter_mut().zip(intensities) {
+        light.intensity = intensity;
+    }
+    Ok(sphere)
 }
 
 /// The number of lights, once the capture set is consistent.

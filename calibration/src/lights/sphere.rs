@@ -2,10 +2,10 @@
 //! `silhouette`), which fixes the centre exactly under perspective and lens distortion, and the
 //! disc of pixels inside it that highlights and shading samples are read from.
 
-use super::silhouette::{largest_blob, silhouette_edges};
+use super::silhouette::{Blob, largest_blob, silhouette_edges};
 use super::{LightCalibrationError, check_image_size};
 use crate::camera::CameraModel;
-use crate::image::{GrayImage, otsu};
+use crate::image::{GrayImage, OtsuClasses, otsu};
 use crate::stats::median;
 use nalgebra::{Matrix3, Point2, Point3, Unit, Vector3};
 
@@ -83,6 +83,42 @@ pub fn locate_sphere(
             "sphere radius {radius_mm} mm must be positive"
         )));
     }
+    let (classes, blob) = bright_blob(image)?;
+    let contrast = (classes.foreground_mean - classes.background_mean) as f32;
+    // Where a profile first leaves the background: well above its noise, but no higher than
+    // Otsu's threshold, which can lie inside a matte sphere's dim rim.
+    let departure = (classes.background_mean
+        + BACKGROUND_DEPARTURE_SIGMAS * classes.background_sigma)
+        .min(classes.threshold);
+    let edges = silhouette_edges(image, &blob, departure as f32, contrast);
+    if edges.len() < MIN_EDGE_POINTS {
+        return Err(LightCalibrationError::NoSphere {
+            reason: format!(
+                "only {} clean silhouette edge points ({MIN_EDGE_POINTS} needed)",
+                edges.len()
+            ),
+        });
+    }
+    let (cone, edge_points, rms_px) = fit_silhouette_cone(model, &edges)?;
+    let (axis, half_angle) = cone;
+    let centre_mm = Point3::from(axis.as_ref() * (radius_mm / half_angle.sin()));
+    let centre_px = model
+        .project(&centre_mm)
+        .ok_or_else(|| LightCalibrationError::NoSphere {
+            reason: "the fitted sphere lies behind the camera".into(),
+        })?;
+    Ok(SphereFit {
+        centre_mm,
+        radius_mm,
+        centre_px,
+        edge_points,
+        rms_px,
+    })
+}
+
+/// Otsu's classes of the image and the largest blob of its bright class, once the classes
+/// stand apart and the blob is large enough and clear of the image border.
+fn bright_blob(image: &GrayImage) -> Result<(OtsuClasses, Blob), LightCalibrationError> {
     let classes = otsu(image).ok_or_else(|| LightCalibrationError::NoSphere {
         reason: "the image is uniform".into(),
     })?;
@@ -117,31 +153,27 @@ pub fn locate_sphere(
             height: image.height,
         });
     }
-    let contrast = (classes.foreground_mean - classes.background_mean) as f32;
-    // Where a profile first leaves the background: well above its noise, but no higher than
-    // Otsu's threshold, which can lie inside a matte sphere's dim rim.
-    let departure = (classes.background_mean
-        + BACKGROUND_DEPARTURE_SIGMAS * classes.background_sigma)
-        .min(classes.threshold);
-    let edges = silhouette_edges(image, &blob, departure as f32, contrast);
-    if edges.len() < MIN_EDGE_POINTS {
-        return Err(LightCalibrationError::NoSphere {
-            reason: format!(
-                "only {} clean silhouette edge points ({MIN_EDGE_POINTS} needed)",
-                edges.len()
-            ),
-        });
-    }
-    let rays: Vec<Unit<Vector3<f64>>> = edges.iter().map(|p| model.ray(p)).collect();
-    let first = fit_cone(&rays).ok_or_else(|| LightCalibrationError::NoSphere {
+    Ok((classes, blob))
+}
+
+/// The silhouette cone through the edge points' rays, refitted once without the points beyond
+/// [`EDGE_OUTLIER_SIGMAS`] robust deviations; with the points kept and their RMS distance from
+/// the cone's image, px.
+fn fit_silhouette_cone(
+    model: &CameraModel,
+    edges: &[Point2<f64>],
+) -> Result<((Unit<Vector3<f64>>, f64), usize, f64), LightCalibrationError> {
+    let not_a_cone = || LightCalibrationError::NoSphere {
         reason: "the silhouette edge points do not form a cone".into(),
-    })?;
-    let residuals = cone_residuals_px(model, &first, &rays, &edges);
+    };
+    let rays: Vec<Unit<Vector3<f64>>> = edges.iter().map(|p| model.ray(p)).collect();
+    let first = fit_cone(&rays).ok_or_else(not_a_cone)?;
+    let residuals = cone_residuals_px(model, &first, &rays, edges);
     let sigma = 1.4826 * median(residuals.iter().map(|r| r.abs()).collect());
     let limit = (EDGE_OUTLIER_SIGMAS * sigma).max(EDGE_OUTLIER_FLOOR_PX);
     let (kept_rays, kept_edges): (Vec<_>, Vec<_>) = rays
         .iter()
-        .zip(&edges)
+        .zip(edges)
         .zip(&residuals)
         .filter(|(_, r)| r.abs() <= limit)
         .map(|((ray, edge), _)| (*ray, *edge))
@@ -155,9 +187,7 @@ pub fn locate_sphere(
             ),
         });
     }
-    let cone = fit_cone(&kept_rays).ok_or_else(|| LightCalibrationError::NoSphere {
-        reason: "the silhouette edge points do not form a cone".into(),
-    })?;
+    let cone = fit_cone(&kept_rays).ok_or_else(not_a_cone)?;
     let residuals = cone_residuals_px(model, &cone, &kept_rays, &kept_edges);
     let rms_px = (residuals.iter().map(|r| r * r).sum::<f64>() / residuals.len() as f64).sqrt();
     if rms_px > MAX_SPHERE_RMS_PX {
@@ -167,20 +197,7 @@ pub fn locate_sphere(
             ),
         });
     }
-    let (axis, half_angle) = cone;
-    let centre_mm = Point3::from(axis.as_ref() * (radius_mm / half_angle.sin()));
-    let centre_px = model
-        .project(&centre_mm)
-        .ok_or_else(|| LightCalibrationError::NoSphere {
-            reason: "the fitted sphere lies behind the camera".into(),
-        })?;
-    Ok(SphereFit {
-        centre_mm,
-        radius_mm,
-        centre_px,
-        edge_points: kept_rays.len(),
-        rms_px,
-    })
+    Ok((cone, kept_rays.len(), rms_px))
 }
 
 /// The cone through unit rays: least squares of r_i·w = 1, then c = w/|w| and the half-angle
