@@ -28,6 +28,9 @@ const EDGE_OUTLIER_FLOOR_PX: f64 = 0.1;
 /// A silhouette whose edge points miss the fitted cone by more than this RMS is not a sphere.
 const MAX_SPHERE_RMS_PX: f64 = 2.0;
 
+/// A circular cone with its apex at the camera centre: unit axis and half-angle, rad.
+type Cone = (Unit<Vector3<f64>>, f64);
+
 /// A sphere located in an image, exactly under perspective and distortion: the unit rays r_i
 /// through sub-pixel silhouette points satisfy r_i·c = cos α for the unit direction c of the
 /// centre and the cone's half-angle α, which is linear in w = c / cos α; the centre is then
@@ -48,7 +51,7 @@ pub struct SphereFit {
 
 impl SphereFit {
     /// Unit direction of the centre and the silhouette cone's half-angle, rad.
-    pub(super) fn cone(&self) -> (Unit<Vector3<f64>>, f64) {
+    pub(super) fn cone(&self) -> Cone {
         let distance = self.centre_mm.coords.norm();
         (
             Unit::new_normalize(self.centre_mm.coords),
@@ -162,7 +165,7 @@ fn bright_blob(image: &GrayImage) -> Result<(OtsuClasses, Blob), LightCalibratio
 fn fit_silhouette_cone(
     model: &CameraModel,
     edges: &[Point2<f64>],
-) -> Result<((Unit<Vector3<f64>>, f64), usize, f64), LightCalibrationError> {
+) -> Result<(Cone, usize, f64), LightCalibrationError> {
     let not_a_cone = || LightCalibrationError::NoSphere {
         reason: "the silhouette edge points do not form a cone".into(),
     };
@@ -202,7 +205,7 @@ fn fit_silhouette_cone(
 
 /// The cone through unit rays: least squares of r_i·w = 1, then c = w/|w| and the half-angle
 /// as the mean angle of the rays from c (better conditioned than acos(1/|w|) for narrow cones).
-fn fit_cone(rays: &[Unit<Vector3<f64>>]) -> Option<(Unit<Vector3<f64>>, f64)> {
+fn fit_cone(rays: &[Unit<Vector3<f64>>]) -> Option<Cone> {
     let mut normal = Matrix3::zeros();
     let mut rhs = Vector3::zeros();
     for ray in rays {
@@ -227,7 +230,7 @@ fn angle_between(a: &Unit<Vector3<f64>>, b: &Unit<Vector3<f64>>) -> f64 {
 /// is turned about the axis-ray plane onto the cone and projected.
 fn cone_residuals_px(
     model: &CameraModel,
-    (axis, half_angle): &(Unit<Vector3<f64>>, f64),
+    (axis, half_angle): &Cone,
     rays: &[Unit<Vector3<f64>>],
     edges: &[Point2<f64>],
 ) -> Vec<f64> {
