@@ -66,10 +66,13 @@ use std::f64::consts::{PI, TAU};
 use std::fmt;
 use std::str::FromStr;
 
-use nalgebra::{Matrix3, Point2, Point3, SMatrix, Vector2, Vector3};
+use nalgebra::{Matrix3, Point2, Point3, Vector2, Vector3};
 use thiserror::Error;
 
 use crate::GrayImage;
+use crate::geometry::{apply, view_homography};
+use crate::image::gaussian_blur;
+use crate::stats::upper_median;
 
 /// Fewest inner corners along either side of a pattern: below three, a side has no interior
 /// corner and the grid's spacing cannot be checked.
@@ -415,42 +418,6 @@ pub fn detect_chessboard(
             }
         }
     })
-}
-
-/// Separable Gaussian blur with the border clamped.
-fn gaussian_blur(image: &GrayImage, sigma_px: f64) -> GrayImage {
-    let radius = (3.0 * sigma_px).ceil() as isize;
-    let mut kernel: Vec<f32> = (-radius..=radius)
-        .map(|k| (-((k * k) as f64) / (2.0 * sigma_px * sigma_px)).exp() as f32)
-        .collect();
-    let total: f32 = kernel.iter().sum();
-    kernel.iter_mut().for_each(|k| *k /= total);
-
-    let (width, height) = (image.width as usize, image.height as usize);
-    let clamp = |value: isize, len: usize| value.clamp(0, len as isize - 1) as usize;
-    let mut horizontal = vec![0.0f32; width * height];
-    for y in 0..height {
-        let row = &image.pixels[y * width..(y + 1) * width];
-        for x in 0..width {
-            horizontal[y * width + x] = kernel
-                .iter()
-                .enumerate()
-                .map(|(k, weight)| weight * row[clamp(x as isize + k as isize - radius, width)])
-                .sum();
-        }
-    }
-    let mut blurred = vec![0.0f32; width * height];
-    for y in 0..height {
-        for (k, weight) in kernel.iter().enumerate() {
-            let source = clamp(y as isize + k as isize - radius, height);
-            let source_row = &horizontal[source * width..(source + 1) * width];
-            let target_row = &mut blurred[y * width..(y + 1) * width];
-            for (target, value) in target_row.iter_mut().zip(source_row) {
-                *target += weight * value;
-            }
-        }
-    }
-    GrayImage::new(image.width, image.height, blurred)
 }
 
 /// `√(−det H)` where the Hessian's determinant is negative (a saddle), else 0.
@@ -1275,7 +1242,7 @@ impl<'a> GridDetector<'a> {
         // Four points fit a homography exactly, noise and all: with so few, an affine map
         // predicts better.
         let map = (grid_points.len() >= 5)
-            .then(|| fit_homography(&grid_points, &image_points))
+            .then(|| view_homography(&grid_points, &image_points))
             .flatten()
             .or_else(|| fit_affine(&grid_points, &image_points))?;
         let at = |i: f64, j: f64| apply(&map, Point2::new(i, j));
@@ -1305,7 +1272,7 @@ impl<'a> GridDetector<'a> {
                 )
             })
             .unzip();
-        let Some(map) = fit_homography(&cells, &positions) else {
+        let Some(map) = view_homography(&cells, &positions) else {
             return false;
         };
         let margin = CANDIDATE_BORDER_PX as f64;
@@ -1478,9 +1445,8 @@ fn orient(
             contrasts.push(expected_sign * (anti_diagonal - diagonal));
         }
     }
-    let mut magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
-    magnitudes.sort_by(f64::total_cmp);
-    let undecided_below = PARITY_UNDECIDED_FRACTION * magnitudes[magnitudes.len() / 2];
+    let magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
+    let undecided_below = PARITY_UNDECIDED_FRACTION * upper_median(magnitudes);
     let agree = contrasts.iter().filter(|&&v| v > undecided_below).count();
     let disagree = contrasts.iter().filter(|&&v| v < -undecided_below).count();
     if 2 * (agree + disagree) < contrasts.len() {
@@ -1524,74 +1490,6 @@ fn orient(
     } else {
         orientation
     })
-}
-
-/// Applies a projective map to a point; `None` at or beyond the line at infinity.
-pub(crate) fn apply(map: &Matrix3<f64>, point: Point2<f64>) -> Option<Point2<f64>> {
-    let mapped = map * Vector3::new(point.x, point.y, 1.0);
-    (mapped.z.abs() > 1e-12).then(|| Point2::new(mapped.x / mapped.z, mapped.y / mapped.z))
-}
-
-/// Smallest ratio of the DLT system's second-smallest to largest eigenvalue: below, the
-/// points are nearly collinear and the homography is not determined.
-const HOMOGRAPHY_MIN_CONDITION: f64 = 1e-9;
-
-/// Least-squares homography (normalised DLT) from `from` to `to`; `None` with fewer than
-/// four points or a degenerate configuration. (The ArUco reader maps a marker's four corners
-/// with it; grid prediction asks for five or more, see [`GridDetector::predict`].)
-pub(crate) fn fit_homography(from: &[Point2<f64>], to: &[Point2<f64>]) -> Option<Matrix3<f64>> {
-    if from.len() < 4 || from.len() != to.len() {
-        return None;
-    }
-    let count = to.len() as f64;
-    let centroid = to.iter().map(|p| p.coords).sum::<Vector2<f64>>() / count;
-    let mean_distance = to.iter().map(|p| (p.coords - centroid).norm()).sum::<f64>() / count;
-    if mean_distance <= 0.0 {
-        return None;
-    }
-    let scale = std::f64::consts::SQRT_2 / mean_distance;
-    let mut normal = SMatrix::<f64, 9, 9>::zeros();
-    for (g, p) in from.iter().zip(to) {
-        let (x, y) = (g.x, g.y);
-        let u = (p.x - centroid.x) * scale;
-        let v = (p.y - centroid.y) * scale;
-        let rows = [
-            [x, y, 1.0, 0.0, 0.0, 0.0, -u * x, -u * y, -u],
-            [0.0, 0.0, 0.0, x, y, 1.0, -v * x, -v * y, -v],
-        ];
-        for row in rows {
-            let row = SMatrix::<f64, 9, 1>::from_column_slice(&row);
-            normal += row * row.transpose();
-        }
-    }
-    let eigen = normal.symmetric_eigen();
-    let mut order: Vec<usize> = (0..9).collect();
-    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
-    let largest = eigen.eigenvalues[order[8]];
-    if eigen.eigenvalues[order[1]] < HOMOGRAPHY_MIN_CONDITION * largest {
-        return None;
-    }
-    let h = eigen.eigenvectors.column(order[0]);
-    let normalised = Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], h[8]);
-    let denormalise = Matrix3::new(
-        1.0 / scale,
-        0.0,
-        centroid.x,
-        0.0,
-        1.0 / scale,
-        centroid.y,
-        0.0,
-        0.0,
-        1.0,
-    );
-    let map = denormalise * normalised;
-    // All fitted points must lie on one side of the line at infinity, as a real view's do.
-    let sides: Vec<f64> = from
-        .iter()
-        .map(|g| (map * Vector3::new(g.x, g.y, 1.0)).z)
-        .collect();
-    let consistent = sides.iter().all(|&w| w > 0.0) || sides.iter().all(|&w| w < 0.0);
-    consistent.then_some(map)
 }
 
 /// Least-squares affine map from `from` to `to`; `None` with fewer than three points or when
@@ -2293,154 +2191,111 @@ mod tests {
     /// Scenes per stress condition.
     const STRESS_SCENES: usize = 12;
 
-    /// The rendered stress test: random poses under each degradation, with the detection rate
-    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
-    /// bounds are what each condition must keep).
-    #[test]
-    fn stress_detection_rate_and_corner_error_per_condition() {
+    /// A condition on a one-square margin without a frame or clutter.
+    fn uncluttered(name: &'static str, tilt_deg: (f64, f64), look: Look) -> Condition {
+        Condition {
+            name,
+            tilt_deg,
+            look,
+            clutter: false,
+            border: (1.0, 0.0),
+        }
+    }
+
+    /// A condition among clutter, on a thin margin inside a frame.
+    fn cluttered(name: &'static str, tilt_deg: (f64, f64), look: Look) -> Condition {
+        Condition {
+            name,
+            tilt_deg,
+            look,
+            clutter: true,
+            border: (0.3, 0.3),
+        }
+    }
+
+    /// The stress conditions: (condition, least detection rate, largest RMS corner error px).
+    fn stress_conditions() -> [(Condition, f64, f64); 10] {
         let plain = Look {
             light_ratio: 1.0,
             ..Look::default()
         };
-        // (condition, least detection rate, largest RMS corner error px)
-        let conditions = [
+        let blurred = |blur_sigma_px| Look {
+            blur_sigma_px,
+            ..plain
+        };
+        let noisy = |noise_sigma| Look {
+            noise_sigma,
+            ..plain
+        };
+        [
+            (uncluttered("tilt 0-30°", (0.0, 30.0), plain), 1.0, 0.05),
+            (uncluttered("tilt 30-50°", (30.0, 50.0), plain), 1.0, 0.05),
+            (uncluttered("tilt 50-60°", (50.0, 60.0), plain), 0.9, 0.08),
             (
-                Condition {
-                    name: "tilt 0-30°",
-                    tilt_deg: (0.0, 30.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                1.0,
-                0.05,
-            ),
-            (
-                Condition {
-                    name: "tilt 30-50°",
-                    tilt_deg: (30.0, 50.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                1.0,
-                0.05,
-            ),
-            (
-                Condition {
-                    name: "tilt 50-60°",
-                    tilt_deg: (50.0, 60.0),
-                    look: plain,
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
-                0.9,
-                0.08,
-            ),
-            (
-                Condition {
-                    name: "blur σ 1.5 px",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        blur_sigma_px: 1.5,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("blur σ 1.5 px", (0.0, 40.0), blurred(1.5)),
                 1.0,
                 0.08,
             ),
             (
-                Condition {
-                    name: "blur σ 2.5 px",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        blur_sigma_px: 2.5,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("blur σ 2.5 px", (0.0, 40.0), blurred(2.5)),
                 0.9,
                 0.15,
             ),
             (
-                Condition {
-                    name: "noise σ 0.03",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        noise_sigma: 0.03,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("noise σ 0.03", (0.0, 40.0), noisy(0.03)),
                 1.0,
                 0.1,
             ),
             (
-                Condition {
-                    name: "noise σ 0.06",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
-                        noise_sigma: 0.06,
-                        ..plain
-                    },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                uncluttered("noise σ 0.06", (0.0, 40.0), noisy(0.06)),
                 0.9,
                 0.2,
             ),
             (
-                Condition {
-                    name: "light 4:1",
-                    tilt_deg: (0.0, 40.0),
-                    look: Look {
+                uncluttered(
+                    "light 4:1",
+                    (0.0, 40.0),
+                    Look {
                         light_ratio: 4.0,
                         ..plain
                     },
-                    clutter: false,
-                    border: (1.0, 0.0),
-                },
+                ),
                 1.0,
                 0.08,
             ),
             (
-                Condition {
-                    name: "clutter, thin margin, frame",
-                    tilt_deg: (0.0, 40.0),
-                    look: plain,
-                    clutter: true,
-                    border: (0.3, 0.3),
-                },
+                cluttered("clutter, thin margin, frame", (0.0, 40.0), plain),
                 1.0,
                 0.06,
             ),
             (
-                Condition {
-                    name: "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
-                    tilt_deg: (0.0, 45.0),
-                    look: Look {
+                cluttered(
+                    "all: tilt 0-45°, blur 1, noise 0.02, light 3:1, clutter",
+                    (0.0, 45.0),
+                    Look {
                         blur_sigma_px: 1.0,
                         noise_sigma: 0.02,
                         light_ratio: 3.0,
                         ..plain
                     },
-                    clutter: true,
-                    border: (0.3, 0.3),
-                },
+                ),
                 0.9,
                 0.15,
             ),
-        ];
+        ]
+    }
+
+    /// The rendered stress test: random poses under each degradation, with the detection rate
+    /// and the corner error against the rendering's truth (printed with `--nocapture`; the
+    /// bounds are what each condition must keep).
+    #[test]
+    fn stress_detection_rate_and_corner_error_per_condition() {
         let mut failures = Vec::new();
         eprintln!(
             "{:<58} {:>8} {:>6} {:>9} {:>9}",
             "condition", "found", "wrong", "RMS px", "max px"
         );
-        for (seed, (condition, least_rate, largest_rms)) in conditions.iter().enumerate() {
+        for (seed, (condition, least_rate, largest_rms)) in stress_conditions().iter().enumerate() {
             let tally = run_condition(condition, STRESS_SCENES, seed as u64 + 1);
             eprintln!(
                 "{:<58} {:>3}/{:<4} {:>6} {:>9.4} {:>9.4}",

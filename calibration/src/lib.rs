@@ -16,6 +16,7 @@ pub mod camera;
 pub mod charuco;
 pub mod chessboard;
 pub mod file;
+pub mod geometry;
 pub mod image;
 pub mod intrinsics;
 pub mod lights;
@@ -23,6 +24,7 @@ pub mod lm;
 pub mod quality;
 pub mod radiometry;
 pub mod scan_radiometry;
+pub mod stats;
 pub mod target;
 pub mod turntable;
 
