@@ -10,6 +10,7 @@
 
 use crate::config::{self, RigConfig, Severity};
 use crate::profile::{LightSelection, ScanProfile};
+use crate::store::parse_rfc3339;
 use anyhow::{Result, bail};
 use clap::Args;
 /// Free space on the file system of a path (the store measures it too, for its disk-full
@@ -19,7 +20,7 @@ use reconstruction::files::human_bytes;
 use std::fmt;
 use std::path::Path;
 use std::sync::mpsc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime};
 
 /// PNG compresses a 16-bit linear frame of an object on a dark background to about this share
 /// of its raw size (measured on simulated scans; real noise compresses worse, so it is generous).
@@ -578,92 +579,5 @@ pub fn calibration_age_check(created: &str, now: SystemTime) -> Check {
                 ),
             }
         }
-    }
-}
-
-/// Parses `YYYY-MM-DDTHH:MM:SS[.fraction](Z|±HH:MM)`.
-pub fn parse_rfc3339(text: &str) -> Option<SystemTime> {
-    let text = text.trim();
-    let number = |range: std::ops::Range<usize>| -> Option<i64> {
-        let part = text.get(range)?;
-        part.bytes()
-            .all(|b| b.is_ascii_digit())
-            .then(|| part.parse().ok())?
-    };
-    let (year, month, day) = (number(0..4)?, number(5..7)?, number(8..10)?);
-    let (hour, minute, second) = (number(11..13)?, number(14..16)?, number(17..19)?);
-    if text.get(4..5)? != "-"
-        || text.get(7..8)? != "-"
-        || !matches!(text.get(10..11)?, "T" | "t" | " ")
-    {
-        return None;
-    }
-    if !(1..=12).contains(&month)
-        || !(1..=31).contains(&day)
-        || hour > 23
-        || minute > 59
-        || second > 60
-    {
-        return None;
-    }
-    let mut rest = &text[19..];
-    let mut nanos = 0u32;
-    if let Some(fraction) = rest.strip_prefix('.') {
-        let digits = fraction.bytes().take_while(u8::is_ascii_digit).count();
-        let scaled = format!("{:0<9}", &fraction[..digits.min(9)]);
-        nanos = scaled.parse().ok()?;
-        rest = &fraction[digits..];
-    }
-    let offset_s = match rest {
-        "Z" | "z" => 0,
-        _ => {
-            let sign = match rest.get(0..1)? {
-                "+" => 1,
-                "-" => -1,
-                _ => return None,
-            };
-            let (h, m) = (
-                rest.get(1..3)?.parse::<i64>().ok()?,
-                rest.get(4..6)?.parse::<i64>().ok()?,
-            );
-            sign * (h * 3600 + m * 60)
-        }
-    };
-    let seconds =
-        days_from_civil(year, month, day) * 86_400 + hour * 3600 + minute * 60 + second - offset_s;
-    let seconds = u64::try_from(seconds).ok()?;
-    Some(UNIX_EPOCH + Duration::new(seconds, nanos))
-}
-
-/// Days since 1970-01-01 of a proleptic Gregorian date (Howard Hinnant's algorithm).
-fn days_from_civil(year: i64, month: i64, day: i64) -> i64 {
-    let year = if month <= 2 { year - 1 } else { year };
-    let era = year.div_euclid(400);
-    let year_of_era = year - era * 400;
-    let month_from_march = (month + 9) % 12;
-    let day_of_year = (153 * month_from_march + 2) / 5 + day - 1;
-    let day_of_era = year_of_era * 365 + year_of_era / 4 - year_of_era / 100 + day_of_year;
-    era * 146_097 + day_of_era - 719_468
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn rfc3339_times_parse_to_the_right_instant() {
-        let t = parse_rfc3339("2026-12-13T10:42:00.250Z").unwrap();
-        assert_eq!(
-            t.duration_since(UNIX_EPOCH).unwrap(),
-            Duration::from_millis(1_797_158_520_250)
-        );
-        // The same instant written in another zone.
-        assert_eq!(parse_rfc3339("2026-12-13T12:42:00.25+02:00"), Some(t));
-        // It round-trips through the store's writer.
-        let now = SystemTime::now();
-        let back = parse_rfc3339(&crate::store::rfc3339(now)).unwrap();
-        assert!(back <= now && now.duration_since(back).unwrap() < Duration::from_millis(1));
-        assert_eq!(parse_rfc3339("2026-13-01T00:00:00Z"), None);
-        assert_eq!(parse_rfc3339("yesterday"), None);
     }
 }

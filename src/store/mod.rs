@@ -918,16 +918,31 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// RFC 3339 UTC timestamp with milliseconds.
+/// RFC 3339 UTC timestamp with milliseconds (`2026-12-13T10:42:00.250Z`), the form every
+/// file of the store records.
 pub fn rfc3339(time: SystemTime) -> String {
-    let since = time.duration_since(UNIX_EPOCH).unwrap_or_default();
-    let (date, seconds_of_day) = civil_date(since.as_secs());
-    let (h, m, s) = (
-        seconds_of_day / 3600,
-        seconds_of_day / 60 % 60,
-        seconds_of_day % 60,
-    );
-    format!("{date}T{h:02}:{m:02}:{s:02}.{:03}Z", since.subsec_millis())
+    let t = time::OffsetDateTime::from(time.max(UNIX_EPOCH));
+    format!(
+        "{:04}-{:02}-{:02}T{:02}:{:02}:{:02}.{:03}Z",
+        t.year(),
+        u8::from(t.month()),
+        t.day(),
+        t.hour(),
+        t.minute(),
+        t.second(),
+        t.millisecond()
+    )
+}
+
+/// Parses an RFC 3339 timestamp (`YYYY-MM-DDTHH:MM:SS[.fraction](Z|±HH:MM)`), as a calibration
+/// or a scan records it, or as a person wrote it; `None` when it is not one.
+pub fn parse_rfc3339(text: &str) -> Option<SystemTime> {
+    let parsed =
+        time::OffsetDateTime::parse(text.trim(), &time::format_description::well_known::Rfc3339)
+            .ok()?;
+    let since_epoch = parsed - time::OffsetDateTime::UNIX_EPOCH;
+    let nanos = u64::try_from(since_epoch.whole_nanoseconds()).ok()?;
+    Some(UNIX_EPOCH + std::time::Duration::from_nanos(nanos))
 }
 
 /// `YYYYmmdd-HHMMSS` (UTC), the name of a scan folder.
@@ -944,27 +959,26 @@ pub fn folder_timestamp(time: SystemTime) -> String {
     )
 }
 
-/// `YYYY-MM-DD` and seconds into the day, for Unix seconds (Howard Hinnant's civil_from_days).
-fn civil_date(unix_seconds: u64) -> (String, u64) {
-    let days = (unix_seconds / 86_400) as i64;
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    (
-        format!("{year:04}-{month:02}-{day:02}"),
-        unix_seconds % 86_400,
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rfc3339_times_parse_to_the_right_instant() {
+        let t = parse_rfc3339("2026-12-13T10:42:00.250Z").unwrap();
+        assert_eq!(
+            t.duration_since(UNIX_EPOCH).unwrap(),
+            Duration::from_millis(1_797_158_520_250)
+        );
+        // The same instant written in another zone.
+        assert_eq!(parse_rfc3339("2026-12-13T12:42:00.25+02:00"), Some(t));
+        // It round-trips through the store's writer.
+        let now = SystemTime::now();
+        let back = parse_rfc3339(&rfc3339(now)).unwrap();
+        assert!(back <= now && now.duration_since(back).unwrap() < Duration::from_millis(1));
+        assert_eq!(parse_rfc3339("2026-13-01T00:00:00Z"), None);
+        assert_eq!(parse_rfc3339("yesterday"), None);
+    }
 
     /// The reconstruction reads each frame's capture order from the journal with a reader of
     /// its own (it has no access to the store): it must read what this store writes, for every
