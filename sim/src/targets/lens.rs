@@ -96,25 +96,6 @@ pub(super) fn splat_through_psf(
 
 /// The standard normal cumulative distribution, Φ(z) = ½(1 + erf(z/√2)).
 fn normal_cdf(z: f64) -> f64 {
-    0.5 * (1.0 + erf(z / std::f64::consts::SQRT_2))
+    0.5 * (1.0 + libm::erf(z / std::f64::consts::SQRT_2))
 }
 
-/// The error function, to 1.2e-7 everywhere (Numerical Recipes' `erfcc`, a Chebyshev fit):
-/// enough for PSF weights, whose errors then stay far below the sensor's noise.
-fn erf(x: f64) -> f64 {
-    let t = 1.0 / (1.0 + 0.5 * x.abs());
-    let polynomial = -x * x - 1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98
-                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let complement = t * polynomial.exp();
-    if x >= 0.0 {
-        1.0 - complement
-    } else {
-        complement - 1.0
-    }
-}
