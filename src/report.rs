@@ -15,11 +15,11 @@
 
 use crate::store::{FrameKind, ScanFolder, ScanState, inspect, read_manifest};
 use anyhow::Result;
+use calibration::stats::upper_median_f32;
 use image::{GrayImage, ImageBuffer, RgbImage};
 use nalgebra::Point3;
 use reconstruction::files::write_atomically;
 use reconstruction::priors::output::read_normal_png;
-use reconstruction::priors::preprocess::median;
 use serde_json::Value;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -430,7 +430,7 @@ fn view_thumbnail(
             values.clear();
             let black = dark.as_ref().map_or(0, |d| d[i]);
             values.extend(frames.iter().map(|f| f[i].saturating_sub(black) as f32));
-            median(&mut values)
+            upper_median_f32(&mut values)
         })
         .collect();
     tone_map(manifest.width, manifest.height, &image)

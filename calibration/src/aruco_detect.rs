@@ -517,7 +517,7 @@ fn fit_line(points: &[Point2<f64>], min_points: usize) -> Option<Line> {
         .iter()
         .map(|p| (first.normal.dot(&p.coords) - first.offset).abs())
         .collect();
-    let limit = (3.0 * upper_median(distances.clone())).max(EDGE_OUTLIER_PX);
+    let limit = (3.0 * upper_median(&mut distances.clone())).max(EDGE_OUTLIER_PX);
     let kept: Vec<Point2<f64>> = points
         .iter()
         .zip(distances.drain(..))

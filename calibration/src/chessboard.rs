@@ -1445,8 +1445,8 @@ fn orient(
             contrasts.push(expected_sign * (anti_diagonal - diagonal));
         }
     }
-    let magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
-    let undecided_below = PARITY_UNDECIDED_FRACTION * upper_median(magnitudes);
+    let mut magnitudes: Vec<f64> = contrasts.iter().map(|v| v.abs()).collect();
+    let undecided_below = PARITY_UNDECIDED_FRACTION * upper_median(&mut magnitudes);
     let agree = contrasts.iter().filter(|&&v| v > undecided_below).count();
     let disagree = contrasts.iter().filter(|&&v| v < -undecided_below).count();
     if 2 * (agree + disagree) < contrasts.len() {

@@ -471,7 +471,7 @@ pub(crate) fn check_view(
 
 /// Views whose RMS is above `factor` × the median of `rms` and the absolute floor.
 fn flag_outliers(views: &[usize], rms: &[f64], factor: f64) -> Vec<usize> {
-    let median = upper_median(rms.to_vec());
+    let median = upper_median(&mut rms.to_vec());
     let threshold = (factor * median).max(OUTLIER_FLOOR_PX);
     views
         .iter()

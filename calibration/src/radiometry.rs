@@ -451,12 +451,12 @@ impl<'a> RatioSystem<'a> {
             (piecewise_linear(curve, ua) * ratio - piecewise_linear(curve, ub))
                 / sigma(curve, ua, ub, ratio)
         };
-        let absolute: Vec<f64> = self
+        let mut absolute: Vec<f64> = self
             .rows
             .iter()
             .map(|&(ua, ub, ratio)| residual(&first, ua, ub, ratio).abs())
             .collect();
-        let scale = (upper_median(absolute) * 1.4826).max(1e-12);
+        let scale = (upper_median(&mut absolute) * 1.4826).max(1e-12);
         self.solve(
             &|ua, ub, ratio| match residual(&first, ua, ub, ratio).abs() > 4.0 * scale {
                 true => 0.0,
@@ -924,12 +924,12 @@ pub fn black_level_of(dark: &[f32]) -> f64 {
 /// The ambient level of a dark frame: the median of its linear signal above black (fraction of
 /// full scale), which an ambient-free frame holds at 0 ± read noise.
 pub fn ambient_level(dark_signal: &[f32]) -> f64 {
-    let values: Vec<f32> = dark_signal
+    let mut values: Vec<f32> = dark_signal
         .iter()
         .copied()
         .filter(|v| v.is_finite())
         .collect();
-    upper_median_f32(values) as f64
+    upper_median_f32(&mut values) as f64
 }
 
 #[cfg(test)]

@@ -35,9 +35,9 @@ pub fn median_f32(mut values: Vec<f32>) -> f32 {
     0.5 * (lower + upper)
 }
 
-/// The element of rank n/2 in `f64::total_cmp` order: the median for odd lengths, the upper
+/// The element of rank n/2 in `f64::total_cmp` order (reordering `values`): the median for odd lengths, the upper
 /// of the middle two for even ones; NaN when empty.
-pub fn upper_median(mut values: Vec<f64>) -> f64 {
+pub fn upper_median(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return f64::NAN;
     }
@@ -45,8 +45,9 @@ pub fn upper_median(mut values: Vec<f64>) -> f64 {
     *values.select_nth_unstable_by(middle, f64::total_cmp).1
 }
 
-/// [`upper_median`] of `f32` values.
-pub fn upper_median_f32(mut values: Vec<f32>) -> f32 {
+/// [`upper_median`] of `f32` values (the reconstruction's priors use it in their per-pixel
+/// robust fits, hence in place).
+pub fn upper_median_f32(values: &mut [f32]) -> f32 {
     if values.is_empty() {
         return f32::NAN;
     }
@@ -61,12 +62,12 @@ mod tests {
     #[test]
     fn the_two_medians_differ_only_for_even_counts_and_are_nan_when_empty() {
         assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
-        assert_eq!(upper_median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(upper_median(&mut [3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
-        assert_eq!(upper_median(vec![4.0, 1.0, 3.0, 2.0]), 3.0);
+        assert_eq!(upper_median(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
         assert_eq!(median_f32(vec![4.0, 1.0, 3.0, 2.0]), 2.5);
-        assert_eq!(upper_median_f32(vec![4.0, 1.0, 3.0, 2.0]), 3.0);
-        assert!(median(Vec::new()).is_nan() && upper_median(Vec::new()).is_nan());
-        assert!(median_f32(Vec::new()).is_nan() && upper_median_f32(Vec::new()).is_nan());
+        assert_eq!(upper_median_f32(&mut [4.0, 1.0, 3.0, 2.0]), 3.0);
+        assert!(median(Vec::new()).is_nan() && upper_median(&mut []).is_nan());
+        assert!(median_f32(Vec::new()).is_nan() && upper_median_f32(&mut []).is_nan());
     }
 }

@@ -18,6 +18,7 @@
 
 pub mod eval;
 pub mod files;
+pub mod masks;
 pub mod mesh;
 pub mod priors;
 pub mod recon;

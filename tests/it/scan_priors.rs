@@ -5,7 +5,8 @@
 
 use calibration::file::CalibrationFile;
 use calibration::radiometry::{DriftReference, FrameCorrector, region_level};
-use reconstruction::priors::preprocess::{PsStack, SATURATED, ViewRadiometry, median};
+use calibration::stats::upper_median_f32;
+use reconstruction::priors::preprocess::{PsStack, SATURATED, ViewRadiometry};
 use std::path::Path;
 
 /// Writes a one-view scan folder: `dark` then one frame per light, `channels` interleaved
@@ -175,7 +176,7 @@ fn median_ratio_error(a: &[f32], b: &[f32], mask: &[bool]) -> f64 {
         .filter(|((a, b), m)| **m && a.is_finite() && b.is_finite() && **b > 0.0)
         .map(|((a, b), _)| (a / b - 1.0).abs())
         .collect();
-    median(&mut errors) as f64
+    upper_median_f32(&mut errors) as f64
 }
 
 #[test]

@@ -12,7 +12,8 @@
 //! Normals are unit vectors in the OpenCV camera frame, facing the camera (z < 0), zero outside
 //! the mask or where too few observations remain.
 
-use super::preprocess::{PsStack, median};
+use super::preprocess::PsStack;
+use calibration::stats::upper_median_f32;
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -165,7 +166,8 @@ pub fn robust(stack: &PsStack, options: &RobustOptions) -> NormalMap {
                 let cosine = n.dot(l);
                 (v.is_finite() && cosine > options.min_cosine).then(|| (v - albedo * cosine).abs())
             }));
-            let scale = (1.4826 * median(&mut residuals)).max(options.scale_floor * albedo);
+            let scale =
+                (1.4826 * upper_median_f32(&mut residuals)).max(options.scale_floor * albedo);
             let keep = |k: usize| {
                 let cosine = n.dot(&lights[k]);
                 cosine > options.min_cosine
@@ -218,7 +220,7 @@ pub fn angular_error(estimate: &[[f32; 3]], truth: &[[f32; 3]]) -> AngularError 
     let mean_deg = errors.iter().map(|&e| e as f64).sum::<f64>() / pixels.max(1) as f64;
     AngularError {
         mean_deg,
-        median_deg: median(&mut errors) as f64,
+        median_deg: upper_median_f32(&mut errors) as f64,
         pixels,
     }
 }

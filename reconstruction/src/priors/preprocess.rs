@@ -18,6 +18,7 @@ use calibration::file::CalibrationFile;
 use calibration::radiometry::{
     DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
 };
+use calibration::stats::upper_median_f32;
 use formats::diligent::{read_image_names, read_lights};
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use std::borrow::Cow;
@@ -401,7 +402,7 @@ impl PsStack {
                 .zip(&stack.mask)
                 .filter_map(|(v, &m)| (m && v.is_finite()).then_some(v))
                 .collect();
-            let lit = median(&mut lit) as f64;
+            let lit = upper_median_f32(&mut lit) as f64;
             let ratio = ambient / lit;
             let threshold = radiometry
                 .and_then(|r| r.ambient_warn_ratio)
@@ -429,7 +430,7 @@ impl PsStack {
             .map(|i| {
                 values.clear();
                 values.extend(self.images.iter().map(|im| im[i]).filter(|v| v.is_finite()));
-                median(&mut values)
+                upper_median_f32(&mut values)
             })
             .collect()
     }
@@ -585,16 +586,6 @@ fn channel_mean(samples: &[f32], channels: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Median of finite values (reorders them); NaN when there are none.
-pub fn median(values: &mut [f32]) -> f32 {
-    if values.is_empty() {
-        return f32::NAN;
-    }
-    let mid = values.len() / 2;
-    let (_, m, _) = values.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    *m
-}
-
 /// Per pixel, the largest finite value over the images (0 where none is finite).
 pub fn max_image(images: &[Vec<f32>]) -> Vec<f32> {
     let n = images.first().map_or(0, Vec::len);
@@ -659,27 +650,21 @@ fn otsu_threshold(values: &[f32]) -> f32 {
     (best_bin as f32 + 1.0) / 255.0 * max
 }
 
-fn erode(mask: &[bool], width: u32, height: u32) -> Vec<bool> {
-    morphology(mask, width, height, true)
-}
-
+/// 3×3 dilation (outside the image is background, which for a dilation is the same as
+/// clipping its square at the border).
 fn dilate(mask: &[bool], width: u32, height: u32) -> Vec<bool> {
-    morphology(mask, width, height, false)
+    crate::masks::dilate_square(mask, width as usize, height as usize, 1)
 }
 
-/// 3×3 erosion (`all`) or dilation (any), treating outside the image as background.
-fn morphology(mask: &[bool], width: u32, height: u32, all: bool) -> Vec<bool> {
+/// 3×3 erosion, treating outside the image as background (so the border erodes: unlike a
+/// dilation, this is not the clipped square of [`crate::masks::dilate_square`]).
+fn erode(mask: &[bool], width: u32, height: u32) -> Vec<bool> {
     let (w, h) = (width as i64, height as i64);
     let at = |x: i64, y: i64| x >= 0 && y >= 0 && x < w && y < h && mask[(y * w + x) as usize];
     (0..h * w)
         .map(|i| {
             let (x, y) = (i % w, i / w);
-            let mut neighbours = (-1..=1).flat_map(|dy| (-1..=1).map(move |dx| (dx, dy)));
-            if all {
-                neighbours.all(|(dx, dy)| at(x + dx, y + dy))
-            } else {
-                neighbours.any(|(dx, dy)| at(x + dx, y + dy))
-            }
+            (-1..=1).all(|dy| (-1..=1).all(|dx| at(x + dx, y + dy)))
         })
         .collect()
 }

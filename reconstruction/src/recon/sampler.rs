@@ -56,25 +56,6 @@ pub fn sphere_interval(o: &[f32; 3], d: &[f32; 3]) -> Option<(f32, f32)> {
     (far > 0.0).then(|| ((-b - root).max(0.0), far))
 }
 
-/// `mask` dilated by a square of half-width `radius` pixels (separably: rows, then columns).
-pub fn dilate(mask: &[bool], width: usize, height: usize, radius: usize) -> Vec<bool> {
-    let mut rows = vec![false; mask.len()];
-    for y in 0..height {
-        for x in 0..width {
-            let (lo, hi) = (x.saturating_sub(radius), (x + radius).min(width - 1));
-            rows[y * width + x] = (lo..=hi).any(|k| mask[y * width + k]);
-        }
-    }
-    let mut out = vec![false; mask.len()];
-    for y in 0..height {
-        let (lo, hi) = (y.saturating_sub(radius), (y + radius).min(height - 1));
-        for x in 0..width {
-            out[y * width + x] = (lo..=hi).any(|k| rows[k * width + x]);
-        }
-    }
-    out
-}
-
 /// The pools a view's rays are drawn from, in draw order: inside the mask, the band along the
 /// silhouette, the rest (or the whole candidate set three times over when the draw is
 /// uniform). An empty preferred pool falls back to all candidates.
@@ -140,7 +121,7 @@ impl HostRayTables {
             let first_candidate = t.near.len() as i32;
             let (mut inside, mut band, mut far) = (Vec::new(), Vec::new(), Vec::new());
             let (width, height) = (view.stack.width as usize, view.stack.height as usize);
-            let near_mask = dilate(
+            let near_mask = crate::masks::dilate_square(
                 &view.stack.mask,
                 width,
                 height,
@@ -962,13 +943,13 @@ mod tests {
         let (width, height) = (7, 5);
         let mut mask = vec![false; width * height];
         mask[width + 1] = true; // (x 1, y 1)
-        let grown = dilate(&mask, width, height, 2);
+        let grown = crate::masks::dilate_square(&mask, width, height, 2);
         for y in 0..height {
             for x in 0..width {
                 let expected = x <= 3 && y <= 3;
                 assert_eq!(grown[y * width + x], expected, "pixel ({x}, {y})");
             }
         }
-        assert_eq!(dilate(&mask, width, height, 0), mask);
+        assert_eq!(crate::masks::dilate_square(&mask, width, height, 0), mask);
     }
 }

@@ -98,4 +98,3 @@ pub(super) fn splat_through_psf(
 fn normal_cdf(z: f64) -> f64 {
     0.5 * (1.0 + libm::erf(z / std::f64::consts::SQRT_2))
 }
-

@@ -14,6 +14,7 @@ use calibration::GrayImage;
 use calibration::file::{CalibrationFile, CameraCalibration, LightCalibration, LightKind};
 use calibration::lights::{ChromePosition, LightCalibrationReport, MatteCapture};
 use calibration::radiometry::RadiometricCalibration;
+use calibration::stats::upper_median;
 use nalgebra::Point3;
 use std::path::{Path, PathBuf};
 
@@ -284,10 +285,10 @@ fn truth_errors(
             );
         }
         (
-            median_of(&mut direction_deg),
-            median_of(&mut position_mm),
+            upper_median(&mut direction_deg),
+            upper_median(&mut position_mm),
             max_of(&position_mm),
-            median_of(&mut intensity),
+            upper_median(&mut intensity),
         )
     })
 }
@@ -386,14 +387,6 @@ fn ambient_silhouette(
     Ok(calibration::lights::locate_sphere(&image, model, radius_mm)
         .is_ok()
         .then_some(image))
-}
-
-fn median_of(values: &mut [f64]) -> f64 {
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
 }
 
 fn max_of(values: &[f64]) -> f64 {

@@ -152,7 +152,7 @@ fn distant_light_directions_come_within_a_fifth_of_a_degree() {
     let worst = errors.iter().copied().fold(0.0, f64::max);
     eprintln!(
         "distant directions: median error {:.4}°, worst {worst:.4}°, reported spread (median) {:?}°",
-        upper_median(errors.clone()),
+        upper_median(&mut errors.clone()),
         report.calibration.direction_error_deg
     );
     assert!(worst < 0.2, "errors {errors:?}");
@@ -387,7 +387,7 @@ fn near_lights_are_triangulated_within_two_millimetres_and_intensities_within_a_
     let worst = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
     eprintln!(
         "near lights at ~500 mm: position error median {:.3} mm, worst {:.3} mm; direction error worst {:.4}°; triangulation RMS worst {:.3} mm; intensity error worst {:.3} %",
-        upper_median(position_errors.clone()),
+        upper_median(&mut position_errors.clone()),
         worst(&position_errors),
         worst(&direction_errors),
         worst(&rms),
@@ -631,7 +631,7 @@ fn calibration_of_96_lights_at_612_by_512() {
         .collect();
     eprintln!(
         "96 near lights, 3 chrome positions + matte, 612×512: calibrate_lights took {elapsed:.2?}; position error median {:.2} mm, worst {:.2} mm",
-        upper_median(errors.clone()),
+        upper_median(&mut errors.clone()),
         errors.iter().copied().fold(0.0, f64::max)
     );
     assert_eq!(report.calibration.lights.len(), 96);
@@ -734,7 +734,7 @@ mod diligent {
                 .zip(&truth)
                 .map(|(f, t)| (f / (t / mean) - 1.0).abs())
                 .collect();
-            let median = upper_median(errors.clone());
+            let median = upper_median(&mut errors.clone());
             let worst = errors.iter().copied().fold(0.0, f64::max);
             let above_2_percent = errors.iter().filter(|&&e| e > 0.02).count();
             eprintln!(

@@ -40,7 +40,12 @@ pub fn carve_visual_hull(views: &[MvsView], resolution: usize) -> Result<VisualH
                 (v.camera.intrinsics.fx.max(v.camera.intrinsics.fy) * voxel_mm * 0.5 * 3f64.sqrt()
                     / nearest)
                     .ceil() as usize;
-            dilate_square(&v.mask, v.camera.width, v.camera.height, radius_px)
+            crate::masks::dilate_square(
+                &v.mask,
+                v.camera.width as usize,
+                v.camera.height as usize,
+                radius_px,
+            )
         })
         .collect();
     let centre = |i: usize| -half_mm + (i as f64 + 0.5) * voxel_mm;
@@ -84,26 +89,6 @@ fn inside_silhouette(view: &MvsView, mask: &[bool], point_in_world: &Point3<f64>
     }
     let (x, y) = (pixel.x.round() as usize, pixel.y.round() as usize);
     mask[y * view.camera.width as usize + x]
-}
-
-/// Square dilation by `radius` pixels (separable: rows, then columns).
-fn dilate_square(mask: &[bool], width: u32, height: u32, radius: usize) -> Vec<bool> {
-    let (w, h) = (width as usize, height as usize);
-    let mut rows = vec![false; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            let (lo, hi) = (x.saturating_sub(radius), (x + radius).min(w - 1));
-            rows[y * w + x] = (lo..=hi).any(|xx| mask[y * w + xx]);
-        }
-    }
-    let mut out = vec![false; w * h];
-    for y in 0..h {
-        let (lo, hi) = (y.saturating_sub(radius), (y + radius).min(h - 1));
-        for x in 0..w {
-            out[y * w + x] = (lo..=hi).any(|yy| rows[yy * w + x]);
-        }
-    }
-    out
 }
 
 impl VisualHull {
