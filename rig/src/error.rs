@@ -1,145 +1,55 @@
-//! Typed errors of the hardware drivers. Each names the device (port) at fault, so the
-//! application can show it as it is.
+//! The error of the hardware traits ([`HardwareError`]): what any driver's failure is where the
+//! sequencer and the application meet it.
+//!
+//! It names no driver. Each driver has an error type of its own, in its own module, that
+//! implements [`DeviceError`] (saying whether retrying can help); it travels inside
+//! [`HardwareError::Device`] whole, message, source and variant, and
+//! [`HardwareError::downcast_ref`] gets it back. So drivers depend on this module, and this
+//! module on none of them.
 
-use firmware_protocol::{ErrorCode, FaultCode};
+use std::error::Error;
+use std::fmt;
 use std::time::Duration;
 
-/// What went wrong talking to the rig controller.
-#[derive(Debug, thiserror::Error)]
-pub enum ControllerError {
-    /// The named port does not exist.
-    #[error("serial port {port} does not exist; {}", describe_ports(available))]
-    PortNotFound {
-        /// The port as the user named it.
-        port: String,
-        /// Ports that do exist, for the message.
-        available: Vec<String>,
-    },
-    /// The port exists but could not be opened (permissions, in use by another program).
-    #[error("cannot open serial port {port}: {source}")]
-    Open {
-        /// The port path.
-        port: String,
-        /// What the OS said.
-        #[source]
-        source: serialport::Error,
-    },
-    /// The controller stopped answering a request.
-    #[error("controller on {port} did not answer {request} after {attempts} attempts")]
-    NoAnswer {
-        /// The port path.
-        port: String,
-        /// The request, as text.
-        request: String,
-        /// How many times it was sent.
-        attempts: u32,
-    },
-    /// The controller refused a request.
-    #[error("controller on {port} refused {request}: {}", describe_code(*code))]
-    Refused {
-        /// The port path.
-        port: String,
-        /// The request, as text.
-        request: String,
-        /// The controller's reason.
-        code: ErrorCode,
-    },
-    /// The controller answered with something that does not fit the request.
-    #[error("controller on {port} answered {request} with {response}")]
-    Unexpected {
-        /// The port path.
-        port: String,
-        /// The request, as text.
-        request: String,
-        /// The answer, as text.
-        response: String,
-    },
-    /// A different controller (or a reconfigured one) answered after a reconnect.
-    #[error("controller on {port} changed after reconnecting: {what}")]
-    Changed {
-        /// The port path.
-        port: String,
-        /// What differs.
-        what: String,
-    },
-    /// The controller speaks another protocol version (its firmware is older or newer than
-    /// this program).
-    #[error(
-        "controller on {port} speaks protocol version {controller_version}, this program version {host_version}: flash the firmware that matches this rig program (docs/hardware.md)"
-    )]
-    ProtocolMismatch {
-        /// The port path.
-        port: String,
-        /// This program's protocol version.
-        host_version: u16,
-        /// The controller's, as text ("1 or older" when a version 1 controller only refused).
-        controller_version: String,
-    },
-    /// The port went away and did not come back in time.
-    #[error("serial port {port} disappeared and did not come back within {waited:?}")]
-    Disconnected {
-        /// The port as configured.
-        port: String,
-        /// How long reconnection was tried.
-        waited: Duration,
-    },
-    /// A move did not finish in the time its distance and speed allow.
-    #[error(
-        "move to {target} steps on {port} did not finish within {waited:?} (last position {position})"
-    )]
-    MoveTimeout {
-        /// The port path.
-        port: String,
-        /// The target, steps.
-        target: i32,
-        /// Last reported position, steps.
-        position: i32,
-        /// How long it was given.
-        waited: Duration,
-    },
-    /// A move ended somewhere other than its target.
-    #[error("move to {target} steps on {port} ended at {position}: {reason}")]
-    MoveInterrupted {
-        /// The port path.
-        port: String,
-        /// The target, steps.
-        target: i32,
-        /// Where it ended, steps.
-        position: i32,
-        /// Why, as far as the controller tells.
-        reason: String,
-    },
-    /// The controller reported a hardware fault.
-    #[error("controller on {port} reported a fault: {code:?}")]
-    Fault {
-        /// The port path.
-        port: String,
-        /// The fault.
-        code: FaultCode,
-    },
+/// A driver's own error type, as [`HardwareError`] carries it.
+pub trait DeviceError: Error + Send + Sync + 'static {
+    /// Whether trying again later (a resume, a queue's retry) can succeed. Yes unless the
+    /// driver knows better: a device that timed out, vanished or failed in a way the driver
+    /// does not know usually works again after reopening.
+    fn retry_can_help(&self) -> bool {
+        true
+    }
+}
+
+/// A driver's error inside [`HardwareError::Device`]: displays as the driver's error, with its
+/// source.
+pub struct DeviceFailure(Box<dyn DeviceError>);
+
+impl fmt::Display for DeviceFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl fmt::Debug for DeviceFailure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl Error for DeviceFailure {
+    fn source(&self) -> Option<&(dyn Error + 'static)> {
+        self.0.source()
+    }
 }
 
 /// The error of the hardware traits: any driver's failure.
 #[derive(Debug, thiserror::Error)]
 pub enum HardwareError {
-    /// From the native serial controller.
+    /// A driver's own error (the serial controller's, a GRBL turntable's, a camera
+    /// backend's), whole: [`HardwareError::downcast_ref`] gets it back as its type.
     #[error(transparent)]
-    Controller(#[from] ControllerError),
-    /// From the V4L2 camera backend.
-    #[cfg(all(target_os = "linux", feature = "v4l2"))]
-    #[error(transparent)]
-    V4l2(#[from] crate::v4l2::V4l2Error),
-    /// From the nokhwa camera backend.
-    #[cfg(feature = "nokhwa")]
-    #[error(transparent)]
-    Nokhwa(#[from] crate::nokhwa_camera::NokhwaCameraError),
-    /// From the Aravis (GenICam) camera backend.
-    #[cfg(feature = "aravis")]
-    #[error(transparent)]
-    Aravis(#[from] crate::aravis::AravisError),
-    /// From a GRBL (G-code) turntable.
-    #[error(transparent)]
-    Grbl(#[from] crate::grbl::GrblError),
+    Device(DeviceFailure),
     /// A camera failed to deliver a frame in time.
     #[error("camera {device} delivered no frame within {waited:?}")]
     CameraTimeout {
@@ -177,69 +87,47 @@ pub enum HardwareError {
     },
 }
 
-impl ControllerError {
-    /// Whether trying again later (a resume, a queue's retry) can succeed: false for a refusal
-    /// that the same request meets every time (a value out of range, not homed, a feature or
-    /// protocol the controller lacks, another controller on the port), true for what passes
-    /// (no answer, a garbled frame, an unplugged cable, a fault a re-home clears).
-    pub fn retry_can_help(&self) -> bool {
-        match self {
-            ControllerError::Refused { code, .. } => !matches!(
-                code,
-                ErrorCode::OutOfRange
-                    | ErrorCode::NotHomed
-                    | ErrorCode::UnknownMessage
-                    | ErrorCode::VersionMismatch
-                    | ErrorCode::Unsupported
-            ),
-            ControllerError::ProtocolMismatch { .. } | ControllerError::Changed { .. } => false,
-            _ => true,
-        }
+impl<E: DeviceError> From<E> for HardwareError {
+    fn from(error: E) -> Self {
+        HardwareError::Device(DeviceFailure(Box::new(error)))
     }
 }
 
 impl HardwareError {
-    /// Whether trying again later can succeed (see [`ControllerError::retry_can_help`]): a
-    /// refusal or a missing capability cannot; a device that timed out, vanished or failed in
-    /// a way this driver does not know can. Unknown camera failures count as passing, as a
-    /// camera that stopped streaming usually streams again after reopening.
+    /// Whether trying again later can succeed (see [`DeviceError::retry_can_help`]): a
+    /// missing capability cannot; a driver's error says for itself; a camera that timed out or
+    /// failed otherwise can, as a camera that stopped streaming usually streams again after
+    /// reopening.
     pub fn retry_can_help(&self) -> bool {
-        use crate::grbl::GrblError;
         match self {
-            HardwareError::Controller(e) => e.retry_can_help(),
-            HardwareError::Grbl(
-                GrblError::NotHomed { .. }
-                | GrblError::ReferenceLost { .. }
-                | GrblError::UnsupportedVersion { .. }
-                | GrblError::Settings { .. },
-            ) => false,
+            HardwareError::Device(DeviceFailure(error)) => error.retry_can_help(),
             HardwareError::Unsupported { .. } => false,
             _ => true,
         }
     }
-}
 
-/// "ports that exist: …", or that there are none: the tail of every port-not-found message.
-pub(crate) fn describe_ports(available: &[String]) -> String {
-    if available.is_empty() {
-        "no serial ports were found on this machine".to_string()
-    } else {
-        format!("ports that exist: {}", available.join(", "))
+    /// The driver's own error, if this is one of type `E`.
+    pub fn downcast_ref<E: DeviceError>(&self) -> Option<&E> {
+        match self {
+            HardwareError::Device(DeviceFailure(error)) => {
+                let error: &(dyn Error + 'static) = &**error;
+                error.downcast_ref()
+            }
+            _ => None,
+        }
     }
-}
 
-fn describe_code(code: ErrorCode) -> &'static str {
-    match code {
-        ErrorCode::UnknownMessage => "it does not know this request (firmware too old?)",
-        ErrorCode::BadCrc => "the frame arrived corrupted",
-        ErrorCode::OutOfRange => "a value is out of range",
-        ErrorCode::NotHomed => "the turntable is not homed (run home first)",
-        ErrorCode::Busy => "it is busy with another move",
-        ErrorCode::Fault => "a fault is latched (clear it, then home)",
-        ErrorCode::FrameTooLong => "the frame was too long",
-        ErrorCode::BadFraming => "the frame was garbled",
-        ErrorCode::VersionMismatch => "it speaks another protocol version",
-        ErrorCode::Unsupported => "its hardware lacks this feature",
-        ErrorCode::NotGreeted => "it restarted and has not been greeted since",
+    /// The driver's own error, if this is one of type `E`; else this error as it was.
+    pub fn downcast<E: DeviceError>(self) -> Result<E, Self> {
+        if self.downcast_ref::<E>().is_none() {
+            return Err(self);
+        }
+        let HardwareError::Device(DeviceFailure(error)) = self else {
+            unreachable!("downcast_ref found a driver's error");
+        };
+        let error: Box<dyn Error + Send + Sync> = error;
+        Ok(*error
+            .downcast::<E>()
+            .unwrap_or_else(|_| unreachable!("downcast_ref found an E")))
     }
 }

@@ -29,37 +29,17 @@ pub mod nokhwa_camera;
 pub mod pixel;
 pub mod port;
 pub mod sequencer;
+mod sync;
 pub mod traits;
 #[cfg(all(target_os = "linux", feature = "v4l2"))]
 pub mod v4l2;
 
 pub use camera::{Camera, Frame};
 
-/// Locks `mutex` even when a thread panicked while holding it: the state a worker thread (a
-/// link reader, a camera stream, a simulated device) shares is kept consistent by each
-/// update, so a panic on one thread must not take the driver, the camera or the simulator
-/// down with it. The one poison-tolerant lock of the workspace; `sim` uses it too.
-pub fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
-pub use error::{ControllerError, HardwareError};
+pub use controller::{ControllerError, ControllerOptions, LinkEvent, LinkStats, SerialController};
+pub use error::{DeviceError, HardwareError};
 pub use grbl::{GrblError, GrblOptions, GrblTurntable};
-pub use port::{PortSelector, available_ports};
+pub use port::{PortError, PortSelector, available_ports};
+pub use sequencer::Rig;
+pub use sync::lock_unpoisoned;
 pub use traits::{Disturbances, LightArray, Turntable, angle_to_steps, steps_to_angle};
-
-use std::sync::Arc;
-
-/// A whole rig as the sequencer sees it: turntable, lights and camera, behind their traits.
-/// One controller often plays both the turntable and the lights, hence the shared handles.
-#[derive(Clone)]
-pub struct Rig {
-    /// The turntable.
-    pub turntable: Arc<dyn Turntable>,
-    /// The light array.
-    pub lights: Arc<dyn LightArray>,
-    /// The camera.
-    pub camera: Arc<dyn Camera>,
-}

@@ -1,6 +1,8 @@
 //! Pixel formats of every camera backend (V4L2 four-character codes through [`V4l2Format`],
 //! nokhwa's and GenICam's through the sample layouts of [`PixelFormat`]), their order of
-//! preference, and their conversion to linear 16-bit (Bayer demosaiced to RGB).
+//! preference, and their conversion to linear 16-bit (Bayer demosaiced to RGB, packed 8-bit
+//! colour reordered to RGB, motion JPEG decoded to its luma). Every conversion of a camera's
+//! bytes to samples lives here; the backends only say which one a frame needs.
 //!
 //! Pure functions on byte slices: no device involved, so every format is tested here.
 //!
@@ -254,6 +256,12 @@ pub enum ConvertError {
         /// Bytes needed.
         needed: usize,
     },
+    /// A compressed (motion-JPEG) frame did not decode, or decoded to another size.
+    #[error("{message}")]
+    Jpeg {
+        /// What the decoder said, or the size mismatch.
+        message: String,
+    },
 }
 
 /// Converts one image to linear 16-bit mono samples, row-major, `width × height` of them.
@@ -311,6 +319,94 @@ pub fn to_linear_channels(
         Some(pattern) => (3, demosaic_bilinear(pattern, width, height, &samples)),
         None => (1, samples),
     })
+}
+
+/// The order of the samples of packed 8-bit colour (nokhwa's `RAWRGB`, `RAWBGR`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChannelOrder {
+    /// Red, green, blue.
+    Rgb,
+    /// Blue, green, red: swapped to RGB on conversion.
+    Bgr,
+}
+
+/// Converts packed 8-bit colour to linear 16-bit interleaved RGB, `width × height × 3` samples.
+/// Packed 8-bit colour is 8-bit mono three times as wide, so it scales as [`to_linear16`] does.
+pub fn rgb8_to_linear16(
+    order: ChannelOrder,
+    width: u32,
+    height: u32,
+    data: &[u8],
+) -> Result<Vec<u16>, ConvertError> {
+    let mut samples = to_linear16(PixelFormat::Grey, width * 3, height, 0, data)?;
+    if order == ChannelOrder::Bgr {
+        samples.chunks_exact_mut(3).for_each(|bgr| bgr.swap(0, 2));
+    }
+    Ok(samples)
+}
+
+/// Decodes a motion-JPEG frame to linear 16-bit mono samples of its luma, scaled as 8-bit
+/// [`PixelFormat::Grey`]; a frame of another size than `width × height` is refused.
+#[cfg(feature = "nokhwa")]
+pub fn mjpeg_luma_to_linear16(
+    width: u32,
+    height: u32,
+    data: &[u8],
+) -> Result<Vec<u16>, ConvertError> {
+    let luma =
+        decode_jpeg_luma(data, width, height).map_err(|message| ConvertError::Jpeg { message })?;
+    to_linear16(PixelFormat::Grey, width, height, 0, &luma)
+}
+
+/// An `APP0` segment tagged `AVI1`: the mark of a motion-JPEG frame, for which the decoder
+/// supplies the standard Huffman tables (ITU T.81 K.3) that such frames omit.
+#[cfg(feature = "nokhwa")]
+const AVI1_APP0: [u8; 9] = [0xff, 0xe0, 0x00, 0x07, b'A', b'V', b'I', b'1', 0x00];
+
+/// Whether a JPEG defines Huffman tables (a `DHT` segment) before its first scan.
+#[cfg(feature = "nokhwa")]
+pub(crate) fn has_huffman_tables(jpeg: &[u8]) -> bool {
+    const DHT: u8 = 0xc4;
+    const SOS: u8 = 0xda;
+    let mut at = 2;
+    while let [0xff, marker, high, low, ..] = jpeg[at.min(jpeg.len())..] {
+        match marker {
+            DHT => return true,
+            SOS => return false,
+            _ => at += 2 + u16::from_be_bytes([high, low]) as usize,
+        }
+    }
+    false
+}
+
+/// The luma plane of a JPEG frame. UVC MJPEG frames often omit their Huffman tables and the
+/// `AVI1` mark that would tell the decoder to use the standard ones: such a frame gets the mark.
+#[cfg(feature = "nokhwa")]
+fn decode_jpeg_luma(data: &[u8], width: u32, height: u32) -> Result<Vec<u8>, String> {
+    use zune_jpeg::JpegDecoder;
+    use zune_jpeg::zune_core::bytestream::ZCursor;
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let marked;
+    let data = if data.len() > 2 && !has_huffman_tables(data) {
+        marked = [&data[..2], &AVI1_APP0[..], &data[2..]].concat();
+        &marked[..]
+    } else {
+        data
+    };
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::Luma);
+    let mut decoder = JpegDecoder::new_with_options(ZCursor::new(data), options);
+    let luma = decoder
+        .decode()
+        .map_err(|e| format!("cannot decode an MJPEG frame: {e}"))?;
+    let info = decoder.info().ok_or("an MJPEG frame without a header")?;
+    if (info.width as u32, info.height as u32) != (width, height) {
+        return Err(format!(
+            "an MJPEG frame of {}×{} in a {width}×{height} stream",
+            info.width, info.height
+        ));
+    }
+    Ok(luma)
 }
 
 /// An N-bit sample as a linear 16-bit one: left-justified, the ceiling to `u16::MAX`.

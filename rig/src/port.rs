@@ -1,11 +1,43 @@
 //! Naming serial ports: by path, or by USB serial number (stable across re-plugging, unlike
-//! `/dev/ttyACM0`), and listing those that exist.
+//! `/dev/ttyACM0`), listing those that exist, and opening one as a reader and writer pair.
+//! Its error ([`PortError`]) is its own; each serial driver (the controller, GRBL) turns it into
+//! its own error, naming the port the same way.
 
-use crate::error::ControllerError;
 use serialport::SerialPortType;
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
+
+/// What went wrong finding or opening a serial port.
+#[derive(Debug, thiserror::Error)]
+pub enum PortError {
+    /// The named port does not exist.
+    #[error("serial port {port} does not exist; {}", describe_ports(available))]
+    NotFound {
+        /// The port as the user named it.
+        port: String,
+        /// Ports that do exist, for the message.
+        available: Vec<String>,
+    },
+    /// The port exists but could not be opened (permissions, in use by another program).
+    #[error("cannot open serial port {port}: {source}")]
+    Open {
+        /// The port path.
+        port: String,
+        /// What the OS said.
+        #[source]
+        source: serialport::Error,
+    },
+}
+
+/// "ports that exist: …", or that there are none: the tail of every port-not-found message.
+pub(crate) fn describe_ports(available: &[String]) -> String {
+    if available.is_empty() {
+        "no serial ports were found on this machine".to_string()
+    } else {
+        format!("ports that exist: {}", available.join(", "))
+    }
+}
 
 /// How the user names the controller's port.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -37,9 +69,10 @@ impl fmt::Display for PortSelector {
 }
 
 impl PortSelector {
-    /// The device path this selector names now, or `PortNotFound` listing the ports that exist.
-    pub fn resolve(&self) -> Result<PathBuf, ControllerError> {
-        let not_found = || ControllerError::PortNotFound {
+    /// The device path this selector names now, or [`PortError::NotFound`] listing the ports
+    /// that exist.
+    pub fn resolve(&self) -> Result<PathBuf, PortError> {
+        let not_found = || PortError::NotFound {
             port: self.to_string(),
             available: available_ports(),
         };
@@ -66,17 +99,26 @@ pub(crate) fn open_split(
     baud_rate: u32,
     read_timeout: std::time::Duration,
     write_timeout: std::time::Duration,
-) -> serialport::Result<(
-    Box<dyn serialport::SerialPort>,
-    Box<dyn serialport::SerialPort>,
-)> {
-    let mut writer = serialport::new(path, baud_rate)
-        .timeout(read_timeout)
-        .open()?;
-    let reader = writer.try_clone()?;
-    writer.set_timeout(write_timeout)?;
-    let _ = writer.clear(serialport::ClearBuffer::All);
-    Ok((writer, reader))
+) -> Result<
+    (
+        Box<dyn serialport::SerialPort>,
+        Box<dyn serialport::SerialPort>,
+    ),
+    PortError,
+> {
+    let open = || -> serialport::Result<_> {
+        let mut writer = serialport::new(path, baud_rate)
+            .timeout(read_timeout)
+            .open()?;
+        let reader = writer.try_clone()?;
+        writer.set_timeout(write_timeout)?;
+        let _ = writer.clear(serialport::ClearBuffer::All);
+        Ok((writer, reader))
+    };
+    open().map_err(|source| PortError::Open {
+        port: path.to_string(),
+        source,
+    })
 }
 
 /// Serial ports on this machine, each as `path` or `path (usb:SERIAL, product)`.

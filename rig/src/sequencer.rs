@@ -12,15 +12,28 @@
 //! (auto-exposure, recorded per frame), and on cancellation finishes the frame in flight,
 //! switches the lights off and returns, leaving a resumable scan.
 
-use crate::Rig;
+use crate::camera::Camera;
 use crate::camera::Frame;
 use crate::error::HardwareError;
+use crate::traits::{LightArray, Turntable};
 use serde::{Deserialize, Serialize};
 use std::collections::HashSet;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::mpsc;
+
+/// A whole rig as the sequencer sees it: turntable, lights and camera, behind their traits.
+/// One controller often plays both the turntable and the lights, hence the shared handles.
+#[derive(Clone)]
+pub struct Rig {
+    /// The turntable.
+    pub turntable: Arc<dyn Turntable>,
+    /// The light array.
+    pub lights: Arc<dyn LightArray>,
+    /// The camera.
+    pub camera: Arc<dyn Camera>,
+}
 
 /// Time a triggered frame may take beyond its exposure (trigger latency, readout, transfer).
 const STROBE_TIMEOUT_MARGIN: Duration = Duration::from_secs(1);

@@ -268,10 +268,8 @@ async fn a_killed_camera_times_out_then_is_gone_and_a_restarted_one_is_reopened(
     fake.kill();
     let err = camera.capture().await.unwrap_err();
     assert!(
-        matches!(
-            err,
-            rig::HardwareError::CameraTimeout { .. } | rig::HardwareError::Aravis(_)
-        ),
+        matches!(err, rig::HardwareError::CameraTimeout { .. })
+            || err.downcast_ref::<AravisError>().is_some(),
         "{err}"
     );
     // The next use tries to re-open it and reports it gone, naming it.

@@ -1,9 +1,14 @@
-//! The camera seam: what the capture sequencer needs from any camera (V4L2, nokhwa, the
-//! simulator's virtual camera, dataset replay).
+//! The camera seam: what the capture sequencer needs from any camera (V4L2, nokhwa, Aravis, the
+//! simulator's virtual camera, dataset replay), and what the device backends share: the
+//! streaming worker ([`worker`]: thread, request and reply, time-out, re-open) and running
+//! blocking device work off the async runtime.
 //!
 //! Frames are linear sensor values in 16 bits per sample, never gamma-encoded: an 8-, 10- or
 //! 12-bit sensor's values are scaled to the 16-bit range by the backend, so downstream code sees
 //! one format.
+
+#[cfg(any(all(target_os = "linux", feature = "v4l2"), feature = "nokhwa"))]
+pub(crate) mod worker;
 
 use crate::error::HardwareError;
 use async_trait::async_trait;

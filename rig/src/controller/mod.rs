@@ -22,7 +22,11 @@
 //! Writes are small (≤ 64 bytes) and done inline: a serial driver's buffer never fills with
 //! one request in flight, so they do not block the runtime in practice.
 
-use crate::error::{ControllerError, HardwareError};
+mod error;
+
+pub use error::ControllerError;
+
+use crate::error::HardwareError;
 use crate::port::PortSelector;
 use crate::traits::{
     Disturbances, LightArray, Turntable, angle_to_steps, steps_to_angle, trapezoid_duration,
@@ -180,7 +184,7 @@ impl Dispatch {
 }
 
 // A panic in the reader thread must not take the driver down with it.
-use crate::lock_unpoisoned as lock;
+use crate::sync::lock_unpoisoned as lock;
 
 /// An open port with its reader thread.
 struct Link {
@@ -566,20 +570,18 @@ impl Inner {
         let path = self.selector.resolve()?;
         *lock(&self.last_path) = path.clone();
         let path_text = path.display().to_string();
-        let open_error = |source| ControllerError::Open {
-            port: path_text.clone(),
-            source,
-        };
         let (writer, reader) =
-            crate::port::open_split(&path_text, self.options.baud_rate, READ_POLL, WRITE_TIMEOUT)
-                .map_err(open_error)?;
+            crate::port::open_split(&path_text, self.options.baud_rate, READ_POLL, WRITE_TIMEOUT)?;
         let alive = Arc::new(AtomicBool::new(true));
         let dispatch = Arc::clone(&self.dispatch);
         let thread_alive = Arc::clone(&alive);
         std::thread::Builder::new()
             .name(format!("rig-serial-{}", path.display()))
             .spawn(move || reader_loop(reader, dispatch, thread_alive))
-            .map_err(|e| open_error(serialport::Error::from(e)))?;
+            .map_err(|e| ControllerError::Open {
+                port: path_text.clone(),
+                source: serialport::Error::from(e),
+            })?;
         Ok(Link {
             writer,
             alive,
