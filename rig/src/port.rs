@@ -92,6 +92,9 @@ impl PortSelector {
     }
 }
 
+/// One handle of an open serial port.
+pub(crate) type SerialHandle = Box<dyn serialport::SerialPort>;
+
 /// Opens `path` as a writer/reader pair of handles (the reader for a dedicated thread), with
 /// the given time-outs, and discards whatever an earlier session left in the buffers.
 pub(crate) fn open_split(
@@ -99,13 +102,7 @@ pub(crate) fn open_split(
     baud_rate: u32,
     read_timeout: std::time::Duration,
     write_timeout: std::time::Duration,
-) -> Result<
-    (
-        Box<dyn serialport::SerialPort>,
-        Box<dyn serialport::SerialPort>,
-    ),
-    PortError,
-> {
+) -> Result<(SerialHandle, SerialHandle), PortError> {
     let open = || -> serialport::Result<_> {
         let mut writer = serialport::new(path, baud_rate)
             .timeout(read_timeout)

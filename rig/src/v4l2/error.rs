@@ -1,6 +1,6 @@
 //! The V4L2 backend's error: every variant names the device.
 
-use super::supported_formats;
+use super::stream::supported_formats;
 use crate::error::DeviceError;
 use std::io;
 

@@ -16,8 +16,9 @@
 //!   focus set to known values — and reads each back (the focus read back is part of the
 //!   camera's [`Camera::identity`], so a scan records it and refuses to resume at another), refusing the camera
 //!   ([`V4l2Error::ControlMismatch`]) if it reports anything else (beyond the control's step).
-//! - Streams memory-mapped buffers on a dedicated thread that keeps dequeuing, so buffers never
-//!   pile up stale in the driver; [`Camera::capture`] returns the first frame dequeued after it
+//! - Streams memory-mapped buffers on the thread of the shared camera worker
+//!   ([`crate::camera::worker`]), which keeps dequeuing, so buffers never pile up stale in the
+//!   driver, and applies settings between frames; [`Camera::capture`] returns the first frame dequeued after it
 //!   was called. Frames already in the camera's pipeline when the lighting changed are the
 //!   sequencer's to reject: where the driver stamps buffers with `CLOCK_MONOTONIC`, each frame's
 //!   earliest possible exposure start ([`Camera::exposure_start`]: the stamp at start of
@@ -47,46 +48,47 @@
 //!   `sequence` is the driver's, continued across re-opens.
 //! - If the driver fails to stop a stream, its buffers and file descriptor are leaked rather
 //!   than unmapped under the driver (the `v4l` crate would panic).
+//!
+//! Parts: [`discovery`] (device nodes, selectors, what a node offers), `stream` (opening a device
+//! and streaming from it), `controls` (the manual controls), and the camera itself here.
 
 mod controls;
+pub mod discovery;
 mod error;
+mod stream;
 
+pub use discovery::{
+    ControlRange, DeviceInfo, FormatInfo, FrameIntervalInfo, FrameSizeInfo,
+    exposure_and_gain_controls, list_devices, list_formats,
+};
 pub use error::V4l2Error;
+pub use stream::StreamFormat;
 
 pub use crate::camera::GainMap;
 pub use crate::pixel::{
     ConvertError, PixelFormat, V4l2Format, choose_format, fourcc_to_string, to_linear16,
 };
 
+use crate::camera::worker::{ReopenPolicy, Worker, WorkerError};
 use crate::camera::{Camera, CameraIdentity, Frame};
 use crate::error::HardwareError;
+use crate::sync::lock_unpoisoned as lock;
 use async_trait::async_trait;
-use controls::{ControlPlan, Controls, DeviceControls};
-use std::io;
+use controls::ControlPlan;
+use discovery::resolve_selector;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex as StdMutex};
-use std::thread::JoinHandle;
+use std::sync::Mutex as StdMutex;
 use std::time::{Duration, Instant};
-use tokio::sync::{Mutex, mpsc};
-use v4l::buffer::{Flags as BufferFlags, Type as BufferType};
-use v4l::framesize::FrameSizeEnum;
-use v4l::io::mmap::Stream as MmapStream;
-use v4l::io::traits::{CaptureStream, Stream as _};
-use v4l::video::Capture;
-use v4l::video::capture::Parameters;
-use v4l::{Device, Format, FourCC, Fraction};
+use stream::{Opened, V4l2Stream, first_frame_timeout, open_blocking};
+use tokio::sync::Mutex;
 
 /// Shortest capture time-out when none is configured.
 const MIN_CAPTURE_TIMEOUT: Duration = Duration::from_secs(2);
-/// How long the streaming thread waits for a buffer before looking at its stop flag.
-const POLL_SLICE_MS: i32 = 100;
-/// `POLLIN` of poll(2).
-const POLLIN: i16 = 0x001;
-/// `ENODEV`: the device went away (unplugged).
-const ENODEV: i32 = 19;
 /// Pause between attempts to re-open a device.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(250);
+/// How long opening a device (controls, buffers; the stream starts with the first frame) may
+/// take before the worker gives up on it: a USB camera that hangs in an ioctl.
+const OPEN_TIMEOUT: Duration = Duration::from_secs(15);
 
 /// Settings of a V4L2 camera.
 #[derive(Debug, Clone, PartialEq)]
@@ -143,314 +145,6 @@ impl Default for V4l2Options {
     }
 }
 
-/// A V4L2 device node, as [`list_devices`] finds it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct DeviceInfo {
-    /// Device node.
-    pub path: PathBuf,
-    /// Card name (from `VIDIOC_QUERYCAP`, else from sysfs; empty if neither answered).
-    pub name: String,
-    /// Driver (`uvcvideo`, …), if the node could be opened.
-    pub driver: Option<String>,
-    /// Bus (`usb-0000:00:14.0-1`, …), if the node could be opened.
-    pub bus: Option<String>,
-    /// Whether it streams single-planar video capture; `None` if it could not be opened.
-    pub capture: Option<bool>,
-}
-
-impl DeviceInfo {
-    fn label(&self) -> String {
-        let kind = match self.capture {
-            Some(true) => "",
-            Some(false) => ", not a capture device",
-            None => ", cannot be opened",
-        };
-        format!("{} ({}{kind})", self.path.display(), self.name)
-    }
-}
-
-/// The V4L2 device nodes of this machine, in node order.
-pub fn list_devices() -> Vec<DeviceInfo> {
-    let mut devices: Vec<DeviceInfo> = v4l::context::enum_devices()
-        .iter()
-        .map(|node| describe_node(node.path()))
-        .collect();
-    devices.sort_by_key(|d| (node_number(&d.path), d.path.clone()));
-    devices
-}
-
-fn describe_node(path: &Path) -> DeviceInfo {
-    let sysfs_name = path
-        .file_name()
-        .and_then(|name| {
-            std::fs::read_to_string(Path::new("/sys/class/video4linux").join(name).join("name"))
-                .ok()
-        })
-        .map(|name| name.trim().to_string());
-    match Device::with_path(path).and_then(|dev| dev.query_caps()) {
-        Ok(caps) => DeviceInfo {
-            path: path.to_path_buf(),
-            name: caps.card.clone(),
-            driver: Some(caps.driver.clone()),
-            bus: Some(caps.bus.clone()),
-            capture: Some(is_capture(&caps)),
-        },
-        Err(_) => DeviceInfo {
-            path: path.to_path_buf(),
-            name: sysfs_name.unwrap_or_default(),
-            driver: None,
-            bus: None,
-            capture: None,
-        },
-    }
-}
-
-fn is_capture(caps: &v4l::Capabilities) -> bool {
-    use v4l::capability::Flags;
-    caps.capabilities
-        .contains(Flags::VIDEO_CAPTURE | Flags::STREAMING)
-}
-
-/// The number of `/dev/videoN`, for sorting.
-fn node_number(path: &Path) -> u64 {
-    path.file_name()
-        .and_then(|n| n.to_str())
-        .and_then(|n| n.strip_prefix("video"))
-        .and_then(|n| n.parse().ok())
-        .unwrap_or(u64::MAX)
-}
-
-/// Resolves a selector against the devices that exist: a path (anything with a `/`) must
-/// exist; a node name (`video0`) matches exactly; anything else is a case-insensitive substring
-/// of the card name of exactly one capture device (or one that could not be opened to ask).
-fn resolve_selector(
-    selector: &str,
-    devices: &[DeviceInfo],
-    exists: impl Fn(&Path) -> bool,
-) -> Result<PathBuf, V4l2Error> {
-    let not_found = || V4l2Error::NotFound {
-        device: selector.to_string(),
-        available: devices.iter().map(DeviceInfo::label).collect(),
-    };
-    if selector.contains('/') {
-        let path = PathBuf::from(selector);
-        return if exists(&path) {
-            Ok(path)
-        } else {
-            Err(not_found())
-        };
-    }
-    if let Some(device) = devices
-        .iter()
-        .find(|d| d.path.file_name().and_then(|n| n.to_str()) == Some(selector))
-    {
-        return Ok(device.path.clone());
-    }
-    let wanted = selector.to_lowercase();
-    let matches: Vec<&DeviceInfo> = devices
-        .iter()
-        .filter(|d| d.capture != Some(false) && d.name.to_lowercase().contains(&wanted))
-        .collect();
-    match matches.as_slice() {
-        [] => Err(not_found()),
-        [one] => Ok(one.path.clone()),
-        several => Err(V4l2Error::Ambiguous {
-            device: selector.to_string(),
-            matches: several.iter().map(|d| d.label()).collect(),
-        }),
-    }
-}
-
-/// The frame sizes of one format.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum FrameSizeInfo {
-    /// One size, with its frame intervals.
-    Discrete {
-        /// Width, pixels.
-        width: u32,
-        /// Height, pixels.
-        height: u32,
-        /// Frame intervals at this size.
-        intervals: Vec<FrameIntervalInfo>,
-    },
-    /// A range of sizes.
-    Stepwise {
-        /// Smallest width.
-        min_width: u32,
-        /// Largest width.
-        max_width: u32,
-        /// Width step.
-        step_width: u32,
-        /// Smallest height.
-        min_height: u32,
-        /// Largest height.
-        max_height: u32,
-        /// Height step.
-        step_height: u32,
-    },
-}
-
-/// Frame intervals of one format and size.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum FrameIntervalInfo {
-    /// One interval.
-    Discrete(Duration),
-    /// A range of intervals.
-    Stepwise {
-        /// Shortest.
-        min: Duration,
-        /// Longest.
-        max: Duration,
-        /// Step.
-        step: Duration,
-    },
-}
-
-/// A format a device offers.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FormatInfo {
-    /// Four-character code.
-    pub fourcc: String,
-    /// The driver's description.
-    pub description: String,
-    /// The conversion this backend has for it, if any.
-    pub pixel_format: Option<V4l2Format>,
-    /// Frame sizes (empty if the driver does not enumerate them).
-    pub sizes: Vec<FrameSizeInfo>,
-}
-
-/// The formats, sizes and frame intervals the device at `path` offers (for a `rig doctor`
-/// report). Opens the node without changing its settings.
-pub fn list_formats(path: &Path) -> Result<Vec<FormatInfo>, V4l2Error> {
-    let device = path.display().to_string();
-    let dev = open_node(path)?;
-    let formats = dev
-        .enum_formats()
-        .map_err(io_error(&device, "VIDIOC_ENUM_FMT"))?;
-    Ok(formats
-        .into_iter()
-        .map(|desc| {
-            let sizes = dev
-                .enum_framesizes(desc.fourcc)
-                .unwrap_or_default()
-                .into_iter()
-                .map(|size| match size.size {
-                    FrameSizeEnum::Discrete(d) => FrameSizeInfo::Discrete {
-                        width: d.width,
-                        height: d.height,
-                        intervals: intervals(&dev, desc.fourcc, d.width, d.height),
-                    },
-                    FrameSizeEnum::Stepwise(s) => FrameSizeInfo::Stepwise {
-                        min_width: s.min_width,
-                        max_width: s.max_width,
-                        step_width: s.step_width,
-                        min_height: s.min_height,
-                        max_height: s.max_height,
-                        step_height: s.step_height,
-                    },
-                })
-                .collect();
-            FormatInfo {
-                fourcc: fourcc_to_string(desc.fourcc.repr),
-                description: desc.description,
-                pixel_format: V4l2Format::from_fourcc(desc.fourcc.repr),
-                sizes,
-            }
-        })
-        .collect())
-}
-
-/// The range of one camera control, as `rig doctor` reports it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ControlRange {
-    /// The control's name as `v4l2-ctl -l` shows it.
-    pub name: &'static str,
-    /// Smallest value.
-    pub min: i64,
-    /// Largest value.
-    pub max: i64,
-    /// Step.
-    pub step: u64,
-    /// The driver's default.
-    pub default: i64,
-}
-
-/// The exposure and gain controls this backend drives that the device at `path` has (auto
-/// exposure, exposure time, auto gain, gain or analogue gain), with their ranges; a control
-/// the device lacks is absent. Opens the node without changing any setting.
-pub fn exposure_and_gain_controls(path: &Path) -> Result<Vec<ControlRange>, V4l2Error> {
-    let device = path.display().to_string();
-    let controls = DeviceControls::new(Arc::new(open_node(path)?), &device)?;
-    Ok([
-        controls::EXPOSURE_AUTO,
-        controls::EXPOSURE_ABSOLUTE,
-        controls::EXPOSURE_LINES,
-        controls::AUTOGAIN,
-        controls::GAIN,
-        controls::ANALOGUE_GAIN,
-    ]
-    .into_iter()
-    .filter_map(|ctrl| {
-        controls.query(ctrl.id).map(|info| ControlRange {
-            name: ctrl.name,
-            min: info.min,
-            max: info.max,
-            step: info.step,
-            default: info.default,
-        })
-    })
-    .collect())
-}
-
-fn intervals(dev: &Device, fourcc: FourCC, width: u32, height: u32) -> Vec<FrameIntervalInfo> {
-    use v4l::frameinterval::FrameIntervalEnum;
-    let zero = Duration::ZERO;
-    dev.enum_frameintervals(fourcc, width, height)
-        .unwrap_or_default()
-        .into_iter()
-        .map(|i| match i.interval {
-            FrameIntervalEnum::Discrete(f) => {
-                FrameIntervalInfo::Discrete(fraction_to_duration(f).unwrap_or(zero))
-            }
-            FrameIntervalEnum::Stepwise(s) => FrameIntervalInfo::Stepwise {
-                min: fraction_to_duration(s.min).unwrap_or(zero),
-                max: fraction_to_duration(s.max).unwrap_or(zero),
-                step: fraction_to_duration(s.step).unwrap_or(zero),
-            },
-        })
-        .collect()
-}
-
-fn fraction_to_duration(f: Fraction) -> Option<Duration> {
-    (f.denominator > 0).then(|| {
-        Duration::from_nanos(
-            (f.numerator as u128 * 1_000_000_000 / f.denominator as u128).min(u64::MAX as u128)
-                as u64,
-        )
-    })
-}
-
-/// The stream format a camera negotiated.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StreamFormat {
-    /// The format and its conversion.
-    pub pixel_format: V4l2Format,
-    /// Width, pixels.
-    pub width: u32,
-    /// Height, pixels.
-    pub height: u32,
-    /// Bytes per line as the driver set them.
-    pub stride: u32,
-    /// Frame interval, if the driver reports one.
-    pub frame_interval: Option<Duration>,
-}
-
-impl StreamFormat {
-    fn describe(&self) -> String {
-        format!("{} {}×{}", self.pixel_format, self.width, self.height)
-    }
-}
-
 /// The capture time-out: the configured one, else the longest of 2 s, three frame intervals
 /// and three exposures.
 fn capture_timeout(
@@ -466,36 +160,8 @@ fn capture_timeout(
     })
 }
 
-/// A decoded frame from the streaming thread.
-struct Decoded {
-    channels: u8,
-    data: Vec<u16>,
-    sequence: u32,
-    timestamp: Duration,
-    /// The buffer timestamp on the host clock, where the driver stamps with `CLOCK_MONOTONIC`
-    /// (the clock of [`Instant`]), and whether it marks the start of exposure (`SOE`) rather than
-    /// the end of the frame.
-    stamped: Option<(Instant, bool)>,
-}
-
 /// Frames whose exposure starts are remembered for [`Camera::exposure_start`].
 const REMEMBERED_STARTS: usize = 16;
-
-/// A `CLOCK_MONOTONIC` time as an [`Instant`] (std's `Instant` is that clock on Linux, but has
-/// no constructor from it): now, less how long ago `at` was.
-fn monotonic_instant(at: Duration) -> Option<Instant> {
-    let mut now = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    let instant_now = Instant::now();
-    // SAFETY: a valid out-pointer to a timespec.
-    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut now) } != 0 {
-        return None;
-    }
-    let now = Duration::new(now.tv_sec as u64, now.tv_nsec as u32);
-    instant_now.checked_sub(now.checked_sub(at)?)
-}
 
 /// The earliest the exposure of a frame stamped `stamped` can have begun: the stamp itself at
 /// start of exposure; at end of frame, the stamp less the exposure and one frame interval (the
@@ -515,36 +181,8 @@ fn earliest_start(
     )
 }
 
-/// An open device with its streaming thread.
-struct Session {
-    controls: Arc<StdMutex<DeviceControls>>,
-    frames: mpsc::Receiver<Decoded>,
-    /// Set by a capture waiting for a frame; the thread decodes only then.
-    wanted: Arc<AtomicBool>,
-    stop: Arc<AtomicBool>,
-    failure: Arc<StdMutex<Option<String>>>,
-    thread: Option<JoinHandle<()>>,
-}
-
-impl Session {
-    /// Stops the thread; returns it, to be joined before the device is opened again.
-    fn retire(mut self) -> Option<JoinHandle<()>> {
-        self.stop.store(true, Ordering::SeqCst);
-        self.thread.take()
-    }
-}
-
-impl Drop for Session {
-    fn drop(&mut self) {
-        // The thread sees this within one poll slice, stops the stream and closes the device.
-        self.stop.store(true, Ordering::SeqCst);
-    }
-}
-
 struct State {
-    session: Option<Session>,
-    /// The thread of a torn-down session, still to be joined.
-    retired: Option<JoinHandle<()>>,
+    worker: Worker<V4l2Stream>,
     /// Raw settings, re-applied when the device is re-opened.
     /// The control the exposure goes through (as the last open found it).
     exposure_control: controls::ExposureControl,
@@ -571,17 +209,6 @@ pub struct V4l2Camera {
     starts: StdMutex<std::collections::VecDeque<(u64, Instant)>>,
 }
 
-/// What opening a device produced.
-struct Opened {
-    card: String,
-    driver: String,
-    bus: String,
-    controls: DeviceControls,
-    applied: controls::Applied,
-    format: StreamFormat,
-    stream: MmapStream<'static>,
-}
-
 impl V4l2Camera {
     /// Opens the camera `selector` names (see the module documentation), negotiates the format,
     /// applies and verifies the manual settings of `options`, and starts streaming.
@@ -593,8 +220,7 @@ impl V4l2Camera {
         .await?;
         let device = path.display().to_string();
         let mut state = State {
-            session: None,
-            retired: None,
+            worker: Worker::new("v4l2-capture"),
             exposure_control: controls::ExposureControl::Absolute,
             exposure_raw: controls::exposure_to_raw(options.exposure_us),
             gain: options.gain,
@@ -603,25 +229,29 @@ impl V4l2Camera {
             sequence_offset: 0,
             last_sequence: None,
         };
-        let opened = {
+        let open = {
             let (path, options, plan) = (path.clone(), options.clone(), plan(&options, &state));
-            blocking(&device, move || open_blocking(&path, &options, &plan, None)).await?
+            move || open_blocking(&path, &options, &plan, None)
         };
-        let (card, format) = (opened.card.clone(), opened.format.clone());
+        let opened = state
+            .worker
+            .start(open, OPEN_TIMEOUT)
+            .await
+            .map_err(|e| opening_failed(&device, e))?;
         // The focus is part of the camera as calibrated: recorded with the scan, and a resume
         // at another focus is refused.
         let identity = CameraIdentity {
             backend: "v4l2".into(),
             vendor: opened.driver.clone(),
-            model: card.clone(),
+            model: opened.card.clone(),
             serial: opened.bus.clone(),
             focus: opened.applied.focus,
         };
-        install(&device, &options, &mut state, opened)?;
+        record(&mut state, &opened);
         tracing::info!(
             device = %device,
-            card = %card,
-            format = %format.describe(),
+            card = %opened.card,
+            format = %opened.format.describe(),
             exposure_us = state.exposure_us,
             gain = state.gain_read,
             "V4L2 camera streaming"
@@ -629,10 +259,10 @@ impl V4l2Camera {
         Ok(Self {
             device,
             path,
-            card,
+            card: opened.card,
             identity,
             options,
-            format,
+            format: opened.format,
             state: Mutex::new(state),
             starts: StdMutex::new(std::collections::VecDeque::new()),
         })
@@ -657,66 +287,118 @@ impl V4l2Camera {
     /// Re-opens the device if its session was torn down (after a time-out or a stream failure),
     /// with the format and the current settings.
     async fn ensure_open(&self, state: &mut State) -> Result<(), V4l2Error> {
-        if state.session.is_some() {
+        if state.worker.is_open() {
             return Ok(());
         }
-        if let Some(thread) = state.retired.take() {
+        tracing::info!(device = %self.device, "re-opening the V4L2 device");
+        let policy = ReopenPolicy {
             // The old stream must be off the device before it is configured again.
-            let wait = retire_wait(&self.options, &self.format, state.exposure_us);
-            let joined =
-                tokio::time::timeout(wait, tokio::task::spawn_blocking(move || thread.join()));
-            if joined.await.is_err() {
+            join_wait: retire_wait(&self.options, &self.format, state.exposure_us),
+            // A camera that hung is often reset and re-enumerated by USB: its node goes away
+            // for a moment, so opening is retried for a while.
+            retry_for: self.options.reopen_timeout,
+            interval: REOPEN_INTERVAL,
+            open_timeout: OPEN_TIMEOUT,
+        };
+        let plan = plan(&self.options, state);
+        let open = || {
+            let (path, options) = (self.path.clone(), self.options.clone());
+            let (plan, expected) = (plan.clone(), self.format.clone());
+            move || open_blocking(&path, &options, &plan, Some(&expected))
+        };
+        let passing = |error: &WorkerError<V4l2Error>| {
+            matches!(
+                error,
+                WorkerError::Device(
+                    V4l2Error::NotFound { .. } | V4l2Error::Open { .. } | V4l2Error::Io { .. }
+                )
+            )
+        };
+        let opened = state
+            .worker
+            .reopen(&policy, open, passing)
+            .await
+            .map_err(|e| opening_failed(&self.device, e))?;
+        record(state, &opened);
+        Ok(())
+    }
+
+    fn capture_timeout(&self, state: &State) -> Duration {
+        capture_timeout(
+            self.options.capture_timeout,
+            self.format.frame_interval,
+            state.exposure_us,
+        )
+    }
+
+    /// Runs `job` on the device between two frames (re-opening it first if needed). It waits
+    /// as long as a first frame may take: a job sent as the stream starts runs after it.
+    async fn run<T: Send + 'static>(
+        &self,
+        state: &mut State,
+        job: impl FnOnce(&mut V4l2Stream) -> Result<T, V4l2Error> + Send + 'static,
+    ) -> Result<T, HardwareError> {
+        self.ensure_open(state).await?;
+        let timeout = first_frame_timeout(self.capture_timeout(state));
+        let result = state.worker.run(job, timeout).await;
+        result.map_err(|e| self.request_failed(e))
+    }
+
+    /// A failed request as the sequencer sees it: a time-out it can retry, or the device's error.
+    fn request_failed(&self, error: WorkerError<V4l2Error>) -> HardwareError {
+        match error {
+            WorkerError::Device(error) => error.into(),
+            WorkerError::TimedOut(waited) => {
                 tracing::warn!(
                     device = %self.device,
-                    ?wait,
-                    "streaming thread did not stop; re-opening anyway"
+                    ?waited,
+                    "no frame in time; the device is re-opened before its next use"
                 );
-            }
-        }
-        tracing::info!(device = %self.device, "re-opening the V4L2 device");
-        // A camera that hung is often reset and re-enumerated by USB: its node goes away for a
-        // moment, so opening is retried for a while.
-        let deadline = Instant::now() + self.options.reopen_timeout;
-        let opened = loop {
-            let (path, options) = (self.path.clone(), self.options.clone());
-            let (plan, expected) = (plan(&self.options, state), self.format.clone());
-            let attempt = blocking(&self.device, move || {
-                open_blocking(&path, &options, &plan, Some(&expected))
-            })
-            .await;
-            match attempt {
-                Ok(opened) => break opened,
-                Err(
-                    error @ (V4l2Error::NotFound { .. }
-                    | V4l2Error::Open { .. }
-                    | V4l2Error::Io { .. }),
-                ) if Instant::now() < deadline => {
-                    tracing::debug!(device = %self.device, %error, "re-opening failed; retrying");
-                    tokio::time::sleep(REOPEN_INTERVAL).await;
+                HardwareError::CameraTimeout {
+                    device: self.device.clone(),
+                    waited,
                 }
-                Err(error) => return Err(error),
             }
-        };
-        install(&self.device, &self.options, state, opened)
-    }
-
-    /// Runs `work` on the session's controls, off the runtime.
-    async fn with_controls<T: Send + 'static>(
-        &self,
-        state: &State,
-        work: impl FnOnce(&mut dyn Controls, &str) -> Result<T, V4l2Error> + Send + 'static,
-    ) -> Result<T, V4l2Error> {
-        let session = state.session.as_ref().expect("session is open");
-        let controls = Arc::clone(&session.controls);
-        let device = self.device.clone();
-        blocking(&self.device, move || work(&mut *lock(&controls), &device)).await
-    }
-
-    /// Tears the session down; the device is re-opened before its next use.
-    fn retire(&self, state: &mut State) {
-        if let Some(session) = state.session.take() {
-            state.retired = session.retire();
+            WorkerError::Stopped(message) => V4l2Error::Stream {
+                device: self.device.clone(),
+                message,
+            }
+            .into(),
         }
+    }
+
+    /// Notes the exposure start of a frame, for [`Camera::exposure_start`].
+    fn remember_start(&self, sequence: u64, start: Instant) {
+        let mut starts = lock(&self.starts);
+        starts.push_back((sequence, start));
+        while starts.len() > REMEMBERED_STARTS {
+            starts.pop_front();
+        }
+    }
+}
+
+/// Records what opening found: the settings read back, and where the frame numbers go on.
+fn record(state: &mut State, opened: &Opened) {
+    let applied = &opened.applied;
+    state.exposure_control = applied.exposure;
+    state.exposure_raw = applied.exposure_raw;
+    state.exposure_us = applied.exposure.to_us(applied.exposure_raw);
+    state.gain_read = applied.gain;
+    state.sequence_offset = state.last_sequence.map_or(0, |s| s + 1);
+}
+
+/// A worker that failed to open the device, as the device's error.
+fn opening_failed(device: &str, error: WorkerError<V4l2Error>) -> V4l2Error {
+    match error {
+        WorkerError::Device(error) => error,
+        WorkerError::TimedOut(waited) => V4l2Error::Worker {
+            device: device.to_string(),
+            message: format!("opening did not finish within {waited:?}"),
+        },
+        WorkerError::Stopped(message) => V4l2Error::Worker {
+            device: device.to_string(),
+            message,
+        },
     }
 }
 
@@ -732,340 +414,10 @@ fn plan(options: &V4l2Options, state: &State) -> ControlPlan {
     }
 }
 
-/// How long the first frame after stream start may take (cameras take a while to start).
-fn first_frame_timeout(capture_timeout: Duration) -> Duration {
-    capture_timeout * 2
-}
-
 /// How long to wait for a retired streaming thread to finish.
 fn retire_wait(options: &V4l2Options, format: &StreamFormat, exposure_us: u32) -> Duration {
     let timeout = capture_timeout(options.capture_timeout, format.frame_interval, exposure_us);
     first_frame_timeout(timeout) + Duration::from_secs(1)
-}
-
-/// Blocking: opens the device, negotiates the format (`expected` on a re-open), applies and
-/// verifies the controls, and allocates the stream's buffers.
-fn open_blocking(
-    path: &Path,
-    options: &V4l2Options,
-    plan: &ControlPlan,
-    expected: Option<&StreamFormat>,
-) -> Result<Opened, V4l2Error> {
-    let device = path.display().to_string();
-    let dev = open_node(path)?;
-    let caps = dev
-        .query_caps()
-        .map_err(io_error(&device, "VIDIOC_QUERYCAP"))?;
-    if !is_capture(&caps) {
-        return Err(V4l2Error::NotCapture {
-            device,
-            card: caps.card,
-        });
-    }
-    let format = negotiate(&dev, &device, options, expected)?;
-    let dev = Arc::new(dev);
-    let mut device_controls = DeviceControls::new(Arc::clone(&dev), &device)?;
-    let applied = controls::apply_manual(&mut device_controls, &device, plan)?;
-    let stream = MmapStream::with_buffers(&dev, BufferType::VideoCapture, options.buffers.max(2))
-        .map_err(io_error(&device, "allocating mmap buffers"))?;
-    Ok(Opened {
-        card: caps.card,
-        driver: caps.driver,
-        bus: caps.bus,
-        controls: device_controls,
-        applied,
-        format,
-        stream,
-    })
-}
-
-/// The formats this backend converts, most preferred first, for messages.
-pub(super) fn supported_formats() -> String {
-    V4l2Format::PREFERENCE
-        .iter()
-        .map(|f| f.to_string().trim_end().to_string())
-        .collect::<Vec<_>>()
-        .join(", ")
-}
-
-/// A four-character code as typed (`"Y16"` is `"Y16 "`).
-fn parse_fourcc(text: &str) -> Option<[u8; 4]> {
-    let bytes = text.as_bytes();
-    if bytes.is_empty() || bytes.len() > 4 || !text.is_ascii() {
-        return None;
-    }
-    let mut code = *b"    ";
-    code[..bytes.len()].copy_from_slice(bytes);
-    Some(code)
-}
-
-/// The format to use among those offered: the one forced, else the most preferred.
-fn pick_format(
-    device: &str,
-    forced: Option<&str>,
-    offered: &[[u8; 4]],
-) -> Result<V4l2Format, V4l2Error> {
-    let offered_text = || offered.iter().map(|f| fourcc_to_string(*f)).collect();
-    match forced {
-        Some(text) => parse_fourcc(text)
-            .filter(|code| offered.contains(code))
-            .and_then(V4l2Format::from_fourcc)
-            .ok_or_else(|| V4l2Error::FormatUnavailable {
-                device: device.to_string(),
-                fourcc: text.to_string(),
-                offered: offered_text(),
-            }),
-        None => choose_format(offered).ok_or_else(|| V4l2Error::NoUsableFormat {
-            device: device.to_string(),
-            offered: offered_text(),
-        }),
-    }
-}
-
-fn negotiate(
-    dev: &Device,
-    device: &str,
-    options: &V4l2Options,
-    expected: Option<&StreamFormat>,
-) -> Result<StreamFormat, V4l2Error> {
-    let offered: Vec<[u8; 4]> = dev
-        .enum_formats()
-        .map_err(io_error(device, "VIDIOC_ENUM_FMT"))?
-        .iter()
-        .map(|d| d.fourcc.repr)
-        .collect();
-    let pixel_format = match expected {
-        Some(expected) => expected.pixel_format,
-        None => pick_format(device, options.fourcc.as_deref(), &offered)?,
-    };
-    if expected.is_none() && pixel_format.may_be_gamma_encoded() {
-        tracing::warn!(
-            device,
-            format = %pixel_format,
-            "only an 8-bit format is available; UVC webcams usually gamma-encode these, and \
-             photometric stereo needs linear values (calibrate the camera's response first)"
-        );
-    }
-    let fourcc = FourCC::new(&pixel_format.fourcc);
-    let (width, height) = match (expected, options.size) {
-        (Some(expected), _) => (expected.width, expected.height),
-        (None, Some(size)) => size,
-        (None, None) => match largest_size(dev, fourcc) {
-            Some(size) => size,
-            None => {
-                let current = dev.format().map_err(io_error(device, "VIDIOC_G_FMT"))?;
-                (current.width, current.height)
-            }
-        },
-    };
-    let set = dev
-        .set_format(&Format::new(width, height, fourcc))
-        .map_err(io_error(device, "VIDIOC_S_FMT"))?;
-    if set.fourcc != fourcc || (set.width, set.height) != (width, height) {
-        return Err(V4l2Error::FormatRejected {
-            device: device.to_string(),
-            asked: format!("{pixel_format} {width}×{height}"),
-            got: format!(
-                "{} {}×{}",
-                fourcc_to_string(set.fourcc.repr),
-                set.width,
-                set.height
-            ),
-        });
-    }
-    if let Some(fps) = options.frame_rate.filter(|&fps| fps > 0) {
-        dev.set_params(&Parameters::with_fps(fps))
-            .map_err(io_error(device, "VIDIOC_S_PARM"))?;
-    }
-    let frame_interval = dev
-        .params()
-        .ok()
-        .and_then(|p| fraction_to_duration(p.interval))
-        .filter(|d| !d.is_zero());
-    Ok(StreamFormat {
-        pixel_format,
-        width,
-        height,
-        stride: set.stride,
-        frame_interval,
-    })
-}
-
-fn largest_size(dev: &Device, fourcc: FourCC) -> Option<(u32, u32)> {
-    dev.enum_framesizes(fourcc)
-        .ok()?
-        .into_iter()
-        .map(|s| match s.size {
-            FrameSizeEnum::Discrete(d) => (d.width, d.height),
-            FrameSizeEnum::Stepwise(s) => (s.max_width, s.max_height),
-        })
-        .max_by_key(|&(w, h)| w as u64 * h as u64)
-}
-
-/// Takes an opened device into service: records its read-back settings and starts its
-/// streaming thread.
-fn install(
-    device: &str,
-    options: &V4l2Options,
-    state: &mut State,
-    opened: Opened,
-) -> Result<(), V4l2Error> {
-    let Opened {
-        card: _,
-        driver: _,
-        bus: _,
-        controls: device_controls,
-        applied,
-        format,
-        mut stream,
-    } = opened;
-    state.exposure_control = applied.exposure;
-    state.exposure_raw = applied.exposure_raw;
-    state.exposure_us = applied.exposure.to_us(applied.exposure_raw);
-    state.gain_read = applied.gain;
-    state.sequence_offset = state.last_sequence.map_or(0, |s| s + 1);
-    let timeout = capture_timeout(
-        options.capture_timeout,
-        format.frame_interval,
-        state.exposure_us,
-    );
-    stream.set_timeout(first_frame_timeout(timeout).min(Duration::from_millis(i32::MAX as u64)));
-    let (frames_tx, frames) = mpsc::channel(2);
-    let wanted = Arc::new(AtomicBool::new(false));
-    let stop = Arc::new(AtomicBool::new(false));
-    let failure = Arc::new(StdMutex::new(None));
-    let context = StreamContext {
-        device: device.to_string(),
-        format,
-        frames: frames_tx,
-        wanted: Arc::clone(&wanted),
-        stop: Arc::clone(&stop),
-        failure: Arc::clone(&failure),
-    };
-    let thread = std::thread::Builder::new()
-        .name("v4l2-capture".to_string())
-        .spawn(move || stream_thread(stream, context))
-        .map_err(io_error(device, "starting the streaming thread"))?;
-    state.session = Some(Session {
-        controls: Arc::new(StdMutex::new(device_controls)),
-        frames,
-        wanted,
-        stop,
-        failure,
-        thread: Some(thread),
-    });
-    Ok(())
-}
-
-/// What the streaming thread shares with the camera.
-struct StreamContext {
-    device: String,
-    format: StreamFormat,
-    frames: mpsc::Sender<Decoded>,
-    wanted: Arc<AtomicBool>,
-    stop: Arc<AtomicBool>,
-    failure: Arc<StdMutex<Option<String>>>,
-}
-
-fn stream_thread(mut stream: MmapStream<'static>, context: StreamContext) {
-    if let Err(message) = stream_frames(&mut stream, &context) {
-        tracing::warn!(device = %context.device, %message, "V4L2 streaming stopped");
-        *lock(&context.failure) = Some(message);
-    }
-    shut_down(stream, &context.device);
-    // Dropping the context closes the frame channel: a waiting capture sees the failure.
-}
-
-/// Dequeues buffers until stopped or failed, decoding those a capture waits for.
-fn stream_frames(stream: &mut MmapStream<'static>, context: &StreamContext) -> Result<(), String> {
-    let handle = stream.handle();
-    let mut started = false;
-    loop {
-        if context.stop.load(Ordering::SeqCst) {
-            return Ok(());
-        }
-        if started {
-            // Wait in slices, so a stop request is seen; `next` then dequeues at once.
-            match handle.poll(POLLIN, POLL_SLICE_MS) {
-                Ok(0) => continue,
-                Ok(_) => {}
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                Err(e) => return Err(format!("waiting for a buffer: {e}")),
-            }
-        }
-        // The first call queues every buffer and starts the stream.
-        let (buffer, meta) = stream.next().map_err(|e| match e.kind() {
-            io::ErrorKind::TimedOut => "the stream delivered no first frame".to_string(),
-            _ => format!("dequeuing a buffer: {e}"),
-        })?;
-        started = true;
-        if meta.flags.contains(BufferFlags::ERROR) {
-            tracing::debug!(
-                device = %context.device,
-                sequence = meta.sequence,
-                "skipping a corrupt buffer"
-            );
-            continue;
-        }
-        if !context.wanted.load(Ordering::SeqCst) {
-            continue;
-        }
-        let used = match meta.bytesused as usize {
-            0 => buffer.len(),
-            n => n.min(buffer.len()),
-        };
-        let format = &context.format;
-        match format.pixel_format.convert(
-            format.width,
-            format.height,
-            format.stride as usize,
-            &buffer[..used],
-        ) {
-            Ok((channels, data)) => {
-                context.wanted.store(false, Ordering::SeqCst);
-                let timestamp: Duration = meta.timestamp.into();
-                let monotonic =
-                    meta.flags & BufferFlags::TIMESTAMP_MASK == BufferFlags::TIMESTAMP_MONOTONIC;
-                let start_of_exposure =
-                    meta.flags & BufferFlags::TSTAMP_SRC_MASK == BufferFlags::TSTAMP_SRC_SOE;
-                let decoded = Decoded {
-                    channels,
-                    data,
-                    sequence: meta.sequence,
-                    timestamp,
-                    stamped: monotonic
-                        .then(|| monotonic_instant(timestamp))
-                        .flatten()
-                        .map(|at| (at, start_of_exposure)),
-                };
-                if let Err(mpsc::error::TrySendError::Closed(_)) = context.frames.try_send(decoded)
-                {
-                    return Ok(());
-                }
-            }
-            Err(error) => tracing::warn!(
-                device = %context.device,
-                sequence = meta.sequence,
-                %error,
-                "dropping a malformed frame"
-            ),
-        }
-    }
-}
-
-/// Stops the stream and frees its buffers. If the driver refuses to stop, the buffers (and the
-/// file descriptor) are leaked: unmapping them under a streaming driver is what the `v4l`
-/// crate would panic over.
-fn shut_down(mut stream: MmapStream<'static>, device: &str) {
-    match stream.stop() {
-        Ok(()) => drop(stream),
-        // The device is gone; the crate tolerates that on drop.
-        Err(e) if e.raw_os_error() == Some(ENODEV) => drop(stream),
-        Err(error) => {
-            tracing::error!(device, %error, "cannot stop the V4L2 stream; leaking its buffers");
-            std::mem::forget(stream);
-        }
-    }
 }
 
 #[async_trait]
@@ -1089,8 +441,8 @@ impl Camera for V4l2Camera {
         let exposure = state.exposure_control;
         let raw = exposure.to_raw(exposure_us);
         let read = self
-            .with_controls(&state, move |c, device| {
-                controls::set_verified(c, device, exposure.ctrl(), raw)
+            .run(&mut state, move |s| {
+                controls::set_verified(&mut s.controls, &s.device, exposure.ctrl(), raw)
             })
             .await?;
         state.exposure_raw = read;
@@ -1100,20 +452,22 @@ impl Camera for V4l2Camera {
 
     async fn set_gain(&self, gain: f32) -> Result<f32, HardwareError> {
         let mut state = self.state.lock().await;
-        self.ensure_open(&mut state).await?;
         let map = self.options.gain_map;
         let read = self
-            .with_controls(&state, move |c, device| match controls::gain_control(c) {
-                Some((ctrl, info)) => {
-                    let raw = controls::gain_to_raw(device, gain, map.as_ref(), &info)?;
-                    let read = controls::set_verified(c, device, ctrl, raw)?;
-                    Ok(controls::raw_to_gain(read, map.as_ref()))
+            .run(&mut state, move |s| {
+                let (c, device) = (&mut s.controls, s.device.as_str());
+                match controls::gain_control(c) {
+                    Some((ctrl, info)) => {
+                        let raw = controls::gain_to_raw(device, gain, map.as_ref(), &info)?;
+                        let read = controls::set_verified(c, device, ctrl, raw)?;
+                        Ok(controls::raw_to_gain(read, map.as_ref()))
+                    }
+                    None if gain == 1.0 => Ok(1.0),
+                    None => Err(V4l2Error::ControlMissing {
+                        device: device.to_string(),
+                        control: controls::GAIN.name,
+                    }),
                 }
-                None if gain == 1.0 => Ok(1.0),
-                None => Err(V4l2Error::ControlMissing {
-                    device: device.to_string(),
-                    control: controls::GAIN.name,
-                }),
             })
             .await?;
         state.gain = gain;
@@ -1135,91 +489,34 @@ impl Camera for V4l2Camera {
     async fn capture(&self) -> Result<Frame, HardwareError> {
         let mut state = self.state.lock().await;
         self.ensure_open(&mut state).await?;
-        let timeout = capture_timeout(
-            self.options.capture_timeout,
-            self.format.frame_interval,
+        let timeout = self.capture_timeout(&state);
+        let decoded = state
+            .worker
+            .capture(timeout)
+            .await
+            .map_err(|e| self.request_failed(e))?;
+        let sequence = state.sequence_offset + decoded.sequence as u64;
+        state.last_sequence = Some(sequence);
+        let start = earliest_start(
+            decoded.stamped,
             state.exposure_us,
+            self.format.frame_interval,
         );
-        let session = state.session.as_mut().expect("session is open");
-        // A frame left over from a capture that gave up is older than this call.
-        while session.frames.try_recv().is_ok() {}
-        session.wanted.store(true, Ordering::SeqCst);
-        match tokio::time::timeout(timeout, session.frames.recv()).await {
-            Ok(Some(decoded)) => {
-                let sequence = state.sequence_offset + decoded.sequence as u64;
-                state.last_sequence = Some(sequence);
-                if let Some(start) = earliest_start(
-                    decoded.stamped,
-                    state.exposure_us,
-                    self.format.frame_interval,
-                ) {
-                    let mut starts = lock(&self.starts);
-                    starts.push_back((sequence, start));
-                    while starts.len() > REMEMBERED_STARTS {
-                        starts.pop_front();
-                    }
-                }
-                Ok(Frame {
-                    width: self.format.width,
-                    height: self.format.height,
-                    channels: decoded.channels,
-                    data: decoded.data,
-                    exposure_us: state.exposure_us,
-                    gain: state.gain_read,
-                    sequence,
-                    timestamp: decoded.timestamp,
-                })
-            }
-            Ok(None) => {
-                let message = lock(&session.failure)
-                    .take()
-                    .unwrap_or_else(|| "the streaming thread ended".to_string());
-                self.retire(&mut state);
-                Err(V4l2Error::Stream {
-                    device: self.device.clone(),
-                    message,
-                }
-                .into())
-            }
-            Err(_) => {
-                tracing::warn!(
-                    device = %self.device,
-                    ?timeout,
-                    "no frame in time; the device is re-opened before its next use"
-                );
-                self.retire(&mut state);
-                Err(HardwareError::CameraTimeout {
-                    device: self.device.clone(),
-                    waited: timeout,
-                })
-            }
+        if let Some(start) = start {
+            self.remember_start(sequence, start);
         }
+        Ok(Frame {
+            width: self.format.width,
+            height: self.format.height,
+            channels: decoded.channels,
+            data: decoded.data,
+            exposure_us: state.exposure_us,
+            gain: state.gain_read,
+            sequence,
+            timestamp: decoded.timestamp,
+        })
     }
 }
-
-fn open_node(path: &Path) -> Result<Device, V4l2Error> {
-    let device = path.display().to_string();
-    Device::with_path(path).map_err(|source| {
-        if source.kind() == io::ErrorKind::NotFound {
-            V4l2Error::NotFound {
-                device,
-                available: list_devices().iter().map(DeviceInfo::label).collect(),
-            }
-        } else {
-            V4l2Error::Open { device, source }
-        }
-    })
-}
-
-fn io_error<'a>(device: &'a str, operation: &'static str) -> impl Fn(io::Error) -> V4l2Error + 'a {
-    move |source| V4l2Error::Io {
-        device: device.to_string(),
-        operation,
-        source,
-    }
-}
-
-use crate::sync::lock_unpoisoned as lock;
 
 /// Runs blocking device work off the async runtime.
 async fn blocking<T: Send + 'static>(
@@ -1236,7 +533,10 @@ async fn blocking<T: Send + 'static>(
 
 #[cfg(test)]
 mod tests {
+    use super::discovery::*;
+    use super::stream::*;
     use super::*;
+    use v4l::Fraction;
 
     fn node(path: &str, name: &str, capture: Option<bool>) -> DeviceInfo {
         DeviceInfo {
