@@ -37,10 +37,9 @@ async fn connect(fake: &FakeGrbl, options: GrblOptions) -> GrblTurntable {
 }
 
 fn grbl(error: rig::HardwareError) -> GrblError {
-    match error {
-        rig::HardwareError::Grbl(error) => error,
-        other => panic!("not a GRBL error: {other}"),
-    }
+    error
+        .downcast::<GrblError>()
+        .unwrap_or_else(|other| panic!("not a GRBL error: {other}"))
 }
 
 async fn wait_until_moving(fake: &FakeGrbl) {

@@ -53,10 +53,9 @@ fn motion_time(distance: f64, rate: f64) -> Duration {
 }
 
 fn grbl(error: HardwareError) -> GrblError {
-    match error {
-        HardwareError::Grbl(error) => error,
-        other => panic!("not a GRBL error: {other}"),
-    }
+    error
+        .downcast::<GrblError>()
+        .unwrap_or_else(|other| panic!("not a GRBL error: {other}"))
 }
 
 async fn wait_until_moving(fake: &FakeGrbl) {

@@ -1,8 +1,10 @@
 //! The Aravis backend's error: every variant names the camera (or what was asked).
 
-use super::PACKAGE;
 use crate::error::DeviceError;
 use std::time::Duration;
+
+/// The Debian package that provides the library, for messages.
+pub const PACKAGE: &str = "libaravis-0.8-0";
 
 /// What went wrong with an Aravis camera. Every variant names the camera (or what was asked).
 #[derive(Debug, thiserror::Error)]

@@ -37,7 +37,7 @@
 mod error;
 mod ffi;
 
-pub use error::AravisError;
+pub use error::{AravisError, PACKAGE};
 
 use crate::camera::{Camera, CameraIdentity, Frame, GainMap, run_blocking};
 use crate::error::HardwareError;
@@ -52,8 +52,6 @@ use std::time::{Duration, Instant};
 
 /// The prefix that names an Aravis camera on the command line (`--camera aravis:GV01`).
 pub const SPEC_PREFIX: &str = "aravis:";
-/// The Debian package that provides the library, for messages.
-pub const PACKAGE: &str = "libaravis-0.8-0";
 /// Stream buffers.
 const BUFFERS: usize = 4;
 /// Pause between attempts to re-open a camera.
@@ -585,21 +583,45 @@ fn open_device(id: &str, options: &AravisOptions) -> Result<Opened, AravisError>
     }
 }
 
+/// Takes a connected camera into service: reads its identity, negotiates the pixel format,
+/// locks the controls, arms the software trigger and starts streaming. Each step names the
+/// camera in its errors.
 fn configure(
     a: &'static ffi::Aravis,
     handles: &mut Handles,
     id: &str,
     options: &AravisOptions,
 ) -> Result<Opened, AravisError> {
-    let camera = handles.camera;
     let s = Session {
         a,
-        camera,
+        camera: handles.camera,
         device: id,
     };
-    // SAFETY (every block below): `camera` is a live camera; out-pointers point at locals;
-    // returned strings are copied at once; the format array is freed with g_free.
-    let identity = CameraIdentity {
+    let identity = read_identity(&s);
+    let (format, width, height) = negotiate_format(&s, options)?;
+    let (exposure_us, gain) = lock_controls(&s, options)?;
+    arm_software_trigger(&s)?;
+    let payload = start_stream(&s, handles)?;
+    Ok(Opened {
+        handles: Handles {
+            camera: handles.camera,
+            stream: handles.stream,
+        },
+        identity,
+        format,
+        width,
+        height,
+        payload,
+        exposure_us,
+        gain,
+    })
+}
+
+/// Vendor, model and serial (the device id where the camera reports no serial).
+fn read_identity(s: &Session<'_>) -> CameraIdentity {
+    let (a, camera) = (s.a, s.camera);
+    // SAFETY (every call): `camera` is a live camera; returned strings are copied at once.
+    CameraIdentity {
         backend: "aravis".into(),
         vendor: a
             .call(|e| unsafe { text((a.camera_get_vendor_name)(camera, e)) })
@@ -623,8 +645,18 @@ fn configure(
             })
             .unwrap_or_default(),
         focus: None,
-    };
-    // Format.
+    }
+}
+
+/// Chooses and sets the pixel format (read back), and reads the region: the format with the
+/// frame size.
+fn negotiate_format(
+    s: &Session<'_>,
+    options: &AravisOptions,
+) -> Result<(GenicamFormat, u32, u32), AravisError> {
+    let (a, camera, id) = (s.a, s.camera, s.device);
+    // SAFETY (every block below): `camera` is a live camera; out-pointers point at locals; the
+    // format array is freed with g_free.
     let mut n = 0u32;
     let codes = a
         .call(|e| unsafe { (a.camera_dup_available_pixel_formats)(camera, &mut n, e) })
@@ -671,7 +703,14 @@ fn configure(
             message: format!("it reports a {w}×{h} region"),
         });
     }
-    // Controls: automatic modes off, then every value set and read back.
+    Ok((format, w as u32, h as u32))
+}
+
+/// Switches the automatic modes off, then sets exposure, gain, black level and gamma, each
+/// read back; returns the exposure and gain in use.
+fn lock_controls(s: &Session<'_>, options: &AravisOptions) -> Result<(u32, f32), AravisError> {
+    let (a, camera, id) = (s.a, s.camera, s.device);
+    // SAFETY (every block below): `camera` is a live camera and names are NUL-terminated.
     if s.available("ExposureAuto") {
         a.call(|e| unsafe { (a.camera_set_exposure_time_auto)(camera, ffi::AUTO_OFF, e) })
             .map_err(call_err(id, "switching ExposureAuto off"))?;
@@ -713,7 +752,14 @@ fn configure(
         }
         s.set_float("Gamma", gamma, 1e-3)?;
     }
-    // Every frame triggered.
+    Ok((exposure_us, gain))
+}
+
+/// Triggers every frame: continuous acquisition, each frame started by a trigger (software
+/// until a capture arms the line).
+fn arm_software_trigger(s: &Session<'_>) -> Result<(), AravisError> {
+    let (a, camera, id) = (s.a, s.camera, s.device);
+    // SAFETY: `camera` is a live camera.
     a.call(|e| unsafe {
         (a.camera_set_acquisition_mode)(camera, ffi::ACQUISITION_MODE_CONTINUOUS, e)
     })
@@ -727,6 +773,14 @@ fn configure(
     s.set_string("TriggerSelector", "FrameStart")?;
     s.set_string("TriggerMode", "On")?;
     s.set_string("TriggerSource", "Software")?;
+    Ok(())
+}
+
+/// Creates the stream with its buffers (kept in `handles`, which release it on failure) and
+/// starts the acquisition; returns the payload size of a frame.
+fn start_stream(s: &Session<'_>, handles: &mut Handles) -> Result<usize, AravisError> {
+    let (a, camera, id) = (s.a, s.camera, s.device);
+    // SAFETY (every block below): `camera` is a live camera; the stream is owned by `handles`.
     let payload = a
         .call(|e| unsafe { (a.camera_get_payload)(camera, e) })
         .map_err(call_err(id, "reading the payload size"))? as usize;
@@ -749,16 +803,7 @@ fn configure(
     }
     a.call(|e| unsafe { (a.camera_start_acquisition)(camera, e) })
         .map_err(call_err(id, "starting the acquisition"))?;
-    Ok(Opened {
-        handles: Handles { camera, stream },
-        identity,
-        format,
-        width: w as u32,
-        height: h as u32,
-        payload,
-        exposure_us,
-        gain,
-    })
+    Ok(payload)
 }
 
 impl AravisCamera {
@@ -977,6 +1022,22 @@ fn set_source(
     Ok(())
 }
 
+/// Gives the frames already in the stream back to it: they were exposed before this capture.
+fn drain_stream(a: &ffi::Aravis, stream: *mut ArvStream) {
+    loop {
+        // SAFETY: a live stream; a popped buffer is pushed back at once.
+        let buffer = unsafe { (a.stream_try_pop_buffer)(stream) };
+        if buffer.is_null() {
+            return;
+        }
+        unsafe {
+            let id = (a.buffer_get_frame_id)(buffer);
+            tracing::debug!(frame_id = id, "dropping a frame exposed before the capture");
+            (a.stream_push_buffer)(stream, buffer);
+        }
+    }
+}
+
 /// Drains the stream, triggers (by software, or arms for the line) and takes the frame the
 /// trigger made.
 fn take_frame(
@@ -990,19 +1051,7 @@ fn take_frame(
     let a = s.a;
     let stream = state.handles.stream;
     set_source(s, state, options, source)?;
-    // Frames already in the stream were exposed before this call: back to the stream.
-    loop {
-        // SAFETY: a live stream; a popped buffer is pushed back at once.
-        let buffer = unsafe { (a.stream_try_pop_buffer)(stream) };
-        if buffer.is_null() {
-            break;
-        }
-        unsafe {
-            let id = (a.buffer_get_frame_id)(buffer);
-            tracing::debug!(frame_id = id, "dropping a frame exposed before the capture");
-            (a.stream_push_buffer)(stream, buffer);
-        }
-    }
+    drain_stream(a, stream);
     let triggered_at = Instant::now();
     if source == Source::Software {
         // SAFETY: a live camera.

@@ -34,7 +34,8 @@
 //! The decisions (format choice, control negotiation, conversion dispatch) run on a small
 //! internal `Device` trait, which nokhwa's camera implements and tests fake. The module's
 //! parts: [`select`] (selectors, listing), [`format`] (formats and their conversion),
-//! `controls` (exposure and gain per nokhwa backend), `device` (configuring and streaming), and
+//! `controls` (exposure and gain per nokhwa backend), `device` (the blocking device seam),
+//! `stream` (configuring and streaming), and
 //! the camera itself here.
 //!
 //! Limits:
@@ -62,6 +63,7 @@ mod device;
 mod error;
 pub mod format;
 pub mod select;
+mod stream;
 #[cfg(test)]
 mod tests;
 
@@ -73,11 +75,11 @@ use crate::camera::worker::{ReopenPolicy, Worker, WorkerError};
 use crate::camera::{Camera, Frame, GainMap};
 use crate::error::HardwareError;
 use async_trait::async_trait;
-use device::{Captured, NokhwaStream, Opener, Plan, open_stream};
 use nokhwa::utils::{ApiBackend, RequestedFormat, RequestedFormatType};
 use select::{native_backend, resolve};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use stream::{Captured, NokhwaStream, Opener, Plan, open_stream};
 use tokio::sync::Mutex;
 
 /// Shortest capture time-out when none is configured.

@@ -6,6 +6,7 @@ use super::controls::*;
 use super::device::*;
 use super::format::*;
 use super::select::*;
+use super::stream::*;
 use super::*;
 use crate::pixel::has_huffman_tables;
 use crate::sync::lock_unpoisoned as lock;

@@ -5,7 +5,8 @@
 //! The policy runs on the small [`Controls`] trait, so it is tested with fakes; the real device
 //! implements it in [`DeviceControls`].
 
-use super::{GainMap, V4l2Error};
+use super::error::V4l2Error;
+use crate::camera::GainMap;
 use std::collections::HashMap;
 use std::io;
 use std::panic::{AssertUnwindSafe, catch_unwind};

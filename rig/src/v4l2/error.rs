@@ -1,7 +1,7 @@
 //! The V4L2 backend's error: every variant names the device.
 
-use super::stream::supported_formats;
 use crate::error::DeviceError;
+use crate::pixel::V4l2Format;
 use std::io;
 
 /// What went wrong with a V4L2 camera. Every variant names the device.
@@ -174,3 +174,12 @@ fn describe_devices(available: &[String]) -> String {
 }
 
 impl DeviceError for V4l2Error {}
+
+/// The formats this backend converts, most preferred first, for messages.
+fn supported_formats() -> String {
+    V4l2Format::PREFERENCE
+        .iter()
+        .map(|f| f.to_string().trim_end().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}

@@ -5,7 +5,7 @@
 use super::controls::{self, ControlPlan, DeviceControls};
 use super::discovery::{fraction_to_duration, io_error, is_capture, open_node};
 use super::error::V4l2Error;
-use super::{V4l2Options, capture_timeout};
+use super::options::{V4l2Options, capture_timeout};
 use crate::camera::worker::{Dequeued, StreamingDevice};
 use crate::pixel::{V4l2Format, choose_format, fourcc_to_string};
 use std::io;
@@ -148,15 +148,6 @@ pub(super) fn open_blocking(
         started: false,
     };
     Ok((stream, opened))
-}
-
-/// The formats this backend converts, most preferred first, for messages.
-pub(crate) fn supported_formats() -> String {
-    V4l2Format::PREFERENCE
-        .iter()
-        .map(|f| f.to_string().trim_end().to_string())
-        .collect::<Vec<_>>()
-        .join(", ")
 }
 
 /// A four-character code as typed (`"Y16"` is `"Y16 "`).
