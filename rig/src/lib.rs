@@ -8,13 +8,21 @@
 //!   [`v4l2`] (Linux), [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa) and
 //!   [`aravis`] (GenICam cameras, GigE Vision and USB3 Vision, through libaravis loaded at run
 //!   time), each behind its cargo feature ([`camera::BACKENDS`] lists those built in); their
-//!   pixel formats and conversions live in [`pixel`].
+//!   pixel formats and conversions live in [`pixel`]. The streaming backends (V4L2, nokhwa)
+//!   share one worker thread per device (`camera::worker`: request and reply, time-out,
+//!   re-open); Aravis, whose frames come from triggers, takes each in one blocking call.
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
 //! - [`sequencer`]: the capture sequence (views × lights, dark frames, discards, retries,
 //!   auto-exposure) on the traits, feeding a bounded channel of frames.
-//! - [`port`]: naming serial ports by path or USB serial number, and listing them.
+//! - [`port`]: naming serial ports by path or USB serial number, listing and opening them,
+//!   with an error of its own ([`PortError`]).
+//! - [`error`]: [`HardwareError`], the error of the traits; it names no driver, each driver's
+//!   own error travels in it as a [`DeviceError`].
+//!
+//! Modules depend one way: drivers on `error`, `port`, `traits`, `camera` and `pixel`, never the
+//! reverse, and no module on the backends (checked by the `crate::`/`super::` paths per file).
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
 

@@ -14,7 +14,7 @@
 //!   are refused.
 //! - Locks the controls: exposure and gain auto off, black-level auto off; exposure
 //!   (`ExposureTime`/`ExposureTimeAbs`), gain (`Gain` in dB, or `GainRaw` through a
-//!   [`GainMap`]), black level (`BlackLevel`) and gamma (`Gamma`, with `GammaEnable` where the
+//!   [`GainMap`](crate::camera::GainMap)), black level (`BlackLevel`) and gamma (`Gamma`, with `GammaEnable` where the
 //!   camera has it) set, each read back through its GenICam feature; a value that does not stick
 //!   refuses the camera ([`AravisError::ControlMismatch`]).
 //! - Triggers every frame: `TriggerSelector=FrameStart`, `TriggerMode=On`. [`Camera::capture`]

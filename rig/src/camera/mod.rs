@@ -1,6 +1,6 @@
 //! The camera seam: what the capture sequencer needs from any camera (V4L2, nokhwa, Aravis, the
 //! simulator's virtual camera, dataset replay), and what the device backends share: the
-//! streaming worker ([`worker`]: thread, request and reply, time-out, re-open) and running
+//! streaming worker (`worker`: thread, request and reply, time-out, re-open) and running
 //! blocking device work off the async runtime.
 //!
 //! Frames are linear sensor values in 16 bits per sample, never gamma-encoded: an 8-, 10- or

@@ -131,7 +131,7 @@ pub enum NokhwaCameraError {
         /// What failed.
         message: String,
     },
-    /// A gain other than unity was asked without a [`GainMap`].
+    /// A gain other than unity was asked without a [`GainMap`](crate::camera::GainMap).
     #[error(
         "nokhwa camera {camera}: gain {gain} needs a gain mapping (NokhwaOptions::gain_map); \
          without one only unity gain is known"

@@ -1,5 +1,5 @@
 //! nokhwa's frame formats: which one a camera streams ([`choose_format`]) and which of the
-//! shared converters of [`crate::pixel`] turns its frames into 16-bit samples ([`convert`]).
+//! shared converters of [`crate::pixel`] turns its frames into 16-bit samples (`convert`).
 
 use crate::pixel::{
     ChannelOrder, PixelFormat, mjpeg_luma_to_linear16, rgb8_to_linear16, to_linear16,

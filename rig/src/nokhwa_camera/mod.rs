@@ -12,7 +12,7 @@
 //!   8-bit, so "deepest" means least processed — uncompressed mono, then YUYV and NV12 (full
 //!   resolution luma), then packed RGB, and MJPEG last (lossy).
 //! - Converts every frame to 16-bit samples with the shared converters of
-//!   [`crate::pixel`] ([`to_linear16`]): the luma of `GRAY`, `YUYV`, `NV12` and (decoded) `MJPEG` as one
+//!   [`crate::pixel`] ([`crate::pixel::to_linear16`]): the luma of `GRAY`, `YUYV`, `NV12` and (decoded) `MJPEG` as one
 //!   channel, `RAWRGB`/`RAWBGR` as three.
 //! - Puts exposure and gain in manual mode and sets them, then reads each back: a camera whose
 //!   control stays automatic, or whose value does not stick, is refused with an error naming the
@@ -23,7 +23,7 @@
 //!   time through it): such a camera is refused at open rather than scanned with drifting
 //!   exposure.
 //! - nokhwa's camera is not `Send` and its calls block, so it lives on the thread of the shared
-//!   camera worker ([`crate::camera::worker`]), which keeps dequeuing frames (stale frames
+//!   camera worker (`camera::worker`), which keeps dequeuing frames (stale frames
 //!   never pile up in the driver's queue) and answers requests between frames;
 //!   [`Camera::capture`] returns the first frame dequeued after the thread saw the request.
 //! - A capture (or setting) that gets no answer in time fails with
@@ -33,7 +33,7 @@
 //!
 //! The decisions (format choice, control negotiation, conversion dispatch) run on a small
 //! internal `Device` trait, which nokhwa's camera implements and tests fake. The module's
-//! parts: [`select`] (selectors, listing), [`format`] (formats and their conversion),
+//! parts: [`select`] (selectors, listing), [`format`](mod@format) (formats and their conversion),
 //! `controls` (exposure and gain per nokhwa backend), `device` (the blocking device seam),
 //! `stream` (configuring and streaming), and
 //! the camera itself here.

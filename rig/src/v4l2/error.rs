@@ -137,7 +137,7 @@ pub enum V4l2Error {
         #[source]
         source: io::Error,
     },
-    /// A gain other than unity was asked without a [`GainMap`].
+    /// A gain other than unity was asked without a [`GainMap`](crate::camera::GainMap).
     #[error(
         "V4L2 device {device}: gain {gain} needs a gain mapping (V4l2Options::gain_map); without one only unity gain is known"
     )]

@@ -17,7 +17,7 @@
 //!   camera's [`Camera::identity`], so a scan records it and refuses to resume at another), refusing the camera
 //!   ([`V4l2Error::ControlMismatch`]) if it reports anything else (beyond the control's step).
 //! - Streams memory-mapped buffers on the thread of the shared camera worker
-//!   ([`crate::camera::worker`]), which keeps dequeuing, so buffers never pile up stale in the
+//!   (`camera::worker`), which keeps dequeuing, so buffers never pile up stale in the
 //!   driver, and applies settings between frames; [`Camera::capture`] returns the first frame dequeued after it
 //!   was called. Frames already in the camera's pipeline when the lighting changed are the
 //!   sequencer's to reject: where the driver stamps buffers with `CLOCK_MONOTONIC`, each frame's
