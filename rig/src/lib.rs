@@ -22,7 +22,8 @@
 //!   own error travels in it as a [`DeviceError`].
 //!
 //! Modules depend one way: drivers on `error`, `port`, `traits`, `camera` and `pixel`, never the
-//! reverse, and no module on the backends (checked by the `crate::`/`super::` paths per file).
+//! reverse, and no module on the backends; `tests/module_graph.rs` reads the `crate::` and
+//! `super::` paths of every module and fails on a cycle.
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
 
