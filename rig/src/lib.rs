@@ -8,13 +8,22 @@
 //!   [`v4l2`] (Linux), [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa) and
 //!   [`aravis`] (GenICam cameras, GigE Vision and USB3 Vision, through libaravis loaded at run
 //!   time), each behind its cargo feature ([`camera::BACKENDS`] lists those built in); their
-//!   pixel formats and conversions live in [`pixel`].
+//!   pixel formats and conversions live in [`pixel`]. The streaming backends (V4L2, nokhwa)
+//!   share one worker thread per device (`camera::worker`: request and reply, time-out,
+//!   re-open); Aravis, whose frames come from triggers, takes each in one blocking call.
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.
 //! - [`sequencer`]: the capture sequence (views × lights, dark frames, discards, retries,
 //!   auto-exposure) on the traits, feeding a bounded channel of frames.
-//! - [`port`]: naming serial ports by path or USB serial number, and listing them.
+//! - [`port`]: naming serial ports by path or USB serial number, listing and opening them,
+//!   with an error of its own ([`PortError`]).
+//! - [`error`]: [`HardwareError`], the error of the traits; it names no driver, each driver's
+//!   own error travels in it as a [`DeviceError`].
+//!
+//! Modules depend one way: drivers on `error`, `port`, `traits`, `camera` and `pixel`, never the
+//! reverse, and no module on the backends; `tests/module_graph.rs` reads the `crate::` and
+//! `super::` paths of every module and fails on a cycle.
 //!
 //! Nothing here knows about the simulator: it is tested against it, over a real pseudo-terminal.
 
@@ -29,37 +38,17 @@ pub mod nokhwa_camera;
 pub mod pixel;
 pub mod port;
 pub mod sequencer;
+mod sync;
 pub mod traits;
 #[cfg(all(target_os = "linux", feature = "v4l2"))]
 pub mod v4l2;
 
 pub use camera::{Camera, Frame};
 
-/// Locks `mutex` even when a thread panicked while holding it: the state a worker thread (a
-/// link reader, a camera stream, a simulated device) shares is kept consistent by each
-/// update, so a panic on one thread must not take the driver, the camera or the simulator
-/// down with it. The one poison-tolerant lock of the workspace; `sim` uses it too.
-pub fn lock_unpoisoned<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    mutex
-        .lock()
-        .unwrap_or_else(|poisoned| poisoned.into_inner())
-}
-pub use controller::{ControllerOptions, LinkEvent, LinkStats, SerialController};
-pub use error::{ControllerError, HardwareError};
+pub use controller::{ControllerError, ControllerOptions, LinkEvent, LinkStats, SerialController};
+pub use error::{DeviceError, HardwareError};
 pub use grbl::{GrblError, GrblOptions, GrblTurntable};
-pub use port::{PortSelector, available_ports};
+pub use port::{PortError, PortSelector, available_ports};
+pub use sequencer::Rig;
+pub use sync::lock_unpoisoned;
 pub use traits::{Disturbances, LightArray, Turntable, angle_to_steps, steps_to_angle};
-
-use std::sync::Arc;
-
-/// A whole rig as the sequencer sees it: turntable, lights and camera, behind their traits.
-/// One controller often plays both the turntable and the lights, hence the shared handles.
-#[derive(Clone)]
-pub struct Rig {
-    /// The turntable.
-    pub turntable: Arc<dyn Turntable>,
-    /// The light array.
-    pub lights: Arc<dyn LightArray>,
-    /// The camera.
-    pub camera: Arc<dyn Camera>,
-}

@@ -14,7 +14,7 @@
 //!   are refused.
 //! - Locks the controls: exposure and gain auto off, black-level auto off; exposure
 //!   (`ExposureTime`/`ExposureTimeAbs`), gain (`Gain` in dB, or `GainRaw` through a
-//!   [`GainMap`]), black level (`BlackLevel`) and gamma (`Gamma`, with `GammaEnable` where the
+//!   [`GainMap`](crate::camera::GainMap)), black level (`BlackLevel`) and gamma (`Gamma`, with `GammaEnable` where the
 //!   camera has it) set, each read back through its GenICam feature; a value that does not stick
 //!   refuses the camera ([`AravisError::ControlMismatch`]).
 //! - Triggers every frame: `TriggerSelector=FrameStart`, `TriggerMode=On`. [`Camera::capture`]
@@ -34,25 +34,32 @@
 //! GigE frame ids are 16-bit on GigE Vision 1.x cameras and wrap, which the staleness check
 //! allows for; multi-part and chunk data are not used.
 
+mod error;
+mod features;
 mod ffi;
+pub mod format;
+mod open;
+mod options;
 
-use crate::camera::{Camera, CameraIdentity, Frame, GainMap, run_blocking};
+pub use error::{AravisError, PACKAGE};
+pub use format::{FORMATS, GenicamFormat, choose_format, convert};
+pub use options::{AravisOptions, HardwareTrigger};
+
+use features::{Handles, Session, call_err, lib};
+use format::format_name;
+use open::{Opened, open_device};
+
+use crate::camera::{Camera, CameraIdentity, Frame, run_blocking};
 use crate::error::HardwareError;
-use crate::lock_unpoisoned;
-use crate::pixel::{BayerPattern, PixelFormat, to_linear_channels};
+use crate::sync::lock_unpoisoned;
 use async_trait::async_trait;
-use ffi::{ArvCamera, ArvStream, c, library, text};
+use ffi::{ArvStream, c, library, text};
 use std::collections::VecDeque;
-use std::ffi::c_void;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// The prefix that names an Aravis camera on the command line (`--camera aravis:GV01`).
 pub const SPEC_PREFIX: &str = "aravis:";
-/// The Debian package that provides the library, for messages.
-pub const PACKAGE: &str = "libaravis-0.8-0";
-/// Stream buffers.
-const BUFFERS: usize = 4;
 /// Pause between attempts to re-open a camera.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(250);
 /// Frames whose trigger instants are remembered for [`Camera::exposure_start`].
@@ -73,153 +80,6 @@ pub struct DeviceInfo {
     pub address: String,
     /// `GigEVision` or `USB3Vision`.
     pub protocol: String,
-}
-
-/// Settings of an Aravis camera.
-#[derive(Debug, Clone, PartialEq)]
-pub struct AravisOptions {
-    /// GenICam pixel format name to force (e.g. `"Mono12"`); `None` negotiates.
-    pub pixel_format: Option<String>,
-    /// Exposure applied at open, microseconds.
-    pub exposure_us: u32,
-    /// Gain applied at open (1 = unity).
-    pub gain: f32,
-    /// How gain maps to an integer `GainRaw` feature; `None`: only unity gain (its minimum).
-    pub gain_raw_map: Option<GainMap>,
-    /// Black level to set (`BlackLevel`, the camera's units); `None` leaves the camera's.
-    pub black_level: Option<f64>,
-    /// Gamma to set (`Gamma`; 1 is linear, which photometric stereo wants); `None` leaves it.
-    pub gamma: Option<f64>,
-    /// Trigger frames from a line wired to the controller's strobe instead of by software.
-    pub hardware_trigger: Option<HardwareTrigger>,
-    /// How long a capture waits for its frame; `None`: 2 s plus the exposure.
-    pub capture_timeout: Option<Duration>,
-    /// How long to keep trying to re-open a camera that stopped answering.
-    pub reopen_timeout: Duration,
-}
-
-impl Default for AravisOptions {
-    fn default() -> Self {
-        Self {
-            pixel_format: None,
-            exposure_us: 10_000,
-            gain: 1.0,
-            gain_raw_map: None,
-            black_level: None,
-            gamma: None,
-            hardware_trigger: None,
-            capture_timeout: None,
-            reopen_timeout: Duration::from_secs(5),
-        }
-    }
-}
-
-/// The trigger input of a hardware-triggered camera.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct HardwareTrigger {
-    /// `TriggerSource`, e.g. `Line0`.
-    pub source: String,
-    /// `TriggerActivation`, e.g. `RisingEdge`.
-    pub activation: String,
-}
-
-impl Default for HardwareTrigger {
-    fn default() -> Self {
-        Self {
-            source: "Line0".into(),
-            activation: "RisingEdge".into(),
-        }
-    }
-}
-
-/// What went wrong with an Aravis camera. Every variant names the camera (or what was asked).
-#[derive(Debug, thiserror::Error)]
-pub enum AravisError {
-    /// libaravis-0.8 (or GLib) is not installed.
-    #[error(
-        "the Aravis backend needs libaravis-0.8 (Debian/Ubuntu: apt-get install {PACKAGE}): {0}"
-    )]
-    Library(String),
-    /// No camera matches the selector.
-    #[error("no Aravis camera matches {selector:?}; {}", describe(available))]
-    NotFound {
-        /// What was asked for.
-        selector: String,
-        /// The cameras that exist.
-        available: Vec<String>,
-    },
-    /// An Aravis call failed.
-    #[error("Aravis camera {device}: {what}: {message}")]
-    Call {
-        /// The camera.
-        device: String,
-        /// What was being done.
-        what: String,
-        /// Aravis' message.
-        message: String,
-    },
-    /// A control did not take the value written.
-    #[error("Aravis camera {device}: {feature} was set to {requested} but reads back {read_back}")]
-    ControlMismatch {
-        /// The camera.
-        device: String,
-        /// The GenICam feature.
-        feature: String,
-        /// The value written.
-        requested: String,
-        /// The value read back.
-        read_back: String,
-    },
-    /// No offered pixel format can be converted (or the forced one is not offered).
-    #[error("Aravis camera {device} offers no pixel format this backend converts{} (offered: {})", forced.as_ref().map(|f| format!(" as {f}")).unwrap_or_default(), offered.join(", "))]
-    NoUsableFormat {
-        /// The camera.
-        device: String,
-        /// The format asked for, if one was.
-        forced: Option<String>,
-        /// What it offers.
-        offered: Vec<String>,
-    },
-    /// A setting the camera cannot take.
-    #[error("Aravis camera {device}: {message}")]
-    Unsupported {
-        /// The camera.
-        device: String,
-        /// What it lacks.
-        message: String,
-    },
-    /// The camera stopped answering and did not come back.
-    #[error("Aravis camera {device} is gone (no answer for {waited:?}): {message}")]
-    Gone {
-        /// The camera.
-        device: String,
-        /// How long re-opening was tried.
-        waited: Duration,
-        /// The last error.
-        message: String,
-    },
-    /// A re-opened camera is another one.
-    #[error("Aravis camera {device} came back as another camera: was {was}, now {now}")]
-    Replaced {
-        /// The camera.
-        device: String,
-        /// Its identity before.
-        was: String,
-        /// Its identity now.
-        now: String,
-    },
-}
-
-fn describe(available: &[String]) -> String {
-    if available.is_empty() {
-        "Aravis finds no cameras (GigE Vision cameras must be on a reachable subnet)".into()
-    } else {
-        format!("cameras that exist: {}", available.join(", "))
-    }
-}
-
-fn lib() -> Result<&'static ffi::Aravis, AravisError> {
-    library().map_err(AravisError::Library)
 }
 
 /// Every camera Aravis finds now.
@@ -267,118 +127,6 @@ fn resolve(selector: &str, devices: &[DeviceInfo]) -> Result<String, AravisError
                 })
                 .collect(),
         })
-}
-
-/// A GenICam pixel format (PFNC code) this backend converts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct GenicamFormat {
-    /// PFNC code.
-    pub code: u32,
-    /// SFNC name.
-    pub name: &'static str,
-    /// How the samples are laid out (GenICam's unpacked mono formats are V4L2's).
-    pub layout: PixelFormat,
-    /// The colour filter, for Bayer formats.
-    pub bayer: Option<BayerPattern>,
-}
-
-/// Every format converted, most preferred first: mono deepest first, then Bayer.
-pub const FORMATS: [GenicamFormat; 20] = {
-    use BayerPattern::*;
-    use PixelFormat::{Grey, Y10, Y12, Y16};
-    const fn f(
-        code: u32,
-        name: &'static str,
-        layout: PixelFormat,
-        bayer: Option<BayerPattern>,
-    ) -> GenicamFormat {
-        GenicamFormat {
-            code,
-            name,
-            layout,
-            bayer,
-        }
-    }
-    [
-        f(0x0110_0007, "Mono16", Y16, None),
-        f(0x0110_0005, "Mono12", Y12, None),
-        f(0x0110_0003, "Mono10", Y10, None),
-        f(0x0108_0001, "Mono8", Grey, None),
-        f(0x0110_002F, "BayerRG16", Y16, Some(Rggb)),
-        f(0x0110_002E, "BayerGR16", Y16, Some(Grbg)),
-        f(0x0110_0030, "BayerGB16", Y16, Some(Gbrg)),
-        f(0x0110_0031, "BayerBG16", Y16, Some(Bggr)),
-        f(0x0110_0011, "BayerRG12", Y12, Some(Rggb)),
-        f(0x0110_0010, "BayerGR12", Y12, Some(Grbg)),
-        f(0x0110_0012, "BayerGB12", Y12, Some(Gbrg)),
-        f(0x0110_0013, "BayerBG12", Y12, Some(Bggr)),
-        f(0x0110_000D, "BayerRG10", Y10, Some(Rggb)),
-        f(0x0110_000C, "BayerGR10", Y10, Some(Grbg)),
-        f(0x0110_000E, "BayerGB10", Y10, Some(Gbrg)),
-        f(0x0110_000F, "BayerBG10", Y10, Some(Bggr)),
-        f(0x0108_0009, "BayerRG8", Grey, Some(Rggb)),
-        f(0x0108_0008, "BayerGR8", Grey, Some(Grbg)),
-        f(0x0108_000A, "BayerGB8", Grey, Some(Gbrg)),
-        f(0x0108_000B, "BayerBG8", Grey, Some(Bggr)),
-    ]
-};
-
-/// The preferred convertible format among `offered` (PFNC codes), or the one named `forced`.
-pub fn choose_format(offered: &[u32], forced: Option<&str>) -> Option<GenicamFormat> {
-    FORMATS
-        .into_iter()
-        .filter(|f| forced.is_none_or(|name| f.name.eq_ignore_ascii_case(name)))
-        .find(|f| offered.contains(&f.code))
-}
-
-/// A format's name, or its code in hex when this backend does not know it.
-fn format_name(code: u32) -> String {
-    FORMATS
-        .iter()
-        .find(|f| f.code == code)
-        .map(|f| f.name.to_string())
-        .unwrap_or_else(|| format!("0x{code:08x}"))
-}
-
-/// Converts one GenICam buffer to linear 16-bit samples: mono as one channel, Bayer
-/// demosaiced to three.
-pub fn convert(
-    format: GenicamFormat,
-    width: u32,
-    height: u32,
-    data: &[u8],
-) -> Result<(u8, Vec<u16>), crate::pixel::ConvertError> {
-    to_linear_channels(format.layout, format.bayer, width, height, 0, data)
-}
-
-/// Owned Aravis object pointers. Used only under the camera's mutex, one thread at a time.
-struct Handles {
-    camera: *mut ArvCamera,
-    stream: *mut ArvStream,
-}
-
-// SAFETY: Aravis camera and stream objects are not tied to the thread that made them; every
-// use goes through the `Mutex<State>` below, so no two threads call into one at a time.
-unsafe impl Send for Handles {}
-
-impl Handles {
-    fn release(&mut self, a: &ffi::Aravis) {
-        // SAFETY: both pointers are owned references from arv_camera_new /
-        // arv_camera_create_stream (or null), released once and nulled.
-        unsafe {
-            if !self.camera.is_null() {
-                let _ = a.call(|e| (a.camera_stop_acquisition)(self.camera, e));
-            }
-            if !self.stream.is_null() {
-                (a.g_object_unref)(self.stream.cast::<c_void>());
-            }
-            if !self.camera.is_null() {
-                (a.g_object_unref)(self.camera.cast::<c_void>());
-            }
-        }
-        self.camera = std::ptr::null_mut();
-        self.stream = std::ptr::null_mut();
-    }
 }
 
 /// Which trigger source the camera is set to.
@@ -430,418 +178,6 @@ impl Drop for State {
             self.handles.release(a);
         }
     }
-}
-
-fn call_err(device: &str, what: impl Into<String>) -> impl FnOnce(String) -> AravisError {
-    let (device, what) = (device.to_string(), what.into());
-    move |message| AravisError::Call {
-        device,
-        what,
-        message,
-    }
-}
-
-/// A connected camera's calls, with errors naming it.
-struct Session<'a> {
-    a: &'static ffi::Aravis,
-    camera: *mut ArvCamera,
-    device: &'a str,
-}
-
-impl Session<'_> {
-    fn available(&self, feature: &str) -> bool {
-        let name = c(feature);
-        // SAFETY: a live camera and a NUL-terminated name.
-        self.a
-            .call(|e| unsafe {
-                (self.a.camera_is_feature_available)(self.camera, name.as_ptr(), e)
-            })
-            .is_ok_and(|v| v != 0)
-    }
-
-    fn set_string(&self, feature: &str, value: &str) -> Result<(), AravisError> {
-        let (name, v) = (c(feature), c(value));
-        // SAFETY: as above.
-        self.a
-            .call(|e| unsafe {
-                (self.a.camera_set_string)(self.camera, name.as_ptr(), v.as_ptr(), e)
-            })
-            .map_err(call_err(
-                self.device,
-                format!("setting {feature} to {value}"),
-            ))?;
-        let read = self.get_string(feature)?;
-        if read != value {
-            return Err(AravisError::ControlMismatch {
-                device: self.device.into(),
-                feature: feature.into(),
-                requested: value.into(),
-                read_back: read,
-            });
-        }
-        Ok(())
-    }
-
-    fn get_string(&self, feature: &str) -> Result<String, AravisError> {
-        let name = c(feature);
-        // SAFETY: as above; the string is copied at once.
-        self.a
-            .call(|e| unsafe { text((self.a.camera_get_string)(self.camera, name.as_ptr(), e)) })
-            .map(Option::unwrap_or_default)
-            .map_err(call_err(self.device, format!("reading {feature}")))
-    }
-
-    fn set_float(&self, feature: &str, value: f64, tolerance: f64) -> Result<f64, AravisError> {
-        let name = c(feature);
-        // SAFETY: as above.
-        self.a
-            .call(|e| unsafe { (self.a.camera_set_float)(self.camera, name.as_ptr(), value, e) })
-            .map_err(call_err(
-                self.device,
-                format!("setting {feature} to {value}"),
-            ))?;
-        // SAFETY: as above.
-        let read = self
-            .a
-            .call(|e| unsafe { (self.a.camera_get_float)(self.camera, name.as_ptr(), e) })
-            .map_err(call_err(self.device, format!("reading {feature}")))?;
-        if (read - value).abs() > tolerance {
-            return Err(AravisError::ControlMismatch {
-                device: self.device.into(),
-                feature: feature.into(),
-                requested: value.to_string(),
-                read_back: read.to_string(),
-            });
-        }
-        Ok(read)
-    }
-
-    fn set_integer(&self, feature: &str, value: i64) -> Result<i64, AravisError> {
-        let name = c(feature);
-        // SAFETY: as above.
-        self.a
-            .call(|e| unsafe { (self.a.camera_set_integer)(self.camera, name.as_ptr(), value, e) })
-            .map_err(call_err(
-                self.device,
-                format!("setting {feature} to {value}"),
-            ))?;
-        // SAFETY: as above.
-        let read = self
-            .a
-            .call(|e| unsafe { (self.a.camera_get_integer)(self.camera, name.as_ptr(), e) })
-            .map_err(call_err(self.device, format!("reading {feature}")))?;
-        if read != value {
-            return Err(AravisError::ControlMismatch {
-                device: self.device.into(),
-                feature: feature.into(),
-                requested: value.to_string(),
-                read_back: read.to_string(),
-            });
-        }
-        Ok(read)
-    }
-
-    /// Sets the exposure and returns what the camera uses (its own rounding accepted within 2 %
-    /// or 20 µs, whichever is more).
-    fn set_exposure(&self, exposure_us: u32) -> Result<u32, AravisError> {
-        let a = self.a;
-        let wanted = exposure_us as f64;
-        // SAFETY: a live camera.
-        a.call(|e| unsafe { (a.camera_set_exposure_time)(self.camera, wanted, e) })
-            .map_err(call_err(
-                self.device,
-                format!("setting the exposure to {exposure_us} µs"),
-            ))?;
-        // SAFETY: as above.
-        let read = a
-            .call(|e| unsafe { (a.camera_get_exposure_time)(self.camera, e) })
-            .map_err(call_err(self.device, "reading the exposure"))?;
-        if (read - wanted).abs() > (0.02 * wanted).max(20.0) {
-            return Err(AravisError::ControlMismatch {
-                device: self.device.into(),
-                feature: "ExposureTime".into(),
-                requested: format!("{exposure_us} µs"),
-                read_back: format!("{read} µs"),
-            });
-        }
-        Ok(read.round().max(1.0) as u32)
-    }
-
-    /// Sets the gain (1 = unity) and returns it as read back.
-    fn set_gain(&self, gain: f32, map: Option<&GainMap>) -> Result<f32, AravisError> {
-        if self.available("Gain") {
-            let db = 20.0 * (gain.max(1e-6) as f64).log10();
-            let read = self.set_float("Gain", db, 0.05)?;
-            return Ok(10f64.powf(read / 20.0) as f32);
-        }
-        if !self.available("GainRaw") {
-            return if (gain - 1.0).abs() < 1e-6 {
-                Ok(1.0)
-            } else {
-                Err(AravisError::Unsupported {
-                    device: self.device.into(),
-                    message: format!(
-                        "it has no Gain or GainRaw feature, so gain {gain} cannot be set"
-                    ),
-                })
-            };
-        }
-        let name = c("GainRaw");
-        let (mut min, mut max) = (0i64, 0i64);
-        // SAFETY: a live camera, a NUL-terminated name and two out-pointers.
-        self.a
-            .call(|e| unsafe {
-                (self.a.camera_get_integer_bounds)(
-                    self.camera,
-                    name.as_ptr(),
-                    &mut min,
-                    &mut max,
-                    e,
-                )
-            })
-            .map_err(call_err(self.device, "reading the bounds of GainRaw"))?;
-        let raw = match map {
-            Some(map) => map.raw_at_unity + ((gain as f64 - 1.0) * map.raw_per_unit).round() as i64,
-            None if (gain - 1.0).abs() < 1e-6 => min,
-            None => {
-                return Err(AravisError::Unsupported {
-                    device: self.device.into(),
-                    message: format!(
-                        "gain {gain} needs a raw gain map: GainRaw's units are the camera's own"
-                    ),
-                });
-            }
-        };
-        // Not every camera (nor Aravis) refuses a value beyond a feature's bounds.
-        if !(min..=max).contains(&raw) {
-            return Err(AravisError::Unsupported {
-                device: self.device.into(),
-                message: format!("gain {gain} is GainRaw {raw}, outside its range {min}..={max}"),
-            });
-        }
-        let read = self.set_integer("GainRaw", raw)?;
-        Ok(match map {
-            Some(map) => (1.0 + (read - map.raw_at_unity) as f64 / map.raw_per_unit) as f32,
-            None => 1.0,
-        })
-    }
-}
-
-/// What [`open_device`] returns.
-struct Opened {
-    handles: Handles,
-    identity: CameraIdentity,
-    format: GenicamFormat,
-    width: u32,
-    height: u32,
-    payload: usize,
-    exposure_us: u32,
-    gain: f32,
-}
-
-/// Opens the camera `id`, negotiates its format, locks its controls, arms its software trigger
-/// and starts streaming.
-fn open_device(id: &str, options: &AravisOptions) -> Result<Opened, AravisError> {
-    let a = lib()?;
-    let name = c(id);
-    // SAFETY: a NUL-terminated device id; the result is an owned reference or null with an error.
-    let camera = a
-        .call(|e| unsafe { (a.camera_new)(name.as_ptr(), e) })
-        .map_err(call_err(id, "opening"))?;
-    if camera.is_null() {
-        return Err(AravisError::Call {
-            device: id.into(),
-            what: "opening".into(),
-            message: "arv_camera_new returned no camera".into(),
-        });
-    }
-    let mut handles = Handles {
-        camera,
-        stream: std::ptr::null_mut(),
-    };
-    match configure(a, &mut handles, id, options) {
-        Ok(opened) => Ok(opened),
-        Err(e) => {
-            handles.release(a);
-            Err(e)
-        }
-    }
-}
-
-fn configure(
-    a: &'static ffi::Aravis,
-    handles: &mut Handles,
-    id: &str,
-    options: &AravisOptions,
-) -> Result<Opened, AravisError> {
-    let camera = handles.camera;
-    let s = Session {
-        a,
-        camera,
-        device: id,
-    };
-    // SAFETY (every block below): `camera` is a live camera; out-pointers point at locals;
-    // returned strings are copied at once; the format array is freed with g_free.
-    let identity = CameraIdentity {
-        backend: "aravis".into(),
-        vendor: a
-            .call(|e| unsafe { text((a.camera_get_vendor_name)(camera, e)) })
-            .ok()
-            .flatten()
-            .unwrap_or_default(),
-        model: a
-            .call(|e| unsafe { text((a.camera_get_model_name)(camera, e)) })
-            .ok()
-            .flatten()
-            .unwrap_or_default(),
-        serial: a
-            .call(|e| unsafe { text((a.camera_get_device_serial_number)(camera, e)) })
-            .ok()
-            .flatten()
-            .filter(|s| !s.is_empty())
-            .or_else(|| {
-                a.call(|e| unsafe { text((a.camera_get_device_id)(camera, e)) })
-                    .ok()
-                    .flatten()
-            })
-            .unwrap_or_default(),
-        focus: None,
-    };
-    // Format.
-    let mut n = 0u32;
-    let codes = a
-        .call(|e| unsafe { (a.camera_dup_available_pixel_formats)(camera, &mut n, e) })
-        .map_err(call_err(id, "listing the pixel formats"))?;
-    let offered: Vec<u32> = if codes.is_null() {
-        Vec::new()
-    } else {
-        let list = unsafe { std::slice::from_raw_parts(codes, n as usize) }
-            .iter()
-            .map(|&v| v as u32)
-            .collect();
-        unsafe { (a.g_free)(codes.cast::<c_void>()) };
-        list
-    };
-    let format = choose_format(&offered, options.pixel_format.as_deref()).ok_or_else(|| {
-        AravisError::NoUsableFormat {
-            device: id.into(),
-            forced: options.pixel_format.clone(),
-            offered: offered.iter().map(|&c| format_name(c)).collect(),
-        }
-    })?;
-    a.call(|e| unsafe { (a.camera_set_pixel_format)(camera, format.code, e) })
-        .map_err(call_err(
-            id,
-            format!("setting the pixel format to {}", format.name),
-        ))?;
-    let read = a
-        .call(|e| unsafe { (a.camera_get_pixel_format)(camera, e) })
-        .map_err(call_err(id, "reading the pixel format"))?;
-    if read != format.code {
-        return Err(AravisError::ControlMismatch {
-            device: id.into(),
-            feature: "PixelFormat".into(),
-            requested: format.name.into(),
-            read_back: format_name(read),
-        });
-    }
-    let (mut x, mut y, mut w, mut h) = (0, 0, 0, 0);
-    a.call(|e| unsafe { (a.camera_get_region)(camera, &mut x, &mut y, &mut w, &mut h, e) })
-        .map_err(call_err(id, "reading the region"))?;
-    if w <= 0 || h <= 0 {
-        return Err(AravisError::Unsupported {
-            device: id.into(),
-            message: format!("it reports a {w}×{h} region"),
-        });
-    }
-    // Controls: automatic modes off, then every value set and read back.
-    if s.available("ExposureAuto") {
-        a.call(|e| unsafe { (a.camera_set_exposure_time_auto)(camera, ffi::AUTO_OFF, e) })
-            .map_err(call_err(id, "switching ExposureAuto off"))?;
-        s.set_string("ExposureAuto", "Off")?;
-    }
-    if s.available("GainAuto") {
-        a.call(|e| unsafe { (a.camera_set_gain_auto)(camera, ffi::AUTO_OFF, e) })
-            .map_err(call_err(id, "switching GainAuto off"))?;
-        s.set_string("GainAuto", "Off")?;
-    }
-    if s.available("BlackLevelAuto") {
-        s.set_string("BlackLevelAuto", "Off")?;
-    }
-    if s.available("BalanceWhiteAuto") {
-        s.set_string("BalanceWhiteAuto", "Off")?;
-    }
-    let exposure_us = s.set_exposure(options.exposure_us)?;
-    let gain = s.set_gain(options.gain, options.gain_raw_map.as_ref())?;
-    if let Some(level) = options.black_level {
-        if !s.available("BlackLevel") {
-            return Err(AravisError::Unsupported {
-                device: id.into(),
-                message: "it has no BlackLevel feature".into(),
-            });
-        }
-        s.set_float("BlackLevel", level, 0.5)?;
-    }
-    if let Some(gamma) = options.gamma {
-        if s.available("GammaEnable") {
-            let enable = c("GammaEnable");
-            a.call(|e| unsafe { (a.camera_set_boolean)(camera, enable.as_ptr(), 1, e) })
-                .map_err(call_err(id, "enabling Gamma"))?;
-        }
-        if !s.available("Gamma") {
-            return Err(AravisError::Unsupported {
-                device: id.into(),
-                message: "it has no Gamma feature".into(),
-            });
-        }
-        s.set_float("Gamma", gamma, 1e-3)?;
-    }
-    // Every frame triggered.
-    a.call(|e| unsafe {
-        (a.camera_set_acquisition_mode)(camera, ffi::ACQUISITION_MODE_CONTINUOUS, e)
-    })
-    .map_err(call_err(id, "setting AcquisitionMode to Continuous"))?;
-    if !s.available("TriggerMode") {
-        return Err(AravisError::Unsupported {
-            device: id.into(),
-            message: "it has no TriggerMode: this backend triggers every frame".into(),
-        });
-    }
-    s.set_string("TriggerSelector", "FrameStart")?;
-    s.set_string("TriggerMode", "On")?;
-    s.set_string("TriggerSource", "Software")?;
-    let payload = a
-        .call(|e| unsafe { (a.camera_get_payload)(camera, e) })
-        .map_err(call_err(id, "reading the payload size"))? as usize;
-    let stream = a
-        .call(|e| unsafe {
-            (a.camera_create_stream)(camera, std::ptr::null_mut(), std::ptr::null_mut(), e)
-        })
-        .map_err(call_err(id, "creating the stream"))?;
-    if stream.is_null() {
-        return Err(AravisError::Call {
-            device: id.into(),
-            what: "creating the stream".into(),
-            message: "no stream".into(),
-        });
-    }
-    handles.stream = stream;
-    for _ in 0..BUFFERS {
-        // SAFETY: a new buffer of the payload size, handed to the stream, which owns it.
-        unsafe { (a.stream_push_buffer)(stream, (a.buffer_new)(payload, std::ptr::null_mut())) };
-    }
-    a.call(|e| unsafe { (a.camera_start_acquisition)(camera, e) })
-        .map_err(call_err(id, "starting the acquisition"))?;
-    Ok(Opened {
-        handles: Handles { camera, stream },
-        identity,
-        format,
-        width: w as u32,
-        height: h as u32,
-        payload,
-        exposure_us,
-        gain,
-    })
 }
 
 impl AravisCamera {
@@ -1060,6 +396,22 @@ fn set_source(
     Ok(())
 }
 
+/// Gives the frames already in the stream back to it: they were exposed before this capture.
+fn drain_stream(a: &ffi::Aravis, stream: *mut ArvStream) {
+    loop {
+        // SAFETY: a live stream; a popped buffer is pushed back at once.
+        let buffer = unsafe { (a.stream_try_pop_buffer)(stream) };
+        if buffer.is_null() {
+            return;
+        }
+        unsafe {
+            let id = (a.buffer_get_frame_id)(buffer);
+            tracing::debug!(frame_id = id, "dropping a frame exposed before the capture");
+            (a.stream_push_buffer)(stream, buffer);
+        }
+    }
+}
+
 /// Drains the stream, triggers (by software, or arms for the line) and takes the frame the
 /// trigger made.
 fn take_frame(
@@ -1073,19 +425,7 @@ fn take_frame(
     let a = s.a;
     let stream = state.handles.stream;
     set_source(s, state, options, source)?;
-    // Frames already in the stream were exposed before this call: back to the stream.
-    loop {
-        // SAFETY: a live stream; a popped buffer is pushed back at once.
-        let buffer = unsafe { (a.stream_try_pop_buffer)(stream) };
-        if buffer.is_null() {
-            break;
-        }
-        unsafe {
-            let id = (a.buffer_get_frame_id)(buffer);
-            tracing::debug!(frame_id = id, "dropping a frame exposed before the capture");
-            (a.stream_push_buffer)(stream, buffer);
-        }
-    }
+    drain_stream(a, stream);
     let triggered_at = Instant::now();
     if source == Source::Software {
         // SAFETY: a live camera.
@@ -1297,7 +637,11 @@ impl Camera for AravisCamera {
 /// The time-out of [`take_frame`] as the [`HardwareError::CameraTimeout`] the sequencer retries.
 fn as_timeout(error: HardwareError, describe: &str, waited: Duration) -> HardwareError {
     match error {
-        HardwareError::Aravis(AravisError::Call { what, .. }) if what == TIMEOUT_WHAT => {
+        error
+            if error.downcast_ref::<AravisError>().is_some_and(
+                |e| matches!(e, AravisError::Call { what, .. } if what == TIMEOUT_WHAT),
+            ) =>
+        {
             HardwareError::CameraTimeout {
                 device: describe.into(),
                 waited,
@@ -1310,6 +654,7 @@ fn as_timeout(error: HardwareError, describe: &str, waited: Duration) -> Hardwar
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pixel::BayerPattern;
 
     #[test]
     fn the_deepest_mono_format_wins_and_a_forced_one_must_be_offered() {
