@@ -84,6 +84,30 @@ fn median_depth_error_on_confident_pixels_of_a_textured_object_is_within_a_quart
         "only {} of {mask_pixels} mask pixels are confident",
         error.pixels
     );
+    // The confidence predicts the error (what the uncertainty-weighted MVS term relies on):
+    // the confident pixels' mean error is at most half that of the other object pixels.
+    let rest: Vec<bool> = map
+        .confidence
+        .iter()
+        .zip(&views[0].mask)
+        .map(|(&c, &inside)| inside && c < options.tau)
+        .collect();
+    let rest_error = depth_error(&map.depth_mm, &truth, &rest);
+    eprintln!(
+        "view 0: confident {} px, mean error {:.3} mm; the rest {} px, mean error {:.3} mm \
+         (ratio {:.2})",
+        error.pixels,
+        error.mean_mm,
+        rest_error.pixels,
+        rest_error.mean_mm,
+        error.mean_mm / rest_error.mean_mm
+    );
+    assert!(
+        error.mean_mm <= 0.5 * rest_error.mean_mm,
+        "confident pixels' mean error {:.3} mm against the rest's {:.3} mm",
+        error.mean_mm,
+        rest_error.mean_mm
+    );
     // Bound: 0.25 % of the camera distance (1.25 mm at 500 mm; measured 0.66 mm), about a
     // depth step and a half of the 96-hypothesis sweep over the hull's 82 mm.
     assert!(

@@ -7,9 +7,9 @@
 //!   depth range;
 //! - [`sweep`]: for each reference view, depth hypotheses over that range are warped into a few
 //!   source views (the nearest by viewing angle), scored by windowed NCC, and reduced by a
-//!   softmax over hypotheses into the softmax-weighted depth and the probability of the best
-//!   hypothesis as its confidence (paper, eq. 5); a second, narrow sweep around that depth
-//!   refines it;
+//!   softmax over hypotheses into the softmax-weighted depth (paper, eq. 5); a second, narrow
+//!   sweep around that depth refines it, and the confidence of the depth reported is the wide
+//!   sweep's probability mass within the refinement's half-width of it;
 //! - [`fusion`]: each depth is checked against the other views' depths (it must reproject onto
 //!   agreeing depths in at least two of them), and the confident, consistent ones become world
 //!   points with normals, written as PLY.
@@ -259,7 +259,8 @@ pub struct DepthMap {
     pub height: u32,
     /// Camera-frame z, mm; 0 where there is no estimate (outside the mask).
     pub depth_mm: Vec<f32>,
-    /// Softmax probability of the best hypothesis of the wide sweep (eq. 5); 0 outside the mask.
+    /// The wide sweep's probability (eq. 5) within the refinement's half-width of `depth_mm`:
+    /// how much of the sweep supports the depth reported; 0 outside the mask.
     pub confidence: Vec<f32>,
 }
 

@@ -20,6 +20,11 @@ use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"MVPSPRI1";
 
+/// What the priors compute, beyond the settings in the key: raised whenever a prior's
+/// algorithm changes its output within one software version, so no cache of the old output is
+/// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth.
+const PRIORS_REVISION: u32 = 2;
+
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
 /// cameras, poses and a hash of the pixels.
 pub fn cache_key(views: &[ReconView], options: &PriorOptions, downsample: u32) -> String {
@@ -52,8 +57,8 @@ pub fn cache_key(views: &[ReconView], options: &PriorOptions, downsample: u32) -
         _ => "unused".into(),
     };
     format!(
-        "mvps-rig {}; downsample {downsample}; {options:?}; CNN weights {weights}; views {}; \
-         pixels {:016x}; cameras {}",
+        "mvps-rig {} (priors revision {PRIORS_REVISION}); downsample {downsample}; {options:?}; \
+         CNN weights {weights}; views {}; pixels {:016x}; cameras {}",
         env!("CARGO_PKG_VERSION"),
         views.len(),
         pixels.finish(),

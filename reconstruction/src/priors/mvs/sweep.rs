@@ -7,7 +7,14 @@
 //! uses box filters (`avg_pool2d`); the sources' scores are averaged (dropping the worst when
 //! there are three or more, so one occluded source does not veto the true depth) and the
 //! scores over hypotheses reduced by a softmax with a temperature (paper, eq. 5):
-//! depth = Σ_j p_j·d_j, confidence = p_{j*}, the probability of the best hypothesis.
+//! depth = Σ_j p_j·d_j.
+//!
+//! The confidence describes the depth that is reported: it is the wide sweep's probability
+//! mass within the refinement's half-width of that depth (MVSNet's "photometric confidence",
+//! the probability summed over the hypotheses next to the estimate). Where the wide sweep is
+//! sure, that mass is the best hypothesis' probability and its neighbours'; where the
+//! refinement moved the depth off the wide sweep's mode, or the distribution has several
+//! modes, it is what the wide sweep says of the reported depth, not of its own best guess.
 //!
 //! Hypotheses are processed in chunks with an online softmax, so memory stays bounded at any
 //! image size and depth count. Pixels are per-pixel hypotheses `start + k·step`: the wide sweep
@@ -47,6 +54,13 @@ fn chunk_elements(device: &Device) -> usize {
     } else {
         1 << 21
     }
+}
+
+/// The wide sweep's hypotheses: `near_mm + k·step_mm` for k in 0..count.
+struct WideGrid {
+    near_mm: f32,
+    step_mm: f32,
+    count: usize,
 }
 
 /// Half-width of the refinement range in wide-sweep steps: the wide sweep's soft-argmax is
@@ -98,9 +112,29 @@ impl SoftmaxDepth {
     /// Softmax-weighted depth and the best hypothesis' probability, per pixel; `None` before
     /// any chunk.
     pub fn finish(self) -> Option<(Tensor<1>, Tensor<1>)> {
-        self.state
-            .map(|(_, sum, weighted)| (weighted / sum.clone(), sum.recip()))
+        self.finish_with_partition()
+            .map(|done| (done.depth, done.partition.recip()))
     }
+
+    /// The reduction with what it takes to find any hypothesis' probability afterwards:
+    /// p = exp(l − max_logit) / partition.
+    fn finish_with_partition(self) -> Option<SoftmaxDone> {
+        self.state.map(|(max, sum, weighted)| SoftmaxDone {
+            depth: weighted / sum.clone(),
+            max_logit: max,
+            partition: sum,
+        })
+    }
+}
+
+/// A finished softmax over hypotheses, per pixel.
+struct SoftmaxDone {
+    /// Σ_j p_j·d_j.
+    depth: Tensor<1>,
+    /// The largest logit.
+    max_logit: Tensor<1>,
+    /// Σ_j exp(l_j − max_logit).
+    partition: Tensor<1>,
 }
 
 /// A source view on the device: its image and mask as two channels, and what moves reference
@@ -154,15 +188,21 @@ pub fn sweep_view(
     let step = ((far_mm - near_mm) / (options.depths - 1) as f64) as f32;
     let start = Tensor::<1>::full([n], near_mm as f32, device);
     let steps = Tensor::<1>::full([n], step, device);
-    let (wide_depth, confidence) = sweep.run(start, steps, options.depths);
+    let wide = sweep.run(start, steps, options.depths);
+    let half = REFINE_HALF_WIDTH_STEPS * step;
     let depth = if options.refine_depths >= 2 {
-        let half = REFINE_HALF_WIDTH_STEPS * step;
-        let start = wide_depth.clone().sub_scalar(half);
+        let start = wide.depth.clone().sub_scalar(half);
         let steps = Tensor::<1>::full([n], 2.0 * half / (options.refine_depths - 1) as f32, device);
-        sweep.run(start, steps, options.refine_depths).0
+        sweep.run(start, steps, options.refine_depths).depth
     } else {
-        wide_depth
+        wide.depth.clone()
     };
+    let grid = WideGrid {
+        near_mm: near_mm as f32,
+        step_mm: step,
+        count: options.depths,
+    };
+    let confidence = sweep.mass_near(&wide, &grid, depth.clone(), half);
     let depth: Vec<f32> = to_vec(depth)?;
     let confidence: Vec<f32> = to_vec(confidence)?;
     let mask = &views[reference].mask;
@@ -264,9 +304,9 @@ impl<'a> Sweep<'a> {
         }
     }
 
-    /// Sweeps hypotheses `start + k·step`, k = 0..count, returning the softmax depth and the
-    /// best hypothesis' probability per pixel.
-    fn run(&self, start: Tensor<1>, step: Tensor<1>, count: usize) -> (Tensor<1>, Tensor<1>) {
+    /// Sweeps hypotheses `start + k·step`, k = 0..count, returning the finished softmax per
+    /// pixel.
+    fn run(&self, start: Tensor<1>, step: Tensor<1>, count: usize) -> SoftmaxDone {
         let n = self.reference.width * self.reference.height;
         let chunk = (chunk_elements(self.device) / (n * self.sources.len())).clamp(1, count);
         let mut softmax = SoftmaxDepth::new();
@@ -282,12 +322,52 @@ impl<'a> Sweep<'a> {
             first += size;
         }
         // `count` ≥ 2 is validated, so a chunk was added.
-        softmax.finish().unwrap_or_else(|| {
-            (
-                Tensor::zeros([n], self.device),
-                Tensor::zeros([n], self.device),
-            )
-        })
+        softmax
+            .finish_with_partition()
+            .unwrap_or_else(|| SoftmaxDone {
+                depth: Tensor::zeros([n], self.device),
+                max_logit: Tensor::zeros([n], self.device),
+                partition: Tensor::ones([n], self.device),
+            })
+    }
+
+    /// The wide sweep's probability mass within `half` mm of `depth` (per pixel): its
+    /// hypotheses there are scored again, one hypothesis per pass so memory stays within the
+    /// sweep's chunk, and normalised by the wide sweep's own partition.
+    fn mass_near(
+        &self,
+        wide: &SoftmaxDone,
+        grid: &WideGrid,
+        depth: Tensor<1>,
+        half: f32,
+    ) -> Tensor<1> {
+        // The lowest wide hypothesis at or above depth − half; a window of 2·half holds at
+        // most ⌊2·half/step⌋ + 1 of them.
+        let first = (depth.clone().sub_scalar(half + grid.near_mm))
+            .div_scalar(grid.step_mm)
+            .ceil()
+            .clamp_min(0.0);
+        let in_window = (2.0 * half / grid.step_mm).floor() as usize + 1;
+        let last_index = (grid.count - 1) as f32;
+        let mut mass = Tensor::<1>::zeros(depth.dims(), self.device);
+        for j in 0..in_window {
+            let index = first.clone().add_scalar(j as f32);
+            let hypothesis = index
+                .clone()
+                .mul_scalar(grid.step_mm)
+                .add_scalar(grid.near_mm);
+            let logit = self
+                .score(hypothesis.clone().unsqueeze_dim(0))
+                .squeeze_dim(0)
+                .div_scalar(self.temperature);
+            let inside = (hypothesis - depth.clone())
+                .abs()
+                .lower_equal_elem(half + 1e-3 * grid.step_mm)
+                .float()
+                * index.lower_equal_elem(last_index).float();
+            mass = mass + (logit - wide.max_logit.clone()).exp() * inside;
+        }
+        mass / wide.partition.clone()
     }
 
     /// Aggregated NCC of hypotheses `depths` (`[hypotheses, pixels]`), same shape.
