@@ -16,7 +16,7 @@ use calibration::file::{
     CalibratedLight, CalibrationFile, CameraCalibration, FORMAT_VERSION, LightCalibration,
     LightKind, TurntableAxis,
 };
-use formats::diligent::DiligentDataset;
+use formats::diligent::{DiligentDataset, DiligentView};
 use formats::mesh::TriangleMesh;
 use formats::png16::write_mask_png;
 use nalgebra::{DMatrix, DVector, Isometry3, Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
@@ -193,6 +193,56 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
             firmware_protocol::MAX_LEDS
         );
     }
+    let now = SystemTime::now();
+    let calibration = dataset_calibration(src, &dataset, &first, turntable, now);
+    let manifest = dataset_manifest(src, angles, lights, (first.width, first.height), now);
+    let mut writer = ScanWriter::create(out, manifest, &calibration)?;
+    let gt = out.join("gt");
+    for view in 0..dataset.views() {
+        let data = if view == 0 {
+            first.clone()
+        } else {
+            dataset.view(view)?
+        };
+        if data.images.len() != lights {
+            bail!(
+                "{}: view {} has {} images, view 1 has {lights}",
+                src.display(),
+                view + 1,
+                data.images.len()
+            );
+        }
+        import_view(&mut writer, &gt, view, &data, now)?;
+    }
+    let (r0, t0) = dataset.poses[0];
+    let world_from_dataset = turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
+    write_dataset_frame(&gt, &world_from_dataset)?;
+    let mesh_path = src.join("mesh_Gt.ply");
+    if mesh_path.exists() {
+        let mesh = TriangleMesh::load(&mesh_path)?;
+        let moved = TriangleMesh {
+            positions: mesh
+                .positions
+                .iter()
+                .map(|p| world_from_dataset * p)
+                .collect(),
+            triangles: mesh.triangles,
+        };
+        moved.write_ply(&gt.join("mesh.ply"))?;
+    }
+    writer.finish()?;
+    Ok(fit)
+}
+
+/// The calibration of an imported dataset: its pinhole intrinsics, the fitted turntable and
+/// its distant lights with their (RGB) intensities.
+fn dataset_calibration(
+    src: &Path,
+    dataset: &DiligentDataset,
+    first: &DiligentView,
+    turntable: TurntableAxis,
+    now: SystemTime,
+) -> CalibrationFile {
     let k = dataset.intrinsics;
     let mut camera = CameraModel::pinhole(first.width, first.height, 1.0);
     camera.intrinsics.fx = k[(0, 0)];
@@ -200,8 +250,7 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
     camera.intrinsics.cx = k[(0, 2)];
     camera.intrinsics.cy = k[(1, 2)];
     camera.intrinsics.skew = k[(0, 1)];
-    let now = SystemTime::now();
-    let calibration = CalibrationFile {
+    CalibrationFile {
         format_version: FORMAT_VERSION,
         software: format!("mvps-rig {}", env!("CARGO_PKG_VERSION")),
         created: rfc3339(now),
@@ -232,9 +281,20 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
         }),
         radiometry: None,
         history: Vec::new(),
-    };
+    }
+}
+
+/// The scan.toml of an imported dataset: its views at the fitted angles, all its lights, no
+/// capture plan (nothing is to be captured).
+fn dataset_manifest(
+    src: &Path,
+    angles: Vec<f64>,
+    lights: usize,
+    frame_size: (u32, u32),
+    now: SystemTime,
+) -> ScanManifest {
     let plan = ScanPlan {
-        views: angles.clone(),
+        views: angles,
         lights: (0..lights as u16).collect(),
         level: 0,
         exposure: ExposurePlan::Fixed(0),
@@ -249,70 +309,47 @@ pub fn import_diligent_mv(src: &Path, out: &Path) -> Result<AxisFit> {
     let object = src
         .file_name()
         .map_or("imported".into(), |n| n.to_string_lossy().into_owned());
-    let mut manifest = ScanManifest::for_plan(&object, &plan, (first.width, first.height), now);
+    let mut manifest = ScanManifest::for_plan(&object, &plan, frame_size, now);
     manifest.profile = "imported".into();
     manifest.rig = "DiLiGenT-MV".into();
     manifest.plan = None;
-    let mut writer = ScanWriter::create(out, manifest, &calibration)?;
-    let gt = out.join("gt");
-    for view in 0..dataset.views() {
-        let data = if view == 0 {
-            first.clone()
-        } else {
-            dataset.view(view)?
-        };
-        if data.images.len() != lights {
-            bail!(
-                "{}: view {} has {} images, view 1 has {lights}",
-                src.display(),
-                view + 1,
-                data.images.len()
-            );
-        }
-        for (led, image) in data.images.iter().enumerate() {
-            writer.commit_frame(
-                view,
-                FrameKind::Light(led as u16),
-                data.width,
-                data.height,
-                image,
-                now,
-            )?;
-        }
-        let view_gt = gt.join(format!("v{view:03}"));
-        std::fs::create_dir_all(&view_gt)
-            .with_context(|| format!("cannot create {}", view_gt.display()))?;
-        write_mask_png(
-            &view_gt.join("mask.png"),
+    manifest
+}
+
+/// One view's frames committed into the scan, its mask and (where given) normals under `gt`.
+fn import_view(
+    writer: &mut ScanWriter,
+    gt: &Path,
+    view: usize,
+    data: &DiligentView,
+    now: SystemTime,
+) -> Result<()> {
+    for (led, image) in data.images.iter().enumerate() {
+        writer.commit_frame(
+            view,
+            FrameKind::Light(led as u16),
             data.width,
             data.height,
-            &data.mask,
+            image,
+            now,
         )?;
-        if let Some(normals) = &data.normals {
-            let flat: Vec<f32> = normals.iter().flatten().copied().collect();
-            formats::npy::write_f32(
-                &view_gt.join("normal.npy"),
-                &[data.height as usize, data.width as usize, 3],
-                &flat,
-            )?;
-        }
     }
-    let (r0, t0) = dataset.poses[0];
-    let world_from_dataset = turntable.camera_from_lab().inverse() * isometry(&r0, &t0);
-    write_dataset_frame(&gt, &world_from_dataset)?;
-    let mesh_path = src.join("mesh_Gt.ply");
-    if mesh_path.exists() {
-        let mesh = TriangleMesh::load(&mesh_path)?;
-        let moved = TriangleMesh {
-            positions: mesh
-                .positions
-                .iter()
-                .map(|p| world_from_dataset * p)
-                .collect(),
-            triangles: mesh.triangles,
-        };
-        moved.write_ply(&gt.join("mesh.ply"))?;
+    let view_gt = gt.join(format!("v{view:03}"));
+    std::fs::create_dir_all(&view_gt)
+        .with_context(|| format!("cannot create {}", view_gt.display()))?;
+    write_mask_png(
+        &view_gt.join("mask.png"),
+        data.width,
+        data.height,
+        &data.mask,
+    )?;
+    if let Some(normals) = &data.normals {
+        let flat: Vec<f32> = normals.iter().flatten().copied().collect();
+        formats::npy::write_f32(
+            &view_gt.join("normal.npy"),
+            &[data.height as usize, data.width as usize, 3],
+            &flat,
+        )?;
     }
-    writer.finish()?;
-    Ok(fit)
+    Ok(())
 }

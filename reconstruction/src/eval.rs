@@ -287,21 +287,35 @@ pub fn evaluate(
     let to_ground_truth = distances(&reconstructed_points, &ground_truth_surface);
     let to_reconstructed = distances(&ground_truth_points, &reconstructed_surface);
     let mean = |d: &[f64]| d.iter().sum::<f64>() / d.len() as f64;
-    let share_within =
-        |d: &[f64], tau: f64| d.iter().filter(|&&x| x < tau).count() as f64 / d.len() as f64;
     let accuracy_mm = mean(&to_ground_truth);
     let completeness_mm = mean(&to_reconstructed);
+    let fscores = fscores(&to_ground_truth, &to_reconstructed, &options.taus_mm);
+    Ok(Evaluation {
+        accuracy_mm,
+        completeness_mm,
+        chamfer_mm: (accuracy_mm + completeness_mm) / 2.0,
+        fscores,
+        normal_error_deg: (angle_count > 0).then(|| angle_sum / angle_count as f64),
+        views: view_results,
+        stride: options.stride,
+    })
+}
+
+/// Precision, recall and F-score at every distinct threshold of `taus_mm`, from the distances
+/// of the reconstructed points to the ground truth and back.
+fn fscores(to_ground_truth: &[f64], to_reconstructed: &[f64], taus_mm: &[f64]) -> Vec<FScore> {
+    let share_within =
+        |d: &[f64], tau: f64| d.iter().filter(|&&x| x < tau).count() as f64 / d.len() as f64;
     let mut taus: Vec<f64> = Vec::new();
-    for &tau in &options.taus_mm {
+    for &tau in taus_mm {
         if !taus.contains(&tau) {
             taus.push(tau);
         }
     }
-    let fscores = taus
-        .iter()
+    taus.iter()
         .map(|&tau_mm| {
-            let precision = share_within(&to_ground_truth, tau_mm);
-            let recall = share_within(&to_reconstructed, tau_mm);
+            let precision = share_within(to_ground_truth, tau_mm);
+            let recall = share_within(to_reconstructed, tau_mm);
             let fscore = if precision + recall > 0.0 {
                 2.0 * precision * recall / (precision + recall)
             } else {
@@ -314,16 +328,7 @@ pub fn evaluate(
                 fscore,
             }
         })
-        .collect();
-    Ok(Evaluation {
-        accuracy_mm,
-        completeness_mm,
-        chamfer_mm: (accuracy_mm + completeness_mm) / 2.0,
-        fscores,
-        normal_error_deg: (angle_count > 0).then(|| angle_sum / angle_count as f64),
-        views: view_results,
-        stride: options.stride,
-    })
+        .collect()
 }
 
 /// A node of the closest-point hierarchy: a leaf holds `count` triangles from `first`; an inner

@@ -31,7 +31,7 @@ pub enum PortError {
 }
 
 /// "ports that exist: …", or that there are none: the tail of every port-not-found message.
-pub(crate) fn describe_ports(available: &[String]) -> String {
+fn describe_ports(available: &[String]) -> String {
     if available.is_empty() {
         "no serial ports were found on this machine".to_string()
     } else {

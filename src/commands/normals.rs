@@ -204,6 +204,28 @@ pub fn run(args: NormalsArgs) -> Result<()> {
             error.median_deg,
             error.pixels
         );
+        // Whether the uncertainty predicts the error: what the uncertainty-weighted loss
+        // terms rely on.
+        if let Some(estimate) = &uncertainty {
+            let split = |confident: bool| {
+                let truth: Vec<[f32; 3]> = masked
+                    .iter()
+                    .zip(&estimate.confident)
+                    .map(|(t, &c)| if c == confident { *t } else { [0.0; 3] })
+                    .collect();
+                angular_error(&map.normals, &truth)
+            };
+            let (sure, unsure) = (split(true), split(false));
+            println!(
+                "confident pixels: mean {:.2}° over {}; the others: mean {:.2}° over {} \
+                 (ratio {:.2})",
+                sure.mean_deg,
+                sure.pixels,
+                unsure.mean_deg,
+                unsure.pixels,
+                sure.mean_deg / unsure.mean_deg
+            );
+        }
     }
     Ok(())
 }

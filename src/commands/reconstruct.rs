@@ -4,6 +4,7 @@
 
 use super::args::{FieldConfigArg, PsPriorArg};
 use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use reconstruction::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
@@ -212,72 +213,10 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         options.optimise.iterations,
         recon_dir.display()
     );
-    let bar = (std::io::stderr().is_terminal()).then(|| {
-        ProgressBar::new(options.optimise.iterations as u64).with_style(
-            ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:40}] {pos}/{len} iterations {per_sec} ETA {eta} {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        )
-    });
-    let total_iterations = options.optimise.iterations;
-    let reconstruction = reconstruct(
-        &scan_dir,
-        &recon_dir,
-        &options,
-        &device,
-        |message| match &bar {
-            Some(bar) => bar.println(message),
-            None => tracing::info!("{message}"),
-        },
-        |iteration, point| {
-            let line = format!(
-                "loss {:.4} (mvs {:.4}, ps {:.4}, render {:.4}, mask {:.4}, eikonal {:.4}), β {:.4}",
-                point.total,
-                point.mvs,
-                point.ps,
-                point.render,
-                point.mask,
-                point.eikonal,
-                point.beta
-            );
-            match &bar {
-                Some(bar) => {
-                    bar.set_position(iteration as u64);
-                    bar.set_message(line);
-                }
-                None => tracing::info!("iteration {iteration}/{total_iterations}: {line}"),
-            }
-        },
-    )?;
-    if let Some(bar) = &bar {
-        bar.finish_and_clear();
-    }
+    let reconstruction = fit_with_progress(&scan_dir, &recon_dir, &options, &device)?;
     let mut metrics = reconstruction.metrics.clone();
     let started = std::time::Instant::now();
-    let mesh = reconstruction::recon::mesh::extract(
-        &reconstruction.field,
-        &reconstruction.normalisation,
-        options.mesh_resolution,
-        &device,
-    )?;
-    // A DiLiGenT-MV object's mesh goes back into the dataset's own frame, where its users
-    // (and its mesh_Gt.ply) work; a scan's stays in the calibration's world frame.
-    match crate::diligent_import::read_dataset_frame(&scan_dir)? {
-        Some(world_from_dataset) => {
-            let dataset_from_world = world_from_dataset.inverse();
-            let in_dataset_frame = formats::mesh::TriangleMesh {
-                positions: mesh
-                    .positions
-                    .iter()
-                    .map(|p| dataset_from_world * p)
-                    .collect(),
-                triangles: mesh.triangles.clone(),
-            };
-            reconstruction::recon::mesh::write(&in_dataset_frame, &mesh_path)?;
-        }
-        None => reconstruction::recon::mesh::write(&mesh, &mesh_path)?,
-    }
+    let mesh = mesh_in_the_scans_frame(&reconstruction, &scan_dir, &mesh_path, &options, &device)?;
     metrics
         .stages
         .push(reconstruction::recon::pipeline::StageTime {
@@ -311,6 +250,91 @@ pub fn run(args: ReconstructArgs) -> Result<()> {
         reconstruction.metrics_path.display()
     );
     Ok(())
+}
+
+/// The priors and the fit, with a progress bar on a terminal (log lines otherwise).
+fn fit_with_progress(
+    scan_dir: &Path,
+    recon_dir: &Path,
+    options: &ReconstructOptions,
+    device: &Device,
+) -> Result<reconstruction::recon::pipeline::Reconstruction> {
+    let bar = (std::io::stderr().is_terminal()).then(|| {
+        ProgressBar::new(options.optimise.iterations as u64).with_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:40}] {pos}/{len} iterations {per_sec} ETA {eta} {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        )
+    });
+    let total_iterations = options.optimise.iterations;
+    let reconstruction = reconstruct(
+        scan_dir,
+        recon_dir,
+        options,
+        device,
+        |message| match &bar {
+            Some(bar) => bar.println(message),
+            None => tracing::info!("{message}"),
+        },
+        |iteration, point| {
+            let line = format!(
+                "loss {:.4} (mvs {:.4}, ps {:.4}, render {:.4}, mask {:.4}, eikonal {:.4}), β {:.4}",
+                point.total,
+                point.mvs,
+                point.ps,
+                point.render,
+                point.mask,
+                point.eikonal,
+                point.beta
+            );
+            match &bar {
+                Some(bar) => {
+                    bar.set_position(iteration as u64);
+                    bar.set_message(line);
+                }
+                None => tracing::info!("iteration {iteration}/{total_iterations}: {line}"),
+            }
+        },
+    )?;
+    if let Some(bar) = &bar {
+        bar.finish_and_clear();
+    }
+    Ok(reconstruction)
+}
+
+/// The fitted field's mesh, written to `mesh_path`: a DiLiGenT-MV object's goes back into the
+/// dataset's own frame, where its users (and its mesh_Gt.ply) work; a scan's stays in the
+/// calibration's world frame. Returns the mesh in the world frame.
+fn mesh_in_the_scans_frame(
+    reconstruction: &reconstruction::recon::pipeline::Reconstruction,
+    scan_dir: &Path,
+    mesh_path: &Path,
+    options: &ReconstructOptions,
+    device: &Device,
+) -> Result<formats::mesh::TriangleMesh> {
+    let mesh = reconstruction::recon::mesh::extract(
+        &reconstruction.field,
+        &reconstruction.normalisation,
+        options.mesh_resolution,
+        device,
+    )?;
+    match crate::diligent_import::read_dataset_frame(scan_dir)? {
+        Some(world_from_dataset) => {
+            let dataset_from_world = world_from_dataset.inverse();
+            let in_dataset_frame = formats::mesh::TriangleMesh {
+                positions: mesh
+                    .positions
+                    .iter()
+                    .map(|p| dataset_from_world * p)
+                    .collect(),
+                triangles: mesh.triangles.clone(),
+            };
+            reconstruction::recon::mesh::write(&in_dataset_frame, mesh_path)?;
+        }
+        None => reconstruction::recon::mesh::write(&mesh, mesh_path)?,
+    }
+    Ok(mesh)
 }
 
 /// The mesh (world frame) against the scan's ground-truth mesh, when it has one (a simulated or

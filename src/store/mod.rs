@@ -355,6 +355,11 @@ pub struct SimulationSettings {
     pub led_drift: Option<[f64; 3]>,
 }
 
+/// A manifest check's failure: `field = value: why`.
+fn fail<T: std::fmt::Debug>(field: &str, value: T, why: &str) -> std::result::Result<(), String> {
+    Err(format!("{field} = {value:?}: {why}"))
+}
+
 impl ScanManifest {
     /// The manifest of a new scan of `object` that will capture `plan` at `frame_size`; the
     /// profile, rig and simulation fields are left for the caller to name.
@@ -415,73 +420,82 @@ impl ScanManifest {
     /// capture settings: numbers finite and in range, counts consistent with each
     /// other. The error is `field = value: why`, for the caller to prefix with the file.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        fn fail<T: std::fmt::Debug>(field: &str, value: T, why: &str) -> Result<(), String> {
-            Err(format!("{field} = {value:?}: {why}"))
-        }
         self.layout().validate()?;
         if !(self.gain.is_finite() && self.gain > 0.0) {
             return fail("gain", self.gain, "not a positive finite gain");
         }
         if let Some(plan) = &self.plan {
-            if plan.level == 0 {
-                return fail("plan.level", plan.level, "an LED at level 0 is off");
+            self.validate_plan(plan)?;
+        }
+        self.validate_leds()
+    }
+
+    /// The capture plan's numbers: a lit level, exposures of at least 1 µs (one per light),
+    /// bounded waits, retries and brackets.
+    fn validate_plan(&self, plan: &PlanSettings) -> std::result::Result<(), String> {
+        if plan.level == 0 {
+            return fail("plan.level", plan.level, "an LED at level 0 is off");
+        }
+        match &plan.exposure {
+            rig::sequencer::ExposurePlan::Fixed(0) => {
+                return fail("plan.exposure.Fixed", 0, "an exposure is at least 1 µs");
             }
-            match &plan.exposure {
-                rig::sequencer::ExposurePlan::Fixed(0) => {
-                    return fail("plan.exposure.Fixed", 0, "an exposure is at least 1 µs");
-                }
-                rig::sequencer::ExposurePlan::PerLight(list) if list.len() != self.lights.len() => {
-                    return fail(
-                        "plan.exposure.PerLight",
-                        list.len(),
-                        &format!(
-                            "one exposure per light, and there are {}",
-                            self.lights.len()
-                        ),
-                    );
-                }
-                rig::sequencer::ExposurePlan::PerLight(list) if list.contains(&0) => {
-                    return fail("plan.exposure.PerLight", 0, "an exposure is at least 1 µs");
-                }
-                rig::sequencer::ExposurePlan::Auto { start_us, min_us }
-                    if *min_us == 0 || min_us > start_us =>
-                {
-                    return fail(
-                        "plan.exposure.Auto",
-                        (start_us, min_us),
-                        "needs 1 ≤ min_us ≤ start_us",
-                    );
-                }
-                _ => {}
-            }
-            if plan.settle_ms > 3_600_000 {
-                return fail("plan.settle_ms", plan.settle_ms, "more than an hour");
-            }
-            if plan.discard_frames > 1_000 {
-                return fail("plan.discard_frames", plan.discard_frames, "more than 1000");
-            }
-            if plan.retries > 1_000 {
-                return fail("plan.retries", plan.retries, "more than 1000");
-            }
-            if plan.hdr_brackets.len() > 16 {
+            rig::sequencer::ExposurePlan::PerLight(list) if list.len() != self.lights.len() => {
                 return fail(
-                    "plan.hdr_brackets",
-                    plan.hdr_brackets.len(),
-                    "more than 16 brackets",
+                    "plan.exposure.PerLight",
+                    list.len(),
+                    &format!(
+                        "one exposure per light, and there are {}",
+                        self.lights.len()
+                    ),
                 );
             }
-            if let Some(m) = plan
-                .hdr_brackets
-                .iter()
-                .find(|m| !(m.is_finite() && **m > 0.0 && **m <= 1e6))
+            rig::sequencer::ExposurePlan::PerLight(list) if list.contains(&0) => {
+                return fail("plan.exposure.PerLight", 0, "an exposure is at least 1 µs");
+            }
+            rig::sequencer::ExposurePlan::Auto { start_us, min_us }
+                if *min_us == 0 || min_us > start_us =>
             {
                 return fail(
-                    "plan.hdr_brackets",
-                    m,
-                    "an exposure multiplier is finite, above 0 and at most 1e6",
+                    "plan.exposure.Auto",
+                    (start_us, min_us),
+                    "needs 1 ≤ min_us ≤ start_us",
                 );
             }
+            _ => {}
         }
+        if plan.settle_ms > 3_600_000 {
+            return fail("plan.settle_ms", plan.settle_ms, "more than an hour");
+        }
+        if plan.discard_frames > 1_000 {
+            return fail("plan.discard_frames", plan.discard_frames, "more than 1000");
+        }
+        if plan.retries > 1_000 {
+            return fail("plan.retries", plan.retries, "more than 1000");
+        }
+        if plan.hdr_brackets.len() > 16 {
+            return fail(
+                "plan.hdr_brackets",
+                plan.hdr_brackets.len(),
+                "more than 16 brackets",
+            );
+        }
+        if let Some(m) = plan
+            .hdr_brackets
+            .iter()
+            .find(|m| !(m.is_finite() && **m > 0.0 && **m <= 1e6))
+        {
+            return fail(
+                "plan.hdr_brackets",
+                m,
+                "an exposure multiplier is finite, above 0 and at most 1e6",
+            );
+        }
+        Ok(())
+    }
+
+    /// The LEDs the scan names against the LEDs its rig has (simulated or recorded hardware).
+    fn validate_leds(&self) -> std::result::Result<(), String> {
         let max_led = self.lights.iter().copied().max();
         let leds = self
             .simulation

@@ -200,7 +200,10 @@ async fn a_port_that_does_not_exist_is_named_with_the_ports_that_do() {
         .await
         .err()
         .unwrap();
-    assert!(matches!(error, ControllerError::PortNotFound { .. }));
+    assert!(matches!(
+        error,
+        ControllerError::Port(rig::port::PortError::NotFound { .. })
+    ));
     let message = error.to_string();
     assert!(message.contains("/dev/rig-no-such-port"), "{message}");
 }

@@ -390,7 +390,13 @@ async fn a_missing_port_is_named() {
         .await
         .err()
         .expect("no such port");
-    assert!(matches!(error, GrblError::PortNotFound { .. }), "{error}");
+    assert!(
+        matches!(
+            error,
+            GrblError::Port(rig::port::PortError::NotFound { .. })
+        ),
+        "{error}"
+    );
     assert!(
         error.to_string().contains("/dev/does-not-exist-grbl"),
         "{error}"

@@ -16,7 +16,8 @@ use crate::scan::{Frame, ScanFolder};
 use anyhow::{Context, Result, bail};
 use calibration::file::CalibrationFile;
 use calibration::radiometry::{
-    DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, region_level,
+    DEFAULT_AMBIENT_WARN_RATIO, DriftReference, FrameCorrector, RadiometricCalibration,
+    region_level,
 };
 use calibration::stats::upper_median_f32;
 use formats::diligent::{read_image_names, read_lights};
@@ -357,7 +358,9 @@ impl PsStack {
                 && (factor - 1.0).abs() > drift.warn_above
             {
                 report.warnings.push(format!(
-                    "{} view {view}: LED {led} gives {:.1} % of the output it had when the                      intensities were calibrated (reference region {:?}); corrected, but check                      the LED and the reference tile",
+                    "{} view {view}: LED {led} gives {:.1} % of the output it had when the \
+                     intensities were calibrated (reference region {:?}); corrected, but check \
+                     the LED and the reference tile",
                     dir.display(),
                     100.0 * factor,
                     drift.region
@@ -374,16 +377,7 @@ impl PsStack {
         }
         let (width, height) = (manifest.width, manifest.height);
         let geometry = scan_view_geometry(dir, &manifest, lights_calibration, &mut images);
-        let gt_mask = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
-        let mask = if gt_mask.exists() {
-            formats::png16::read_mono16(&gt_mask)?
-                .2
-                .iter()
-                .map(|&m| m > 0)
-                .collect()
-        } else {
-            compute_mask(&max_image(&images), width, height)
-        };
+        let mask = view_mask(dir, view, &images, width, height)?;
         let stack = Self {
             width,
             height,
@@ -396,30 +390,45 @@ impl PsStack {
         if let Some((_, dark)) = &dark
             && let Some(ambient) = corrector.ambient(dark)
         {
-            let mut lit: Vec<f32> = stack
-                .median_image()
-                .into_iter()
-                .zip(&stack.mask)
-                .filter_map(|(v, &m)| (m && v.is_finite()).then_some(v))
-                .collect();
-            let lit = upper_median_f32(&mut lit) as f64;
-            let ratio = ambient / lit;
-            let threshold = radiometry
-                .and_then(|r| r.ambient_warn_ratio)
-                .unwrap_or(DEFAULT_AMBIENT_WARN_RATIO);
-            if ratio > threshold {
-                report.warnings.push(format!(
-                    "{} view {view}: the dark frame holds ambient light of {:.3} % of full                      scale, {:.1} % of the lit signal (warning above {:.1} %): it is subtracted,                      but its noise stays and any change during the view biases the normals;                      darken the room",
-                    dir.display(),
-                    100.0 * ambient,
-                    100.0 * ratio,
-                    100.0 * threshold
-                ));
-            }
-            report.ambient = Some(ambient);
-            report.ambient_ratio = ratio.is_finite().then_some(ratio);
+            stack.report_ambient(ambient, radiometry, dir, view, &mut report);
         }
         Ok((stack, report))
+    }
+
+    /// Records the ambient light of the view's dark frame (`ambient`, 0–1 of full scale) and
+    /// its share of the lit signal in `report`, with a warning above the calibration's ratio.
+    fn report_ambient(
+        &self,
+        ambient: f64,
+        radiometry: Option<&RadiometricCalibration>,
+        dir: &Path,
+        view: usize,
+        report: &mut ViewRadiometry,
+    ) {
+        let mut lit: Vec<f32> = self
+            .median_image()
+            .into_iter()
+            .zip(&self.mask)
+            .filter_map(|(v, &m)| (m && v.is_finite()).then_some(v))
+            .collect();
+        let lit = upper_median_f32(&mut lit) as f64;
+        let ratio = ambient / lit;
+        let threshold = radiometry
+            .and_then(|r| r.ambient_warn_ratio)
+            .unwrap_or(DEFAULT_AMBIENT_WARN_RATIO);
+        if ratio > threshold {
+            report.warnings.push(format!(
+                "{} view {view}: the dark frame holds ambient light of {:.3} % of full scale, \
+                 {:.1} % of the lit signal (warning above {:.1} %): it is subtracted, but its \
+                 noise stays and any change during the view biases the normals; darken the room",
+                dir.display(),
+                100.0 * ambient,
+                100.0 * ratio,
+                100.0 * threshold
+            ));
+        }
+        report.ambient = Some(ambient);
+        report.ambient_ratio = ratio.is_finite().then_some(ratio);
     }
 
     /// The view's multi-view image: per pixel, the median over the stack (saturated samples
@@ -575,6 +584,27 @@ fn normalised(samples: &[u16], light: &[f32], intensity: &[f32], drift: f32) -> 
             sum / channels as f32
         })
         .collect()
+}
+
+/// A scan view's object mask: the simulator's ground truth where the scan has one, else
+/// computed from the brightest image of the stack.
+fn view_mask(
+    dir: &Path,
+    view: usize,
+    images: &[Vec<f32>],
+    width: u32,
+    height: u32,
+) -> Result<Vec<bool>> {
+    let gt_mask = dir.join("gt").join(format!("v{view:03}")).join("mask.png");
+    Ok(if gt_mask.exists() {
+        formats::png16::read_mono16(&gt_mask)?
+            .2
+            .iter()
+            .map(|&m| m > 0)
+            .collect()
+    } else {
+        compute_mask(&max_image(images), width, height)
+    })
 }
 
 /// Per pixel, the mean of its `channels` interleaved samples.

@@ -187,38 +187,8 @@ impl HostRayTables {
             if !candidates.is_empty() {
                 t.usable_views.push(v);
             }
-            // The pool and the chance of drawing from it: the mask term weighs each ray by the
-            // pixels it stands for, so every pixel counts the same on either side of a
-            // silhouette however densely its pool is sampled.
-            let pools: [(Vec<i32>, f64); POOLS] = if share <= 0.0 {
-                std::array::from_fn(|_| (candidates.clone(), 1.0))
-            } else {
-                [
-                    (inside, share),
-                    (band, band_share),
-                    (far, 1.0 - share - band_share),
-                ]
-            };
-            for (members, chance) in pools {
-                let (members, chance) = if members.is_empty() {
-                    (candidates.clone(), 1.0)
-                } else {
-                    (members, chance)
-                };
-                t.pool_offset.push(t.pool_members.len() as i32);
-                t.pool_size.push(members.len() as f32);
-                t.pool_pixels_per_draw
-                    .push((members.len() as f64 / chance.max(1e-9)) as f32);
-                t.pool_members.extend(members);
-            }
-            for light in 0..max_lights {
-                let l = view
-                    .stack
-                    .lights
-                    .get(light)
-                    .map_or(Vector3::zeros(), |l| l.cast::<f64>());
-                t.lights.extend(rotate(l.x, l.y, l.z));
-            }
+            t.add_pools(candidates, [inside, band, far], share, band_share);
+            t.add_lights(view, max_lights, &rotate);
             t.light_count.push(view.stack.lights.len() as i32);
         }
         if t.usable_views.is_empty() {
@@ -233,6 +203,59 @@ impl HostRayTables {
             t.pool_members.push(0);
         }
         Ok(t)
+    }
+
+    /// One view's three pools (inside, silhouette band, the rest) with their offsets, sizes
+    /// and the pixels each draw stands for; an empty preferred pool falls back to all of the
+    /// view's candidates, and a uniform draw (`share` 0) uses all three times over.
+    fn add_pools(
+        &mut self,
+        candidates: Vec<i32>,
+        [inside, band, far]: [Vec<i32>; POOLS],
+        share: f64,
+        band_share: f64,
+    ) {
+        // The pool and the chance of drawing from it: the mask term weighs each ray by the
+        // pixels it stands for, so every pixel counts the same on either side of a
+        // silhouette however densely its pool is sampled.
+        let pools: [(Vec<i32>, f64); POOLS] = if share <= 0.0 {
+            std::array::from_fn(|_| (candidates.clone(), 1.0))
+        } else {
+            [
+                (inside, share),
+                (band, band_share),
+                (far, 1.0 - share - band_share),
+            ]
+        };
+        for (members, chance) in pools {
+            let (members, chance) = if members.is_empty() {
+                (candidates.clone(), 1.0)
+            } else {
+                (members, chance)
+            };
+            self.pool_offset.push(self.pool_members.len() as i32);
+            self.pool_size.push(members.len() as f32);
+            self.pool_pixels_per_draw
+                .push((members.len() as f64 / chance.max(1e-9)) as f32);
+            self.pool_members.extend(members);
+        }
+    }
+
+    /// One view's light directions in the world frame, padded with zeros to `max_lights`.
+    fn add_lights(
+        &mut self,
+        view: &ReconView,
+        max_lights: usize,
+        rotate: &impl Fn(f64, f64, f64) -> [f32; 3],
+    ) {
+        for light in 0..max_lights {
+            let l = view
+                .stack
+                .lights
+                .get(light)
+                .map_or(Vector3::zeros(), |l| l.cast::<f64>());
+            self.lights.extend(rotate(l.x, l.y, l.z));
+        }
     }
 
     /// The views a batch may use.

@@ -2,30 +2,16 @@
 //! controller, each variant naming the port.
 
 use crate::error::DeviceError;
-use crate::port::{PortError, describe_ports};
+use crate::port::PortError;
 use firmware_protocol::{ErrorCode, FaultCode};
 use std::time::Duration;
 
 /// What went wrong talking to the rig controller.
 #[derive(Debug, thiserror::Error)]
 pub enum ControllerError {
-    /// The named port does not exist.
-    #[error("serial port {port} does not exist; {}", describe_ports(available))]
-    PortNotFound {
-        /// The port as the user named it.
-        port: String,
-        /// Ports that do exist, for the message.
-        available: Vec<String>,
-    },
-    /// The port exists but could not be opened (permissions, in use by another program).
-    #[error("cannot open serial port {port}: {source}")]
-    Open {
-        /// The port path.
-        port: String,
-        /// What the OS said.
-        #[source]
-        source: serialport::Error,
-    },
+    /// The port does not exist or could not be opened.
+    #[error(transparent)]
+    Port(#[from] PortError),
     /// The controller stopped answering a request.
     #[error("controller on {port} did not answer {request} after {attempts} attempts")]
     NoAnswer {
@@ -145,17 +131,6 @@ impl ControllerError {
 impl DeviceError for ControllerError {
     fn retry_can_help(&self) -> bool {
         ControllerError::retry_can_help(self)
-    }
-}
-
-impl From<PortError> for ControllerError {
-    fn from(error: PortError) -> Self {
-        match error {
-            PortError::NotFound { port, available } => {
-                ControllerError::PortNotFound { port, available }
-            }
-            PortError::Open { port, source } => ControllerError::Open { port, source },
-        }
     }
 }
 

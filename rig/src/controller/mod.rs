@@ -578,9 +578,11 @@ impl Inner {
         std::thread::Builder::new()
             .name(format!("rig-serial-{}", path.display()))
             .spawn(move || reader_loop(reader, dispatch, thread_alive))
-            .map_err(|e| ControllerError::Open {
-                port: path_text.clone(),
-                source: serialport::Error::from(e),
+            .map_err(|e| {
+                ControllerError::Port(crate::port::PortError::Open {
+                    port: path_text.clone(),
+                    source: serialport::Error::from(e),
+                })
             })?;
         Ok(Link {
             writer,

@@ -2,30 +2,16 @@
 
 use super::protocol::{describe_alarm, error_meaning};
 use crate::error::DeviceError;
-use crate::port::{PortError, describe_ports};
+use crate::port::PortError;
 use std::io;
 use std::time::Duration;
 
 /// What went wrong with a GRBL turntable. Every variant names the port.
 #[derive(Debug, thiserror::Error)]
 pub enum GrblError {
-    /// The named port does not exist.
-    #[error("serial port {port} does not exist; {}", describe_ports(available))]
-    PortNotFound {
-        /// The port as the user named it.
-        port: String,
-        /// Ports that do exist, for the message.
-        available: Vec<String>,
-    },
-    /// The port exists but could not be opened.
-    #[error("cannot open serial port {port}: {source}")]
-    Open {
-        /// The port path.
-        port: String,
-        /// What the OS said.
-        #[source]
-        source: serialport::Error,
-    },
+    /// The port does not exist or could not be opened.
+    #[error(transparent)]
+    Port(#[from] PortError),
     /// Writing to the port failed.
     #[error("writing to serial port {port} failed: {source}")]
     Write {
@@ -197,14 +183,5 @@ impl DeviceError for GrblError {
                 | GrblError::UnsupportedVersion { .. }
                 | GrblError::Settings { .. }
         )
-    }
-}
-
-impl From<PortError> for GrblError {
-    fn from(error: PortError) -> Self {
-        match error {
-            PortError::NotFound { port, available } => GrblError::PortNotFound { port, available },
-            PortError::Open { port, source } => GrblError::Open { port, source },
-        }
     }
 }

@@ -185,9 +185,11 @@ pub(super) fn open_link(
     baud_rate: u32,
     shared: &Arc<Shared>,
 ) -> Result<Link, GrblError> {
-    let open_error = |source| GrblError::Open {
-        port: port.to_string(),
-        source,
+    let open_error = |source| {
+        GrblError::Port(crate::port::PortError::Open {
+            port: port.to_string(),
+            source,
+        })
     };
     let (writer, reader) = crate::port::open_split(port, baud_rate, READ_POLL, WRITE_TIMEOUT)?;
     let alive = Arc::new(AtomicBool::new(true));

@@ -207,52 +207,9 @@ pub(super) fn response(args: ResponseArgs) -> Result<()> {
             args.exposures.len()
         );
     }
-    if let Some((path, bad)) = paths
-        .iter()
-        .zip(&args.exposures)
-        .find(|(_, e)| !(e.is_finite() && **e > 0.0))
-    {
-        bail!(
-            "--exposures gives {bad} for {}: exposures are positive",
-            path.display()
-        );
-    }
+    check_exposures(&paths, &args.exposures)?;
     let images = load_all(&paths)?;
-    let black = match (&args.dark, args.black_level) {
-        (Some(dark), _) => {
-            let image = load_gray(dark)?;
-            if (image.width, image.height) != (images[0].width, images[0].height) {
-                bail!(
-                    "dark frame {} is {}×{}, the series {}×{}",
-                    dark.display(),
-                    image.width,
-                    image.height,
-                    images[0].width,
-                    images[0].height
-                );
-            }
-            black_level_of(&image.pixels)
-        }
-        (None, Some(code)) => {
-            // The images' full scale: 255 for 8-bit files, 65535 for 16-bit ones.
-            let bits16 = image::ImageReader::open(&paths[0])
-                .ok()
-                .and_then(|r| r.with_guessed_format().ok())
-                .and_then(|r| r.decode().ok())
-                .is_some_and(|i| i.color().bytes_per_pixel() / i.color().channel_count() == 2);
-            let full = if bits16 { 65535.0 } else { 255.0 };
-            if !(0.0..full / 2.0).contains(&code) {
-                bail!(
-                    "--black-level {code} is not a code between 0 and {}",
-                    full / 2.0
-                );
-            }
-            code / full
-        }
-        (None, None) => bail!(
-            "say what black is: --dark FILE (a frame with the lens capped) or --black-level CODE"
-        ),
-    };
+    let black = black_level(&args, &paths, &images[0])?;
     let shots: Vec<ExposureImage> = images
         .iter()
         .zip(&args.exposures)
@@ -325,6 +282,61 @@ pub(super) fn response(args: ResponseArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Every exposure of the series positive and finite, naming the image of the first that is not.
+fn check_exposures(paths: &[PathBuf], exposures: &[f64]) -> Result<()> {
+    if let Some((path, bad)) = paths
+        .iter()
+        .zip(exposures)
+        .find(|(_, e)| !(e.is_finite() && **e > 0.0))
+    {
+        bail!(
+            "--exposures gives {bad} for {}: exposures are positive",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// The black level (0–1 of full scale): measured from `--dark` (which must be the series'
+/// size), or `--black-level` in the images' own codes.
+fn black_level(args: &ResponseArgs, paths: &[PathBuf], first: &GrayImage) -> Result<f64> {
+    Ok(match (&args.dark, args.black_level) {
+        (Some(dark), _) => {
+            let image = load_gray(dark)?;
+            if (image.width, image.height) != (first.width, first.height) {
+                bail!(
+                    "dark frame {} is {}×{}, the series {}×{}",
+                    dark.display(),
+                    image.width,
+                    image.height,
+                    first.width,
+                    first.height
+                );
+            }
+            black_level_of(&image.pixels)
+        }
+        (None, Some(code)) => {
+            // The images' full scale: 255 for 8-bit files, 65535 for 16-bit ones.
+            let bits16 = image::ImageReader::open(&paths[0])
+                .ok()
+                .and_then(|r| r.with_guessed_format().ok())
+                .and_then(|r| r.decode().ok())
+                .is_some_and(|i| i.color().bytes_per_pixel() / i.color().channel_count() == 2);
+            let full = if bits16 { 65535.0 } else { 255.0 };
+            if !(0.0..full / 2.0).contains(&code) {
+                bail!(
+                    "--black-level {code} is not a code between 0 and {}",
+                    full / 2.0
+                );
+            }
+            code / full
+        }
+        (None, None) => bail!(
+            "say what black is: --dark FILE (a frame with the lens capped) or --black-level CODE"
+        ),
+    })
 }
 
 pub(super) fn flat_field(args: FlatFieldArgs) -> Result<()> {
@@ -436,19 +448,7 @@ pub(super) fn drift(args: DriftArgs) -> Result<()> {
     }
     let corrector = FrameCorrector::new(file.radiometry.as_ref(), manifest.width, manifest.height)
         .with_context(|| format!("{} against {}", source.display(), args.scan.display()))?;
-    // levels[view][k]: the tile's light in view `view` under the k-th LED of the capture.
-    let mut levels = vec![vec![f64::NAN; manifest.lights.len()]; views];
-    for (view, row) in levels.iter_mut().enumerate() {
-        let dark = match manifest.dark_frames {
-            true => Some(folder.read_frame(view, FrameKind::Dark)?),
-            false => None,
-        };
-        for (k, &led) in manifest.lights.iter().enumerate() {
-            let frame = folder.read_frame(view, FrameKind::Light(led))?;
-            let light = corrector.frame_light(&frame, dark.as_deref(), 1);
-            row[k] = region_level(&light, manifest.width, region);
-        }
-    }
+    let levels = tile_levels(&folder, &corrector, region)?;
     let reference = &levels[args.view];
     let led_count = manifest
         .lights
@@ -546,4 +546,28 @@ pub(super) fn drift(args: DriftArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// levels[view][k]: the reference tile's light (`region`, through `corrector`, dark frame
+/// subtracted) in every view of the scan, under the k-th LED of its capture.
+fn tile_levels(
+    folder: &ScanFolder,
+    corrector: &FrameCorrector,
+    region: [u32; 4],
+) -> Result<Vec<Vec<f64>>> {
+    let manifest = folder.manifest();
+    let views = manifest.view_angles_deg.len();
+    let mut levels = vec![vec![f64::NAN; manifest.lights.len()]; views];
+    for (view, row) in levels.iter_mut().enumerate() {
+        let dark = match manifest.dark_frames {
+            true => Some(folder.read_frame(view, FrameKind::Dark)?),
+            false => None,
+        };
+        for (k, &led) in manifest.lights.iter().enumerate() {
+            let frame = folder.read_frame(view, FrameKind::Light(led))?;
+            let light = corrector.frame_light(&frame, dark.as_deref(), 1);
+            row[k] = region_level(&light, manifest.width, region);
+        }
+    }
+    Ok(levels)
 }
