@@ -3,7 +3,7 @@
 //! [`crate::queue`]. A scan job is stored as the [`ScanRequest`] its arguments make; the
 //! runner's child process for it is the hidden `rig queue exec-scan REQUEST`.
 
-use super::args::ScanArgs;
+use super::args::{ReconstructArgs, ScanArgs};
 use crate::queue::runner::{self, RunOptions};
 use crate::queue::{CancelOutcome, Job, JobKind, JobState, Queue, ScanJobOptions, absolute, now};
 use crate::scan::{ScanRequest, run_scan};
@@ -160,6 +160,9 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             }
             let mut request = scan.scan.into_request()?;
             request.store.get_or_insert_with(|| store.clone());
+            if !scan.no_reconstruct {
+                check_reconstruct_arguments(&scan.reconstruct_args)?;
+            }
             let options = ScanJobOptions {
                 no_reconstruct: scan.no_reconstruct,
                 reconstruct_args: scan.reconstruct_args,
@@ -170,6 +173,7 @@ pub async fn run(args: QueueArgs, store_flag: Option<&Path>) -> Result<()> {
             Ok(())
         }
         Command::Add(AddCommand::Reconstruct(reconstruct)) => {
+            check_reconstruct_arguments(&reconstruct.reconstruct_args)?;
             let mut queue = open_queue(&store)?;
             let id =
                 queue.add_reconstruct(&reconstruct.dir, &reconstruct.reconstruct_args, &cwd)?;
@@ -268,6 +272,32 @@ fn legacy_scan_request(argv: &[String]) -> Result<ScanRequest> {
         Err(e) => bail!(
             "`rig scan {}` is not a valid scan: {}",
             argv.join(" "),
+            e.render().to_string().trim()
+        ),
+    }
+}
+
+/// `rig reconstruct`'s arguments alone, to check a queued reconstruction's.
+#[derive(Debug, clap::Parser)]
+#[command(name = "rig reconstruct")]
+struct ReconstructLine {
+    #[command(flatten)]
+    reconstruct: ReconstructArgs,
+}
+
+/// Refuses extra `rig reconstruct` arguments that `rig reconstruct` would refuse (an unknown
+/// flag, a bad value, a conflict), now rather than when the job runs at night. They are kept
+/// as given: the job runs `rig reconstruct DIR ARGS…`, and the queue never reads them.
+fn check_reconstruct_arguments(extra: &[String]) -> Result<()> {
+    use clap::Parser;
+    let words = ["rig reconstruct".to_string(), "SCAN".to_string()]
+        .into_iter()
+        .chain(extra.iter().cloned());
+    match ReconstructLine::try_parse_from(words) {
+        Ok(_) => Ok(()),
+        Err(e) => bail!(
+            "the reconstruction's arguments `{}` are not valid: {}",
+            extra.join(" "),
             e.render().to_string().trim()
         ),
     }
@@ -494,6 +524,13 @@ mod tests {
             .to_string();
         assert!(error.contains("--sim"), "{error}");
         assert!(describe_scan(&request).starts_with("scan cup on the simulated rig"));
+        // A queued reconstruction's arguments are checked as `rig reconstruct` checks them.
+        check_reconstruct_arguments(&["--iters".into(), "50".into()]).unwrap();
+        let error = check_reconstruct_arguments(&["--iters".into(), "many".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("--iters"), "{error}");
+        assert!(check_reconstruct_arguments(&["--no-such-flag".into()]).is_err());
     }
 
     #[test]

@@ -2,12 +2,11 @@
 //! folder — priors, neural SDF, mesh — with progress, resumable checkpoints and
 //! `recon/metrics.json` (timings per stage, loss curve) beside the mesh.
 
-use super::args::{FieldConfigArg, PsPriorArg};
+pub use super::args::{DeviceChoice, ReconstructArgs};
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
-use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use reconstruction::priors::cnn::{CnnOptions, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
+use reconstruction::priors::cnn::{CnnOptions, ComputeDevice};
 use reconstruction::priors::mvs::{MvsImage, MvsOptions};
 use reconstruction::recon::data::{PriorOptions, PsPrior};
 use reconstruction::recon::field::Architecture;
@@ -17,172 +16,6 @@ use reconstruction::recon::pipeline::{
 };
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-
-/// Where the tensors run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum DeviceChoice {
-    /// wgpu when the machine has a GPU device node, else the CPU (flex).
-    Auto,
-    /// burn's wgpu backend. The "on a GPU" defaults below apply only where wgpu finds a
-    /// graphics card; on a software driver (lavapipe) the CPU defaults apply.
-    Wgpu,
-    /// burn's flex backend (pure-Rust CPU).
-    Cpu,
-}
-
-impl DeviceChoice {
-    /// The concrete device. `Auto` looks for a GPU device node rather than asking wgpu, which
-    /// would offer a software Vulkan adapter 4–6× slower than flex.
-    pub fn resolve(self) -> ComputeDevice {
-        let gpu_present = cfg!(target_os = "macos")
-            || Path::new("/dev/nvidia0").exists()
-            || Path::new("/dev/dri/renderD128").exists();
-        match self {
-            DeviceChoice::Wgpu => ComputeDevice::Wgpu,
-            DeviceChoice::Auto if gpu_present => ComputeDevice::Wgpu,
-            _ => ComputeDevice::Cpu,
-        }
-    }
-}
-
-/// Arguments of `rig reconstruct`.
-#[derive(Debug, Args)]
-#[command(after_help = "\
-Examples:
-  rig reconstruct scans/cup/20261213-101500                 mesh into scans/cup/…/recon/
-  rig reconstruct scans/cup/20261213-101500 --config paper  the paper's MLP (needs a GPU)
-  rig reconstruct scans/cup/… --paper                     every setting of the paper
-  rig reconstruct scans/cup/… --paper --no-render-loss --no-mask-loss   an ablation (Table 3)
-  rig reconstruct /data/DiLiGenT-MV/mvpmsData/bearPNG --out bear/mesh.ply
-An interrupted run continues from recon/checkpoint.* when started again with the same
-settings (--restart ignores it). On a CPU the defaults are sized for a reduced scan
-(12 views × 24 lights, ~200×160) in about ten minutes; a GPU gets the full batch.")]
-pub struct ReconstructArgs {
-    /// Every setting of the paper (sections 3–4) at once: the 8×256 MLP (`--config paper`),
-    /// learning rate 1e-4, 1024 rays from every view per batch, one random light per
-    /// iteration, the one-sided mask term with λ_m 0.1, rays drawn uniformly over each image,
-    /// β as learned, 100 MC-dropout passes without test-time rotation, and MVS on the
-    /// per-pixel median image. Flags that would change one of these are refused beside it;
-    /// the ablation flags (`--no-*-loss`, `--no-uncertainty`) combine with it.
-    #[arg(long, conflicts_with_all = [
-        "config", "learning_rate", "rays", "views_per_batch", "single_light",
-        "mask_outside_only", "lambda_mask", "mc_samples", "inside_ray_share", "final_beta",
-    ])]
-    pub paper: bool,
-    /// A scan-store folder, or a DiLiGenT-MV object folder (Calib_Results.mat, view_01/ …).
-    pub dir: PathBuf,
-    /// The mesh to write (binary PLY; an OBJ is written beside it). Default: DIR/recon/mesh.ply
-    /// (for a DiLiGenT-MV folder: ./NAME-recon/mesh.ply).
-    #[arg(long)]
-    pub out: Option<PathBuf>,
-    /// Where the tensors run.
-    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
-    pub device: DeviceChoice,
-    /// Field architecture: fast (hash grid) or paper (8×256 MLP).
-    #[arg(long, value_enum, default_value_t = FieldConfigArg::Fast)]
-    pub config: FieldConfigArg,
-    /// Optimisation steps [default: fast 800 on a CPU, 3000 on a GPU; paper 10000].
-    #[arg(long)]
-    pub iters: Option<usize>,
-    /// Fast configuration: log₂ of the hash table's rows per level [default: 19 on a GPU, 16
-    /// on a CPU]. Larger tables mean fewer hash collisions at the fine levels, more memory and a
-    /// slower optimiser step.
-    #[arg(long, value_parser = clap::value_parser!(u32).range(10..=24))]
-    pub hash_table_log2: Option<u32>,
-    /// Fast configuration: cells of the finest hash level along the field's cube [default:
-    /// 2048 on a GPU, 512 on a CPU].
-    #[arg(long, value_parser = clap::value_parser!(u64).range(32..=8192))]
-    pub hash_finest: Option<u64>,
-    /// Marching-cubes cells along the object's longest side [default: 512 on a GPU, 192 on a
-    /// CPU].
-    #[arg(long)]
-    pub resolution: Option<usize>,
-    /// Rays per view per batch [default: 1024 on a GPU (the paper); 64 on a CPU].
-    #[arg(long)]
-    pub rays: Option<usize>,
-    /// Views per batch (0: all) [default: paper 1, as VolSDF's one image per step; fast 4].
-    #[arg(long)]
-    pub views_per_batch: Option<usize>,
-    /// Training samples per ray [default: 64 (the paper) on a GPU, 24 on a CPU].
-    #[arg(long)]
-    pub samples: Option<usize>,
-    /// Peak learning rate [default: fast 5e-3, paper 5e-4].
-    #[arg(long)]
-    pub learning_rate: Option<f64>,
-    /// Shrink the images by this factor first.
-    #[arg(long, default_value_t = 1)]
-    pub downsample: u32,
-    /// Normal prior.
-    #[arg(long, value_enum, default_value_t = PsPriorArg::Cnn)]
-    pub ps: PsPriorArg,
-    /// MC-dropout passes of the CNN prior.
-    #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
-    pub mc_samples: usize,
-    /// τ_ps: a normal is confident where its variance's L1 norm is below this.
-    #[arg(long, default_value_t = DEFAULT_TAU)]
-    pub tau_ps: f32,
-    /// τ_mvs: a depth is confident where its softmax probability reaches this.
-    #[arg(long, default_value_t = MvsOptions::default().tau)]
-    pub tau_mvs: f32,
-    /// Turn the MVS term off (and skip multi-view stereo).
-    #[arg(long)]
-    pub no_mvs_loss: bool,
-    /// Turn the PS term off (and skip photometric stereo).
-    #[arg(long)]
-    pub no_ps_loss: bool,
-    /// Turn the rendering term off.
-    #[arg(long)]
-    pub no_render_loss: bool,
-    /// Turn the mask term off.
-    #[arg(long)]
-    pub no_mask_loss: bool,
-    /// Turn the Eikonal term off.
-    #[arg(long)]
-    pub no_eikonal: bool,
-    /// The paper's "without uncertainty" ablation (Table 3): every estimated normal and every
-    /// geometrically consistent depth counts as confident, whatever its variance (τ_ps) or
-    /// probability (τ_mvs).
-    #[arg(long)]
-    pub no_uncertainty: bool,
-    /// λ_m, the mask term's weight (the paper's is 0.1, for its one-sided term).
-    #[arg(long, default_value_t = 0.5)]
-    pub lambda_mask: f64,
-    /// λ_e, the Eikonal term's weight.
-    #[arg(long, default_value_t = 1.0)]
-    pub lambda_eikonal: f64,
-    /// The paper's rendering variant: one random light per iteration for all views (instead of
-    /// a random light per ray, which covers every light).
-    #[arg(long)]
-    pub single_light: bool,
-    /// Ceiling of VolSDF's β at the end, in units of the object's bounding radius (0: as
-    /// learned). Annealed from the initial 0.1 over the first three quarters of the run, so the
-    /// density sharpens onto the surface instead of keeping it a few β inside the silhouettes.
-    #[arg(long, default_value_t = 0.005)]
-    pub final_beta: f64,
-    /// Share of the training rays drawn from inside the masks; of the rest, two thirds come
-    /// from a thin band of background along the silhouettes and one third from the remaining
-    /// background. 0 draws every ray uniformly from the image (the object then gets only about
-    /// a fifth of them).
-    #[arg(long, default_value_t = 0.7, value_parser = parse_share)]
-    pub inside_ray_share: f64,
-    /// The paper's one-sided mask term: only keep rays outside the masks from meeting the
-    /// surface. By default rays inside must also meet it: otherwise only the photometric terms
-    /// keep the silhouettes from shrinking inward, and the meshes come out deflated.
-    #[arg(long)]
-    pub mask_outside_only: bool,
-    /// Seed of the initialisation and of the batches.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Ignore an existing checkpoint and start afresh.
-    #[arg(long)]
-    pub restart: bool,
-    /// Save a checkpoint every this many iterations.
-    #[arg(long, default_value_t = 100)]
-    pub checkpoint_every: usize,
-    /// Record a loss-curve point every this many iterations.
-    #[arg(long, default_value_t = 25)]
-    pub log_every: usize,
-}
 
 /// Runs `rig reconstruct`.
 pub fn run(args: ReconstructArgs) -> Result<()> {
@@ -367,15 +200,6 @@ fn evaluate_against_ground_truth(
             tracing::warn!("the mesh could not be evaluated against the ground truth: {e:#}");
             None
         }
-    }
-}
-
-/// A share between 0 and 1.
-fn parse_share(text: &str) -> Result<f64, String> {
-    match text.parse::<f64>() {
-        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
-        Ok(v) => Err(format!("{v} is not between 0 and 1")),
-        Err(e) => Err(format!("{text:?} is not a number: {e}")),
     }
 }
 
