@@ -111,6 +111,46 @@ impl core::fmt::Write for Hex16 {
     }
 }
 
+impl Hex16 {
+    /// The bytes as upper-case hex: the board's serial number as USB reports it.
+    fn of(bytes: &[u8; 8]) -> Self {
+        let mut text = Self {
+            bytes: [0; 16],
+            len: 0,
+        };
+        for byte in bytes {
+            let _ = write!(text, "{byte:02X}");
+        }
+        text
+    }
+}
+
+/// What the controller reports of itself: this firmware's version, the flash chip's unique
+/// id as its serial, and how many times it has booted.
+fn identity(uid: [u8; 8], boot_count: u32) -> Identity {
+    Identity {
+        firmware_version: [
+            version_digit(env!("CARGO_PKG_VERSION_MAJOR")),
+            version_digit(env!("CARGO_PKG_VERSION_MINOR")),
+            version_digit(env!("CARGO_PKG_VERSION_PATCH")),
+        ],
+        build_id: 0,
+        board_serial: uid,
+        boot_count,
+    }
+}
+
+/// Starts SysTick at [`TICK_HZ`]: its interrupt steps the motor (see `SysTick` below).
+fn start_step_tick() {
+    if let Some(mut core) = cortex_m::Peripherals::take() {
+        core.SYST.set_clock_source(SystClkSource::Core);
+        core.SYST.set_reload(SYSCLK_HZ / TICK_HZ - 1);
+        core.SYST.clear_current();
+        core.SYST.enable_interrupt();
+        core.SYST.enable_counter();
+    }
+}
+
 #[embassy_executor::main]
 async fn main(_spawner: Spawner) {
     let p = embassy_rp::init(Default::default());
@@ -135,23 +175,8 @@ async fn main(_spawner: Spawner) {
     if flash.blocking_unique_id(&mut uid).is_err() {
         uid = [0; 8];
     }
-    let identity = Identity {
-        firmware_version: [
-            version_digit(env!("CARGO_PKG_VERSION_MAJOR")),
-            version_digit(env!("CARGO_PKG_VERSION_MINOR")),
-            version_digit(env!("CARGO_PKG_VERSION_PATCH")),
-        ],
-        build_id: 0,
-        board_serial: uid,
-        boot_count,
-    };
-    let mut serial = Hex16 {
-        bytes: [0; 16],
-        len: 0,
-    };
-    for byte in uid {
-        let _ = write!(serial, "{byte:02X}");
-    }
+    let identity = identity(uid, boot_count);
+    let serial = Hex16::of(&uid);
     // Borrowed by the USB device like the descriptor buffers below: all live as long as main.
     let serial = core::str::from_utf8(&serial.bytes[..serial.len]).unwrap_or("0000000000000000");
 
@@ -189,13 +214,7 @@ async fn main(_spawner: Spawner) {
     watchdog.start(WATCHDOG_TIMEOUT);
     let mut firmware = Firmware::new(config, &GENERATOR, leds, lines, Wdt(watchdog));
 
-    if let Some(mut core) = cortex_m::Peripherals::take() {
-        core.SYST.set_clock_source(SystClkSource::Core);
-        core.SYST.set_reload(SYSCLK_HZ / TICK_HZ - 1);
-        core.SYST.clear_current();
-        core.SYST.enable_interrupt();
-        core.SYST.enable_counter();
-    }
+    start_step_tick();
 
     let driver = Driver::new(p.USB, Irqs);
     // pid.codes test VID/PID; a rig built in numbers would register its own.
