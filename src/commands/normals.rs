@@ -216,15 +216,22 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 angular_error(&map.normals, &truth)
             };
             let (sure, unsure) = (split(true), split(false));
-            println!(
-                "confident pixels: mean {:.2}° over {}; the others: mean {:.2}° over {} \
-                 (ratio {:.2})",
-                sure.mean_deg,
-                sure.pixels,
-                unsure.mean_deg,
-                unsure.pixels,
-                sure.mean_deg / unsure.mean_deg
-            );
+            if sure.pixels == 0 || unsure.pixels == 0 {
+                println!(
+                    "the uncertainty splits nothing: {} pixels confident, {} not",
+                    sure.pixels, unsure.pixels
+                );
+            } else {
+                println!(
+                    "confident pixels: mean {:.2}° over {}; the others: mean {:.2}° over {} \
+                     (ratio {:.2})",
+                    sure.mean_deg,
+                    sure.pixels,
+                    unsure.mean_deg,
+                    unsure.pixels,
+                    sure.mean_deg / unsure.mean_deg
+                );
+            }
         }
     }
     Ok(())
