@@ -11,11 +11,12 @@
 //! A scan job is stored as its [`ScanRequest`] (JSON), checked when it is added; a
 //! reconstruction as its folder and the extra arguments of `rig reconstruct`. A job runs as a
 //! child process of the same binary (`rig queue exec-scan REQUEST`, `rig reconstruct DIR`),
-//! so a crashing job never takes the queue down. The database is the truth about each job: a scan's
-//! folder is chosen and recorded *before* its process starts (`rig scan --scan-dir`), so after a
-//! crash or power loss the runner knows every folder and resumes it (`rig scan --resume`)
-//! instead of starting a second scan; a finished job is never started again. This module is the
-//! database and its job model; [`runner`] is the worker loop and the child processes.
+//! so a crashing job never takes the queue down. The database is the truth about each job: a
+//! scan's folder is chosen and recorded *before* its process starts (the request's
+//! `scan_dir`), so after a crash or power loss the runner knows every folder and resumes it (a
+//! resume request) instead of starting a second scan; a finished job is never started again.
+//! This module is the database and its job model; [`runner`] is the worker loop and the child
+//! processes.
 //!
 //! Not for: scheduling across several machines or several rigs per store (one runner per
 //! store root, one capture at a time), nor priorities beyond first come, first served.
@@ -88,7 +89,7 @@ CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (kind, state, id);
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum JobKind {
-    /// `rig scan …`: capture on the rig (one at a time).
+    /// A scan request: capture on the rig (one at a time).
     Scan,
     /// `rig reconstruct DIR`: GPU/CPU work on a finished scan (overlaps captures).
     Reconstruct,

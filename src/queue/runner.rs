@@ -7,7 +7,7 @@
 //! transaction with the work it records (a finished scan and the reconstruction it queues are
 //! one commit); and a scan's folder is recorded before its process starts. After a crash or a
 //! power cut, the next runner finds the jobs still marked running, makes sure their processes
-//! are gone, and runs them again: a scan resumes its folder (`rig scan --resume`), a
+//! are gone, and runs them again: a scan resumes its folder (a resume request), a
 //! reconstruction resumes from its own checkpoint. Only failures count towards the attempt
 //! limit; an interruption does not.
 
