@@ -229,6 +229,20 @@ pub struct Job {
     pub cancel_requested: bool,
 }
 
+impl Job {
+    /// A scan job's request; an error for a job an older rig queued that was not converted
+    /// (see [`Queue::legacy_scan_jobs`]), or for a reconstruction.
+    pub fn scan_request(&self) -> Result<&ScanRequest> {
+        self.scan.as_ref().with_context(|| {
+            format!(
+                "job {} has no scan request (queued by an older rig and not converted; \
+                 `rig queue list` converts it)",
+                self.id
+            )
+        })
+    }
+}
+
 /// One attempt of a job.
 #[derive(Debug, Clone, Serialize)]
 pub struct Attempt {

@@ -13,7 +13,7 @@
 
 use super::{Job, JobKind, JobState, Queue, absolute, insert_reconstruct, now, read_tail};
 use crate::scan::ScanRequest;
-use crate::store::{ScanState, folder_timestamp, read_manifest};
+use crate::store::{ScanState, read_manifest, unused_scan_dir};
 use anyhow::{Context, Result, bail};
 use rusqlite::{OptionalExtension, TransactionBehavior, params};
 use std::ffi::OsString;
@@ -783,12 +783,7 @@ fn scan_attempt(
     folder: &Path,
     attempt: u32,
 ) -> Result<(Vec<OsString>, Option<Verdict>)> {
-    let queued = job.scan.as_ref().with_context(|| {
-        format!(
-            "job {} was queued by an older rig and not converted; `rig queue list` converts it",
-            job.id
-        )
-    })?;
+    let queued = job.scan_request()?;
     let mut request = if folder.join(reconstruction::scan::MANIFEST).is_file() {
         ScanRequest::resume(folder)
     } else if queued.resume.is_some() {
@@ -856,12 +851,7 @@ fn reconstruct_inputs_problem(folder: &Path) -> Option<String> {
 /// A new scan's folder, `OUT/OBJECT/TIMESTAMP` as `rig scan` names it, unused on disk (its
 /// staging folder included) and by any other job.
 fn new_scan_folder(tx: &rusqlite::Transaction<'_>, job: &Job) -> Result<PathBuf> {
-    let request = job.scan.as_ref().with_context(|| {
-        format!(
-            "job {} was queued by an older rig and not converted; `rig queue list` converts it",
-            job.id
-        )
-    })?;
+    let request = job.scan_request()?;
     let object = request
         .object
         .as_deref()
@@ -872,28 +862,14 @@ fn new_scan_folder(tx: &rusqlite::Transaction<'_>, job: &Job) -> Result<PathBuf>
         .as_ref()
         .context("a scan job without a store root (queued by an older rig?)")?;
     let out = absolute(&job.cwd.join(out))?;
-    let base = out.join(object).join(folder_timestamp(SystemTime::now()));
-    let mut candidate = base.clone();
-    let mut n = 2;
-    loop {
-        let staging = candidate.with_file_name(format!(
-            ".{}.creating",
-            candidate
-                .file_name()
-                .map(|name| name.to_string_lossy().into_owned())
-                .unwrap_or_default()
-        ));
-        let taken_by_a_job: bool = tx.query_row(
+    unused_scan_dir(&out, object, SystemTime::now(), |candidate| {
+        let text = super::path_text(candidate)?;
+        Ok(tx.query_row(
             "SELECT EXISTS (SELECT 1 FROM jobs WHERE folder = ?1)",
-            [super::path_text(&candidate)?],
+            [text],
             |row| row.get(0),
-        )?;
-        if !candidate.exists() && !staging.exists() && !taken_by_a_job {
-            return Ok(candidate);
-        }
-        candidate = PathBuf::from(format!("{}-{n}", base.display()));
-        n += 1;
-    }
+        )?)
+    })
 }
 
 /// The last `error: …` line the attempt printed (main prints every failure so; clap too),

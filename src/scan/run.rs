@@ -12,7 +12,7 @@ use crate::config::{RigConfig, load_found, resolve_store_root};
 use crate::profile::{ReferenceLed, load_profile};
 use crate::store::{
     FrameKind, HardwareSettings, ScanLock, ScanManifest, ScanWriter, SimulationSettings,
-    folder_timestamp, prepare_resume, read_manifest, rfc3339,
+    prepare_resume, read_manifest, rfc3339, unused_scan_dir,
 };
 use anyhow::{Context, Result, bail};
 use rig::Rig;
@@ -275,7 +275,7 @@ impl NewScan<'_> {
             Some(dir) => dir.clone(),
             None => {
                 let store = resolve_store_root(self.request.store.as_deref(), self.config);
-                unique_scan_dir(&store, object, now)
+                unused_scan_dir(&store, object, now, |_| Ok(false))?
             }
         };
         let manifest = self.manifest(object, &plan, session, rig, now);
@@ -487,16 +487,4 @@ fn plan_from_manifest(manifest: &ScanManifest) -> Result<ScanPlan> {
         hdr_brackets: settings.hdr_brackets,
         reference_led: manifest.reference_led,
     })
-}
-
-/// `<root>/<object>/<timestamp>`, with a suffix if a scan started within the same second.
-fn unique_scan_dir(root: &Path, object: &str, now: SystemTime) -> PathBuf {
-    let base = root.join(object).join(folder_timestamp(now));
-    let mut candidate = base.clone();
-    let mut n = 2;
-    while candidate.exists() {
-        candidate = PathBuf::from(format!("{}-{n}", base.display()));
-        n += 1;
-    }
-    candidate
 }

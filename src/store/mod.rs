@@ -644,11 +644,7 @@ impl ScanWriter {
         }
         // Build the folder under a temporary name and rename it into place, so a scan folder
         // either does not exist or has its manifest, calibration and journal.
-        let name = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let staging = dir.with_file_name(format!(".{name}.creating"));
+        let staging = staging_dir(dir);
         let _ = std::fs::remove_dir_all(&staging);
         let staged = (|| {
             std::fs::create_dir_all(staging.join("views"))
@@ -957,6 +953,33 @@ pub fn parse_rfc3339(text: &str) -> Option<SystemTime> {
     let since_epoch = parsed - time::OffsetDateTime::UNIX_EPOCH;
     let nanos = u64::try_from(since_epoch.whole_nanoseconds()).ok()?;
     Some(UNIX_EPOCH + std::time::Duration::from_nanos(nanos))
+}
+
+/// Where [`ScanWriter::create`] builds the scan folder `dir` before renaming it into place.
+fn staging_dir(dir: &Path) -> PathBuf {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    dir.with_file_name(format!(".{name}.creating"))
+}
+
+/// A new scan's folder, `<root>/<object>/<timestamp>`, with `-2`, `-3`… appended while that
+/// name is in use: on disk, as a folder being created, or by `taken` (the queue's own jobs).
+pub fn unused_scan_dir(
+    root: &Path,
+    object: &str,
+    now: SystemTime,
+    mut taken: impl FnMut(&Path) -> Result<bool>,
+) -> Result<PathBuf> {
+    let base = root.join(object).join(folder_timestamp(now));
+    let mut candidate = base.clone();
+    let mut n = 2;
+    while candidate.exists() || staging_dir(&candidate).exists() || taken(&candidate)? {
+        candidate = PathBuf::from(format!("{}-{n}", base.display()));
+        n += 1;
+    }
+    Ok(candidate)
 }
 
 /// `YYYYmmdd-HHMMSS` (UTC), the name of a scan folder.

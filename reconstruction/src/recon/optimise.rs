@@ -760,12 +760,7 @@ impl LossWindow {
         let values = transfer::read_values(Tensor::cat(vec![summed, beta], 0))?;
         let sums = LossPoint::from_terms(&values);
         if !sums.total.is_finite() {
-            bail!(
-                "the loss became {} between iterations {} and {} (lower --learning-rate?)",
-                sums.total,
-                done + 1 - self.count,
-                done
-            );
+            return Err(self.not_finite(sums.total, done));
         }
         let mean = LossPoint {
             iter: done,
@@ -783,15 +778,18 @@ impl LossWindow {
             return Ok(());
         };
         let total = transfer::read_values(summed.clone().slice(0..1))?;
-        if !total.first().is_some_and(|t| t.is_finite()) {
-            bail!(
-                "the loss became {:?} between iterations {} and {} (lower --learning-rate?)",
-                total.first(),
-                done + 1 - self.count,
-                done
-            );
+        match total.first() {
+            Some(total) if total.is_finite() => Ok(()),
+            total => Err(self.not_finite(total.map_or(f64::NAN, |&t| t as f64), done)),
         }
-        Ok(())
+    }
+
+    /// The error of a loss that became `total` in this interval, which ends at `done`.
+    fn not_finite(&self, total: f64, done: usize) -> anyhow::Error {
+        anyhow::anyhow!(
+            "the loss became {total} between iterations {} and {done} (lower --learning-rate?)",
+            done + 1 - self.count
+        )
     }
 }
 
