@@ -100,6 +100,7 @@ pub async fn run_scan(mut request: ScanRequest) -> Result<ScanSummary> {
                 None,
                 simulated.resolution,
             ),
+            // A real rig's frame size is its camera's, read once it is open.
             RigRequest::Hardware(devices) => (None, hardware_settings(devices)?, (0, 0)),
         },
     };
