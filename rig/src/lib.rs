@@ -8,9 +8,9 @@
 //!   [`v4l2`] (Linux), [`nokhwa_camera`] (Windows, macOS, and Linux through nokhwa) and
 //!   [`aravis`] (GenICam cameras, GigE Vision and USB3 Vision, through libaravis loaded at run
 //!   time), each behind its cargo feature ([`camera::BACKENDS`] lists those built in); their
-//!   pixel formats and conversions live in [`pixel`]. The streaming backends (V4L2, nokhwa)
-//!   share one worker thread per device (`camera::worker`: request and reply, time-out,
-//!   re-open); Aravis, whose frames come from triggers, takes each in one blocking call.
+//!   pixel formats and conversions live in [`pixel`]. Every backend runs its device on one
+//!   shared worker, a thread per device (`camera::worker`: request and reply, time-out,
+//!   re-open); Aravis, whose frames come from triggers, takes each frame in a job on it.
 //! - [`controller`]: the async client for the controller protocol of `firmware-protocol`:
 //!   handshake, request/response by sequence number with bounded retries, motion that resolves
 //!   on `MotionDone`, reconnection when the port disappears.

@@ -264,7 +264,8 @@ async fn a_killed_camera_times_out_then_is_gone_and_a_restarted_one_is_reopened(
         ..AravisOptions::default()
     };
     let camera = AravisCamera::open(&fake.serial, options).await.unwrap();
-    camera.capture().await.unwrap();
+    assert_eq!(camera.set_exposure_us(2_000).await.unwrap(), 2_000);
+    let before = camera.capture().await.unwrap();
     fake.kill();
     let err = camera.capture().await.unwrap_err();
     assert!(
@@ -273,12 +274,28 @@ async fn a_killed_camera_times_out_then_is_gone_and_a_restarted_one_is_reopened(
         "{err}"
     );
     // The next use tries to re-open it and reports it gone, naming it.
-    let err = camera.capture().await.unwrap_err().to_string();
-    assert!(err.contains("RIG05"), "{err}");
-    // Back on: the same camera is re-opened with its settings and captures again.
+    let err = camera.capture().await.unwrap_err();
+    assert!(
+        matches!(
+            err.downcast_ref::<AravisError>(),
+            Some(AravisError::Gone { .. })
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("RIG05"), "{err}");
+    // Back on: the same camera is re-opened with the settings in use (a fresh fake starts at
+    // its own default exposure), and its frames number on from the last one.
     let _fake = FakeCamera::start("RIG05").unwrap();
     let frame = camera.capture().await.unwrap();
     assert_eq!((frame.width, frame.height), camera.resolution());
+    assert_eq!(frame.exposure_us, 2_000);
+    assert_eq!(camera.read_float("ExposureTimeAbs").await.unwrap(), 2_000.0);
+    assert!(
+        frame.sequence > before.sequence,
+        "{} after {}",
+        frame.sequence,
+        before.sequence
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]

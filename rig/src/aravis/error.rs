@@ -62,6 +62,15 @@ pub enum AravisError {
         /// What it lacks.
         message: String,
     },
+    /// No frame came within this time of the trigger (the camera is re-opened before its
+    /// next use; the sequencer retries the capture).
+    #[error("Aravis camera {device}: no frame within {waited:?} of the trigger")]
+    NoFrame {
+        /// The camera.
+        device: String,
+        /// How long the capture waited.
+        waited: Duration,
+    },
     /// The camera stopped answering and did not come back.
     #[error("Aravis camera {device} is gone (no answer for {waited:?}): {message}")]
     Gone {

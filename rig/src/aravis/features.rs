@@ -11,15 +11,12 @@ pub(super) fn lib() -> Result<&'static ffi::Aravis, AravisError> {
     library().map_err(AravisError::Library)
 }
 
-/// Owned Aravis object pointers. Used only under the camera's mutex, one thread at a time.
+/// Owned Aravis object pointers. Not `Send`: they live on the camera's worker thread, the
+/// one that opened them, and no other thread calls into them.
 pub(super) struct Handles {
     pub(super) camera: *mut ArvCamera,
     pub(super) stream: *mut ArvStream,
 }
-
-// SAFETY: Aravis camera and stream objects are not tied to the thread that made them; every
-// use goes through the `Mutex<State>` below, so no two threads call into one at a time.
-unsafe impl Send for Handles {}
 
 impl Handles {
     pub(super) fn release(&mut self, a: &ffi::Aravis) {

@@ -25,15 +25,20 @@
 //!   ([`Camera::exposure_start`]). With [`AravisOptions::hardware_trigger`] the trigger source is
 //!   a line (`Line0`, rising edge by default) wired to the controller's strobe, and
 //!   [`Camera::capture_triggered`] takes the first frame after it armed.
+//! - Runs on the shared camera worker (`camera::worker`): the camera is opened on a thread of
+//!   its own, which alone calls into it; settings, feature reads and captures are jobs sent to
+//!   it, each with a time-out, and between them the thread gives back frames nobody triggered.
 //! - A frame not delivered in time fails with [`HardwareError::CameraTimeout`]; the camera is
-//!   then closed and re-opened (same device, settings re-applied and verified, identity checked)
-//!   before its next use, for up to [`AravisOptions::reopen_timeout`]; a camera that stays away
-//!   fails with [`AravisError::Gone`], which stops a scan (resumable) instead of hanging it.
+//!   then closed and re-opened (same device, settings re-applied and verified, identity, size
+//!   and format checked: [`AravisError::Replaced`] otherwise) before its next use, for up to
+//!   [`AravisOptions::reopen_timeout`]; a camera that stays away fails with
+//!   [`AravisError::Gone`], which stops a scan (resumable) instead of hanging it.
 //!
 //! Limits: gain in dB is assumed for the float `Gain` feature (the SFNC's recommendation);
 //! GigE frame ids are 16-bit on GigE Vision 1.x cameras and wrap, which the staleness check
 //! allows for; multi-part and chunk data are not used.
 
+mod device;
 mod error;
 mod features;
 mod ffi;
@@ -45,18 +50,19 @@ pub use error::{AravisError, PACKAGE};
 pub use format::{FORMATS, GenicamFormat, choose_format, convert};
 pub use options::{AravisOptions, HardwareTrigger};
 
-use features::{Handles, Session, call_err, lib};
-use format::format_name;
-use open::{Opened, open_device};
+use device::{AravisDevice, Found, Source};
+use features::{call_err, lib};
+use ffi::{c, text};
 
-use crate::camera::{Camera, CameraIdentity, Frame, run_blocking};
+use crate::camera::worker::{ReopenPolicy, Worker, WorkerError};
+use crate::camera::{Camera, CameraIdentity, Frame};
 use crate::error::HardwareError;
 use crate::sync::lock_unpoisoned;
 use async_trait::async_trait;
-use ffi::{ArvStream, c, library, text};
 use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
+use std::sync::Mutex as StdMutex;
 use std::time::{Duration, Instant};
+use tokio::sync::Mutex;
 
 /// The prefix that names an Aravis camera on the command line (`--camera aravis:GV01`).
 pub const SPEC_PREFIX: &str = "aravis:";
@@ -64,6 +70,10 @@ pub const SPEC_PREFIX: &str = "aravis:";
 const REOPEN_INTERVAL: Duration = Duration::from_millis(250);
 /// Frames whose trigger instants are remembered for [`Camera::exposure_start`].
 const REMEMBERED_FRAMES: usize = 16;
+/// How long opening a camera may take (discovery, the GenICam description, the stream).
+const OPEN_TIMEOUT: Duration = Duration::from_secs(20);
+/// How long a setting or a feature read may take.
+const SETTING_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// A camera Aravis can see.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -129,126 +139,86 @@ fn resolve(selector: &str, devices: &[DeviceInfo]) -> Result<String, AravisError
         })
 }
 
-/// Which trigger source the camera is set to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Source {
-    Software,
-    Line,
-}
-
+/// What the async side keeps of an open camera: its worker and the settings to re-open it
+/// with.
 struct State {
-    handles: Handles,
-    /// Needs re-opening before its next use (a capture timed out).
-    broken: bool,
-    format: GenicamFormat,
-    width: u32,
-    height: u32,
-    payload: usize,
+    worker: Worker<AravisDevice>,
+    /// The settings in use, re-applied when the camera is re-opened.
     exposure_us: u32,
     gain: f32,
-    source: Source,
-    /// The last frame taken: id and camera timestamp.
-    last_frame: Option<(u64, u64)>,
-    /// Frames taken so far (continued across re-opens): the frames' `sequence`.
+    /// The last frame's sequence number: a re-opened camera numbers on from it.
     sequence: u64,
-    /// Trigger instants of recent frames, by sequence.
-    triggered_at: VecDeque<(u64, Instant)>,
 }
 
-/// An open GenICam camera.
+/// An open GenICam camera. See the [module documentation](self) for what it does.
 pub struct AravisCamera {
+    /// Aravis' device id.
     device: String,
-    identity: CameraIdentity,
     options: AravisOptions,
-    state: Arc<Mutex<State>>,
+    /// What opening found: identity, format and size, which a re-opened camera must match.
+    found: Found,
+    state: Mutex<State>,
+    /// Trigger instants of recent frames, by sequence, for [`Camera::exposure_start`].
+    triggered_at: StdMutex<VecDeque<(u64, Instant)>>,
 }
 
 impl std::fmt::Debug for AravisCamera {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("AravisCamera")
             .field("device", &self.device)
-            .field("identity", &self.identity)
+            .field("identity", &self.found.identity)
             .finish_non_exhaustive()
     }
 }
 
-impl Drop for State {
-    fn drop(&mut self) {
-        if let Ok(a) = library() {
-            self.handles.release(a);
-        }
-    }
-}
-
 impl AravisCamera {
-    /// Opens the camera `selector` names (see the module doc) with `options`.
+    /// Opens the camera `selector` names (see the module doc) with `options`, on a worker
+    /// thread of its own.
     pub async fn open(selector: &str, options: AravisOptions) -> Result<Self, AravisError> {
         let selector = selector
             .strip_prefix(SPEC_PREFIX)
             .unwrap_or(selector)
             .to_string();
-        let worker_options = options.clone();
-        let (device, opened) = run_blocking(
+        let mut worker = Worker::new("aravis-camera");
+        let open = {
+            let options = options.clone();
             move || {
                 let id = resolve(&selector, &list()?)?;
-                let opened = open_device(&id, &worker_options)?;
-                Ok((id, opened))
-            },
-            |what| AravisError::Call {
-                device: "(opening)".into(),
-                what: "the worker".into(),
-                message: what,
-            },
-        )
-        .await?;
-        let Opened {
-            mut handles,
-            identity,
-            format,
-            width,
-            height,
-            payload,
-            exposure_us,
-            gain,
-        } = opened;
-        let state = State {
-            handles: std::mem::replace(
-                &mut handles,
-                Handles {
-                    camera: std::ptr::null_mut(),
-                    stream: std::ptr::null_mut(),
-                },
-            ),
-            broken: false,
-            format,
-            width,
-            height,
-            payload,
-            exposure_us,
-            gain,
-            source: Source::Software,
-            last_frame: None,
-            sequence: 0,
-            triggered_at: VecDeque::new(),
+                let (device, found) = AravisDevice::open(&id, &options, 0)?;
+                Ok((device, (id, found)))
+            }
         };
-        tracing::info!(camera = %device, vendor = %identity.vendor, model = %identity.model, serial = %identity.serial, format = format.name, width, height, "Aravis camera open");
+        let (device, found) = worker
+            .start(open, OPEN_TIMEOUT)
+            .await
+            .map_err(|e| opening_failed("(opening)", e))?;
+        tracing::info!(camera = %device, identity = %found.describe(), "Aravis camera open");
+        let state = State {
+            worker,
+            exposure_us: found.exposure_us,
+            gain: found.gain,
+            sequence: 0,
+        };
         Ok(Self {
             device,
-            identity,
             options,
-            state: Arc::new(Mutex::new(state)),
+            found,
+            state: Mutex::new(state),
+            triggered_at: StdMutex::new(VecDeque::new()),
         })
     }
 
     /// The pixel format in use.
     pub fn pixel_format(&self) -> GenicamFormat {
-        lock_unpoisoned(&self.state).format
+        self.found.format
     }
 
     /// Reads a float feature (e.g. `BlackLevel`, `Gamma`, `ExposureTime`) as the camera has it.
     pub async fn read_float(&self, feature: &str) -> Result<f64, HardwareError> {
         let feature = feature.to_string();
-        self.with_camera(move |s, _| {
+        let mut state = self.state.lock().await;
+        self.run(&mut state, SETTING_TIMEOUT, move |device| {
+            let s = device.session()?;
             let name = c(&feature);
             // SAFETY: a live camera and a NUL-terminated name.
             s.a.call(|e| unsafe { (s.a.camera_get_float)(s.camera, name.as_ptr(), e) })
@@ -260,43 +230,90 @@ impl AravisCamera {
     /// Reads a string or enumeration feature (e.g. `TriggerMode`).
     pub async fn read_string(&self, feature: &str) -> Result<String, HardwareError> {
         let feature = feature.to_string();
-        self.with_camera(move |s, _| s.get_string(&feature)).await
+        let mut state = self.state.lock().await;
+        self.run(&mut state, SETTING_TIMEOUT, move |device| {
+            device.session()?.get_string(&feature)
+        })
+        .await
     }
 
-    /// Runs `work` on the (re-opened if needed) camera off the async runtime.
-    async fn with_camera<T: Send + 'static>(
-        &self,
-        work: impl FnOnce(&Session<'_>, &mut State) -> Result<T, AravisError> + Send + 'static,
-    ) -> Result<T, HardwareError> {
-        let state = Arc::clone(&self.state);
-        let device = self.device.clone();
-        let identity = self.identity.clone();
-        let options = self.options.clone();
-        run_blocking(
-            move || {
-                let mut state = lock_unpoisoned(&state);
-                if state.broken {
-                    reopen(&device, &identity, &options, &mut state)?;
-                }
-                let a = lib()?;
-                let session = Session {
-                    a,
-                    camera: state.handles.camera,
-                    device: &device,
-                };
-                let result = work(&session, &mut state);
-                if matches!(result, Err(AravisError::Call { .. })) {
-                    // A failed call may mean the camera went away: re-open before the next use.
-                    state.broken = true;
-                }
-                result.map_err(HardwareError::from)
-            },
-            |what| HardwareError::Camera {
+    /// Re-opens the camera if its session was torn down (a frame did not come, a call failed):
+    /// the same device with the settings in use, refused if it came back as another camera;
+    /// tried for up to [`AravisOptions::reopen_timeout`], then [`AravisError::Gone`].
+    async fn ensure_open(&self, state: &mut State) -> Result<(), AravisError> {
+        if state.worker.is_open() {
+            return Ok(());
+        }
+        let policy = ReopenPolicy {
+            // The old thread must let go of the camera first; it may be in a frame wait.
+            join_wait: self.capture_timeout(state.exposure_us) + Duration::from_secs(1),
+            retry_for: self.options.reopen_timeout,
+            interval: REOPEN_INTERVAL,
+            open_timeout: OPEN_TIMEOUT,
+        };
+        let mut options = self.options.clone();
+        options.exposure_us = state.exposure_us;
+        options.gain = state.gain;
+        let sequence = state.sequence;
+        let open = || {
+            let (id, options, expected) =
+                (self.device.clone(), options.clone(), self.found.clone());
+            move || AravisDevice::reopen(&id, &options, sequence, &expected)
+        };
+        // A camera that lost power or its link is not found, or fails its calls, until it is
+        // back; one that came back as another camera will stay so.
+        let passing = |error: &WorkerError<AravisError>| {
+            !matches!(error, WorkerError::Device(AravisError::Replaced { .. }))
+        };
+        let started = Instant::now();
+        match state.worker.reopen(&policy, open, passing).await {
+            Ok(_) => Ok(()),
+            Err(WorkerError::Device(error @ AravisError::Replaced { .. })) => Err(error),
+            Err(error) => Err(AravisError::Gone {
                 device: self.device.clone(),
-                message: format!("Aravis worker {what}"),
-            },
-        )
-        .await
+                waited: started.elapsed(),
+                message: opening_failed(&self.device, error).to_string(),
+            }),
+        }
+    }
+
+    /// Runs `job` on the camera's thread (re-opening it first if needed), waiting up to
+    /// `timeout`. A failed call or a frame that did not come tears the session down, so the
+    /// camera is re-opened before its next use.
+    async fn run<T: Send + 'static>(
+        &self,
+        state: &mut State,
+        timeout: Duration,
+        job: impl FnOnce(&mut AravisDevice) -> Result<T, AravisError> + Send + 'static,
+    ) -> Result<T, HardwareError> {
+        self.ensure_open(state).await?;
+        match state.worker.run(job, timeout).await {
+            Ok(value) => Ok(value),
+            Err(WorkerError::Device(error)) => {
+                if matches!(
+                    error,
+                    AravisError::Call { .. } | AravisError::NoFrame { .. }
+                ) {
+                    // The camera may have gone away: re-open it before its next use.
+                    state.worker.retire();
+                }
+                Err(match error {
+                    AravisError::NoFrame { waited, .. } => HardwareError::CameraTimeout {
+                        device: self.describe(),
+                        waited,
+                    },
+                    other => other.into(),
+                })
+            }
+            Err(WorkerError::TimedOut(waited)) => {
+                tracing::warn!(camera = %self.device, ?waited, "no answer from the camera's thread; re-opened before its next use");
+                Err(HardwareError::CameraTimeout {
+                    device: self.describe(),
+                    waited,
+                })
+            }
+            Err(error @ WorkerError::Stopped(_)) => Err(opening_failed(&self.device, error).into()),
+        }
     }
 
     fn capture_timeout(&self, exposure_us: u32) -> Duration {
@@ -305,307 +322,87 @@ impl AravisCamera {
             .unwrap_or(Duration::from_secs(2) + Duration::from_micros(exposure_us as u64))
     }
 
+    /// Takes one frame triggered from `source`, waiting up to `timeout` for it, and notes its
+    /// trigger instant.
     async fn take(&self, source: Source, timeout: Duration) -> Result<Frame, HardwareError> {
         let options = self.options.clone();
-        let describe = self.describe();
-        self.with_camera(move |s, state| take_frame(s, state, &options, source, timeout, &describe))
-            .await
+        let mut state = self.state.lock().await;
+        // The worker waits a little longer than the frame wait: its own time-out is for a call
+        // stuck in the driver.
+        let job_timeout = timeout + Duration::from_secs(2);
+        let taken = self
+            .run(&mut state, job_timeout, move |device| {
+                device.take_frame(&options, source, timeout)
+            })
+            .await?;
+        state.sequence = taken.frame.sequence;
+        let mut triggered_at = lock_unpoisoned(&self.triggered_at);
+        triggered_at.push_back((taken.frame.sequence, taken.triggered_at));
+        while triggered_at.len() > REMEMBERED_FRAMES {
+            triggered_at.pop_front();
+        }
+        Ok(taken.frame)
     }
 }
 
-/// Closes and re-opens a camera that stopped answering, for up to the re-open time-out.
-fn reopen(
-    device: &str,
-    identity: &CameraIdentity,
-    options: &AravisOptions,
-    state: &mut State,
-) -> Result<(), AravisError> {
-    let a = lib()?;
-    state.handles.release(a);
-    let started = Instant::now();
-    let mut options = options.clone();
-    options.exposure_us = state.exposure_us;
-    options.gain = state.gain;
-    loop {
-        match open_device(device, &options) {
-            Ok(opened) => {
-                if opened.identity != *identity
-                    || (opened.width, opened.height) != (state.width, state.height)
-                {
-                    let mut handles = opened.handles;
-                    handles.release(a);
-                    return Err(AravisError::Replaced {
-                        device: device.into(),
-                        was: format!("{identity}, {}×{}", state.width, state.height),
-                        now: format!("{}, {}×{}", opened.identity, opened.width, opened.height),
-                    });
-                }
-                tracing::warn!(camera = %device, "Aravis camera re-opened");
-                state.handles = opened.handles;
-                state.format = opened.format;
-                state.payload = opened.payload;
-                state.source = Source::Software;
-                state.last_frame = None;
-                state.broken = false;
-                return Ok(());
-            }
-            Err(error) if started.elapsed() < options.reopen_timeout => {
-                tracing::debug!(%error, "re-opening the Aravis camera");
-                std::thread::sleep(REOPEN_INTERVAL);
-            }
-            Err(error) => {
-                return Err(AravisError::Gone {
-                    device: device.into(),
-                    waited: started.elapsed(),
-                    message: error.to_string(),
-                });
-            }
-        }
-    }
-}
-
-/// Whether frame id `id` comes after `last` (allowing for 16-bit GigE Vision 1.x ids that wrap
-/// from 65535 to 1).
-fn newer(id: u64, last: u64) -> bool {
-    if last <= u16::MAX as u64 && id <= u16::MAX as u64 && last > 0xC000 && id < 0x4000 {
-        return true;
-    }
-    id > last
-}
-
-/// Sets the trigger source, if it is not already.
-fn set_source(
-    s: &Session<'_>,
-    state: &mut State,
-    options: &AravisOptions,
-    source: Source,
-) -> Result<(), AravisError> {
-    if state.source == source {
-        return Ok(());
-    }
-    match (source, &options.hardware_trigger) {
-        (Source::Line, Some(line)) => {
-            s.set_string("TriggerSource", &line.source)?;
-            if s.available("TriggerActivation") {
-                s.set_string("TriggerActivation", &line.activation)?;
-            }
-        }
-        _ => s.set_string("TriggerSource", "Software")?,
-    }
-    state.source = source;
-    Ok(())
-}
-
-/// Gives the frames already in the stream back to it: they were exposed before this capture.
-fn drain_stream(a: &ffi::Aravis, stream: *mut ArvStream) {
-    loop {
-        // SAFETY: a live stream; a popped buffer is pushed back at once.
-        let buffer = unsafe { (a.stream_try_pop_buffer)(stream) };
-        if buffer.is_null() {
-            return;
-        }
-        unsafe {
-            let id = (a.buffer_get_frame_id)(buffer);
-            tracing::debug!(frame_id = id, "dropping a frame exposed before the capture");
-            (a.stream_push_buffer)(stream, buffer);
-        }
-    }
-}
-
-/// Drains the stream, triggers (by software, or arms for the line) and takes the frame the
-/// trigger made.
-fn take_frame(
-    s: &Session<'_>,
-    state: &mut State,
-    options: &AravisOptions,
-    source: Source,
-    timeout: Duration,
-    describe: &str,
-) -> Result<Frame, AravisError> {
-    let a = s.a;
-    let stream = state.handles.stream;
-    set_source(s, state, options, source)?;
-    drain_stream(a, stream);
-    let triggered_at = Instant::now();
-    if source == Source::Software {
-        // SAFETY: a live camera.
-        a.call(|e| unsafe { (a.camera_software_trigger)(s.camera, e) })
-            .map_err(call_err(s.device, "firing the software trigger"))?;
-    }
-    let deadline = triggered_at + timeout;
-    loop {
-        let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() {
-            state.broken = true;
-            return Err(timeout_marker(describe, timeout));
-        }
-        // SAFETY: a live stream; the buffer is read, then pushed back.
-        let buffer = unsafe { (a.stream_timeout_pop_buffer)(stream, left.as_micros() as u64) };
-        if buffer.is_null() {
-            continue;
-        }
-        let frame = unsafe {
-            let status = (a.buffer_get_status)(buffer);
-            let id = (a.buffer_get_frame_id)(buffer);
-            let timestamp = (a.buffer_get_timestamp)(buffer);
-            let _system = (a.buffer_get_system_timestamp)(buffer);
-            let stale = state
-                .last_frame
-                .is_some_and(|(last_id, last_ts)| !newer(id, last_id) || timestamp < last_ts);
-            let frame = if status != ffi::BUFFER_STATUS_SUCCESS {
-                tracing::warn!(
-                    camera = s.device,
-                    frame_id = id,
-                    status,
-                    "incomplete frame; waiting for another"
-                );
-                None
-            } else if stale {
-                tracing::warn!(
-                    camera = s.device,
-                    frame_id = id,
-                    "stale frame (id or timestamp not newer than the last); dropped"
-                );
-                None
-            } else {
-                let width = (a.buffer_get_image_width)(buffer).max(0) as u32;
-                let height = (a.buffer_get_image_height)(buffer).max(0) as u32;
-                let code = (a.buffer_get_image_pixel_format)(buffer);
-                let mut size = 0usize;
-                let data = (a.buffer_get_data)(buffer, &mut size);
-                let bytes = if data.is_null() {
-                    &[][..]
-                } else {
-                    std::slice::from_raw_parts(data.cast::<u8>(), size)
-                };
-                Some(decode(
-                    state, s.device, id, timestamp, width, height, code, bytes,
-                ))
-            };
-            (a.stream_push_buffer)(stream, buffer);
-            frame
-        };
-        let Some(frame) = frame else {
-            if source == Source::Software {
-                // The trigger's frame was incomplete or not ours: trigger again.
-                a.call(|e| unsafe { (a.camera_software_trigger)(s.camera, e) })
-                    .map_err(call_err(s.device, "firing the software trigger"))?;
-            }
-            continue;
-        };
-        let frame = frame?;
-        if source == Source::Software && options.hardware_trigger.is_some() {
-            // Armed on the line again at once, so the next strobe (which the sequencer may send
-            // while a triggered capture is still switching) is not missed.
-            set_source(s, state, options, Source::Line)?;
-        }
-        state.triggered_at.push_back((frame.sequence, triggered_at));
-        while state.triggered_at.len() > REMEMBERED_FRAMES {
-            state.triggered_at.pop_front();
-        }
-        return Ok(frame);
-    }
-}
-
-/// A time-out is reported as [`HardwareError::CameraTimeout`] (retried by the sequencer); this
-/// carries it through the backend's error type.
-fn timeout_marker(describe: &str, waited: Duration) -> AravisError {
-    AravisError::Call {
-        device: describe.into(),
-        what: TIMEOUT_WHAT.into(),
-        message: format!("{waited:?}"),
-    }
-}
-
-const TIMEOUT_WHAT: &str = "waiting for the triggered frame";
-
-#[allow(clippy::too_many_arguments)]
-fn decode(
-    state: &mut State,
-    device: &str,
-    id: u64,
-    timestamp: u64,
-    width: u32,
-    height: u32,
-    code: u32,
-    bytes: &[u8],
-) -> Result<Frame, AravisError> {
-    if code != state.format.code || (width, height) != (state.width, state.height) {
-        return Err(AravisError::Call {
+/// A worker error outside a job (opening, or a thread that ended) as the camera's error.
+fn opening_failed(device: &str, error: WorkerError<AravisError>) -> AravisError {
+    match error {
+        WorkerError::Device(error) => error,
+        WorkerError::TimedOut(waited) => AravisError::Call {
             device: device.into(),
-            what: format!("frame {id}"),
-            message: format!(
-                "it is {width}×{height} {}, the camera was set to {}×{} {}",
-                format_name(code),
-                state.width,
-                state.height,
-                state.format.name
-            ),
-        });
-    }
-    let (channels, data) =
-        convert(state.format, width, height, bytes).map_err(|e| AravisError::Call {
+            what: "opening".into(),
+            message: format!("no answer within {waited:?}"),
+        },
+        WorkerError::Stopped(message) => AravisError::Call {
             device: device.into(),
-            what: format!("frame {id}"),
-            message: e.to_string(),
-        })?;
-    state.last_frame = Some((id, timestamp));
-    state.sequence += 1;
-    Ok(Frame {
-        width,
-        height,
-        channels,
-        data,
-        exposure_us: state.exposure_us,
-        gain: state.gain,
-        sequence: state.sequence,
-        timestamp: Duration::from_nanos(timestamp),
-    })
+            what: "the camera's thread".into(),
+            message,
+        },
+    }
 }
 
 #[async_trait]
 impl Camera for AravisCamera {
     fn describe(&self) -> String {
-        format!("{SPEC_PREFIX}{} ({})", self.device, self.identity)
+        format!("{SPEC_PREFIX}{} ({})", self.device, self.found.identity)
     }
 
     fn resolution(&self) -> (u32, u32) {
-        let state = lock_unpoisoned(&self.state);
-        (state.width, state.height)
+        (self.found.width, self.found.height)
     }
 
     fn identity(&self) -> Option<CameraIdentity> {
-        Some(self.identity.clone())
+        Some(self.found.identity.clone())
     }
 
     async fn set_exposure_us(&self, exposure_us: u32) -> Result<u32, HardwareError> {
-        self.with_camera(move |s, state| {
-            if state.exposure_us == exposure_us {
-                return Ok(exposure_us);
-            }
-            let used = s.set_exposure(exposure_us)?;
-            state.exposure_us = used;
-            Ok(used)
-        })
-        .await
+        let mut state = self.state.lock().await;
+        let used = self
+            .run(&mut state, SETTING_TIMEOUT, move |device| {
+                device.set_exposure(exposure_us)
+            })
+            .await?;
+        state.exposure_us = used;
+        Ok(used)
     }
 
     async fn set_gain(&self, gain: f32) -> Result<f32, HardwareError> {
         let map = self.options.gain_raw_map;
-        self.with_camera(move |s, state| {
-            let used = s.set_gain(gain, map.as_ref())?;
-            state.gain = used;
-            Ok(used)
-        })
-        .await
+        let mut state = self.state.lock().await;
+        let used = self
+            .run(&mut state, SETTING_TIMEOUT, move |device| {
+                device.set_gain(gain, map.as_ref())
+            })
+            .await?;
+        state.gain = used;
+        Ok(used)
     }
 
     async fn capture(&self) -> Result<Frame, HardwareError> {
-        let exposure_us = lock_unpoisoned(&self.state).exposure_us;
-        let timeout = self.capture_timeout(exposure_us);
-        self.take(Source::Software, timeout)
+        let exposure_us = self.state.lock().await.exposure_us;
+        self.take(Source::Software, self.capture_timeout(exposure_us))
             .await
-            .map_err(|e| as_timeout(e, &self.describe(), timeout))
     }
 
     fn supports_trigger(&self) -> bool {
@@ -619,35 +416,14 @@ impl Camera for AravisCamera {
                 capability: "hardware-triggered capture (no trigger line configured)",
             });
         }
-        self.take(Source::Line, timeout)
-            .await
-            .map_err(|e| as_timeout(e, &self.describe(), timeout))
+        self.take(Source::Line, timeout).await
     }
 
     fn exposure_start(&self, frame: &Frame) -> Option<Instant> {
-        let state = lock_unpoisoned(&self.state);
-        state
-            .triggered_at
+        lock_unpoisoned(&self.triggered_at)
             .iter()
             .find(|(sequence, _)| *sequence == frame.sequence)
             .map(|&(_, at)| at)
-    }
-}
-
-/// The time-out of [`take_frame`] as the [`HardwareError::CameraTimeout`] the sequencer retries.
-fn as_timeout(error: HardwareError, describe: &str, waited: Duration) -> HardwareError {
-    match error {
-        error
-            if error.downcast_ref::<AravisError>().is_some_and(
-                |e| matches!(e, AravisError::Call { what, .. } if what == TIMEOUT_WHAT),
-            ) =>
-        {
-            HardwareError::CameraTimeout {
-                device: describe.into(),
-                waited,
-            }
-        }
-        other => other,
     }
 }
 
@@ -655,6 +431,7 @@ fn as_timeout(error: HardwareError, describe: &str, waited: Duration) -> Hardwar
 mod tests {
     use super::*;
     use crate::pixel::BayerPattern;
+    use format::format_name;
 
     #[test]
     fn the_deepest_mono_format_wins_and_a_forced_one_must_be_offered() {
@@ -693,15 +470,6 @@ mod tests {
         let (channels, samples) = convert(rg8, 2, 2, &[10, 20, 20, 30]).unwrap();
         assert_eq!(channels, 3);
         assert_eq!(&samples[0..3], &[10 << 8, 20 << 8, 30 << 8]);
-    }
-
-    #[test]
-    fn frame_ids_are_newer_across_the_16_bit_wrap_and_not_when_repeated() {
-        assert!(newer(5, 4));
-        assert!(!newer(4, 4));
-        assert!(!newer(3, 4));
-        assert!(newer(1, 65_535));
-        assert!(newer(70_000, 65_535), "64-bit ids do not wrap");
     }
 
     #[test]

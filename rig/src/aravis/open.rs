@@ -19,7 +19,6 @@ pub(super) struct Opened {
     pub(super) format: GenicamFormat,
     pub(super) width: u32,
     pub(super) height: u32,
-    pub(super) payload: usize,
     pub(super) exposure_us: u32,
     pub(super) gain: f32,
 }
@@ -71,7 +70,7 @@ fn configure(
     let (format, width, height) = negotiate_format(&s, options)?;
     let (exposure_us, gain) = lock_controls(&s, options)?;
     arm_software_trigger(&s)?;
-    let payload = start_stream(&s, handles)?;
+    start_stream(&s, handles)?;
     Ok(Opened {
         handles: Handles {
             camera: handles.camera,
@@ -81,7 +80,6 @@ fn configure(
         format,
         width,
         height,
-        payload,
         exposure_us,
         gain,
     })
@@ -247,8 +245,8 @@ fn arm_software_trigger(s: &Session<'_>) -> Result<(), AravisError> {
 }
 
 /// Creates the stream with its buffers (kept in `handles`, which release it on failure) and
-/// starts the acquisition; returns the payload size of a frame.
-fn start_stream(s: &Session<'_>, handles: &mut Handles) -> Result<usize, AravisError> {
+/// starts the acquisition.
+fn start_stream(s: &Session<'_>, handles: &mut Handles) -> Result<(), AravisError> {
     let (a, camera, id) = (s.a, s.camera, s.device);
     // SAFETY (every block below): `camera` is a live camera; the stream is owned by `handles`.
     let payload = a
@@ -273,5 +271,5 @@ fn start_stream(s: &Session<'_>, handles: &mut Handles) -> Result<usize, AravisE
     }
     a.call(|e| unsafe { (a.camera_start_acquisition)(camera, e) })
         .map_err(call_err(id, "starting the acquisition"))?;
-    Ok(payload)
+    Ok(())
 }

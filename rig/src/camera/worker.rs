@@ -1,13 +1,13 @@
-//! The one camera worker of the streaming backends (V4L2, nokhwa): a thread that owns a
-//! blocking device, keeps taking frames off it, and answers the async camera's requests between
-//! frames; the time-out of every request; and re-opening the device after a time-out or a
-//! failure.
+//! The one camera worker of every device backend (V4L2, nokhwa, Aravis): a thread that owns
+//! a blocking device, answers the async camera's requests, and between them keeps the device's
+//! stream drained; the time-out of every request; and re-opening the device after a time-out
+//! or a failure.
 //!
 //! Why a thread per device: the drivers' calls block (a dequeue waits for the next frame), some
-//! devices may not leave the thread that opened them (nokhwa's camera is not `Send`), and a
-//! stream that is not drained fills the driver's queue with stale frames. So the device is
-//! opened *on* the worker thread and never leaves it; the async side sends it requests over a
-//! channel and waits for each reply with a time-out.
+//! devices may not leave the thread that opened them (nokhwa's camera is not `Send`, Aravis'
+//! objects are raw pointers), and a stream that is not drained fills the driver's queue with
+//! stale frames. So the device is opened *on* the worker thread and never leaves it; the async
+//! side sends it requests over a channel and waits for each reply with a time-out.
 //!
 //! What the worker guarantees:
 //! - Requests are served in the order they were sent: jobs (settings, queries) run between two
@@ -18,8 +18,11 @@
 //!   [`WorkerError::Stopped`] and why. Either way the device is re-opened before its next use
 //!   ([`Worker::reopen`]), after the old thread let go of it.
 //!
-//! What it is not for: decoding or settings logic (each backend brings its own, run as jobs),
-//! and devices that make frames only when triggered (Aravis takes each frame in one call).
+//! Two kinds of device use it: a free-running stream (V4L2, nokhwa), whose captures are
+//! [`Worker::capture`] requests answered by [`StreamingDevice::next_frame`]; and a camera that
+//! makes a frame only when triggered (Aravis), whose captures are jobs ([`Worker::run`]) that
+//! trigger and take the frame, and whose `next_frame` only gives back frames nobody asked for.
+//! What it is not for: decoding or settings logic (each backend brings its own, run as jobs).
 
 use crate::camera::panic_message;
 use crate::sync::lock_unpoisoned as lock;
