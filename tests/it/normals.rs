@@ -187,7 +187,7 @@ fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
         .geometry
         .as_ref()
         .expect("a scan view knows its camera");
-    assert_eq!(geometry.light_positions.len(), stack.lights.len());
+    assert_eq!(geometry.near_lights.len(), stack.lights.len());
     let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
     let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
     let options = RobustOptions::default();
@@ -203,6 +203,43 @@ fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
     assert!(
         per_pixel.mean_deg < 0.5 * nominal.mean_deg,
         "{per_pixel:?} vs {nominal:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The near lights' directions and falloff are taken per pixel at a surface point: on the
+/// plane through the object's centre (the model before), or where the pixel's ray enters the
+/// visual hull. At the object's front the plane is far behind the surface, so the oblique
+/// LEDs' directions there are off by degrees; the hull's point is within a voxel or two, and
+/// the robust fit through it is more accurate.
+#[test]
+fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
+    use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
+    use reconstruction::recon::data::{load_scan, place_surfaces_on_hull, visual_hull};
+    let dir = temp_dir("near-hull");
+    let scan = dir.join("scan");
+    render_scan(
+        &scan,
+        "--views 6 --lights 24 --width 160 --height 128 --light-model near",
+    );
+    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+    let options = RobustOptions::default();
+    let mut views = load_scan(&scan, 1).unwrap();
+    let on_plane = angular_error(&robust(&views[0].stack, &options).normals, &truth);
+    let hull = visual_hull(&views, 64).unwrap();
+    let placed = place_surfaces_on_hull(&mut views, &hull);
+    let on_hull = angular_error(&robust(&views[0].stack, &options).normals, &truth);
+    eprintln!(
+        "robust fit under near lights: plane {on_plane:?}, visual hull {on_hull:?} ({:.1} % of \
+         object pixels placed)",
+        placed * 100.0
+    );
+    assert!(placed > 0.95, "{placed}");
+    assert!(on_hull.pixels > 3000, "{on_hull:?}");
+    assert!(
+        on_hull.mean_deg < 0.7 * on_plane.mean_deg,
+        "{on_hull:?} vs {on_plane:?}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -57,21 +57,79 @@ pub struct PsStack {
 pub struct PixelGeometry {
     /// Per pixel: the unit ray through it, camera frame (toward the scene).
     pub rays: Vec<Vector3<f32>>,
-    /// Per pixel: where its ray crosses the plane through the object's nominal centre facing
-    /// the camera, camera frame, mm. Only the lateral position matters to the light directions
-    /// (depth errors of the object's size change them a hundred times less).
+    /// Per pixel: the surface point its lights are taken from, camera frame, mm. At first
+    /// where the ray crosses the plane through the object's nominal centre facing the camera;
+    /// [`PsStack::place_surface`] moves it onto a better estimate (the visual hull): at the
+    /// front of a 50 mm object the plane is 25 mm behind the surface, which turns an oblique
+    /// LED 450 mm away by a few degrees.
     pub points: Vec<Point3<f32>>,
-    /// Near lights' positions, camera frame, mm, one per light; empty for distant lights.
-    pub light_positions: Vec<Point3<f32>>,
+    /// Near lights, one per light; empty for distant lights.
+    pub near_lights: Vec<NearLight>,
+}
+
+/// A calibrated near LED: where it is, and how its irradiance falls off from the level its
+/// calibrated intensity gives at the object's nominal centre.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NearLight {
+    /// Position, camera frame, mm.
+    pub position: Point3<f32>,
+    /// The LED's optical axis (unit, camera frame), where the calibration measured one.
+    pub axis: Option<Vector3<f32>>,
+    /// Exponent of the angular profile cos^k about the axis (0: isotropic).
+    pub exponent: f32,
+    /// Distance from the LED to the nominal centre, mm (where the falloff is 1).
+    pub reference_distance_mm: f32,
+    /// Cosine of the centre's angle off the axis (1 without an axis).
+    pub reference_cos: f32,
+}
+
+impl NearLight {
+    /// The LED at `position` (camera frame, mm) with `axis` and profile `exponent`, whose
+    /// calibrated intensity holds at `centre`.
+    pub fn new(
+        position: Point3<f32>,
+        axis: Option<Vector3<f32>>,
+        exponent: f32,
+        centre: &Point3<f32>,
+    ) -> Self {
+        let mut light = Self {
+            position,
+            axis: axis.map(|a| a.normalize()),
+            exponent,
+            reference_distance_mm: (position - centre).norm(),
+            reference_cos: 1.0,
+        };
+        light.reference_cos = light.off_axis_cos(centre);
+        light
+    }
+
+    /// Unit direction from `point` toward the LED.
+    pub fn direction_from(&self, point: &Point3<f32>) -> Vector3<f32> {
+        (self.position - point).normalize()
+    }
+
+    /// The irradiance at `point` over that at the nominal centre: inverse square of the
+    /// distance, times the angular profile's ratio.
+    pub fn falloff(&self, point: &Point3<f32>) -> f32 {
+        let distance = (self.position - point).norm();
+        (self.reference_distance_mm / distance).powi(2)
+            * (self.off_axis_cos(point) / self.reference_cos).powf(self.exponent)
+    }
+
+    fn off_axis_cos(&self, point: &Point3<f32>) -> f32 {
+        self.axis.map_or(1.0, |axis| {
+            (point - self.position).normalize().dot(&axis).max(1e-3)
+        })
+    }
 }
 
 impl PixelGeometry {
     /// The geometry of a camera whose image holds the object's nominal centre at `centre`
-    /// (camera frame, mm), lit by lights at `light_positions` (empty: distant lights).
+    /// (camera frame, mm), lit by `near_lights` (empty: distant lights).
     pub fn new(
         camera: &calibration::CameraModel,
         centre: &Point3<f64>,
-        light_positions: Vec<Point3<f32>>,
+        near_lights: Vec<NearLight>,
     ) -> Self {
         let (width, height) = (camera.width as usize, camera.height as usize);
         let (rays, points) = (0..width * height)
@@ -87,7 +145,7 @@ impl PixelGeometry {
         Self {
             rays,
             points,
-            light_positions,
+            near_lights,
         }
     }
 
@@ -113,7 +171,7 @@ impl PixelGeometry {
         Self {
             rays,
             points,
-            light_positions: self.light_positions.clone(),
+            near_lights: self.near_lights.clone(),
         }
     }
 }
@@ -128,16 +186,49 @@ impl PsStack {
     /// near lights' own directions there, else the stack's distant ones.
     pub fn lights_at(&self, pixel: usize) -> Cow<'_, [Vector3<f32>]> {
         match &self.geometry {
-            Some(g) if !g.light_positions.is_empty() => {
+            Some(g) if !g.near_lights.is_empty() => {
                 let point = g.points[pixel];
                 Cow::Owned(
-                    g.light_positions
+                    g.near_lights
                         .iter()
-                        .map(|p| (p - point).normalize())
+                        .map(|light| light.direction_from(&point))
                         .collect(),
                 )
             }
             _ => Cow::Borrowed(&self.lights),
+        }
+    }
+
+    /// What the camera measured at `pixel` under `light`, intensity-normalised but without
+    /// the near light's falloff divided out: [`PsStack::images`] hold it divided by the
+    /// falloff at the pixel's surface point, which the photometric-stereo methods want, while
+    /// a renderer that models the falloff per sample (the reconstruction's rendering term)
+    /// wants the measurement itself. NaN where the sensor saturated.
+    pub fn measured(&self, light: usize, pixel: usize) -> f32 {
+        let value = self.images[light][pixel];
+        match &self.geometry {
+            Some(g) if !g.near_lights.is_empty() => {
+                value * g.near_lights[light].falloff(&g.points[pixel])
+            }
+            _ => value,
+        }
+    }
+
+    /// Moves the surface points that near lights are taken from: pixel `i` gets the point at
+    /// `depth_along_ray[i]` mm along its ray, where that is `Some`. The images are divided by
+    /// the falloff at the new point instead of the old one. Without near lights only the points
+    /// move (nothing depends on them).
+    pub fn place_surface(&mut self, depth_along_ray: &[Option<f32>]) {
+        let Some(g) = &mut self.geometry else {
+            return;
+        };
+        for (pixel, depth) in depth_along_ray.iter().enumerate() {
+            let Some(depth) = *depth else { continue };
+            let moved = Point3::from(g.rays[pixel] * depth);
+            for (image, light) in self.images.iter_mut().zip(&g.near_lights) {
+                image[pixel] *= light.falloff(&g.points[pixel]) / light.falloff(&moved);
+            }
+            g.points[pixel] = moved;
         }
     }
 
@@ -172,7 +263,7 @@ impl PsStack {
         if let Some(g) = &self.geometry
             && (g.rays.len() != n
                 || g.points.len() != n
-                || !(g.light_positions.is_empty() || g.light_positions.len() == self.lights.len()))
+                || !(g.near_lights.is_empty() || g.near_lights.len() == self.lights.len()))
         {
             bail!(
                 "{}: the per-pixel geometry does not fit the {}×{} stack of {} lights",
@@ -516,25 +607,23 @@ fn scan_view_geometry(
     let Some(positions) = positions else {
         return Some(PixelGeometry::new(&camera, &centre, Vec::new()));
     };
-    let geometry = PixelGeometry::new(
-        &camera,
-        &centre,
-        positions.iter().map(|p| p.cast::<f32>()).collect(),
-    );
     let exponent = lights_calibration.profile_exponent.unwrap_or(0.0) as f32;
-    for ((image, light), position) in images.iter_mut().zip(&calibrated).zip(&positions) {
-        let position = position.cast::<f32>();
-        let centre = centre.cast::<f32>();
-        let axis = light.axis.map(|a| a.normalize().cast::<f32>());
-        let off_axis_cos = |from: &Point3<f32>| {
-            axis.map_or(1.0, |a| (from - position).normalize().dot(&a).max(1e-3))
-        };
-        let (reference, reference_cos) = ((position - centre).norm(), off_axis_cos(&centre));
+    let near_lights = calibrated
+        .iter()
+        .zip(&positions)
+        .map(|(light, position)| {
+            NearLight::new(
+                position.cast::<f32>(),
+                light.axis.map(|a| a.cast::<f32>()),
+                exponent,
+                &centre.cast::<f32>(),
+            )
+        })
+        .collect();
+    let geometry = PixelGeometry::new(&camera, &centre, near_lights);
+    for (image, light) in images.iter_mut().zip(&geometry.near_lights) {
         for (value, point) in image.iter_mut().zip(&geometry.points) {
-            let distance = (position - point).norm();
-            let falloff = (reference / distance).powi(2)
-                * (off_axis_cos(point) / reference_cos).powf(exponent);
-            *value /= falloff;
+            *value /= light.falloff(point);
         }
     }
     Some(geometry)
@@ -763,6 +852,70 @@ fn fill_holes(mask: &[bool], width: u32, height: u32) -> Vec<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// An LED 400 mm up and in front of a centre 500 mm from the camera, tilted toward it.
+    fn oblique_led() -> NearLight {
+        let position = Point3::new(0.0, -300.0, 235.0);
+        let centre = Point3::new(0.0, 0.0, 500.0);
+        NearLight::new(position, Some(centre - position), 2.0, &centre)
+    }
+
+    #[test]
+    fn a_near_lights_falloff_is_one_at_the_centre_and_follows_distance_and_profile() {
+        let light = oblique_led();
+        let centre = Point3::new(0.0, 0.0, 500.0);
+        assert!((light.falloff(&centre) - 1.0).abs() < 1e-5);
+        // Twice as far along the axis: a quarter of the light, on the axis.
+        let far = light.position + (centre - light.position) * 2.0;
+        assert!((light.falloff(&far) - 0.25).abs() < 1e-4);
+        // Off the axis at the same distance: cos² less.
+        let distance = (centre - light.position).norm();
+        let turned = Rotation3::from_axis_angle(&Vector3::x_axis(), 0.3);
+        let off_axis = light.position + turned * (centre - light.position);
+        let expected = 0.3f32.cos().powi(2);
+        assert!((light.falloff(&off_axis) - expected).abs() < 1e-4);
+        assert!(((off_axis - light.position).norm() - distance).abs() < 1e-3);
+    }
+
+    #[test]
+    fn placing_the_surface_re_divides_the_images_and_keeps_the_measurement() {
+        let (width, height) = (4u32, 1u32);
+        let rays = vec![Vector3::new(0.0, 0.0, 1.0f32); 4];
+        let plane: Vec<Point3<f32>> = (0..4).map(|_| Point3::new(0.0, 0.0, 500.0)).collect();
+        let light = oblique_led();
+        // Measurements of a surface 30 mm in front of the plane, divided on the plane.
+        let measured = [0.4f32, 0.5, f32::NAN, 0.7];
+        let image: Vec<f32> = measured
+            .iter()
+            .zip(&plane)
+            .map(|(m, p)| m / light.falloff(p))
+            .collect();
+        let mut stack = PsStack {
+            width,
+            height,
+            images: vec![image],
+            lights: vec![light.direction_from(&Point3::new(0.0, 0.0, 500.0))],
+            mask: vec![true; 4],
+            geometry: Some(PixelGeometry {
+                rays,
+                points: plane,
+                near_lights: vec![light],
+            }),
+        };
+        stack.place_surface(&[Some(470.0), Some(470.0), Some(470.0), None]);
+        let front = Point3::new(0.0, 0.0, 470.0);
+        for (pixel, &m) in measured.iter().enumerate() {
+            let got = stack.measured(0, pixel);
+            assert!(m.is_nan() == got.is_nan() && (m.is_nan() || (m - got).abs() < 1e-5));
+        }
+        // The image is now divided by the falloff at the surface; pixel 3 stayed on the plane.
+        assert!((stack.images[0][0] - 0.4 / light.falloff(&front)).abs() < 1e-5);
+        assert_eq!(stack.geometry.as_ref().unwrap().points[0], front);
+        assert_eq!(stack.geometry.as_ref().unwrap().points[3].z, 500.0);
+        assert!(light.falloff(&front) > 1.05, "the front is nearer the LED");
+        // And the lights are taken from there.
+        assert_eq!(stack.lights_at(0)[0], light.direction_from(&front));
+    }
 
     #[test]
     fn the_computed_mask_is_the_object_without_speckle_or_holes() {

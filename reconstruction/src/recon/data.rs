@@ -243,9 +243,42 @@ impl Normalisation {
     }
 }
 
-/// The bounding sphere of the visual hull carved from the views' masks.
-pub fn normalisation_from_hull(views: &[ReconView], resolution: usize) -> Result<Normalisation> {
-    let hull = mvs::hull::carve_visual_hull(&mvs_views(views, MvsImage::Median)?, resolution)?;
+/// The visual hull carved from the views' masks on a `resolution`³ grid.
+pub fn visual_hull(views: &[ReconView], resolution: usize) -> Result<mvs::hull::VisualHull> {
+    mvs::hull::carve_visual_hull(&mvs_views(views, MvsImage::Median)?, resolution)
+}
+
+/// Puts each object pixel's surface point, which near lights are taken from, where its ray
+/// enters the visual `hull` (instead of on the plane through the object's centre): the PS
+/// priors then see each pixel's own light directions and falloff at about the right depth, and
+/// the rendering term's targets keep the measurement as taken. Returns the share of object
+/// pixels placed (a ray that misses the hull keeps its plane point).
+pub fn place_surfaces_on_hull(views: &mut [ReconView], hull: &mvs::hull::VisualHull) -> f64 {
+    let (mut placed, mut total) = (0usize, 0usize);
+    for view in views.iter_mut() {
+        if view.stack.geometry.is_none() {
+            continue;
+        }
+        let depths: Vec<Option<f32>> = pixel_rays(view)
+            .iter()
+            .zip(&view.stack.mask)
+            .map(|((origin, direction), &inside)| {
+                if !inside {
+                    return None;
+                }
+                total += 1;
+                let hit = hull.first_hit(origin, direction)?;
+                placed += 1;
+                Some(hit as f32)
+            })
+            .collect();
+        view.stack.place_surface(&depths);
+    }
+    placed as f64 / total.max(1) as f64
+}
+
+/// The bounding sphere of a carved `hull`.
+pub fn normalisation_of(hull: &mvs::hull::VisualHull) -> Result<Normalisation> {
     if hull.voxels_in_world.is_empty() {
         bail!(
             "the silhouettes carve nothing: the views' masks do not agree on any point (check \

@@ -317,6 +317,39 @@ fn rendering_term(
     ((rendered - target).abs() * w_render).sum().div(inside)
 }
 
+/// Each rendering sample's light: the unit direction from the sample toward it and the falloff
+/// of its irradiance there, relative to the calibrated intensity. Near lights give each sample
+/// its own, (L − x)/|L − x| and (reference / |L − x|)² · (cos off axis / reference cos)^k (the
+/// host's `NearLight::falloff`); distant lights keep their direction and a falloff of 1.
+/// `points`, `nominal`, `positions`, `axes`: `[n, 3]` (see [`DeviceBatch`] for their frames);
+/// `falloff`: `[n, 4]` rows as in [`DeviceBatch::light_falloff`]. Returns `[n, 3]`, `[n]`.
+fn sample_lighting(
+    points: Tensor<2>,
+    nominal: Tensor<2>,
+    positions: Tensor<2>,
+    axes: Tensor<2>,
+    falloff: Tensor<2>,
+) -> (Tensor<2>, Tensor<1>) {
+    let [n, _] = points.dims();
+    let column = |k: usize| falloff.clone().slice([0..n, k..k + 1]);
+    let (near, reference, reference_cos, exponent) = (column(0), column(1), column(2), column(3));
+    let to_light = positions - points;
+    let distance = to_light
+        .clone()
+        .powi_scalar(2)
+        .sum_dim(1)
+        .add_scalar(1e-12)
+        .sqrt();
+    let toward = to_light / distance.clone().repeat_dim(1, 3);
+    let off_axis_cos = (toward.clone().neg() * axes).sum_dim(1).clamp_min(1e-3);
+    let profile = ((off_axis_cos / reference_cos).log() * exponent).exp();
+    let near_falloff = (reference / distance).powi_scalar(2) * profile;
+    let distant = near.clone().neg().add_scalar(1.0);
+    let directions =
+        toward * near.clone().repeat_dim(1, 3) + nominal * distant.clone().repeat_dim(1, 3);
+    (directions, (near_falloff * near + distant).reshape([n]))
+}
+
 /// The PS-normal term: Σ over rays of w · |Σⱼ wⱼ nⱼ − n_ps| (the rendered normal against the
 /// prior's) per ray inside the mask. `weights`: `[rays, samples]`; `normals`:
 /// `[rays · samples, 3]`; `ps_normal`: `[rays, 3]`; `w_ps`: `[rays]`.
@@ -494,8 +527,16 @@ impl Optimiser {
     ) -> (Tensor<1>, Tensor<1>) {
         let (b, s) = (batch.rays, batch.samples);
         let f_dim = 1 + self.architecture.feature_dim;
-        let out = field.sdf_and_features(batch.points, active, device);
         let n_ray_points = b * s;
+        // Each training sample's position: the centre of its four taps.
+        let sample_points: Tensor<2> = batch
+            .points
+            .clone()
+            .slice([0..n_ray_points * 4, 0..3])
+            .reshape([n_ray_points, 4, 3])
+            .mean_dim(1)
+            .reshape([n_ray_points, 3]);
+        let out = field.sdf_and_features(batch.points, active, device);
         let n_all = n_ray_points + batch.eikonal_points;
         let out: Tensor<3> = out.reshape([n_all, 4, f_dim]);
         let taps: Tensor<2> = out
@@ -535,7 +576,13 @@ impl Optimiser {
                 .reshape([b * s, width])
         };
         let views = repeat_samples(batch.view_dirs, 3);
-        let lights = repeat_samples(batch.light_dirs, 3);
+        let (lights, falloff) = sample_lighting(
+            sample_points,
+            repeat_samples(batch.light_dirs, 3),
+            repeat_samples(batch.light_positions, 3),
+            repeat_samples(batch.light_axes, 3),
+            repeat_samples(batch.light_falloff, 4),
+        );
         let terms = self.options.terms;
         let inside = batch.inside_rays.clamp_min(1.0);
 
@@ -549,8 +596,9 @@ impl Optimiser {
             .collect();
         terms_out[TermSlot::EIKONAL] = eikonal.clone().detach();
         if terms.render {
-            let radiance = field
-                .radiance(features, normals.clone(), views, lights)
+            // What reaches the camera from each sample: the radiance r_ψ under its own light
+            // direction, times the light's falloff there.
+            let radiance = (field.radiance(features, normals.clone(), views, lights) * falloff)
                 .reshape([b, s]);
             let render = rendering_term(
                 weights.clone(),
@@ -859,6 +907,89 @@ pub fn to_world(norm: &Normalisation, p: [f32; 3]) -> Point3<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_sample_is_lit_from_its_own_near_light_direction_and_falloff_as_on_the_host() {
+        use crate::priors::preprocess::NearLight;
+        use nalgebra::{Point3, Vector3};
+        let device = Device::flex();
+        let centre = Point3::new(0.0f32, 0.0, 0.0);
+        let lights = [
+            // Tilted toward the centre, cos² profile; isotropic; a distant light.
+            NearLight::new(
+                Point3::new(3.0, -2.0, 4.0),
+                Some(Vector3::new(-3.0, 2.0, -4.5)),
+                2.0,
+                &centre,
+            ),
+            NearLight::new(Point3::new(-4.0, 1.0, 2.0), None, 0.0, &centre),
+        ];
+        let distant = Vector3::new(0.0f32, 0.6, 0.8);
+        let points = [
+            Point3::new(0.3f32, -0.2, 0.5),
+            Point3::new(-0.6, 0.4, 0.1),
+            Point3::new(0.0, 0.0, 0.0),
+        ];
+        let (mut p, mut nominal, mut positions, mut axes, mut rows) =
+            (vec![], vec![], vec![], vec![], vec![]);
+        for point in &points {
+            for light in 0..3 {
+                p.extend(point.coords.iter());
+                match lights.get(light) {
+                    Some(l) => {
+                        nominal.extend([0.0; 3]);
+                        positions.extend(l.position.coords.iter());
+                        axes.extend(l.axis.unwrap_or_else(Vector3::zeros).iter());
+                        rows.extend([1.0, l.reference_distance_mm, l.reference_cos, l.exponent]);
+                    }
+                    None => {
+                        nominal.extend(distant.iter());
+                        positions.extend([0.0; 3]);
+                        axes.extend([0.0; 3]);
+                        rows.extend([0.0, 1.0, 1.0, 0.0]);
+                    }
+                }
+            }
+        }
+        let n = points.len() * 3;
+        let up = |v: Vec<f32>, w: usize| transfer::upload(v, [n, w], &device);
+        let (directions, falloff) = sample_lighting(
+            up(p, 3),
+            up(nominal, 3),
+            up(positions, 3),
+            up(axes, 3),
+            up(rows, 4),
+        );
+        let directions = transfer::read_values(directions).unwrap();
+        let falloff = transfer::read_values(falloff).unwrap();
+        for (i, point) in points.iter().enumerate() {
+            for light in 0..3 {
+                let k = i * 3 + light;
+                let (want_direction, want_falloff) = match lights.get(light) {
+                    Some(l) => (l.direction_from(point), l.falloff(point)),
+                    None => (distant, 1.0),
+                };
+                let got = Vector3::new(
+                    directions[k * 3],
+                    directions[k * 3 + 1],
+                    directions[k * 3 + 2],
+                );
+                assert!(
+                    (got - want_direction).norm() < 1e-5,
+                    "{got:?} vs {want_direction:?}"
+                );
+                assert!(
+                    (falloff[k] - want_falloff).abs() < 1e-4 * want_falloff,
+                    "point {i} light {light}: {} vs {want_falloff}",
+                    falloff[k]
+                );
+            }
+        }
+        assert!(
+            (falloff[6] - 1.0).abs() < 1e-5,
+            "the centre gets the calibrated intensity"
+        );
+    }
 
     #[test]
     fn the_silhouette_band_scales_with_the_image_and_is_never_under_two_pixels() {

@@ -1,12 +1,12 @@
 //! The whole reconstruction of one scan folder, stage by stage, as `rig reconstruct` runs it:
-//! load → PS prior → MVS prior (both read from `priors/cache.bin` when a previous run of the
-//! same images and settings left them) → normalisation (visual hull) → optimisation (resumable) →
-//! mesh → `metrics.json`. Every stage's time and the loss curve go into the metrics; the
+//! load → visual hull (the normalisation, and each object pixel's surface point for near
+//! lights) → PS prior → MVS prior (both read from `priors/cache.bin` when a previous run of the
+//! same images and settings left them) → optimisation (resumable) → mesh → `metrics.json`. Every stage's time and the loss curve go into the metrics; the
 //! priors' maps are written for the report.
 
 use super::data::{
-    Normalisation, PriorOptions, Priors, ReconView, compute_priors, load_scan,
-    normalisation_from_hull,
+    Normalisation, PriorOptions, Priors, ReconView, compute_priors, load_scan, normalisation_of,
+    place_surfaces_on_hull, visual_hull,
 };
 use super::field::{Architecture, SceneField};
 use super::optimise::{LossPoint, OptimiseOptions, Optimiser, evaluate_sdf};
@@ -17,6 +17,11 @@ use burn::tensor::Device;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+/// The visual hull's grid, voxels a side: a voxel of about 1/50 of the view's field, which
+/// places near-light surface points to a few millimetres (an LED 450 mm away turns by a
+/// fraction of a degree over that).
+const HULL_RESOLUTION: usize = 64;
 
 /// Which field architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -137,8 +142,20 @@ pub fn reconstruct(
         })
     };
     let started = Instant::now();
-    let views = load_scan(scan_dir, options.downsample)?;
+    let mut views = load_scan(scan_dir, options.downsample)?;
     stage(&mut stages, "load", started.elapsed().as_secs_f64());
+    let started = Instant::now();
+    let hull = visual_hull(&views, HULL_RESOLUTION)?;
+    let norm = normalisation_of(&hull)?;
+    if views.iter().any(|v| v.stack.geometry.is_some()) {
+        let placed = place_surfaces_on_hull(&mut views, &hull);
+        say(&format!(
+            "near-light surface points on the visual hull for {:.0} % of object pixels",
+            placed * 100.0
+        ));
+    }
+    drop(hull);
+    stage(&mut stages, "hull", started.elapsed().as_secs_f64());
     say(&format!(
         "{} views × {} lights at {}×{}",
         views.len(),
@@ -152,12 +169,7 @@ pub fn reconstruct(
     stage(&mut stages, "mvs_prior", priors.mvs_seconds);
     let started = Instant::now();
     write_prior_maps(recon_dir, &views, &priors.views)?;
-    let norm = normalisation_from_hull(&views, 64)?;
-    stage(
-        &mut stages,
-        "write_priors_and_hull",
-        started.elapsed().as_secs_f64(),
-    );
+    stage(&mut stages, "write_priors", started.elapsed().as_secs_f64());
     let priors_summary = priors_summary(&views, &priors, &options.priors, priors_reused);
     say(&format!(
         "priors: {:.0} % of object pixels with a confident normal, {:.0} % with a confident depth",

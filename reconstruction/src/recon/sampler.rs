@@ -82,6 +82,11 @@ pub struct HostRayTables {
     pool_size: Vec<f32>,
     pool_pixels_per_draw: Vec<f32>,
     lights: Vec<f32>,
+    /// Per view × light, the near light's position (normalised frame), axis (world-oriented)
+    /// and falloff row (see [`DeviceBatch::light_falloff`]).
+    light_positions: Vec<f32>,
+    light_axes: Vec<f32>,
+    light_falloff: Vec<f32>,
     light_count: Vec<i32>,
     max_lights: usize,
     /// Views with at least one candidate pixel: the ones a batch may use.
@@ -164,11 +169,13 @@ impl HostRayTables {
                     t.intensity_row
                         .push((t.intensities.len() / max_lights) as i32);
                     for light in 0..max_lights {
-                        let value = view
-                            .stack
-                            .images
-                            .get(light)
-                            .map_or(f32::NAN, |image| image[pixel]);
+                        // The measurement itself: the rendering term models the near
+                        // lights' falloff at each sample.
+                        let value = if light < view.stack.images.len() {
+                            view.stack.measured(light, pixel)
+                        } else {
+                            f32::NAN
+                        };
                         let valid = value.is_finite();
                         t.intensities.push(if valid { value } else { 0.0 });
                         t.intensity_valid.push(if valid { 1.0 } else { 0.0 });
@@ -188,7 +195,7 @@ impl HostRayTables {
                 t.usable_views.push(v);
             }
             t.add_pools(candidates, [inside, band, far], share, band_share);
-            t.add_lights(view, max_lights, &rotate);
+            t.add_lights(view, max_lights, norm);
             t.light_count.push(view.stack.lights.len() as i32);
         }
         if t.usable_views.is_empty() {
@@ -241,20 +248,53 @@ impl HostRayTables {
         }
     }
 
-    /// One view's light directions in the world frame, padded with zeros to `max_lights`.
-    fn add_lights(
-        &mut self,
-        view: &ReconView,
-        max_lights: usize,
-        rotate: &impl Fn(f64, f64, f64) -> [f32; 3],
-    ) {
+    /// One view's lights, padded to `max_lights`: the nominal directions in the world frame,
+    /// and for near lights their positions, axes and falloff rows (a distant light's row
+    /// makes the falloff 1 and keeps the nominal direction).
+    fn add_lights(&mut self, view: &ReconView, max_lights: usize, norm: &Normalisation) {
+        let world_from_camera = view.camera_from_world.inverse();
+        let rotate = |v: Vector3<f64>| {
+            let w = world_from_camera.rotation * v;
+            [w.x as f32, w.y as f32, w.z as f32]
+        };
+        let near_lights = view
+            .stack
+            .geometry
+            .as_ref()
+            .map_or(&[][..], |g| &g.near_lights[..]);
         for light in 0..max_lights {
-            let l = view
-                .stack
-                .lights
-                .get(light)
-                .map_or(Vector3::zeros(), |l| l.cast::<f64>());
-            self.lights.extend(rotate(l.x, l.y, l.z));
+            let nominal = view.stack.lights.get(light);
+            self.lights.extend(rotate(
+                nominal.map_or(Vector3::zeros(), |l| l.cast::<f64>()),
+            ));
+            match near_lights.get(light).filter(|_| nominal.is_some()) {
+                Some(near) => {
+                    let position =
+                        norm.to_field(&(world_from_camera * near.position.cast::<f64>()));
+                    self.light_positions
+                        .extend(position.coords.map(|c| c as f32).iter());
+                    self.light_axes.extend(rotate(
+                        near.axis.map_or(Vector3::zeros(), |a| a.cast::<f64>()),
+                    ));
+                    // Without an axis the profile is flat whatever the exponent.
+                    let exponent = if near.axis.is_some() {
+                        near.exponent
+                    } else {
+                        0.0
+                    };
+                    self.light_falloff.extend([
+                        1.0,
+                        (near.reference_distance_mm as f64 / norm.radius) as f32,
+                        near.reference_cos,
+                        exponent,
+                    ]);
+                }
+                None => {
+                    self.light_positions.extend([0.0; 3]);
+                    self.light_axes.extend([0.0; 3]);
+                    self.light_falloff.extend([0.0, 1.0, 1.0, 0.0]);
+                }
+            }
         }
     }
 
@@ -301,6 +341,13 @@ impl HostRayTables {
             pool_size: up1(&self.pool_size),
             pool_pixels_per_draw: up1(&self.pool_pixels_per_draw),
             lights: up3(&self.lights),
+            light_positions: up3(&self.light_positions),
+            light_axes: up3(&self.light_axes),
+            light_falloff: transfer::upload(
+                self.light_falloff.clone(),
+                [self.light_falloff.len() / 4, 4],
+                device,
+            ),
             light_count: ints(&self.light_count),
             max_lights: self.max_lights,
             thresholds,
@@ -336,6 +383,9 @@ pub struct RayTables {
     pool_size: Tensor<1>,
     pool_pixels_per_draw: Tensor<1>,
     lights: Tensor<2>,
+    light_positions: Tensor<2>,
+    light_axes: Tensor<2>,
+    light_falloff: Tensor<2>,
     light_count: Tensor<1, Int>,
     max_lights: usize,
     /// The pool draw's thresholds on a uniform number: below the first, the inside pool; below
@@ -362,8 +412,19 @@ pub struct DeviceBatch {
     pub deltas: Tensor<2>,
     /// `[rays, 3]` unit view directions (camera toward the point), world-oriented.
     pub view_dirs: Tensor<2>,
-    /// `[rays, 3]` unit light directions, world-oriented.
+    /// `[rays, 3]` unit light directions, world-oriented: a distant light's direction, a near
+    /// light's nominal one (the rendering term takes each sample's own, see
+    /// [`DeviceBatch::light_falloff`]).
     pub light_dirs: Tensor<2>,
+    /// `[rays, 3]` near lights' positions, normalised frame (zero for distant lights).
+    pub light_positions: Tensor<2>,
+    /// `[rays, 3]` near lights' optical axes, world-oriented (zero without one).
+    pub light_axes: Tensor<2>,
+    /// `[rays, 4]` per ray's light: near (1) or distant (0); the distance (normalised units)
+    /// and the cosine off the axis at which the calibrated intensity holds; the angular
+    /// profile's exponent. The falloff at a point x is (reference / |L − x|)² ·
+    /// (cos∠(x − L, axis) / reference cos)^exponent, the host's `NearLight::falloff`.
+    pub light_falloff: Tensor<2>,
     /// `[rays]` weight of the rendering term (0 where it does not apply).
     pub w_render: Tensor<1>,
     /// `[rays]` measured intensity.
@@ -393,6 +454,9 @@ impl DeviceBatch {
             deltas: self.deltas.autodiff(),
             view_dirs: self.view_dirs.autodiff(),
             light_dirs: self.light_dirs.autodiff(),
+            light_positions: self.light_positions.autodiff(),
+            light_axes: self.light_axes.autodiff(),
+            light_falloff: self.light_falloff.autodiff(),
             w_render: self.w_render.autodiff(),
             target: self.target.autodiff(),
             w_ps: self.w_ps.autodiff(),
@@ -663,6 +727,9 @@ impl RayTables {
             deltas,
             view_dirs: directions,
             light_dirs: pick_rows(&self.lights, &light_index),
+            light_positions: pick_rows(&self.light_positions, &light_index),
+            light_axes: pick_rows(&self.light_axes, &light_index),
+            light_falloff: pick_rows(&self.light_falloff, &light_index),
             w_render: pick(&self.render_weight, &candidate) * valid,
             target: pick(&self.intensities, &intensity_index),
             w_ps: pick(&self.ps_weight, &candidate),

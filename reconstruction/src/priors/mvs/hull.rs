@@ -10,13 +10,18 @@ use anyhow::{Result, bail};
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
-/// The carved hull: centres of the occupied voxels and their side.
+/// The carved hull: centres of the occupied voxels and their side, and the grid they are in.
 #[derive(Debug, Clone, PartialEq)]
 pub struct VisualHull {
     /// Occupied voxel centres, world frame, mm.
     pub voxels_in_world: Vec<Point3<f64>>,
     /// Voxel side, mm.
     pub voxel_mm: f64,
+    /// The grid: `resolution`³ voxels filling the cube of half-side `half_mm` about the world
+    /// origin, x fastest.
+    resolution: usize,
+    half_mm: f64,
+    occupied: Vec<bool>,
 }
 
 /// Carves a `resolution`³ grid. The grid's half-side is the largest half-extent the first view
@@ -49,21 +54,27 @@ pub fn carve_visual_hull(views: &[MvsView], resolution: usize) -> Result<VisualH
         })
         .collect();
     let centre = |i: usize| -half_mm + (i as f64 + 0.5) * voxel_mm;
-    let voxels_in_world: Vec<Point3<f64>> = (0..resolution * resolution * resolution)
+    let voxel_centre = |index: usize| {
+        let (x, y, z) = (
+            index % resolution,
+            (index / resolution) % resolution,
+            index / (resolution * resolution),
+        );
+        Point3::new(centre(x), centre(y), centre(z))
+    };
+    let occupied: Vec<bool> = (0..resolution * resolution * resolution)
         .into_par_iter()
-        .filter_map(|index| {
-            let (x, y, z) = (
-                index % resolution,
-                (index / resolution) % resolution,
-                index / (resolution * resolution),
-            );
-            let point = Point3::new(centre(x), centre(y), centre(z));
+        .map(|index| {
+            let point = voxel_centre(index);
             views
                 .iter()
                 .zip(&dilated)
                 .all(|(view, mask)| inside_silhouette(view, mask, &point))
-                .then_some(point)
         })
+        .collect();
+    let voxels_in_world: Vec<Point3<f64>> = (0..occupied.len())
+        .filter(|&index| occupied[index])
+        .map(voxel_centre)
         .collect();
     if voxels_in_world.is_empty() {
         bail!(
@@ -75,6 +86,9 @@ pub fn carve_visual_hull(views: &[MvsView], resolution: usize) -> Result<VisualH
     Ok(VisualHull {
         voxels_in_world,
         voxel_mm,
+        resolution,
+        half_mm,
+        occupied,
     })
 }
 
@@ -106,6 +120,49 @@ impl VisualHull {
         ((near - margin).max(1e-3), far + margin)
     }
 
+    /// Whether the voxel holding `point` (world frame, mm) is occupied; false outside the grid.
+    pub fn contains(&self, point: &Point3<f64>) -> bool {
+        let cell = |v: f64| {
+            let i = ((v + self.half_mm) / self.voxel_mm).floor();
+            (i >= 0.0 && i < self.resolution as f64).then_some(i as usize)
+        };
+        match (cell(point.x), cell(point.y), cell(point.z)) {
+            (Some(x), Some(y), Some(z)) => {
+                self.occupied[(z * self.resolution + y) * self.resolution + x]
+            }
+            _ => false,
+        }
+    }
+
+    /// How far along the ray from `origin` in unit `direction` (world frame, mm) it first
+    /// enters the hull, to a quarter of a voxel; `None` when it misses. The hull is
+    /// conservative, so this is at most about a voxel in front of the surface.
+    pub fn first_hit(&self, origin: &Point3<f64>, direction: &Vector3<f64>) -> Option<f64> {
+        // The ray's interval inside the grid's cube (slab test).
+        let (mut near, mut far) = (0.0f64, f64::INFINITY);
+        for axis in 0..3 {
+            let (o, d) = (origin[axis], direction[axis]);
+            if d.abs() < 1e-12 {
+                if o.abs() > self.half_mm {
+                    return None;
+                }
+                continue;
+            }
+            let (a, b) = ((-self.half_mm - o) / d, (self.half_mm - o) / d);
+            near = near.max(a.min(b));
+            far = far.min(a.max(b));
+        }
+        let step = self.voxel_mm / 4.0;
+        let mut t = near;
+        while t <= far {
+            if self.contains(&(origin + direction * t)) {
+                return Some(t);
+            }
+            t += step;
+        }
+        None
+    }
+
     /// The hull's bounding box, world frame, mm.
     pub fn bounds(&self) -> (Point3<f64>, Point3<f64>) {
         let half = Vector3::repeat(self.voxel_mm / 2.0);
@@ -116,5 +173,66 @@ impl VisualHull {
             hi = hi.sup(&(p + half));
         }
         (lo, hi)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A hull of one occupied cube, |x|, |y|, |z| ≤ 10 mm, on a 1 mm grid of ±32 mm.
+    fn cube_hull() -> VisualHull {
+        let (resolution, half_mm) = (64usize, 32.0);
+        let voxel_mm = 2.0 * half_mm / resolution as f64;
+        let centre = |i: usize| -half_mm + (i as f64 + 0.5) * voxel_mm;
+        let occupied: Vec<bool> = (0..resolution.pow(3))
+            .map(|i| {
+                let c = [
+                    i % resolution,
+                    (i / resolution) % resolution,
+                    i / resolution.pow(2),
+                ];
+                c.iter().all(|&k| centre(k).abs() < 10.0)
+            })
+            .collect();
+        VisualHull {
+            voxels_in_world: Vec::new(),
+            voxel_mm,
+            resolution,
+            half_mm,
+            occupied,
+        }
+    }
+
+    #[test]
+    fn a_ray_enters_the_hull_at_its_face_and_one_that_misses_finds_nothing() {
+        let hull = cube_hull();
+        assert!(hull.contains(&Point3::new(9.5, -9.5, 0.0)));
+        assert!(!hull.contains(&Point3::new(10.5, 0.0, 0.0)));
+        assert!(
+            !hull.contains(&Point3::new(0.0, 0.0, 40.0)),
+            "outside the grid"
+        );
+        // From 100 mm out on z toward the origin: the face at z = 10, 90 mm away.
+        let origin = Point3::new(2.0, 3.0, 100.0);
+        let hit = hull.first_hit(&origin, &-Vector3::z()).unwrap();
+        assert!((hit - 90.0).abs() <= hull.voxel_mm / 4.0 + 1e-9, "{hit}");
+        // Obliquely, to the face at x = -10.
+        let direction = Vector3::new(1.0, 0.0, 0.2).normalize();
+        let origin = Point3::new(-80.0, 0.0, -16.0);
+        let hit = hull.first_hit(&origin, &direction).unwrap();
+        let expected = 70.0 / direction.x;
+        assert!(
+            (hit - expected).abs() <= hull.voxel_mm / 2.0,
+            "{hit} vs {expected}"
+        );
+        assert_eq!(
+            hull.first_hit(&Point3::new(0.0, 20.0, 100.0), &-Vector3::z()),
+            None
+        );
+        assert_eq!(
+            hull.first_hit(&Point3::new(0.0, 0.0, 100.0), &Vector3::z()),
+            None
+        );
     }
 }
