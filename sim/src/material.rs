@@ -151,6 +151,18 @@ impl Material {
                     weight: 1.5,
                 },
             },
+            // A conductor: no light enters, so no diffuse part at all; its Fresnel
+            // reflectance is high at every angle (F0 0.82 from an index of 20 stands in for a
+            // metal's complex index) and its lobe is stretched across the brushing.
+            "brushed-metal" => Material::Microfacet {
+                albedo: Albedo::Constant(0.0),
+                specular: Specular {
+                    alpha_t: 0.06,
+                    alpha_b: 0.35,
+                    ior: 20.0,
+                    weight: 1.0,
+                },
+            },
             "mixed" => Material::Mix {
                 a: Box::new(Material::Microfacet {
                     albedo: Albedo::Constant(0.6),
@@ -175,8 +187,14 @@ impl Material {
     }
 
     /// The preset names, for help texts.
-    pub const PRESETS: &'static [&'static str] =
-        &["diffuse", "textured", "glossy", "anisotropic", "mixed"];
+    pub const PRESETS: &'static [&'static str] = &[
+        "diffuse",
+        "textured",
+        "glossy",
+        "anisotropic",
+        "brushed-metal",
+        "mixed",
+    ];
 
     /// Diffuse albedo at a point (for ground truth and the Lambertian part).
     pub fn albedo(&self, point: &Point3<f64>) -> f64 {

@@ -33,7 +33,7 @@ pub struct ScanArgs {
     /// With --sim: the object, an OBJ/PLY file or `demo`.
     #[arg(long, default_value = "demo", requires = "sim")]
     pub mesh: String,
-    /// With --sim: material preset (diffuse, textured, glossy, anisotropic, mixed).
+    /// With --sim: material preset (diffuse, textured, glossy, anisotropic, brushed-metal, mixed).
     #[arg(long, default_value = "diffuse", requires = "sim")]
     pub material: String,
     /// With --sim: frame size, WIDTHxHEIGHT.

@@ -42,7 +42,8 @@ pub struct RenderArgs {
     /// built-in procedural object.
     #[arg(long, default_value = "demo")]
     pub mesh: String,
-    /// Surface material: diffuse, textured, glossy, anisotropic or mixed.
+    /// Surface material: diffuse, textured, glossy, anisotropic, brushed-metal (no diffuse part)
+    /// or mixed.
     #[arg(long, default_value = "diffuse", value_parser = parse_material)]
     pub material: String,
     /// Turntable views, evenly spaced over one revolution.
