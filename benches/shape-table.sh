@@ -42,7 +42,7 @@ figures() {
   python3 - "$1" <<'EOF'
 import json, sys
 e = json.load(open(sys.argv[1]))
-f = next((s["fscore"] for s in e["fscores"] if abs(s["tau_mm"] - 0.5) < 1e-9), float("nan"))
+f = e["fscore"].get("0.5", float("nan"))
 n = e.get("normal_error_deg")
 print(f'{e["chamfer_mm"]:8.3f} {f:6.3f} {n if n is not None else float("nan"):8.2f}')
 EOF

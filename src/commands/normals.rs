@@ -139,7 +139,8 @@ pub fn run(args: NormalsArgs) -> Result<()> {
     let solve = solve_started.elapsed();
     if let Some(estimate) = &uncertainty {
         println!(
-            "{:.1} % of the pixels are confident (L1 variance < τ = {}) over {} Monte-Carlo passes",
+            "{:.1} % of the pixels are confident (L1 variance < τ = {} over {} Monte-Carlo passes, \
+             and the diffuse shading accounts for at least half of the light)",
             100.0 * estimate.confident_share(),
             args.tau,
             args.mc_samples

@@ -21,6 +21,7 @@ mod firmware_scan;
 mod grbl;
 mod hdr;
 mod layout;
+mod materials;
 mod mesh;
 mod mvs;
 mod normals;

@@ -19,7 +19,7 @@
 //! one; a saturated observation (NaN in a [`PsStack`]) counts as that largest, and cells without
 //! a light are 0.
 
-use super::photometric::NormalMap;
+use super::photometric::{MIN_DIFFUSE_SHARE, NormalMap, diffuse_shares};
 use super::preprocess::PsStack;
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
@@ -279,7 +279,8 @@ pub struct CnnNormals {
     /// Per pixel, the L1 norm of the per-component variance of the normal over the passes;
     /// zero where no normal was estimated.
     pub variance: Vec<f32>,
-    /// Pixels with a normal whose variance is below τ.
+    /// Pixels with a normal whose variance is below τ and whose light the normal's diffuse
+    /// shading accounts for at least [`MIN_DIFFUSE_SHARE`] of (see there).
     pub confident: Vec<bool>,
 }
 
@@ -420,13 +421,17 @@ impl CnnPs {
                 albedo[i] = fitted_albedo(&values, &stack.lights_at(i), &normal);
             }
         }
+        let map = NormalMap {
+            width: stack.width,
+            height: stack.height,
+            normals,
+            albedo,
+        };
+        for (confident, share) in confident.iter_mut().zip(diffuse_shares(stack, &map)) {
+            *confident &= share >= MIN_DIFFUSE_SHARE;
+        }
         Ok(CnnNormals {
-            map: NormalMap {
-                width: stack.width,
-                height: stack.height,
-                normals,
-                albedo,
-            },
+            map,
             variance,
             confident,
         })

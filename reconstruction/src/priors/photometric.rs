@@ -9,6 +9,9 @@
 //!   re-fitting with a robust (MAD) residual scale, so glossy objects and self-shadowing shapes
 //!   keep their true normals.
 //!
+//! - [`diffuse_shares`]: how much of each pixel's light the diffuse model of an estimate
+//!   accounts for, the evidence every prior's confidence requires ([`MIN_DIFFUSE_SHARE`]).
+//!
 //! Normals are unit vectors in the OpenCV camera frame, facing the camera (z < 0), zero outside
 //! the mask or where too few observations remain.
 
@@ -200,6 +203,44 @@ pub struct AngularError {
     pub pixels: usize,
 }
 
+/// The least share of a pixel's reflected light the diffuse model must account for before its
+/// normal counts as confident ([`diffuse_shares`]): at most half may be highlight. Where more
+/// is specular (a metal, which has no diffuse part; a pixel in the middle of a highlight) or
+/// nothing was measured (a dark metal pixel that no highlight reached), the shading does not
+/// determine the normal: a highlight seen under one LED fixes only the half-vector of that
+/// one light, and a learned prior then guesses. Such pixels are left to the rendering term.
+pub const MIN_DIFFUSE_SHARE: f32 = 0.5;
+
+/// Per pixel of `stack`, the share of the light it reflected that the diffuse model of
+/// `estimate` (its normal and albedo) accounts for: Σₗ min(Iₗ, ρ·max(n·lₗ, 0)) / Σₗ Iₗ over
+/// the unsaturated observations, each light from the pixel's own direction
+/// ([`PsStack::lights_at`]). 1 for a Lambertian pixel the estimate fits, near 0 where the
+/// light is all highlight or the estimate's shading is wrong; 0 where the pixel has no normal
+/// or reflected nothing.
+pub fn diffuse_shares(stack: &PsStack, estimate: &NormalMap) -> Vec<f32> {
+    (0..stack.pixel_count())
+        .into_par_iter()
+        .map(|i| {
+            let normal = Vector3::from(estimate.normals[i]);
+            if normal == Vector3::zeros() {
+                return 0.0;
+            }
+            let albedo = estimate.albedo[i];
+            let (mut explained, mut total) = (0.0f32, 0.0f32);
+            for (image, light) in stack.images.iter().zip(stack.lights_at(i).iter()) {
+                let value = image[i];
+                if !value.is_finite() {
+                    continue;
+                }
+                let value = value.max(0.0);
+                explained += value.min(albedo * normal.dot(light).max(0.0));
+                total += value;
+            }
+            if total > 0.0 { explained / total } else { 0.0 }
+        })
+        .collect()
+}
+
 /// Compares `estimate` with `truth` (unit normals, zero where unknown).
 pub fn angular_error(estimate: &[[f32; 3]], truth: &[[f32; 3]]) -> AngularError {
     let mut errors: Vec<f32> = estimate
@@ -278,6 +319,40 @@ mod tests {
             geometry: None,
         };
         (stack, truth)
+    }
+
+    #[test]
+    fn the_diffuse_share_is_whole_for_a_lambertian_fit_and_small_for_highlights_or_the_dark() {
+        let lights = dome();
+        let (mut stack, truth) = sphere_stack(&lights, false);
+        let fit = robust(&stack, &RobustOptions::default());
+        let inside: Vec<usize> = (0..stack.pixel_count())
+            .filter(|&i| stack.mask[i])
+            .collect();
+        let shares = diffuse_shares(&stack, &fit);
+        assert!(
+            inside.iter().all(|&i| shares[i] > 0.99),
+            "a Lambertian sphere"
+        );
+        // A wrong normal with the right albedo explains less of the light.
+        let tilted = NormalMap {
+            normals: truth.iter().map(|n| [n[1], n[0], n[2]]).collect(),
+            ..fit.clone()
+        };
+        let centre = (24 * 48 + 30) as usize;
+        assert!(diffuse_shares(&stack, &tilted)[centre] < 0.95);
+        // A metal pixel: dark under every LED but the one whose highlight it shows.
+        let (metal, dark) = (inside[inside.len() / 2], inside[inside.len() / 3]);
+        for (k, image) in stack.images.iter_mut().enumerate() {
+            image[metal] = if k == 5 { 0.9 } else { 0.0 };
+            image[dark] = 0.0;
+        }
+        let fit = robust(&stack, &RobustOptions::default());
+        let shares = diffuse_shares(&stack, &fit);
+        assert!(shares[metal] < MIN_DIFFUSE_SHARE, "{}", shares[metal]);
+        assert_eq!(shares[dark], 0.0);
+        let outside = (0..stack.pixel_count()).find(|&i| !stack.mask[i]).unwrap();
+        assert_eq!(shares[outside], 0.0);
     }
 
     /// 96 lights on a cone toward the camera, within 50° of the view axis.

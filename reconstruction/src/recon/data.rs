@@ -7,7 +7,9 @@
 
 use crate::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
 use crate::priors::mvs::{self, MvsImage, MvsOptions, MvsView, downsampled_camera};
-use crate::priors::photometric::{RobustOptions, least_squares, robust};
+use crate::priors::photometric::{
+    MIN_DIFFUSE_SHARE, RobustOptions, diffuse_shares, least_squares, robust,
+};
 use crate::priors::preprocess::PsStack;
 use crate::scan::ScanFolder;
 use anyhow::{Context, Result, bail};
@@ -60,10 +62,11 @@ pub fn load_scan(dir: &Path, downsample: u32) -> Result<Vec<ReconView>> {
 pub enum PsPrior {
     /// The CNN with MC dropout: confident where its variance is under τ_ps (the paper).
     Cnn,
-    /// Robust least squares (shadows and highlights rejected); every estimated pixel counts as
-    /// confident, since it has no uncertainty of its own.
+    /// Robust least squares (shadows and highlights rejected). It has no variance of its own:
+    /// an estimated pixel counts as confident where its diffuse shading accounts for the
+    /// pixel's light (`photometric::MIN_DIFFUSE_SHARE`).
     Robust,
-    /// Plain least squares (Woodham); every estimated pixel counts as confident.
+    /// Plain least squares (Woodham); confident as for `Robust`.
     LeastSquares,
 }
 
@@ -162,7 +165,16 @@ pub fn compute_priors(
                         PsPrior::Robust => robust(&view.stack, &RobustOptions::default()),
                         _ => least_squares(&view.stack),
                     };
-                    prior.ps_confident = map.normals.iter().map(|n| n[2] != 0.0).collect();
+                    // No variance of their own: the data's evidence is their confidence.
+                    let shares = diffuse_shares(&view.stack, &map);
+                    prior.ps_confident = map
+                        .normals
+                        .iter()
+                        .zip(shares)
+                        .map(|(n, share)| {
+                            n[2] != 0.0 && (share >= MIN_DIFFUSE_SHARE || !options.use_uncertainty)
+                        })
+                        .collect();
                     prior.ps_normals = map.normals;
                 }
             }

@@ -22,8 +22,9 @@ const MAGIC: &[u8; 8] = b"MVPSPRI1";
 
 /// What the priors compute, beyond the settings in the key: raised whenever a prior's
 /// algorithm changes its output within one software version, so no cache of the old output is
-/// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth.
-const PRIORS_REVISION: u32 = 2;
+/// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth. 3: a PS
+/// normal is confident only where its diffuse shading accounts for the pixel's light.
+const PRIORS_REVISION: u32 = 3;
 
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
 /// cameras, poses and a hash of the pixels.
