@@ -243,3 +243,52 @@ fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// What eq. 6 relies on: the pixels the learned prior marks confident at the paper's τ_ps are
+/// the accurate ones. On rendered views of the demo object (diffuse, glossy and anisotropic,
+/// near LEDs), the confident pixels' mean error is at most half the others'.
+#[test]
+fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_rendered_views() {
+    use reconstruction::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
+    use reconstruction::priors::photometric::angular_error;
+    use reconstruction::priors::preprocess::PsStack;
+    let weights = committed_weights_path();
+    if !weights.exists() {
+        eprintln!(
+            "skipping: no committed CNN-PS weights at {}",
+            weights.display()
+        );
+        return;
+    }
+    let cnn = CnnPs::load(&weights, ComputeDevice::Cpu).unwrap();
+    let dir = temp_dir("cnn-confidence");
+    for material in ["diffuse", "glossy", "anisotropic"] {
+        let scan = dir.join(material);
+        render_scan(
+            &scan,
+            &format!("--views 1 --lights 24 --width 160 --height 128 --material {material}"),
+        );
+        let stack = PsStack::from_scan_view(&scan, 0).unwrap();
+        let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+        let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+        let result = cnn.estimate(&stack, &CnnOptions::default()).unwrap();
+        let only = |confident: bool| -> Vec<[f32; 3]> {
+            (0..truth.len())
+                .map(|i| match result.confident[i] == confident {
+                    true => result.map.normals[i],
+                    false => [0.0; 3],
+                })
+                .collect()
+        };
+        let confident = angular_error(&only(true), &truth);
+        let others = angular_error(&only(false), &truth);
+        let ratio = confident.mean_deg / others.mean_deg;
+        eprintln!("{material}: confident {confident:?}, the others {others:?} (ratio {ratio:.2})");
+        assert!(
+            confident.pixels > 1000 && others.pixels >= 5,
+            "{material}: {confident:?}, {others:?}"
+        );
+        assert!(ratio <= 0.5, "{material}: ratio {ratio:.2}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
