@@ -19,6 +19,15 @@
 use crate::support::{rig, scratch};
 use std::path::Path;
 
+/// Fails the test with the command's error output unless it succeeded.
+fn succeeded(output: &std::process::Output) {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
 /// Renders the demo object in `material` into `scan`.
 fn render(scan: &Path, material: &str) {
     let output = rig()
@@ -30,11 +39,7 @@ fn render(scan: &Path, material: &str) {
         .arg(scan)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    succeeded(&output);
 }
 
 /// Chamfer (mm) and F-score at 0.5 mm of an evaluation as `rig eval` and `metrics.json` write it.
@@ -60,11 +65,7 @@ fn hull_figures(scan: &Path, dir: &Path) -> (f64, f64) {
             .output()
     };
     for output in [hull.unwrap(), eval().unwrap()] {
-        assert!(
-            output.status.success(),
-            "{}",
-            String::from_utf8_lossy(&output.stderr)
-        );
+        succeeded(&output);
     }
     figures(&serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap())
 }
@@ -79,11 +80,7 @@ fn reconstruction_figures(scan: &Path, ps: &str, extra: &[&str]) -> (f64, f64) {
         .args(extra)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    succeeded(&output);
     let metrics: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(scan.join("recon").join("metrics.json")).unwrap(),
     )

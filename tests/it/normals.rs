@@ -108,19 +108,28 @@ fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
 /// The learned prior's uncertainty on a rendered scan view: higher on the pixels that are hard
 /// for photometric stereo by the ground truth (many lights in attached shadow, or a light's
 /// mirror direction near the view direction on the glossy material) than on the rest.
-#[test]
-fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder() {
-    use nalgebra::{Point2, Vector3};
-    use reconstruction::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
-    use reconstruction::priors::preprocess::PsStack;
+/// The committed CNN-PS weights on the CPU, or `None` (saying so) where they are absent.
+fn committed_cnn() -> Option<reconstruction::priors::cnn::CnnPs> {
+    use reconstruction::priors::cnn::{CnnPs, ComputeDevice, committed_weights_path};
     let weights = committed_weights_path();
     if !weights.exists() {
         eprintln!(
             "skipping: no committed CNN-PS weights at {}",
             weights.display()
         );
-        return;
+        return None;
     }
+    Some(CnnPs::load(&weights, ComputeDevice::Cpu).unwrap())
+}
+
+#[test]
+fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder() {
+    use nalgebra::{Point2, Vector3};
+    use reconstruction::priors::cnn::CnnOptions;
+    use reconstruction::priors::preprocess::PsStack;
+    let Some(cnn) = committed_cnn() else {
+        return;
+    };
     let dir = temp_dir("cnn-uncertainty");
     let scan = dir.join("scan");
     render_scan(
@@ -146,7 +155,6 @@ fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder(
             shadowed * 3 > stack.lights.len() || highlight
         })
         .collect();
-    let cnn = CnnPs::load(&weights, ComputeDevice::Cpu).unwrap();
     let result = cnn.estimate(&stack, &CnnOptions::default()).unwrap();
     let mean = |want: bool| {
         let v: Vec<f32> = (0..hard.len())
@@ -249,18 +257,12 @@ fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
 /// near LEDs), the confident pixels' mean error is at most half the others'.
 #[test]
 fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_rendered_views() {
-    use reconstruction::priors::cnn::{CnnOptions, CnnPs, ComputeDevice, committed_weights_path};
+    use reconstruction::priors::cnn::CnnOptions;
     use reconstruction::priors::photometric::angular_error;
     use reconstruction::priors::preprocess::PsStack;
-    let weights = committed_weights_path();
-    if !weights.exists() {
-        eprintln!(
-            "skipping: no committed CNN-PS weights at {}",
-            weights.display()
-        );
+    let Some(cnn) = committed_cnn() else {
         return;
-    }
-    let cnn = CnnPs::load(&weights, ComputeDevice::Cpu).unwrap();
+    };
     let dir = temp_dir("cnn-confidence");
     for material in ["diffuse", "glossy", "anisotropic"] {
         let scan = dir.join(material);

@@ -6,10 +6,10 @@ use super::error::AravisError;
 use super::features::{Handles, Session, call_err, lib};
 use super::ffi::{self, ArvStream, library};
 use super::format::{GenicamFormat, convert, format_name};
-use super::open::{Opened, open_device};
+use super::open::{Found, Opened, open_device};
 use super::options::AravisOptions;
+use crate::camera::Frame;
 use crate::camera::worker::{Dequeued, StreamingDevice};
-use crate::camera::{CameraIdentity, Frame};
 use std::time::{Duration, Instant};
 
 /// How long the worker waits for a stray frame between requests: short, because a request
@@ -21,17 +21,6 @@ const IDLE_WAIT: Duration = Duration::from_millis(2);
 pub(super) enum Source {
     Software,
     Line,
-}
-
-/// What opening found, for the async side: the camera as it must stay across re-opens.
-#[derive(Debug, Clone, PartialEq)]
-pub(super) struct Found {
-    pub(super) identity: CameraIdentity,
-    pub(super) format: GenicamFormat,
-    pub(super) width: u32,
-    pub(super) height: u32,
-    pub(super) exposure_us: u32,
-    pub(super) gain: f32,
 }
 
 impl Found {
@@ -99,34 +88,18 @@ impl AravisDevice {
         options: &AravisOptions,
         sequence: u64,
     ) -> Result<(Self, Found), AravisError> {
-        let Opened {
-            handles,
-            identity,
-            format,
-            width,
-            height,
-            exposure_us,
-            gain,
-        } = open_device(id, options)?;
+        let Opened { handles, found } = open_device(id, options)?;
         let device = Self {
             handles,
             device: id.to_string(),
-            format,
-            width,
-            height,
-            exposure_us,
-            gain,
+            format: found.format,
+            width: found.width,
+            height: found.height,
+            exposure_us: found.exposure_us,
+            gain: found.gain,
             source: Source::Software,
             last_frame: None,
             sequence,
-        };
-        let found = Found {
-            identity,
-            format,
-            width,
-            height,
-            exposure_us,
-            gain,
         };
         Ok((device, found))
     }
@@ -411,6 +384,7 @@ fn newer(id: u64, last: u64) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::camera::CameraIdentity;
 
     #[test]
     fn a_reopened_camera_must_have_the_identity_size_and_format_it_had() {

@@ -50,9 +50,10 @@ pub use error::{AravisError, PACKAGE};
 pub use format::{FORMATS, GenicamFormat, choose_format, convert};
 pub use options::{AravisOptions, HardwareTrigger};
 
-use device::{AravisDevice, Found, Source};
+use device::{AravisDevice, Source};
 use features::{call_err, lib};
 use ffi::{c, text};
+use open::Found;
 
 use crate::camera::worker::{ReopenPolicy, Worker, WorkerError};
 use crate::camera::{Camera, CameraIdentity, Frame};

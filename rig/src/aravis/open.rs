@@ -12,9 +12,15 @@ use std::ffi::c_void;
 /// Stream buffers.
 const BUFFERS: usize = 4;
 
-/// What [`open_device`] returns.
+/// What [`open_device`] returns: the camera's objects and what was found.
 pub(super) struct Opened {
     pub(super) handles: Handles,
+    pub(super) found: Found,
+}
+
+/// What opening found, for the async side: the camera as it must stay across re-opens.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Found {
     pub(super) identity: CameraIdentity,
     pub(super) format: GenicamFormat,
     pub(super) width: u32,
@@ -76,12 +82,14 @@ fn configure(
             camera: handles.camera,
             stream: handles.stream,
         },
-        identity,
-        format,
-        width,
-        height,
-        exposure_us,
-        gain,
+        found: Found {
+            identity,
+            format,
+            width,
+            height,
+            exposure_us,
+            gain,
+        },
     })
 }
 
