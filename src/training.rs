@@ -308,7 +308,7 @@ mod tests {
     use burn::tensor::{Device, Tensor, TensorData};
     use reconstruction::priors::cnn::{
         CnnOptions, CnnPs, CnnPsNet, ComputeDevice, MAP_SIZE, TrainConfig, committed_weights_path,
-        train,
+        train, validation_error,
     };
 
     /// Held by every test here that seeds the flex device and then draws from it (training,
@@ -364,6 +364,7 @@ mod tests {
             seed: 5,
             learning_rate: 2e-3,
             weight_decay: 1e-5,
+            init_weights: None,
         };
         let mut errors = Vec::new();
         train(
@@ -381,6 +382,55 @@ mod tests {
         let (first, last) = (errors[0], *errors.last().unwrap());
         eprintln!("validation error after 1 step {first:.1}°, after 40 steps {last:.1}°");
         assert!(last < 0.8 * first, "{first:.1}° → {last:.1}°");
+    }
+
+    #[test]
+    fn training_from_init_weights_continues_them() {
+        let _generator = flex_generator();
+        let device = Device::flex();
+        device.seed(13);
+        let start = CnnPsNet::new(&device);
+        let dir = std::env::temp_dir().join(format!("rig-train-init-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("start.bin");
+        start.save(&path).expect("saves");
+        let (maps, normals) = Synthesizer::new(3).batch(64);
+        let error_of = |net: &CnnPsNet| validation_error(net, &maps, &normals, &device);
+        // At learning rate 0 the steps change nothing: what comes out is what went in.
+        let config = TrainConfig {
+            steps: 2,
+            batch: 16,
+            seed: 5,
+            learning_rate: 0.0,
+            weight_decay: 0.0,
+            init_weights: Some(path.clone()),
+        };
+        let continued = train(&config, &device, Synthesizer::new, 1, |_, _| Ok(())).unwrap();
+        assert!(
+            (error_of(&continued) - error_of(&start)).abs() < 1e-6,
+            "{} against {}",
+            error_of(&continued),
+            error_of(&start)
+        );
+        let fresh = train(
+            &TrainConfig {
+                init_weights: None,
+                ..config.clone()
+            },
+            &device,
+            Synthesizer::new,
+            1,
+            |_, _| Ok(()),
+        )
+        .unwrap();
+        assert!((error_of(&fresh) - error_of(&start)).abs() > 1e-3);
+        let missing = TrainConfig {
+            init_weights: Some(dir.join("missing.bin")),
+            ..config
+        };
+        let error = train(&missing, &device, Synthesizer::new, 1, |_, _| Ok(())).unwrap_err();
+        assert!(format!("{error:#}").contains("missing.bin"), "{error:#}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

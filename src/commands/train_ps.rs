@@ -5,10 +5,10 @@
 
 use super::args::ComputeDeviceArg;
 use crate::training::Synthesizer;
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use reconstruction::priors::cnn::{ComputeDevice, TrainConfig, TrainProgress, train};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Arguments of `rig train-ps`.
@@ -46,6 +46,10 @@ pub struct TrainPsArgs {
     /// Where to train: cpu (burn's flex backend) or wgpu.
     #[arg(long, value_enum, default_value_t = ComputeDeviceArg::Cpu)]
     pub device: ComputeDeviceArg,
+    /// Start from these weights instead of a fresh initialisation (train a network further;
+    /// it may be --out itself). Their `.txt` record, where there is one, is kept in the new one.
+    #[arg(long, value_name = "WEIGHTS")]
+    pub init: Option<PathBuf>,
     /// Print progress and save a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     pub report_every: usize,
@@ -62,8 +66,14 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
         seed: args.seed,
         learning_rate: args.learning_rate,
         weight_decay: args.weight_decay,
+        init_weights: args.init.clone(),
     };
-    let command = format!(
+    // Read before the first checkpoint, which may overwrite it (--init the same as --out).
+    let lineage = match &args.init {
+        Some(init) => Some(earlier_record(init)?),
+        None => None,
+    };
+    let mut command = format!(
         "rig train-ps --out {} --seed {} --steps {} --batch {} --learning-rate {} --weight-decay {} --device {}",
         args.out.display(),
         args.seed,
@@ -76,6 +86,9 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
             ComputeDevice::Wgpu => "wgpu",
         }
     );
+    if let Some(init) = &args.init {
+        command.push_str(&format!(" --init {}", init.display()));
+    }
     println!("{command}");
     let started = Instant::now();
     let device = ComputeDevice::from(args.device).device();
@@ -97,7 +110,13 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
                 remaining
             );
             net.save(&args.out)?;
-            write_sidecar(&args, &command, progress, started.elapsed().as_secs_f64())?;
+            write_sidecar(
+                &args,
+                &command,
+                lineage.as_deref(),
+                progress,
+                started.elapsed().as_secs_f64(),
+            )?;
             last = Some(*progress);
             Ok(())
         },
@@ -114,14 +133,33 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
     Ok(())
 }
 
-/// The record of how the weights were made, beside them.
+/// What `--init WEIGHTS` started from, for the new record: the record beside those weights,
+/// indented, or a line saying there is none.
+fn earlier_record(init: &Path) -> Result<String> {
+    if !init.is_file() {
+        bail!("--init {}: no such weights file", init.display());
+    }
+    let record = init.with_extension("txt");
+    let earlier = match std::fs::read_to_string(&record) {
+        Ok(text) => text.lines().map(|line| format!("  {line}\n")).collect(),
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
+            format!("  (no record: {} does not exist)\n", record.display())
+        }
+        Err(error) => return Err(error).with_context(|| format!("reading {}", record.display())),
+    };
+    Ok(format!("started from {}:\n{earlier}", init.display()))
+}
+
+/// The record of how the weights were made, beside them (after `lineage`, what `--init`
+/// started from).
 fn write_sidecar(
     args: &TrainPsArgs,
     command: &str,
+    lineage: Option<&str>,
     progress: &TrainProgress,
     elapsed_s: f64,
 ) -> Result<()> {
-    let text = format!(
+    let mut text = format!(
         "CNN-PS weights (burnpack), made by:\n  {command}\nsteps done: {} of {}\ntraining time: {elapsed_s:.0} s ({:.2} steps/s, {} threads)\nloss (1 - cos, mean of the last {} steps): {:.5}\nvalidation (512 synthetic pixels, no dropout): {:.2}° mean angular error\n",
         progress.step,
         args.steps,
@@ -131,5 +169,8 @@ fn write_sidecar(
         progress.loss,
         progress.validation_deg,
     );
+    if let Some(lineage) = lineage {
+        text.push_str(lineage);
+    }
     reconstruction::files::write_atomically(&args.out.with_extension("txt"), text.as_bytes())
 }

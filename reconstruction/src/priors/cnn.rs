@@ -585,6 +585,9 @@ pub struct TrainConfig {
     pub learning_rate: f64,
     /// L2 penalty on the weights (the paper's eq. 4), applied by Adam as weight decay.
     pub weight_decay: f32,
+    /// Weights to start from (to train a network further); `None` starts from a fresh
+    /// initialisation seeded by `seed`.
+    pub init_weights: Option<std::path::PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -595,6 +598,7 @@ impl Default for TrainConfig {
             seed: 1,
             learning_rate: 2e-3,
             weight_decay: 1e-5,
+            init_weights: None,
         }
     }
 }
@@ -632,7 +636,7 @@ pub fn validation_error(net: &CnnPsNet, maps: &[f32], normals: &[f32], device: &
         / count.max(1) as f64
 }
 
-/// Trains a network from scratch on `device` (whose autodiff twin does the training) and
+/// Trains a network (from scratch, or further from `config.init_weights`) on `device` (whose autodiff twin does the training) and
 /// returns it on `device`. `source(seed)` gives the training data seeded by `seed`: one source
 /// for the fixed validation set, one for the training batches, both seeded from
 /// `config.seed`. `report` is called every `report_every` steps and after the last, and may
@@ -649,7 +653,10 @@ pub fn train<S: TrainingSource>(
     }
     let autodiff = device.clone().autodiff();
     autodiff.seed(config.seed);
-    let mut net = CnnPsNet::new(&autodiff);
+    let mut net = match &config.init_weights {
+        Some(path) => CnnPsNet::load(path, &autodiff)?,
+        None => CnnPsNet::new(&autodiff),
+    };
     let mut optimiser = AdamConfig::new()
         .with_weight_decay(Some(WeightDecayConfig::new(config.weight_decay)))
         .init();
