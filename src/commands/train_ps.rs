@@ -28,7 +28,7 @@ pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
     #[arg(long, default_value = reconstruction::priors::cnn::COMMITTED_WEIGHTS)]
     pub out: PathBuf,
-    /// Seed of the initialisation and of the synthetic data.
+    /// Seed of the initialisation and of the synthetic data (with --init, of the data only).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Optimiser steps.
@@ -69,10 +69,7 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
         init_weights: args.init.clone(),
     };
     // Read before the first checkpoint, which may overwrite it (--init the same as --out).
-    let lineage = match &args.init {
-        Some(init) => Some(earlier_record(init)?),
-        None => None,
-    };
+    let lineage = args.init.as_deref().map(earlier_record).transpose()?;
     let mut command = format!(
         "rig train-ps --out {} --seed {} --steps {} --batch {} --learning-rate {} --weight-decay {} --device {}",
         args.out.display(),
@@ -134,11 +131,9 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
 }
 
 /// What `--init WEIGHTS` started from, for the new record: the record beside those weights,
-/// indented, or a line saying there is none.
+/// indented, or a line saying there is none (a missing weights file is refused by the
+/// training's load, which names it).
 fn earlier_record(init: &Path) -> Result<String> {
-    if !init.is_file() {
-        bail!("--init {}: no such weights file", init.display());
-    }
     let record = init.with_extension("txt");
     let earlier = match std::fs::read_to_string(&record) {
         Ok(text) => text.lines().map(|line| format!("  {line}\n")).collect(),

@@ -636,11 +636,11 @@ pub fn validation_error(net: &CnnPsNet, maps: &[f32], normals: &[f32], device: &
         / count.max(1) as f64
 }
 
-/// Trains a network (from scratch, or further from `config.init_weights`) on `device` (whose autodiff twin does the training) and
-/// returns it on `device`. `source(seed)` gives the training data seeded by `seed`: one source
-/// for the fixed validation set, one for the training batches, both seeded from
-/// `config.seed`. `report` is called every `report_every` steps and after the last, and may
-/// save a checkpoint.
+/// Trains a network (from scratch, or further from `config.init_weights`) on `device` (whose
+/// autodiff twin does the training) and returns it on `device`. `source(seed)` gives the
+/// training data seeded by `seed`: one source for the fixed validation set, one for the
+/// training batches, both seeded from `config.seed`. `report` is called every `report_every`
+/// steps and after the last, and may save a checkpoint.
 pub fn train<S: TrainingSource>(
     config: &TrainConfig,
     device: &Device,
