@@ -21,6 +21,7 @@
 
 use super::photometric::{MIN_DIFFUSE_SHARE, NormalMap, diffuse_shares};
 use super::preprocess::PsStack;
+use crate::recon::device_rng;
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -197,9 +198,8 @@ impl CnnPsNet {
         if !dropout {
             return x;
         }
-        let keep = 1.0 - DROPOUT;
-        let mask = x.random_like(Distribution::Bernoulli(keep));
-        (x * mask).div_scalar(keep)
+        let mask = dropout_mask(&x, 1.0 - DROPOUT);
+        x * mask
     }
 
     /// The weights as a burnpack byte buffer (burn's recorder format).
@@ -436,6 +436,55 @@ impl CnnPs {
             confident,
         })
     }
+}
+
+/// An inverted-dropout mask shaped like `x`: each element independently `1/keep` with
+/// probability `keep`, else 0, drawn from the backend's seeded generator.
+///
+/// On flex the backend's generator is one ChaCha stream filled on one thread, about 17 ns a
+/// Bernoulli draw: at 4 096 maps a forward pass that is ~0.6 s, as long as the network itself.
+/// There the tensor lives in host memory anyway, so the mask is filled on the host instead, in
+/// parallel: element `i` is kept when [`device_rng::splitmix64`] of `i` and a key drawn from
+/// the backend's generator falls below `keep`. That is still repeatable from the device's seed,
+/// and the same whatever the thread count. Elsewhere (a GPU) the device draws the mask.
+pub(crate) fn dropout_mask<const D: usize>(x: &Tensor<D>, keep: f64) -> Tensor<D> {
+    let device = x.device();
+    if !crate::recon::transfer::is_host_memory(&device) {
+        return x
+            .random_like(Distribution::Bernoulli(keep))
+            .mul_scalar(1.0 / keep);
+    }
+    let key = crate::recon::transfer::read_values(Tensor::<1>::random(
+        [2],
+        Distribution::Uniform(0.0, 1.0),
+        &device,
+    ))
+    .map(|k| (u64::from(k[0].to_bits()) << 32) | u64::from(k[1].to_bits()))
+    .unwrap_or(0);
+    let shape = x.dims();
+    let mut values = vec![0.0f32; shape.iter().product()];
+    fill_dropout_mask(&mut values, key, keep);
+    Tensor::from_data(TensorData::new(values, shape), &device)
+}
+
+/// Fills `values` with an inverted-dropout mask keyed by `key`: element `i` is `1/keep` where
+/// the top 24 bits of [`device_rng::splitmix64`] of `i` and the key fall below `keep · 2²⁴`,
+/// else 0. A function of the key and the index alone, so any split across threads gives the
+/// same mask.
+fn fill_dropout_mask(values: &mut [f32], key: u64, keep: f64) {
+    let threshold = (keep * f64::from(1u32 << 24)).round() as u64;
+    let scale = (1.0 / keep) as f32;
+    const CHUNK: usize = 1 << 16;
+    values
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(chunk, values)| {
+            let first = (chunk * CHUNK) as u64;
+            for (index, value) in (first..).zip(values.iter_mut()) {
+                let hash = device_rng::splitmix64(key ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                *value = if hash >> 40 < threshold { scale } else { 0.0 };
+            }
+        });
 }
 
 /// A chunk of pixels' observations, prepared once for all Monte-Carlo passes: each light's
@@ -707,6 +756,60 @@ mod tests {
     use crate::priors::photometric::{angular_error, least_squares};
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn dropout_masks_keep_each_element_independently_at_the_keep_rate() {
+        let keep = 1.0 - DROPOUT;
+        let n = 1 << 20;
+        let mut mask = vec![0.0f32; n];
+        fill_dropout_mask(&mut mask, 0x1234_5678_9ABC_DEF0, keep);
+        let scale = (1.0 / keep) as f32;
+        assert!(mask.iter().all(|&m| m == 0.0 || m == scale));
+        let kept = |m: f32| m == scale;
+        // Four standard deviations of a binomial share.
+        let bound = |p: f64| 4.0 * (p * (1.0 - p) / n as f64).sqrt();
+        let share = mask.iter().filter(|&&m| kept(m)).count() as f64 / n as f64;
+        assert!((share - keep).abs() < bound(keep), "kept {share}");
+        // Neighbours (in the row and a map's width apart) are kept together at keep², as
+        // independent draws are.
+        for step in [1, MAP_SIZE] {
+            let both = (0..n - step)
+                .filter(|&i| kept(mask[i]) && kept(mask[i + step]))
+                .count() as f64
+                / (n - step) as f64;
+            let expected = keep * keep;
+            assert!(
+                (both - expected).abs() < bound(expected),
+                "step {step}: {both}"
+            );
+        }
+        // The key decides the mask, whatever the thread count; another key gives another.
+        let mut again = vec![0.0f32; n];
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| fill_dropout_mask(&mut again, 0x1234_5678_9ABC_DEF0, keep));
+        assert_eq!(mask, again);
+        fill_dropout_mask(&mut again, 0x1234_5678_9ABC_DEF1, keep);
+        let differing = mask.iter().zip(&again).filter(|(a, b)| a != b).count();
+        assert!(differing > n / 5, "{differing} of {n} differ");
+    }
+
+    #[test]
+    fn the_dropout_mask_on_flex_has_the_shape_and_values_of_an_inverted_dropout() {
+        let device = Device::flex();
+        let x = Tensor::<4>::ones([64, 8, 4, 4], &device);
+        let mask = dropout_mask(&x, 0.8);
+        assert_eq!(mask.dims(), [64, 8, 4, 4]);
+        let values = mask.into_data().to_vec::<f32>().unwrap();
+        let kept = values.iter().filter(|&&m| m == 1.25).count();
+        assert_eq!(
+            kept + values.iter().filter(|&&m| m == 0.0).count(),
+            values.len()
+        );
+        assert!((0.7..0.9).contains(&(kept as f64 / values.len() as f64)));
+    }
 
     /// Maps assembled on `device` against [`observation_map`] on the host, for pixels with
     /// lights sharing a cell, a saturated value and a dark pixel, at several pass angles.

@@ -81,14 +81,21 @@ impl StreamKey {
     /// The key of stream `stream` of iteration `iteration` of a run seeded with `seed`
     /// (SplitMix64 of the three, split into two 30-bit words).
     pub fn new(seed: u64, iteration: u64, stream: u64) -> Self {
-        let mut z = seed
-            ^ iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-            ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
+        let z = splitmix64(
+            seed ^ iteration.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03),
+        );
         Self((z as i32) & MASK_30, ((z >> 32) as i32) & MASK_30)
     }
+}
+
+/// SplitMix64's finaliser: a bijective 64-bit mix whose outputs for distinct inputs pass as
+/// independent uniform words. On the host only (it needs 64-bit wrapping multiplication, which
+/// the device words above avoid).
+pub fn splitmix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
 }
 
 /// The host reference: the 30-bit hash of `index` in the stream `key`.

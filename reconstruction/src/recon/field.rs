@@ -23,7 +23,6 @@
 //! (multiply by `radius` for mm). Negative inside.
 
 use super::{hash_kernel, transfer};
-use burn::backend::DispatchDevice;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softplus};
@@ -318,10 +317,7 @@ impl SceneField {
                 TensorData::new(vec![beta0], [1]),
                 device,
             )),
-            rows_by_gather: !matches!(
-                device.clone().inner().as_dispatch(),
-                DispatchDevice::Flex(_)
-            ),
+            rows_by_gather: !crate::recon::transfer::is_host_memory(device),
             hash_kernel_levels: architecture
                 .hash_grid()
                 .filter(|_| hash_kernel::kernels_available(device))

@@ -11,6 +11,7 @@
 //! On flex (the CPU backend) the "device" is host memory: the counts then say what a GPU
 //! would be sent.
 
+use burn::backend::DispatchDevice;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 use std::cell::Cell;
@@ -21,6 +22,15 @@ pub fn is_graphics_card(device: &Device) -> bool {
     device
         .identity()
         .is_some_and(|identity| identity.physical.is_some())
+}
+
+/// Whether `device` keeps its tensors in host memory (flex, the CPU backend): there a tensor
+/// built from host values is the device's own copy, and nothing crosses a bus.
+pub fn is_host_memory(device: &Device) -> bool {
+    matches!(
+        device.clone().inner().as_dispatch(),
+        DispatchDevice::Flex(_)
+    )
 }
 
 /// Points per evaluation batch of the inference field on `device` (mesh grids, surface
