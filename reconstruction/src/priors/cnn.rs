@@ -802,7 +802,7 @@ mod tests {
         let x = Tensor::<4>::ones([64, 8, 4, 4], &device);
         let mask = dropout_mask(&x, 0.8);
         assert_eq!(mask.dims(), [64, 8, 4, 4]);
-        let values = mask.into_data().to_vec::<f32>().unwrap();
+        let values = crate::recon::transfer::read_values(mask).unwrap();
         let kept = values.iter().filter(|&&m| m == 1.25).count();
         assert_eq!(
             kept + values.iter().filter(|&&m| m == 0.0).count(),
