@@ -5,9 +5,9 @@
 //! (about 9 400 points × 14 levels × 8 corners).
 //!
 //! Then the whole encoding (corner lookup, row reads, weighted sum per level), forward and
-//! backward, for 2¹⁶ points at the fast configuration's grid: the tensor ops (what flex runs)
-//! against the CubeCL kernels of `recon::hash_kernel` (what wgpu runs), with the bytes the
-//! tensor-op path materialises per point.
+//! backward, for 2¹⁶ points at the fast configuration's grid: the tensor ops (the reference,
+//! and the fall-back) against the kernels of `recon::hash_kernel` (CubeCL on wgpu, host loops on
+//! flex), with the bytes the tensor-op path materialises per point.
 //!
 //! Run: `cargo bench -p reconstruction --bench hash_gradient` (or, without a release build,
 //! `cargo test -p reconstruction --bench hash_gradient`). Flex always; wgpu where a Vulkan driver exists.
@@ -129,9 +129,13 @@ fn main() {
         (bytes_per_point * ENCODED_POINTS) as f64 / 1e6
     );
     let flex = ComputeDevice::Cpu.device();
+    let tensor_ops = time_encoding(&flex, &spec, false, false);
+    let kernels = time_encoding(&flex, &spec, true, false);
     println!(
-        "flex: tensor ops {:.1} ms",
-        time_encoding(&flex, &spec, false, false) * 1e3
+        "flex: tensor ops {:.1} ms, host-loop kernels {:.1} ms ({:.1}×)",
+        tensor_ops * 1e3,
+        kernels * 1e3,
+        tensor_ops / kernels
     );
     if vulkan_driver_present() {
         let wgpu = ComputeDevice::Wgpu.device();

@@ -195,9 +195,9 @@ pub struct SceneField {
     /// on flex, where `select`'s serial backward measured faster.
     #[module(skip)]
     rows_by_gather: bool,
-    /// The hash grid's per-level table for the CubeCL kernels ([`hash_kernel`]), uploaded once;
-    /// `None` where they do not run (flex, no float atomics, no hash grid): the tensor-op
-    /// lookup then encodes.
+    /// The hash grid's per-level table for the encoding kernels ([`hash_kernel`]: CubeCL, or
+    /// host loops on flex), uploaded once; `None` where they do not run (no float atomics,
+    /// turned off, no hash grid): the tensor-op lookup then encodes.
     #[module(skip)]
     hash_kernel_levels: Option<Tensor<2, Int>>,
 }

@@ -11,9 +11,10 @@
 //! gradient into the table atomically.
 //!
 //! The kernels run on burn's cubecl backend (wgpu, and CUDA where built) where the device adds
-//! 32-bit floats atomically ([`kernels_available`]). Elsewhere (flex, or a driver without
-//! float atomics) the tensor-op encoding runs; it is also the reference the tests compare the
-//! kernels against, forward and gradient, on lavapipe in CI.
+//! 32-bit floats atomically, and on flex, the CPU backend, as host loops with the same
+//! arithmetic ([`flex`]) ([`kernels_available`]). Elsewhere (a driver without float atomics)
+//! the tensor-op encoding runs; it is also the reference the tests compare the kernels
+//! against, forward and gradient, on flex and on lavapipe in CI.
 //!
 //! The encoding is differentiated with respect to the table only: the positions are constants
 //! of the graph (the field's spatial gradient is taken by finite differences, so nothing needs
@@ -46,9 +47,9 @@ const PRIME_Y: u32 = 2_654_435_761;
 const PRIME_Z: u32 = 805_459_861;
 
 /// burn's extension of its backends with the hash encoding. Routed for `Cube` (every cubecl
-/// runtime) and its `Autodiff` wrapper; calling it on another backend panics, so callers go
-/// through [`encode`], which checks [`kernels_available`] first.
-#[backend_extension(Autodiff, Cube)]
+/// runtime), `Flex` and their `Autodiff` wrapper; calling it on another backend panics, so
+/// callers go through [`encode`], which checks [`kernels_available`] first.
+#[backend_extension(Autodiff, Cube, Flex)]
 pub trait HashGridOps: burn::backend::Backend {
     /// The encoding `[N, levels · F]` of `points` (`[N, 3]`, the normalised cube [−1, 1]³)
     /// from the stacked `table` (`[levels · 2^log2_table, F]`), with `levels` (`[levels, 2]`:
@@ -74,8 +75,8 @@ pub trait HashGridOps: burn::backend::Backend {
     ) -> FloatTensor<Self>;
 }
 
-/// Whether the kernels run on `device`: a cubecl device whose shaders add 32-bit floats
-/// atomically, unless [`HASH_KERNELS_VAR`] is `0`.
+/// Whether the kernels run on `device`: flex, or a cubecl device whose shaders add 32-bit
+/// floats atomically, unless [`HASH_KERNELS_VAR`] is `0`.
 pub fn kernels_available(device: &Device) -> bool {
     if std::env::var(HASH_KERNELS_VAR).is_ok_and(|value| value.trim() == "0") {
         return false;
@@ -86,6 +87,7 @@ pub fn kernels_available(device: &Device) -> bool {
             .properties()
             .atomic_type_usage(Type::atomic(ElemType::Float(FloatKind::F32)))
             .contains(AtomicUsage::Add),
+        DispatchDevice::Flex(_) => true,
         _ => false,
     }
 }
@@ -124,6 +126,8 @@ pub fn encode(
     );
     Tensor::from_dispatch(output)
 }
+
+mod flex;
 
 /// The kernels themselves, apart from burn's names (`Tensor` and `Int` mean cubecl's here).
 mod kernels {
@@ -580,8 +584,8 @@ mod tests {
     }
 
     #[test]
-    fn the_kernels_run_where_floats_add_atomically_and_nowhere_else() {
-        assert!(!kernels_available(&Device::flex()));
+    fn the_kernels_run_on_flex_and_where_floats_add_atomically() {
+        assert!(kernels_available(&Device::flex()));
         if let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash kernels on wgpu") {
             // Lavapipe (CI's driver) and the graphics cards' drivers all add floats atomically;
             // without it the kernels' tests below would pass without running a kernel.
@@ -593,11 +597,19 @@ mod tests {
     }
 
     #[test]
+    fn the_kernels_agree_with_the_tensor_op_encoding_forward_and_backward_on_flex() {
+        check_against_the_tensor_op_encoding(&Device::flex());
+    }
+
+    #[test]
     fn the_kernels_agree_with_the_tensor_op_encoding_forward_and_backward_on_wgpu() {
-        let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash kernels on wgpu") else {
-            return;
-        };
-        let result = compare(&device);
+        if let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash kernels on wgpu") {
+            check_against_the_tensor_op_encoding(&device);
+        }
+    }
+
+    fn check_against_the_tensor_op_encoding(device: &Device) {
+        let result = compare(device);
         let spec = spec();
         // Forward: the same corners and weights, summed in another order.
         let forward = max_abs_difference(&result.kernel, &result.reference);
@@ -632,10 +644,18 @@ mod tests {
     }
 
     #[test]
+    fn the_kernel_gradient_passes_a_finite_difference_check_on_flex() {
+        check_finite_differences(&Device::flex());
+    }
+
+    #[test]
     fn the_kernel_gradient_passes_a_finite_difference_check_on_wgpu() {
-        let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash kernels on wgpu") else {
-            return;
-        };
+        if let Some(device) = crate::priors::cnn::wgpu_device_for_test("hash kernels on wgpu") {
+            check_finite_differences(&device);
+        }
+    }
+
+    fn check_finite_differences(device: &Device) {
         let spec = spec();
         let n = 500;
         let (positions, table) = inputs(n, 3);
@@ -646,7 +666,7 @@ mod tests {
             .map(|_| rng.random_range(-1f32..1.0))
             .collect();
         let autodiff = device.clone().autodiff();
-        let levels = level_table(&spec, &device);
+        let levels = level_table(&spec, device);
         let loss = |table_values: Vec<f32>, device: &Device| -> (f32, Option<Vec<f32>>) {
             let points = transfer::upload(positions.clone(), [n, 3], device);
             let weights = transfer::upload(weights.clone(), [n, out_dim], device);
@@ -697,7 +717,7 @@ mod tests {
             plus[entry] += step;
             let mut minus = table.clone();
             minus[entry] -= step;
-            let numeric = (loss(plus, &device).0 - loss(minus, &device).0) / (2.0 * step);
+            let numeric = (loss(plus, device).0 - loss(minus, device).0) / (2.0 * step);
             assert!(
                 (numeric - grad[entry]).abs() <= 1e-3 * grad[entry].abs().max(1.0),
                 "entry {entry}: kernel gradient {} vs finite difference {numeric}",
