@@ -25,7 +25,7 @@
 use super::{hash_kernel, transfer};
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{relu, softplus};
+use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -528,6 +528,26 @@ pub fn tensor_op_encoding(
         .reshape([n, spec.levels * spec.features])
 }
 
+/// softplus_β(x) = ln(1 + e^(βx))/β, and x itself where βx > 20 (where the two agree to f32
+/// and e^(βx) would overflow soon after): burn's softplus, but with `ln(1 + ·)` where burn
+/// takes `ln_1p`, which on flex is a scalar libm call several times slower than `ln` (it was a
+/// sixth of a CPU iteration). Where e^(βx) < 2⁻²⁴ the sum rounds to 1 and the value reads 0
+/// instead of ≤ 6·10⁻⁸/β, far below anything the field resolves; the gradient there is still
+/// e^(βx)/(1 + e^(βx)), the sigmoid, as autodiff differentiates the expression, not its
+/// rounded value.
+fn softplus<const D: usize>(x: Tensor<D>, beta: f32) -> Tensor<D> {
+    const LINEAR_ABOVE: f32 = 20.0;
+    let scaled = x.clone().mul_scalar(beta);
+    let linear = scaled.clone().greater_elem(LINEAR_ABOVE);
+    scaled
+        .mask_fill(linear.clone(), LINEAR_ABOVE)
+        .exp()
+        .add_scalar(1.0)
+        .log()
+        .div_scalar(beta)
+        .mask_where(linear, x)
+}
+
 /// `[x, sin(2^k π x), cos(2^k π x)]` for k < `octaves`.
 fn fourier(x: Tensor<2>, octaves: usize) -> Tensor<2> {
     let mut parts = vec![x.clone()];
@@ -739,6 +759,37 @@ mod tests {
             .try_to_vec::<f32>()
             .unwrap();
         values
+    }
+
+    #[test]
+    fn softplus_is_burns_softplus_and_its_gradient_the_sigmoid() {
+        let device = Device::flex().autodiff();
+        let xs: Vec<f32> = (-400..=400).map(|i| i as f32 * 0.0025).collect();
+        let n = xs.len();
+        for beta in [1.0f32, 100.0] {
+            let x = transfer::upload(xs.clone(), [n], &device).require_grad();
+            let ours = softplus(x.clone(), beta);
+            let reference =
+                transfer::read_values(burn::tensor::activation::softplus(x.clone(), beta as f64))
+                    .unwrap();
+            let gradients = ours.clone().sum().backward();
+            let gradient = transfer::read_values(x.grad(&gradients).unwrap()).unwrap();
+            let ours = transfer::read_values(ours).unwrap();
+            for (k, &x) in xs.iter().enumerate() {
+                assert!(
+                    (ours[k] - reference[k]).abs() <= 1e-6 * (1.0 + reference[k].abs()),
+                    "β {beta}, x {x}: {} against burn's {}",
+                    ours[k],
+                    reference[k]
+                );
+                let sigmoid = 1.0 / (1.0 + (-beta * x).exp());
+                assert!(
+                    (gradient[k] - sigmoid).abs() < 1e-5,
+                    "β {beta}, x {x}: gradient {} against σ(βx) {sigmoid}",
+                    gradient[k]
+                );
+            }
+        }
     }
 
     #[test]
