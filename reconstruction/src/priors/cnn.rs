@@ -460,7 +460,9 @@ pub(crate) fn dropout_mask<const D: usize>(x: &Tensor<D>, keep: f64) -> Tensor<D
         &device,
     ))
     .map(|k| (u64::from(k[0].to_bits()) << 32) | u64::from(k[1].to_bits()))
-    .unwrap_or(0);
+    // Flex reading back its own host memory: a failure is a burn defect, and a silent fixed
+    // key would give every MC pass the same mask (and the prior a variance of zero).
+    .expect("flex reads back the two key draws from its own memory");
     let shape = x.dims();
     let mut values = vec![0.0f32; shape.iter().product()];
     fill_dropout_mask(&mut values, key, keep);
