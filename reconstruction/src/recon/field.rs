@@ -22,7 +22,7 @@
 //! in which the object fits the unit sphere; signed distances are in normalised units
 //! (multiply by `radius` for mm). Negative inside.
 
-use super::{hash_kernel, transfer};
+use super::{hash_kernel, softplus_kernel, transfer};
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
@@ -528,19 +528,28 @@ pub fn tensor_op_encoding(
         .reshape([n, spec.levels * spec.features])
 }
 
-/// softplus_β(x) = ln(1 + e^(βx))/β, and x itself where βx > 20 (where the two agree to f32
-/// and e^(βx) would overflow soon after): burn's softplus, but with `ln(1 + ·)` where burn
-/// takes `ln_1p`, which on flex is a scalar libm call several times slower than `ln` (it was a
-/// sixth of a CPU iteration). Where e^(βx) < 2⁻²⁴ the sum rounds to 1 and the value reads 0
-/// instead of ≤ 6·10⁻⁸/β, far below anything the field resolves; the gradient there is still
-/// e^(βx)/(1 + e^(βx)), the sigmoid, as autodiff differentiates the expression, not its
-/// rounded value.
+/// softplus_β(x) = ln(1 + e^(βx))/β, and x itself where βx > 20: the fused kernel where it
+/// runs ([`softplus_kernel::fused_available`]), else the tensor-op reference.
 fn softplus<const D: usize>(x: Tensor<D>, beta: f32) -> Tensor<D> {
-    const LINEAR_ABOVE: f32 = 20.0;
+    match softplus_kernel::fused_available(&x.device()) {
+        true => softplus_kernel::softplus(x, beta),
+        false => softplus_reference(x, beta),
+    }
+}
+
+/// softplus_β(x) in tensor ops, the reference the fused kernel is tested against: burn's
+/// softplus, but with `ln(1 + ·)` where burn takes `ln_1p`, which on flex is a scalar libm
+/// call several times slower than `ln`. x itself where βx > [`softplus_kernel::LINEAR_ABOVE`]
+/// (where the two agree to f32 and e^(βx) would overflow soon after). Where e^(βx) < 2⁻²⁴ the
+/// sum rounds to 1 and the value reads 0 instead of ≤ 6·10⁻⁸/β, far below anything the field
+/// resolves; the gradient there is still e^(βx)/(1 + e^(βx)), the sigmoid, as autodiff
+/// differentiates the expression, not its rounded value.
+pub fn softplus_reference<const D: usize>(x: Tensor<D>, beta: f32) -> Tensor<D> {
+    let linear_above = softplus_kernel::LINEAR_ABOVE;
     let scaled = x.clone().mul_scalar(beta);
-    let linear = scaled.clone().greater_elem(LINEAR_ABOVE);
+    let linear = scaled.clone().greater_elem(linear_above);
     scaled
-        .mask_fill(linear.clone(), LINEAR_ABOVE)
+        .mask_fill(linear.clone(), linear_above)
         .exp()
         .add_scalar(1.0)
         .log()
@@ -768,7 +777,7 @@ mod tests {
         let n = xs.len();
         for beta in [1.0f32, 100.0] {
             let x = transfer::upload(xs.clone(), [n], &device).require_grad();
-            let ours = softplus(x.clone(), beta);
+            let ours = softplus_reference(x.clone(), beta);
             let reference =
                 transfer::read_values(burn::tensor::activation::softplus(x.clone(), beta as f64))
                     .unwrap();

@@ -8,6 +8,8 @@
 //! - [`optimise`]: rays, sampling, rendering, the loss of eq. 6, Adam, checkpoints;
 //! - [`pipeline`]: the whole run as `rig reconstruct` does it;
 //! - [`prior_cache`]: the priors kept on disk, so a rerun does not recompute them;
+//! - [`hash_kernel`], [`softplus_kernel`]: the field's custom kernels (CubeCL, and host loops
+//!   on flex) with their hand-written backward passes;
 //! - [`transfer`]: the host↔device boundary, where bytes and sync points are counted.
 
 pub mod data;
@@ -19,4 +21,5 @@ pub mod optimise;
 pub mod pipeline;
 pub mod prior_cache;
 pub mod sampler;
+pub mod softplus_kernel;
 pub mod transfer;

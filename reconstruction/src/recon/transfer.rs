@@ -12,8 +12,10 @@
 //! would be sent.
 
 use burn::backend::DispatchDevice;
+use burn::backend::flex::FlexTensor;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::cell::Cell;
 
 /// Whether `device` is a graphics card (not a CPU backend or a software rasterizer such as
@@ -31,6 +33,23 @@ pub fn is_host_memory(device: &Device) -> bool {
         device.clone().inner().as_dispatch(),
         DispatchDevice::Flex(_)
     )
+}
+
+/// A flex float tensor's values, row-major: borrowed where flex holds them contiguously as
+/// `f32`, else converted. For the host-loop kernels on flex, which read the device's own
+/// memory; nothing crosses a bus, so nothing is counted.
+pub(crate) fn flex_floats(tensor: &FlexTensor) -> Cow<'_, [f32]> {
+    match tensor.as_slice::<f32>() {
+        Some(values) => Cow::Borrowed(values),
+        None => Cow::Owned(
+            tensor
+                .clone()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("a float tensor converts to f32"),
+        ),
+    }
 }
 
 /// Points per evaluation batch of the inference field on `device` (mesh grids, surface

@@ -13,11 +13,11 @@
 //!   any number of threads.
 
 use super::{HashGridOps, PRIME_Y, PRIME_Z};
+use crate::recon::transfer::flex_floats;
 use burn::backend::flex::{Flex, FlexTensor};
 use burn::backend::tensor::{FloatTensor, IntTensor};
 use burn::tensor::TensorData;
 use rayon::prelude::*;
-use std::borrow::Cow;
 
 /// A level of the grid as the kernels read it from the level table.
 #[derive(Debug, Clone, Copy)]
@@ -63,21 +63,6 @@ fn corners(point: &[f32], level: Level, level_index: u32, log2_table: u32) -> [(
     })
 }
 
-/// A float tensor's values, row-major: borrowed where flex holds them contiguously as `f32`.
-fn floats(tensor: &FlexTensor) -> Cow<'_, [f32]> {
-    match tensor.as_slice::<f32>() {
-        Some(values) => Cow::Borrowed(values),
-        None => Cow::Owned(
-            tensor
-                .clone()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .expect("a float tensor converts to f32"),
-        ),
-    }
-}
-
 /// The level table `[levels, 2]` (see [`super::level_table`]).
 fn levels_of(levels: &FlexTensor) -> Vec<Level> {
     let values = levels
@@ -108,7 +93,7 @@ impl HashGridOps for Flex {
         active_levels: u32,
     ) -> FloatTensor<Self> {
         let levels = levels_of(&levels);
-        let (points, table_values) = (floats(&points), floats(&table));
+        let (points, table_values) = (flex_floats(&points), flex_floats(&table));
         let channels = table.layout().shape()[1];
         let width = levels.len() * channels;
         let point_count = points.len() / 3;
@@ -143,7 +128,7 @@ impl HashGridOps for Flex {
         table_rows: usize,
     ) -> FloatTensor<Self> {
         let levels = levels_of(&levels);
-        let (points, output_grad) = (floats(&points), floats(&output_grad));
+        let (points, output_grad) = (flex_floats(&points), flex_floats(&output_grad));
         let point_count = points.len() / 3;
         let width = output_grad.len() / point_count.max(1);
         let channels = width / levels.len().max(1);
