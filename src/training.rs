@@ -47,7 +47,8 @@ impl Synthesizer {
     pub fn new(seed: u64) -> Self {
         Self {
             rng: StdRng::seed_from_u64(seed),
-            dome_sizes: vec![48, 72, 96],
+            // The rig's dome at its full 72–96 LEDs and at the subsets scans light (16–48).
+            dome_sizes: vec![16, 24, 32, 48, 72, 96],
         }
     }
 
@@ -105,10 +106,19 @@ impl Synthesizer {
             .collect()
     }
 
-    /// A normal facing the camera, uniform on the hemisphere up to 85° from the view axis
-    /// (which favours oblique normals over a sphere image's own distribution).
+    /// A normal facing the camera, up to 89° from the view axis (a silhouette's normals are
+    /// at 90°): half of them uniform on that cap, which favours oblique normals, and half as
+    /// an object's image has them (uniform over the projected disk, as a sphere's pixels),
+    /// which favours the front-facing normals whose highlights the lights reach.
     fn normal(&mut self) -> Vector3<f64> {
-        let cos = self.rng.random_range(85f64.to_radians().cos()..1.0);
+        let max_polar = 89f64.to_radians();
+        let cos = match self.rng.random_bool(0.5) {
+            true => self.rng.random_range(max_polar.cos()..1.0),
+            false => {
+                let sin = max_polar.sin() * self.rng.random_range(0.0f64..1.0).sqrt();
+                (1.0 - sin * sin).sqrt()
+            }
+        };
         let sin = (1.0 - cos * cos).sqrt();
         let phi = self.rng.random_range(0.0..std::f64::consts::TAU);
         Vector3::new(sin * phi.cos(), sin * phi.sin(), -cos)
@@ -325,7 +335,7 @@ mod tests {
     fn synthetic_pixels_follow_the_lambertian_model_when_plain() {
         let mut synthesizer = Synthesizer::new(3);
         let lights = synthesizer.light_set();
-        assert!((48..=120).contains(&lights.len()));
+        assert!((16..=120).contains(&lights.len()));
         assert!(
             lights
                 .iter()
@@ -353,6 +363,34 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn training_normals_reach_the_silhouette_and_favour_the_front_as_an_image_does() {
+        let mut synthesizer = Synthesizer::new(9);
+        let n = 20_000;
+        let polar: Vec<f64> = (0..n)
+            .map(|_| {
+                let normal = synthesizer.normal();
+                assert!(normal.z < 0.0 && (normal.norm() - 1.0).abs() < 1e-9);
+                (-normal.z).acos().to_degrees()
+            })
+            .collect();
+        assert!(polar.iter().all(|&p| p <= 89.0 + 1e-9));
+        assert!(
+            polar.iter().any(|&p| p > 87.0),
+            "no normal near the silhouette"
+        );
+        // Within 30° of the view axis: 13.6 % of a uniform cap to 89°, 25.0 % of an image's
+        // disk; half of each gives 19.3 %.
+        let front = polar.iter().filter(|&&p| p < 30.0).count() as f64 / n as f64;
+        let expected = 0.5 * (1.0 - 30f64.to_radians().cos()) / (1.0 - 89f64.to_radians().cos())
+            + 0.5 * (30f64.to_radians().sin() / 89f64.to_radians().sin()).powi(2);
+        let bound = 4.0 * (expected * (1.0 - expected) / n as f64).sqrt();
+        assert!(
+            (front - expected).abs() < bound,
+            "{front:.3} of the normals within 30°, expected {expected:.3}"
+        );
     }
 
     #[test]

@@ -8,7 +8,7 @@ use super::args::ComputeDeviceArg;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use reconstruction::priors::cnn::{
-    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, committed_weights_path,
+    CnnOptions, CnnPs, ComputeDevice, DEFAULT_TAU, STANDALONE_MC_SAMPLES, committed_weights_path,
 };
 use reconstruction::priors::output::{write_normal_npy, write_normal_png};
 use reconstruction::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
@@ -38,7 +38,7 @@ pub const VARIANCE_PNG_FULL_SCALE: f32 = 0.1;
 Examples:
   rig normals ../shared/data/diligent/ballPNG --method robust --out ball.png
   rig normals scans/demo/20261213T101500Z --view 3 --method ls --out v3.png --npy
-  rig normals ../shared/data/diligent/ballPNG --method cnn --mc-samples 10 --variance var.png")]
+  rig normals ../shared/data/diligent/ballPNG --method cnn --variance var.png")]
 pub struct NormalsArgs {
     /// A DiLiGenT object folder (NNN.png or filenames.txt, light_directions.txt,
     /// light_intensities.txt, mask.png) or a scan-store folder (then --view picks the view).
@@ -68,8 +68,10 @@ pub struct NormalsArgs {
     /// default τ = 0.03 is 19661), 0 where no normal was estimated.
     #[arg(long)]
     pub variance: Option<PathBuf>,
-    /// With --method cnn: Monte-Carlo dropout passes.
-    #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
+    /// With --method cnn: Monte-Carlo dropout passes, each with the lights turned by its own
+    /// angle (more than `rig reconstruct`'s 10: on the DiLiGenT ball 30 give 1.97° against
+    /// 2.53° at 10, in three times the time).
+    #[arg(long, default_value_t = STANDALONE_MC_SAMPLES)]
     pub mc_samples: usize,
     /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).
     #[arg(long, default_value_t = DEFAULT_TAU)]

@@ -14,16 +14,18 @@ use std::time::Instant;
 /// Arguments of `rig train-ps`.
 #[derive(Debug, Args)]
 #[command(after_help = "\
-The training data are made on the fly from the seed alone: random normals facing the camera,
-DiLiGenT-like light sets (72–96 lights within 35–60° of the view axis) and the rig's dome,
+The training data are made on the fly from the seed alone: random normals facing the camera
+(up to 89° from the view axis, half of them spread as an object's pixels have them),
+DiLiGenT-like light sets (72–96 lights within 35–60° of the view axis) and the rig's dome
+(16–96 LEDs: the full dome and the subsets a scan may light),
 Lambertian / GGX isotropic and anisotropic / metal / mixed BRDFs (the simulator's), cast
 shadows, inter-reflection, sensor noise and saturation. Weights are saved every --report-every
 steps, so an interrupted run leaves its latest checkpoint.
 
 Example (the committed models/cnn-ps.bin):
-  cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 4000 --batch 256 \
+  cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 24000 --batch 256 \
       --learning-rate 0.002 --weight-decay 0.00001 --device cpu
-  (1178 s on 2 shared CPU cores; models/cnn-ps.txt records the run)")]
+  (3221 s on 2 CPU cores, partly shared; models/cnn-ps.txt records the run)")]
 pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
     #[arg(long, default_value = reconstruction::priors::cnn::COMMITTED_WEIGHTS)]
@@ -31,8 +33,8 @@ pub struct TrainPsArgs {
     /// Seed of the initialisation and of the synthetic data (with --init, of the data only).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Optimiser steps.
-    #[arg(long, default_value_t = 4000)]
+    /// Optimiser steps (the committed weights' 24 000: validation was still falling at 4 000).
+    #[arg(long, default_value_t = 24_000)]
     pub steps: usize,
     /// Pixels per step.
     #[arg(long, default_value_t = 256)]

@@ -73,6 +73,44 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The learned prior at `rig normals`' defaults (the committed weights, 30 MC passes) on the
+/// only real object here: within the 2.0° and ahead of the robust fit.
+#[test]
+fn on_the_diligent_ball_the_cnn_at_its_defaults_is_within_two_degrees_and_beats_the_robust_fit() {
+    let ball = Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/diligent/ballPNG"
+    ));
+    if !ball.join("Normal_gt.mat").exists() {
+        eprintln!(
+            "skipped: {} is absent (the shared DiLiGenT data)",
+            ball.display()
+        );
+        return;
+    }
+    let dir = temp_dir("ball-cnn");
+    let error_of = |method: &str| {
+        let out = dir.join(format!("{method}.png"));
+        let (ok, stdout, stderr) = rig(&[
+            "normals",
+            ball.to_str().unwrap(),
+            "--method",
+            method,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(ok, "{stdout}{stderr}");
+        eprintln!("{method}: {stdout}");
+        mean_error(&stdout)
+    };
+    let (robust, cnn) = (error_of("robust"), error_of("cnn"));
+    assert!(
+        cnn <= 2.0 && cnn < robust,
+        "cnn {cnn:.2}° against robust {robust:.2}°"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 #[test]
 fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
     let dir = temp_dir("scan");

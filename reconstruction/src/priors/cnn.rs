@@ -44,8 +44,14 @@ pub const MAP_CELLS: usize = MAP_SIZE * MAP_SIZE;
 pub const DROPOUT: f64 = 0.2;
 /// Default confidence threshold on the L1 norm of the normal's variance (the paper's τ_ps).
 pub const DEFAULT_TAU: f32 = 0.03;
-/// Default number of Monte-Carlo dropout passes.
+/// Default number of Monte-Carlo dropout passes in a reconstruction, where the prior is one
+/// term of several and its time counts (a tenth of the paper's 100).
 pub const DEFAULT_MC_SAMPLES: usize = 10;
+/// Default number of passes of a standalone estimate (`rig normals`), where the normals are
+/// the product. Each pass also turns the lights by its own angle, so more passes average the
+/// map's grid out more finely: on the DiLiGenT ball 10 passes give 2.53° mean error, 30 give
+/// 1.97°, at three times the time.
+pub const STANDALONE_MC_SAMPLES: usize = 30;
 /// The committed weights, relative to the workspace root (beside this crate).
 pub const COMMITTED_WEIGHTS: &str = "models/cnn-ps.bin";
 
@@ -644,7 +650,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            steps: 4000,
+            steps: 24_000,
             batch: 256,
             seed: 1,
             learning_rate: 2e-3,
