@@ -18,7 +18,9 @@ use reconstruction::priors::cnn::{ComputeDevice, vulkan_driver_present};
 use reconstruction::recon::field::{Architecture, HashGridSpec, gather_rows, tensor_op_encoding};
 use reconstruction::recon::hash_kernel;
 use reconstruction::recon::transfer;
-use std::time::Instant;
+
+mod common;
+use common::mean_forward_backward_seconds;
 
 const ROWS: usize = 14 << 16;
 const FEATURES: usize = 2;
@@ -33,22 +35,10 @@ fn time_backward(device: &Device, use_gather: bool) -> f64 {
         .collect();
     let table: Tensor<2> = Tensor::zeros([ROWS, FEATURES], &autodiff).require_grad();
     let index = transfer::upload_ints(indices, [LOOKUPS], &autodiff);
-    let mut total = 0.0;
-    for repeat in 0..=REPEATS {
-        let started = Instant::now();
-        let picked = match use_gather {
-            true => gather_rows(table.clone(), index.clone()),
-            false => table.clone().select(0, index.clone()),
-        };
-        let gradients = picked.sum().backward();
-        let gradient = table.grad(&gradients).expect("the table has a gradient");
-        // One readback waits for the queued work.
-        let _ = transfer::read_scalar(gradient.sum());
-        if repeat > 0 {
-            total += started.elapsed().as_secs_f64();
-        }
-    }
-    total / REPEATS as f64
+    mean_forward_backward_seconds(REPEATS, &table, || match use_gather {
+        true => gather_rows(table.clone(), index.clone()),
+        false => table.clone().select(0, index.clone()),
+    })
 }
 
 const ENCODED_POINTS: usize = 1 << 16;
@@ -64,34 +54,23 @@ fn time_encoding(device: &Device, spec: &HashGridSpec, use_kernels: bool, by_gat
     let points = transfer::upload(positions, [ENCODED_POINTS, 3], &autodiff);
     let table: Tensor<2> = Tensor::zeros([rows, spec.features], &autodiff).require_grad();
     let levels = hash_kernel::level_table(spec, &autodiff);
-    let mut total = 0.0;
-    for repeat in 0..=REPEATS {
-        let started = Instant::now();
-        let encoding = match use_kernels {
-            true => hash_kernel::encode(
-                points.clone(),
-                table.clone(),
-                levels.clone(),
-                spec,
-                spec.levels,
-            ),
-            false => tensor_op_encoding(
-                points.clone(),
-                table.clone(),
-                spec,
-                spec.levels,
-                by_gather,
-                &autodiff,
-            ),
-        };
-        let gradients = encoding.sum().backward();
-        let gradient = table.grad(&gradients).expect("the table has a gradient");
-        let _ = transfer::read_scalar(gradient.sum());
-        if repeat > 0 {
-            total += started.elapsed().as_secs_f64();
-        }
-    }
-    total / REPEATS as f64
+    mean_forward_backward_seconds(REPEATS, &table, || match use_kernels {
+        true => hash_kernel::encode(
+            points.clone(),
+            table.clone(),
+            levels.clone(),
+            spec,
+            spec.levels,
+        ),
+        false => tensor_op_encoding(
+            points.clone(),
+            table.clone(),
+            spec,
+            spec.levels,
+            by_gather,
+            &autodiff,
+        ),
+    })
 }
 
 fn main() {

@@ -11,8 +11,10 @@
 use burn::tensor::{Device, Distribution, Tensor};
 use reconstruction::priors::cnn::{ComputeDevice, vulkan_driver_present};
 use reconstruction::recon::field::softplus_reference;
-use reconstruction::recon::{softplus_kernel, transfer};
-use std::time::Instant;
+use reconstruction::recon::softplus_kernel;
+
+mod common;
+use common::mean_forward_backward_seconds;
 
 const ROWS: usize = 1 << 18;
 const WIDTH: usize = 64;
@@ -25,22 +27,10 @@ fn time(device: &Device, fused: bool) -> f64 {
     // Pre-activations of the scale a hidden layer gives: βx spans both branches.
     let x: Tensor<2> =
         Tensor::random([ROWS, WIDTH], Distribution::Normal(0.0, 0.1), &autodiff).require_grad();
-    let mut total = 0.0;
-    for repeat in 0..=REPEATS {
-        let started = Instant::now();
-        let y = match fused {
-            true => softplus_kernel::softplus(x.clone(), BETA),
-            false => softplus_reference(x.clone(), BETA),
-        };
-        let gradients = y.sum().backward();
-        let gradient = x.grad(&gradients).expect("x has a gradient");
-        // One readback waits for the queued work.
-        let _ = transfer::read_scalar(gradient.sum());
-        if repeat > 0 {
-            total += started.elapsed().as_secs_f64();
-        }
-    }
-    total / REPEATS as f64
+    mean_forward_backward_seconds(REPEATS, &x, || match fused {
+        true => softplus_kernel::softplus(x.clone(), BETA),
+        false => softplus_reference(x.clone(), BETA),
+    })
 }
 
 fn main() {

@@ -37,8 +37,8 @@ fn render_scan(scan: &Path, options: &str) {
     assert!(ok, "{stdout}{stderr}");
 }
 
-#[test]
-fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_literature() {
+/// The shared DiLiGenT ball, or `None` (saying so) where `../shared` is absent.
+fn diligent_ball() -> Option<&'static Path> {
     let ball = Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../shared/data/diligent/ballPNG"
@@ -48,25 +48,39 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
             "skipped: {} is absent (the shared DiLiGenT data)",
             ball.display()
         );
+        return None;
+    }
+    Some(ball)
+}
+
+/// The mean error `rig normals BALL --method METHOD` prints at its defaults, the normal map
+/// written into `dir`.
+fn ball_error(ball: &Path, dir: &Path, method: &str) -> f64 {
+    let out = dir.join(format!("{method}.png"));
+    let (ok, stdout, stderr) = rig(&[
+        "normals",
+        ball.to_str().unwrap(),
+        "--method",
+        method,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{stdout}{stderr}");
+    assert!(out.exists());
+    eprintln!("{method}: {stdout}");
+    mean_error(&stdout)
+}
+
+#[test]
+fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_literature() {
+    let Some(ball) = diligent_ball() else {
         return;
-    }
+    };
     let dir = temp_dir("ball");
-    let mut errors = Vec::new();
-    for method in ["ls", "robust"] {
-        let out = dir.join(format!("{method}.png"));
-        let (ok, stdout, stderr) = rig(&[
-            "normals",
-            ball.to_str().unwrap(),
-            "--method",
-            method,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(ok, "{stdout}{stderr}");
-        assert!(out.exists());
-        errors.push(mean_error(&stdout));
-        eprintln!("{method}: {stdout}");
-    }
+    let errors: Vec<f64> = ["ls", "robust"]
+        .iter()
+        .map(|method| ball_error(ball, &dir, method))
+        .collect();
     // Published least squares on this object: about 4.1°.
     assert!((3.0..5.0).contains(&errors[0]), "least squares {errors:?}");
     assert!(errors[1] < errors[0] * 0.7, "robust {errors:?}");
@@ -77,33 +91,14 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
 /// only real object here: within the 2.0° and ahead of the robust fit.
 #[test]
 fn on_the_diligent_ball_the_cnn_at_its_defaults_is_within_two_degrees_and_beats_the_robust_fit() {
-    let ball = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/diligent/ballPNG"
-    ));
-    if !ball.join("Normal_gt.mat").exists() {
-        eprintln!(
-            "skipped: {} is absent (the shared DiLiGenT data)",
-            ball.display()
-        );
+    let Some(ball) = diligent_ball() else {
         return;
-    }
-    let dir = temp_dir("ball-cnn");
-    let error_of = |method: &str| {
-        let out = dir.join(format!("{method}.png"));
-        let (ok, stdout, stderr) = rig(&[
-            "normals",
-            ball.to_str().unwrap(),
-            "--method",
-            method,
-            "--out",
-            out.to_str().unwrap(),
-        ]);
-        assert!(ok, "{stdout}{stderr}");
-        eprintln!("{method}: {stdout}");
-        mean_error(&stdout)
     };
-    let (robust, cnn) = (error_of("robust"), error_of("cnn"));
+    let dir = temp_dir("ball-cnn");
+    let (robust, cnn) = (
+        ball_error(ball, &dir, "robust"),
+        ball_error(ball, &dir, "cnn"),
+    );
     assert!(
         cnn <= 2.0 && cnn < robust,
         "cnn {cnn:.2}° against robust {robust:.2}°"
