@@ -2,11 +2,11 @@
 //! its backend-extension glue (`#[backend_extension]`) like the hash encoding's kernels.
 //!
 //! Why: the SDF network applies softplus(β = 100) after each of its hidden layers to every
-//! tap of every sample. In tensor ops ([`super::field`]'s reference) that is seven passes over
+//! tap of every sample. In tensor ops ([`super::field`]'s reference) that is eight passes over
 //! the activations (scale, compare, clamp, exp, add, log, divide, select), each allocating its
-//! result, and autodiff records and replays a backward step for each. A profile of the reduced
-//! scan's CPU iteration put a fifth of the samples under it, most of them in allocation, page
-//! faults and the passes themselves, not in the `exp` and `log`. Here one pass computes
+//! result, and autodiff records and replays a backward step for each. A profile of the fast
+//! configuration's CPU iteration put 18.9 % of the samples under it, most in its `exp` and
+//! `log` passes, each a trip through memory with an allocation of its own. Here one pass computes
 //! softplus_β(x) = ln(1 + e^(βx))/β (x itself where βx > 20), and the backward pass one more
 //! for the output gradient times σ(βx), from the saved input.
 //!
