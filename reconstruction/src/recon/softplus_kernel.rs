@@ -61,9 +61,13 @@ pub trait SoftplusOps: burn::backend::Backend {
 }
 
 /// Whether the fused softplus runs on `device`: flex or a cubecl device, unless
-/// [`FUSED_SOFTPLUS_VAR`] is `0`.
+/// [`FUSED_SOFTPLUS_VAR`] was `0` when the process first asked.
 pub fn fused_available(device: &Device) -> bool {
-    if std::env::var(FUSED_SOFTPLUS_VAR).is_ok_and(|value| value.trim() == "0") {
+    // Asked at every hidden layer of every forward pass: the environment is read once.
+    static TURNED_OFF: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let turned_off = *TURNED_OFF
+        .get_or_init(|| std::env::var(FUSED_SOFTPLUS_VAR).is_ok_and(|value| value.trim() == "0"));
+    if turned_off {
         return false;
     }
     matches!(
