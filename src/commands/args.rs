@@ -11,7 +11,9 @@ use crate::scan::{
 use crate::store::check_name;
 use anyhow::{Result, bail};
 use clap::{Args, ValueEnum};
-use reconstruction::priors::cnn::{ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU};
+use reconstruction::priors::cnn::{
+    ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_ROTATIONS, DEFAULT_TAU,
+};
 use reconstruction::priors::mvs::{MvsDevice, MvsImage, MvsOptions};
 use reconstruction::recon::data::PsPrior;
 use reconstruction::recon::pipeline::FieldConfig;
@@ -234,7 +236,8 @@ pub struct ReconstructArgs {
     /// the ablation flags (`--no-*-loss`, `--no-uncertainty`) combine with it.
     #[arg(long, conflicts_with_all = [
         "config", "learning_rate", "rays", "views_per_batch", "single_light",
-        "mask_outside_only", "lambda_mask", "mc_samples", "inside_ray_share", "final_beta",
+        "mask_outside_only", "lambda_mask", "mc_samples", "rotations", "inside_ray_share",
+        "final_beta",
     ])]
     pub paper: bool,
     /// A scan-store folder, or a DiLiGenT-MV object folder (Calib_Results.mat, view_01/ …).
@@ -283,9 +286,13 @@ pub struct ReconstructArgs {
     /// Normal prior.
     #[arg(long, value_enum, default_value_t = PsPriorArg::Cnn)]
     pub ps: PsPriorArg,
-    /// MC-dropout passes of the CNN prior.
+    /// MC-dropout passes of the CNN prior: their spread is its uncertainty.
     #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
+    /// Passes of the CNN prior without dropout, the lights turned by evenly spread angles:
+    /// their mean is its normal (0: the MC-dropout passes' mean, as in the paper).
+    #[arg(long, default_value_t = DEFAULT_ROTATIONS)]
+    pub rotations: usize,
     /// τ_ps: a normal is confident where its variance's L1 norm is below this.
     #[arg(long, default_value_t = DEFAULT_TAU)]
     pub tau_ps: f32,

@@ -8,7 +8,8 @@ use super::args::ComputeDeviceArg;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use reconstruction::priors::cnn::{
-    CnnOptions, CnnPs, ComputeDevice, DEFAULT_TAU, STANDALONE_MC_SAMPLES, committed_weights_path,
+    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, STANDALONE_ROTATIONS,
+    committed_weights_path,
 };
 use reconstruction::priors::output::{write_normal_npy, write_normal_png};
 use reconstruction::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
@@ -24,8 +25,9 @@ pub enum Method {
     /// Least squares on the observations the Lambertian model explains: shadows and
     /// highlights rejected per pixel.
     Robust,
-    /// The learned prior (CNN-PS on 32×32 observation maps) with Monte-Carlo dropout:
-    /// the mean normal of --mc-samples passes, and their variance.
+    /// The learned prior (CNN-PS on 32×32 observation maps): the mean normal of --rotations
+    /// passes with the lights turned, and the variance of --mc-samples Monte-Carlo dropout
+    /// passes.
     Cnn,
 }
 
@@ -69,10 +71,14 @@ pub struct NormalsArgs {
     #[arg(long)]
     pub variance: Option<PathBuf>,
     /// With --method cnn: Monte-Carlo dropout passes, each with the lights turned by its own
-    /// angle (more than `rig reconstruct`'s 10: on the DiLiGenT ball 30 give 1.97° against
-    /// 2.53° at 10, in three times the time).
-    #[arg(long, default_value_t = STANDALONE_MC_SAMPLES)]
+    /// angle; their spread is the uncertainty (--variance, τ).
+    #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
+    /// With --method cnn: passes of the network without dropout, the lights turned by evenly
+    /// spread angles; their mean is the normal (on the DiLiGenT ball 30 give 1.62° mean error,
+    /// 10 give 1.78°; each pass costs as much as a Monte-Carlo one).
+    #[arg(long, default_value_t = STANDALONE_ROTATIONS)]
+    pub rotations: usize,
     /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).
     #[arg(long, default_value_t = DEFAULT_TAU)]
     pub tau: f32,
@@ -86,9 +92,9 @@ pub struct NormalsArgs {
     /// With --method cnn: seed of the dropout masks.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// With --method cnn: keep the lights fixed in every pass (by default each pass turns them
-    /// about the view axis by its own angle, test-time rotation augmentation).
-    #[arg(long)]
+    /// With --method cnn: no test-time rotation, as in the paper: the lights stay fixed in
+    /// every pass and the normal is the Monte-Carlo passes' mean (no rotation passes).
+    #[arg(long, conflicts_with = "rotations")]
     pub no_rotation: bool,
 }
 
@@ -127,6 +133,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 tau: args.tau,
                 seed: args.seed,
                 rotate_passes: !args.no_rotation,
+                rotations: if args.no_rotation { 0 } else { args.rotations },
                 ..CnnOptions::default()
             };
             let estimate = cnn

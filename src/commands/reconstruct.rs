@@ -326,6 +326,7 @@ pub fn options_from_args(
                 mc_samples: if paper { 100 } else { args.mc_samples },
                 tau: args.tau_ps,
                 rotate_passes: !paper,
+                rotations: if paper { 0 } else { args.rotations },
                 ..CnnOptions::default()
             },
             compute,
@@ -388,6 +389,7 @@ mod tests {
             );
             assert_eq!(optimise.final_beta, 0.0, "β as learned");
             assert_eq!(options.priors.cnn.mc_samples, 100);
+            assert_eq!(options.priors.cnn.rotations, 0);
             assert!(!options.priors.cnn.rotate_passes);
             assert_eq!(options.priors.mvs_image, MvsImage::Median);
         }
@@ -404,6 +406,7 @@ mod tests {
         );
         for conflicting in [
             &["--paper", "--mc-samples", "10"][..],
+            &["--paper", "--rotations", "10"],
             &["--paper", "--config", "fast"],
             &["--paper", "--lambda-mask", "0.5"],
             &["--paper", "--rays", "64"],
@@ -422,5 +425,9 @@ mod tests {
         assert!(options.optimise.mask_inside);
         assert_eq!(options.priors.mvs_image, MvsImage::Albedo);
         assert!(options.priors.cnn.rotate_passes);
+        assert_eq!(
+            options.priors.cnn.rotations,
+            reconstruction::priors::cnn::DEFAULT_ROTATIONS
+        );
     }
 }

@@ -138,9 +138,6 @@ fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The learned prior's uncertainty on a rendered scan view: higher on the pixels that are hard
-/// for photometric stereo by the ground truth (many lights in attached shadow, or a light's
-/// mirror direction near the view direction on the glossy material) than on the rest.
 /// The committed CNN-PS weights on the CPU, or `None` (saying so) where they are absent.
 fn committed_cnn() -> Option<reconstruction::priors::cnn::CnnPs> {
     use reconstruction::priors::cnn::{CnnPs, ComputeDevice, committed_weights_path};
@@ -155,6 +152,9 @@ fn committed_cnn() -> Option<reconstruction::priors::cnn::CnnPs> {
     Some(CnnPs::load(&weights, ComputeDevice::Cpu).unwrap())
 }
 
+/// The learned prior's uncertainty on a rendered scan view: higher on the pixels that are hard
+/// for photometric stereo by the ground truth (many lights in attached shadow, or a light's
+/// mirror direction near the view direction on the glossy material) than on the rest.
 #[test]
 fn on_a_glossy_simulator_scan_the_cnn_is_less_certain_where_the_truth_is_harder() {
     use nalgebra::{Point2, Vector3};
@@ -287,7 +287,9 @@ fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
 
 /// What eq. 6 relies on: the pixels the learned prior marks confident at the paper's τ_ps are
 /// the accurate ones. On rendered views of the demo object (diffuse, glossy and anisotropic,
-/// near LEDs), the confident pixels' mean error is at most half the others'.
+/// near LEDs), the confident pixels' mean error is at most half the others': on each material
+/// whose view has enough unconfident pixels to say (a diffuse view may have almost none), and
+/// over all three views' pixels together.
 #[test]
 fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_rendered_views() {
     use reconstruction::priors::cnn::CnnOptions;
@@ -297,6 +299,10 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
         return;
     };
     let dir = temp_dir("cnn-confidence");
+    // Over every view: the confident pixels' normals and the others', each beside its truth.
+    type NormalsAndTruth = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+    let mut pooled: [NormalsAndTruth; 2] = Default::default();
+    let mut materials_judged = 0;
     for material in ["diffuse", "glossy", "anisotropic"] {
         let scan = dir.join(material);
         render_scan(
@@ -315,15 +321,69 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
                 })
                 .collect()
         };
+        for (set, confident) in pooled.iter_mut().zip([true, false]) {
+            set.0.extend(only(confident));
+            set.1.extend(&truth);
+        }
         let confident = angular_error(&only(true), &truth);
         let others = angular_error(&only(false), &truth);
         let ratio = confident.mean_deg / others.mean_deg;
         eprintln!("{material}: confident {confident:?}, the others {others:?} (ratio {ratio:.2})");
-        assert!(
-            confident.pixels > 1000 && others.pixels >= 5,
-            "{material}: {confident:?}, {others:?}"
+        assert!(confident.pixels > 1000, "{material}: {confident:?}");
+        if others.pixels >= 5 {
+            assert!(ratio <= 0.5, "{material}: ratio {ratio:.2}");
+            materials_judged += 1;
+        }
+    }
+    let [confident, others] = pooled.map(|(normals, truth)| angular_error(&normals, &truth));
+    let ratio = confident.mean_deg / others.mean_deg;
+    eprintln!("all views: confident {confident:?}, the others {others:?} (ratio {ratio:.2})");
+    assert!(others.pixels >= 20, "{others:?}");
+    assert!(ratio <= 0.5, "all views: ratio {ratio:.2}");
+    assert!(
+        materials_judged >= 2,
+        "too few unconfident pixels to judge the materials"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// The learned prior against the robust fit on rendered views under the rig's full dome of 96
+/// near LEDs: the CNN's normals (the mean of 10 rotation passes) are the more accurate on every
+/// simulated material, the brushed metal without a diffuse part included. (Under a sparse 24
+/// the robust fit still wins on the diffuse material, where its model is exact: see the
+/// README.)
+#[test]
+fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material() {
+    use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS};
+    use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
+    use reconstruction::priors::preprocess::PsStack;
+    let Some(cnn) = committed_cnn() else {
+        return;
+    };
+    let dir = temp_dir("cnn-against-robust");
+    // Only the normals are compared: one Monte-Carlo pass, as the variance is not needed.
+    let options = CnnOptions {
+        mc_samples: 1,
+        rotations: DEFAULT_ROTATIONS,
+        ..CnnOptions::default()
+    };
+    for material in ["diffuse", "glossy", "anisotropic", "brushed-metal"] {
+        let scan = dir.join(material);
+        render_scan(
+            &scan,
+            &format!("--views 1 --lights 96 --width 160 --height 128 --material {material}"),
         );
-        assert!(ratio <= 0.5, "{material}: ratio {ratio:.2}");
+        let stack = PsStack::from_scan_view(&scan, 0).unwrap();
+        let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+        let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+        let learned = angular_error(&cnn.estimate(&stack, &options).unwrap().map.normals, &truth);
+        let fitted = angular_error(&robust(&stack, &RobustOptions::default()).normals, &truth);
+        eprintln!("{material}: cnn {learned:?}, robust {fitted:?}");
+        assert!(learned.pixels > 6000, "{material}: {learned:?}");
+        assert!(
+            learned.mean_deg < fitted.mean_deg,
+            "{material}: cnn {learned:?}, robust {fitted:?}"
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }

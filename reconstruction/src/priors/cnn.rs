@@ -5,8 +5,10 @@
 //! - [`CnnPsNet`]: the network (three strided 3×3 convolutions, a dense layer, dropout with
 //!   p = 0.2 after every layer) mapping an observation map to a unit normal.
 //! - [`CnnPs`]: inference on a [`PsStack`] — N forward passes with dropout left on, giving the
-//!   mean normal, the per-pixel variance (L1 norm of the per-component variances) and the mask
-//!   of confident pixels (variance under τ).
+//!   per-pixel variance (L1 norm of the per-component variances) and the mask of confident
+//!   pixels (variance under τ), and R passes without dropout, the lights turned about the view
+//!   axis by evenly spread angles, whose mean is the normal (with R = 0, the dropout passes'
+//!   mean is, as in the paper).
 //! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
 //!   synthetic data themselves (random normals, light sets and the simulator's analytic BRDFs,
 //!   with cast shadows, inter-reflection, sensor noise and saturation) are made outside this
@@ -44,14 +46,19 @@ pub const MAP_CELLS: usize = MAP_SIZE * MAP_SIZE;
 pub const DROPOUT: f64 = 0.2;
 /// Default confidence threshold on the L1 norm of the normal's variance (the paper's τ_ps).
 pub const DEFAULT_TAU: f32 = 0.03;
-/// Default number of Monte-Carlo dropout passes in a reconstruction, where the prior is one
-/// term of several and its time counts (a tenth of the paper's 100).
+/// Default number of Monte-Carlo dropout passes, whose spread is the prior's uncertainty (a
+/// tenth of the paper's 100: the prior is one term of several and its time counts).
 pub const DEFAULT_MC_SAMPLES: usize = 10;
-/// Default number of passes of a standalone estimate (`rig normals`), where the normals are
-/// the product. Each pass also turns the lights by its own angle, so more passes average the
-/// map's grid out more finely: on the DiLiGenT ball 10 passes give 2.53° mean error, 30 give
-/// 1.97°, at three times the time.
-pub const STANDALONE_MC_SAMPLES: usize = 30;
+/// Default number of rotation passes in a reconstruction ([`CnnOptions::rotations`]). The
+/// normal is their mean rather than the dropout passes': the network without dropout is the
+/// one training fitted (dropout's mean response is only near it), and its passes differ only
+/// in where the map's grid cuts the light set, which their mean averages out. On the DiLiGenT
+/// ball 10 rotation passes give 1.78° mean error where the mean of 10 dropout passes gives
+/// 2.53°.
+pub const DEFAULT_ROTATIONS: usize = 10;
+/// Default number of rotation passes of a standalone estimate (`rig normals`), where the
+/// normals are the product: on the DiLiGenT ball 30 give 1.62°.
+pub const STANDALONE_ROTATIONS: usize = 30;
 /// The committed weights, relative to the workspace root (beside this crate).
 pub const COMMITTED_WEIGHTS: &str = "models/cnn-ps.bin";
 
@@ -260,9 +267,13 @@ pub struct CnnOptions {
     pub batch: usize,
     /// Seed of the dropout masks, so a run is repeatable.
     pub seed: u64,
-    /// Turn the lights about the view axis by a different angle in each pass (and the normal
-    /// back): test-time rotation augmentation on top of the dropout.
+    /// Turn the lights about the view axis by a different angle in each Monte-Carlo pass (and
+    /// the normal back): test-time rotation augmentation on top of the dropout.
     pub rotate_passes: bool,
+    /// Passes of the network without dropout, the lights turned by evenly spread angles, whose
+    /// mean is the normal; the Monte-Carlo passes then give only the variance. 0: the normal is
+    /// the Monte-Carlo passes' mean, as in the paper. See [`DEFAULT_ROTATIONS`].
+    pub rotations: usize,
 }
 
 impl Default for CnnOptions {
@@ -273,6 +284,7 @@ impl Default for CnnOptions {
             batch: 4096,
             seed: 0,
             rotate_passes: true,
+            rotations: DEFAULT_ROTATIONS,
         }
     }
 }
@@ -337,27 +349,29 @@ impl CnnPs {
         let mut variance = vec![0.0f32; n];
         let mut confident = vec![false; n];
         self.device.seed(options.seed);
-        let passes = options.mc_samples;
+        let spread = |passes: usize| -> Vec<f32> {
+            (0..passes)
+                .map(|pass| std::f32::consts::TAU * pass as f32 / passes as f32)
+                .collect()
+        };
         // Each pass sees the lights turned about the view axis by its own angle and its normal
         // is turned back: the passes then also average out where the map's grid happens to cut
         // the light set.
-        let angles: Vec<f32> = (0..passes)
-            .map(|pass| match options.rotate_passes {
-                true => std::f32::consts::TAU * pass as f32 / passes as f32,
-                false => 0.0,
-            })
-            .collect();
-        // All passes of a chunk go through the network at once: `batch` maps a forward.
+        let mc_angles = match options.rotate_passes {
+            true => spread(options.mc_samples),
+            false => vec![0.0; options.mc_samples],
+        };
+        let rotation_angles = spread(options.rotations);
+        let passes = mc_angles.len() + rotation_angles.len();
+        // All passes of a chunk go through the network at once: `batch` maps a forward (in two
+        // calls where there are rotation passes, which run without dropout).
         let chunk_pixels = (options.batch / passes).max(1);
         for chunk in pixels.chunks(chunk_pixels) {
             let b = chunk.len();
             let inputs = MapInputs::of(stack, chunk);
             let lit = inputs.lit.clone();
             let on_device = inputs.upload(&self.device);
-            let maps: Vec<Tensor<4>> = angles.iter().map(|&angle| on_device.maps(angle)).collect();
-            let out = self.net.forward(Tensor::cat(maps, 0), passes > 1);
-            // Each pass's normal turned back by its angle, then from the pixel's viewing frame
-            // into the camera's; summed over the passes on the device.
+            // Per pixel, the matrix from its viewing frame into the camera's.
             let frames = crate::recon::transfer::upload(
                 chunk
                     .iter()
@@ -371,60 +385,80 @@ impl CnnPs {
                 [b, 3, 3],
                 &self.device,
             );
-            let mut sum: Option<Tensor<2>> = None;
-            let mut sum_sq: Option<Tensor<2>> = None;
-            for (pass, &angle) in angles.iter().enumerate() {
-                let (sin, cos) = angle.sin_cos();
-                let v = out.clone().slice([pass * b..(pass + 1) * b, 0..3]);
-                let component = |c: usize| v.clone().slice([0..b, c..c + 1]);
-                let in_view_frame = Tensor::cat(
-                    vec![
-                        component(0).mul_scalar(cos) + component(1).mul_scalar(sin),
-                        component(1).mul_scalar(cos) - component(0).mul_scalar(sin),
-                        component(2),
-                    ],
-                    1,
-                );
-                let turned: Tensor<2> = (frames.clone()
-                    * in_view_frame.reshape([b, 1, 3]).expand([b, 3, 3]))
-                .sum_dim(2)
-                .reshape([b, 3]);
-                let squared = turned.clone().powi_scalar(2);
-                sum = Some(sum.map_or(turned.clone(), |s| s + turned));
-                sum_sq = Some(sum_sq.map_or(squared.clone(), |s| s + squared));
-            }
-            let (Some(sum), Some(sum_sq)) = (sum, sum_sq) else {
-                bail!("the number of Monte-Carlo passes must be at least 1");
+            // The passes at `angles` (with dropout or not), each normal turned back by its
+            // angle and into the camera frame: their sum and sum of squares, on the device.
+            let passes_summed = |angles: &[f32], dropout: bool| -> (Tensor<2>, Tensor<2>) {
+                let maps: Vec<Tensor<4>> =
+                    angles.iter().map(|&angle| on_device.maps(angle)).collect();
+                let out = self.net.forward(Tensor::cat(maps, 0), dropout);
+                let mut sum = Tensor::<2>::zeros([b, 3], &self.device);
+                let mut sum_sq = Tensor::<2>::zeros([b, 3], &self.device);
+                for (pass, &angle) in angles.iter().enumerate() {
+                    let (sin, cos) = angle.sin_cos();
+                    let v = out.clone().slice([pass * b..(pass + 1) * b, 0..3]);
+                    let component = |c: usize| v.clone().slice([0..b, c..c + 1]);
+                    let in_view_frame = Tensor::cat(
+                        vec![
+                            component(0).mul_scalar(cos) + component(1).mul_scalar(sin),
+                            component(1).mul_scalar(cos) - component(0).mul_scalar(sin),
+                            component(2),
+                        ],
+                        1,
+                    );
+                    let turned: Tensor<2> = (frames.clone()
+                        * in_view_frame.reshape([b, 1, 3]).expand([b, 3, 3]))
+                    .sum_dim(2)
+                    .reshape([b, 3]);
+                    sum_sq = sum_sq + turned.clone().powi_scalar(2);
+                    sum = sum + turned;
+                }
+                (sum, sum_sq)
             };
+            // One pass is the network as trained to be used, without dropout; more are the
+            // Monte-Carlo passes.
+            let (mc_sum, mc_sum_sq) = passes_summed(&mc_angles, mc_angles.len() > 1);
+            let mut summed = vec![mc_sum, mc_sum_sq];
+            if !rotation_angles.is_empty() {
+                summed.push(passes_summed(&rotation_angles, false).0);
+            }
             // The chunk's one readback: the sums over the passes, not every pass's output.
-            let sums = crate::recon::transfer::read_values(Tensor::cat(vec![sum, sum_sq], 1))
+            let columns = 3 * summed.len();
+            let sums = crate::recon::transfer::read_values(Tensor::cat(summed, 1))
                 .context("reading the network's output")?;
-            let sum: Vec<[f64; 3]> = sums
-                .chunks_exact(6)
-                .map(|r| [r[0] as f64, r[1] as f64, r[2] as f64])
-                .collect();
-            let sum_sq: Vec<[f64; 3]> = sums
-                .chunks_exact(6)
-                .map(|r| [r[3] as f64, r[4] as f64, r[5] as f64])
-                .collect();
-            let passes = passes as f64;
+            let mc_passes = mc_angles.len() as f64;
             for (k, &i) in chunk.iter().enumerate() {
                 if !lit[k] {
                     continue;
                 }
-                let mean = Vector3::from(sum[k].map(|s| s / passes));
+                let row = &sums[k * columns..(k + 1) * columns];
+                let mc_sum = Vector3::new(row[0] as f64, row[1] as f64, row[2] as f64);
+                let mc_sum_sq = Vector3::new(row[3] as f64, row[4] as f64, row[5] as f64);
+                let mean = match rotation_angles.is_empty() {
+                    true => mc_sum,
+                    false => Vector3::new(row[6] as f64, row[7] as f64, row[8] as f64),
+                };
                 if mean.norm() < 1e-9 {
                     continue;
                 }
                 let var: f64 = (0..3)
-                    .map(|c| (sum_sq[k][c] / passes - (sum[k][c] / passes).powi(2)).max(0.0))
+                    .map(|c| (mc_sum_sq[c] / mc_passes - (mc_sum[c] / mc_passes).powi(2)).max(0.0))
                     .sum();
                 let normal = mean.normalize().cast::<f32>();
                 normals[i] = [normal.x, normal.y, normal.z];
                 variance[i] = var as f32;
                 confident[i] = (var as f32) < options.tau;
-                let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
-                albedo[i] = fitted_albedo(&values, &stack.lights_at(i), &normal);
+            }
+            let albedos: Vec<(usize, f32)> = chunk
+                .par_iter()
+                .filter(|&&i| normals[i] != [0.0; 3])
+                .map(|&i| {
+                    let values: Vec<f32> = stack.images.iter().map(|im| im[i]).collect();
+                    let normal = Vector3::from(normals[i]);
+                    (i, fitted_albedo(&values, &stack.lights_at(i), &normal))
+                })
+                .collect();
+            for (i, value) in albedos {
+                albedo[i] = value;
             }
         }
         let map = NormalMap {
