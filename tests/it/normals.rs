@@ -348,10 +348,10 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
 }
 
 /// The learned prior against the robust fit on rendered views under the rig's full dome of 96
-/// near LEDs: the CNN's normals (the mean of 10 rotation passes) are the more accurate on every
-/// simulated material, the brushed metal without a diffuse part included. (Under a sparse 24
-/// the robust fit still wins on the diffuse material, where its model is exact: see the
-/// README.)
+/// near LEDs: the CNN's normals (the mean of its default rotation passes) are the more
+/// accurate on every simulated material, the brushed metal without a diffuse part included.
+/// (Under a sparse 24 the robust fit still wins on the diffuse material, where its model is
+/// exact: see the README.)
 #[test]
 fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material() {
     use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS};

@@ -53,9 +53,11 @@ pub const DEFAULT_MC_SAMPLES: usize = 10;
 /// normal is their mean rather than the dropout passes': the network without dropout is the
 /// one training fitted (dropout's mean response is only near it), and its passes differ only
 /// in where the map's grid cuts the light set, which their mean averages out. On the DiLiGenT
-/// ball 10 rotation passes give 1.78° mean error where the mean of 10 dropout passes gives
-/// 2.53°.
-pub const DEFAULT_ROTATIONS: usize = 10;
+/// ball 5 rotation passes give 1.69° mean error (10 give 1.78°, within what the grid's cut
+/// varies; on rendered views 10 are 0.03–0.1° better than 5) where the mean of 10 dropout
+/// passes gives 2.53°. Five keep the prior at one and a half times the time of the dropout
+/// passes alone, the bulk of a reconstruction on a CPU.
+pub const DEFAULT_ROTATIONS: usize = 5;
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
 /// normals are the product: on the DiLiGenT ball 30 give 1.62°.
 pub const STANDALONE_ROTATIONS: usize = 30;
