@@ -37,6 +37,27 @@ fn render_scan(scan: &Path, options: &str) {
     assert!(ok, "{stdout}{stderr}");
 }
 
+/// The ground-truth normals of view 0 of a rendered scan (camera frame, zero off the object).
+fn true_normals_of_view_0(scan: &Path) -> Vec<[f32; 3]> {
+    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
+    truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect()
+}
+
+/// One rendered 160×128 view of the demo object in `material` under `lights` near LEDs,
+/// rendered into `scan`: its photometric stack and its true normals.
+fn rendered_view(
+    scan: &Path,
+    material: &str,
+    lights: usize,
+) -> (reconstruction::priors::preprocess::PsStack, Vec<[f32; 3]>) {
+    render_scan(
+        scan,
+        &format!("--views 1 --lights {lights} --width 160 --height 128 --material {material}"),
+    );
+    let stack = reconstruction::priors::preprocess::PsStack::from_scan_view(scan, 0).unwrap();
+    (stack, true_normals_of_view_0(scan))
+}
+
 /// The shared DiLiGenT ball, or `None` (saying so) where `../shared` is absent.
 fn diligent_ball() -> Option<&'static Path> {
     let ball = Path::new(concat!(
@@ -229,8 +250,7 @@ fn near_lights_are_taken_per_pixel_and_remove_the_distant_models_tilt() {
         .as_ref()
         .expect("a scan view knows its camera");
     assert_eq!(geometry.near_lights.len(), stack.lights.len());
-    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
-    let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+    let truth = true_normals_of_view_0(&scan);
     let options = RobustOptions::default();
     let per_pixel = angular_error(&robust(&stack, &options).normals, &truth);
     let distant = PsStack {
@@ -263,8 +283,7 @@ fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
         &scan,
         "--views 6 --lights 24 --width 160 --height 128 --light-model near",
     );
-    let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
-    let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+    let truth = true_normals_of_view_0(&scan);
     let options = RobustOptions::default();
     let mut views = load_scan(&scan, 1).unwrap();
     let on_plane = angular_error(&robust(&views[0].stack, &options).normals, &truth);
@@ -294,7 +313,6 @@ fn near_lights_taken_at_the_visual_hull_beat_the_plane_through_the_centre() {
 fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_rendered_views() {
     use reconstruction::priors::cnn::CnnOptions;
     use reconstruction::priors::photometric::angular_error;
-    use reconstruction::priors::preprocess::PsStack;
     let Some(cnn) = committed_cnn() else {
         return;
     };
@@ -304,14 +322,7 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
     let mut pooled: [NormalsAndTruth; 2] = Default::default();
     let mut materials_judged = 0;
     for material in ["diffuse", "glossy", "anisotropic"] {
-        let scan = dir.join(material);
-        render_scan(
-            &scan,
-            &format!("--views 1 --lights 24 --width 160 --height 128 --material {material}"),
-        );
-        let stack = PsStack::from_scan_view(&scan, 0).unwrap();
-        let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
-        let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+        let (stack, truth) = rendered_view(&dir.join(material), material, 24);
         let result = cnn.estimate(&stack, &CnnOptions::default()).unwrap();
         let only = |confident: bool| -> Vec<[f32; 3]> {
             (0..truth.len())
@@ -356,7 +367,6 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
 fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material() {
     use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS};
     use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
-    use reconstruction::priors::preprocess::PsStack;
     let Some(cnn) = committed_cnn() else {
         return;
     };
@@ -368,14 +378,7 @@ fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material(
         ..CnnOptions::default()
     };
     for material in ["diffuse", "glossy", "anisotropic", "brushed-metal"] {
-        let scan = dir.join(material);
-        render_scan(
-            &scan,
-            &format!("--views 1 --lights 96 --width 160 --height 128 --material {material}"),
-        );
-        let stack = PsStack::from_scan_view(&scan, 0).unwrap();
-        let (_, truth) = formats::npy::read_f32(&scan.join("gt/v000/normal.npy")).unwrap();
-        let truth: Vec<[f32; 3]> = truth.chunks_exact(3).map(|n| [n[0], n[1], n[2]]).collect();
+        let (stack, truth) = rendered_view(&dir.join(material), material, 96);
         let learned = angular_error(&cnn.estimate(&stack, &options).unwrap().map.normals, &truth);
         let fitted = angular_error(&robust(&stack, &RobustOptions::default()).normals, &truth);
         eprintln!("{material}: cnn {learned:?}, robust {fitted:?}");
