@@ -108,10 +108,12 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The learned prior at `rig normals`' defaults (the committed weights, 30 MC passes) on the
-/// only real object here: within the 2.0° and ahead of the robust fit.
+/// The learned prior at `rig normals`' defaults (the committed weights, the mean of 30
+/// rotation passes) on the only real object here: within the 2.0° with margin (1.62°
+/// measured; the normal has no dropout in it, so the figure does not wander) and ahead of the
+/// robust fit.
 #[test]
-fn on_the_diligent_ball_the_cnn_at_its_defaults_is_within_two_degrees_and_beats_the_robust_fit() {
+fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_8_degrees_and_beats_the_robust_fit() {
     let Some(ball) = diligent_ball() else {
         return;
     };
@@ -121,7 +123,7 @@ fn on_the_diligent_ball_the_cnn_at_its_defaults_is_within_two_degrees_and_beats_
         ball_error(ball, &dir, "cnn"),
     );
     assert!(
-        cnn <= 2.0 && cnn < robust,
+        cnn <= 1.8 && cnn < robust,
         "cnn {cnn:.2}° against robust {robust:.2}°"
     );
     std::fs::remove_dir_all(&dir).ok();
