@@ -10,7 +10,8 @@
 #   MESHES     OBJ/PLY files (default: the two shared meshes, ../shared/data/meshes/*.obj)
 #   MATERIALS  `rig sim render --material` presets (default: diffuse glossy anisotropic
 #              brushed-metal)
-#   CONFIGS    default and/or paper (`rig reconstruct --paper`); default: "default"
+#   CONFIGS    any of default (the CNN prior), robust (`--ps robust`) and paper
+#              (`rig reconstruct --paper`); default: "default"
 #   SCAN       render options (default: "--views 8 --lights 24 --width 200 --height 160")
 #   WORK_DIR   where scans and results go (default: a new folder under /tmp)
 #
@@ -33,6 +34,12 @@ work=${WORK_DIR:-$(mktemp -d /tmp/shape-table.XXXXXX)}
 command -v python3 >/dev/null || { echo "python3 is needed to read the evaluations" >&2; exit 2; }
 for mesh in $meshes; do
   [ -f "$mesh" ] || { echo "mesh $mesh is absent (set MESHES)" >&2; exit 2; }
+done
+for config in $configs; do
+  case $config in
+    default | robust | paper) ;;
+    *) echo "unknown configuration $config (CONFIGS: default, robust, paper)" >&2; exit 2 ;;
+  esac
 done
 mkdir -p "$work"
 echo "work folder: $work"
@@ -70,7 +77,11 @@ for mesh in $meshes; do
       out="$work/results/$name-$material/$config-$(basename "$rig")-$$"
       rm -rf "$out" && mkdir -p "$out"
       flags=()
-      [ "$config" = paper ] && flags+=(--paper)
+      case $config in
+        default) ;;
+        robust) flags+=(--ps robust) ;;
+        paper) flags+=(--paper) ;;
+      esac
       started=$(date +%s)
       "$rig" reconstruct "$scan" --out "$out/mesh.ply" "${flags[@]}" "${extra[@]}" >"$out/log" 2>&1 \
         || { tail -n 20 "$out/log"; exit 1; }
