@@ -12,7 +12,7 @@ use crate::store::check_name;
 use anyhow::{Result, bail};
 use clap::{Args, ValueEnum};
 use reconstruction::priors::cnn::{
-    ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_ROTATIONS, DEFAULT_TAU,
+    ComputeDevice, DEFAULT_MAX_DISAGREEMENT_DEG, DEFAULT_MC_SAMPLES, DEFAULT_ROTATIONS, DEFAULT_TAU,
 };
 use reconstruction::priors::mvs::{MvsDevice, MvsImage, MvsOptions};
 use reconstruction::recon::data::PsPrior;
@@ -296,6 +296,10 @@ pub struct ReconstructArgs {
     /// τ_ps: a normal is confident where its variance's L1 norm is below this.
     #[arg(long, default_value_t = DEFAULT_TAU)]
     pub tau_ps: f32,
+    /// A CNN normal is confident only where the robust fit's normal lies within this many
+    /// degrees of it (inf: no such check; --no-uncertainty drops it with the other checks).
+    #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
+    pub max_disagreement: f32,
     /// τ_mvs: a depth is confident where its softmax probability reaches this.
     #[arg(long, default_value_t = MvsOptions::default().tau)]
     pub tau_mvs: f32,

@@ -8,8 +8,8 @@ use super::args::ComputeDeviceArg;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use reconstruction::priors::cnn::{
-    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MC_SAMPLES, DEFAULT_TAU, STANDALONE_ROTATIONS,
-    committed_weights_path,
+    CnnOptions, CnnPs, ComputeDevice, DEFAULT_MAX_DISAGREEMENT_DEG, DEFAULT_MC_SAMPLES,
+    DEFAULT_TAU, STANDALONE_ROTATIONS, committed_weights_path,
 };
 use reconstruction::priors::output::{write_normal_npy, write_normal_png};
 use reconstruction::priors::photometric::{RobustOptions, angular_error, least_squares, robust};
@@ -82,6 +82,11 @@ pub struct NormalsArgs {
     /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).
     #[arg(long, default_value_t = DEFAULT_TAU)]
     pub tau: f32,
+    /// With --method cnn: a pixel is confident only where the robust fit's normal lies within
+    /// this many degrees of the network's (inf: no such check). Two estimators that fail in
+    /// different ways rarely agree on a wrong normal.
+    #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
+    pub max_disagreement: f32,
     /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this
     /// source tree).
     #[arg(long)]
@@ -134,6 +139,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 seed: args.seed,
                 rotate_passes: !args.no_rotation,
                 rotations: if args.no_rotation { 0 } else { args.rotations },
+                max_disagreement_deg: args.max_disagreement,
                 ..CnnOptions::default()
             };
             let estimate = cnn
@@ -149,10 +155,12 @@ pub fn run(args: NormalsArgs) -> Result<()> {
     if let Some(estimate) = &uncertainty {
         println!(
             "{:.1} % of the pixels are confident (L1 variance < τ = {} over {} Monte-Carlo passes, \
-             and the diffuse shading accounts for at least half of the light)",
+             the diffuse shading accounts for at least half of the light, and the robust fit's \
+             normal is within {}°)",
             100.0 * estimate.confident_share(),
             args.tau,
-            args.mc_samples
+            args.mc_samples,
+            args.max_disagreement
         );
         if let Some(path) = &args.variance {
             write_variance_png(path, map.width, map.height, &estimate.variance)?;

@@ -327,6 +327,7 @@ pub fn options_from_args(
                 tau: args.tau_ps,
                 rotate_passes: !paper,
                 rotations: if paper { 0 } else { args.rotations },
+                max_disagreement_deg: args.max_disagreement,
                 ..CnnOptions::default()
             },
             compute,

@@ -9,7 +9,7 @@ use reconstruction::mesh::{
     marching_cubes, sample_grid,
 };
 use std::f64::consts::PI;
-use std::path::{Path, PathBuf};
+
 use std::process::Command;
 
 /// Relative tolerance on area and volume of the analytic shapes at ~60 cells across: the
@@ -173,6 +173,7 @@ fn benchmark_meshing_a_256_cubed_grid() {
 }
 
 use crate::support::quiet_rig as rig;
+use crate::support::spot_mesh;
 
 fn run_ok(command: &mut Command) -> String {
     let output = command.output().expect("run rig");
@@ -185,18 +186,9 @@ fn run_ok(command: &mut Command) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
 
-fn spot_mesh() -> Option<PathBuf> {
-    let path = Path::new(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/meshes/spot.obj"
-    ));
-    path.exists().then(|| path.to_path_buf())
-}
-
 #[test]
 fn rig_hull_of_a_simulated_scan_is_watertight_and_close_to_the_ground_truth() {
     let Some(spot) = spot_mesh() else {
-        eprintln!("skipping: ../shared/data/meshes/spot.obj not found");
         return;
     };
     let root = crate::support::scratch("hull");

@@ -360,6 +360,90 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The CNN's confidence asks the robust fit's agreement (`CnnOptions::max_disagreement_deg`):
+/// on a view of the spot cow under 24 near LEDs, whose head and legs cast shadows, every
+/// confident normal lies within the bound of the fit's, and the pixels the check takes away
+/// from those the diffuse share passed are the network's wrong ones.
+#[test]
+fn the_cnn_is_confident_only_where_the_robust_fit_agrees_and_the_pixels_it_drops_are_wrong() {
+    use reconstruction::priors::cnn::{CnnOptions, DEFAULT_MAX_DISAGREEMENT_DEG};
+    use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
+    let Some(spot) = crate::support::spot_mesh() else {
+        return;
+    };
+    let Some(cnn) = committed_cnn() else {
+        return;
+    };
+    let dir = temp_dir("cnn-agreement");
+    let scan = dir.join("scan");
+    render_scan(
+        &scan,
+        &format!(
+            "--mesh {} --views 1 --lights 24 --width 200 --height 160 --material diffuse",
+            spot.display()
+        ),
+    );
+    let stack = reconstruction::priors::preprocess::PsStack::from_scan_view(&scan, 0).unwrap();
+    let truth = true_normals_of_view_0(&scan);
+    // No variance bound (τ = ∞, one pass): the confidence is then the diffuse share and the
+    // check alone, and the same in both runs, whatever another test draws meanwhile from the
+    // device's one dropout generator.
+    let options = CnnOptions {
+        mc_samples: 1,
+        tau: f32::INFINITY,
+        ..CnnOptions::default()
+    };
+    let checked = cnn.estimate(&stack, &options).unwrap();
+    let unchecked = cnn
+        .estimate(
+            &stack,
+            &CnnOptions {
+                max_disagreement_deg: f32::INFINITY,
+                ..options
+            },
+        )
+        .unwrap();
+    assert_eq!(checked.map.normals, unchecked.map.normals);
+    let fitted = robust(&stack, &RobustOptions::default());
+    let min_cosine = DEFAULT_MAX_DISAGREEMENT_DEG.to_radians().cos();
+    let (mut kept, mut dropped) = (
+        vec![[0.0f32; 3]; truth.len()],
+        vec![[0.0f32; 3]; truth.len()],
+    );
+    for i in 0..truth.len() {
+        if checked.confident[i] {
+            assert!(
+                unchecked.confident[i],
+                "pixel {i} confident only with the check"
+            );
+            let cosine = nalgebra::Vector3::from(checked.map.normals[i])
+                .dot(&nalgebra::Vector3::from(fitted.normals[i]));
+            assert!(
+                cosine >= min_cosine,
+                "pixel {i}: confident, but {:.1}° from the fit",
+                cosine.acos().to_degrees()
+            );
+            kept[i] = checked.map.normals[i];
+        } else if unchecked.confident[i] {
+            dropped[i] = checked.map.normals[i];
+        }
+    }
+    let (kept, dropped) = (
+        angular_error(&kept, &truth),
+        angular_error(&dropped, &truth),
+    );
+    eprintln!("kept {kept:?}, dropped by the check {dropped:?}");
+    assert!(
+        dropped.pixels >= 20,
+        "the check dropped too few pixels to judge: {dropped:?}"
+    );
+    assert!(
+        dropped.mean_deg >= 3.0 * kept.mean_deg,
+        "kept {kept:?}, dropped {dropped:?}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The learned prior against the robust fit on rendered views under the rig's full dome of 96
 /// near LEDs: the CNN's normals (the mean of its default rotation passes) are the more
 /// accurate on every simulated material, the brushed metal without a diffuse part included.

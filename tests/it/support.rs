@@ -1,4 +1,5 @@
-//! What several test modules share: the `rig` binary under test and scratch folders.
+//! What several test modules share: the `rig` binary under test, scratch folders and the
+//! shared data.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -21,4 +22,18 @@ pub fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("rig-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     dir
+}
+
+/// The shared spot cow mesh (`../shared/data/meshes/spot.obj`), or `None`, saying that the test
+/// is skipped, where `../shared` is absent.
+pub fn spot_mesh() -> Option<PathBuf> {
+    let path = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../shared/data/meshes/spot.obj"
+    ));
+    if !path.exists() {
+        eprintln!("skipped: {} is absent (the shared meshes)", path.display());
+        return None;
+    }
+    Some(path)
 }

@@ -6,7 +6,7 @@
 //!   p = 0.2 after every layer) mapping an observation map to a unit normal.
 //! - [`CnnPs`]: inference on a [`PsStack`] — N forward passes with dropout left on, giving the
 //!   per-pixel variance (L1 norm of the per-component variances) and the mask of confident
-//!   pixels (variance under τ), and R passes without dropout, the lights turned about the view
+//!   pixels (variance under τ, and the robust Lambertian fit agreeing), and R passes without dropout, the lights turned about the view
 //!   axis by evenly spread angles, whose mean is the normal (with R = 0, the dropout passes'
 //!   mean is, as in the paper).
 //! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
@@ -21,7 +21,7 @@
 //! one; a saturated observation (NaN in a [`PsStack`]) counts as that largest, and cells without
 //! a light are 0.
 
-use super::photometric::{MIN_DIFFUSE_SHARE, NormalMap, diffuse_shares};
+use super::photometric::{MIN_DIFFUSE_SHARE, NormalMap, RobustOptions, diffuse_shares, robust};
 use super::preprocess::PsStack;
 use crate::recon::device_rng;
 use anyhow::{Context, Result, bail};
@@ -58,6 +58,14 @@ pub const DEFAULT_MC_SAMPLES: usize = 10;
 /// passes gives 2.53°. Five keep the prior at one and a half times the time of the dropout
 /// passes alone, the bulk of a reconstruction on a CPU.
 pub const DEFAULT_ROTATIONS: usize = 5;
+/// Default [`CnnOptions::max_disagreement_deg`]. The two estimators' own errors on pixels
+/// they can both explain are a few degrees (the CNN's 1–6°, the robust fit's 1–5° on the
+/// simulator's materials), so a 10° gap means at least one of them is off by 5° or more. On
+/// the spot cow's rendered views under 24 LEDs, the CNN's pixels within 10° of the robust fit
+/// (93 % of a diffuse view, 91 % of a glossy one, 80 % of an anisotropic one) have a mean error
+/// of 3.0°, 4.9° and 5.5°; the others 18°, 20° and 12°: cast shadows under the head and
+/// between the legs, where the CNN, not the fit, is wrong.
+pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 10.0;
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
 /// normals are the product: on the DiLiGenT ball 30 give 1.62°.
 pub const STANDALONE_ROTATIONS: usize = 30;
@@ -276,6 +284,12 @@ pub struct CnnOptions {
     /// mean is the normal; the Monte-Carlo passes then give only the variance. 0: the normal is
     /// the Monte-Carlo passes' mean, as in the paper. See [`DEFAULT_ROTATIONS`].
     pub rotations: usize,
+    /// A normal is confident only where the robust Lambertian fit ([`robust`]) finds a normal
+    /// within this many degrees of it: two estimators that fail in different ways (the network
+    /// under a cast shadow or a light set unlike its training's, the fit under a specular
+    /// lobe) rarely agree on a wrong normal. `f32::INFINITY`: no such check. See
+    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`].
+    pub max_disagreement_deg: f32,
 }
 
 impl Default for CnnOptions {
@@ -287,6 +301,7 @@ impl Default for CnnOptions {
             seed: 0,
             rotate_passes: true,
             rotations: DEFAULT_ROTATIONS,
+            max_disagreement_deg: DEFAULT_MAX_DISAGREEMENT_DEG,
         }
     }
 }
@@ -299,8 +314,9 @@ pub struct CnnNormals {
     /// Per pixel, the L1 norm of the per-component variance of the normal over the passes;
     /// zero where no normal was estimated.
     pub variance: Vec<f32>,
-    /// Pixels with a normal whose variance is below τ and whose light the normal's diffuse
-    /// shading accounts for at least [`MIN_DIFFUSE_SHARE`] of (see there).
+    /// Pixels with a normal whose variance is below τ, whose light the normal's diffuse
+    /// shading accounts for at least [`MIN_DIFFUSE_SHARE`] of (see there), and near which the
+    /// robust fit finds its own normal ([`CnnOptions::max_disagreement_deg`]).
     pub confident: Vec<bool>,
 }
 
@@ -471,6 +487,19 @@ impl CnnPs {
         };
         for (confident, share) in confident.iter_mut().zip(diffuse_shares(stack, &map)) {
             *confident &= share >= MIN_DIFFUSE_SHARE;
+        }
+        if options.max_disagreement_deg.is_finite() {
+            let min_cosine = options.max_disagreement_deg.to_radians().cos();
+            let classical = robust(stack, &RobustOptions::default());
+            for ((confident, normal), fitted) in confident
+                .iter_mut()
+                .zip(&map.normals)
+                .zip(&classical.normals)
+            {
+                // A pixel the fit cannot estimate (too few lit lights) agrees with nothing.
+                let cosine = Vector3::from(*normal).dot(&Vector3::from(*fitted));
+                *confident &= cosine >= min_cosine;
+            }
         }
         Ok(CnnNormals {
             map,

@@ -23,8 +23,9 @@ const MAGIC: &[u8; 8] = b"MVPSPRI1";
 /// What the priors compute, beyond the settings in the key: raised whenever a prior's
 /// algorithm changes its output within one software version, so no cache of the old output is
 /// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth. 3: a PS
-/// normal is confident only where its diffuse shading accounts for the pixel's light.
-const PRIORS_REVISION: u32 = 3;
+/// normal is confident only where its diffuse shading accounts for the pixel's light. 4: a CNN
+/// normal is confident only where the robust fit's normal agrees with it.
+const PRIORS_REVISION: u32 = 4;
 
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
 /// cameras, poses and a hash of the pixels.
