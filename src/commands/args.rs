@@ -231,8 +231,8 @@ pub struct ReconstructArgs {
     /// Every setting of the paper (sections 3–4) at once: the 8×256 MLP (`--config paper`),
     /// learning rate 1e-4, 1024 rays from every view per batch, one random light per
     /// iteration, the one-sided mask term with λ_m 0.1, rays drawn uniformly over each image,
-    /// β as learned, 100 MC-dropout passes without test-time rotation, and MVS on the
-    /// per-pixel median image. Flags that would change one of these are refused beside it;
+    /// β as learned, 100 MC-dropout passes without test-time rotation whose mean is the normal
+    /// (not blended with the robust fit's), and MVS on the per-pixel median image. Flags that would change one of these are refused beside it;
     /// the ablation flags (`--no-*-loss`, `--no-uncertainty`) combine with it.
     #[arg(long, conflicts_with_all = [
         "config", "learning_rate", "rays", "views_per_batch", "single_light",
@@ -300,6 +300,10 @@ pub struct ReconstructArgs {
     /// degrees of it (inf: no such check; --no-uncertainty drops it with the other checks).
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
+    /// The CNN prior's normal is the network's alone, not its mean with the robust
+    /// fit's where the two agree (within --max-disagreement).
+    #[arg(long)]
+    pub no_fit_blend: bool,
     /// τ_mvs: a depth is confident where its softmax probability reaches this.
     #[arg(long, default_value_t = MvsOptions::default().tau)]
     pub tau_mvs: f32,

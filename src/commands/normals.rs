@@ -87,6 +87,10 @@ pub struct NormalsArgs {
     /// different ways rarely agree on a wrong normal.
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
+    /// With --method cnn: the normal is the network's alone, not its mean with the robust
+    /// fit's where the two agree (within --max-disagreement).
+    #[arg(long)]
+    pub no_fit_blend: bool,
     /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this
     /// source tree).
     #[arg(long)]
@@ -140,6 +144,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 rotate_passes: !args.no_rotation,
                 rotations: if args.no_rotation { 0 } else { args.rotations },
                 max_disagreement_deg: args.max_disagreement,
+                blend_agreeing_fit: !args.no_fit_blend,
                 ..CnnOptions::default()
             };
             let estimate = cnn

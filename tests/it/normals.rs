@@ -109,11 +109,11 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
 }
 
 /// The learned prior at `rig normals`' defaults (the committed weights, the mean of 30
-/// rotation passes) on the only real object here: within the 2.0° with margin (1.62°
-/// measured; the normal has no dropout in it, so the figure does not wander) and ahead of the
-/// robust fit.
+/// rotation passes, blended with the robust fit where the two agree) on the only real object
+/// here: within the 2.0° with margin (1.52° measured; the normal has no dropout in it,
+/// so the figure does not wander) and ahead of the robust fit.
 #[test]
-fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_8_degrees_and_beats_the_robust_fit() {
+fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_7_degrees_and_beats_the_robust_fit() {
     let Some(ball) = diligent_ball() else {
         return;
     };
@@ -123,7 +123,7 @@ fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_8_degrees_and_beats_t
         ball_error(ball, &dir, "cnn"),
     );
     assert!(
-        cnn <= 1.8 && cnn < robust,
+        cnn <= 1.7 && cnn < robust,
         "cnn {cnn:.2}° against robust {robust:.2}°"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -363,9 +363,11 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
 /// The CNN's confidence asks the robust fit's agreement (`CnnOptions::max_disagreement_deg`):
 /// on a view of the spot cow under 24 near LEDs, whose head and legs cast shadows, every
 /// confident normal lies within the bound of the fit's, and the pixels the check takes away
-/// from those the diffuse share passed are the network's wrong ones.
+/// from those the diffuse share passed are the network's wrong ones; where the two agree, the
+/// blend of their normals is the more accurate.
 #[test]
-fn the_cnn_is_confident_only_where_the_robust_fit_agrees_and_the_pixels_it_drops_are_wrong() {
+fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are_wrong_and_the_blend_is_better()
+ {
     use reconstruction::priors::cnn::{CnnOptions, DEFAULT_MAX_DISAGREEMENT_DEG};
     use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
     let Some(spot) = crate::support::spot_mesh() else {
@@ -388,9 +390,11 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_and_the_pixels_it_drops
     // No variance bound (τ = ∞, one pass): the confidence is then the diffuse share and the
     // check alone, and the same in both runs, whatever another test draws meanwhile from the
     // device's one dropout generator.
+    // The network's normals alone, so that both runs give the same ones.
     let options = CnnOptions {
         mc_samples: 1,
         tau: f32::INFINITY,
+        blend_agreeing_fit: false,
         ..CnnOptions::default()
     };
     let checked = cnn.estimate(&stack, &options).unwrap();
@@ -441,12 +445,32 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_and_the_pixels_it_drops
         dropped.mean_deg >= 3.0 * kept.mean_deg,
         "kept {kept:?}, dropped {dropped:?}"
     );
+    // Where the two agree, their mean (the default) is nearer the truth than the network alone.
+    let blended = cnn
+        .estimate(
+            &stack,
+            &CnnOptions {
+                blend_agreeing_fit: true,
+                ..options
+            },
+        )
+        .unwrap();
+    let (network, blended) = (
+        angular_error(&checked.map.normals, &truth),
+        angular_error(&blended.map.normals, &truth),
+    );
+    eprintln!("network alone {network:?}, blended with the fit where it agrees {blended:?}");
+    assert!(
+        blended.mean_deg < 0.9 * network.mean_deg,
+        "blended {blended:?}, network alone {network:?}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The learned prior against the robust fit on rendered views under the rig's full dome of 96
-/// near LEDs: the CNN's normals (the mean of its default rotation passes) are the more
-/// accurate on every simulated material, the brushed metal without a diffuse part included.
+/// near LEDs: the CNN's normals (its default rotation passes, blended with the robust fit
+/// where the two agree) are the more accurate on every simulated material, the brushed metal
+/// without a diffuse part included.
 /// (Under a sparse 24 the robust fit still wins on the diffuse material, where its model is
 /// exact: see the README.)
 #[test]

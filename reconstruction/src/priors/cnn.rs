@@ -6,9 +6,10 @@
 //!   p = 0.2 after every layer) mapping an observation map to a unit normal.
 //! - [`CnnPs`]: inference on a [`PsStack`] — N forward passes with dropout left on, giving the
 //!   per-pixel variance (L1 norm of the per-component variances) and the mask of confident
-//!   pixels (variance under τ, and the robust Lambertian fit agreeing), and R passes without dropout, the lights turned about the view
-//!   axis by evenly spread angles, whose mean is the normal (with R = 0, the dropout passes'
-//!   mean is, as in the paper).
+//!   pixels (variance under τ, and the robust Lambertian fit agreeing), and R passes without
+//!   dropout, the lights turned about the view axis by evenly spread angles, whose mean is the
+//!   network's normal (with R = 0, the dropout passes' mean is, as in the paper). Where the
+//!   robust fit agrees, the prior's normal is the mean of the network's and the fit's.
 //! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
 //!   synthetic data themselves (random normals, light sets and the simulator's analytic BRDFs,
 //!   with cast shadows, inter-reflection, sensor noise and saturation) are made outside this
@@ -64,7 +65,11 @@ pub const DEFAULT_ROTATIONS: usize = 5;
 /// the spot cow's rendered views under 24 LEDs, the CNN's pixels within 10° of the robust fit
 /// (93 % of a diffuse view, 91 % of a glossy one, 80 % of an anisotropic one) have a mean error
 /// of 3.0°, 4.9° and 5.5°; the others 18°, 20° and 12°: cast shadows under the head and
-/// between the legs, where the CNN, not the fit, is wrong.
+/// between the legs, where the CNN, not the fit, is wrong. Where they agree, their mean
+/// ([`CnnOptions::blend_agreeing_fit`]) brings the spot views' error from 4.0° to 3.0°
+/// (diffuse), the DiLiGenT ball's from 1.62° to 1.52° and a rendered demo view's under 24 LEDs
+/// from 1.94° to 1.36° (diffuse), and costs at most 0.09° on the rendered glossy and
+/// anisotropic views under 96.
 pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 10.0;
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
 /// normals are the product: on the DiLiGenT ball 30 give 1.62°.
@@ -290,6 +295,11 @@ pub struct CnnOptions {
     /// lobe) rarely agree on a wrong normal. `f32::INFINITY`: no such check. See
     /// [`DEFAULT_MAX_DISAGREEMENT_DEG`].
     pub max_disagreement_deg: f32,
+    /// Where the robust fit agrees (within [`Self::max_disagreement_deg`]), the normal is the
+    /// mean of the network's and the fit's: two estimators whose errors differ in kind, so
+    /// their mean is nearer the truth than either alone on most surfaces (see
+    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). Off: the network's normal alone.
+    pub blend_agreeing_fit: bool,
 }
 
 impl Default for CnnOptions {
@@ -302,6 +312,7 @@ impl Default for CnnOptions {
             rotate_passes: true,
             rotations: DEFAULT_ROTATIONS,
             max_disagreement_deg: DEFAULT_MAX_DISAGREEMENT_DEG,
+            blend_agreeing_fit: true,
         }
     }
 }
@@ -384,6 +395,13 @@ impl CnnPs {
         // All passes of a chunk go through the network at once: `batch` maps a forward (in two
         // calls where there are rotation passes, which run without dropout).
         let chunk_pixels = (options.batch / passes).max(1);
+        // The robust Lambertian fit, for the agreement check and the blend.
+        let fitted = (options.max_disagreement_deg.is_finite() || options.blend_agreeing_fit)
+            .then(|| robust(stack, &RobustOptions::default()));
+        let min_cosine = match options.max_disagreement_deg.is_finite() {
+            true => options.max_disagreement_deg.to_radians().cos(),
+            false => -1.0,
+        };
         for chunk in pixels.chunks(chunk_pixels) {
             let b = chunk.len();
             let inputs = MapInputs::of(stack, chunk);
@@ -461,10 +479,19 @@ impl CnnPs {
                 let var: f64 = (0..3)
                     .map(|c| (mc_sum_sq[c] / mc_passes - (mc_sum[c] / mc_passes).powi(2)).max(0.0))
                     .sum();
-                let normal = mean.normalize().cast::<f32>();
+                let mut normal = mean.normalize().cast::<f32>();
+                let mut agrees = true;
+                if let Some(fitted) = &fitted {
+                    // A pixel the fit cannot estimate (too few lit lights) agrees with nothing.
+                    let fitted = Vector3::from(fitted.normals[i]);
+                    agrees = normal.dot(&fitted) >= min_cosine;
+                    if agrees && options.blend_agreeing_fit {
+                        normal = (normal + fitted).normalize();
+                    }
+                }
                 normals[i] = [normal.x, normal.y, normal.z];
                 variance[i] = var as f32;
-                confident[i] = (var as f32) < options.tau;
+                confident[i] = (var as f32) < options.tau && agrees;
             }
             let albedos: Vec<(usize, f32)> = chunk
                 .par_iter()
@@ -487,19 +514,6 @@ impl CnnPs {
         };
         for (confident, share) in confident.iter_mut().zip(diffuse_shares(stack, &map)) {
             *confident &= share >= MIN_DIFFUSE_SHARE;
-        }
-        if options.max_disagreement_deg.is_finite() {
-            let min_cosine = options.max_disagreement_deg.to_radians().cos();
-            let classical = robust(stack, &RobustOptions::default());
-            for ((confident, normal), fitted) in confident
-                .iter_mut()
-                .zip(&map.normals)
-                .zip(&classical.normals)
-            {
-                // A pixel the fit cannot estimate (too few lit lights) agrees with nothing.
-                let cosine = Vector3::from(*normal).dot(&Vector3::from(*fitted));
-                *confident &= cosine >= min_cosine;
-            }
         }
         Ok(CnnNormals {
             map,

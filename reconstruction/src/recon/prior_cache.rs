@@ -24,7 +24,8 @@ const MAGIC: &[u8; 8] = b"MVPSPRI1";
 /// algorithm changes its output within one software version, so no cache of the old output is
 /// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth. 3: a PS
 /// normal is confident only where its diffuse shading accounts for the pixel's light. 4: a CNN
-/// normal is confident only where the robust fit's normal agrees with it.
+/// normal is confident only where the robust fit's normal agrees with it, and is blended with it
+/// there.
 const PRIORS_REVISION: u32 = 4;
 
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
