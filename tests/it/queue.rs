@@ -81,7 +81,7 @@ fn add_scan(root: &Path, object: &str, extra: &[&str]) {
 }
 
 fn start_runner(root: &Path) -> Child {
-    rig()
+    crate::support::killable_rig(root)
         .arg("queue")
         .arg("--store")
         .arg(root)

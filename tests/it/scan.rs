@@ -109,7 +109,7 @@ fn a_scanner_killed_twenty_times_resumes_to_a_complete_scan() {
     };
     let mut kills_mid_scan = 0;
     for _ in 0..20 {
-        let mut command = rig();
+        let mut command = crate::support::killable_rig(&root);
         match the_scan_folder(&root) {
             Some(dir) => command.arg("scan").arg("--resume").arg(&dir),
             // 16 × 33 frames: several times what 20 short runs capture, so every kill lands
@@ -203,7 +203,7 @@ fn damaged_frames_are_found_by_verify_and_recaptured_by_resume() {
 /// Starts a scan slow enough to interrupt (a 30 fps camera, 4 × 25 frames) and waits until it
 /// has committed a few frames; returns the process and its folder.
 fn a_scan_mid_capture(root: &Path) -> (std::process::Child, PathBuf) {
-    let mut child = rig()
+    let mut child = crate::support::killable_rig(root)
         .args([
             "scan",
             "--object",

@@ -1,12 +1,24 @@
 //! What several test modules share: the `rig` binary under test, scratch folders and the
 //! shared data.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// The `rig` binary this build made, with the environment of the test.
 pub fn rig() -> Command {
     Command::new(env!("CARGO_BIN_EXE_rig"))
+}
+
+/// [`rig`] keeping its temporary files in `root/.tmp` (created), for a process the test kills
+/// with SIGKILL: what such a process keeps in the temp directory (the simulated controller's
+/// pty link folder) outlives it, and under the test's root it goes when the test removes its
+/// scratch. No object folder can be named `.tmp` (names may not start with a dot).
+pub fn killable_rig(root: &Path) -> Command {
+    let temp = root.join(".tmp");
+    std::fs::create_dir_all(&temp).expect("create the killed process's temp folder");
+    let mut command = rig();
+    command.env("TMPDIR", temp);
+    command
 }
 
 /// [`rig`] logging errors only, for tests that read its output and not its log.
