@@ -30,10 +30,38 @@ pub fn quiet_rig() -> Command {
 
 /// A scratch path `rig-NAME-PID` in the temp directory, emptied (removed if it exists; not
 /// created). The pid keeps concurrent runs of the suite apart; the name keeps tests apart.
+/// The same name's scratch of runs that have ended is removed first: scans shared by a
+/// module's tests live in a static, which no test can remove when it is done with it.
 pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("rig-{name}-{}", std::process::id()));
+    let temp = std::env::temp_dir();
+    remove_scratch_of_ended_runs(&temp, name);
+    let dir = temp.join(format!("rig-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     dir
+}
+
+/// Removes `rig-NAME-PID` folders in `temp` whose process has ended (Linux: no `/proc/PID`).
+fn remove_scratch_of_ended_runs(temp: &Path, name: &str) {
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let prefix = format!("rig-{name}-");
+    let Ok(entries) = std::fs::read_dir(temp) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file_name = entry.file_name();
+        let Some(pid) = file_name
+            .to_str()
+            .and_then(|n| n.strip_prefix(&prefix))
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
 }
 
 /// The shared spot cow mesh (`../shared/data/meshes/spot.obj`), or `None`, saying that the test
