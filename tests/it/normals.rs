@@ -360,6 +360,33 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Where the prior cannot be trusted, its uncertainty says so: a brushed metal has no diffuse
+/// part, so no estimator recovers its normals from shading (the CNN is about 30° off, the
+/// robust fit 55°), and the CNN must call almost none of its pixels confident, leaving the
+/// shape to the rendering and mask terms. Measured on this view: 3.5 % confident (99 % on the
+/// same view in the diffuse material).
+#[test]
+fn on_a_brushed_metal_view_the_cnn_calls_almost_no_pixel_confident() {
+    use reconstruction::priors::cnn::CnnOptions;
+    use reconstruction::priors::photometric::angular_error;
+    let Some(cnn) = committed_cnn() else {
+        return;
+    };
+    let dir = temp_dir("cnn-metal");
+    let (stack, truth) = rendered_view(&dir.join("brushed-metal"), "brushed-metal", 24);
+    let result = cnn.estimate(&stack, &CnnOptions::default()).unwrap();
+    let error = angular_error(&result.map.normals, &truth);
+    let share = result.confident_share();
+    eprintln!("brushed metal: {error:?}, {:.1} % confident", 100.0 * share);
+    assert!(error.pixels > 6000, "{error:?}");
+    assert!(
+        error.mean_deg > 15.0,
+        "the normals are better than a metal allows, so the view does not test this: {error:?}"
+    );
+    assert!(share <= 0.1, "{:.1} % confident", 100.0 * share);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// The CNN's confidence asks the robust fit's agreement (`CnnOptions::max_disagreement_deg`):
 /// on a view of the spot cow under 24 near LEDs, whose head and legs cast shadows, every
 /// confident normal lies within the bound of the fit's, and the pixels the check takes away
