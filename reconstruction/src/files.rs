@@ -112,8 +112,14 @@ pub fn human_bytes(bytes: u64) -> String {
     format!("{value:.1} {}", UNITS[unit])
 }
 
-/// Fsyncs a folder, so a rename or a new file in it survives a power loss.
+/// Fsyncs a folder, so a rename or a new file in it survives a power loss. The empty path (the
+/// parent `Path::parent` gives a bare file name such as `rig normals`' default `normals.png`)
+/// is the current folder.
 pub fn sync_dir(dir: &Path) -> Result<()> {
+    let dir = match dir.as_os_str().is_empty() {
+        true => Path::new("."),
+        false => dir,
+    };
     File::open(dir)
         .and_then(|d| d.sync_all())
         .with_context(|| format!("cannot sync folder {}", dir.display()))

@@ -155,6 +155,17 @@ fn a_simulated_scan_view_gives_normals_close_to_its_ground_truth() {
     // silhouette pixels.
     let error = mean_error(&stdout);
     assert!(error < 3.0, "{stdout}");
+    // The default output, a bare file name, goes to the current folder.
+    let output = crate::support::rig()
+        .current_dir(&dir)
+        .args(["normals", "scan", "--method", "ls"])
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success() && dir.join("normals.png").exists(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     // A view that does not exist is named.
     let (ok, _, stderr) = rig(&["normals", scan.to_str().unwrap(), "--view", "7"]);
     assert!(!ok && stderr.contains("--view 7"), "{stderr}");
