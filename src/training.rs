@@ -217,7 +217,10 @@ impl Synthesizer {
             tangent: Unit::new_normalize(tangent),
         };
         let to_viewer = Vector3::new(0.0, 0.0, -1.0);
-        // Cast shadows: cones of directions blocked by other parts of the object.
+        // Cast shadows: cones of directions blocked by other parts of the object. Small ones
+        // about a light (a thin occluder: an ear, a leg) and wide ones about a direction near
+        // the surface's horizon (a wall of the object beside the point: the body over the
+        // belly, a head over the neck, the other leg), which block the low lights of one side.
         let mut occluders: Vec<(Vector3<f64>, f64)> = Vec::new();
         if any && self.rng.random_bool(0.4) {
             for _ in 0..self.rng.random_range(1..=3) {
@@ -225,6 +228,15 @@ impl Synthesizer {
                 let half_angle = self.rng.random_range(5f64..30.0).to_radians();
                 occluders.push((centre, half_angle.cos()));
             }
+        }
+        if any && self.rng.random_bool(0.3) {
+            let azimuth = self.rng.random_range(0.0..std::f64::consts::TAU);
+            let bitangent = normal.cross(&tangent);
+            let along_horizon = tangent * azimuth.cos() + bitangent * azimuth.sin();
+            let elevation = self.rng.random_range(0f64..45.0).to_radians();
+            let centre = (along_horizon * elevation.cos() + normal * elevation.sin()).normalize();
+            let half_angle = self.rng.random_range(20f64..60.0).to_radians();
+            occluders.push((centre, half_angle.cos()));
         }
         let calibration_error = if any {
             self.rng.random_range(0.0..0.03)

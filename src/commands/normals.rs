@@ -75,8 +75,8 @@ pub struct NormalsArgs {
     #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
     /// With --method cnn: passes of the network without dropout, the lights turned by evenly
-    /// spread angles; their mean is the normal (on the DiLiGenT ball 30 give 1.62° mean error,
-    /// 10 give 1.78°; each pass costs as much as a Monte-Carlo one).
+    /// spread angles; their mean is the normal (on the DiLiGenT ball 30 give 1.54° mean error,
+    /// 5 give 1.51°; each pass costs as much as a Monte-Carlo one).
     #[arg(long, default_value_t = STANDALONE_ROTATIONS)]
     pub rotations: usize,
     /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).

@@ -19,13 +19,17 @@ The training data are made on the fly from the seed alone: random normals facing
 DiLiGenT-like light sets (72–96 lights within 35–60° of the view axis) and the rig's dome
 (16–96 LEDs: the full dome and the subsets a scan may light),
 Lambertian / GGX isotropic and anisotropic / metal / mixed BRDFs (the simulator's), cast
-shadows, inter-reflection, sensor noise and saturation. Weights are saved every --report-every
-steps, so an interrupted run leaves its latest checkpoint.
+shadows (small cones about a light and wide walls along the surface's horizon), inter-
+reflection, sensor noise and saturation. Weights are saved every --report-every steps, so an
+interrupted run leaves its latest checkpoint.
 
-Example (the committed models/cnn-ps.bin):
+The committed models/cnn-ps.bin, in two runs (models/cnn-ps.txt records both):
   cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 24000 --batch 256 \
       --learning-rate 0.002 --weight-decay 0.00001 --device cpu
-  (3221 s on 2 CPU cores, partly shared; models/cnn-ps.txt records the run)")]
+  (3221 s on 2 CPU cores, partly shared, before the horizon walls were in the data), then
+  cargo run --release -- train-ps --init models/cnn-ps.bin --out models/cnn-ps.bin --seed 3 \
+      --steps 4000 --learning-rate 0.0005 --device cpu
+  (868 s on 2 CPU cores, shared with a reconstruction)")]
 pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
     #[arg(long, default_value = reconstruction::priors::cnn::COMMITTED_WEIGHTS)]

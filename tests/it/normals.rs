@@ -110,7 +110,7 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
 
 /// The learned prior at `rig normals`' defaults (the committed weights, the mean of 30
 /// rotation passes, blended with the robust fit where the two agree) on the only real object
-/// here: within the 2.0° with margin (1.52° measured; the normal has no dropout in it,
+/// here: within the 2.0° with margin (1.54° measured; the normal has no dropout in it,
 /// so the figure does not wander) and ahead of the robust fit.
 #[test]
 fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_7_degrees_and_beats_the_robust_fit() {
@@ -506,35 +506,62 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
 }
 
 /// The learned prior against the robust fit on rendered views under the rig's full dome of 96
-/// near LEDs: the CNN's normals (its default rotation passes, blended with the robust fit
-/// where the two agree) are the more accurate on every simulated material, the brushed metal
-/// without a diffuse part included.
-/// (Under a sparse 24 the robust fit still wins on the diffuse material, where its model is
-/// exact: see the README.)
+/// near LEDs: the CNN's normals (blended with the robust fit where the two agree) are the more
+/// accurate on every simulated material, the brushed metal without a diffuse part included,
+/// on the demo object (at a reconstruction's default rotation passes) and on the spot cow,
+/// whose head and legs cast shadows (at `rig normals`' default; skipped without `../shared`).
+/// (Under a sparse 24 the robust fit still wins on the diffuse material, and on the cow's
+/// glossy one: see the README.)
 #[test]
 fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material() {
-    use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS};
+    use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS, STANDALONE_ROTATIONS};
     use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
     let Some(cnn) = committed_cnn() else {
         return;
     };
     let dir = temp_dir("cnn-against-robust");
-    // Only the normals are compared: one Monte-Carlo pass, as the variance is not needed.
-    let options = CnnOptions {
-        mc_samples: 1,
-        rotations: DEFAULT_ROTATIONS,
-        ..CnnOptions::default()
-    };
+    let spot = crate::support::spot_mesh();
     for material in ["diffuse", "glossy", "anisotropic", "brushed-metal"] {
-        let (stack, truth) = rendered_view(&dir.join(material), material, 96);
-        let learned = angular_error(&cnn.estimate(&stack, &options).unwrap().map.normals, &truth);
-        let fitted = angular_error(&robust(&stack, &RobustOptions::default()).normals, &truth);
-        eprintln!("{material}: cnn {learned:?}, robust {fitted:?}");
-        assert!(learned.pixels > 6000, "{material}: {learned:?}");
-        assert!(
-            learned.mean_deg < fitted.mean_deg,
-            "{material}: cnn {learned:?}, robust {fitted:?}"
-        );
+        let mut views = vec![(
+            "demo",
+            rendered_view(&dir.join(material), material, 96),
+            DEFAULT_ROTATIONS,
+        )];
+        if let Some(spot) = &spot {
+            let scan = dir.join(format!("spot-{material}"));
+            render_scan(
+                &scan,
+                &format!(
+                    "--mesh {} --views 1 --lights 96 --width 200 --height 160 --material {material}",
+                    spot.display()
+                ),
+            );
+            let stack =
+                reconstruction::priors::preprocess::PsStack::from_scan_view(&scan, 0).unwrap();
+            views.push((
+                "spot",
+                (stack, true_normals_of_view_0(&scan)),
+                STANDALONE_ROTATIONS,
+            ));
+        }
+        for (object, (stack, truth), rotations) in views {
+            // Only the normals are compared: one Monte-Carlo pass, as the variance is not
+            // needed.
+            let options = CnnOptions {
+                mc_samples: 1,
+                rotations,
+                ..CnnOptions::default()
+            };
+            let learned =
+                angular_error(&cnn.estimate(&stack, &options).unwrap().map.normals, &truth);
+            let fitted = angular_error(&robust(&stack, &RobustOptions::default()).normals, &truth);
+            eprintln!("{object}, {material}: cnn {learned:?}, robust {fitted:?}");
+            assert!(learned.pixels > 2000, "{object}, {material}: {learned:?}");
+            assert!(
+                learned.mean_deg < fitted.mean_deg,
+                "{object}, {material}: cnn {learned:?}, robust {fitted:?}"
+            );
+        }
     }
     std::fs::remove_dir_all(&dir).ok();
 }

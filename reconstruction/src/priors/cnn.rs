@@ -54,7 +54,8 @@ pub const DEFAULT_MC_SAMPLES: usize = 10;
 /// normal is their mean rather than the dropout passes': the network without dropout is the
 /// one training fitted (dropout's mean response is only near it), and its passes differ only
 /// in where the map's grid cuts the light set, which their mean averages out. On the DiLiGenT
-/// ball 5 rotation passes give 1.69° mean error (10 give 1.78°, within what the grid's cut
+/// ball (with the weights before their horizon-wall fine-tune, the network alone) 5 rotation
+/// passes give 1.69° mean error (10 give 1.78°, within what the grid's cut
 /// varies; on rendered views 10 are 0.03–0.1° better than 5) where the mean of 10 dropout
 /// passes gives 2.53°. Five keep the prior at one and a half times the time of the dropout
 /// passes alone, the bulk of a reconstruction on a CPU.
@@ -64,15 +65,18 @@ pub const DEFAULT_ROTATIONS: usize = 5;
 /// simulator's materials), so a 10° gap means at least one of them is off by 5° or more. On
 /// the spot cow's rendered views under 24 LEDs, the CNN's pixels within 10° of the robust fit
 /// (93 % of a diffuse view, 91 % of a glossy one, 80 % of an anisotropic one) have a mean error
-/// of 3.0°, 4.9° and 5.5°; the others 18°, 20° and 12°: cast shadows under the head and
-/// between the legs, where the CNN, not the fit, is wrong. Where they agree, their mean
-/// ([`CnnOptions::blend_agreeing_fit`]) brings the spot views' error from 4.0° to 3.0°
-/// (diffuse), the DiLiGenT ball's from 1.62° to 1.52° and a rendered demo view's under 24 LEDs
-/// from 1.94° to 1.36° (diffuse), and costs at most 0.09° on the rendered glossy and
+/// of 3.0°, 4.9° and 5.5°; the others 18°, 20° and 12° (measured with the weights before
+/// their horizon-wall fine-tune, `models/cnn-ps.txt`): cast shadows under the head and between
+/// the legs, where the CNN, not the fit, is wrong. Where they agree, their mean
+/// ([`CnnOptions::blend_agreeing_fit`]) brings the spot view's error from 3.60° to 2.65°
+/// (diffuse), the DiLiGenT ball's from 1.69° to 1.54° and a rendered demo view's under 24 LEDs
+/// from 1.95° to 1.33° (diffuse), and costs at most 0.12° on the rendered glossy and
 /// anisotropic views under 96.
 pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 10.0;
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
-/// normals are the product: on the DiLiGenT ball 30 give 1.62°.
+/// normals are the product: on the DiLiGenT ball 30 give 1.54° (5 give 1.51°; on spot's
+/// rendered views under 96 LEDs 30 are 0.04–0.10° better than 5 on three of the four
+/// materials).
 pub const STANDALONE_ROTATIONS: usize = 30;
 /// The committed weights, relative to the workspace root (beside this crate).
 pub const COMMITTED_WEIGHTS: &str = "models/cnn-ps.bin";
