@@ -58,6 +58,25 @@ fn rendered_view(
     (stack, true_normals_of_view_0(scan))
 }
 
+/// One rendered 200×160 view of the shared spot cow (`spot`, its OBJ) in `material` under
+/// `lights` near LEDs, rendered into `scan`: its photometric stack and its true normals.
+fn rendered_spot_view(
+    scan: &Path,
+    spot: &Path,
+    material: &str,
+    lights: usize,
+) -> (reconstruction::priors::preprocess::PsStack, Vec<[f32; 3]>) {
+    render_scan(
+        scan,
+        &format!(
+            "--mesh {} --views 1 --lights {lights} --width 200 --height 160 --material {material}",
+            spot.display()
+        ),
+    );
+    let stack = reconstruction::priors::preprocess::PsStack::from_scan_view(scan, 0).unwrap();
+    (stack, true_normals_of_view_0(scan))
+}
+
 /// The shared DiLiGenT ball, or `None` (saying so) where `../shared` is absent.
 fn diligent_ball() -> Option<&'static Path> {
     let ball = Path::new(concat!(
@@ -415,16 +434,7 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         return;
     };
     let dir = temp_dir("cnn-agreement");
-    let scan = dir.join("scan");
-    render_scan(
-        &scan,
-        &format!(
-            "--mesh {} --views 1 --lights 24 --width 200 --height 160 --material diffuse",
-            spot.display()
-        ),
-    );
-    let stack = reconstruction::priors::preprocess::PsStack::from_scan_view(&scan, 0).unwrap();
-    let truth = true_normals_of_view_0(&scan);
+    let (stack, truth) = rendered_spot_view(&dir.join("scan"), &spot, "diffuse", 24);
     // No variance bound (τ = ∞, one pass): the confidence is then the diffuse share and the
     // check alone, and the same in both runs, whatever another test draws meanwhile from the
     // device's one dropout generator.
@@ -529,18 +539,9 @@ fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material(
         )];
         if let Some(spot) = &spot {
             let scan = dir.join(format!("spot-{material}"));
-            render_scan(
-                &scan,
-                &format!(
-                    "--mesh {} --views 1 --lights 96 --width 200 --height 160 --material {material}",
-                    spot.display()
-                ),
-            );
-            let stack =
-                reconstruction::priors::preprocess::PsStack::from_scan_view(&scan, 0).unwrap();
             views.push((
                 "spot",
-                (stack, true_normals_of_view_0(&scan)),
+                rendered_spot_view(&scan, spot, material, 96),
                 STANDALONE_ROTATIONS,
             ));
         }
