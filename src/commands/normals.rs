@@ -87,8 +87,9 @@ pub struct NormalsArgs {
     /// different ways rarely agree on a wrong normal.
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
-    /// With --method cnn: the normal is the network's alone, not its mean with the robust
-    /// fit's where the two agree (within --max-disagreement).
+    /// With --method cnn: the normal is the network's alone: not its mean with the robust
+    /// fit's where the two agree (within --max-disagreement), nor the fit's where they
+    /// disagree but the fit's Lambertian shading explains all but 2 % of the pixel's light.
     #[arg(long)]
     pub no_fit_blend: bool,
     /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this
@@ -144,7 +145,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 rotate_passes: !args.no_rotation,
                 rotations: if args.no_rotation { 0 } else { args.rotations },
                 max_disagreement_deg: args.max_disagreement,
-                blend_agreeing_fit: !args.no_fit_blend,
+                use_fit_normals: !args.no_fit_blend,
                 ..CnnOptions::default()
             };
             let estimate = cnn
@@ -161,7 +162,8 @@ pub fn run(args: NormalsArgs) -> Result<()> {
         println!(
             "{:.1} % of the pixels are confident (L1 variance < τ = {} over {} Monte-Carlo passes, \
              the diffuse shading accounts for at least half of the light, and the robust fit's \
-             normal is within {}°)",
+             normal is within {}°; or the fit's normal was taken, its shading explaining the \
+             light)",
             100.0 * estimate.confident_share(),
             args.tau,
             args.mc_samples,

@@ -328,7 +328,7 @@ pub fn options_from_args(
                 rotate_passes: !paper,
                 rotations: if paper { 0 } else { args.rotations },
                 max_disagreement_deg: args.max_disagreement,
-                blend_agreeing_fit: !(args.no_fit_blend || paper),
+                use_fit_normals: !(args.no_fit_blend || paper),
                 ..CnnOptions::default()
             },
             compute,
@@ -392,7 +392,7 @@ mod tests {
             assert_eq!(optimise.final_beta, 0.0, "β as learned");
             assert_eq!(options.priors.cnn.mc_samples, 100);
             assert_eq!(options.priors.cnn.rotations, 0);
-            assert!(!options.priors.cnn.blend_agreeing_fit);
+            assert!(!options.priors.cnn.use_fit_normals);
             assert!(!options.priors.cnn.rotate_passes);
             assert_eq!(options.priors.mvs_image, MvsImage::Median);
         }

@@ -398,7 +398,7 @@ fn the_cnns_confident_pixels_are_at_least_twice_as_accurate_as_the_others_on_ren
 #[test]
 fn on_a_brushed_metal_view_the_cnn_calls_almost_no_pixel_confident() {
     use reconstruction::priors::cnn::CnnOptions;
-    use reconstruction::priors::photometric::angular_error;
+    use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
     let Some(cnn) = committed_cnn() else {
         return;
     };
@@ -414,6 +414,17 @@ fn on_a_brushed_metal_view_the_cnn_calls_almost_no_pixel_confident() {
         "the normals are better than a metal allows, so the view does not test this: {error:?}"
     );
     assert!(share <= 0.1, "{:.1} % confident", 100.0 * share);
+    // Nor does the fit's normal stand in for the network's (where it is taken, the prior's
+    // normal is the fit's exactly; a blend is never): the diffuse model explains too little
+    // of a metal's light (`LAMBERTIAN_SHARE`) for the fit to be believed.
+    let fitted = robust(&stack, &RobustOptions::default());
+    let taken = (0..truth.len())
+        .filter(|&i| fitted.normals[i] != [0.0; 3] && result.map.normals[i] == fitted.normals[i])
+        .count();
+    assert!(
+        taken * 100 <= error.pixels,
+        "{taken} metal pixels took the fit's normal"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -421,11 +432,15 @@ fn on_a_brushed_metal_view_the_cnn_calls_almost_no_pixel_confident() {
 /// on a view of the spot cow under 24 near LEDs, whose head and legs cast shadows, every
 /// confident normal lies within the bound of the fit's, and the pixels the check takes away
 /// from those the diffuse share passed are the network's wrong ones; where the two agree, the
-/// blend of their normals is the more accurate.
+/// blend of their normals is the more accurate, and where they differ by more than a few
+/// degrees on a pixel whose light the fit's shading explains, the fit's normal, which is
+/// then taken.
 #[test]
 fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are_wrong_and_the_blend_is_better()
  {
-    use reconstruction::priors::cnn::{CnnOptions, DEFAULT_MAX_DISAGREEMENT_DEG};
+    use reconstruction::priors::cnn::{
+        CnnOptions, DEFAULT_MAX_DISAGREEMENT_DEG, LAMBERTIAN_MIN_DISAGREEMENT_DEG,
+    };
     use reconstruction::priors::photometric::{RobustOptions, angular_error, robust};
     let Some(spot) = crate::support::spot_mesh() else {
         return;
@@ -442,7 +457,7 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
     let options = CnnOptions {
         mc_samples: 1,
         tau: f32::INFINITY,
-        blend_agreeing_fit: false,
+        use_fit_normals: false,
         ..CnnOptions::default()
     };
     let checked = cnn.estimate(&stack, &options).unwrap();
@@ -494,23 +509,58 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         "kept {kept:?}, dropped {dropped:?}"
     );
     // Where the two agree, their mean (the default) is nearer the truth than the network alone.
-    let blended = cnn
+    let with_fit = cnn
         .estimate(
             &stack,
             &CnnOptions {
-                blend_agreeing_fit: true,
+                use_fit_normals: true,
                 ..options
             },
         )
         .unwrap();
     let (network, blended) = (
         angular_error(&checked.map.normals, &truth),
-        angular_error(&blended.map.normals, &truth),
+        angular_error(&with_fit.map.normals, &truth),
     );
     eprintln!("network alone {network:?}, blended with the fit where it agrees {blended:?}");
     assert!(
         blended.mean_deg < 0.9 * network.mean_deg,
         "blended {blended:?}, network alone {network:?}"
+    );
+    // Where the two disagree and the fit's shading explains the light, the fit's normal is
+    // taken, confident: those are the network's misread shadows, and the fit is right there.
+    let lambertian_cosine = LAMBERTIAN_MIN_DISAGREEMENT_DEG.to_radians().cos();
+    let (mut taken_fit, mut taken_network) = (
+        vec![[0.0f32; 3]; truth.len()],
+        vec![[0.0f32; 3]; truth.len()],
+    );
+    for i in 0..truth.len() {
+        let network = nalgebra::Vector3::from(checked.map.normals[i]);
+        let fit = nalgebra::Vector3::from(fitted.normals[i]);
+        if fit != nalgebra::Vector3::zeros()
+            && network.dot(&fit) < lambertian_cosine
+            && with_fit.map.normals[i] == fitted.normals[i]
+        {
+            assert!(
+                with_fit.confident[i],
+                "pixel {i}: the fit taken, not confident"
+            );
+            taken_fit[i] = fitted.normals[i];
+            taken_network[i] = checked.map.normals[i];
+        }
+    }
+    let (taken_fit, taken_network) = (
+        angular_error(&taken_fit, &truth),
+        angular_error(&taken_network, &truth),
+    );
+    eprintln!("where the Lambertian fit is taken: fit {taken_fit:?}, network {taken_network:?}");
+    assert!(
+        taken_fit.pixels >= 20,
+        "too few pixels take the fit: {taken_fit:?}"
+    );
+    assert!(
+        3.0 * taken_fit.mean_deg <= taken_network.mean_deg,
+        "fit {taken_fit:?}, network {taken_network:?}"
     );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -9,7 +9,9 @@
 //!   pixels (variance under τ, and the robust Lambertian fit agreeing), and R passes without
 //!   dropout, the lights turned about the view axis by evenly spread angles, whose mean is the
 //!   network's normal (with R = 0, the dropout passes' mean is, as in the paper). Where the
-//!   robust fit agrees, the prior's normal is the mean of the network's and the fit's.
+//!   robust fit agrees, the prior's normal is the mean of the network's and the fit's; where
+//!   the fit's Lambertian shading explains the pixel's light and the network is several
+//!   degrees from it, the fit's (a shadow the network misread).
 //! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
 //!   synthetic data themselves (random normals, light sets and the simulator's analytic BRDFs,
 //!   with cast shadows, inter-reflection, sensor noise and saturation) are made outside this
@@ -62,17 +64,40 @@ pub const DEFAULT_MC_SAMPLES: usize = 10;
 pub const DEFAULT_ROTATIONS: usize = 5;
 /// Default [`CnnOptions::max_disagreement_deg`]. The two estimators' own errors on pixels
 /// they can both explain are a few degrees (the CNN's 1–6°, the robust fit's 1–5° on the
-/// simulator's materials), so a 10° gap means at least one of them is off by 5° or more. On
-/// the spot cow's rendered views under 24 LEDs, the CNN's pixels within 10° of the robust fit
-/// (93 % of a diffuse view, 91 % of a glossy one, 80 % of an anisotropic one) have a mean error
-/// of 3.0°, 4.9° and 5.5°; the others 18°, 20° and 12° (measured with the weights before
-/// their horizon-wall fine-tune, `models/cnn-ps.txt`): cast shadows under the head and between
-/// the legs, where the CNN, not the fit, is wrong. Where they agree, their mean
-/// ([`CnnOptions::blend_agreeing_fit`]) brings the spot view's error from 3.60° to 2.65°
-/// (diffuse), the DiLiGenT ball's from 1.69° to 1.54° and a rendered demo view's under 24 LEDs
-/// from 1.95° to 1.33° (diffuse), and costs at most 0.12° on the rendered glossy and
-/// anisotropic views under 96.
-pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 10.0;
+/// simulator's materials), so a gap of 12° means at least one of them is off by 6° or more.
+/// On the spot cow's rendered views under 24 LEDs, the CNN's pixels beyond 10° of the robust
+/// fit are the cast shadows under the head and between the legs, where the CNN, not the fit,
+/// is wrong (18°, 20° and 12° mean error on the diffuse, glossy and anisotropic views,
+/// against 3.0°, 4.9° and 5.5° for the rest; measured with the weights before their
+/// horizon-wall fine-tune, `models/cnn-ps.txt`). Where the fit's shading explains such a
+/// pixel, its normal is now taken ([`LAMBERTIAN_SHARE`]), and the disagreements left are
+/// mostly highlights, on which the mean of the two ([`CnnOptions::use_fit_normals`]) beats
+/// either: widening the bound from 10° to 12° then lowers the error of the glossy and
+/// anisotropic rendered views (the demo object and spot, under 24 and 96 LEDs) by 0.04–0.16°,
+/// leaves the diffuse ones within 0.01°, lowers the confident pixels' error against the
+/// others' on the anisotropic demo view under 24 from 0.51 to 0.46, and raises the brushed
+/// metal's confident share from 2.8 % to 4.0 %. (15° gains a little more on the normals but
+/// leaves the glossy views only a few dozen unconfident pixels.)
+pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 12.0;
+/// The share of a pixel's light the robust fit's Lambertian shading must account for
+/// ([`diffuse_shares`]) before its normal is taken instead of the network's, where the two
+/// differ by [`LAMBERTIAN_MIN_DISAGREEMENT_DEG`] or more ([`CnnOptions::use_fit_normals`]): all
+/// but the sensor noise. A pixel whose every observation the diffuse model explains is
+/// Lambertian under these lights, whatever shadows fell on it, and there the fit is the
+/// estimator that is right by construction, while the network misreads the shadows (most of
+/// all under a sparse dome, whose map shows a shadowed light as an empty cell). A metal, whose
+/// light the diffuse model cannot explain, stays below 0.95 on all its pixels (its fit is
+/// 50–60° off), so it keeps the network's normal; so does any pixel with a highlight or more
+/// noise than this allows. On the rendered views, 0.95–0.98 give the same errors within
+/// 0.05° but for the demo's glossy view under 96 LEDs, which 0.95 costs 0.14°.
+pub const LAMBERTIAN_SHARE: f32 = 0.98;
+/// How far the network's normal must be from the robust fit's before the fit's is taken on a
+/// pixel its shading explains ([`LAMBERTIAN_SHARE`]): beyond what the two estimators' own
+/// errors on such a pixel give (1–3°), so that there it is the network that is wrong. On the
+/// rendered views (demo object and spot cow, 24 and 96 LEDs), taking the fit from 5° improves
+/// every material with a diffuse part; from 3° the demo's diffuse view under 96 LEDs, on
+/// which the network is the better of the two, loses 0.06°.
+pub const LAMBERTIAN_MIN_DISAGREEMENT_DEG: f32 = 5.0;
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
 /// normals are the product: on the DiLiGenT ball 30 give 1.54° (5 give 1.51°; on spot's
 /// rendered views under 96 LEDs 30 are 0.04–0.10° better than 5 on three of the four
@@ -302,8 +327,11 @@ pub struct CnnOptions {
     /// Where the robust fit agrees (within [`Self::max_disagreement_deg`]), the normal is the
     /// mean of the network's and the fit's: two estimators whose errors differ in kind, so
     /// their mean is nearer the truth than either alone on most surfaces (see
-    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). Off: the network's normal alone.
-    pub blend_agreeing_fit: bool,
+    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). But where the fit's Lambertian shading explains the
+    /// pixel's light ([`LAMBERTIAN_SHARE`]) and the network is
+    /// [`LAMBERTIAN_MIN_DISAGREEMENT_DEG`] or more from it, the normal is the fit's, and
+    /// confident. Off: the network's normal alone.
+    pub use_fit_normals: bool,
 }
 
 impl Default for CnnOptions {
@@ -316,7 +344,7 @@ impl Default for CnnOptions {
             rotate_passes: true,
             rotations: DEFAULT_ROTATIONS,
             max_disagreement_deg: DEFAULT_MAX_DISAGREEMENT_DEG,
-            blend_agreeing_fit: true,
+            use_fit_normals: true,
         }
     }
 }
@@ -400,8 +428,13 @@ impl CnnPs {
         // calls where there are rotation passes, which run without dropout).
         let chunk_pixels = (options.batch / passes).max(1);
         // The robust Lambertian fit, for the agreement check and the blend.
-        let fitted = (options.max_disagreement_deg.is_finite() || options.blend_agreeing_fit)
+        let fitted = (options.max_disagreement_deg.is_finite() || options.use_fit_normals)
             .then(|| robust(stack, &RobustOptions::default()));
+        let fit_shares = match (&fitted, options.use_fit_normals) {
+            (Some(fitted), true) => diffuse_shares(stack, fitted),
+            _ => vec![0.0; n],
+        };
+        let lambertian_cosine = LAMBERTIAN_MIN_DISAGREEMENT_DEG.to_radians().cos();
         let min_cosine = match options.max_disagreement_deg.is_finite() {
             true => options.max_disagreement_deg.to_radians().cos(),
             false => -1.0,
@@ -485,17 +518,24 @@ impl CnnPs {
                     .sum();
                 let mut normal = mean.normalize().cast::<f32>();
                 let mut agrees = true;
+                let mut lambertian_fit = false;
                 if let Some(fitted) = &fitted {
                     // A pixel the fit cannot estimate (too few lit lights) agrees with nothing.
                     let fitted = Vector3::from(fitted.normals[i]);
-                    agrees = normal.dot(&fitted) >= min_cosine;
-                    if agrees && options.blend_agreeing_fit {
-                        normal = (normal + fitted).normalize();
+                    let cosine = normal.dot(&fitted);
+                    agrees = cosine >= min_cosine;
+                    if options.use_fit_normals {
+                        if fit_shares[i] >= LAMBERTIAN_SHARE && cosine < lambertian_cosine {
+                            normal = fitted;
+                            lambertian_fit = true;
+                        } else if agrees {
+                            normal = (normal + fitted).normalize();
+                        }
                     }
                 }
                 normals[i] = [normal.x, normal.y, normal.z];
                 variance[i] = var as f32;
-                confident[i] = (var as f32) < options.tau && agrees;
+                confident[i] = ((var as f32) < options.tau && agrees) || lambertian_fit;
             }
             let albedos: Vec<(usize, f32)> = chunk
                 .par_iter()
