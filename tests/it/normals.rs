@@ -508,7 +508,8 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         dropped.mean_deg >= 3.0 * kept.mean_deg,
         "kept {kept:?}, dropped {dropped:?}"
     );
-    // Where the two agree, their mean (the default) is nearer the truth than the network alone.
+    // With the fit (the default: their mean where the two agree, the fit's normal where its
+    // shading explains the pixel and they differ), nearer the truth than the network alone.
     let with_fit = cnn
         .estimate(
             &stack,
@@ -522,7 +523,7 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         angular_error(&checked.map.normals, &truth),
         angular_error(&with_fit.map.normals, &truth),
     );
-    eprintln!("network alone {network:?}, blended with the fit where it agrees {blended:?}");
+    eprintln!("network alone {network:?}, with the fit {blended:?}");
     assert!(
         blended.mean_deg < 0.9 * network.mean_deg,
         "blended {blended:?}, network alone {network:?}"
@@ -570,8 +571,8 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
 /// accurate on every simulated material, the brushed metal without a diffuse part included,
 /// on the demo object (at a reconstruction's default rotation passes) and on the spot cow,
 /// whose head and legs cast shadows (at `rig normals`' default; skipped without `../shared`).
-/// (Under a sparse 24 the robust fit still wins on the diffuse material, and on the cow's
-/// glossy one: see the README.)
+/// (Under a sparse 24 the robust fit still wins on the cow's diffuse and glossy views: see the
+/// README.)
 #[test]
 fn under_the_full_dome_the_cnn_beats_the_robust_fit_on_every_simulated_material() {
     use reconstruction::priors::cnn::{CnnOptions, DEFAULT_ROTATIONS, STANDALONE_ROTATIONS};
