@@ -88,9 +88,9 @@ pub struct NormalsArgs {
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
     /// With --method cnn: the normal is the network's alone: not its mean with the robust
-    /// fit's where the two agree (within --max-disagreement), nor the fit's where they differ
-    /// by 5° or more and the fit's Lambertian shading explains all but 2 % of the pixel's
-    /// light.
+    /// fit's where the two agree (within --max-disagreement), nor the fit's where its
+    /// Lambertian shading explains all but 2 % of the pixel's light and the two differ by 5°
+    /// or more, or all but 7 % and they disagree beyond --max-disagreement.
     #[arg(long)]
     pub no_fit_blend: bool,
     /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this

@@ -67,10 +67,23 @@ fn remove_scratch_of_ended_runs(temp: &Path, name: &str) {
 /// The shared spot cow mesh (`../shared/data/meshes/spot.obj`), or `None`, saying that the test
 /// is skipped, where `../shared` is absent.
 pub fn spot_mesh() -> Option<PathBuf> {
+    shared_mesh("spot.obj")
+}
+
+/// The shared Stanford bunny mesh (`../shared/data/meshes/stanford-bunny.obj`), or `None`,
+/// saying that the test is skipped, where `../shared` is absent.
+pub fn bunny_mesh() -> Option<PathBuf> {
+    shared_mesh("stanford-bunny.obj")
+}
+
+/// `../shared/data/meshes/{file}`, or `None`, saying that the test is skipped, where it is
+/// absent.
+fn shared_mesh(file: &str) -> Option<PathBuf> {
     let path = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../shared/data/meshes/spot.obj"
-    ));
+        "/../shared/data/meshes"
+    ))
+    .join(file);
     if !path.exists() {
         eprintln!("skipped: {} is absent (the shared meshes)", path.display());
         return None;

@@ -98,6 +98,32 @@ pub const LAMBERTIAN_SHARE: f32 = 0.98;
 /// every material with a diffuse part; from 3° the demo's diffuse view under 96 LEDs, on
 /// which the network is the better of the two, loses 0.06°.
 pub const LAMBERTIAN_MIN_DISAGREEMENT_DEG: f32 = 5.0;
+/// The share at which the fit's normal is taken where the two disagree beyond
+/// [`CnnOptions::max_disagreement_deg`]: a gap that wide means one of them is badly wrong, and
+/// on a pixel whose light is mostly diffuse it is the network (a shadow misread, or a
+/// highlight's edge), the fit then 5–8° off against the network's 18–22° (spot's glossy view
+/// under 24 LEDs). Such a normal is not confident unless the share also reaches
+/// [`LAMBERTIAN_SHARE`]. Below about 0.9 are the brushed metal's pixels, whose fit is 50–60°
+/// off: at 0.85 its views lose 0.5–0.7°, at 0.93 at most 0.03°.
+///
+/// Taking the fit's normal also where the two agree, wherever its shading explains all but
+/// the noise (a share of 0.992 or more), was measured and rejected: it wins on every rendered
+/// view, whose diffuse material is exactly the fit's model under exactly calibrated lights,
+/// but costs the real DiLiGenT ball 0.39° (1.54° → 1.93°). On a real surface the model is not
+/// exact: on the ball's best-explained pixels (share ≥ 0.992) the network is 0.9–1.0° off and
+/// the fit 2.1°.
+pub const DISAGREEING_FIT_SHARE: f32 = 0.93;
+
+/// Whether the robust fit's normal replaces the network's on a pixel, from the share of its
+/// light the fit's Lambertian shading explains, whether the two are
+/// [`LAMBERTIAN_MIN_DISAGREEMENT_DEG`] or more apart, and whether they agree within
+/// [`CnnOptions::max_disagreement_deg`]. The wider the gap, the less of the light the diffuse
+/// model need explain for the fit to be believed over the network.
+pub fn takes_fit_normal(fit_share: f32, beyond_lambertian_gap: bool, agrees: bool) -> bool {
+    (beyond_lambertian_gap && fit_share >= LAMBERTIAN_SHARE)
+        || (!agrees && fit_share >= DISAGREEING_FIT_SHARE)
+}
+
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
 /// normals are the product: on the DiLiGenT ball 30 give 1.54° (5 give 1.51°; on spot's
 /// rendered views under 96 LEDs 30 are 0.04–0.10° better than 5 on three of the four
@@ -327,10 +353,10 @@ pub struct CnnOptions {
     /// Where the robust fit agrees (within [`Self::max_disagreement_deg`]), the normal is the
     /// mean of the network's and the fit's: two estimators whose errors differ in kind, so
     /// their mean is nearer the truth than either alone on most surfaces (see
-    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). But where the fit's Lambertian shading explains the
-    /// pixel's light ([`LAMBERTIAN_SHARE`]) and the network is
-    /// [`LAMBERTIAN_MIN_DISAGREEMENT_DEG`] or more from it, the normal is the fit's, and
-    /// confident. Off: the network's normal alone.
+    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). But where the fit's Lambertian shading explains
+    /// enough of the pixel's light for how far the two are apart ([`takes_fit_normal`]), the
+    /// normal is the fit's, confident where the shading explains all but the noise
+    /// ([`LAMBERTIAN_SHARE`]). Off: the network's normal alone.
     pub use_fit_normals: bool,
 }
 
@@ -525,9 +551,10 @@ impl CnnPs {
                     let cosine = normal.dot(&fitted);
                     agrees = cosine >= min_cosine;
                     if options.use_fit_normals {
-                        if fit_shares[i] >= LAMBERTIAN_SHARE && cosine < lambertian_cosine {
+                        let share = fit_shares[i];
+                        if takes_fit_normal(share, cosine < lambertian_cosine, agrees) {
                             normal = fitted;
-                            lambertian_fit = true;
+                            lambertian_fit = share >= LAMBERTIAN_SHARE;
                         } else if agrees {
                             normal = (normal + fitted).normalize();
                         }
@@ -887,6 +914,19 @@ mod tests {
     use crate::priors::photometric::{angular_error, least_squares};
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn the_fit_is_taken_with_less_of_the_light_explained_the_wider_the_two_disagree() {
+        // Agreeing within the Lambertian gap: the blend, however well the fit explains it.
+        assert!(!takes_fit_normal(1.0, false, true));
+        // Apart by the gap: only where the shading explains all but the noise.
+        assert!(takes_fit_normal(LAMBERTIAN_SHARE, true, true));
+        assert!(!takes_fit_normal(0.97, true, true));
+        // Beyond the agreement bound: a mostly diffuse pixel takes the fit, a metal's not.
+        assert!(takes_fit_normal(0.95, true, false));
+        assert!(takes_fit_normal(DISAGREEING_FIT_SHARE, true, false));
+        assert!(!takes_fit_normal(0.85, true, false));
+    }
 
     #[test]
     fn dropout_masks_keep_each_element_independently_at_the_keep_rate() {
