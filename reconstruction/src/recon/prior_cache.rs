@@ -25,8 +25,9 @@ const MAGIC: &[u8; 8] = b"MVPSPRI1";
 /// reused. 2: the MVS confidence is the wide sweep's mass near the reported depth. 3: a PS
 /// normal is confident only where its diffuse shading accounts for the pixel's light. 4: a CNN
 /// normal is confident only where the robust fit's normal agrees with it, and is blended with it
-/// there.
-const PRIORS_REVISION: u32 = 4;
+/// there. 5: the CNN prior takes the robust fit's normal where the fit's shading explains the
+/// pixel and the two are apart (`cnn::takes_fit_normal`).
+const PRIORS_REVISION: u32 = 5;
 
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
 /// cameras, poses and a hash of the pixels.
