@@ -10,8 +10,8 @@
 //!   dropout, the lights turned about the view axis by evenly spread angles, whose mean is the
 //!   network's normal (with R = 0, the dropout passes' mean is, as in the paper). Where the
 //!   robust fit agrees, the prior's normal is the mean of the network's and the fit's; where
-//!   the fit's Lambertian shading explains the pixel's light and the network is several
-//!   degrees from it, the fit's (a shadow the network misread).
+//!   the fit's Lambertian shading explains enough of the pixel's light for how far the two
+//!   are apart, the fit's (a shadow or highlight edge the network misread; [`takes_fit_normal`]).
 //! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
 //!   synthetic data themselves (random normals, light sets and the simulator's analytic BRDFs,
 //!   with cast shadows, inter-reflection, sensor noise and saturation) are made outside this
@@ -544,7 +544,7 @@ impl CnnPs {
                     .sum();
                 let mut normal = mean.normalize().cast::<f32>();
                 let mut agrees = true;
-                let mut lambertian_fit = false;
+                let mut confident_fit = false;
                 if let Some(fitted) = &fitted {
                     // A pixel the fit cannot estimate (too few lit lights) agrees with nothing.
                     let fitted = Vector3::from(fitted.normals[i]);
@@ -554,7 +554,8 @@ impl CnnPs {
                         let share = fit_shares[i];
                         if takes_fit_normal(share, cosine < lambertian_cosine, agrees) {
                             normal = fitted;
-                            lambertian_fit = share >= LAMBERTIAN_SHARE;
+                            // Confident only where the shading explains all but the noise.
+                            confident_fit = share >= LAMBERTIAN_SHARE;
                         } else if agrees {
                             normal = (normal + fitted).normalize();
                         }
@@ -562,7 +563,7 @@ impl CnnPs {
                 }
                 normals[i] = [normal.x, normal.y, normal.z];
                 variance[i] = var as f32;
-                confident[i] = ((var as f32) < options.tau && agrees) || lambertian_fit;
+                confident[i] = ((var as f32) < options.tau && agrees) || confident_fit;
             }
             let albedos: Vec<(usize, f32)> = chunk
                 .par_iter()
