@@ -1,6 +1,6 @@
 //! `rig calibrate intrinsics | turntable | lights | response | flat-field | drift`: the
 //! calibration procedures of the `calibration` crate as commands, each writing its section of
-//! `calibration.toml` (the radiometric steps: [`radiometry`]).
+//! `calibration.toml` (the radiometric steps: `radiometry`).
 //!
 //! A calibration is built up in steps, each recorded in the file's history: the camera's
 //! intrinsics from images of a chessboard or a ChArUco board; then the turntable axis from a

@@ -1,5 +1,5 @@
 //! `rig scan --object NAME`: the operator's main command. Its arguments become a
-//! [`ScanRequest`] and [`run_scan`] captures it (see [`crate::scan`]): every view × light
+//! [`ScanRequest`](crate::scan::ScanRequest) and [`run_scan`] captures it (see [`crate::scan`]): every view × light
 //! (plus dark frames) into a new scan folder of the store, or, with `--resume DIR`, the rest of
 //! an interrupted one. Ctrl-C, SIGTERM and SIGHUP leave a resumable scan.
 

@@ -177,7 +177,7 @@ const TRANSIENT_MARKS: [&str; 11] = [
 
 /// Classifies a failed attempt by how its process ended and the error line it printed: a
 /// signal is a crash (transient: the job resumes), clap's usage status is permanent, and an
-/// error is transient only when it names a passing fault ([`TRANSIENT_MARKS`]).
+/// error is transient only when it names a passing fault (`TRANSIENT_MARKS`).
 pub fn classify(exit: Exit, error_line: Option<&str>) -> FailureKind {
     match exit {
         Exit::Signal(_) => FailureKind::Transient,
@@ -194,7 +194,7 @@ pub fn classify(exit: Exit, error_line: Option<&str>) -> FailureKind {
 }
 
 /// The wait before attempt `failures + 1`: `first`, doubling with each failure, at most
-/// [`MAX_BACKOFF`].
+/// `MAX_BACKOFF`.
 pub fn backoff(first: Duration, failures: u32) -> Duration {
     let doublings = failures.saturating_sub(1).min(20);
     first.saturating_mul(1 << doublings).min(MAX_BACKOFF)

@@ -11,7 +11,7 @@
 //!
 //! - [`request`]: the request types and their checks.
 //! - [`session`]: the rig a scan runs on (simulated or real) and the calibration it carries.
-//! - [`capture`]: the sequencer and the writer thread, overlapped.
+//! - [`capture`](mod@capture): the sequencer and the writer thread, overlapped.
 //! - [`run`]: the steps from request to summary.
 
 pub mod capture;

@@ -1,7 +1,7 @@
 //! Meshing: scalar fields sampled on a grid, iso-surface extraction, mesh clean-up and checks,
 //! and the visual-hull baseline.
 //!
-//! - [`marching_cubes`]: [`ScalarGrid`] (sampled in batches from any field, a neural SDF
+//! - [`marching_cubes`](mod@marching_cubes): [`ScalarGrid`] (sampled in batches from any field, a neural SDF
 //!   included), the watertight iso-surface, [`largest_component`], [`is_watertight`],
 //!   [`euler_characteristic`] and [`MeshSummary`] (the `mesh` block of `metrics.json`);
 //! - [`views`]: the cameras, poses and silhouettes of a scan-store or DiLiGenT-MV folder, all

@@ -12,7 +12,7 @@
 //! value leaves the non-negative `i32` range — the backends disagree on integer overflow (WGSL
 //! wraps; a CPU build with overflow checks would panic) — so the device and [`hash_host`], the
 //! host reference, agree bit for bit. Multiplication by an odd 15-bit constant modulo 2³⁰ is
-//! done in two 16-bit halves (see [`MulMod30`]); xor-shifts mix high bits down. Two keyed rounds
+//! done in two 16-bit halves (see `MulMod30`); xor-shifts mix high bits down. Two keyed rounds
 //! make different keys give unrelated streams, not index-permutations of one another.
 
 use super::transfer;

@@ -506,7 +506,7 @@ pub fn gather_rows(table: Tensor<2>, indices: Tensor<1, Int>) -> Tensor<2> {
 }
 
 /// The hash encoding `[N, levels · F]` of `points` (`[N, 3]`) in tensor ops: the corner
-/// indices and weights of [`hash_lookup`], the table's rows read by `gather` (`by_gather`) or
+/// indices and weights of `hash_lookup`, the table's rows read by `gather` (`by_gather`) or
 /// `select`, weighted and summed per level. It runs where the CubeCL kernels do not
 /// ([`hash_kernel::kernels_available`]), and is the reference the kernels are tested against.
 pub fn tensor_op_encoding(

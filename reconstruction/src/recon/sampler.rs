@@ -3,7 +3,7 @@
 //! Everything a batch is drawn from — every view's candidate pixels (those whose ray meets the
 //! unit sphere) with their rays, mask, priors and measured intensities, the pools the draw
 //! prefers (inside the mask, the band along the silhouette, the rest), the lights — is
-//! uploaded once per reconstruction ([`RayTables::upload`]). Each iteration then uploads only
+//! uploaded once per reconstruction ([`HostRayTables::upload`]). Each iteration then uploads only
 //! the list of views it uses (at most a few dozen integers) and builds the rest on the device
 //! with the counter-based generator of [`super::device_rng`]: the pixel and light draw, the
 //! stratified coarse samples, their signed distances on the field, the importance sampling
@@ -778,7 +778,7 @@ fn along_rays(origins: &Tensor<2>, directions: &Tensor<2>, t: Tensor<2>) -> Tens
 /// (`[rays]`), from the signed distances of `C` stratified coarse samples (`coarse_f`,
 /// `[rays, C]`, one per stratum of width `(far − near)/C`), VolSDF's α and β (`[1]`), and `u`,
 /// `[rays, S]` increasing numbers in [0, 1) (stratified): inverse-CDF sampling of the mixture
-/// of the coarse opacities ([`IMPORTANCE_SHARE`]) and the uniform density. Sorted along each
+/// of the coarse opacities (`IMPORTANCE_SHARE`) and the uniform density. Sorted along each
 /// ray because `u` is.
 ///
 /// Each stratum's opacity uses β no narrower than half the stratum: a sharp density between

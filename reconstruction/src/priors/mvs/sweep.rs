@@ -1,7 +1,7 @@
 //! The plane sweep of one reference view, on burn.
 //!
 //! For each depth hypothesis every reference pixel's ray (distortion included, through
-//! [`CameraModel::ray`]) gives a 3-D point; the point is moved into each source camera,
+//! [`CameraModel::ray`](calibration::camera::CameraModel::ray)) gives a 3-D point; the point is moved into each source camera,
 //! projected with its Brown–Conrady distortion, and the source image (and its mask) sampled
 //! there bilinearly (`grid_sample_2d`). Windowed NCC between the reference and the warped source
 //! uses box filters (`avg_pool2d`); the sources' scores are averaged (dropping the worst when

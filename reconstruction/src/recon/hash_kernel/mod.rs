@@ -12,7 +12,7 @@
 //!
 //! The kernels run on burn's cubecl backend (wgpu, and CUDA where built) where the device adds
 //! 32-bit floats atomically, and on flex, the CPU backend, as host loops with the same
-//! arithmetic ([`flex`]) ([`kernels_available`]). Elsewhere (a driver without float atomics)
+//! arithmetic (`flex`) ([`kernels_available`]). Elsewhere (a driver without float atomics)
 //! the tensor-op encoding runs; it is also the reference the tests compare the kernels
 //! against, forward and gradient, on flex and on lavapipe in CI.
 //!
