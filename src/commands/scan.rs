@@ -1,7 +1,9 @@
 //! `rig scan --object NAME`: the operator's main command. Its arguments become a
-//! [`ScanRequest`](crate::scan::ScanRequest) and [`run_scan`] captures it (see [`crate::scan`]): every view × light
+//! [`ScanRequest`] and [`run_scan`] captures it (see [`crate::scan`]): every view × light
 //! (plus dark frames) into a new scan folder of the store, or, with `--resume DIR`, the rest of
 //! an interrupted one. Ctrl-C, SIGTERM and SIGHUP leave a resumable scan.
+//!
+//! [`ScanRequest`]: crate::scan::ScanRequest
 
 pub use super::args::ScanArgs;
 use crate::scan::run_scan;

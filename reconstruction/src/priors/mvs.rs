@@ -93,8 +93,10 @@ impl MvsView {
     }
 }
 
-/// The camera of an image shrunk by an integer factor as [`PsStack::downsample`](crate::priors::preprocess::PsStack::downsample) does: output
+/// The camera of an image shrunk by an integer factor as [`PsStack::downsample`] does: output
 /// pixel x covers input pixels k·x … k·x+k−1, so its centre is at k·x + (k−1)/2.
+///
+/// [`PsStack::downsample`]: crate::priors::preprocess::PsStack::downsample
 pub fn downsampled_camera(camera: &CameraModel, factor: u32) -> CameraModel {
     if factor <= 1 {
         return *camera;

@@ -4,7 +4,7 @@
 //! simulated turntable so the calibration procedures can drive the simulated rig through the
 //! same `Rig` traits as the hardware.
 //!
-//! Geometry is exact: every sub-sample is a ray through [`CameraModel::ray`](calibration::camera::CameraModel::ray) (so the lens
+//! Geometry is exact: every sub-sample is a ray through [`CameraModel::ray`] (so the lens
 //! distortion is the calibration's own), intersected analytically with the board plane or the
 //! sphere. Pixels are area-averaged over an n×n grid of sub-samples; a pixel whose footprint
 //! provably lies inside one region of constant reflectance (tested on its four corner rays) takes
@@ -27,6 +27,8 @@
 //! the simulated turntable, as a radiance source), `pixels` (the supersampling pixel loop they
 //! share) and `lens` (blur and PSF). Every public item is re-exported here, at the paths it has
 //! always had.
+//!
+//! [`CameraModel::ray`]: calibration::camera::CameraModel::ray
 
 mod board;
 mod lens;

@@ -1,13 +1,15 @@
 //! The plane sweep of one reference view, on burn.
 //!
 //! For each depth hypothesis every reference pixel's ray (distortion included, through
-//! [`CameraModel::ray`](calibration::camera::CameraModel::ray)) gives a 3-D point; the point is moved into each source camera,
+//! [`CameraModel::ray`]) gives a 3-D point; the point is moved into each source camera,
 //! projected with its Brown–Conrady distortion, and the source image (and its mask) sampled
 //! there bilinearly (`grid_sample_2d`). Windowed NCC between the reference and the warped source
 //! uses box filters (`avg_pool2d`); the sources' scores are averaged (dropping the worst when
 //! there are three or more, so one occluded source does not veto the true depth) and the
 //! scores over hypotheses reduced by a softmax with a temperature (paper, eq. 5):
 //! depth = Σ_j p_j·d_j.
+//!
+//! [`CameraModel::ray`]: calibration::camera::CameraModel::ray
 //!
 //! The confidence describes the depth that is reported: it is the wide sweep's probability
 //! mass within the refinement's half-width of that depth (MVSNet's "photometric confidence",
