@@ -50,41 +50,37 @@ echo "work folder: $work"
 errors() { grep -o 'mean [0-9.]*°, median [0-9.]*°' "$1" | head -1 | tr -d '°,' | awk '{print $2, $4}'; }
 ratio() { grep -o '(ratio [0-9.]*)' "$1" | tr -d '()' | awk '{print $2}'; }
 
-# One view or folder: the methods' rows of figures. $1: label, $2: the folder for `rig normals`,
-# $3: where its outputs go.
+# One row: `rig normals SOURCE ARGS...` on one view or folder, its figures under NAME.
+# $1: label, $2: the folder for `rig normals`, $3: where its outputs go, $4: the row's name.
+row() {
+  local label=$1 source=$2 out=$3 name=$4 start
+  shift 4
+  mkdir -p "$out"
+  start=$(date +%s)
+  "$rig" normals "$source" "$@" --out "$out/$name.png" >"$out/$name.log" 2>&1 || {
+    echo "$label: rig normals $* failed, see $out/$name.log" >&2
+    return 1
+  }
+  printf '%-40s %-10s %6s %6s %8s %6s s\n' "$label" "$name" $(errors "$out/$name.log") \
+    "$(ratio "$out/$name.log")" "$(($(date +%s) - start))"
+}
+
+# The rows of one view or folder: $1 label, $2 source, $3 outputs, then the classical methods.
 measure() {
   local label=$1 source=$2 out=$3 method
-  mkdir -p "$out"
-  for method in ls robust; do
-    [ "$method" = ls ] && [ "${label#ball}" = "$label" ] && continue
-    "$rig" normals "$source" --method "$method" --out "$out/$method.png" >"$out/$method.log" 2>&1 || {
-      echo "$label: rig normals --method $method failed, see $out/$method.log" >&2
-      return 1
-    }
-    printf '%-40s %-10s %6s %6s\n' "$label" "$method" $(errors "$out/$method.log")
+  shift 3
+  for method in "$@"; do
+    row "$label" "$source" "$out" "$method" --method "$method"
   done
-  local runs=("cnn:")
-  [ "${NETWORK_ALONE:-0}" = 1 ] && runs+=("cnn-alone:--no-fit-blend")
-  local run name flags start seconds
-  for run in "${runs[@]}"; do
-    name=${run%%:*}
-    flags=${run#*:}
-    start=$(date +%s)
-    # shellcheck disable=SC2086  # $flags is zero or one flag
-    "$rig" normals "$source" --method cnn $flags "${extra[@]}" --out "$out/$name.png" \
-      >"$out/$name.log" 2>&1 || {
-      echo "$label: rig normals --method cnn failed, see $out/$name.log" >&2
-      return 1
-    }
-    seconds=$(($(date +%s) - start))
-    printf '%-40s %-10s %6s %6s %8s %6s s\n' "$label" "$name" $(errors "$out/$name.log") \
-      "$(ratio "$out/$name.log")" "$seconds"
-  done
+  row "$label" "$source" "$out" cnn --method cnn "${extra[@]}"
+  if [ "${NETWORK_ALONE:-0}" = 1 ]; then
+    row "$label" "$source" "$out" cnn-alone --method cnn --no-fit-blend "${extra[@]}"
+  fi
 }
 
 printf '%-40s %-10s %6s %6s %8s %8s\n' view method mean° median° ratio time
 if [ -d "$ball" ]; then
-  measure "ball (DiLiGenT, real)" "$ball" "$work/ball"
+  measure "ball (DiLiGenT, real)" "$ball" "$work/ball" ls robust
 else
   echo "skipping the DiLiGenT ball: $ball is absent (set BALL)" >&2
 fi
@@ -104,7 +100,7 @@ for object in $objects; do
           exit 1
         }
       fi
-      measure "$name, $lights LEDs, $material" "$scan" "$work/normals/$name-$lights-$material"
+      measure "$name, $lights LEDs, $material" "$scan" "$work/normals/$name-$lights-$material" robust
     done
   done
 done
