@@ -142,53 +142,60 @@ pub fn least_squares(stack: &PsStack) -> NormalMap {
 /// Photometric stereo that rejects shadowed and specular observations per pixel (see the
 /// module documentation).
 pub fn robust(stack: &PsStack, options: &RobustOptions) -> NormalMap {
-    map_pixels(stack, |values, lights| {
-        // Start from the middle of the brightness distribution: the darkest observations are
-        // the likeliest shadows, the brightest the likeliest highlights.
-        let mut sorted: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
-        if sorted.len() < options.min_observations {
+    map_pixels(stack, |values, lights| robust_fit(values, lights, options))
+}
+
+/// [`robust`]'s fit of one pixel: its scaled normal `b = ρn` from its observations and
+/// light directions, or `None` where too few observations remain.
+pub fn robust_fit(
+    values: &[f32],
+    lights: &[Vector3<f32>],
+    options: &RobustOptions,
+) -> Option<Vector3<f64>> {
+    // Start from the middle of the brightness distribution: the darkest observations are
+    // the likeliest shadows, the brightest the likeliest highlights.
+    let mut sorted: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if sorted.len() < options.min_observations {
+        return None;
+    }
+    sorted.sort_by(f32::total_cmp);
+    let (low, high) = (
+        sorted[sorted.len() / 4],
+        sorted[(sorted.len() * 9 / 10).min(sorted.len() - 1)],
+    );
+    let mut b = fit(values, lights, |k| values[k] >= low && values[k] <= high)
+        .or_else(|| fit(values, lights, |_| true))?;
+    let mut residuals = Vec::with_capacity(values.len());
+    for _ in 0..options.iterations {
+        let albedo = b.norm() as f32;
+        if albedo <= 0.0 {
             return None;
         }
-        sorted.sort_by(f32::total_cmp);
-        let (low, high) = (
-            sorted[sorted.len() / 4],
-            sorted[(sorted.len() * 9 / 10).min(sorted.len() - 1)],
-        );
-        let mut b = fit(values, lights, |k| values[k] >= low && values[k] <= high)
-            .or_else(|| fit(values, lights, |_| true))?;
-        let mut residuals = Vec::with_capacity(values.len());
-        for _ in 0..options.iterations {
-            let albedo = b.norm() as f32;
-            if albedo <= 0.0 {
-                return None;
-            }
-            let n = (b / b.norm()).cast::<f32>();
-            // Residual scale over the lights the current normal faces.
-            residuals.clear();
-            residuals.extend(values.iter().zip(lights).filter_map(|(&v, l)| {
-                let cosine = n.dot(l);
-                (v.is_finite() && cosine > options.min_cosine).then(|| (v - albedo * cosine).abs())
-            }));
-            let scale =
-                (1.4826 * upper_median_f32(&mut residuals)).max(options.scale_floor * albedo);
-            let keep = |k: usize| {
-                let cosine = n.dot(&lights[k]);
-                cosine > options.min_cosine
-                    && (values[k] - albedo * cosine).abs() <= options.threshold_sigma * scale
-            };
-            let kept = (0..values.len())
-                .filter(|&k| values[k].is_finite() && keep(k))
-                .count();
-            if kept < options.min_observations {
-                break;
-            }
-            match fit(values, lights, keep) {
-                Some(next) => b = next,
-                None => break,
-            }
+        let n = (b / b.norm()).cast::<f32>();
+        // Residual scale over the lights the current normal faces.
+        residuals.clear();
+        residuals.extend(values.iter().zip(lights).filter_map(|(&v, l)| {
+            let cosine = n.dot(l);
+            (v.is_finite() && cosine > options.min_cosine).then(|| (v - albedo * cosine).abs())
+        }));
+        let scale = (1.4826 * upper_median_f32(&mut residuals)).max(options.scale_floor * albedo);
+        let keep = |k: usize| {
+            let cosine = n.dot(&lights[k]);
+            cosine > options.min_cosine
+                && (values[k] - albedo * cosine).abs() <= options.threshold_sigma * scale
+        };
+        let kept = (0..values.len())
+            .filter(|&k| values[k].is_finite() && keep(k))
+            .count();
+        if kept < options.min_observations {
+            break;
         }
-        Some(b)
-    })
+        match fit(values, lights, keep) {
+            Some(next) => b = next,
+            None => break,
+        }
+    }
+    Some(b)
 }
 
 /// Angular error statistics of a normal map against ground truth, over pixels where both
@@ -221,24 +228,34 @@ pub fn diffuse_shares(stack: &PsStack, estimate: &NormalMap) -> Vec<f32> {
     (0..stack.pixel_count())
         .into_par_iter()
         .map(|i| {
+            let values: Vec<f32> = stack.images.iter().map(|image| image[i]).collect();
             let normal = Vector3::from(estimate.normals[i]);
-            if normal == Vector3::zeros() {
-                return 0.0;
-            }
-            let albedo = estimate.albedo[i];
-            let (mut explained, mut total) = (0.0f32, 0.0f32);
-            for (image, light) in stack.images.iter().zip(stack.lights_at(i).iter()) {
-                let value = image[i];
-                if !value.is_finite() {
-                    continue;
-                }
-                let value = value.max(0.0);
-                explained += value.min(albedo * normal.dot(light).max(0.0));
-                total += value;
-            }
-            if total > 0.0 { explained / total } else { 0.0 }
+            diffuse_share(&values, &stack.lights_at(i), &normal, estimate.albedo[i])
         })
         .collect()
+}
+
+/// [`diffuse_shares`] of one pixel: the share of its unsaturated observations `values` under
+/// `lights` that the shading of `normal` and `albedo` accounts for (0 without a normal).
+pub fn diffuse_share(
+    values: &[f32],
+    lights: &[Vector3<f32>],
+    normal: &Vector3<f32>,
+    albedo: f32,
+) -> f32 {
+    if *normal == Vector3::zeros() {
+        return 0.0;
+    }
+    let (mut explained, mut total) = (0.0f32, 0.0f32);
+    for (&value, light) in values.iter().zip(lights) {
+        if !value.is_finite() {
+            continue;
+        }
+        let value = value.max(0.0);
+        explained += value.min(albedo * normal.dot(light).max(0.0));
+        total += value;
+    }
+    if total > 0.0 { explained / total } else { 0.0 }
 }
 
 /// Compares `estimate` with `truth` (unit normals, zero where unknown).
