@@ -9,7 +9,7 @@
 use nalgebra::{Point3, Unit, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use reconstruction::priors::cnn::{MAP_CELLS, TrainingSource, observation_map};
+use reconstruction::priors::cnn::{TrainingBatch, TrainingSource};
 use sim::lights::LightRig;
 use sim::material::{Albedo, Material, ShadingFrame, Specular};
 
@@ -300,26 +300,23 @@ impl Synthesizer {
         })
     }
 
-    /// A batch of `size` maps (flattened `[size, 1, 32, 32]`) and normals (flattened
-    /// `[size, 3]`), a new light set every 16 pixels.
-    pub fn batch(&mut self, size: usize) -> (Vec<f32>, Vec<f32>) {
-        let mut maps = vec![0.0f32; size * MAP_CELLS];
-        let mut normals = Vec::with_capacity(size * 3);
+    /// A batch of `size` pixels, a new light set every 16 pixels.
+    pub fn batch(&mut self, size: usize) -> TrainingBatch {
+        let mut batch = TrainingBatch::default();
         let mut lights = self.light_set();
-        for (k, map) in maps.chunks_exact_mut(MAP_CELLS).enumerate() {
+        for k in 0..size {
             if k % 16 == 15 {
                 lights = self.light_set();
             }
             let sample = self.sample(&lights, SurfaceKind::Any);
-            observation_map(&sample.values, &sample.lights, map);
-            normals.extend_from_slice(sample.normal.as_slice());
+            batch.push(&sample.values, &sample.lights, &sample.normal);
         }
-        (maps, normals)
+        batch
     }
 }
 
 impl TrainingSource for Synthesizer {
-    fn batch(&mut self, pixels: usize) -> (Vec<f32>, Vec<f32>) {
+    fn batch(&mut self, pixels: usize) -> TrainingBatch {
         Synthesizer::batch(self, pixels)
     }
 }
@@ -327,10 +324,10 @@ impl TrainingSource for Synthesizer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, Tensor, TensorData};
+    use burn::tensor::Device;
     use reconstruction::priors::cnn::{
-        CnnOptions, CnnPs, CnnPsNet, ComputeDevice, MAP_SIZE, TrainConfig, committed_weights_path,
-        train, validation_error,
+        CnnOptions, CnnPs, CnnPsNet, ComputeDevice, TrainConfig, committed_weights_path, train,
+        validation_error,
     };
 
     /// Held by every test here that seeds the flex device and then draws from it (training,
@@ -415,6 +412,7 @@ mod tests {
             learning_rate: 2e-3,
             weight_decay: 1e-5,
             init_weights: None,
+            loss: Default::default(),
         };
         let mut errors = Vec::new();
         train(
@@ -444,8 +442,8 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("start.bin");
         start.save(&path).expect("saves");
-        let (maps, normals) = Synthesizer::new(3).batch(64);
-        let error_of = |net: &CnnPsNet| validation_error(net, &maps, &normals, &device);
+        let batch = Synthesizer::new(3).batch(64);
+        let error_of = |net: &CnnPsNet| validation_error(net, &batch, &device);
         // At learning rate 0 the steps change nothing: what comes out is what went in.
         let config = TrainConfig {
             steps: 2,
@@ -454,6 +452,7 @@ mod tests {
             learning_rate: 0.0,
             weight_decay: 0.0,
             init_weights: Some(path.clone()),
+            loss: Default::default(),
         };
         let continued = train(&config, &device, Synthesizer::new, 1, |_, _| Ok(())).unwrap();
         assert!(
@@ -492,15 +491,10 @@ mod tests {
         let bytes = net.to_bytes().expect("serialises");
         let other = CnnPsNet::new(&device);
         let loaded = CnnPsNet::from_bytes(bytes, &device, "test buffer").expect("loads");
-        let (maps, _) = Synthesizer::new(2).batch(32);
-        let input = || {
-            Tensor::<4>::from_data(
-                TensorData::new(maps.clone(), [32, 1, MAP_SIZE, MAP_SIZE]),
-                &device,
-            )
-        };
+        let batch = Synthesizer::new(2).batch(32);
         let out = |n: &CnnPsNet| {
-            n.forward(input(), false)
+            let (maps, fits) = batch.inputs(&device);
+            n.forward(maps, fits, false)
                 .into_data()
                 .as_slice::<f32>()
                 .unwrap()

@@ -300,10 +300,9 @@ pub struct ReconstructArgs {
     /// degrees of it (inf: no such check; --no-uncertainty drops it with the other checks).
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
-    /// The CNN prior's normal is the network's alone: not its mean with the robust fit's
-    /// where the two agree (within --max-disagreement), nor the fit's where its Lambertian
-    /// shading explains all but 2 % of the pixel's light and the two differ by 5° or more, or
-    /// all but 7 % and they disagree beyond --max-disagreement.
+    /// The CNN prior's normal is the network's alone, not the robust fit's where its
+    /// Lambertian shading explains all but 2 % of the pixel's light and the two differ by 5°
+    /// or more, or all but 7 % and they disagree beyond --max-disagreement.
     #[arg(long)]
     pub no_fit_blend: bool,
     /// τ_mvs: a depth is confident where its softmax probability reaches this.

@@ -75,8 +75,8 @@ pub struct NormalsArgs {
     #[arg(long, default_value_t = DEFAULT_MC_SAMPLES)]
     pub mc_samples: usize,
     /// With --method cnn: passes of the network without dropout, the lights turned by evenly
-    /// spread angles; their mean is the normal (on the DiLiGenT ball 30 give 1.54° mean error,
-    /// 5 give 1.51°; each pass costs as much as a Monte-Carlo one).
+    /// spread angles; their mean is the normal (on the DiLiGenT ball 30 give 1.20° mean error
+    /// and 1.07° median, 5 give 1.20° and 1.09°; each pass costs as much as a Monte-Carlo one).
     #[arg(long, default_value_t = STANDALONE_ROTATIONS)]
     pub rotations: usize,
     /// With --method cnn: a pixel is confident where its L1 variance is below this (τ_ps).
@@ -87,12 +87,17 @@ pub struct NormalsArgs {
     /// different ways rarely agree on a wrong normal.
     #[arg(long, default_value_t = DEFAULT_MAX_DISAGREEMENT_DEG, value_name = "DEGREES")]
     pub max_disagreement: f32,
-    /// With --method cnn: the normal is the network's alone: not its mean with the robust
-    /// fit's where the two agree (within --max-disagreement), nor the fit's where its
+    /// With --method cnn: the normal is the network's alone, not the robust fit's where its
     /// Lambertian shading explains all but 2 % of the pixel's light and the two differ by 5°
     /// or more, or all but 7 % and they disagree beyond --max-disagreement.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "average_with_fit")]
     pub no_fit_blend: bool,
+    /// With --method cnn: where the robust fit agrees (within --max-disagreement), the normal
+    /// is the mean of the network's and the fit's. Better only on an exactly Lambertian
+    /// surface (a simulator's diffuse material); the network already weighs the fit, and the
+    /// mean costs real and glossy surfaces (the DiLiGenT ball 1.20° → 1.49°).
+    #[arg(long)]
+    pub average_with_fit: bool,
     /// With --method cnn: the weights (default: the committed models/cnn-ps.bin of this
     /// source tree).
     #[arg(long)]
@@ -147,6 +152,7 @@ pub fn run(args: NormalsArgs) -> Result<()> {
                 rotations: if args.no_rotation { 0 } else { args.rotations },
                 max_disagreement_deg: args.max_disagreement,
                 use_fit_normals: !args.no_fit_blend,
+                average_with_fit: args.average_with_fit,
                 ..CnnOptions::default()
             };
             let estimate = cnn

@@ -7,7 +7,7 @@ use super::args::ComputeDeviceArg;
 use crate::training::Synthesizer;
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use reconstruction::priors::cnn::{ComputeDevice, TrainConfig, TrainProgress, train};
+use reconstruction::priors::cnn::{ComputeDevice, TrainConfig, TrainLoss, TrainProgress, train};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -23,13 +23,20 @@ shadows (small cones about a light and wide walls along the surface's horizon), 
 reflection, sensor noise and saturation. Weights are saved every --report-every steps, so an
 interrupted run leaves its latest checkpoint.
 
-The committed models/cnn-ps.bin, in two runs (models/cnn-ps.txt records both):
+The committed models/cnn-ps.bin, in four runs (models/cnn-ps.txt records them all):
   cargo run --release -- train-ps --out models/cnn-ps.bin --seed 1 --steps 24000 --batch 256 \
-      --learning-rate 0.002 --weight-decay 0.00001 --device cpu
-  (3221 s on 2 CPU cores, partly shared, before the horizon walls were in the data), then
+      --learning-rate 0.002 --weight-decay 0.00001 --loss cosine --device cpu
+  (3221 s on 2 CPU cores, partly shared, before the horizon walls were in the data and before
+  the network was told the robust fit), then
   cargo run --release -- train-ps --init models/cnn-ps.bin --out models/cnn-ps.bin --seed 3 \
-      --steps 4000 --learning-rate 0.0005 --device cpu
-  (868 s on 2 CPU cores, shared with a reconstruction)")]
+      --steps 4000 --learning-rate 0.0005 --loss cosine --device cpu
+  (868 s on 2 CPU cores, shared with a reconstruction), then, told the fit,
+  cargo run --release -- train-ps --init models/cnn-ps.bin --out models/cnn-ps.bin --seed 6 \
+      --steps 6000 --learning-rate 0.001 --loss cosine --device cpu
+  (692 s), and with the chord loss
+  cargo run --release -- train-ps --init models/cnn-ps.bin --out models/cnn-ps.bin --seed 7 \
+      --steps 6000 --learning-rate 0.001 --device cpu
+  (758 s)")]
 pub struct TrainPsArgs {
     /// Where to write the weights (burnpack); a `.txt` beside it records how they were made.
     #[arg(long, default_value = reconstruction::priors::cnn::COMMITTED_WEIGHTS)]
@@ -56,9 +63,31 @@ pub struct TrainPsArgs {
     /// it may be --out itself). Their `.txt` record, where there is one, is kept in the new one.
     #[arg(long, value_name = "WEIGHTS")]
     pub init: Option<PathBuf>,
+    /// What is minimised: the chord between predicted and true normal (nearly their angle),
+    /// or 1 − cos of it (the angle squared, halved; the committed weights' first three runs).
+    #[arg(long, value_enum, default_value_t = LossArg::Chord)]
+    pub loss: LossArg,
     /// Print progress and save a checkpoint every this many steps.
     #[arg(long, default_value_t = 100)]
     pub report_every: usize,
+}
+
+/// `--loss`: [`TrainLoss`] on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LossArg {
+    /// |n̂ − n| = 2 sin(θ/2).
+    Chord,
+    /// 1 − cos θ.
+    Cosine,
+}
+
+impl LossArg {
+    fn name(self) -> &'static str {
+        match self {
+            LossArg::Chord => "chord",
+            LossArg::Cosine => "cosine",
+        }
+    }
 }
 
 /// Runs `rig train-ps`.
@@ -73,17 +102,22 @@ pub fn run(args: TrainPsArgs) -> Result<()> {
         learning_rate: args.learning_rate,
         weight_decay: args.weight_decay,
         init_weights: args.init.clone(),
+        loss: match args.loss {
+            LossArg::Chord => TrainLoss::Chord,
+            LossArg::Cosine => TrainLoss::Cosine,
+        },
     };
     // Read before the first checkpoint, which may overwrite it (--init the same as --out).
     let lineage = args.init.as_deref().map(earlier_record).transpose()?;
     let mut command = format!(
-        "rig train-ps --out {} --seed {} --steps {} --batch {} --learning-rate {} --weight-decay {} --device {}",
+        "rig train-ps --out {} --seed {} --steps {} --batch {} --learning-rate {} --weight-decay {} --loss {} --device {}",
         args.out.display(),
         args.seed,
         args.steps,
         args.batch,
         args.learning_rate,
         args.weight_decay,
+        args.loss.name(),
         match ComputeDevice::from(args.device) {
             ComputeDevice::Cpu => "cpu",
             ComputeDevice::Wgpu => "wgpu",
@@ -161,11 +195,15 @@ fn write_sidecar(
     elapsed_s: f64,
 ) -> Result<()> {
     let mut text = format!(
-        "CNN-PS weights (burnpack), made by:\n  {command}\nsteps done: {} of {}\ntraining time: {elapsed_s:.0} s ({:.2} steps/s, {} threads)\nloss (1 - cos, mean of the last {} steps): {:.5}\nvalidation (512 synthetic pixels, no dropout): {:.2}° mean angular error\n",
+        "CNN-PS weights (burnpack), made by:\n  {command}\nsteps done: {} of {}\ntraining time: {elapsed_s:.0} s ({:.2} steps/s, {} threads)\nloss ({}, mean of the last {} steps): {:.5}\nvalidation (512 synthetic pixels, no dropout): {:.2}° mean angular error\n",
         progress.step,
         args.steps,
         progress.steps_per_s,
         rayon::current_num_threads(),
+        match args.loss {
+            LossArg::Chord => "chord |n - n_true|",
+            LossArg::Cosine => "1 - cos",
+        },
         args.report_every,
         progress.loss,
         progress.validation_deg,

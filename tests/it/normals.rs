@@ -128,12 +128,12 @@ fn on_the_diligent_ball_the_robust_fit_beats_least_squares_which_matches_the_lit
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// The learned prior at `rig normals`' defaults (the committed weights, the mean of 30
-/// rotation passes, blended with the robust fit where the two agree) on the only real object
-/// here: within the 2.0° with margin (1.54° measured; the normal has no dropout in it,
-/// so the figure does not wander) and ahead of the robust fit.
+/// The learned prior at `rig normals`' defaults (the committed weights, told the robust fit,
+/// the mean of 30 rotation passes) on the only real object here: within the goal of
+/// 1.5° with margin (1.20° measured; the normal has no dropout in it, so the figure does not
+/// wander) and ahead of the robust fit.
 #[test]
-fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_7_degrees_and_beats_the_robust_fit() {
+fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_4_degrees_and_beats_the_robust_fit() {
     let Some(ball) = diligent_ball() else {
         return;
     };
@@ -143,7 +143,7 @@ fn on_the_diligent_ball_the_cnn_at_its_defaults_is_under_1_7_degrees_and_beats_t
         ball_error(ball, &dir, "cnn"),
     );
     assert!(
-        cnn <= 1.7 && cnn < robust,
+        cnn <= 1.4 && cnn < robust,
         "cnn {cnn:.2}° against robust {robust:.2}°"
     );
     std::fs::remove_dir_all(&dir).ok();
@@ -432,8 +432,9 @@ fn on_a_brushed_metal_view_the_cnn_calls_almost_no_pixel_confident() {
 /// The CNN's confidence asks the robust fit's agreement (`CnnOptions::max_disagreement_deg`):
 /// on a view of the spot cow under 24 near LEDs, whose head and legs cast shadows, every
 /// confident normal lies within the bound of the fit's, and the pixels the check takes away
-/// from those the diffuse share passed are the network's wrong ones; where the two agree, the
-/// blend of their normals is the more accurate, and where they differ by more than a few
+/// from those the diffuse share passed (few, now that the network is told the fit) are the
+/// network's wrong ones; the fit's rules make no normal worse, averaging the two where they
+/// agree makes this Lambertian view's more accurate, and where they differ by more than a few
 /// degrees on a pixel whose light the fit's shading explains, the fit's normal, which is
 /// then taken.
 #[test]
@@ -503,16 +504,23 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         angular_error(&dropped, &truth),
     );
     eprintln!("kept {kept:?}, dropped by the check {dropped:?}");
+    // Told the fit, the network seldom strays from it on a diffuse view (the network before
+    // it was told the fit disagreed on the shadows, 19° off there); where it does, it is
+    // far off (3 pixels, 107° mean, measured).
     assert!(
-        dropped.pixels >= 20,
-        "the check dropped too few pixels to judge: {dropped:?}"
+        dropped.pixels * 100 <= kept.pixels,
+        "the check dropped {} of {} pixels: {dropped:?}",
+        dropped.pixels,
+        kept.pixels + dropped.pixels
     );
     assert!(
-        dropped.mean_deg >= 3.0 * kept.mean_deg,
+        dropped.pixels == 0 || dropped.mean_deg >= 3.0 * kept.mean_deg,
         "kept {kept:?}, dropped {dropped:?}"
     );
-    // With the fit (the default: their mean where the two agree, the fit's normal where its
-    // shading explains the pixel and they differ), nearer the truth than the network alone.
+    // With the fit's rules (the default: the fit's normal where its shading explains the pixel
+    // and the two differ), no worse than the network alone; averaged with the fit where the two
+    // agree as well (`average_with_fit`, which the diffuse views favour), nearer the truth
+    // (measured: 1.78° alone, 1.73° with the rules, 1.51° averaged).
     let with_fit = cnn
         .estimate(
             &stack,
@@ -522,14 +530,31 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
             },
         )
         .unwrap();
-    let (network, blended) = (
+    let averaged = cnn
+        .estimate(
+            &stack,
+            &CnnOptions {
+                use_fit_normals: true,
+                average_with_fit: true,
+                ..options
+            },
+        )
+        .unwrap();
+    let (network, with_rules, blended) = (
         angular_error(&checked.map.normals, &truth),
         angular_error(&with_fit.map.normals, &truth),
+        angular_error(&averaged.map.normals, &truth),
     );
-    eprintln!("network alone {network:?}, with the fit {blended:?}");
+    eprintln!(
+        "network alone {network:?}, with the fit's rules {with_rules:?}, averaged {blended:?}"
+    );
+    assert!(
+        with_rules.mean_deg <= network.mean_deg,
+        "with the fit's rules {with_rules:?}, network alone {network:?}"
+    );
     assert!(
         blended.mean_deg < 0.9 * network.mean_deg,
-        "blended {blended:?}, network alone {network:?}"
+        "averaged {blended:?}, network alone {network:?}"
     );
     // Where the two disagree and the fit's shading explains the light, the fit's normal is
     // taken, confident where it explains all but the noise: those are the network's misread
@@ -560,8 +585,10 @@ fn the_cnn_is_confident_only_where_the_robust_fit_agrees_the_pixels_it_drops_are
         angular_error(&taken_network, &truth),
     );
     eprintln!("where the Lambertian fit is taken: fit {taken_fit:?}, network {taken_network:?}");
+    // 21 pixels measured (0.77° against the network's 6.57° there): the rule now fires on the
+    // few shadows the network still misreads.
     assert!(
-        taken_fit.pixels >= 20,
+        taken_fit.pixels >= 10,
         "too few pixels take the fit: {taken_fit:?}"
     );
     assert!(
@@ -637,14 +664,16 @@ fn the_cnn_beats_the_robust_fit_on_every_simulated_material_under_96_and_24_leds
                 // exactly calibrated lights, where the fit is the estimate to beat: the CNN
                 // beats it there on the demo object and under the full dome on the cow, and
                 // elsewhere (the bunny, the cow under 24) comes within this much of it
-                // (measured: 0.26° at worst, the bunny's diffuse view under 96 LEDs). On the
-                // real DiLiGenT ball it is the network that wins: see `DISAGREEING_FIT_SHARE`.
+                // (measured at `rig normals`' 30 rotation passes: 0.45° at worst, the bunny's
+                // diffuse view under 96 LEDs). Averaging the network's normal with the fit's
+                // (`CnnOptions::average_with_fit`) would win there and costs every surface
+                // that is not exactly Lambertian, the real DiLiGenT ball among them.
                 let lambertian = matches!(material, "diffuse" | "textured");
                 let must_beat =
                     !lambertian || object == "demo" || (object == "spot" && lights == 96);
                 let bound = match must_beat {
                     true => fitted.mean_deg,
-                    false => fitted.mean_deg + 0.4,
+                    false => fitted.mean_deg + 0.6,
                 };
                 assert!(
                     learned.mean_deg < bound,

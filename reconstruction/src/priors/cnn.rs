@@ -2,17 +2,22 @@
 //! CNN-PS, ECCV 2018) with Monte-Carlo dropout for its uncertainty (paper, section 3.1).
 //!
 //! - [`observation_map`]: one pixel's observations as a 32×32 image over the light directions.
+//! - [`fit_features`]: what the network is told of the pixel's robust Lambertian fit (its
+//!   normal and the share of the light its shading explains).
 //! - [`CnnPsNet`]: the network (three strided 3×3 convolutions, a dense layer, dropout with
-//!   p = 0.2 after every layer) mapping an observation map to a unit normal.
+//!   p = 0.2 after every layer) mapping an observation map and the fit's features to a unit
+//!   normal. Told the fit, the network learns where to keep its normal (a Lambertian pixel,
+//!   where the fit is exact) and how to correct it (a highlight, a shadow, a sheen).
 //! - [`CnnPs`]: inference on a [`PsStack`] — N forward passes with dropout left on, giving the
 //!   per-pixel variance (L1 norm of the per-component variances) and the mask of confident
 //!   pixels (variance under τ, and the robust Lambertian fit agreeing), and R passes without
 //!   dropout, the lights turned about the view axis by evenly spread angles, whose mean is the
 //!   network's normal (with R = 0, the dropout passes' mean is, as in the paper). Where the
-//!   robust fit agrees, the prior's normal is the mean of the network's and the fit's; where
-//!   the fit's Lambertian shading explains enough of the pixel's light for how far the two
-//!   are apart, the fit's (a shadow or highlight edge the network misread; [`takes_fit_normal`]).
-//! - [`train`]: training from a [`TrainingSource`] of observation maps and true normals. The
+//!   fit's Lambertian shading explains enough of the pixel's light for how far the two are
+//!   apart, the prior's normal is the fit's (a shadow or highlight edge the network misread;
+//!   [`takes_fit_normal`]); [`CnnOptions::average_with_fit`] averages the two where they agree.
+//! - [`train`]: training from a [`TrainingSource`] of observation maps, fit features and true
+//!   normals, by the chord between predicted and true normal ([`TrainLoss`]). The
 //!   synthetic data themselves (random normals, light sets and the simulator's analytic BRDFs,
 //!   with cast shadows, inter-reflection, sensor noise and saturation) are made outside this
 //!   crate, by the application's `training` module, so the reconstruction needs no renderer.
@@ -24,13 +29,15 @@
 //! one; a saturated observation (NaN in a [`PsStack`]) counts as that largest, and cells without
 //! a light are 0.
 
-use super::photometric::{MIN_DIFFUSE_SHARE, NormalMap, RobustOptions, diffuse_shares, robust};
+use super::photometric::{
+    MIN_DIFFUSE_SHARE, NormalMap, RobustOptions, diffuse_share, diffuse_shares, robust, robust_fit,
+};
 use super::preprocess::PsStack;
 use crate::recon::device_rng;
 use anyhow::{Context, Result, bail};
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
+use burn::nn::{Initializer, Linear, LinearConfig, PaddingConfig2d};
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::store::ModuleRecord;
@@ -77,7 +84,9 @@ pub const DEFAULT_ROTATIONS: usize = 5;
 /// leaves the diffuse ones within 0.01°, lowers the confident pixels' error against the
 /// others' on the anisotropic demo view under 24 from 0.51 to 0.46, and raises the brushed
 /// metal's confident share from 2.8 % to 4.0 %. (15° gains a little more on the normals but
-/// leaves the glossy views only a few dozen unconfident pixels.)
+/// leaves the glossy views only a few dozen unconfident pixels.) These were measured with the
+/// network before it was told the fit ([`fit_features`]) and averaged with it; the bound now
+/// serves the confidence and [`DISAGREEING_FIT_SHARE`].
 pub const DEFAULT_MAX_DISAGREEMENT_DEG: f32 = 12.0;
 /// The share of a pixel's light the robust fit's Lambertian shading must account for
 /// ([`diffuse_shares`]) before its normal is taken instead of the network's, where the two
@@ -109,9 +118,9 @@ pub const LAMBERTIAN_MIN_DISAGREEMENT_DEG: f32 = 5.0;
 /// Taking the fit's normal also where the two agree, wherever its shading explains all but
 /// the noise (a share of 0.992 or more), was measured and rejected: it wins on every rendered
 /// view, whose diffuse material is exactly the fit's model under exactly calibrated lights,
-/// but costs the real DiLiGenT ball 0.39° (1.54° → 1.93°). On a real surface the model is not
-/// exact: on the ball's best-explained pixels (share ≥ 0.992) the network is 0.9–1.0° off and
-/// the fit 2.1°.
+/// but costs the real DiLiGenT ball 0.39° (1.54° → 1.93°, with the network before it was told
+/// the fit). On a real surface the model is not exact: on the ball's best-explained pixels
+/// (share ≥ 0.992) that network was 0.9–1.0° off and the fit 2.1°.
 pub const DISAGREEING_FIT_SHARE: f32 = 0.93;
 
 /// Whether the robust fit's normal replaces the network's on a pixel, from the share of its
@@ -125,9 +134,9 @@ pub fn takes_fit_normal(fit_share: f32, beyond_lambertian_gap: bool, agrees: boo
 }
 
 /// Default number of rotation passes of a standalone estimate (`rig normals`), where the
-/// normals are the product: on the DiLiGenT ball 30 give 1.54° (5 give 1.51°; on spot's
-/// rendered views under 96 LEDs 30 are 0.04–0.10° better than 5 on three of the four
-/// materials).
+/// normals are the product: on the DiLiGenT ball 30 give 1.20° mean, 1.07° median (5 give
+/// 1.20° and 1.09°; with the network before it was told the fit, 30 were 0.04–0.10° better
+/// than 5 on three of the four materials of spot's rendered views under 96 LEDs).
 pub const STANDALONE_ROTATIONS: usize = 30;
 /// The committed weights, relative to the workspace root (beside this crate).
 pub const COMMITTED_WEIGHTS: &str = "models/cnn-ps.bin";
@@ -202,6 +211,27 @@ pub fn observation_map(values: &[f32], lights: &[Vector3<f32>], map: &mut [f32])
     true
 }
 
+/// Values of [`fit_features`] per pixel.
+pub const FIT_FEATURES: usize = 4;
+
+/// What the network is told of the robust Lambertian fit of one pixel ([`robust_fit`]), from
+/// its observations and its lights in the frame its map is drawn in: the fit's unit normal
+/// in that frame and the share of the light its shading explains ([`diffuse_share`]); zeros
+/// where the fit finds no normal. The network weighs it against what the map shows: on a
+/// Lambertian pixel the fit is exact, under a highlight or a shadow it is not.
+pub fn fit_features(values: &[f32], lights: &[Vector3<f32>]) -> [f32; FIT_FEATURES] {
+    let Some(b) = robust_fit(values, lights, &RobustOptions::default()) else {
+        return [0.0; FIT_FEATURES];
+    };
+    let albedo = b.norm();
+    if albedo <= 1e-12 {
+        return [0.0; FIT_FEATURES];
+    }
+    let normal = (b / albedo).cast::<f32>();
+    let share = diffuse_share(values, lights, &normal, albedo as f32);
+    [normal.x, normal.y, normal.z, share]
+}
+
 /// A pixel's observations as its observation map holds them: each divided by the brightest
 /// (clamped to [0, 1]), a saturated one (NaN) as 1. `None` when no observation is positive
 /// and none saturated: the pixel is unlit.
@@ -227,9 +257,25 @@ fn normalised_observations(values: &[f32]) -> Option<Vec<f32>> {
     )
 }
 
-/// The network: observation map `[B, 1, 32, 32]` → unit normal `[B, 3]` (OpenCV frame).
+/// The network: observation map `[B, 1, 32, 32]` and [`fit_features`] `[B, 4]` → unit normal
+/// `[B, 3]` (OpenCV frame).
 #[derive(Module, Debug)]
 pub struct CnnPsNet {
+    conv1: Conv2d,
+    conv2: Conv2d,
+    conv3: Conv2d,
+    dense: Linear,
+    output: Linear,
+    /// The fit's features into the dense layer, beside the map's.
+    fit_dense: Linear,
+    /// The fit's features straight into the output: the fit's normal, weighed by the network.
+    fit_output: Linear,
+}
+
+/// The network before it was told the robust fit: a record of these weights loads into a
+/// [`CnnPsNet`] whose fit layers are zero, which gives the same normals.
+#[derive(Module, Debug)]
+struct MapOnlyNet {
     conv1: Conv2d,
     conv2: Conv2d,
     conv3: Conv2d,
@@ -254,19 +300,30 @@ impl CnnPsNet {
             conv3: conv(32, 64),
             dense: LinearConfig::new(64 * 4 * 4, 128).init(device),
             output: LinearConfig::new(128, 3).init(device),
+            // Zero at first, so that a network trained on the maps alone starts where it was.
+            fit_dense: LinearConfig::new(FIT_FEATURES, 128)
+                .with_initializer(Initializer::Zeros)
+                .init(device),
+            fit_output: LinearConfig::new(FIT_FEATURES, 3)
+                .with_bias(false)
+                .with_initializer(Initializer::Zeros)
+                .init(device),
         }
     }
 
     /// Unit normals of a batch of maps; with `dropout`, every layer's output is dropped at
     /// p = [`DROPOUT`] (training, and the Monte-Carlo passes at inference; burn's own dropout
     /// layer switches itself off outside autodiff, which MC dropout must not).
-    pub fn forward(&self, maps: Tensor<4>, dropout: bool) -> Tensor<2> {
+    pub fn forward(&self, maps: Tensor<4>, fits: Tensor<2>, dropout: bool) -> Tensor<2> {
         let x = Self::drop(relu(self.conv1.forward(maps)), dropout);
         let x = Self::drop(relu(self.conv2.forward(x)), dropout);
         let x = Self::drop(relu(self.conv3.forward(x)), dropout);
         let x: Tensor<2> = x.flatten(1, 3);
-        let x = Self::drop(relu(self.dense.forward(x)), dropout);
-        let raw = self.output.forward(x);
+        let x = Self::drop(
+            relu(self.dense.forward(x) + self.fit_dense.forward(fits.clone())),
+            dropout,
+        );
+        let raw = self.output.forward(x) + self.fit_output.forward(fits);
         let length = raw
             .clone()
             .powi_scalar(2)
@@ -300,9 +357,24 @@ impl CnnPsNet {
     pub fn from_bytes(bytes: Vec<u8>, device: &Device, source: &str) -> Result<Self> {
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes))
             .map_err(|e| anyhow::anyhow!("{source} is not a burnpack weights file: {e:?}"))?;
-        Self::new(device).try_load_record(record).map_err(|e| {
-            anyhow::anyhow!("{source} does not hold this CNN-PS network's weights: {e:?}")
-        })
+        let error = match Self::new(device).try_load_record(record.clone()) {
+            Ok(net) => return Ok(net),
+            Err(e) => e,
+        };
+        // Weights of the network before it was told the fit: their layers, zero fit layers.
+        match MapOnlyNet::new_like(device).try_load_record(record) {
+            Ok(old) => Ok(Self {
+                conv1: old.conv1,
+                conv2: old.conv2,
+                conv3: old.conv3,
+                dense: old.dense,
+                output: old.output,
+                ..Self::new(device)
+            }),
+            Err(_) => Err(anyhow::anyhow!(
+                "{source} does not hold this CNN-PS network's weights: {error:?}"
+            )),
+        }
     }
 
     /// Saves the weights to `path` (atomically).
@@ -323,6 +395,19 @@ impl CnnPsNet {
             )
         })?;
         Self::from_bytes(bytes, device, &path.display().to_string())
+    }
+}
+
+impl MapOnlyNet {
+    fn new_like(device: &Device) -> Self {
+        let net = CnnPsNet::new(device);
+        Self {
+            conv1: net.conv1,
+            conv2: net.conv2,
+            conv3: net.conv3,
+            dense: net.dense,
+            output: net.output,
+        }
     }
 }
 
@@ -350,14 +435,20 @@ pub struct CnnOptions {
     /// lobe) rarely agree on a wrong normal. `f32::INFINITY`: no such check. See
     /// [`DEFAULT_MAX_DISAGREEMENT_DEG`].
     pub max_disagreement_deg: f32,
-    /// Where the robust fit agrees (within [`Self::max_disagreement_deg`]), the normal is the
-    /// mean of the network's and the fit's: two estimators whose errors differ in kind, so
-    /// their mean is nearer the truth than either alone on most surfaces (see
-    /// [`DEFAULT_MAX_DISAGREEMENT_DEG`]). But where the fit's Lambertian shading explains
-    /// enough of the pixel's light for how far the two are apart ([`takes_fit_normal`]), the
-    /// normal is the fit's, confident where the shading explains all but the noise
-    /// ([`LAMBERTIAN_SHARE`]). Off: the network's normal alone.
+    /// Where the fit's Lambertian shading explains enough of the pixel's light for how far
+    /// the network's normal is from the fit's ([`takes_fit_normal`]), the normal is the fit's,
+    /// confident where the shading explains all but the noise ([`LAMBERTIAN_SHARE`]). Off:
+    /// the network's normal alone.
     pub use_fit_normals: bool,
+    /// With [`Self::use_fit_normals`], where the robust fit agrees (within
+    /// [`Self::max_disagreement_deg`]) the normal is the mean of the network's and the fit's.
+    /// Off by default: the network is told the fit ([`fit_features`]) and has weighed it
+    /// already, so the mean counts the fit twice. It helps only where the surface is exactly
+    /// Lambertian (the simulator's diffuse material, on which the fit is exact) and costs every
+    /// other surface, the real DiLiGenT ball (1.20° → 1.49°) and glossy views (the cow's under
+    /// 24 LEDs 3.07° → 3.52°) among them. (It was the default of the network that was not told
+    /// the fit, on which it won most views.)
+    pub average_with_fit: bool,
 }
 
 impl Default for CnnOptions {
@@ -371,6 +462,7 @@ impl Default for CnnOptions {
             rotations: DEFAULT_ROTATIONS,
             max_disagreement_deg: DEFAULT_MAX_DISAGREEMENT_DEG,
             use_fit_normals: true,
+            average_with_fit: false,
         }
     }
 }
@@ -453,7 +545,7 @@ impl CnnPs {
         // All passes of a chunk go through the network at once: `batch` maps a forward (in two
         // calls where there are rotation passes, which run without dropout).
         let chunk_pixels = (options.batch / passes).max(1);
-        // The robust Lambertian fit, for the agreement check and the blend.
+        // The robust Lambertian fit, for the agreement check and the fit-taking rules.
         let fitted = (options.max_disagreement_deg.is_finite() || options.use_fit_normals)
             .then(|| robust(stack, &RobustOptions::default()));
         let fit_shares = match (&fitted, options.use_fit_normals) {
@@ -489,7 +581,11 @@ impl CnnPs {
             let passes_summed = |angles: &[f32], dropout: bool| -> (Tensor<2>, Tensor<2>) {
                 let maps: Vec<Tensor<4>> =
                     angles.iter().map(|&angle| on_device.maps(angle)).collect();
-                let out = self.net.forward(Tensor::cat(maps, 0), dropout);
+                let fits: Vec<Tensor<2>> =
+                    angles.iter().map(|&angle| on_device.fits(angle)).collect();
+                let out = self
+                    .net
+                    .forward(Tensor::cat(maps, 0), Tensor::cat(fits, 0), dropout);
                 let mut sum = Tensor::<2>::zeros([b, 3], &self.device);
                 let mut sum_sq = Tensor::<2>::zeros([b, 3], &self.device);
                 for (pass, &angle) in angles.iter().enumerate() {
@@ -556,7 +652,7 @@ impl CnnPs {
                             normal = fitted;
                             // Confident only where the shading explains all but the noise.
                             confident_fit = share >= LAMBERTIAN_SHARE;
-                        } else if agrees {
+                        } else if agrees && options.average_with_fit {
                             normal = (normal + fitted).normalize();
                         }
                     }
@@ -662,10 +758,12 @@ struct MapInputs {
     y: Vec<f32>,
     /// Per pixel: whether any observation is positive (or saturated).
     lit: Vec<bool>,
+    /// `[pixels · FIT_FEATURES]`: [`fit_features`] in each pixel's viewing frame.
+    fits: Vec<f32>,
 }
 
 /// One pixel's part of [`MapInputs`]: normalised values, light x, light y, lit.
-type PixelMapInputs = (Vec<f32>, Vec<f32>, Vec<f32>, bool);
+type PixelMapInputs = (Vec<f32>, Vec<f32>, Vec<f32>, bool, [f32; FIT_FEATURES]);
 
 impl MapInputs {
     fn of(stack: &PsStack, chunk: &[usize]) -> Self {
@@ -678,15 +776,11 @@ impl MapInputs {
                 let lit = observed.is_some();
                 let normalised = observed.unwrap_or_else(|| vec![0.0; values.len()]);
                 let frame = stack.view_frame(i);
-                let (x, y) = stack
-                    .lights_at(i)
-                    .iter()
-                    .map(|l| {
-                        let l = frame * l;
-                        (l.x, l.y)
-                    })
-                    .unzip();
-                (normalised, x, y, lit)
+                let in_view_frame: Vec<Vector3<f32>> =
+                    stack.lights_at(i).iter().map(|l| frame * l).collect();
+                let fits = fit_features(&values, &in_view_frame);
+                let (x, y) = in_view_frame.iter().map(|l| (l.x, l.y)).unzip();
+                (normalised, x, y, lit, fits)
             })
             .collect();
         let mut inputs = MapInputs {
@@ -696,8 +790,10 @@ impl MapInputs {
             x: Vec::with_capacity(chunk.len() * lights),
             y: Vec::with_capacity(chunk.len() * lights),
             lit: Vec::with_capacity(chunk.len()),
+            fits: Vec::with_capacity(chunk.len() * FIT_FEATURES),
         };
-        for (normalised, x, y, lit) in per_pixel {
+        for (normalised, x, y, lit, fits) in per_pixel {
+            inputs.fits.extend(fits);
             inputs.normalised.extend(normalised);
             inputs.x.extend(x);
             inputs.y.extend(y);
@@ -713,6 +809,7 @@ impl MapInputs {
             normalised: up(self.normalised),
             x: up(self.x),
             y: up(self.y),
+            fits: crate::recon::transfer::upload(self.fits, [self.pixels, FIT_FEATURES], device),
         }
     }
 }
@@ -722,9 +819,27 @@ struct DeviceMapInputs {
     normalised: Tensor<2>,
     x: Tensor<2>,
     y: Tensor<2>,
+    fits: Tensor<2>,
 }
 
 impl DeviceMapInputs {
+    /// The fit's features `[pixels, FIT_FEATURES]` with its normal turned by `angle` about the
+    /// view axis, as [`Self::maps`] turns the lights.
+    fn fits(&self, angle: f32) -> Tensor<2> {
+        let [pixels, _] = self.fits.dims();
+        let (sin, cos) = angle.sin_cos();
+        let column = |c: usize| self.fits.clone().slice([0..pixels, c..c + 1]);
+        Tensor::cat(
+            vec![
+                column(0).mul_scalar(cos) - column(1).mul_scalar(sin),
+                column(0).mul_scalar(sin) + column(1).mul_scalar(cos),
+                column(2),
+                column(3),
+            ],
+            1,
+        )
+    }
+
     /// The observation maps `[pixels, 1, 32, 32]` with the lights turned by `angle` about the
     /// view axis: each light's value scattered into its cell, the brighter kept where two
     /// share one — [`observation_map`]'s arithmetic, op for op.
@@ -770,14 +885,74 @@ fn fitted_albedo(values: &[f32], lights: &[Vector3<f32>], normal: &Vector3<f32>)
     }
 }
 
-/// A seeded source of training pixels for [`train`]: `batch(n)` gives `n` observation maps
-/// ([`MAP_CELLS`] values each, as [`observation_map`] lays them out) and their true unit
-/// normals (3 values each, camera frame). The training data are synthesised outside this crate
-/// (the application renders them with the simulator's BRDFs), so the reconstruction depends on
-/// no renderer.
+/// Training pixels: observation maps ([`MAP_CELLS`] values each, as [`observation_map`] lays
+/// them out), the robust fit's [`fit_features`] ([`FIT_FEATURES`] each) and the true unit
+/// normals (3 each), all in the frame the maps are drawn in.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrainingBatch {
+    /// `[pixels, 1, 32, 32]`, flattened.
+    pub maps: Vec<f32>,
+    /// `[pixels, FIT_FEATURES]`, flattened.
+    pub fits: Vec<f32>,
+    /// `[pixels, 3]`, flattened.
+    pub normals: Vec<f32>,
+}
+
+impl TrainingBatch {
+    /// Pixels in the batch.
+    pub fn len(&self) -> usize {
+        self.normals.len() / 3
+    }
+
+    /// Whether the batch holds no pixel.
+    pub fn is_empty(&self) -> bool {
+        self.normals.is_empty()
+    }
+
+    /// Appends one pixel from its observations `values` under `lights` and its true normal.
+    pub fn push(&mut self, values: &[f32], lights: &[Vector3<f32>], normal: &Vector3<f32>) {
+        let start = self.maps.len();
+        self.maps.resize(start + MAP_CELLS, 0.0);
+        observation_map(values, lights, &mut self.maps[start..]);
+        self.fits.extend(fit_features(values, lights));
+        self.normals.extend_from_slice(normal.as_slice());
+    }
+
+    /// The network's inputs on `device`: maps `[pixels, 1, 32, 32]` and fits.
+    pub fn inputs(&self, device: &Device) -> (Tensor<4>, Tensor<2>) {
+        let count = self.len();
+        (
+            Tensor::<4>::from_data(
+                TensorData::new(self.maps.clone(), [count, 1, MAP_SIZE, MAP_SIZE]),
+                device,
+            ),
+            Tensor::<2>::from_data(
+                TensorData::new(self.fits.clone(), [count, FIT_FEATURES]),
+                device,
+            ),
+        )
+    }
+}
+
+/// A seeded source of training pixels for [`train`]: `batch(n)` gives `n` of them. The
+/// training data are synthesised outside this crate (the application renders them with the
+/// simulator's BRDFs), so the reconstruction depends on no renderer.
 pub trait TrainingSource {
-    /// The next `pixels` maps and normals.
-    fn batch(&mut self, pixels: usize) -> (Vec<f32>, Vec<f32>);
+    /// The next `pixels` pixels.
+    fn batch(&mut self, pixels: usize) -> TrainingBatch;
+}
+
+/// What [`train`] minimises per pixel, between the predicted and the true unit normal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TrainLoss {
+    /// The chord |n̂ − n| = 2 sin(θ/2), which grows as the angle θ does: the error is measured
+    /// in degrees, so a 1° pixel weighs a thirtieth of a 30° one.
+    #[default]
+    Chord,
+    /// 1 − cos θ ≈ θ²/2, which weighs a metal's 30° a thousand times a Lambertian pixel's 1°
+    /// and leaves the easy pixels' precision unlearnt. It trained the committed weights' first
+    /// three runs; the chord then took the DiLiGenT ball from 1.69° to 1.20° (network alone).
+    Cosine,
 }
 
 /// Settings of [`train`].
@@ -796,6 +971,8 @@ pub struct TrainConfig {
     /// Weights to start from (to train a network further); `None` starts from a fresh
     /// initialisation seeded by `seed`.
     pub init_weights: Option<std::path::PathBuf>,
+    /// The loss.
+    pub loss: TrainLoss,
 }
 
 impl Default for TrainConfig {
@@ -807,6 +984,7 @@ impl Default for TrainConfig {
             learning_rate: 2e-3,
             weight_decay: 1e-5,
             init_weights: None,
+            loss: TrainLoss::default(),
         }
     }
 }
@@ -816,7 +994,7 @@ impl Default for TrainConfig {
 pub struct TrainProgress {
     /// Steps done.
     pub step: usize,
-    /// Mean training loss (1 − cos between predicted and true normal) since the last report.
+    /// Mean training loss ([`TrainConfig::loss`]) since the last report.
     pub loss: f32,
     /// Mean angular error on the fixed validation set, degrees.
     pub validation_deg: f64,
@@ -825,17 +1003,14 @@ pub struct TrainProgress {
 }
 
 /// Mean angular error, degrees, of `net` (no dropout) on a validation batch.
-pub fn validation_error(net: &CnnPsNet, maps: &[f32], normals: &[f32], device: &Device) -> f64 {
-    let count = normals.len() / 3;
-    let input = Tensor::<4>::from_data(
-        TensorData::new(maps.to_vec(), [count, 1, MAP_SIZE, MAP_SIZE]),
-        device,
-    );
-    let out = net.forward(input, false).into_data();
+pub fn validation_error(net: &CnnPsNet, batch: &TrainingBatch, device: &Device) -> f64 {
+    let count = batch.len();
+    let (maps, fits) = batch.inputs(device);
+    let out = net.forward(maps, fits, false).into_data();
     let predicted = out.as_slice::<f32>().unwrap_or(&[]);
     predicted
         .chunks_exact(3)
-        .zip(normals.chunks_exact(3))
+        .zip(batch.normals.chunks_exact(3))
         .map(|(p, t)| {
             let dot = (p[0] * t[0] + p[1] * t[1] + p[2] * t[2]).clamp(-1.0, 1.0);
             dot.acos().to_degrees() as f64
@@ -868,21 +1043,28 @@ pub fn train<S: TrainingSource>(
     let mut optimiser = AdamConfig::new()
         .with_weight_decay(Some(WeightDecayConfig::new(config.weight_decay)))
         .init();
-    let (validation_maps, validation_normals) = source(config.seed ^ 0x05EE_D0F7_A11D).batch(512);
+    let validation = source(config.seed ^ 0x05EE_D0F7_A11D).batch(512);
     // One generator per worker thread would reorder samples with the thread count; one
     // generator, batch by batch, keeps the data a function of the seed alone.
     let mut synthesizer = source(config.seed);
     let started = Instant::now();
     let (mut loss_sum, mut loss_count) = (0.0f64, 0usize);
     for step in 1..=config.steps {
-        let (maps, normals) = synthesizer.batch(config.batch);
-        let maps = Tensor::<4>::from_data(
-            TensorData::new(maps, [config.batch, 1, MAP_SIZE, MAP_SIZE]),
-            &autodiff,
-        );
-        let truth = Tensor::<2>::from_data(TensorData::new(normals, [config.batch, 3]), &autodiff);
-        let predicted = net.forward(maps, true);
-        let loss = (predicted * truth).sum_dim(1).neg().add_scalar(1.0).mean();
+        let batch = synthesizer.batch(config.batch);
+        let (maps, fits) = batch.inputs(&autodiff);
+        let truth =
+            Tensor::<2>::from_data(TensorData::new(batch.normals, [config.batch, 3]), &autodiff);
+        let predicted = net.forward(maps, fits, true);
+        let loss = match config.loss {
+            // The small constant keeps the square root's gradient finite at a perfect normal.
+            TrainLoss::Chord => (predicted - truth)
+                .powi_scalar(2)
+                .sum_dim(1)
+                .add_scalar(1e-8)
+                .sqrt()
+                .mean(),
+            TrainLoss::Cosine => (predicted * truth).sum_dim(1).neg().add_scalar(1.0).mean(),
+        };
         loss_sum += loss.clone().into_scalar::<f32>() as f64;
         loss_count += 1;
         let gradients = GradientsParams::from_grads(loss.backward(), &net);
@@ -892,8 +1074,7 @@ pub fn train<S: TrainingSource>(
         net = optimiser.step(rate, net, gradients);
         if step % report_every.max(1) == 0 || step == config.steps {
             let inference = net.valid();
-            let validation_deg =
-                validation_error(&inference, &validation_maps, &validation_normals, device);
+            let validation_deg = validation_error(&inference, &validation, device);
             report(
                 &TrainProgress {
                     step,
@@ -918,7 +1099,7 @@ mod tests {
 
     #[test]
     fn the_fit_is_taken_with_less_of_the_light_explained_the_wider_the_two_disagree() {
-        // Agreeing within the Lambertian gap: the blend, however well the fit explains it.
+        // Agreeing within the Lambertian gap: not the fit, however well it explains the light.
         assert!(!takes_fit_normal(1.0, false, true));
         // Apart by the gap: only where the shading explains all but the noise.
         assert!(takes_fit_normal(LAMBERTIAN_SHARE, true, true));
@@ -1032,6 +1213,8 @@ mod tests {
                 .iter()
                 .map(|l| Vector3::new(cos * l.x - sin * l.y, sin * l.x + cos * l.y, l.z))
                 .collect();
+            // The fit's normal turned with the lights is the fit under the turned lights.
+            let fits = crate::recon::transfer::read_values(on_device.fits(angle)).unwrap();
             for (p, pixel_values) in values.iter().enumerate() {
                 let mut host = vec![0.0; MAP_CELLS];
                 observation_map(pixel_values, &turned, &mut host);
@@ -1040,6 +1223,14 @@ mod tests {
                     &host[..],
                     "pixel {p}, angle {angle}"
                 );
+                let host_fit = fit_features(pixel_values, &turned);
+                let device_fit = &fits[p * FIT_FEATURES..(p + 1) * FIT_FEATURES];
+                for (d, h) in device_fit.iter().zip(host_fit) {
+                    assert!(
+                        (d - h).abs() < 1e-4,
+                        "pixel {p}, angle {angle}: {device_fit:?} against {host_fit:?}"
+                    );
+                }
             }
         }
     }
@@ -1074,6 +1265,54 @@ mod tests {
         assert_eq!(map.iter().filter(|&&v| v > 0.0).count(), 3);
         assert!(!observation_map(&[0.0, 0.0, 0.0], &lights, &mut map));
         assert!(map.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn the_fit_features_of_a_lambertian_pixel_are_its_normal_and_all_of_its_light() {
+        let normal = Vector3::new(0.3f32, -0.2, -0.9).normalize();
+        let lights: Vec<Vector3<f32>> = (0..24)
+            .map(|k| {
+                let (polar, azimuth) = (0.2 + 0.03 * k as f32, 0.9 * k as f32);
+                Vector3::new(
+                    polar.sin() * azimuth.cos(),
+                    polar.sin() * azimuth.sin(),
+                    -polar.cos(),
+                )
+            })
+            .collect();
+        let values: Vec<f32> = lights
+            .iter()
+            .map(|l| 0.7 * normal.dot(l).max(0.0))
+            .collect();
+        let [x, y, z, share] = fit_features(&values, &lights);
+        assert!(
+            (Vector3::new(x, y, z) - normal).norm() < 1e-4,
+            "{x} {y} {z}"
+        );
+        assert!(share > 0.999, "share {share}");
+        // Unlit: no fit, and the network is told so by zeros.
+        assert_eq!(fit_features(&[0.0; 24], &lights), [0.0; FIT_FEATURES]);
+    }
+
+    #[test]
+    fn weights_of_the_network_before_it_saw_the_fit_load_with_zero_fit_layers() {
+        let device = Device::flex();
+        let old = MapOnlyNet::new_like(&device);
+        let bytes = old.valid().into_record().into_bytes().unwrap().to_vec();
+        let net = CnnPsNet::from_bytes(bytes, &device, "old.bin").expect("old weights load");
+        let maps = Tensor::<4>::random(
+            [8, 1, MAP_SIZE, MAP_SIZE],
+            Distribution::Uniform(0.0, 1.0),
+            &device,
+        );
+        let out = |fits: Tensor<2>| {
+            crate::recon::transfer::read_values(net.forward(maps.clone(), fits, false)).unwrap()
+        };
+        let told =
+            Tensor::<2>::random([8, FIT_FEATURES], Distribution::Uniform(-1.0, 1.0), &device);
+        assert_eq!(out(Tensor::zeros([8, FIT_FEATURES], &device)), out(told));
+        let conv = |weights: &Conv2d| weights.weight.val().into_data();
+        assert_eq!(conv(&net.conv1), conv(&old.conv1));
     }
 
     fn committed() -> Option<CnnPs> {

@@ -26,8 +26,9 @@ const MAGIC: &[u8; 8] = b"MVPSPRI1";
 /// normal is confident only where its diffuse shading accounts for the pixel's light. 4: a CNN
 /// normal is confident only where the robust fit's normal agrees with it, and is blended with it
 /// there. 5: the CNN prior takes the robust fit's normal where the fit's shading explains the
-/// pixel and the two are apart (`cnn::takes_fit_normal`).
-const PRIORS_REVISION: u32 = 5;
+/// pixel and the two are apart (`cnn::takes_fit_normal`). 6: the CNN is told the robust fit
+/// (`cnn::fit_features`) and no longer averaged with it by default.
+const PRIORS_REVISION: u32 = 6;
 
 /// The text that identifies one set of priors: settings, software version, CNN weights file,
 /// cameras, poses and a hash of the pixels.
