@@ -57,7 +57,13 @@ pub const DROPOUT: f64 = 0.2;
 /// Default confidence threshold on the L1 norm of the normal's variance (the paper's τ_ps).
 pub const DEFAULT_TAU: f32 = 0.03;
 /// Default number of Monte-Carlo dropout passes, whose spread is the prior's uncertainty (a
-/// tenth of the paper's 100: the prior is one term of several and its time counts).
+/// tenth of the paper's 100: the prior is one term of several and its time counts). Measured
+/// at 3, 10, 30 and 100 (5 rotation passes, which give the normal, so its error is the same at
+/// any count): on the DiLiGenT ball and the demo object's diffuse, glossy and anisotropic views
+/// under 24 LEDs the confident share and the confident-versus-rest error ratio move by at most
+/// 0.3 points and 0.02 from 3 to 100; on the brushed metal 3 passes call 9.8 % of its pixels
+/// confident (ratio 0.92) against 8.7 % (0.88) at 10 and 8.6 % (0.89) at 30. Each pass costs
+/// as much as a rotation pass (the ball: 24 s at 3, 45 s at 10, 353 s at 100 on 2 CPU cores).
 pub const DEFAULT_MC_SAMPLES: usize = 10;
 /// Default number of rotation passes in a reconstruction ([`CnnOptions::rotations`]). The
 /// normal is their mean rather than the dropout passes': the network without dropout is the
